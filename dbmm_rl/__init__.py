@@ -1,0 +1,52 @@
+"""dbmm-rl: Deep Belief Markov Models for POMDP belief inference, as TorchRL components.
+
+The public API is exported lazily (PEP 562), so ``import dbmm_rl.bayes`` from the
+environments does not pull in the trainer, Hydra or matplotlib, and the package has no import
+cycles with :mod:`envs`.
+"""
+from __future__ import annotations
+
+import importlib
+
+__version__ = "0.1.0"
+
+_EXPORTS = {
+    # shared numerics
+    "bayes_update": "dbmm_rl.bayes",
+    "predict": "dbmm_rl.bayes",
+    "forward_loglik": "dbmm_rl.bayes",
+    "TruncatedNormal": "dbmm_rl.distributions",
+    "TruncatedStudentT": "dbmm_rl.distributions",
+    # the DBMM
+    "BeliefFamily": "dbmm_rl.beliefs",
+    "CategoricalBelief": "dbmm_rl.beliefs",
+    "GaussianBelief": "dbmm_rl.beliefs",
+    "DBMM": "dbmm_rl.dbmm",
+    "build_dbmm": "dbmm_rl.dbmm",
+    "DBMMLoss": "dbmm_rl.loss",
+    "BeliefFilter": "dbmm_rl.filter",
+    # reference filters and behaviour policies
+    "ExactBayesFilter": "dbmm_rl.reference_filters",
+    "EnsembleKalmanFilter": "dbmm_rl.reference_filters",
+    "ParticleFilter": "dbmm_rl.reference_filters",
+    "UniformRandomPolicy": "dbmm_rl.policies",
+    "EpsilonDoNothingPolicy": "dbmm_rl.policies",
+    # data
+    "make_collector": "dbmm_rl.data",
+    "make_replay_buffer": "dbmm_rl.data",
+    "trajectories_to_sequences": "dbmm_rl.data",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    try:
+        module = _EXPORTS[name]
+    except KeyError:
+        raise AttributeError(f"module 'dbmm_rl' has no attribute {name!r}") from None
+    return getattr(importlib.import_module(module), name)
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

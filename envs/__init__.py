@@ -1,0 +1,50 @@
+"""The paper's three benchmark POMDPs as batched TorchRL environments.
+
+Exports are lazy (PEP 562) so that importing a model description does not import every env.
+Importing this package registers the single-trial gymnasium versions
+(``gymnasium.make("dbmm/BridgeMaintenance-v0")`` etc.).
+"""
+from __future__ import annotations
+
+import importlib
+
+_EXPORTS = {
+    "DiscretePOMDP": "envs.models",
+    "ContinuousPOMDP": "envs.models",
+    "BatchedPOMDPEnv": "envs._base",
+    "BridgeParams": "envs.bridge",
+    "BridgeModel": "envs.bridge",
+    "BridgeMaintenanceEnv": "envs.bridge",
+    "ContinuousParams": "envs.continuous",
+    "ContinuousMaintenanceModel": "envs.continuous",
+    "ContinuousMaintenanceEnv": "envs.continuous",
+    "RailwayParams": "envs.railway",
+    "RailwayModel": "envs.railway",
+    "RailwayMaintenanceEnv": "envs.railway",
+    "register_envs": "envs.gym",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    try:
+        module = _EXPORTS[name]
+    except KeyError:
+        raise AttributeError(f"module 'envs' has no attribute {name!r}") from None
+    return getattr(importlib.import_module(module), name)
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))
+
+
+def _register_gym() -> None:
+    try:
+        from envs.gym import register_envs
+    except ImportError:  # pragma: no cover - only while the gym module is absent
+        return
+    register_envs()
+
+
+_register_gym()

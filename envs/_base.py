@@ -1,0 +1,283 @@
+"""Batched TorchRL environment base class for the benchmark POMDPs.
+
+:class:`BatchedPOMDPEnv` runs ``N`` independent trials of a POMDP described by a model from
+:mod:`envs.models`, vectorised in torch over ``batch_size=(N,)``. It owns everything that is
+the same for every benchmark: seeding, the horizon (truncation), ``step_count``, partial
+resets, action validation, the ground-truth keys, and — for discrete-state models — the exact
+Bayes posterior ``exact_belief`` computed with :mod:`dbmm_rl.bayes` on the model description.
+
+How to subclass
+---------------
+A subclass supplies only the model, the reward and the spec details::
+
+    class MyEnv(BatchedPOMDPEnv):
+        def __init__(self, params=MyParams(), batch_size=(1,), device=None, seed=None):
+            model = MyModel(params, device=device)      # tensors on ``device``
+            super().__init__(model, horizon=params.horizon, batch_size=batch_size,
+                             device=device, seed=seed)
+
+        def _observation_leaf_spec(self):               # unbatched spec of "observation"
+            return Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
+
+        def _reward(self, state, action):               # -> float32 [N, 1]
+            return self._reward_table[action, state].unsqueeze(-1)
+
+Optional hooks: :meth:`_action_leaf_spec` (default ``Categorical(n_actions)`` int64 scalar for
+discrete-state models; continuous models must override) and :meth:`_state_leaf_spec`
+(default ``Categorical(n_states)`` int64 scalar, or ``Unbounded([1])`` float32 for a
+:class:`~envs.models.ContinuousPOMDP`). Everything else comes from the model:
+
+* discrete state (:class:`~envs.models.DiscretePOMDP`): ``sample_initial_state((N,), g)``,
+  ``sample_transition(state [N], action [N], g)``,
+  ``sample_observation(state [N], prev_observation, prev_action [N], is_first [N], g)`` and
+  ``obs_loglik(observation, prev_observation, prev_action, is_first) -> [N, S]``. At reset
+  ``prev_observation``/``prev_action`` are ``None`` and ``is_first`` is all True; at a step
+  they are o_t and a_t and ``is_first`` is all False. So an observation law depending on the
+  previous observation and action (railway's autoregressive one) needs no extra code.
+* continuous state (:class:`~envs.models.ContinuousPOMDP`): ``sample_initial_state((N,), g)``
+  ``-> [N, 1]``, ``sample_transition(state, action, g)``, ``sample_observation(state, g)``.
+
+Step order (every benchmark): reward of (a_t, s_t) before the transition, s_{t+1} ~ p(·|s_t,
+a_t), o_{t+1} ~ p(·|s_{t+1}, …), then the Bayes update of ``exact_belief``. The env is
+stateful: the current state, observation, belief and step count live on the env, and
+``_reset`` with a ``"_reset"`` mask ``[N, 1]`` redraws only the masked rows.
+"""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import Tensor
+from torchrl.data import Bounded, Categorical, Composite, TensorSpec, Unbounded
+from torchrl.envs import EnvBase
+
+from dbmm_rl.bayes import bayes_update, predict
+from envs.models import ContinuousPOMDP, DiscretePOMDP
+
+__all__ = ["BatchedPOMDPEnv"]
+
+
+class BatchedPOMDPEnv(EnvBase):
+    """``N`` parallel trials of a POMDP; see the module docstring for how to subclass.
+
+    Keys (``N`` = ``batch_size[0]``): ``observation`` (subclass spec), ``action`` (int64 ``[N]``
+    or float32 ``[N, 1]``), ``reward`` float32 ``[N, 1]``, ``done``/``terminated``/``truncated``
+    bool ``[N, 1]`` (``terminated`` is always False: the horizon truncates), ``step_count``
+    int64 ``[N, 1]``, ground truth ``state`` (int64 ``[N]`` or float32 ``[N, 1]``) and, for
+    discrete-state models, ``exact_belief`` float32 ``[N, S]`` = the Bayes posterior after o_t.
+
+    Args:
+        model: the model description the env samples from and filters with.
+        horizon: steps per trial; step ``horizon`` is flagged ``truncated``.
+        batch_size: ``(N,)`` (an int is accepted).
+        device: torch device of every tensor (default CPU). The model's tensors must already
+            live there.
+        seed: seed of the env's ``torch.Generator``; ``None`` draws one from torch's global RNG
+            so that ``torch.manual_seed`` makes construction reproducible.
+    """
+
+    batch_locked = True
+
+    def __init__(self, model: DiscretePOMDP | ContinuousPOMDP, *, horizon: int,
+                 batch_size: int | tuple[int, ...] = (1,), device: torch.device | str | None = None,
+                 seed: int | None = None):
+        if isinstance(batch_size, int):
+            batch_size = (batch_size,)
+        batch_size = torch.Size(batch_size)
+        if len(batch_size) != 1 or batch_size[0] < 1:
+            raise ValueError(f"batch_size must be (N,) with N >= 1, got {tuple(batch_size)}")
+        if not isinstance(horizon, int) or horizon < 1:
+            raise ValueError(f"horizon must be a positive int, got {horizon!r}")
+        if not isinstance(model, (DiscretePOMDP, ContinuousPOMDP)):
+            raise ValueError(f"model must be a DiscretePOMDP or ContinuousPOMDP, got {type(model).__name__}")
+        super().__init__(device=torch.device("cpu") if device is None else device, batch_size=batch_size)
+        self.model = model
+        self.horizon = horizon
+        self.is_discrete = isinstance(model, DiscretePOMDP)
+        if self.is_discrete:
+            self.n_states = model.n_states
+            self.n_actions = model.n_actions
+            if model.transition.device != self.device:
+                raise ValueError(f"model.transition is on {model.transition.device}, env device is {self.device}")
+            self.ground_truth_keys = ("state", "exact_belief")
+        else:
+            self.ground_truth_keys = ("state",)
+        self._generator = torch.Generator(device=self.device)
+        self._make_specs()
+        n = batch_size[0]
+        # Reused every step (never written in place) so the hot path allocates less.
+        self._all_first = torch.ones(n, dtype=torch.bool, device=self.device)
+        self._none_first = torch.zeros(n, dtype=torch.bool, device=self.device)
+        self._state: Tensor | None = None
+        self._observation: Tensor | None = None
+        self._belief: Tensor | None = None
+        self._step_count: Tensor | None = None
+        if seed is None:
+            seed = int(torch.randint(0, 2**62, ()).item())
+        self.set_seed(seed)
+
+    # ------------------------------------------------------------------ subclass hooks
+    def _observation_leaf_spec(self) -> TensorSpec:
+        """Unbatched spec of ``observation`` (e.g. ``Categorical(3)`` or ``Unbounded((1,))``)."""
+        raise NotImplementedError
+
+    def _action_leaf_spec(self) -> TensorSpec:
+        """Unbatched spec of ``action``; discrete models default to ``Categorical(n_actions)``."""
+        if not self.is_discrete:
+            raise NotImplementedError("continuous models must define _action_leaf_spec")
+        return Categorical(self.n_actions, shape=(), dtype=torch.int64, device=self.device)
+
+    def _state_leaf_spec(self) -> TensorSpec:
+        """Unbatched spec of the ground-truth ``state``."""
+        if self.is_discrete:
+            return Categorical(self.n_states, shape=(), dtype=torch.int64, device=self.device)
+        return Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
+
+    def _reward(self, state: Tensor, action: Tensor) -> Tensor:
+        """Reward of taking ``action`` in ``state`` (before the transition): float32 ``[N, 1]``."""
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ specs
+    def _make_specs(self) -> None:
+        n = self.batch_size[0]
+        dev = self.device
+
+        def batched(spec: TensorSpec) -> TensorSpec:
+            return spec.expand(n, *spec.shape)
+
+        obs = {
+            "observation": batched(self._observation_leaf_spec()),
+            "state": batched(self._state_leaf_spec()),
+            "step_count": Unbounded(shape=(n, 1), dtype=torch.int64, device=dev),
+        }
+        if self.is_discrete:
+            # Probabilities; Unbounded because exp(log-posterior) may exceed 1 by an ulp.
+            obs["exact_belief"] = Unbounded(shape=(n, self.n_states), dtype=torch.float32, device=dev)
+        self.observation_spec = Composite(obs, shape=(n,), device=dev)
+        self.action_spec = batched(self._action_leaf_spec())
+        self.reward_spec = Unbounded(shape=(n, 1), dtype=torch.float32, device=dev)
+        self.done_spec = Composite(
+            {key: Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev)
+             for key in ("done", "terminated", "truncated")},
+            shape=(n,), device=dev,
+        )
+        # Cached for the cheap action check on the hot path.
+        spec = self.action_spec
+        self._action_shape = spec.shape
+        self._action_dtype = spec.dtype
+        if isinstance(spec, Categorical):
+            self._action_low, self._action_high = 0, spec.space.n - 1
+        elif isinstance(spec, Bounded):
+            low, high = spec.space.low, spec.space.high
+            if not (bool((low == low.flatten()[0]).all()) and bool((high == high.flatten()[0]).all())):
+                raise ValueError("action spec bounds must be the same for every element")
+            self._action_low, self._action_high = float(low.flatten()[0]), float(high.flatten()[0])
+        else:
+            raise ValueError(f"action spec must be Categorical or Bounded, got {type(spec).__name__}")
+
+    def _validate_action(self, action: Tensor | None) -> None:
+        if action is None:
+            raise ValueError(f"key 'action' is missing; expected {self._action_spec_text()}")
+        if action.dtype != self._action_dtype or action.shape != self._action_shape:
+            raise ValueError(
+                f"key 'action' has dtype {action.dtype} and shape {tuple(action.shape)}; "
+                f"expected {self._action_spec_text()}"
+            )
+        lo, hi = torch.aminmax(action)
+        # "not (a <= b)" rather than "a > b" so that NaN actions are rejected too.
+        if not (lo.item() >= self._action_low and hi.item() <= self._action_high):
+            raise ValueError(
+                f"key 'action' has values in [{lo.item()}, {hi.item()}]; expected {self._action_spec_text()}"
+            )
+
+    def _action_spec_text(self) -> str:
+        return (f"{type(self.action_spec).__name__} spec, dtype {self._action_dtype}, shape "
+                f"{tuple(self._action_shape)}, values in [{self._action_low}, {self._action_high}]")
+
+    # ------------------------------------------------------------------ EnvBase API
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is None:
+            self._generator.seed()
+        else:
+            self._generator.manual_seed(int(seed))
+
+    def _initial(self) -> tuple[Tensor, Tensor, Tensor | None]:
+        """Fresh (state, observation, belief) for every row."""
+        n, g, model = self.batch_size[0], self._generator, self.model
+        state = model.sample_initial_state((n,), g)
+        if not self.is_discrete:
+            return state, model.sample_observation(state, g), None
+        observation = model.sample_observation(state, None, None, self._all_first, g)
+        log_prior = torch.log(model.initial_belief).expand(n, -1)
+        loglik = model.obs_loglik(observation, None, None, self._all_first)
+        log_posterior, _ = bayes_update(log_prior, loglik)
+        return state, observation, log_posterior.exp()
+
+    def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
+        reset = None if tensordict is None else tensordict.get("_reset", None)
+        state, observation, belief = self._initial()
+        step_count = torch.zeros(self.batch_size[0], 1, dtype=torch.int64, device=self.device)
+        if reset is not None and self._state is not None:
+            rows = reset.reshape(self.batch_size[0])
+            if not bool(rows.all()):
+                state = _where_rows(rows, state, self._state)
+                observation = _where_rows(rows, observation, self._observation)
+                step_count = _where_rows(rows, step_count, self._step_count)
+                if belief is not None:
+                    belief = _where_rows(rows, belief, self._belief)
+        self._state, self._observation, self._belief, self._step_count = state, observation, belief, step_count
+        truncated = step_count >= self.horizon
+        out = {
+            "observation": observation,
+            "state": state,
+            "step_count": step_count,
+            # Separate tensors: TorchRL may write done entries in place.
+            "done": truncated.clone(),
+            "terminated": torch.zeros_like(truncated),
+            "truncated": truncated,
+        }
+        if belief is not None:
+            out["exact_belief"] = belief
+        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        partial = tensordict.get("_step", None)
+        if partial is not None and not bool(partial.all()):
+            raise ValueError("key '_step': partial steps are not supported; step all rows")
+        if self._state is None:
+            raise RuntimeError("call reset() before step()")
+        action = tensordict.get("action", None)
+        self._validate_action(action)
+        model, g = self.model, self._generator
+        state = self._state
+        reward = self._reward(state, action)
+        next_state = model.sample_transition(state, action, g)
+        if self.is_discrete:
+            prev_observation = self._observation
+            observation = model.sample_observation(next_state, prev_observation, action, self._none_first, g)
+            log_prior = torch.log(predict(self._belief, model.transition, action))
+            loglik = model.obs_loglik(observation, prev_observation, action, self._none_first)
+            log_posterior, _ = bayes_update(log_prior, loglik)
+            self._belief = log_posterior.exp()
+        else:
+            observation = model.sample_observation(next_state, g)
+        step_count = self._step_count + 1
+        truncated = step_count >= self.horizon
+        self._state, self._observation, self._step_count = next_state, observation, step_count
+        out = {
+            "observation": observation,
+            "state": next_state,
+            "step_count": step_count,
+            "reward": reward,
+            # Separate tensors: TorchRL may write done entries in place.
+            "done": truncated.clone(),
+            "terminated": torch.zeros_like(truncated),
+            "truncated": truncated,
+        }
+        if self.is_discrete:
+            out["exact_belief"] = self._belief
+        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+
+
+def _where_rows(rows: Tensor, new: Tensor, old: Tensor) -> Tensor:
+    """``new`` on the rows where ``rows`` ``[N]`` is True, ``old`` elsewhere."""
+    return torch.where(rows.reshape(rows.shape + (1,) * (new.ndim - 1)), new, old)

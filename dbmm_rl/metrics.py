@@ -1,0 +1,255 @@
+"""Evaluation metrics: pure functions on tensors.
+
+Discrete-state metrics are computed over the beliefs after each step's observation,
+b_1..b_T (the ``("next", ...)`` keys of a rollout); callers flatten trials and steps into one
+leading dimension or keep any leading shape ``[...]``: every function reduces over all of it.
+
+States learned without supervision are identifiable only up to a permutation, so the
+learned beliefs are aligned to the true states (:func:`align_states`,
+:func:`permute_belief`) before per-class accuracy, cross-entropy or KL against the truth.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+from scipy.optimize import linear_sum_assignment
+from torch import Tensor
+
+__all__ = [
+    "PROB_FLOOR",
+    "paper_ce",
+    "proper_ce",
+    "kl_categorical",
+    "confusion_matrix",
+    "align_states",
+    "permute_belief",
+    "multiclass_accuracy",
+    "kl_gaussian",
+    "mse",
+    "gaussian_pit",
+    "pit_ks",
+    "gen_tv",
+    "gen_w1",
+]
+
+# Smallest probability used inside a log: a belief that puts exactly 0 on the true state
+# scores -log(1e-12) ≈ 27.6 nats instead of inf, so one confident mistake cannot turn a
+# mean over 50 000 steps into inf while still dominating it.
+PROB_FLOOR = 1e-12
+
+
+def _check_belief(belief: Tensor, name: str) -> None:
+    if belief.ndim < 1 or not torch.is_floating_point(belief):
+        raise ValueError(f"{name} must be a float tensor [..., n_states], got dtype {belief.dtype} shape {tuple(belief.shape)}")
+    if not torch.isfinite(belief).all():
+        raise ValueError(f"{name} contains non-finite values")
+
+
+def _check_labels(belief: Tensor, state: Tensor, name: str = "state") -> None:
+    if state.shape != belief.shape[:-1]:
+        raise ValueError(f"{name} must have shape {tuple(belief.shape[:-1])} (the belief's leading shape), got {tuple(state.shape)}")
+    if state.dtype not in (torch.int64, torch.int32, torch.int16, torch.int8, torch.uint8):
+        raise ValueError(f"{name} must be an integer tensor of state indices, got {state.dtype}")
+
+
+def paper_ce(belief: Tensor, state: Tensor) -> Tensor:
+    """The paper's "CE loss": ``torch.nn.CrossEntropyLoss`` fed belief *probabilities* as logits.
+
+    Softmax is applied again to probabilities, so a uniform belief over 5 states scores
+    log 5 ≈ 1.609 and even a one-hot correct belief scores about 0.904 (5 states).
+    Reported only for comparison with the paper's figure; :func:`proper_ce` is the real one.
+
+    Args:
+        belief: ``[..., S]`` probabilities.
+        state: ``[...]`` int64 true state indices.
+
+    Returns:
+        scalar mean over all leading positions.
+    """
+    _check_belief(belief, "belief")
+    _check_labels(belief, state)
+    return torch.nn.functional.cross_entropy(belief.reshape(-1, belief.shape[-1]).double(), state.reshape(-1).long())
+
+
+def proper_ce(belief: Tensor, state: Tensor) -> Tensor:
+    """Cross-entropy ``-log b(s_true)``, with ``b`` floored at :data:`PROB_FLOOR`.
+
+    Args:
+        belief: ``[..., S]`` probabilities.
+        state: ``[...]`` int64 true state indices.
+
+    Returns:
+        scalar mean over all leading positions.
+    """
+    _check_belief(belief, "belief")
+    _check_labels(belief, state)
+    p_true = belief.double().gather(-1, state.long().unsqueeze(-1)).squeeze(-1)
+    return -torch.log(p_true.clamp_min(PROB_FLOOR)).mean()
+
+
+def kl_categorical(p: Tensor, q: Tensor) -> Tensor:
+    """``KL(p ‖ q) = Σ_s p(s) (log p(s) - log q(s))``, mean over leading positions.
+
+    Terms with ``p(s) = 0`` contribute 0; ``q`` is floored at :data:`PROB_FLOOR`.
+
+    Args:
+        p: ``[..., S]`` reference probabilities (e.g. the exact belief).
+        q: ``[..., S]`` approximating probabilities (e.g. the DBMM belief, aligned).
+    """
+    _check_belief(p, "p")
+    _check_belief(q, "q")
+    if p.shape != q.shape:
+        raise ValueError(f"p and q must have the same shape, got {tuple(p.shape)} and {tuple(q.shape)}")
+    p = p.double()
+    q = q.double()
+    log_ratio = torch.log(p.clamp_min(PROB_FLOOR)) - torch.log(q.clamp_min(PROB_FLOOR))
+    terms = torch.where(p > 0, p * log_ratio, torch.zeros_like(p))
+    return terms.sum(-1).mean()
+
+
+def confusion_matrix(true_label: Tensor, pred_label: Tensor, n_true: int, n_pred: int | None = None) -> Tensor:
+    """``C[i, j]`` = number of positions with true label i and predicted label j: ``[n_true, n_pred]``."""
+    n_pred = n_true if n_pred is None else n_pred
+    if true_label.shape != pred_label.shape:
+        raise ValueError(f"true_label and pred_label must have the same shape, got {tuple(true_label.shape)} and {tuple(pred_label.shape)}")
+    t = true_label.reshape(-1).long()
+    p = pred_label.reshape(-1).long()
+    if t.numel() and (t.min() < 0 or t.max() >= n_true):
+        raise ValueError(f"true_label must lie in [0, {n_true}), got range [{int(t.min())}, {int(t.max())}]")
+    if p.numel() and (p.min() < 0 or p.max() >= n_pred):
+        raise ValueError(f"pred_label must lie in [0, {n_pred}), got range [{int(p.min())}, {int(p.max())}]")
+    flat = torch.bincount(t * n_pred + p, minlength=n_true * n_pred)
+    return flat.reshape(n_true, n_pred)
+
+
+def align_states(true_state: Tensor, pred_state: Tensor, n_states: int) -> Tensor:
+    """Optimal one-to-one relabelling of learned states onto true states.
+
+    Maximises the number of agreements (the trace of the permuted confusion matrix) with
+    ``scipy.optimize.linear_sum_assignment``.
+
+    Args:
+        true_state: ``[...]`` true state indices.
+        pred_state: ``[...]`` learned state indices (e.g. belief argmax), same shape.
+        n_states: number of states of both.
+
+    Returns:
+        ``[n_states]`` int64 permutation ``perm`` with ``perm[k]`` = the true state that
+        learned state ``k`` stands for.
+    """
+    conf = confusion_matrix(true_state, pred_state, n_states).numpy()
+    true_idx, pred_idx = linear_sum_assignment(conf, maximize=True)
+    perm = np.empty(n_states, dtype=np.int64)
+    perm[pred_idx] = true_idx
+    return torch.from_numpy(perm)
+
+
+def permute_belief(belief: Tensor, perm: Tensor) -> Tensor:
+    """Re-index a learned belief into true-state order: ``out[..., perm[k]] = belief[..., k]``.
+
+    Args:
+        belief: ``[..., S]``; perm: ``[S]`` from :func:`align_states`.
+    """
+    if perm.shape != belief.shape[-1:]:
+        raise ValueError(f"perm must have shape [{belief.shape[-1]}], got {tuple(perm.shape)}")
+    inverse = torch.empty_like(perm)
+    inverse[perm] = torch.arange(perm.numel())
+    return belief[..., inverse]
+
+
+def multiclass_accuracy(true_state: Tensor, pred_state: Tensor, n_states: int) -> Tensor:
+    """Per-class accuracy (recall): for each true state k, the fraction of positions in state k
+    whose predicted state is k.
+
+    Predictions of learned states must be aligned first (``perm[pred]``).
+
+    Args:
+        true_state, pred_state: ``[...]`` integer labels of the same shape.
+
+    Returns:
+        ``[n_states]`` float64; NaN for a class that never occurs.
+    """
+    conf = confusion_matrix(true_state, pred_state, n_states).double()
+    return conf.diagonal() / conf.sum(1)
+
+
+def kl_gaussian(mean_p: Tensor, std_p: Tensor, mean_q: Tensor, std_q: Tensor) -> Tensor:
+    """``KL(N(mean_p, std_p²) ‖ N(mean_q, std_q²))`` elementwise (same broadcast shape)."""
+    for name, value in (("std_p", std_p), ("std_q", std_q)):
+        if not (value > 0).all():
+            raise ValueError(f"{name} must be positive everywhere")
+    mean_p, std_p, mean_q, std_q = (x.double() for x in (mean_p, std_p, mean_q, std_q))
+    return torch.log(std_q / std_p) + (std_p**2 + (mean_p - mean_q) ** 2) / (2 * std_q**2) - 0.5
+
+
+def mse(prediction: Tensor, target: Tensor) -> Tensor:
+    """Mean squared error over all elements (shapes must match)."""
+    if prediction.shape != target.shape:
+        raise ValueError(f"prediction and target must have the same shape, got {tuple(prediction.shape)} and {tuple(target.shape)}")
+    return ((prediction.double() - target.double()) ** 2).mean()
+
+
+def gaussian_pit(value: Tensor, mean: Tensor, std: Tensor) -> Tensor:
+    """Probability integral transform ``Φ((value - mean) / std)`` elementwise: in [0, 1]."""
+    z = (value.double() - mean.double()) / std.double()
+    return 0.5 * torch.special.erfc(-z / 2**0.5)
+
+
+def pit_ks(pit: Tensor) -> Tensor:
+    """Kolmogorov–Smirnov distance of PIT values (any shape, flattened) from Uniform[0, 1].
+
+    ``D = max_i max(i/n - u_(i), u_(i) - (i-1)/n)`` over the sorted values ``u_(1..n)``.
+    """
+    u = pit.reshape(-1).double().sort().values
+    n = u.numel()
+    if n == 0:
+        raise ValueError("pit must contain at least one value")
+    i = torch.arange(1, n + 1, dtype=torch.float64)
+    return torch.maximum(i / n - u, u - (i - 1) / n).max()
+
+
+def gen_tv(obs_a: Tensor, obs_b: Tensor, n_obs: int) -> Tensor:
+    """Mean over time steps of the total-variation distance between per-step histograms.
+
+    Args:
+        obs_a: ``[N, T]`` int observation indices of one set of sequences.
+        obs_b: ``[M, T]`` int observation indices of another set (same T).
+        n_obs: number of observation symbols.
+
+    Returns:
+        scalar ``mean_t ½ Σ_o |p_a,t(o) - p_b,t(o)|``.
+    """
+    if obs_a.ndim != 2 or obs_b.ndim != 2 or obs_a.shape[1] != obs_b.shape[1]:
+        raise ValueError(f"obs_a and obs_b must be [N, T] and [M, T], got {tuple(obs_a.shape)} and {tuple(obs_b.shape)}")
+
+    def histogram(obs: Tensor) -> Tensor:
+        one_hot = torch.nn.functional.one_hot(obs.long(), n_obs).double()  # [N, T, O]
+        return one_hot.mean(0)
+
+    return 0.5 * (histogram(obs_a) - histogram(obs_b)).abs().sum(-1).mean()
+
+
+def gen_w1(obs_a: Tensor, obs_b: Tensor) -> Tensor:
+    """Mean over time steps of the 1-D Wasserstein-1 distance between per-step samples.
+
+    ``W1 = ∫ |F_a(x) - F_b(x)| dx`` with the empirical CDFs, computed for all steps at once.
+
+    Args:
+        obs_a: ``[N, T]`` (or ``[N, T, 1]``) real observations.
+        obs_b: ``[M, T]`` (or ``[M, T, 1]``), same T.
+
+    Returns:
+        scalar mean over T of W1.
+    """
+    obs_a = obs_a.squeeze(-1) if obs_a.ndim == 3 else obs_a
+    obs_b = obs_b.squeeze(-1) if obs_b.ndim == 3 else obs_b
+    if obs_a.ndim != 2 or obs_b.ndim != 2 or obs_a.shape[1] != obs_b.shape[1]:
+        raise ValueError(f"obs_a and obs_b must be [N, T] and [M, T], got {tuple(obs_a.shape)} and {tuple(obs_b.shape)}")
+    a = obs_a.double().T.contiguous().sort(-1).values  # [T, N]
+    b = obs_b.double().T.contiguous().sort(-1).values  # [T, M]
+    grid = torch.cat([a, b], -1).sort(-1).values  # [T, N + M]
+    widths = grid[:, 1:] - grid[:, :-1]
+    points = grid[:, :-1].contiguous()
+    cdf_a = torch.searchsorted(a, points, right=True).double() / a.shape[1]
+    cdf_b = torch.searchsorted(b, points, right=True).double() / b.shape[1]
+    return ((cdf_a - cdf_b).abs() * widths).sum(-1).mean()

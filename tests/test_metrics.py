@@ -1,0 +1,137 @@
+"""Metrics against independent computations (numpy loops, scipy, brute force, closed form)."""
+import itertools
+import math
+
+import numpy as np
+import pytest
+import scipy.integrate
+import scipy.stats
+import torch
+
+from dbmm_rl import metrics
+
+
+def _random_beliefs(n, s, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    logits = torch.randn(n, s, generator=g) * 2
+    belief = logits.softmax(-1)
+    state = torch.randint(0, s, (n,), generator=g)
+    return belief, state
+
+
+def test_paper_ce_is_softmax_of_probabilities():
+    belief, state = _random_beliefs(200, 5)
+    b = belief.double().numpy()
+    expected = np.mean([-(b[i, state[i]] - np.log(np.exp(b[i]).sum())) for i in range(len(b))])
+    assert metrics.paper_ce(belief, state).item() == pytest.approx(expected, rel=1e-10)
+    # the figure's anchor: a uniform belief over 5 states scores log 5
+    uniform = torch.full((7, 5), 0.2)
+    assert metrics.paper_ce(uniform, torch.zeros(7, dtype=torch.long)).item() == pytest.approx(math.log(5))
+
+
+def test_proper_ce_and_floor():
+    belief, state = _random_beliefs(300, 4, seed=1)
+    b = belief.double().numpy()
+    expected = np.mean([-np.log(b[i, state[i]]) for i in range(len(b))])
+    assert metrics.proper_ce(belief.reshape(3, 100, 4), state.reshape(3, 100)).item() == pytest.approx(expected, rel=1e-10)
+    zero = torch.tensor([[0.0, 1.0]])
+    value = metrics.proper_ce(zero, torch.tensor([0]))
+    assert torch.isfinite(value) and value.item() == pytest.approx(-math.log(metrics.PROB_FLOOR))
+
+
+def test_kl_categorical_matches_scipy_and_handles_zeros():
+    p, _ = _random_beliefs(50, 5, seed=2)
+    q, _ = _random_beliefs(50, 5, seed=3)
+    p[0] = torch.tensor([0.0, 0.5, 0.5, 0.0, 0.0])
+    expected = np.mean([scipy.stats.entropy(p[i].double().numpy(), q[i].double().numpy()) for i in range(50)])
+    # scipy renormalises the float32 inputs, hence 1e-6
+    assert metrics.kl_categorical(p, q).item() == pytest.approx(expected, rel=1e-6)
+    assert metrics.kl_categorical(p, p).item() == pytest.approx(0.0, abs=1e-12)
+
+
+def test_align_states_brute_force_and_accuracy():
+    g = torch.Generator().manual_seed(4)
+    n_states = 4
+    true = torch.randint(0, n_states, (2000,), generator=g)
+    hidden_perm = torch.tensor([2, 0, 3, 1])
+    # learned label = hidden_perm[true] most of the time, noise otherwise
+    noise = torch.randint(0, n_states, (2000,), generator=g)
+    keep = torch.rand(2000, generator=g) < 0.7
+    pred = torch.where(keep, hidden_perm[true], noise)
+    perm = metrics.align_states(true, pred, n_states)
+    # brute force: the relabelling with the most agreements
+    best = max(itertools.permutations(range(n_states)),
+               key=lambda pm: int((torch.tensor(pm)[pred] == true).sum()))
+    assert perm.tolist() == list(best)
+    assert (perm[hidden_perm] == torch.arange(n_states)).all()
+    aligned = perm[pred]
+    mca = metrics.multiclass_accuracy(true, aligned, n_states)
+    for k in range(n_states):
+        sel = true == k
+        assert mca[k].item() == pytest.approx((aligned[sel] == k).double().mean().item())
+
+
+def test_permute_belief_moves_columns_with_perm():
+    belief, _ = _random_beliefs(10, 4, seed=5)
+    perm = torch.tensor([2, 0, 3, 1])
+    out = metrics.permute_belief(belief, perm)
+    for k in range(4):
+        assert torch.equal(out[:, perm[k]], belief[:, k])
+    # argmax of the aligned belief equals the aligned argmax
+    assert torch.equal(out.argmax(-1), perm[belief.argmax(-1)])
+
+
+def test_kl_gaussian_by_numerical_integration():
+    mp, sp, mq, sq = 0.3, 0.2, -0.1, 0.5
+    p = scipy.stats.norm(mp, sp)
+    q = scipy.stats.norm(mq, sq)
+    expected, _ = scipy.integrate.quad(lambda x: p.pdf(x) * (p.logpdf(x) - q.logpdf(x)), -5, 5)
+    value = metrics.kl_gaussian(torch.tensor(mp), torch.tensor(sp), torch.tensor(mq), torch.tensor(sq))
+    assert value.item() == pytest.approx(expected, rel=1e-7)
+
+
+def test_mse_and_pit():
+    g = torch.Generator().manual_seed(6)
+    x = torch.randn(100, generator=g)
+    y = torch.randn(100, generator=g)
+    assert metrics.mse(x, y).item() == pytest.approx(float(np.mean((x.numpy() - y.numpy()) ** 2)), rel=1e-6)
+    pit = metrics.gaussian_pit(x, torch.tensor(0.1), torch.tensor(1.3))
+    assert np.allclose(pit.numpy(), scipy.stats.norm(0.1, 1.3).cdf(x.numpy()))
+
+
+def test_pit_ks_matches_scipy():
+    g = torch.Generator().manual_seed(7)
+    u = torch.rand(500, generator=g) ** 1.3
+    expected = scipy.stats.kstest(u.numpy(), "uniform").statistic
+    assert metrics.pit_ks(u).item() == pytest.approx(expected, rel=1e-6)
+
+
+def test_gen_tv_matches_loop():
+    g = torch.Generator().manual_seed(8)
+    a = torch.randint(0, 3, (40, 6), generator=g)
+    b = torch.randint(0, 3, (25, 6), generator=g)
+    per_step = []
+    for t in range(6):
+        ha = np.bincount(a[:, t].numpy(), minlength=3) / 40
+        hb = np.bincount(b[:, t].numpy(), minlength=3) / 25
+        per_step.append(0.5 * np.abs(ha - hb).sum())
+    assert metrics.gen_tv(a, b, 3).item() == pytest.approx(np.mean(per_step), rel=1e-10)
+    assert metrics.gen_tv(a, a, 3).item() == 0.0
+
+
+def test_gen_w1_matches_scipy():
+    g = torch.Generator().manual_seed(9)
+    a = torch.randn(37, 5, 1, generator=g)
+    b = torch.randn(23, 5, 1, generator=g) * 1.5 + 0.3
+    expected = np.mean([scipy.stats.wasserstein_distance(a[:, t, 0].numpy(), b[:, t, 0].numpy()) for t in range(5)])
+    assert metrics.gen_w1(a, b).item() == pytest.approx(expected, rel=1e-6)
+
+
+def test_bad_inputs_raise():
+    belief, state = _random_beliefs(5, 3)
+    with pytest.raises(ValueError, match="state"):
+        metrics.proper_ce(belief, state[:4])
+    with pytest.raises(ValueError, match="non-finite"):
+        metrics.paper_ce(torch.full((2, 3), float("nan")), torch.zeros(2, dtype=torch.long))
+    with pytest.raises(ValueError, match="std_q"):
+        metrics.kl_gaussian(torch.zeros(1), torch.ones(1), torch.zeros(1), torch.zeros(1))

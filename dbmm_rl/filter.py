@@ -1,0 +1,321 @@
+"""`BeliefFilter`: a TorchRL transform that runs a DBMM online, writing its beliefs into rollouts.
+
+At reset it writes the initial prior ``prior_belief`` = b̃_0 and ``posterior_belief`` =
+Q(b̃_0, o_0); at every step it reads the previous ``posterior_belief`` and ``action`` from the
+root tensordict and o_{t+1} from ``("next", observation)`` (plus o_t from the root for
+autoregressive observation models) and writes the new prior ``T(b_t, a_t)`` and posterior
+into the ``"next"`` tensordict. The beliefs are observation keys, so they travel through
+``step_mdp``, ``env.rollout`` and collectors like any other observation.
+
+The transform holds a *reference* to the :class:`~dbmm_rl.dbmm.DBMM` it is given, never a
+copy: the module the trainer optimises is the module that filters the next rollout. That
+guarantee holds in the process that owns the module, so put the filter on the *outer* env:
+``TransformedEnv(ParallelEnv(n, make_env), BeliefFilter(dbmm))`` filters all workers'
+observations in the main process (vectorised over workers). A filter placed inside the
+workers of a ``ParallelEnv`` or ``MultiSyncCollector`` runs on a pickled copy, which the
+trainer has to rebuild (e.g. a new collector per loop) to see new parameters.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torch import Tensor
+from torchrl.data import Composite, Unbounded
+from torchrl.envs.transforms import Transform
+
+__all__ = ["BeliefFilter", "BeliefFilterKeys"]
+
+_MISSING_MODES = ("error", "skip")
+
+
+@dataclass
+class BeliefFilterKeys:
+    """Keys the filter reads and writes (all configurable)."""
+
+    observation: NestedKey = "observation"
+    action: NestedKey = "action"
+    prior_belief: NestedKey = "prior_belief"
+    posterior_belief: NestedKey = "posterior_belief"
+
+
+class BeliefFilter(Transform):
+    """Online DBMM belief filter as a torchrl ``Transform``.
+
+    Args:
+        dbmm: the :class:`~dbmm_rl.dbmm.DBMM` (or any module with the same ``initial_posterior``
+            / ``step`` / ``family.param_dim`` interface). Held by reference: in-place parameter
+            updates by an optimiser change the very next filtering step.
+        observation_key, action_key, prior_key, posterior_key: keys, see
+            :class:`BeliefFilterKeys`.
+        autoregressive: whether the model's likelihood needs o_{t-1} (railway). Defaults to
+            ``dbmm.autoregressive`` if the module has it, else False.
+        missing: ``"error"`` (default): a NaN observation raises ``ValueError``. ``"skip"``:
+            a NaN observation counts as missing data and the posterior equals the prior for
+            that row (no update). Infinite observations always raise. ``"skip"`` is refused
+            for autoregressive models, whose next likelihood would need the missing value.
+
+    Shapes (env batch ``[*B]``): ``observation [*B, *obs]``, ``action [*B, *act]``, beliefs
+    ``[*B, param_dim]``. Batched envs, ``SerialEnv``/``ParallelEnv`` (with the filter outside)
+    and partial resets (``"_reset"`` masks: only reset rows get a new initial belief) are
+    supported. No gradients flow: the filter runs under ``torch.no_grad()``.
+    """
+
+    def __init__(
+        self,
+        dbmm: torch.nn.Module,
+        *,
+        observation_key: NestedKey = "observation",
+        action_key: NestedKey = "action",
+        prior_key: NestedKey = "prior_belief",
+        posterior_key: NestedKey = "posterior_belief",
+        autoregressive: bool | None = None,
+        missing: str = "error",
+    ):
+        if missing not in _MISSING_MODES:
+            raise ValueError(f"missing={missing!r}: expected one of {_MISSING_MODES}")
+        if autoregressive is None:
+            autoregressive = bool(getattr(dbmm, "autoregressive", False))
+        if missing == "skip" and autoregressive:
+            raise ValueError(
+                "missing='skip' is not supported for autoregressive observation models: the "
+                "likelihood of the step after a gap needs the missing o_{t-1}"
+            )
+        self.keys = BeliefFilterKeys(observation_key, action_key, prior_key, posterior_key)
+        super().__init__(in_keys=[observation_key, action_key], out_keys=[prior_key, posterior_key])
+        # A registered submodule is still the caller's object (no copy): ``.to()`` and
+        # ``state_dict`` of the env reach it, which is what a checkpoint wants.
+        self.dbmm = dbmm
+        self.autoregressive = autoregressive
+        self.missing = missing
+
+    # ------------------------------------------------------------------ specs
+    @property
+    def param_dim(self) -> int:
+        return int(self.dbmm.family.param_dim)
+
+    def _belief_dtype(self) -> torch.dtype:
+        for p in self.dbmm.parameters():
+            if p.is_floating_point():
+                return p.dtype
+        return torch.get_default_dtype()
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        # Unbounded even for probabilities: exp(log-belief) may exceed 1 by an ulp.
+        shape = (*observation_spec.shape, self.param_dim)
+        dtype = self._belief_dtype()
+        for key in (self.keys.prior_belief, self.keys.posterior_belief):
+            observation_spec[key] = Unbounded(shape=shape, dtype=dtype, device=observation_spec.device)
+        return observation_spec
+
+    def _parent_spec(self, which: str, key: NestedKey):
+        parent = self.parent
+        if parent is None:
+            return None
+        spec = getattr(parent, which)
+        try:
+            return spec[key]
+        except KeyError:
+            return None
+
+    # ------------------------------------------------------------ validation
+    def _check_observation(self, obs: Tensor | None, batch_shape: torch.Size, rows: Tensor | None) -> Tensor:
+        """Validate an observation; returns the bool ``[*B]`` mask of missing (NaN) rows."""
+        key = self.keys.observation
+        if obs is None:
+            raise ValueError(f"BeliefFilter: observation key {key!r} not found in the tensordict")
+        spec = self._parent_spec("full_observation_spec", key)
+        if spec is not None:
+            _check_tensor(key, obs, spec, batch_shape, rows, allow_nan=self.missing == "skip")
+        if obs.shape[: len(batch_shape)] != batch_shape:
+            raise ValueError(
+                f"BeliefFilter: {key!r} has shape {tuple(obs.shape)}, expected leading batch "
+                f"shape {tuple(batch_shape)}"
+            )
+        if not obs.is_floating_point():
+            return torch.zeros(batch_shape, dtype=torch.bool, device=obs.device)
+        flat = obs.reshape(*batch_shape, -1)
+        selected = flat if rows is None else flat[rows]
+        if torch.isinf(selected).any():
+            raise ValueError(f"BeliefFilter: {key!r} contains inf values")
+        nan = torch.isnan(flat).any(-1)
+        if rows is not None:
+            nan = nan & rows
+        if self.missing == "error" and nan.any():
+            raise ValueError(
+                f"BeliefFilter: {key!r} contains NaN values (use missing='skip' to treat NaN as "
+                "a missing observation)"
+            )
+        return nan
+
+    def _check_action(self, action: Tensor | None, batch_shape: torch.Size, rows: Tensor | None) -> None:
+        key = self.keys.action
+        if action is None:
+            raise ValueError(f"BeliefFilter: action key {key!r} not found in the tensordict")
+        spec = self._parent_spec("full_action_spec", key)
+        if spec is not None:
+            _check_tensor(key, action, spec, batch_shape, rows, allow_nan=False)
+        elif action.is_floating_point() and not torch.isfinite(action).all():
+            raise ValueError(f"BeliefFilter: {key!r} contains non-finite values")
+
+    def _check_belief(self, key: NestedKey, belief: Tensor) -> None:
+        if not torch.isfinite(belief).all():
+            raise ValueError(
+                f"BeliefFilter: the DBMM produced a non-finite {key!r}; refusing to write it "
+                "(check the model's parameters and the observations)"
+            )
+
+    # -------------------------------------------------------------- helpers
+    def _batch_shape(self, tensordict: TensorDictBase) -> torch.Size:
+        parent = self.parent
+        return parent.batch_size if parent is not None else tensordict.batch_size
+
+    def _reset_mask(self, tensordict: TensorDictBase, batch_shape: torch.Size) -> Tensor | None:
+        reset_keys = self.parent.reset_keys if self.parent is not None else ["_reset"]
+        masks = [tensordict.get(k, None) for k in reset_keys]
+        masks = [m for m in masks if m is not None]
+        if not masks:
+            return None
+        mask = torch.zeros(batch_shape, dtype=torch.bool, device=masks[0].device)
+        for m in masks:
+            mask = mask | m.reshape(*batch_shape, -1).any(-1)
+        return mask
+
+    def _flat(self, x: Tensor, batch_shape: torch.Size) -> Tensor:
+        # DBMM methods take one batch dimension; envs may have none ([]) or several ([W, N]).
+        return x.reshape(-1, *x.shape[len(batch_shape):])
+
+    @staticmethod
+    def _fill_missing(obs: Tensor, missing_rows: Tensor, batch_shape: torch.Size) -> Tensor:
+        # The model must not see NaN; the placeholder's result is discarded for those rows.
+        mask = missing_rows.reshape(*batch_shape, *([1] * (obs.ndim - len(batch_shape))))
+        return torch.where(mask, torch.zeros((), dtype=obs.dtype, device=obs.device), obs)
+
+    def _unflat(self, x: Tensor, batch_shape: torch.Size) -> Tensor:
+        return x.reshape(*batch_shape, *x.shape[1:])
+
+    # ---------------------------------------------------------------- reset
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        batch_shape = self._batch_shape(tensordict_reset)
+        rows = self._reset_mask(tensordict, batch_shape)
+        if rows is not None and not rows.any():
+            return tensordict_reset
+        obs = tensordict_reset.get(self.keys.observation, None)
+        missing_rows = self._check_observation(obs, batch_shape, rows)
+        if missing_rows.any():
+            obs = self._fill_missing(obs, missing_rows, batch_shape)
+        with torch.no_grad():
+            prior, posterior = self.dbmm.initial_posterior(self._flat(obs, batch_shape))
+        prior = self._unflat(prior, batch_shape)
+        posterior = self._unflat(posterior, batch_shape)
+        posterior = torch.where(missing_rows.unsqueeze(-1), prior, posterior)
+        if rows is not None and not rows.all():
+            # Rows not reset keep their belief when the caller passed it; otherwise
+            # ``EnvBase.reset`` restores them from its input (``_update_during_reset``).
+            prior = self._keep_rows(tensordict, self.keys.prior_belief, prior, rows)
+            posterior = self._keep_rows(tensordict, self.keys.posterior_belief, posterior, rows)
+            check_rows = rows.unsqueeze(-1)
+            self._check_belief(self.keys.posterior_belief, torch.where(check_rows, posterior, 0.0))
+            self._check_belief(self.keys.prior_belief, torch.where(check_rows, prior, 0.0))
+        else:
+            self._check_belief(self.keys.prior_belief, prior)
+            self._check_belief(self.keys.posterior_belief, posterior)
+        tensordict_reset.set(self.keys.prior_belief, prior)
+        tensordict_reset.set(self.keys.posterior_belief, posterior)
+        return tensordict_reset
+
+    @staticmethod
+    def _keep_rows(tensordict: TensorDictBase, key: NestedKey, new: Tensor, rows: Tensor) -> Tensor:
+        old = tensordict.get(key, None)
+        if old is None or old.shape != new.shape:
+            return new
+        return torch.where(rows.unsqueeze(-1), new, old.to(new.dtype))
+
+    # ----------------------------------------------------------------- step
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        batch_shape = self._batch_shape(tensordict)
+        stepped = tensordict.get("_step", None)
+        rows = None if stepped is None else stepped.reshape(*batch_shape, -1).any(-1)
+        prev_posterior = tensordict.get(self.keys.posterior_belief, None)
+        if prev_posterior is None:
+            raise ValueError(
+                f"BeliefFilter: {self.keys.posterior_belief!r} missing from the step input; "
+                "reset the env (env.reset()) before stepping"
+            )
+        action = tensordict.get(self.keys.action, None)
+        self._check_action(action, batch_shape, rows)
+        obs = next_tensordict.get(self.keys.observation, None)
+        missing_rows = self._check_observation(obs, batch_shape, rows)
+        if missing_rows.any():
+            obs = self._fill_missing(obs, missing_rows, batch_shape)
+        prev_obs = None
+        if self.autoregressive:
+            prev_obs = tensordict.get(self.keys.observation, None)
+            self._check_observation(prev_obs, batch_shape, rows)
+            prev_obs = self._flat(prev_obs, batch_shape)
+        with torch.no_grad():
+            prior, posterior = self.dbmm.step(
+                self._flat(prev_posterior, batch_shape),
+                self._flat(action, batch_shape),
+                self._flat(obs, batch_shape),
+                prev_observation=prev_obs,
+            )
+        prior = self._unflat(prior, batch_shape)
+        posterior = self._unflat(posterior, batch_shape)
+        posterior = torch.where(missing_rows.unsqueeze(-1), prior, posterior)
+        if rows is not None:
+            # Rows not stepped (partial steps) keep their belief.
+            prev_prior = tensordict.get(self.keys.prior_belief, prior)
+            prior = torch.where(rows.unsqueeze(-1), prior, prev_prior)
+            posterior = torch.where(rows.unsqueeze(-1), posterior, prev_posterior)
+        self._check_belief(self.keys.prior_belief, prior)
+        self._check_belief(self.keys.posterior_belief, posterior)
+        next_tensordict.set(self.keys.prior_belief, prior)
+        next_tensordict.set(self.keys.posterior_belief, posterior)
+        return next_tensordict
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        raise NotImplementedError(
+            "BeliefFilter runs inside an env (TransformedEnv); to filter stored sequences "
+            "call DBMM.filter(observation, action, mask, initial_prior)"
+        )
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(keys={self.keys}, param_dim={self.param_dim}, "
+            f"autoregressive={self.autoregressive}, missing={self.missing!r})"
+        )
+
+
+def _check_tensor(key, value: Tensor, spec, batch_shape: torch.Size, rows: Tensor | None,
+                  allow_nan: bool) -> None:
+    """Raise ``ValueError`` unless ``value`` has the spec's dtype and shape and lies in its domain.
+
+    Only the rows selected by ``rows`` (``[*B]`` bool, or all) are range-checked: rows not
+    reset/stepped may hold placeholders. With ``allow_nan`` rows containing NaN (missing data)
+    are left to the caller.
+    """
+    if value.dtype != spec.dtype:
+        raise ValueError(f"BeliefFilter: {key!r} has dtype {value.dtype}, expected {spec.dtype} ({spec})")
+    if value.shape != spec.shape:
+        raise ValueError(
+            f"BeliefFilter: {key!r} has shape {tuple(value.shape)}, expected {tuple(spec.shape)}"
+        )
+    item_spec = spec[(0,) * len(batch_shape)] if len(batch_shape) else spec
+    flat = value.reshape(-1, *item_spec.shape)
+    if rows is not None:
+        flat = flat[rows.reshape(-1)]
+    if allow_nan and flat.is_floating_point():
+        flat = flat[~torch.isnan(flat.reshape(flat.shape[0], -1)).any(-1)]
+    if flat.shape[0] == 0:
+        return
+    if flat.is_floating_point() and not torch.isfinite(flat).all():
+        bad = "NaN" if torch.isnan(flat).any() else "inf"
+        raise ValueError(f"BeliefFilter: {key!r} contains {bad} values")
+    if not item_spec.expand(flat.shape[0], *item_spec.shape).is_in(flat):
+        raise ValueError(
+            f"BeliefFilter: {key!r} has values outside its spec {item_spec} "
+            f"(min {flat.min().item()}, max {flat.max().item()})"
+        )

@@ -1,0 +1,27 @@
+# dbmm-train: the paper's Algorithm 1 (online DBMM training and evaluation loop).
+# Default: the bridge benchmark. Groups mirror the code: env (envs/), model (dbmm_rl/dbmm.py),
+# loss (dbmm_rl/loss.py), optim, loop (dbmm_rl/train.py), logger, collector (dbmm_rl/data.py).
+defaults:
+  - model: dbmm
+  - loss: elbo
+  - optim: adam
+  - loop: default
+  - logger: csv
+  - collector: single
+  # Last among the groups: an env file is `@package _global_` and may retune the groups above
+  # for its benchmark (e.g. continuous: newest-loop buffer, lr decay). CLI overrides win.
+  - env: bridge
+  - _self_
+
+seed: 0          # base seed; every loop's env, policy and update seeds derive from (seed, loop)
+resume: false    # continue from <run dir>/checkpoint.pt if it exists
+device: cpu
+
+hydra:
+  run:
+    dir: outputs/${env.name}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/${env.name}/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: seed=${seed}
+  job:
+    chdir: false

@@ -1,0 +1,23 @@
+# @package _global_
+# Benchmark 2 (paper 4.2, REFERENCE.md, the code's equations): S = A = O = R, a ∈ [0, 1], T=100.
+env:
+  name: continuous
+  policy:
+    name: uniform
+  # Gold standard per loop: bootstrap particle filter with 10^4 particles per trial
+  # (REFERENCE.md: ample for the MSE over 500 trials); the paper's EnKF with 1000 members.
+  reference_filters:
+    enkf:
+      members: 1000
+    pf:
+      particles: 10000
+  dbmm:
+    family: gaussian
+    observation: gaussian
+    autoregressive: false
+
+# The authors' continuous regime: newest loop's trials only, lr decay 0.999 per step.
+loop:
+  buffer: newest
+optim:
+  lr_decay: 0.999

@@ -1,0 +1,17 @@
+# @package _global_
+# Benchmark 3 (paper 4.3): railway track maintenance, |S|=4, |A|=3, O = R⁻, T=50.
+# Observations follow a truncated Student-t autoregressive process (needs o_{t-1}).
+env:
+  name: railway
+  policy:
+    name: uniform
+  reference_filters:
+    exact: {}
+  dbmm:
+    family: categorical
+    # The true family; the paper used a truncated normal only because Pyro lacked this one.
+    observation: truncated_student_t
+    autoregressive: true
+
+loop:
+  buffer: all

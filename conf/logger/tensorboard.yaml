@@ -1,0 +1,2 @@
+# torchrl TensorboardLogger under <run dir>/logs (needs the `tensorboard` extra).
+name: tensorboard

@@ -1,0 +1,15 @@
+# Algorithm 1: `evaluations` loops of (collect `trials` trials with the current DBMM filtering
+# online → evaluate on them → add to buffer → update).
+evaluations: 20
+trials: 500
+# Gradient steps per loop. The authors ran 1000 epochs per update (≈ 10^4 steps at batch 50),
+# far outside the 10-minute budget of the default bridge run: a fixed step budget instead.
+# MEASURED-DEFAULTS (DBMM engineer): updates and batch_size from the bridge measurements.
+updates: 200
+epochs: null          # if set, overrides `updates` with epochs × ceil(buffer size / batch_size)
+batch_size: 50        # sequences per minibatch (the authors: 50)
+buffer: all           # all: every trial so far (discrete) | newest: the newest loop only
+storage: memory       # memory | memmap (on-disk buffer under <run dir>/buffer)
+# The learned-simulator check (gen_tv / gen_w1): trials generated from the DBMM per loop.
+simulator_trials: ${loop.trials}
+progress: true        # tqdm bars

@@ -194,7 +194,9 @@ class BeliefFilter(Transform):
         return torch.where(mask, torch.zeros((), dtype=obs.dtype, device=obs.device), obs)
 
     def _unflat(self, x: Tensor, batch_shape: torch.Size) -> Tensor:
-        return x.reshape(*batch_shape, *x.shape[1:])
+        # contiguous: a model may return expanded views (e.g. b̃_0), which collectors then
+        # fail to update in place.
+        return x.reshape(*batch_shape, *x.shape[1:]).contiguous()
 
     # ---------------------------------------------------------------- reset
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:

@@ -1,0 +1,462 @@
+"""Data: collectors that produce whole trials, and a replay buffer of whole trials.
+
+Flow (paper Algorithm 1): a torchrl ``Collector`` runs the behaviour policy on
+``TransformedEnv(env, BeliefFilter(dbmm), reference filters)`` and yields ``[n_envs, T]``
+rollouts of whole trials; :func:`trajectories_to_sequences` turns them into ``[n_envs, T+1]``
+training sequences (o_0..o_T); a :class:`TrialReplayBuffer` stores one trial per element and
+serves minibatches of whole sequences (each trial once per epoch) or slices with the belief
+the filter had at the slice start.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torch import Tensor
+from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers import RoundRobinWriter, SamplerWithoutReplacement
+from torchrl.envs import EnvBase
+
+__all__ = [
+    "CollectorConfig",
+    "make_collector",
+    "trajectories_to_sequences",
+    "TrialReplayBuffer",
+    "make_replay_buffer",
+]
+
+_COLLECTOR_KINDS = ("single", "multi")
+_STORAGES = ("memory", "memmap")
+_BUFFER_MODES = ("all", "latest")
+# Keys of a rollout that describe the done state or collector bookkeeping, not a trial's data.
+_SKIP_KEYS = ("collector", "_reset", "_step")
+
+
+# ----------------------------------------------------------------------------- collectors
+@dataclass
+class CollectorConfig:
+    """How trials are collected.
+
+    Attributes:
+        kind: ``"single"`` (torchrl ``Collector``, the default) or ``"multi"``
+            (``MultiSyncCollector`` with ``num_workers`` processes).
+        num_workers: worker processes for ``"multi"``.
+        seed: env seed; with ``"multi"`` worker i is seeded with the i-th seed of torchrl's
+            seed chain starting at ``seed`` (same seeds, same data).
+    """
+
+    kind: str = "single"
+    num_workers: int = 2
+    seed: int | None = 0
+
+
+def make_collector(
+    env: EnvBase | Callable[[], EnvBase],
+    policy: Callable | None,
+    frames_per_batch: int,
+    total_frames: int,
+    kind: str = "single",
+    num_workers: int = 2,
+    seed: int | None = None,
+    policy_factory: Callable[[int], Callable] | None = None,
+    horizon: int | None = None,
+) -> Collector | MultiSyncCollector:
+    """A collector whose every batch is whole trials ``[n_envs, T]`` (``[W·n_envs, T]`` multi).
+
+    Args:
+        env: the (transformed, batched) env, or a picklable zero-argument factory (a top-level
+            function or ``functools.partial``: ``"multi"`` workers are spawned). ``"multi"``
+            needs a factory.
+        policy: behaviour policy (a ``TensorDictModule`` writing ``action``). For ``"multi"``
+            it is copied into every worker: a seeded generator inside it would repeat the same
+            action stream in every worker, so prefer ``policy_factory``.
+        frames_per_batch: steps per batch over all envs (and workers); must be a multiple of
+            ``n_envs · horizon`` so that every batch holds whole trials.
+        total_frames: steps to collect in total (a multiple of ``frames_per_batch``).
+        kind: ``"single"`` or ``"multi"``.
+        num_workers: worker processes for ``"multi"``.
+        seed: env seed (see :class:`CollectorConfig`); the envs are reset after seeding so the
+            first batch starts from seeded initial states.
+        policy_factory: ``policy_factory(i)`` builds worker i's policy (``"multi"``) or the
+            policy (``"single"``, ``i = 0``); must be picklable for ``"multi"``.
+        horizon: trial length; read from ``env.horizon`` when not given (single only).
+
+    The BeliefFilter in a ``"multi"`` worker filters with a pickled copy of the DBMM made
+    when the workers start: build a new collector after each training update.
+    """
+    if kind not in _COLLECTOR_KINDS:
+        raise ValueError(f"kind={kind!r}: expected one of {_COLLECTOR_KINDS}")
+    _positive_int("frames_per_batch", frames_per_batch)
+    _positive_int("total_frames", total_frames)
+    if total_frames % frames_per_batch:
+        raise ValueError(
+            f"total_frames={total_frames} must be a multiple of frames_per_batch={frames_per_batch}"
+        )
+    if (policy is None) == (policy_factory is None):
+        raise ValueError("give exactly one of policy and policy_factory")
+    if kind == "single":
+        if not isinstance(env, EnvBase):
+            env = env()
+        n_envs = max(1, math.prod(env.batch_size))
+        if horizon is None:
+            horizon = getattr(env, "horizon", None)
+        if horizon is not None and frames_per_batch % (n_envs * horizon):
+            raise ValueError(
+                f"frames_per_batch={frames_per_batch} must be a multiple of n_envs × horizon = "
+                f"{n_envs} × {horizon} so that every batch holds whole trials"
+            )
+        if policy is None:
+            policy = policy_factory(0)
+        collector = Collector(
+            env, policy, frames_per_batch=frames_per_batch, total_frames=total_frames,
+            split_trajs=False,
+        )
+    else:
+        _positive_int("num_workers", num_workers)
+        if isinstance(env, EnvBase):
+            raise ValueError("kind='multi' needs a picklable env factory, not an env instance")
+        if frames_per_batch % num_workers:
+            raise ValueError(
+                f"frames_per_batch={frames_per_batch} must be a multiple of num_workers={num_workers}"
+            )
+        if horizon is not None:
+            _check_multiple(frames_per_batch // num_workers, horizon)
+        kwargs = {}
+        if policy_factory is not None:
+            base = 0 if seed is None else seed
+            kwargs["policy_factory"] = [partial(policy_factory, base + i) for i in range(num_workers)]
+            policy = None
+        collector = MultiSyncCollector(
+            [env] * num_workers, policy, frames_per_batch=frames_per_batch,
+            total_frames=total_frames, split_trajs=False, cat_results=0, **kwargs,
+        )
+    if seed is not None:
+        collector.set_seed(seed)
+        # A single Collector reset its env on construction, before the seed was set.
+        collector.reset()
+    return collector
+
+
+def _check_multiple(frames: int, horizon: int) -> None:
+    if frames % horizon:
+        raise ValueError(f"frames per worker {frames} must be a multiple of the horizon {horizon}")
+
+
+def _positive_int(name: str, value) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+        raise ValueError(f"{name}={value!r}: expected a positive int")
+
+
+# ------------------------------------------------------------------------------ sequences
+def trajectories_to_sequences(td: TensorDictBase, mask_key: NestedKey = "mask") -> TensorDict:
+    """Turn ``[B, T]`` rollouts of whole trials into ``[B, T+1]`` sequences (o_0..o_T).
+
+    Every key present at the root and under ``"next"`` (``observation``, ``state``,
+    ``exact_belief``, ``prior_belief``, ``posterior_belief``, reference beliefs, ``step_count``)
+    becomes ``cat(root[:, :T], next[:, T-1:T])``, so row t holds the quantity *after* o_t for
+    t = 0..T. Root-only keys (``action``) get a zero last step, which the filter ignores
+    (a_T is never taken). ``"next"``-only keys (``reward``) are aligned with the action that
+    earned them and padded with zero at T. ``mask`` is all True (whole trials).
+
+    Raises ``ValueError`` if ``td`` is not ``[B, T]`` with ``"next"``, or if a row does not
+    start at a trial start (``step_count`` ≠ 0 at t = 0) or contains a trial boundary.
+    """
+    if td.batch_dims != 2:
+        raise ValueError(f"trajectories_to_sequences: expected a [B, T] rollout, got batch {tuple(td.batch_size)}")
+    nxt = td.get("next", None)
+    if nxt is None:
+        raise ValueError("trajectories_to_sequences: the rollout has no 'next' entry")
+    batch, horizon = td.batch_size
+    step_count = td.get("step_count", None)
+    if step_count is not None:
+        start = step_count[:, 0].reshape(batch, -1)
+        if (start != 0).any():
+            raise ValueError(
+                "trajectories_to_sequences: key 'step_count' is not 0 at t=0 for rows "
+                f"{torch.nonzero((start != 0).any(-1)).flatten().tolist()}: batches must hold whole trials"
+            )
+    done = nxt.get("done", None)
+    if done is not None and horizon > 1:
+        inner = done[:, :-1].reshape(batch, horizon - 1, -1).any(-1)
+        if inner.any():
+            raise ValueError(
+                "trajectories_to_sequences: key ('next', 'done') is True before the last step: "
+                "a row spans more than one trial"
+            )
+    out = TensorDict({}, batch_size=[batch, horizon + 1], device=td.device)
+    root_keys = {k for k in td.keys(True, True) if not _skipped(k)}
+    next_keys = {k for k in nxt.keys(True, True) if not _skipped(k)}
+    for key in root_keys:
+        value = td.get(key)
+        if key in next_keys:
+            last = nxt.get(key)[:, -1:]
+        else:
+            last = torch.zeros_like(value[:, -1:])
+        out.set(key, torch.cat([value, last], dim=1))
+    for key in next_keys - root_keys:
+        value = nxt.get(key)
+        out.set(key, torch.cat([value, torch.zeros_like(value[:, -1:])], dim=1))
+    out.set(mask_key, torch.ones(batch, horizon + 1, dtype=torch.bool, device=td.device))
+    return out
+
+
+def _skipped(key: NestedKey) -> bool:
+    head = key if isinstance(key, str) else key[0]
+    return head == "next" or head in _SKIP_KEYS
+
+
+# --------------------------------------------------------------------------- replay buffer
+@dataclass
+class ReplayBufferConfig:
+    """Replay buffer of whole trials.
+
+    Attributes:
+        capacity: most trials held; exceeding it raises (no trial is dropped silently).
+        storage: ``"memory"`` (``LazyTensorStorage``) or ``"memmap"`` (``LazyMemmapStorage``
+            in ``scratch_dir``).
+        buffer_mode: ``"all"`` keeps every trial collected so far (bridge); ``"latest"``
+            keeps only the newest loop's trials (continuous): :meth:`TrialReplayBuffer.new_loop`
+            empties it.
+        seed: seed of the sampling generator.
+    """
+
+    capacity: int = 10_000
+    storage: str = "memory"
+    scratch_dir: str | None = None
+    buffer_mode: str = "all"
+    seed: int = 0
+
+
+class TrialReplayBuffer:
+    """A ``TensorDictReplayBuffer`` of whole trials: one element is one sequence ``[L]``.
+
+    Sequences are ``[B, L]`` tensordicts as made by :func:`trajectories_to_sequences`
+    (``observation``, ``action``, ``mask``, beliefs and ground truth for t = 0..L-1).
+
+    Args: see :class:`ReplayBufferConfig`. The torchrl buffer is ``self.buffer``.
+
+    Sampling uses the buffer's own ``torch.Generator`` (in :meth:`state_dict`), so a resumed
+    run draws the same minibatches as an uninterrupted one.
+    """
+
+    def __init__(self, capacity: int, storage: str = "memory", scratch_dir: str | Path | None = None,
+                 buffer_mode: str = "all", seed: int = 0,
+                 observation_key: NestedKey = "observation", action_key: NestedKey = "action",
+                 mask_key: NestedKey = "mask", prior_key: NestedKey = "prior_belief"):
+        _positive_int("capacity", capacity)
+        if storage not in _STORAGES:
+            raise ValueError(f"storage={storage!r}: expected one of {_STORAGES}")
+        if buffer_mode not in _BUFFER_MODES:
+            raise ValueError(f"buffer_mode={buffer_mode!r}: expected one of {_BUFFER_MODES}")
+        if storage == "memory":
+            backend = LazyTensorStorage(capacity, ndim=1)
+        else:
+            if scratch_dir is None:
+                raise ValueError("storage='memmap' needs a scratch_dir")
+            backend = LazyMemmapStorage(capacity, scratch_dir=str(scratch_dir), ndim=1, existsok=True)
+        self.capacity = capacity
+        self.storage_kind = storage
+        self.buffer_mode = buffer_mode
+        self.observation_key, self.action_key = observation_key, action_key
+        self.mask_key, self.prior_key = mask_key, prior_key
+        self.generator = torch.Generator().manual_seed(int(seed))
+        self.buffer = TensorDictReplayBuffer(
+            storage=backend, writer=RoundRobinWriter(), sampler=SamplerWithoutReplacement(),
+            batch_size=None,
+        )
+        self._schema: dict | None = None
+        self.loops_added = 0
+
+    def __len__(self) -> int:
+        return len(self.buffer)
+
+    # ----------------------------------------------------------------- writing
+    def new_loop(self) -> None:
+        """Mark the start of an evaluation loop's data; in ``"latest"`` mode drop older trials."""
+        if self.buffer_mode == "latest" and len(self):
+            self.buffer.empty()
+        self.loops_added += 1
+
+    def extend_rollout(self, rollout: TensorDictBase) -> Tensor:
+        """Add a ``[B, T]`` rollout of whole trials (converted by :func:`trajectories_to_sequences`)."""
+        return self.extend(trajectories_to_sequences(rollout, mask_key=self.mask_key))
+
+    def extend(self, sequences: TensorDictBase) -> Tensor:
+        """Add ``[B, L]`` sequences; returns their ``[B]`` storage indices.
+
+        Everything is validated before anything is written, so a ``ValueError`` (wrong batch
+        dims, a key/shape/dtype differing from what the buffer holds, NaN/inf observations or
+        actions, a non-bool mask, full buffer) leaves the buffer unchanged.
+        """
+        self._validate(sequences)
+        # Clone so later in-place edits of the caller's (e.g. collector's) tensors don't reach us.
+        return self.buffer.extend(sequences.detach().clone().cpu())
+
+    def _validate(self, seq: TensorDictBase) -> None:
+        if not isinstance(seq, TensorDictBase):
+            raise ValueError(f"extend: expected a TensorDict [B, L], got {type(seq).__name__}")
+        if seq.batch_dims != 2:
+            raise ValueError(f"extend: expected sequences with batch [B, L], got {tuple(seq.batch_size)}")
+        if seq.get("next", None) is not None:
+            raise ValueError("extend: got a rollout with 'next'; use extend_rollout or trajectories_to_sequences")
+        for key in (self.observation_key, self.action_key, self.mask_key):
+            if seq.get(key, None) is None:
+                raise ValueError(f"extend: key {key!r} is missing")
+        mask = seq.get(self.mask_key)
+        if mask.dtype != torch.bool or mask.shape != seq.batch_size:
+            raise ValueError(
+                f"extend: key {self.mask_key!r} must be bool {tuple(seq.batch_size)}, got "
+                f"{mask.dtype} {tuple(mask.shape)}"
+            )
+        for key in (self.observation_key, self.action_key):
+            value = seq.get(key)
+            if value.is_floating_point():
+                # Padding (mask False) may hold anything; real steps must be finite.
+                valid = value[mask]
+                if not torch.isfinite(valid).all():
+                    bad = "NaN" if torch.isnan(valid).any() else "inf"
+                    raise ValueError(f"extend: key {key!r} contains {bad} values at unmasked steps")
+        schema = {
+            key: (tuple(value.shape[1:]), value.dtype)
+            for key, value in seq.items(True, True)
+        }
+        if self._schema is not None and len(self) > 0:
+            for key, expected in self._schema.items():
+                got = schema.get(key)
+                if got is None:
+                    raise ValueError(f"extend: key {key!r} is missing (the buffer holds it)")
+                if got != expected:
+                    raise ValueError(
+                        f"extend: key {key!r} has per-trial shape/dtype {got}, the buffer holds {expected}"
+                    )
+            extra = set(schema) - set(self._schema)
+            if extra:
+                raise ValueError(f"extend: keys {sorted(map(str, extra))} are not in the buffer's trials")
+        if len(self) + seq.batch_size[0] > self.capacity:
+            raise ValueError(
+                f"extend: {seq.batch_size[0]} trials would exceed capacity {self.capacity} "
+                f"(holding {len(self)}); raise capacity or use buffer_mode='latest'"
+            )
+        self._schema = schema
+
+    # ----------------------------------------------------------------- reading
+    def get(self, index: Tensor | Sequence[int]) -> TensorDict:
+        """Trials at storage ``index`` ``[b]`` as an in-memory ``[b, L]`` tensordict."""
+        index = torch.as_tensor(index, dtype=torch.long)
+        return self.buffer[index].clone()
+
+    def all(self) -> TensorDict:
+        """Every stored trial ``[N, L]``, in storage order."""
+        return self.get(torch.arange(len(self)))
+
+    def epoch(self, batch_size: int, drop_last: bool = False) -> Iterator[TensorDict]:
+        """Minibatches ``[batch_size, L]`` of whole sequences: each trial exactly once, shuffled.
+
+        The permutation is drawn from the buffer's generator, so successive epochs differ and
+        a restored buffer continues the same sequence of permutations.
+        """
+        _positive_int("batch_size", batch_size)
+        n = len(self)
+        if n == 0:
+            raise ValueError("epoch: the replay buffer is empty")
+        order = torch.randperm(n, generator=self.generator)
+        for start in range(0, n, batch_size):
+            index = order[start:start + batch_size]
+            if drop_last and index.numel() < batch_size:
+                return
+            yield self.get(index)
+
+    def sample(self, batch_size: int) -> TensorDict:
+        """``[batch_size, L]`` distinct trials drawn uniformly (with replacement across calls)."""
+        _positive_int("batch_size", batch_size)
+        n = len(self)
+        if batch_size > n:
+            raise ValueError(f"sample: batch_size={batch_size} exceeds the {n} stored trials")
+        return self.get(torch.randperm(n, generator=self.generator)[:batch_size])
+
+    def sample_slices(self, batch_size: int, slice_len: int) -> tuple[TensorDict, Tensor]:
+        """``[batch_size, slice_len]`` windows of random trials, with their starting belief.
+
+        Each window starts at a uniform position among a trial's unmasked steps.
+
+        Returns:
+            ``(slices, initial_prior)``: ``slices`` ``[batch_size, slice_len]`` holds the
+            sequence keys plus ``trial_step`` (int64, the step index within the trial);
+            ``initial_prior`` ``[batch_size, K]`` is the stored prior belief (``prior_key``) at
+            each window's first step — the belief the online filter had there. Pass it as
+            ``DBMM.filter(obs, action, mask, initial_prior=initial_prior)`` to continue that
+            filter exactly (for windows starting at step 0 it is the initial prior b̃_0 of the
+            model that collected the data).
+        """
+        _positive_int("batch_size", batch_size)
+        _positive_int("slice_len", slice_len)
+        n = len(self)
+        if n == 0:
+            raise ValueError("sample_slices: the replay buffer is empty")
+        trials = torch.randint(n, (batch_size,), generator=self.generator)
+        data = self.get(trials)
+        if data.get(self.prior_key, None) is None:
+            raise ValueError(f"sample_slices: the stored trials have no {self.prior_key!r} (run the BeliefFilter)")
+        length = data.get(self.mask_key).sum(-1)  # [b]; whole trials: unmasked prefix
+        if (length < slice_len).any():
+            raise ValueError(
+                f"sample_slices: slice_len={slice_len} exceeds the shortest sampled trial ({int(length.min())})"
+            )
+        u = torch.rand(batch_size, generator=self.generator)
+        start = (u * (length - slice_len + 1)).long()
+        steps = start.unsqueeze(-1) + torch.arange(slice_len)  # [b, slice_len]
+        rows = torch.arange(batch_size).unsqueeze(-1)
+        slices = data[rows, steps]
+        slices.set("trial_step", steps)
+        initial_prior = data.get(self.prior_key)[torch.arange(batch_size), start]
+        return slices, initial_prior
+
+    # -------------------------------------------------------------- checkpoints
+    def state_dict(self) -> dict:
+        """Trials (as plain tensors, loadable with ``torch.load(weights_only=True)``), RNG and mode."""
+        data = self.all() if len(self) else None
+        return {
+            "trials": None if data is None else data.to_dict(),
+            "n_trials": len(self),
+            "generator": self.generator.get_state(),
+            "buffer_mode": self.buffer_mode,
+            "loops_added": self.loops_added,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Replace the contents with a :meth:`state_dict`'s: same trials in the same order."""
+        for key in ("trials", "n_trials", "generator", "buffer_mode"):
+            if key not in state:
+                raise ValueError(f"load_state_dict: key {key!r} missing from the replay-buffer state")
+        if state["buffer_mode"] != self.buffer_mode:
+            raise ValueError(
+                f"load_state_dict: buffer_mode {state['buffer_mode']!r} differs from {self.buffer_mode!r}"
+            )
+        trials = None
+        if state["trials"] is not None:
+            n = int(state["n_trials"])
+            trials = TensorDict.from_dict(state["trials"], batch_dims=2)
+            if trials.batch_size[0] != n:
+                raise ValueError(
+                    f"load_state_dict: 'trials' holds {trials.batch_size[0]} trials, 'n_trials' says {n}"
+                )
+        self.buffer.empty()
+        self._schema = None
+        if trials is not None:
+            self.extend(trials)
+        self.generator.set_state(state["generator"])
+        self.loops_added = int(state.get("loops_added", 0))
+
+
+def make_replay_buffer(capacity: int, storage: str = "memory", scratch_dir: str | Path | None = None,
+                       buffer_mode: str = "all", seed: int = 0, **keys) -> TrialReplayBuffer:
+    """A :class:`TrialReplayBuffer` (see :class:`ReplayBufferConfig` for the arguments)."""
+    return TrialReplayBuffer(capacity, storage=storage, scratch_dir=scratch_dir,
+                             buffer_mode=buffer_mode, seed=seed, **keys)

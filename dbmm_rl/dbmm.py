@@ -1,0 +1,387 @@
+"""The Deep Belief Markov Model: belief transition T_ω, belief inference Q_ψ, observation model κ
+and the initial prior b̃_0, composed (paper section 3).
+
+Time convention (docs/ARCHITECTURE.md): ``observation[:, t]`` is o_t, ``action[:, t]`` is taken
+after o_t, so the prior at t is ``T_ω(b_{t-1}, action[:, t-1])`` and the prior at t = 0 is b̃_0
+(or ``initial_prior`` for a slice that starts mid-trial). The posterior is
+``b_t = Q_ψ(prior_t, o_t[, o_{t-1}])``.
+
+Data layout: discrete actions int64 ``[B, L]`` (one-hot inside the networks, by row lookup),
+continuous actions float ``[B, L, 1]``; categorical observations int64 ``[B, L]``, continuous
+observations float ``[B, L, obs_dim]``; ``mask`` bool ``[B, L]``, False on padding. Beliefs are
+``[B, L, P]`` with ``P = family.param_dim`` (probabilities ``[.., K]``, or ``cat(loc, scale)``).
+
+Autoregressive observations (railway): Q_ψ also reads ``o_{t-1}`` and ``is_first``; κ reads
+``(s, a_{t-1}, o_{t-1}, is_first)``. ``is_first`` is True at t = 0 unless the caller passes the
+observation and action before the slice (``prev_observation``, ``prev_action``).
+
+:meth:`DBMM.filter` is the only time loop (training, evaluation and the ``BeliefFilter``
+transform's ``step`` share the networks' ``step`` functions). Everything that does not depend
+on the previous belief is hoisted out of the loop: κ's log-likelihood of every state for every
+step (one batched call), the actions' and observations' first-layer contributions, weight-only
+quantities (softmax of the Bayes matrices). The loop itself runs on raw tensors; the TensorDict
+is built once at the end.
+
+Public API::
+
+    model = build_dbmm(belief="categorical", n_states=5, n_actions=4, action_dim=None,
+                       observation="categorical", n_observations=3, architecture="bayes")
+    td = model.filter(observation, action, mask)       # TensorDict [B, L]
+    prior, posterior = model.initial_posterior(o_0)    # at reset
+    prior, posterior = model.step(posterior, a, o)     # online
+    sim = model.generate(action, generator)            # learned model as a simulator
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import Tensor, nn
+
+from dbmm_rl.beliefs import BeliefFamily, CategoricalBelief, GaussianBelief
+from dbmm_rl.inference import InferenceConfig, make_inference
+from dbmm_rl.observation import OBS_FAMILIES, ObservationConfig, make_observation
+from dbmm_rl.transition import TransitionConfig, make_transition
+
+__all__ = ["DBMM", "build_dbmm"]
+
+
+class DBMM(nn.Module):
+    """A DBMM: ``family``, ``transition`` (T_ω), ``inference`` (Q_ψ), ``observation`` (κ) and b̃_0.
+
+    Args:
+        family: the belief family (:class:`CategoricalBelief` or :class:`GaussianBelief`).
+        transition, inference, observation: ``TensorDictModule`` s from
+            :func:`~dbmm_rl.transition.make_transition`, :func:`~dbmm_rl.inference.make_inference`,
+            :func:`~dbmm_rl.observation.make_observation`.
+        learn_initial_prior: whether b̃_0 is a parameter (True) or fixed at its initial value.
+    """
+
+    def __init__(self, family: BeliefFamily, transition: TensorDictModule, inference: TensorDictModule,
+                 observation: TensorDictModule, learn_initial_prior: bool = True):
+        super().__init__()
+        self.family = family
+        self.transition = transition
+        self.inference = inference
+        self.observation = observation
+        if isinstance(family, CategoricalBelief):
+            init = torch.zeros(family.n_states)  # logits: uniform b̃_0
+        else:
+            init = torch.cat([torch.zeros(family.dim), torch.full((family.dim,), 0.5413)])  # softplus → 1
+        if learn_initial_prior:
+            self.initial_prior_raw = nn.Parameter(init)
+        else:
+            self.register_buffer("initial_prior_raw", init)
+
+    # -------------------------------------------------------------------------- helpers
+    @property
+    def autoregressive(self) -> bool:
+        return bool(self.observation.module.autoregressive or self.inference.module.autoregressive)
+
+    @property
+    def categorical(self) -> bool:
+        return isinstance(self.family, CategoricalBelief)
+
+    @property
+    def _t(self):
+        return self.transition.module
+
+    @property
+    def _q(self):
+        return self.inference.module
+
+    @property
+    def _kappa(self):
+        return self.observation.module
+
+    @torch.no_grad()
+    def set_initial_prior(self, belief: Tensor) -> None:
+        """Set b̃_0 to ``belief`` ``[P]`` (probabilities or ``cat(loc, scale)``)."""
+        self.family.validate(belief, "initial_prior")
+        if self.categorical:
+            self.initial_prior_raw.copy_(torch.log(belief))
+        else:
+            d = self.family.dim
+            self.initial_prior_raw.copy_(torch.cat([belief[:d], torch.log(torch.expm1(belief[d:]))]))
+
+    def _initial(self, batch_shape) -> tuple[Tensor, Tensor | None]:
+        raw = self.initial_prior_raw
+        if self.categorical:
+            log_p = torch.log_softmax(raw, -1)
+            return log_p.exp().expand(*batch_shape, -1), log_p.expand(*batch_shape, -1)
+        d = self.family.dim
+        params = torch.cat([raw[:d], F.softplus(raw[d:])])
+        return params.expand(*batch_shape, -1), None
+
+    def initial_prior(self, batch_shape=()) -> Tensor:
+        """b̃_0 ``[*batch_shape, P]``."""
+        return self._initial(tuple(batch_shape))[0]
+
+    def _log(self, belief: Tensor) -> Tensor | None:
+        return torch.log(belief) if self.categorical else None
+
+    def _validate_action(self, action: Tensor, batch_shape, key="action") -> None:
+        net_input = self._t.action_input
+        net_input.key = key
+        net_input.validate(action)
+        expected = tuple(batch_shape) + (() if hasattr(net_input, "n") else (net_input.dim,))
+        if tuple(action.shape) != expected:
+            raise ValueError(f"{key}: expected shape {expected}, got {tuple(action.shape)}")
+
+    def _validate_observation(self, observation: Tensor, batch_shape, key="observation") -> None:
+        self._kappa.validate_observation(observation, key)
+        expected = tuple(batch_shape) + (() if self._kappa.kind == "categorical" else (self._kappa.obs_dim,))
+        if tuple(observation.shape) != expected:
+            raise ValueError(f"{key}: expected shape {expected}, got {tuple(observation.shape)}")
+
+    def _zero_observation(self, batch_shape) -> Tensor:
+        if self._kappa.kind == "categorical":
+            return torch.zeros(batch_shape, dtype=torch.int64)
+        fill = 0.0 if self._kappa.kind == "gaussian" else float(self._kappa.high)
+        return torch.full((*batch_shape, self._kappa.obs_dim), fill)
+
+    def _zero_action(self, batch_shape) -> Tensor:
+        if hasattr(self._t.action_input, "n"):
+            return torch.zeros(batch_shape, dtype=torch.int64)
+        return torch.zeros(*batch_shape, self._t.action_input.dim)
+
+    def _obs_loglik(self, observation, prev_observation, prev_action, is_first) -> Tensor | None:
+        """κ's ``log p(o | s)`` for every state ``[..., K]`` (categorical beliefs) or None."""
+        if not self.categorical:
+            return None
+        return self._kappa.enumerated_loglik(observation, prev_observation, prev_action, is_first)
+
+    # --------------------------------------------------------------------- online API
+    def initial_posterior(self, observation: Tensor, initial_prior: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """At reset: ``(prior = b̃_0, posterior = Q_ψ(b̃_0, o_0))``, each ``[*batch, P]``.
+
+        Args:
+            observation: o_0, int64 ``[*batch]`` or float ``[*batch, obs_dim]``.
+        """
+        kappa = self._kappa
+        batch_shape = observation.shape if kappa.kind == "categorical" else observation.shape[:-1]
+        self._validate_observation(observation, batch_shape)
+        if initial_prior is None:
+            prior, log_prior = self._initial(batch_shape)
+        else:
+            prior, log_prior = initial_prior, self._log(initial_prior)
+        first = torch.ones(batch_shape, dtype=torch.bool)
+        prev_obs, prev_act = self._zero_observation(batch_shape), self._zero_action(batch_shape)
+        obs_ll = self._obs_loglik(observation, prev_obs, prev_act, first)
+        posterior, _ = self._q_step(prior, log_prior, observation, prev_obs, first, obs_ll)
+        return prior, posterior
+
+    def _q_step(self, prior, log_prior, observation, prev_obs, is_first, obs_ll):
+        from dbmm_rl.transition import flat_step
+        q = self._q
+        enc = q.encode(observation, prev_obs, is_first, obs_ll)
+        return flat_step(q.step, q.prepare(), prior, log_prior, enc)
+
+    def step(self, posterior_belief: Tensor, action: Tensor, observation: Tensor,
+             prev_observation: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """One online update: ``prior = T_ω(b_{t-1}, a_{t-1})``, ``posterior = Q_ψ(prior, o_t[, o_{t-1}])``.
+
+        Args:
+            posterior_belief: b_{t-1} ``[*batch, P]``.
+            action: a_{t-1}, int64 ``[*batch]`` or float ``[*batch, 1]``.
+            observation: o_t.
+            prev_observation: o_{t-1} (autoregressive models only).
+
+        Returns:
+            ``(prior [*batch, P], posterior [*batch, P])``.
+        """
+        batch_shape = posterior_belief.shape[:-1]
+        self.family.validate(posterior_belief, "posterior_belief")
+        self._validate_action(action, batch_shape)
+        self._validate_observation(observation, batch_shape)
+        first = torch.zeros(batch_shape, dtype=torch.bool)
+        if self.autoregressive:
+            if prev_observation is None:
+                raise ValueError("prev_observation: required by an autoregressive DBMM")
+            self._validate_observation(prev_observation, batch_shape, "prev_observation")
+        prior, log_prior = self._t.log_forward(posterior_belief, self._log(posterior_belief), action)
+        obs_ll = self._obs_loglik(observation, prev_observation, action, first)
+        posterior, _ = self._q_step(prior, log_prior, observation, prev_observation, first, obs_ll)
+        return prior, posterior
+
+    # ---------------------------------------------------------------------- sequences
+    def filter(self, observation: Tensor, action: Tensor, mask: Tensor | None = None,
+               initial_prior: Tensor | None = None, *, open_loop: bool = False,
+               prev_observation: Tensor | None = None, prev_action: Tensor | None = None) -> TensorDict:
+        """Filter a batch of sequences: one loop over time, vectorised over the batch.
+
+        Args:
+            observation: o_0..o_{L-1}, int64 ``[B, L]`` or float ``[B, L, obs_dim]``.
+            action: a_0..a_{L-1}, int64 ``[B, L]`` or float ``[B, L, 1]`` (the last is unused).
+            mask: bool ``[B, L]``, False on padding (those observations are not read).
+            initial_prior: ``[B, P]`` prior at t = 0 for slices starting mid-trial (default b̃_0).
+            open_loop: also propagate the paper's open-loop chain ``b̃_ω,t = T_ω(b̃_ω,t-1, a_{t-1})``
+                (no observations) into ``open_loop_prior``.
+            prev_observation, prev_action: ``[B, ...]`` o_{-1}, a_{-1} for autoregressive models on
+                slices that start mid-trial; without them t = 0 is a trial's first step.
+
+        Returns:
+            ``TensorDict[B, L]`` with ``prior_belief``, ``posterior_belief`` ``[B, L, P]``; for
+            categorical beliefs also ``log_prior_belief``, ``log_posterior_belief`` and
+            ``obs_loglik`` ``[B, L, K]`` (κ for every state); ``open_loop_prior`` (and its log) if
+            requested; ``is_first`` ``[B, L]``.
+        """
+        if observation.dim() < 2:
+            raise ValueError(f"observation: expected [B, L, ...], got shape {tuple(observation.shape)}")
+        batch, length = observation.shape[:2]
+        if mask is not None:
+            if not isinstance(mask, Tensor) or mask.dtype != torch.bool or tuple(mask.shape) != (batch, length):
+                raise ValueError(f"mask: expected a bool tensor of shape {(batch, length)}, got "
+                                 f"{getattr(mask, 'dtype', type(mask))} {tuple(getattr(mask, 'shape', ()))}")
+            observation = self._fill_padding(observation, mask)
+        self._validate_observation(observation, (batch, length))
+        self._validate_action(action, (batch, length))
+        t_net, q_net = self._t, self._q
+
+        is_first = torch.zeros(batch, length, dtype=torch.bool)
+        if prev_observation is None:
+            is_first[:, 0] = True
+            prev_observation = self._zero_observation((batch,))
+            prev_action = self._zero_action((batch,))
+        elif prev_action is None:
+            raise ValueError("prev_action: required together with prev_observation")
+        prev_obs_seq = torch.cat([prev_observation.unsqueeze(1), observation[:, :-1]], dim=1)
+        prev_act_seq = torch.cat([prev_action.unsqueeze(1), action[:, :-1]], dim=1)
+        obs_ll = self._obs_loglik(observation, prev_obs_seq, prev_act_seq, is_first)
+
+        # Time-independent parts, once per call; per-step slices are views (unbind).
+        t_const, q_const = t_net.prepare(), q_net.prepare()
+        t_enc = list(zip(*[e.unbind(1) for e in t_net.encode(action[:, :-1])])) if length > 1 else []
+        q_enc = list(zip(*[e.unbind(1) for e in q_net.encode(observation, prev_obs_seq, is_first, obs_ll)]))
+
+        if initial_prior is None:
+            prior, log_prior = self._initial((batch,))
+        else:
+            self.family.validate(initial_prior, "initial_prior")
+            prior, log_prior = initial_prior, self._log(initial_prior)
+        ol, log_ol = prior, log_prior
+        priors, log_priors, posts, log_posts, ols, log_ols = [], [], [], [], [], []
+        for t in range(length):
+            if t > 0:
+                prior, log_prior = t_net.step(post, log_post, t_enc[t - 1], t_const)
+                if open_loop:
+                    ol, log_ol = t_net.step(ol, log_ol, t_enc[t - 1], t_const)
+            post, log_post = q_net.step(prior, log_prior, q_enc[t], q_const)
+            priors.append(prior)
+            posts.append(post)
+            log_priors.append(log_prior)
+            log_posts.append(log_post)
+            if open_loop:
+                ols.append(ol)
+                log_ols.append(log_ol)
+
+        out = {"prior_belief": torch.stack(priors, 1), "posterior_belief": torch.stack(posts, 1),
+               "is_first": is_first}
+        if self.categorical:
+            out.update(log_prior_belief=torch.stack(log_priors, 1), log_posterior_belief=torch.stack(log_posts, 1),
+                       obs_loglik=obs_ll)
+        if open_loop:
+            out["open_loop_prior"] = torch.stack(ols, 1)
+            if self.categorical:
+                out["log_open_loop_prior"] = torch.stack(log_ols, 1)
+        return TensorDict(out, batch_size=[batch, length])
+
+    def _fill_padding(self, observation: Tensor, mask: Tensor) -> Tensor:
+        """Padded observations may be anything: replace them by a valid value, never read them."""
+        fill = self._zero_observation(())
+        m = mask if observation.dim() == 2 else mask.unsqueeze(-1)
+        return torch.where(m, observation, fill.to(observation.dtype))
+
+    @torch.no_grad()
+    def generate(self, action: Tensor, generator: torch.Generator | None = None,
+                 initial_prior: Tensor | None = None, mode: str = "state") -> TensorDict:
+        """Sample latent states and observations given actions: the learned model as a simulator.
+
+        Args:
+            action: ``[B, L]`` int64 or ``[B, L, 1]`` float; ``action[:, t]`` follows o_t.
+            generator: torch generator for reproducible draws.
+            initial_prior: ``[B, P]`` b̃_0 override.
+            mode: ``"state"`` (default) propagates the sampled state: ``s_t ~ T_ω(δ(s_{t-1}), a_{t-1})``,
+                a Markov chain whose observations have the right temporal correlation;
+                ``"belief"`` is the paper's generative model ``s_t ~ b̃_ω,t`` with the open-loop chain
+                ``b̃_ω,t = T_ω(b̃_ω,t-1, a_{t-1})`` (states independent across time given actions).
+
+        Returns:
+            ``TensorDict[B, L]`` with ``state`` (int64 ``[B, L]`` or float ``[B, L, D]``),
+            ``observation`` and ``prior_belief`` ``[B, L, P]``.
+        """
+        if mode not in ("state", "belief"):
+            raise ValueError(f"mode: expected 'state' or 'belief', got {mode!r}")
+        batch, length = action.shape[:2]
+        self._validate_action(action, (batch, length))
+        belief = self.initial_prior((batch,)) if initial_prior is None else initial_prior
+        kappa, fam = self._kappa, self.family
+        prev_obs, prev_act = self._zero_observation((batch,)), self._zero_action((batch,))
+        states, observations, beliefs = [], [], []
+        for t in range(length):
+            first = torch.full((batch,), t == 0, dtype=torch.bool)
+            if t > 0:
+                source = fam.point_mass(states[-1]) if mode == "state" else belief
+                belief = self._t.log_forward(source, None, action[:, t - 1])[0]
+                prev_act = action[:, t - 1]
+            state = fam.sample(belief, generator)
+            obs = kappa.sample(state, prev_obs, prev_act, first, generator=generator)
+            states.append(state)
+            observations.append(obs)
+            beliefs.append(belief)
+            prev_obs = obs
+        return TensorDict({"state": torch.stack(states, 1), "observation": torch.stack(observations, 1),
+                           "prior_belief": torch.stack(beliefs, 1)}, batch_size=[batch, length])
+
+
+def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, action_dim: int | None = None,
+               observation: str, n_observations: int | None = None, obs_dim: int = 1,
+               architecture: str = "gated", hidden: int = 100, depth: int = 1,
+               obs_upper_bound: float | None = None, autoregressive_obs: bool = False,
+               transition_architecture: str | None = None, inference_architecture: str | None = None,
+               matrix_init: str = "sticky", min_scale: float = 1e-3,
+               learn_initial_prior: bool = True) -> DBMM:
+    """Build a :class:`DBMM`.
+
+    Args:
+        belief: ``"categorical"`` (``n_states`` = K latent states) or ``"gaussian"`` (``n_states`` = D).
+        n_actions / action_dim: discrete action count, or continuous action dimension (exactly one).
+        observation: κ's family, one of ``categorical``, ``gaussian``, ``truncated_normal``,
+            ``truncated_student_t``; ``n_observations`` for categorical, ``obs_dim`` otherwise,
+            ``obs_upper_bound`` for the truncated families.
+        architecture: ``"mlp"`` (plain MLPs), ``"gated"`` (the authors': gated T_ω, MLP Q_ψ),
+            ``"bayes"`` (Bayes-structured T_ω and Q_ψ), ``"bayes_kappa"`` (Bayes-structured T_ω,
+            Q_ψ = softmax(log b̃ + log κ + g_ψ)). ``transition_architecture`` /
+            ``inference_architecture`` override the two halves.
+        hidden, depth: hidden units and hidden layers of every network (default 1 × 100, ReLU).
+        autoregressive_obs: κ reads (s, a_{t-1}, o_{t-1}, is_first), Q_ψ reads o_{t-1} (railway).
+        matrix_init: initial stochastic matrices of the Bayes-structured T_ω.
+    """
+    presets = {"mlp": ("mlp", "mlp"), "gated": ("gated", "mlp"), "bayes": ("bayes", "bayes"),
+               "bayes_kappa": ("bayes", "bayes_kappa")}
+    if architecture not in presets:
+        raise ValueError(f"architecture: expected one of {sorted(presets)}, got {architecture!r}")
+    t_arch, q_arch = presets[architecture]
+    t_arch = transition_architecture or t_arch
+    q_arch = inference_architecture or q_arch
+    if belief == "categorical":
+        family: BeliefFamily = CategoricalBelief(n_states)
+    elif belief == "gaussian":
+        family = GaussianBelief(n_states)
+    else:
+        raise ValueError(f"belief: expected 'categorical' or 'gaussian', got {belief!r}")
+    if observation not in OBS_FAMILIES:
+        raise ValueError(f"observation: expected one of {OBS_FAMILIES}, got {observation!r}")
+    if (n_actions is None) == (action_dim is None):
+        raise ValueError(f"n_actions/action_dim: give exactly one, got {n_actions!r}/{action_dim!r}")
+    transition = make_transition(family, n_actions=n_actions, action_dim=action_dim,
+                                 config=TransitionConfig(t_arch, hidden, depth, min_scale, matrix_init))
+    inference = make_inference(family, n_observations=n_observations if observation == "categorical" else None,
+                               obs_dim=obs_dim, autoregressive=autoregressive_obs,
+                               config=InferenceConfig(q_arch, hidden, depth, min_scale))
+    kappa = make_observation(family, ObservationConfig(observation, hidden, depth, min_scale, obs_upper_bound,
+                                                       autoregressive_obs),
+                             n_observations=n_observations, obs_dim=obs_dim, n_actions=n_actions,
+                             action_dim=action_dim)
+    return DBMM(family, transition, inference, kappa, learn_initial_prior=learn_initial_prior)

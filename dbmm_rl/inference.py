@@ -1,0 +1,165 @@
+"""Belief inference Q_ψ(prior belief, o_t [, o_{t-1}]) → posterior belief (paper eq. inf_bdmm).
+
+Parameterisations, wrapped by :func:`make_inference` into a ``TensorDictModule`` (default keys
+``(prior_belief, observation[, prev_observation, is_first][, obs_loglik]) → posterior_belief``):
+
+- ``"mlp"``: ``head(MLP([features(b̃), o_t[, o_{t-1}, is_first]]))`` (the paper's network).
+- ``"bayes"`` (categorical beliefs): ``b = softmax(log b̃ + g_ψ(b̃, o))`` with ``g_ψ``
+  zero-initialised; it represents the exact Bayes update when ``g_ψ(b̃, o) = log p(o | s)``.
+- ``"bayes_kappa"`` (categorical beliefs): ``b = softmax(log b̃ + log κ(o | s) + g_ψ(b̃, o))``: at
+  initialisation this *is* the Bayes update for the learned observation model κ; ``g_ψ`` learns the
+  correction. It reads the enumerated ``obs_loglik`` ``[..., K]`` (the DBMM computes it anyway);
+  the Bayes step itself is :func:`dbmm_rl.bayes.bayes_update`.
+
+Like the transition networks, each network splits into ``encode`` (observation-dependent,
+time-independent: once per sequence), ``prepare`` (weights only) and ``step`` (the per-step part).
+``is_first`` (bool ``[...]``) tells autoregressive models that ``o_{t-1}`` does not exist.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict.nn import TensorDictModule
+from torch import Tensor, nn
+
+from dbmm_rl.bayes import bayes_update
+from dbmm_rl.beliefs import BeliefFamily, CategoricalBelief
+from dbmm_rl.transition import _Head, _Trunk, _uniform_, flat_step, make_input
+
+__all__ = ["InferenceConfig", "MLPInference", "BayesInference", "make_inference"]
+
+
+@dataclass
+class InferenceConfig:
+    """Hyper-parameters of the belief inference network."""
+
+    architecture: str = "mlp"  # "mlp" | "bayes" | "bayes_kappa"
+    hidden: int = 100
+    depth: int = 1
+    min_scale: float = 1e-3
+
+
+class _InferenceBase(nn.Module):
+    """Shared observation encoding: ``enc = W_o[o_t] (+ W_p[o_{t-1}] + w_f·is_first) + bias``."""
+
+    uses_obs_loglik = False
+
+    def __init__(self, family: BeliefFamily, obs_input: nn.Module, prev_input: nn.Module | None,
+                 config: InferenceConfig, zero_out: bool):
+        super().__init__()
+        self.family = family
+        self.obs_input = obs_input
+        self.prev_input = prev_input
+        out_dim = family.param_dim
+        context = obs_input.width + (prev_input.width + 1 if prev_input is not None else 0)
+        self.trunk = _Trunk(family.param_dim, 0, config.hidden, config.depth, out_dim, zero_out=zero_out)
+        fan_in = family.param_dim + context
+        self.w_obs = nn.Parameter(_uniform_(torch.empty(obs_input.width, config.hidden), fan_in))
+        if prev_input is not None:
+            self.w_prev = nn.Parameter(_uniform_(torch.empty(prev_input.width, config.hidden), fan_in))
+            self.w_first = nn.Parameter(_uniform_(torch.empty(config.hidden), fan_in))
+        self.head = _Head(family, config.min_scale)
+
+    @property
+    def autoregressive(self) -> bool:
+        return self.prev_input is not None
+
+    def prepare(self) -> tuple:
+        return ()
+
+    def _context(self, observation: Tensor, prev_observation: Tensor | None, is_first: Tensor | None) -> Tensor:
+        enc = self.obs_input.project(observation, self.w_obs) + self.trunk.b_in
+        if self.autoregressive:
+            if prev_observation is None or is_first is None:
+                raise ValueError("prev_observation: this inference network is autoregressive and needs "
+                                 "prev_observation and is_first")
+            first = is_first.to(enc.dtype).unsqueeze(-1)
+            # o_{t-1} is meaningless at a trial's first step: its contribution is switched off.
+            enc = enc + (1 - first) * self.prev_input.project(prev_observation, self.w_prev) + first * self.w_first
+        return enc
+
+    def encode(self, observation, prev_observation=None, is_first=None, obs_loglik=None) -> tuple:
+        return (self._context(observation, prev_observation, is_first),)
+
+    def forward(self, prior: Tensor, observation: Tensor, *extra: Tensor) -> Tensor:
+        """``prior [..., P]``, ``observation [...]``/``[..., dim]`` (+ ``prev_observation``,
+        ``is_first`` if autoregressive, + ``obs_loglik [..., K]`` for ``bayes_kappa``) → posterior."""
+        return self.log_forward(prior, None, observation, *extra)[0]
+
+    def log_forward(self, prior: Tensor, log_prior: Tensor | None, observation: Tensor, *extra: Tensor):
+        self.family.validate(prior, "prior_belief")
+        self.obs_input.validate(observation)
+        prev_observation = is_first = obs_loglik = None
+        extra = list(extra)
+        if self.autoregressive:
+            if len(extra) < 2:
+                raise ValueError("prev_observation: this inference network is autoregressive and needs "
+                                 "prev_observation and is_first")
+            prev_observation, is_first = extra.pop(0), extra.pop(0)
+        if self.uses_obs_loglik:
+            if not extra:
+                raise ValueError("obs_loglik: the 'bayes_kappa' inference network needs obs_loglik [..., K]")
+            obs_loglik = extra.pop(0)
+        if log_prior is None and isinstance(self.family, CategoricalBelief):
+            log_prior = torch.log(prior)
+        encoded = self.encode(observation, prev_observation, is_first, obs_loglik)
+        return flat_step(self.step, self.prepare(), prior, log_prior, encoded)
+
+
+class MLPInference(_InferenceBase):
+    """``Q_ψ(b̃, o) = head(MLP([features(b̃), o_t[, o_{t-1}, is_first]]))``."""
+
+    def __init__(self, family, obs_input, prev_input, config):
+        super().__init__(family, obs_input, prev_input, config, zero_out=False)
+
+    def step(self, prior, log_prior, encoded, const):
+        return self.head(self.trunk.step(prior, encoded[0]))
+
+
+class BayesInference(_InferenceBase):
+    """``b = softmax(log b̃ [+ log κ(o|s)] + g_ψ(b̃, o))``, ``g_ψ`` zero-initialised."""
+
+    def __init__(self, family, obs_input, prev_input, config, use_obs_loglik: bool = False):
+        if not isinstance(family, CategoricalBelief):
+            raise ValueError("architecture: Bayes-structured inference needs a categorical belief")
+        super().__init__(family, obs_input, prev_input, config, zero_out=True)
+        self.uses_obs_loglik = use_obs_loglik
+
+    def encode(self, observation, prev_observation=None, is_first=None, obs_loglik=None) -> tuple:
+        enc = self._context(observation, prev_observation, is_first)
+        if self.uses_obs_loglik:
+            if obs_loglik is None:
+                raise ValueError("obs_loglik: the 'bayes_kappa' inference network needs obs_loglik [..., K]")
+            return enc, obs_loglik
+        return (enc,)
+
+    def step(self, prior, log_prior, encoded, const):
+        correction = self.trunk.step(prior, encoded[0])
+        loglik = correction + encoded[1] if self.uses_obs_loglik else correction
+        log_post, _ = bayes_update(log_prior, loglik)
+        return log_post.exp(), log_post
+
+
+def make_inference(family: BeliefFamily, *, n_observations: int | None = None, obs_dim: int | None = None,
+                   autoregressive: bool = False, config: InferenceConfig | None = None,
+                   prior_key="prior_belief", observation_key="observation",
+                   prev_observation_key="prev_observation", is_first_key="is_first",
+                   obs_loglik_key="obs_loglik", out_key="posterior_belief") -> TensorDictModule:
+    """Build the belief inference as a ``TensorDictModule``."""
+    config = config or InferenceConfig()
+    obs_input = make_input(n_observations, None if n_observations is not None else obs_dim, str(observation_key))
+    prev_input = (make_input(n_observations, None if n_observations is not None else obs_dim,
+                             str(prev_observation_key)) if autoregressive else None)
+    if config.architecture == "mlp":
+        net = MLPInference(family, obs_input, prev_input, config)
+    elif config.architecture in ("bayes", "bayes_kappa"):
+        net = BayesInference(family, obs_input, prev_input, config, use_obs_loglik=config.architecture == "bayes_kappa")
+    else:
+        raise ValueError(f"architecture: expected 'mlp', 'bayes' or 'bayes_kappa', got {config.architecture!r}")
+    in_keys = [prior_key, observation_key]
+    if autoregressive:
+        in_keys += [prev_observation_key, is_first_key]
+    if net.uses_obs_loglik:
+        in_keys.append(obs_loglik_key)
+    return TensorDictModule(net, in_keys=in_keys, out_keys=[out_key])

@@ -1,0 +1,252 @@
+"""Observation model κ: p_κ(o_t | s_t [, a_{t-1}, o_{t-1}]) (the paper's emitter).
+
+Likelihood families (``family``):
+
+- ``"categorical"``: ``n_observations`` classes, observations int64 ``[...]``;
+- ``"gaussian"``: diagonal Gaussian, observations float ``[..., obs_dim]``;
+- ``"truncated_normal"`` / ``"truncated_student_t"``: upper-truncated at ``obs_upper_bound``
+  (:mod:`dbmm_rl.distributions`), observations float ``[..., 1]``; the Student-t degrees of
+  freedom are a network output (``1 + softplus``).
+
+The network input is the latent state (one-hot for categorical beliefs, the sample ``s`` for
+Gaussian beliefs); an *autoregressive* model (railway) also gets ``a_{t-1}`` (one-hot),
+``o_{t-1}`` and ``is_first`` (the law of the first observation differs; ``o_{t-1}`` and
+``a_{t-1}`` are switched off there). For continuous autoregressive families the location has a
+learned linear skip ``β[s, a]·o_{t-1}``: the railway law is linear in ``o_{t-1}`` per (state,
+action), which a ReLU MLP only approximates piecewise.
+
+Main entry points:
+
+- :meth:`ObservationModel.enumerated_loglik` ``(observation [B, L, ...], ...) -> [B, L, K]``:
+  ``log p(o_t | s)`` for every latent state, computed for all steps at once (κ does not depend
+  on beliefs, so this lives outside the filter's time loop).
+- :meth:`ObservationModel.loglik` ``(observation, state, ...) -> [...]`` for given states.
+- :meth:`ObservationModel.sample` ``(state, ..., generator)`` draws ``o``.
+
+:func:`make_observation` wraps the model in a ``TensorDictModule`` writing ``obs_loglik``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from tensordict.nn import TensorDictModule
+from torch import Tensor, nn
+
+from dbmm_rl.beliefs import BeliefFamily, CategoricalBelief
+from dbmm_rl.transition import DiscreteInput, _uniform_, make_input
+
+__all__ = ["ObservationConfig", "ObservationModel", "make_observation", "OBS_FAMILIES"]
+
+OBS_FAMILIES = ("categorical", "gaussian", "truncated_normal", "truncated_student_t")
+
+
+@dataclass
+class ObservationConfig:
+    """Hyper-parameters of the observation model."""
+
+    family: str = "categorical"
+    hidden: int = 100
+    depth: int = 1
+    min_scale: float = 1e-3
+    obs_upper_bound: float | None = None
+    autoregressive: bool = False
+
+
+class ObservationModel(nn.Module):
+    """κ as an MLP from (state[, a_{t-1}, o_{t-1}, is_first]) to the likelihood's parameters."""
+
+    def __init__(self, belief: BeliefFamily, config: ObservationConfig, *, n_observations: int | None = None,
+                 obs_dim: int = 1, n_actions: int | None = None, action_dim: int | None = None):
+        super().__init__()
+        if config.family not in OBS_FAMILIES:
+            raise ValueError(f"observation: expected one of {OBS_FAMILIES}, got {config.family!r}")
+        if config.depth < 1:
+            raise ValueError(f"depth: expected >= 1, got {config.depth}")
+        self.belief = belief
+        self.config = config
+        self.kind = config.family
+        self.autoregressive = config.autoregressive
+        if self.kind == "categorical":
+            if n_observations is None:
+                raise ValueError("n_observations: required for a categorical observation model")
+            self.obs_input = make_input(n_observations, None, "observation")
+            n_params = n_observations
+        else:
+            if self.kind.startswith("truncated"):
+                if config.obs_upper_bound is None:
+                    raise ValueError(f"obs_upper_bound: required for the {self.kind} observation model")
+                if obs_dim != 1:
+                    raise ValueError(f"obs_dim: truncated families are univariate, got {obs_dim}")
+            self.obs_input = make_input(None, obs_dim, "observation")
+            n_params = 2 * obs_dim + (obs_dim if self.kind == "truncated_student_t" else 0)
+        self.obs_dim = obs_dim
+        self.n_params = n_params
+        if self.autoregressive and not isinstance(belief, CategoricalBelief):
+            raise ValueError("autoregressive_obs: supported with categorical beliefs only")
+        categorical_state = isinstance(belief, CategoricalBelief)
+        self.state_input = make_input(belief.n_states if categorical_state else None,
+                                      None if categorical_state else belief.dim, "state")
+        h = config.hidden
+        fan_in = self.state_input.width
+        if self.autoregressive:
+            self.action_input = make_input(n_actions, action_dim, "prev_action")
+            fan_in += self.action_input.width + self.obs_input.width + 1
+        self.w_state = nn.Parameter(_uniform_(torch.empty(self.state_input.width, h), fan_in))
+        self.b_in = nn.Parameter(_uniform_(torch.empty(h), fan_in))
+        if self.autoregressive:
+            self.w_prev_obs = nn.Parameter(_uniform_(torch.empty(self.obs_input.width, h), fan_in))
+            self.w_prev_action = nn.Parameter(_uniform_(torch.empty(self.action_input.width, h), fan_in))
+            self.w_first = nn.Parameter(_uniform_(torch.empty(h), fan_in))
+        self.hidden_layers = nn.ModuleList([nn.Linear(h, h) for _ in range(config.depth - 1)])
+        self.out = nn.Linear(h, n_params)
+        if self.autoregressive and self.kind != "categorical":
+            n_a = self.action_input.n if isinstance(self.action_input, DiscreteInput) else 1
+            self.ar_coef = nn.Parameter(torch.ones(belief.n_states, n_a))
+        if self.kind.startswith("truncated"):
+            self.register_buffer("high", torch.tensor(float(config.obs_upper_bound)))
+
+    # ------------------------------------------------------------------------- parameters
+    def _context(self, prev_observation, prev_action, is_first) -> Tensor | None:
+        if not self.autoregressive:
+            return None
+        if prev_observation is None or prev_action is None or is_first is None:
+            raise ValueError("prev_observation: an autoregressive observation model needs "
+                             "prev_observation, prev_action and is_first")
+        first = is_first.to(self.b_in.dtype).unsqueeze(-1)
+        ctx = (self.obs_input.project(prev_observation, self.w_prev_obs)
+               + self.action_input.project(prev_action, self.w_prev_action))
+        return (1 - first) * ctx + first * self.w_first
+
+    def _raw(self, state_enc: Tensor, ctx: Tensor | None) -> Tensor:
+        h = state_enc + self.b_in
+        if ctx is not None:
+            h = h + ctx
+        h = torch.relu(h)
+        for layer in self.hidden_layers:
+            h = torch.relu(layer(h))
+        return self.out(h)
+
+    def _skip(self, state: Tensor | None, prev_observation, prev_action, is_first) -> Tensor | None:
+        """``(1 − first)·β[s, a]·o_{t-1}`` ``[..., K or 1]`` for continuous AR families."""
+        if not (self.autoregressive and self.kind != "categorical"):
+            return None
+        a = prev_action if isinstance(self.action_input, DiscreteInput) else torch.zeros_like(prev_action[..., 0]).long()
+        coef = self.ar_coef.T[a]  # [..., K]
+        if state is not None:
+            coef = coef.gather(-1, state.unsqueeze(-1)).squeeze(-1)
+        first = is_first.to(coef.dtype)
+        prev = prev_observation[..., 0]
+        if state is None:
+            first, prev = first.unsqueeze(-1), prev.unsqueeze(-1)
+        return (1 - first) * coef * prev
+
+    def distribution(self, raw: Tensor, skip: Tensor | None = None):
+        """The likelihood for raw parameters ``[..., n_params]`` (batch shape ``[...]``)."""
+        d = self.obs_dim
+        if self.kind == "categorical":
+            return torch.distributions.Categorical(logits=raw, validate_args=False)
+        loc = raw[..., :d]
+        if skip is not None:
+            loc = loc + skip.unsqueeze(-1)
+        scale = F.softplus(raw[..., d:2 * d]) + self.config.min_scale
+        if self.kind == "gaussian":
+            return torch.distributions.Independent(torch.distributions.Normal(loc, scale, validate_args=False), 1)
+        from dbmm_rl.distributions import TruncatedNormal, TruncatedStudentT
+        if self.kind == "truncated_normal":
+            return _Squeeze(TruncatedNormal(loc[..., 0], scale[..., 0], self.high, validate_args=False))
+        df = 1.0 + F.softplus(raw[..., 2 * d:3 * d])
+        return _Squeeze(TruncatedStudentT(df[..., 0], loc[..., 0], scale[..., 0], self.high, validate_args=False))
+
+    # ------------------------------------------------------------------------------ API
+    def validate_observation(self, observation: Tensor, key: str = "observation") -> None:
+        self.obs_input.key = key
+        self.obs_input.validate(observation)
+        if self.kind.startswith("truncated") and (observation > self.high).any():
+            raise ValueError(f"{key}: expected values <= obs_upper_bound = {float(self.high)}")
+
+    def enumerated_loglik(self, observation: Tensor, prev_observation: Tensor | None = None,
+                          prev_action: Tensor | None = None, is_first: Tensor | None = None) -> Tensor:
+        """``log p(o | s)`` for every latent state: ``[..., K]`` (categorical beliefs only)."""
+        if not isinstance(self.belief, CategoricalBelief):
+            raise ValueError("enumerated_loglik: needs a categorical belief")
+        ctx = self._context(prev_observation, prev_action, is_first)
+        if ctx is None:
+            # κ is a table over states: compute it once, then gather.
+            raw = self._raw(self.w_state, None)  # [K, n_params]
+            if self.kind == "categorical":
+                return torch.log_softmax(raw, -1).T[observation]  # [..., K]
+            return self._enumerated_log_prob(self.distribution(raw), observation)
+        raw = self._raw(self.w_state, ctx.unsqueeze(-2))  # [..., K, n_params]
+        dist = self.distribution(raw, self._skip(None, prev_observation, prev_action, is_first))
+        if self.kind == "categorical":
+            return dist.log_prob(observation.unsqueeze(-1))
+        return self._enumerated_log_prob(dist, observation)
+
+    def _enumerated_log_prob(self, dist, observation: Tensor) -> Tensor:
+        # the distribution's batch ends in K; observations [..., obs_dim] broadcast against it
+        if self.kind == "gaussian":
+            return dist.log_prob(observation.unsqueeze(-2))
+        return dist.dist.log_prob(observation)  # univariate: [..., 1] broadcasts against [..., K]
+
+    def loglik(self, observation: Tensor, state: Tensor, prev_observation: Tensor | None = None,
+               prev_action: Tensor | None = None, is_first: Tensor | None = None) -> Tensor:
+        """``log p(o | state)`` ``[...]``; ``state`` int64 ``[...]`` or float ``[..., D]``."""
+        return self._dist(state, prev_observation, prev_action, is_first).log_prob(observation)
+
+    def _dist(self, state, prev_observation, prev_action, is_first):
+        state_enc = self.state_input.project(state, self.w_state)
+        ctx = self._context(prev_observation, prev_action, is_first)
+        return self.distribution(self._raw(state_enc, ctx), self._skip(state, prev_observation, prev_action, is_first))
+
+    @torch.no_grad()
+    def sample(self, state: Tensor, prev_observation: Tensor | None = None, prev_action: Tensor | None = None,
+               is_first: Tensor | None = None, generator: torch.Generator | None = None) -> Tensor:
+        """Draw ``o ~ p_κ(· | state)``: int64 ``[...]`` or float ``[..., obs_dim]``."""
+        dist = self._dist(state, prev_observation, prev_action, is_first)
+        if self.kind == "categorical":
+            probs = dist.probs.reshape(-1, dist.probs.shape[-1])
+            return torch.multinomial(probs, 1, generator=generator).reshape(dist.probs.shape[:-1])
+        if self.kind == "gaussian":
+            base = dist.base_dist
+            noise = torch.randn(base.loc.shape, generator=generator, dtype=base.loc.dtype)
+            return base.loc + base.scale * noise
+        return dist.sample(generator=generator)
+
+    def forward(self, observation: Tensor, *extra: Tensor) -> Tensor:
+        """TensorDict entry: ``(observation[, prev_observation, prev_action, is_first])`` → ``[..., K]``
+        for categorical beliefs; ``(observation, state[, ...])`` → ``[...]`` for Gaussian beliefs."""
+        self.validate_observation(observation)
+        if isinstance(self.belief, CategoricalBelief):
+            return self.enumerated_loglik(observation, *extra)
+        return self.loglik(observation, *extra)
+
+
+class _Squeeze:
+    """Adapts a univariate distribution over ``[...]`` to observations ``[..., 1]``."""
+
+    def __init__(self, dist):
+        self.dist = dist
+
+    def log_prob(self, value: Tensor) -> Tensor:
+        return self.dist.log_prob(value[..., 0])
+
+    def sample(self, generator=None) -> Tensor:
+        return self.dist.sample(generator=generator).unsqueeze(-1)
+
+
+def make_observation(belief: BeliefFamily, config: ObservationConfig, *, n_observations: int | None = None,
+                     obs_dim: int = 1, n_actions: int | None = None, action_dim: int | None = None,
+                     observation_key="observation", prev_observation_key="prev_observation",
+                     prev_action_key="prev_action", is_first_key="is_first", state_key="state",
+                     out_key="obs_loglik") -> TensorDictModule:
+    """Build κ as a ``TensorDictModule`` writing ``obs_loglik``."""
+    net = ObservationModel(belief, config, n_observations=n_observations, obs_dim=obs_dim,
+                           n_actions=n_actions, action_dim=action_dim)
+    in_keys = [observation_key]
+    if not isinstance(belief, CategoricalBelief):
+        in_keys.append(state_key)
+    if config.autoregressive:
+        in_keys += [prev_observation_key, prev_action_key, is_first_key]
+    return TensorDictModule(net, in_keys=in_keys, out_keys=[out_key])

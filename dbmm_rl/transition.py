@@ -1,0 +1,374 @@
+"""Belief transition T_ω(b, a) → prior belief (paper eq. t_bdmm).
+
+Three parameterisations, all ``nn.Module`` s wrapped by :func:`make_transition` into a
+``TensorDictModule`` (default keys ``(posterior_belief, action) → prior_belief``):
+
+- ``"mlp"``: ``[features(b), a] → hidden → head``.
+- ``"gated"``: the authors' gated transition: a learned gate ``g = σ(MLP_g([b, a]))`` mixes a
+  linear map and an MLP of ``[b, a]``: ``(1 − g)·Linear([b, a]) + g·MLP_p([b, a])`` → head.
+- ``"bayes"`` (categorical beliefs, discrete actions): a learned stochastic matrix per action,
+  ``b̃ = softmax(log(b · softmax(W[a])) + r([b, a]))`` with the residual MLP ``r`` zero-initialised,
+  so at initialisation T_ω is exactly a Markov-chain prediction step.
+
+Heads: categorical beliefs get ``log_softmax`` (the networks carry log-probabilities next to the
+probabilities so that KL terms and the Bayes-structured networks stay in log-space); Gaussian beliefs
+get ``(loc, softplus(·) + min_scale)``.
+
+Every network splits into a time-independent part and a per-step part so that the filter's time
+loop only does what depends on the previous belief:
+
+- ``prepare() -> tuple`` weight-only quantities (e.g. the softmax of the Bayes matrices), once per
+  filter call,
+- ``encode(action [B, L, ...]) -> tuple of [B, L, ·]`` (the action's first-layer contribution),
+  once per sequence,
+- ``step(belief [B, P], log_belief [B, K] | None, encoded (tuple of [B, ·]), const) ->
+  (prior, log_prior)``,
+- ``forward(belief, action) -> prior`` = ``step(belief, log(belief), encode(action), prepare())``.
+
+Hot-loop note: weights are stored as ``[in, out]`` so that each layer is a single ``addmm``; the
+per-step cost is a handful of kernels (measured in ``experiments/bench_grad_step.py``).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from tensordict.nn import TensorDictModule
+from torch import Tensor, nn
+
+from dbmm_rl.beliefs import BeliefFamily, CategoricalBelief, GaussianBelief
+
+__all__ = [
+    "TransitionConfig",
+    "MLPTransition",
+    "GatedTransition",
+    "BayesTransition",
+    "DiscreteInput",
+    "ContinuousInput",
+    "make_transition",
+]
+
+
+@dataclass
+class TransitionConfig:
+    """Hyper-parameters of the belief transition network."""
+
+    architecture: str = "gated"  # "mlp" | "gated" | "bayes"
+    hidden: int = 100
+    depth: int = 1
+    min_scale: float = 1e-3  # Gaussian beliefs: floor of the predicted std
+    #: "bayes" only: initial per-action stochastic matrix, "sticky" (0.8 on the diagonal, rest
+    #: uniform), "uniform", or "deteriorating" (upper-triangular: stay 0.8, move down the chain).
+    matrix_init: str = "sticky"
+
+
+# ---------------------------------------------------------------------------- input encoders
+def _uniform_(tensor: Tensor, fan_in: int) -> Tensor:
+    bound = 1.0 / math.sqrt(max(fan_in, 1))
+    with torch.no_grad():
+        return tensor.uniform_(-bound, bound)
+
+
+class DiscreteInput(nn.Module):
+    """A discrete input (action or observation index) fed to a first layer: a row lookup.
+
+    ``one_hot(x) @ W`` is ``W[x]``, so no one-hot tensor is ever built.
+    """
+
+    def __init__(self, n: int, key: str):
+        super().__init__()
+        self.n = n
+        self.key = key
+        self.width = n
+
+    def validate(self, x: Tensor) -> None:
+        if not isinstance(x, Tensor) or x.dtype != torch.int64:
+            raise ValueError(f"{self.key}: expected an int64 index tensor in [0, {self.n}), got "
+                             f"{getattr(x, 'dtype', type(x))}")
+        if x.numel() and (x.min() < 0 or x.max() >= self.n):
+            raise ValueError(f"{self.key}: expected indices in [0, {self.n}), got range "
+                             f"[{int(x.min())}, {int(x.max())}]")
+
+    def project(self, x: Tensor, weight: Tensor) -> Tensor:
+        """``one_hot(x) @ weight``, ``weight [n, H]`` → ``[..., H]``."""
+        return weight[x]
+
+    def features(self, x: Tensor) -> Tensor:
+        return F.one_hot(x, self.n).float()
+
+
+class ContinuousInput(nn.Module):
+    """A continuous input ``[..., dim]`` fed to a first layer."""
+
+    def __init__(self, dim: int, key: str):
+        super().__init__()
+        self.dim = dim
+        self.key = key
+        self.width = dim
+
+    def validate(self, x: Tensor) -> None:
+        if not isinstance(x, Tensor) or not x.is_floating_point():
+            raise ValueError(f"{self.key}: expected a floating tensor [..., {self.dim}], got "
+                             f"{getattr(x, 'dtype', type(x))}")
+        if x.shape[-1:] != (self.dim,):
+            raise ValueError(f"{self.key}: expected last dimension {self.dim}, got shape {tuple(x.shape)}")
+        if torch.isnan(x).any():
+            raise ValueError(f"{self.key}: contains NaN")
+
+    def project(self, x: Tensor, weight: Tensor) -> Tensor:
+        return x @ weight
+
+    def features(self, x: Tensor) -> Tensor:
+        return x
+
+
+def make_input(n: int | None, dim: int | None, key: str) -> nn.Module:
+    if (n is None) == (dim is None):
+        raise ValueError(f"{key}: give exactly one of a number of categories or a dimension")
+    return DiscreteInput(n, key) if n is not None else ContinuousInput(dim, key)
+
+
+# ----------------------------------------------------------------------------------- helpers
+class _Head(nn.Module):
+    """Turns raw outputs ``[..., out_dim]`` into belief parameters (and log-probabilities)."""
+
+    def __init__(self, family: BeliefFamily, min_scale: float):
+        super().__init__()
+        self.family = family
+        self.min_scale = min_scale
+        self.out_dim = family.param_dim
+
+    def forward(self, raw: Tensor) -> tuple[Tensor, Tensor | None]:
+        if isinstance(self.family, CategoricalBelief):
+            log_p = torch.log_softmax(raw, dim=-1)
+            return log_p.exp(), log_p
+        d = self.family.dim
+        loc, raw_scale = raw[..., :d], raw[..., d:]
+        return torch.cat([loc, F.softplus(raw_scale) + self.min_scale], dim=-1), None
+
+
+class _Trunk(nn.Module):
+    """An MLP whose first layer is split into a belief part (per step) and a context part
+    (precomputed): ``h1 = relu(b @ W_b + enc)``, ``enc = context @ W_c + bias``."""
+
+    def __init__(self, belief_dim: int, context_dim: int, hidden: int, depth: int, out_dim: int,
+                 zero_out: bool = False):
+        super().__init__()
+        if depth < 1:
+            raise ValueError(f"depth: expected >= 1, got {depth}")
+        fan_in = belief_dim + context_dim
+        self.w_belief = nn.Parameter(_uniform_(torch.empty(belief_dim, hidden), fan_in))
+        # context_dim = 0: the owner supplies its own first-layer context weights
+        self.w_context = (nn.Parameter(_uniform_(torch.empty(context_dim, hidden), fan_in))
+                          if context_dim > 0 else None)
+        self.b_in = nn.Parameter(_uniform_(torch.empty(hidden), fan_in))
+        self.hidden_w = nn.ParameterList(
+            [nn.Parameter(_uniform_(torch.empty(hidden, hidden), hidden)) for _ in range(depth - 1)])
+        self.hidden_b = nn.ParameterList(
+            [nn.Parameter(_uniform_(torch.empty(hidden), hidden)) for _ in range(depth - 1)])
+        self.w_out = nn.Parameter(_uniform_(torch.empty(hidden, out_dim), hidden))
+        self.b_out = nn.Parameter(_uniform_(torch.empty(out_dim), hidden))
+        if zero_out:
+            with torch.no_grad():
+                self.w_out.zero_()
+                self.b_out.zero_()
+
+    def step(self, belief_features: Tensor, encoded: Tensor) -> Tensor:
+        h = torch.relu(torch.addmm(encoded, belief_features, self.w_belief))
+        for w, b in zip(self.hidden_w, self.hidden_b):
+            h = torch.relu(torch.addmm(b, h, w))
+        return torch.addmm(self.b_out, h, self.w_out)
+
+
+def _flat(x: Tensor | None, lead: int) -> Tensor | None:
+    return None if x is None else x.reshape(-1, *x.shape[lead:])
+
+
+def flat_step(step, const, belief: Tensor, log_belief: Tensor | None, encoded: tuple):
+    """Apply a ``[B, ·]`` step function to a belief with arbitrary leading batch dimensions."""
+    lead = belief.shape[:-1]
+    n = len(lead)
+    out = step(_flat(belief, n), _flat(log_belief, n), tuple(_flat(e, n) for e in encoded), const)
+    return tuple(None if o is None else o.reshape(*lead, *o.shape[1:]) for o in out)
+
+
+class _TransitionBase(nn.Module):
+    family: BeliefFamily
+
+    def prepare(self) -> tuple:
+        return ()
+
+    def encode(self, action: Tensor) -> tuple:
+        raise NotImplementedError
+
+    def step(self, belief: Tensor, log_belief: Tensor | None, encoded: tuple, const: tuple):
+        raise NotImplementedError
+
+    def forward(self, belief: Tensor, action: Tensor) -> Tensor:
+        """``belief [..., P]``, ``action [...]`` (int64) or ``[..., dim]`` → prior ``[..., P]``."""
+        self.family.validate(belief, "posterior_belief")
+        return self.log_forward(belief, None, action)[0]
+
+    def log_forward(self, belief: Tensor, log_belief: Tensor | None, action: Tensor):
+        """``(prior, log_prior)``; ``log_belief`` defaults to ``log(belief)`` for categorical beliefs."""
+        self.action_input.validate(action)
+        if log_belief is None and isinstance(self.family, CategoricalBelief):
+            log_belief = torch.log(belief)
+        return flat_step(self.step, self.prepare(), belief, log_belief, self.encode(action))
+
+
+class MLPTransition(_TransitionBase):
+    """``T_ω(b, a) = head(MLP([features(b), a]))``."""
+
+    def __init__(self, family: BeliefFamily, action_input: nn.Module, config: TransitionConfig):
+        super().__init__()
+        self.family = family
+        self.action_input = action_input
+        self.trunk = _Trunk(family.param_dim, action_input.width, config.hidden, config.depth, family.param_dim)
+        self.head = _Head(family, config.min_scale)
+
+    def encode(self, action: Tensor) -> tuple:
+        return (self.action_input.project(action, self.trunk.w_context) + self.trunk.b_in,)
+
+    def step(self, belief, log_belief, encoded, const):
+        return self.head(self.trunk.step(belief, encoded[0]))
+
+
+class GatedTransition(_TransitionBase):
+    """The authors' gated transition (after the DMM's GatedTransition).
+
+    ``x = [features(b), a]``; gate ``g = σ(W_g2 relu(W_g1 x))``; proposal ``p = W_p2 relu(W_p1 x)``;
+    linear ``l = W_l x``; output ``(1 − g)·l + g·p`` → head. For Gaussian beliefs the scale is
+    ``softplus(W_s relu(p_scale)) + min_scale`` as in the DMM. The three first layers share one
+    fused ``[P, 2H + O]`` matrix so a step costs one matmul for all of them.
+    """
+
+    def __init__(self, family: BeliefFamily, action_input: nn.Module, config: TransitionConfig):
+        super().__init__()
+        if config.depth != 1:
+            raise ValueError(f"depth: the gated transition has one hidden layer per branch, got {config.depth}")
+        self.family = family
+        self.action_input = action_input
+        p, c, h = family.param_dim, action_input.width, config.hidden
+        out = family.param_dim if isinstance(family, CategoricalBelief) else family.dim
+        self.hidden, self.out = h, out
+        fan_in = p + c
+        self.w_belief = nn.Parameter(_uniform_(torch.empty(p, 2 * h + out), fan_in))
+        self.w_context = nn.Parameter(_uniform_(torch.empty(c, 2 * h + out), fan_in))
+        self.b_in = nn.Parameter(_uniform_(torch.empty(2 * h + out), fan_in))
+        self.w_gate = nn.Parameter(_uniform_(torch.empty(h, out), h))
+        self.b_gate = nn.Parameter(_uniform_(torch.empty(out), h))
+        self.w_prop = nn.Parameter(_uniform_(torch.empty(h, out), h))
+        self.b_prop = nn.Parameter(_uniform_(torch.empty(out), h))
+        if isinstance(family, GaussianBelief):
+            self.w_scale = nn.Parameter(_uniform_(torch.empty(out, out), out))
+            self.b_scale = nn.Parameter(_uniform_(torch.empty(out), out))
+        self.min_scale = config.min_scale
+        self.head = _Head(family, config.min_scale)
+
+    def encode(self, action: Tensor) -> tuple:
+        return (self.action_input.project(action, self.w_context) + self.b_in,)
+
+    def step(self, belief, log_belief, encoded, const):
+        z = torch.addmm(encoded[0], belief, self.w_belief)
+        h = torch.relu(z[:, : 2 * self.hidden])
+        linear = z[:, 2 * self.hidden:]
+        gate = torch.sigmoid(torch.addmm(self.b_gate, h[:, : self.hidden], self.w_gate))
+        proposal = torch.addmm(self.b_prop, h[:, self.hidden:], self.w_prop)
+        mixed = torch.lerp(linear, proposal, gate)
+        if isinstance(self.family, CategoricalBelief):
+            return self.head(mixed)
+        scale = F.softplus(torch.addmm(self.b_scale, torch.relu(proposal), self.w_scale)) + self.min_scale
+        return torch.cat([mixed, scale], dim=-1), None
+
+
+def initial_matrix_logits(n_actions: int, n_states: int, kind: str) -> Tensor:
+    """Logits ``[A, K, K]`` of the initial per-action stochastic matrices (see TransitionConfig)."""
+    k = n_states
+    if kind == "uniform":
+        m = torch.full((k, k), 1.0 / k)
+    elif kind == "sticky":
+        m = torch.full((k, k), 0.2 / max(k - 1, 1)) if k > 1 else torch.ones(1, 1)
+        m.fill_diagonal_(0.8 if k > 1 else 1.0)
+    elif kind == "deteriorating":
+        m = torch.full((k, k), 1e-3)
+        for s in range(k):
+            if s == k - 1:
+                m[s, s] = 1.0
+            else:
+                m[s, s] = 0.8
+                m[s, s + 1:] = 0.2 / (k - 1 - s)
+        m = m / m.sum(-1, keepdim=True)
+    else:
+        raise ValueError(f"matrix_init: expected 'uniform', 'sticky' or 'deteriorating', got {kind!r}")
+    return torch.log(m).expand(n_actions, k, k).clone()
+
+
+class BayesTransition(_TransitionBase):
+    """Bayes-structured transition: ``b̃ = softmax(log(b · M[a]) + r([b, a]))``.
+
+    ``M = softmax(W, -1)`` ``[A, K, K]`` are learned stochastic matrices (row = current state);
+    the residual MLP ``r`` is zero-initialised, so at initialisation (and whenever ``r = 0``) this
+    is the exact prediction step of a Markov chain. :meth:`set_matrices` plugs in known matrices.
+    """
+
+    def __init__(self, family: BeliefFamily, action_input: nn.Module, config: TransitionConfig):
+        super().__init__()
+        if not isinstance(family, CategoricalBelief) or not isinstance(action_input, DiscreteInput):
+            raise ValueError("architecture: 'bayes' transition needs a categorical belief and discrete actions")
+        self.family = family
+        self.action_input = action_input
+        k, a = family.n_states, action_input.n
+        self.n_states, self.n_actions = k, a
+        self.matrix_logits = nn.Parameter(initial_matrix_logits(a, k, config.matrix_init))
+        self.residual = _Trunk(k, a, config.hidden, config.depth, k, zero_out=True)
+        self.use_residual = True
+
+    @torch.no_grad()
+    def set_matrices(self, transition: Tensor, zero_residual: bool = True) -> None:
+        """Set ``M = transition`` ``[A, K, K]`` (zeros become −inf logits) and optionally ``r = 0``."""
+        self.matrix_logits.copy_(torch.log(transition))
+        if zero_residual:
+            self.residual.w_out.zero_()
+            self.residual.b_out.zero_()
+
+    def matrices(self) -> Tensor:
+        """``[A, K, K]`` stochastic matrices."""
+        return torch.softmax(self.matrix_logits, dim=-1)
+
+    def prepare(self) -> tuple:
+        # All A matrices side by side, [K, A·K]: a step multiplies the belief by all of them in
+        # one matmul and gathers the action's block (cheaper than a per-sample bmm).
+        k = self.n_states
+        return (self.matrices().transpose(0, 1).reshape(k, self.n_actions * k),)
+
+    def encode(self, action: Tensor) -> tuple:
+        k = self.n_states
+        index = action.unsqueeze(-1) * k + torch.arange(k, device=action.device)
+        enc = self.action_input.project(action, self.residual.w_context) + self.residual.b_in
+        return index, enc
+
+    def step(self, belief, log_belief, encoded, const):
+        index, enc = encoded
+        predicted = torch.gather(belief @ const[0], 1, index)
+        logits = torch.log(predicted)
+        if self.use_residual:
+            logits = logits + self.residual.step(belief, enc)
+        log_p = torch.log_softmax(logits, dim=-1)
+        return log_p.exp(), log_p
+
+
+_ARCHITECTURES = {"mlp": MLPTransition, "gated": GatedTransition, "bayes": BayesTransition}
+
+
+def make_transition(family: BeliefFamily, *, n_actions: int | None = None, action_dim: int | None = None,
+                    config: TransitionConfig | None = None, belief_key="posterior_belief",
+                    action_key="action", out_key="prior_belief") -> TensorDictModule:
+    """Build the belief transition as a ``TensorDictModule`` ``(belief_key, action_key) → out_key``."""
+    config = config or TransitionConfig()
+    if config.architecture not in _ARCHITECTURES:
+        raise ValueError(f"architecture: expected one of {sorted(_ARCHITECTURES)}, got {config.architecture!r}")
+    net = _ARCHITECTURES[config.architecture](family, make_input(n_actions, action_dim, str(action_key)), config)
+    return TensorDictModule(net, in_keys=[belief_key, action_key], out_keys=[out_key])

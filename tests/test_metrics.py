@@ -135,3 +135,22 @@ def test_bad_inputs_raise():
         metrics.paper_ce(torch.full((2, 3), float("nan")), torch.zeros(2, dtype=torch.long))
     with pytest.raises(ValueError, match="std_q"):
         metrics.kl_gaussian(torch.zeros(1), torch.ones(1), torch.zeros(1), torch.zeros(1))
+
+
+def test_reference_figures_of_the_exact_bridge_belief():
+    """REFERENCE.md: under the ε=0.2 policy the exact belief over 500 trials × 100 steps scores
+    paper-CE 1.066, proper CE 0.331, MCA [0.963, 0.367, 0.435, 0.079, 0.990] (one sample of
+    500 trials; tolerances cover the seed-to-seed spread, measured ≈ 0.003 / 0.005 / ≤ 0.07)."""
+    from dbmm_rl.policies import EpsilonDoNothingPolicy
+    from envs.bridge import BridgeMaintenanceEnv
+
+    env = BridgeMaintenanceEnv(batch_size=(500,), seed=0)
+    policy = EpsilonDoNothingPolicy(env.action_spec, epsilon=0.2, seed=0)
+    rollout = env.rollout(100, policy, break_when_any_done=False)
+    belief, state = rollout["next", "exact_belief"], rollout["next", "state"]
+    assert metrics.paper_ce(belief, state).item() == pytest.approx(1.066, abs=0.012)
+    assert metrics.proper_ce(belief, state).item() == pytest.approx(0.331, abs=0.02)
+    mca = metrics.multiclass_accuracy(state, belief.argmax(-1), 5)
+    assert np.allclose(mca.numpy(), [0.963, 0.367, 0.435, 0.079, 0.990], atol=0.08)
+    # the uniform belief is the other anchor of the paper's figure
+    assert metrics.paper_ce(torch.full_like(belief, 0.2), state).item() == pytest.approx(math.log(5))

@@ -21,3 +21,6 @@ loop:
   buffer: newest
 optim:
   lr_decay: 0.999
+# Gaussian beliefs: the reparameterised Monte Carlo ELBO (nothing to enumerate).
+loss:
+  estimator: mc

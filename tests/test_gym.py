@@ -1,0 +1,117 @@
+"""Gymnasium versions: registration, env checker, reset/step, ground truth in info, and that
+they run the very same model code as the batched envs (identical trajectories)."""
+from __future__ import annotations
+
+import importlib.util
+
+import gymnasium
+import numpy as np
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+from tensordict import TensorDict
+
+from envs.bridge import BridgeMaintenanceEnv
+from envs.continuous import ContinuousMaintenanceEnv
+from envs.gym import GYM_IDS, POMDPGymEnv, register_envs
+
+register_envs()
+
+
+def test_register_is_idempotent_and_lazy():
+    register_envs()
+    register_envs()
+    for gym_id in GYM_IDS:
+        assert gym_id in gymnasium.registry
+    assert gymnasium.registry["dbmm/RailwayMaintenance-v0"].kwargs["env_class"] == "envs.railway:RailwayMaintenanceEnv"
+
+
+@pytest.mark.parametrize("gym_id", ["dbmm/BridgeMaintenance-v0", "dbmm/ContinuousMaintenance-v0"])
+def test_env_checker_and_episode(gym_id):
+    env = gymnasium.make(gym_id)
+    check_env(env.unwrapped, skip_render_check=True)
+    obs, info = env.reset(seed=0)
+    assert env.observation_space.contains(obs)
+    assert "state" in info and info["step_count"] == 0
+    for t in range(100):
+        obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+        assert env.observation_space.contains(obs) and isinstance(reward, float)
+        assert not terminated and truncated == (t == 99)
+    assert info["step_count"] == 100
+
+
+def test_bridge_info_and_spaces():
+    env = gymnasium.make("dbmm/BridgeMaintenance-v0")
+    assert env.observation_space == gymnasium.spaces.Discrete(3)
+    assert env.action_space == gymnasium.spaces.Discrete(4)
+    obs, info = env.reset(seed=1)
+    assert info["state"] == 0 and isinstance(obs, int)
+    np.testing.assert_allclose(info["exact_belief"], [1, 0, 0, 0, 0])
+    obs, reward, *_, info = env.step(0)
+    assert reward == -4.0  # a0 in state 0 costs only the inspection
+    assert info["exact_belief"].shape == (5,) and abs(info["exact_belief"].sum() - 1) < 1e-5
+
+
+def test_continuous_spaces():
+    env = gymnasium.make("dbmm/ContinuousMaintenance-v0")
+    assert env.action_space.shape == (1,) and env.action_space.low[0] == 0 and env.action_space.high[0] == 1
+    assert env.observation_space.shape == (1,) and env.observation_space.dtype == np.float32
+
+
+@pytest.mark.parametrize("env_cls, gym_id", [(BridgeMaintenanceEnv, "dbmm/BridgeMaintenance-v0"),
+                                             (ContinuousMaintenanceEnv, "dbmm/ContinuousMaintenance-v0")])
+def test_same_trajectory_as_batched_env(env_cls, gym_id):
+    gym_env = gymnasium.make(gym_id)
+    gym_env.action_space.seed(0)
+    actions = [gym_env.action_space.sample() for _ in range(30)]
+    obs, info = gym_env.reset(seed=42)
+    gym_obs, gym_states = [obs], [info["state"]]
+    for action in actions:
+        obs, _, _, _, info = gym_env.step(action)
+        gym_obs.append(obs)
+        gym_states.append(info["state"])
+
+    batched = env_cls(batch_size=1, seed=42)
+    td = batched.reset()
+    obs_, states_ = [td["observation"][0]], [td["state"][0]]
+    for action in actions:
+        a = torch.as_tensor(np.asarray(action)).reshape(batched.action_spec.shape).to(batched.action_spec.dtype)
+        nxt = batched.step(TensorDict({"action": a}, [1]))["next"]
+        obs_.append(nxt["observation"][0])
+        states_.append(nxt["state"][0])
+    np.testing.assert_array_equal(np.array(gym_obs, dtype=np.float64).ravel(),
+                                  torch.stack(obs_).double().numpy().ravel())
+    np.testing.assert_array_equal(np.array(gym_states, dtype=np.float64).ravel(),
+                                  torch.stack(states_).double().numpy().ravel())
+
+
+def test_seeded_reset_is_reproducible():
+    env = gymnasium.make("dbmm/ContinuousMaintenance-v0")
+    first = [env.reset(seed=7)[0]] + [env.step(np.array([0.3], np.float32))[0] for _ in range(5)]
+    second = [env.reset(seed=7)[0]] + [env.step(np.array([0.3], np.float32))[0] for _ in range(5)]
+    np.testing.assert_array_equal(np.stack(first), np.stack(second))
+
+
+@pytest.mark.parametrize("gym_id, action", [("dbmm/BridgeMaintenance-v0", 4), ("dbmm/BridgeMaintenance-v0", 1.0),
+                                            ("dbmm/ContinuousMaintenance-v0", np.array([1.5], np.float32)),
+                                            ("dbmm/ContinuousMaintenance-v0", 0.5)])
+def test_bad_actions_raise(gym_id, action):
+    env = gymnasium.make(gym_id).unwrapped
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="'action'"):
+        env.step(action)
+
+
+def test_batch_size_rejected():
+    with pytest.raises(ValueError, match="batch_size"):
+        POMDPGymEnv(BridgeMaintenanceEnv, batch_size=(4,))
+
+
+@pytest.mark.skipif(importlib.util.find_spec("envs.railway") is None, reason="envs/railway.py not written yet")
+def test_railway_make_and_step():
+    env = gymnasium.make("dbmm/RailwayMaintenance-v0")
+    obs, info = env.reset(seed=0)
+    assert "state" in info and "exact_belief" in info
+    for _ in range(3):
+        obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    assert env.observation_space.contains(obs)

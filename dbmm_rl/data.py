@@ -48,8 +48,7 @@ class CollectorConfig:
         kind: ``"single"`` (torchrl ``Collector``, the default) or ``"multi"``
             (``MultiSyncCollector`` with ``num_workers`` processes).
         num_workers: worker processes for ``"multi"``.
-        seed: env seed; with ``"multi"`` worker i is seeded with the i-th seed of torchrl's
-            seed chain starting at ``seed`` (same seeds, same data).
+        seed: env seed; with ``"multi"`` worker i uses ``seed + i`` (same seeds, same data).
     """
 
     kind: str = "single"
@@ -82,14 +81,17 @@ def make_collector(
         total_frames: steps to collect in total (a multiple of ``frames_per_batch``).
         kind: ``"single"`` or ``"multi"``.
         num_workers: worker processes for ``"multi"``.
-        seed: env seed (see :class:`CollectorConfig`); the envs are reset after seeding so the
-            first batch starts from seeded initial states.
-        policy_factory: ``policy_factory(i)`` builds worker i's policy (``"multi"``) or the
-            policy (``"single"``, ``i = 0``); must be picklable for ``"multi"``.
-        horizon: trial length; read from ``env.horizon`` when not given (single only).
+        seed: env seed, set before the first reset. ``"multi"`` worker i uses ``seed + i``,
+            so its data equal a ``"single"`` collector's with that seed.
+        policy_factory: ``policy_factory(s)`` builds the policy seeded with ``s`` (``seed``,
+            or ``seed + i`` for worker i); must be picklable for ``"multi"``.
+        horizon: trial length; read from ``env.horizon`` when not given.
 
-    The BeliefFilter in a ``"multi"`` worker filters with a pickled copy of the DBMM made
-    when the workers start: build a new collector after each training update.
+    Every batch starts with a reset (``reset_at_each_iter``): the initial beliefs b̃_0, b_0
+    are then computed by the DBMM as it is when the batch is collected, not by the model of
+    the previous batch (the auto-reset after a trial's last step happens before the trainer's
+    update). The BeliefFilter in a ``"multi"`` worker filters with a pickled copy of the DBMM
+    made when the workers start: build a new collector after each training update.
     """
     if kind not in _COLLECTOR_KINDS:
         raise ValueError(f"kind={kind!r}: expected one of {_COLLECTOR_KINDS}")
@@ -101,52 +103,59 @@ def make_collector(
         )
     if (policy is None) == (policy_factory is None):
         raise ValueError("give exactly one of policy and policy_factory")
+    base_seed = 0 if seed is None else int(seed)
     if kind == "single":
         if not isinstance(env, EnvBase):
             env = env()
-        n_envs = max(1, math.prod(env.batch_size))
-        if horizon is None:
-            horizon = getattr(env, "horizon", None)
-        if horizon is not None and frames_per_batch % (n_envs * horizon):
-            raise ValueError(
-                f"frames_per_batch={frames_per_batch} must be a multiple of n_envs × horizon = "
-                f"{n_envs} × {horizon} so that every batch holds whole trials"
-            )
+        _check_whole_trials(env, frames_per_batch, horizon)
+        if seed is not None:
+            # Before the Collector exists: it resets the env on construction.
+            env.set_seed(base_seed)
         if policy is None:
-            policy = policy_factory(0)
-        collector = Collector(
+            policy = policy_factory(base_seed)
+        return Collector(
             env, policy, frames_per_batch=frames_per_batch, total_frames=total_frames,
-            split_trajs=False,
+            split_trajs=False, reset_at_each_iter=True,
         )
-    else:
-        _positive_int("num_workers", num_workers)
-        if isinstance(env, EnvBase):
-            raise ValueError("kind='multi' needs a picklable env factory, not an env instance")
-        if frames_per_batch % num_workers:
-            raise ValueError(
-                f"frames_per_batch={frames_per_batch} must be a multiple of num_workers={num_workers}"
-            )
-        if horizon is not None:
-            _check_multiple(frames_per_batch // num_workers, horizon)
-        kwargs = {}
-        if policy_factory is not None:
-            base = 0 if seed is None else seed
-            kwargs["policy_factory"] = [partial(policy_factory, base + i) for i in range(num_workers)]
-            policy = None
-        collector = MultiSyncCollector(
-            [env] * num_workers, policy, frames_per_batch=frames_per_batch,
-            total_frames=total_frames, split_trajs=False, cat_results=0, **kwargs,
+    _positive_int("num_workers", num_workers)
+    if isinstance(env, EnvBase):
+        raise ValueError("kind='multi' needs a picklable env factory, not an env instance")
+    if frames_per_batch % num_workers:
+        raise ValueError(
+            f"frames_per_batch={frames_per_batch} must be a multiple of num_workers={num_workers}"
         )
+    # Worker i gets seed + i for its env (and policy_factory(seed + i)): it produces exactly
+    # what a single-process collector with that seed would.
+    env_fns = [partial(_seeded_env, env, None if seed is None else base_seed + i,
+                       frames_per_batch // num_workers, horizon)
+               for i in range(num_workers)]
+    kwargs = {}
+    if policy_factory is not None:
+        kwargs["policy_factory"] = [partial(policy_factory, base_seed + i) for i in range(num_workers)]
+    return MultiSyncCollector(
+        env_fns, policy, frames_per_batch=frames_per_batch, total_frames=total_frames,
+        split_trajs=False, cat_results=0, reset_at_each_iter=True, **kwargs,
+    )
+
+
+def _seeded_env(factory: Callable[[], EnvBase], seed: int | None, frames_per_batch: int,
+                horizon: int | None) -> EnvBase:
+    env = factory()
+    _check_whole_trials(env, frames_per_batch, horizon)
     if seed is not None:
-        collector.set_seed(seed)
-        # A single Collector reset its env on construction, before the seed was set.
-        collector.reset()
-    return collector
+        env.set_seed(seed)
+    return env
 
 
-def _check_multiple(frames: int, horizon: int) -> None:
-    if frames % horizon:
-        raise ValueError(f"frames per worker {frames} must be a multiple of the horizon {horizon}")
+def _check_whole_trials(env: EnvBase, frames_per_batch: int, horizon: int | None) -> None:
+    n_envs = max(1, math.prod(env.batch_size))
+    if horizon is None:
+        horizon = getattr(env, "horizon", None)
+    if horizon is not None and frames_per_batch % (n_envs * horizon):
+        raise ValueError(
+            f"frames_per_batch={frames_per_batch} (per process) must be a multiple of n_envs × "
+            f"horizon = {n_envs} × {horizon} so that every batch holds whole trials"
+        )
 
 
 def _positive_int(name: str, value) -> None:

@@ -250,24 +250,30 @@ def _make_config(cls, config, overrides):
 def systematic_resample(log_weights: Tensor, generator: torch.Generator | None = None) -> Tensor:
     """Systematic resampling, vectorised over rows.
 
-    One uniform ``u ~ U[0, 1)`` per row; particle ``j`` is drawn at the points ``(u + k) / N``,
-    so particle ``j`` gets ``floor`` or ``ceil`` of ``N w_j`` copies.
+    One uniform ``u ~ U[0, 1)`` per row; the N points ``(u + k) / N`` are pushed through the
+    inverse CDF of the weights, so particle ``j`` gets ``floor`` or ``ceil`` of ``N w_j`` copies
+    and a zero-weight particle none.
 
     Args:
         log_weights: ``[rows, N]`` (unnormalised) log weights; ``-inf`` allowed.
         generator: random source.
 
     Returns:
-        ``[rows, N]`` int64 ancestor indices.
+        ``[rows, N]`` int64 ancestor indices, sorted within each row.
     """
     rows, n = log_weights.shape
+    device = log_weights.device
     # float64: a float32 cumulative sum over 10^5 weights drifts by ~1e-3 of a particle's share.
     cdf = torch.softmax(log_weights.to(torch.float64), dim=-1).cumsum(-1)
     cdf[:, -1] = 1.0
-    offsets = torch.rand(rows, 1, generator=generator, dtype=torch.float64, device=log_weights.device)
-    points = (offsets + torch.arange(n, dtype=torch.float64, device=log_weights.device)) / n
-    # right=True: the first index whose cdf exceeds the point, which skips zero-weight particles.
-    return torch.searchsorted(cdf, points, right=True).clamp_(max=n - 1)
+    offsets = torch.rand(rows, 1, generator=generator, dtype=torch.float64, device=device)
+    # The points (u + k)/N are sorted, so instead of a binary search per point (searchsorted:
+    # cache-bound, ~10x slower at N = 1e5) count the points below each cdf value in closed form,
+    # #{k : (u + k)/N < c} = clamp(ceil(N c - u), 0, N), and repeat each index that many times.
+    below = torch.ceil(cdf * n - offsets).clamp_(0, n).to(torch.int64)
+    counts = torch.diff(below, dim=-1, prepend=torch.zeros(rows, 1, dtype=torch.int64, device=device))
+    flat = torch.repeat_interleave(torch.arange(rows * n, device=device), counts.reshape(-1), output_size=rows * n)
+    return (flat % n).reshape(rows, n)
 
 
 class _ScalarEnsembleFilter(Transform):

@@ -169,6 +169,10 @@ def _kalman(model, obs, act):
     return np.array(means), np.array(stds)
 
 
+def _rms(error):
+    return float(np.sqrt(np.mean(np.square(error))))
+
+
 def _trajectory(td, key):
     """Root values o_0..o_{T-1} plus the final ("next", key): ``[B, T+1, ...]``."""
     return torch.cat([td[key], td["next", key][:, -1:]], dim=1)
@@ -323,17 +327,19 @@ def test_particle_filter_matches_kalman_filter(resample):
     model = _LinearGaussianModel()
     td, kf_mean, kf_std = _rollout_linear_gaussian([ParticleFilter(model, particles=20_000, resample=resample)])
     belief = _trajectory(td, "pf_belief").double().numpy()  # [B, T+1, 2]
-    # Monte Carlo error of the mean ≈ std / sqrt(ESS) ≈ 0.17 / 100.
-    np.testing.assert_allclose(belief[..., 0], kf_mean, atol=0.012)
-    np.testing.assert_allclose(belief[..., 1], kf_std, atol=0.01)
+    # Measured Monte Carlo RMS error at 2e4 particles: 0.0023 (mean), 0.0015 (std), shrinking as
+    # 1/sqrt(N) with no bias down to 6e-4 at 3.2e5; the KF std is ≈ 0.19.
+    assert _rms(belief[..., 0] - kf_mean) < 0.005
+    assert _rms(belief[..., 1] - kf_std) < 0.0035
 
 
 def test_enkf_matches_kalman_filter():
     model = _LinearGaussianModel()
     td, kf_mean, kf_std = _rollout_linear_gaussian([EnsembleKalmanFilter(model, members=4000)])
     belief = _trajectory(td, "enkf_belief").double().numpy()
-    np.testing.assert_allclose(belief[..., 0], kf_mean, atol=0.015)
-    np.testing.assert_allclose(belief[..., 1], kf_std, rtol=0.06)
+    # Measured RMS error at 4000 members: 0.005 (mean), 0.002 (std), shrinking as 1/sqrt(M).
+    assert _rms(belief[..., 0] - kf_mean) < 0.01
+    assert _rms(belief[..., 1] - kf_std) < 0.005
 
 
 def test_enkf_close_to_particle_filter_on_continuous_env():
@@ -345,7 +351,7 @@ def test_enkf_close_to_particle_filter_on_continuous_env():
     state = _trajectory(td, "state")[..., 0]
     # REFERENCE.md: posterior sd ≈ 0.04, 1000-member EnKF within RMSE 0.002 of the exact mean.
     assert (enkf[..., 0] - pf[..., 0]).pow(2).mean().sqrt() < 0.006
-    assert (enkf[:, 1:, 1] - pf[:, 1:, 1]).abs().max() < 0.01
+    assert (enkf[:, 1:, 1] - pf[:, 1:, 1]).pow(2).mean().sqrt() < 0.005
     assert (pf[..., 0] - state).pow(2).mean() < (_trajectory(td, "observation")[..., 0] - state).pow(2).mean()
 
 
@@ -429,3 +435,12 @@ def test_systematic_resample_counts():
     many = systematic_resample(torch.log(weights[:1]).expand(20000, -1), torch.Generator().manual_seed(1))
     mean_counts = torch.nn.functional.one_hot(many, n).sum(1).double().mean(0)
     torch.testing.assert_close(mean_counts, expected[0], atol=0.02, rtol=0)
+    # Same draws as a binary search of the points (u + k)/N in the CDF (an independent algorithm).
+    log_w = 3 * torch.randn(5, 1000, generator=torch.Generator().manual_seed(2))
+    idx = systematic_resample(log_w, torch.Generator().manual_seed(3)).numpy()
+    u = torch.rand(5, 1, generator=torch.Generator().manual_seed(3), dtype=torch.float64).numpy()
+    w = np.exp(log_w.double().numpy())
+    cdf = np.cumsum(w / w.sum(-1, keepdims=True), -1)
+    for r in range(5):
+        expected = np.searchsorted(cdf[r], (u[r] + np.arange(1000)) / 1000, side="right").clip(max=999)
+        np.testing.assert_array_equal(idx[r], expected)

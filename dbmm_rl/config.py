@@ -7,6 +7,7 @@ DBMM, loss, optimiser and lr schedule.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 from typing import Any, Callable
@@ -30,7 +31,7 @@ __all__ = [
 
 ENV_NAMES = ("bridge", "continuous", "railway")
 MODEL_NAMES = ("dbmm",)
-MODEL_STRUCTURES = ("mlp", "bayes")
+MODEL_ARCHITECTURES = ("mlp", "gated", "bayes", "bayes_kappa")
 LOSS_NAMES = ("elbo",)
 ESTIMATORS = ("enumerate", "mc")
 PRIORS = ("filtering", "open_loop")
@@ -93,11 +94,13 @@ def validate_config(cfg: DictConfig | Mapping) -> None:
         cfg = OmegaConf.to_container(cfg, resolve=True)
     env = _choice(cfg, "env.name", ENV_NAMES)
     _choice(cfg, "model.name", MODEL_NAMES)
-    _choice(cfg, "model.structure", MODEL_STRUCTURES)
+    _choice(cfg, "model.architecture", MODEL_ARCHITECTURES)
     _number(cfg, "model.hidden", integer=True, low=1)
     _number(cfg, "model.depth", integer=True, low=1)
-    _boolean(cfg, "model.gated")
+    _number(cfg, "model.min_scale", low=0.0, low_open=True)
+    _boolean(cfg, "model.learn_initial_prior")
     _number(cfg, "model.n_latent", integer=True, low=1, nullable=True)
+    _number(cfg, "env.horizon", integer=True, low=1, nullable=True)
     _choice(cfg, "loss.name", LOSS_NAMES)
     _choice(cfg, "loss.estimator", ESTIMATORS)
     _choice(cfg, "loss.prior", PRIORS)
@@ -120,7 +123,10 @@ def validate_config(cfg: DictConfig | Mapping) -> None:
     _number(cfg, "loop.updates", integer=True, low=0)
     _number(cfg, "loop.epochs", integer=True, low=0, nullable=True)
     _number(cfg, "loop.batch_size", integer=True, low=1)
-    _number(cfg, "loop.simulator_trials", integer=True, low=2)
+    trials = _get(cfg, "loop.trials")
+    _number(cfg, "loop.simulator_trials", integer=True, low=2, high=trials)
+    # Every update samples distinct trials; the buffer holds at least one loop's trials.
+    _number(cfg, "loop.batch_size", integer=True, low=1, high=trials)
     _choice(cfg, "loop.buffer", BUFFER_REGIMES)
     _choice(cfg, "loop.storage", STORAGES)
     _boolean(cfg, "loop.progress")
@@ -167,20 +173,28 @@ def validate_config(cfg: DictConfig | Mapping) -> None:
 
 
 # ---------------------------------------------------------------------------------- builders
-def _env_class(name: str) -> Callable:
+def _env_class(name: str) -> tuple[Callable, type]:
+    """(env class, its parameter dataclass)."""
     if name == "bridge":
-        from envs.bridge import BridgeMaintenanceEnv
-        return BridgeMaintenanceEnv
+        from envs.bridge import BridgeMaintenanceEnv, BridgeParams
+        return BridgeMaintenanceEnv, BridgeParams
     if name == "continuous":
-        from envs.continuous import ContinuousMaintenanceEnv
-        return ContinuousMaintenanceEnv
-    from envs.railway import RailwayMaintenanceEnv
-    return RailwayMaintenanceEnv
+        from envs.continuous import ContinuousMaintenanceEnv, ContinuousParams
+        return ContinuousMaintenanceEnv, ContinuousParams
+    from envs.railway import RailwayMaintenanceEnv, RailwayParams
+    return RailwayMaintenanceEnv, RailwayParams
 
 
 def build_env(cfg: DictConfig, batch_size: int, seed: int):
-    """The benchmark env of ``cfg.env.name`` with ``batch_size`` parallel trials."""
-    return _env_class(cfg.env.name)(batch_size=(batch_size,), device=cfg.device, seed=seed)
+    """The benchmark env of ``cfg.env.name`` with ``batch_size`` parallel trials.
+
+    ``cfg.env.horizon`` (if not null) replaces the benchmark's own horizon (short test runs).
+    """
+    env_cls, params_cls = _env_class(cfg.env.name)
+    kwargs = {}
+    if cfg.env.get("horizon") is not None:
+        kwargs["params"] = dataclasses.replace(params_cls(), horizon=int(cfg.env.horizon))
+    return env_cls(batch_size=(batch_size,), device=cfg.device, seed=seed, **kwargs)
 
 
 def build_policy(cfg: DictConfig, env, seed: int):
@@ -211,11 +225,23 @@ def build_reference_filters(cfg: DictConfig, env, seed: int) -> list:
 
 
 def dbmm_kwargs(cfg: DictConfig, env) -> dict[str, Any]:
-    """Keyword arguments of :func:`dbmm_rl.dbmm.build_dbmm` for this env and model config."""
+    """Keyword arguments of :func:`dbmm_rl.dbmm.build_dbmm`: the env's spaces, ``cfg.env.dbmm``
+    (belief family, observation likelihood of the benchmark) and ``cfg.model`` (architecture)."""
     kwargs = dict(OmegaConf.to_container(cfg.env.dbmm, resolve=True))
     model = OmegaConf.to_container(cfg.model, resolve=True)
     model.pop("name")
+    n_latent = model.pop("n_latent")
     kwargs.update(model)
+    if getattr(env, "is_discrete", False):
+        kwargs["n_states"] = env.n_states if n_latent is None else n_latent
+        kwargs["n_actions"] = env.n_actions
+    else:
+        kwargs["n_states"] = 1 if n_latent is None else n_latent
+        kwargs["action_dim"] = env.action_spec.shape[-1]
+    if kwargs["observation"] == "categorical":
+        kwargs["n_observations"] = env.model.n_observations
+    else:
+        kwargs["obs_dim"] = env.observation_spec["observation"].shape[-1]
     return kwargs
 
 
@@ -223,7 +249,7 @@ def build_dbmm(cfg: DictConfig, env):
     """The DBMM for ``env`` (its spaces) with the architecture of ``cfg.model``."""
     from dbmm_rl.dbmm import build_dbmm as _build
 
-    return _build(env=env, **dbmm_kwargs(cfg, env))
+    return _build(**dbmm_kwargs(cfg, env))
 
 
 def build_loss(cfg: DictConfig, dbmm):

@@ -26,6 +26,7 @@ __all__ = [
     "multiclass_accuracy",
     "kl_gaussian",
     "mse",
+    "reliability_bins",
     "gaussian_pit",
     "pit_ks",
     "gen_tv",
@@ -187,6 +188,29 @@ def mse(prediction: Tensor, target: Tensor) -> Tensor:
     if prediction.shape != target.shape:
         raise ValueError(f"prediction and target must have the same shape, got {tuple(prediction.shape)} and {tuple(target.shape)}")
     return ((prediction.double() - target.double()) ** 2).mean()
+
+
+def reliability_bins(belief: Tensor, state: Tensor, n_bins: int = 10) -> tuple[Tensor, Tensor, Tensor]:
+    """Calibration of categorical beliefs over all (position, class) pairs.
+
+    Each pair contributes its predicted probability ``b(k)`` and the event ``s_true == k``;
+    pairs are binned by probability into ``n_bins`` equal bins on [0, 1] (1.0 in the last).
+
+    Args:
+        belief: ``[..., S]`` probabilities; state: ``[...]`` int64.
+
+    Returns:
+        ``(mean_probability [n_bins], event_frequency [n_bins], count [n_bins])``, NaN for empty bins.
+    """
+    _check_belief(belief, "belief")
+    _check_labels(belief, state)
+    p = belief.double().reshape(-1)
+    hit = torch.nn.functional.one_hot(state.long(), belief.shape[-1]).double().reshape(-1)
+    index = (p * n_bins).long().clamp(0, n_bins - 1)
+    count = torch.bincount(index, minlength=n_bins).double()
+    mean_p = torch.bincount(index, weights=p, minlength=n_bins) / count
+    freq = torch.bincount(index, weights=hit, minlength=n_bins) / count
+    return mean_p, freq, count
 
 
 def gaussian_pit(value: Tensor, mean: Tensor, std: Tensor) -> Tensor:

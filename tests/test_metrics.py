@@ -140,17 +140,46 @@ def test_bad_inputs_raise():
 def test_reference_figures_of_the_exact_bridge_belief():
     """REFERENCE.md: under the ε=0.2 policy the exact belief over 500 trials × 100 steps scores
     paper-CE 1.066, proper CE 0.331, MCA [0.963, 0.367, 0.435, 0.079, 0.990] (one sample of
-    500 trials; tolerances cover the seed-to-seed spread, measured ≈ 0.003 / 0.005 / ≤ 0.07)."""
-    from dbmm_rl.policies import EpsilonDoNothingPolicy
-    from envs.bridge import BridgeMaintenanceEnv
+    500 trials; tolerances cover the seed-to-seed spread, measured ≈ 0.003 / 0.005 / ≤ 0.07).
+    Simulated straight from the model description (no env plumbing), beliefs b_1..b_100."""
+    from dbmm_rl.bayes import bayes_update, predict
+    from envs.bridge import BridgeModel
 
-    env = BridgeMaintenanceEnv(batch_size=(500,), seed=0)
-    policy = EpsilonDoNothingPolicy(env.action_spec, epsilon=0.2, seed=0)
-    rollout = env.rollout(100, policy, break_when_any_done=False)
-    belief, state = rollout["next", "exact_belief"], rollout["next", "state"]
+    model = BridgeModel()
+    g = torch.Generator().manual_seed(0)
+    n = 500
+    state = model.sample_initial_state((n,), g)
+    log_b, _ = bayes_update(torch.log(model.initial_belief).expand(n, -1),
+                            model.obs_loglik(model.sample_observation(state, generator=g)))
+    beliefs, states = [], []
+    for _ in range(100):
+        explore = torch.rand(n, generator=g) < 0.2
+        action = torch.where(explore, torch.randint(0, 4, (n,), generator=g), torch.zeros(n, dtype=torch.long))
+        state = model.sample_transition(state, action, g)
+        obs = model.sample_observation(state, generator=g)
+        log_b, _ = bayes_update(torch.log(predict(log_b.exp(), model.transition, action)), model.obs_loglik(obs))
+        beliefs.append(log_b.exp())
+        states.append(state)
+    belief, state = torch.stack(beliefs, 1), torch.stack(states, 1)
     assert metrics.paper_ce(belief, state).item() == pytest.approx(1.066, abs=0.012)
     assert metrics.proper_ce(belief, state).item() == pytest.approx(0.331, abs=0.02)
     mca = metrics.multiclass_accuracy(state, belief.argmax(-1), 5)
     assert np.allclose(mca.numpy(), [0.963, 0.367, 0.435, 0.079, 0.990], atol=0.08)
     # the uniform belief is the other anchor of the paper's figure
     assert metrics.paper_ce(torch.full_like(belief, 0.2), state).item() == pytest.approx(math.log(5))
+
+
+def test_reliability_bins_match_loop():
+    belief, state = _random_beliefs(400, 3, seed=10)
+    mean_p, freq, count = metrics.reliability_bins(belief, state, n_bins=4)
+    b = belief.double().numpy()
+    for k in range(4):
+        ps, hits = [], []
+        for i in range(400):
+            for c in range(3):
+                if min(int(b[i, c] * 4), 3) == k:
+                    ps.append(b[i, c])
+                    hits.append(float(state[i] == c))
+        assert count[k].item() == len(ps)
+        assert mean_p[k].item() == pytest.approx(np.mean(ps))
+        assert freq[k].item() == pytest.approx(np.mean(hits))

@@ -2,6 +2,7 @@
 # Benchmark 1 (paper 4.1, REFERENCE.md): bridge maintenance, |S|=5, |A|=4, |O|=3, T=100.
 env:
   name: bridge
+  horizon: null      # null: the benchmark's own (bridge 100, continuous 100, railway 50)
   # The authors' behaviour policy: ε=0.2 uniform random, otherwise do nothing (action 0).
   # REFERENCE.md: the paper's bridge numbers come from this mixture, not from uniform random.
   policy:
@@ -13,9 +14,9 @@ env:
     exact: {}
   # Env-specific build_dbmm kwargs (belief family and observation likelihood of this benchmark).
   dbmm:
-    family: categorical
+    belief: categorical
     observation: categorical
-    autoregressive: false
+    autoregressive_obs: false
 
 # The authors' discrete regime: train on all data collected so far.
 loop:

@@ -2,6 +2,7 @@
 # Benchmark 2 (paper 4.2, REFERENCE.md, the code's equations): S = A = O = R, a ∈ [0, 1], T=100.
 env:
   name: continuous
+  horizon: null      # null: the benchmark's own (bridge 100, continuous 100, railway 50)
   policy:
     name: uniform
   # Gold standard per loop: bootstrap particle filter with 10^4 particles per trial
@@ -12,9 +13,9 @@ env:
     pf:
       particles: 10000
   dbmm:
-    family: gaussian
+    belief: gaussian
     observation: gaussian
-    autoregressive: false
+    autoregressive_obs: false
 
 # The authors' continuous regime: newest loop's trials only, lr decay 0.999 per step.
 loop:

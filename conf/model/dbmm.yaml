@@ -1,9 +1,11 @@
-# DBMM architecture (dbmm_rl/dbmm.py build_dbmm). Paper: one hidden layer of 100 ReLU units,
-# gated transition for categorical beliefs.
-# MEASURED-DEFAULTS (DBMM engineer): structure/hidden/init to be set from the bridge measurements.
+# DBMM architecture (dbmm_rl/dbmm.py build_dbmm). Paper: one hidden layer of 100 ReLU units;
+# gated transition network (learned gate mixing a linear map and an MLP), MLP inference net.
+# MEASURED-DEFAULTS (DBMM engineer): architecture / matrix_init from the bridge measurements.
 name: dbmm
-structure: mlp        # mlp (the paper's plain networks) | bayes (Bayes-structured, issue 3 item 5)
+architecture: gated   # mlp | gated (the authors') | bayes | bayes_kappa (Bayes-structured T_ω, Q_ψ)
 hidden: 100
 depth: 1
-gated: true
-n_latent: null        # null: the env's true state count (discrete) / 1 (continuous)
+matrix_init: sticky   # initial stochastic matrices of the Bayes-structured T_ω
+min_scale: 1.0e-3     # floor of Gaussian scales
+learn_initial_prior: true
+n_latent: null        # latent states K (categorical) / dim D (Gaussian); null: env's state count / 1

@@ -14,6 +14,7 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
+from typing import NamedTuple
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -29,6 +30,8 @@ __all__ = [
     "make_collector",
     "trajectories_to_sequences",
     "TrialReplayBuffer",
+    "SliceBatch",
+    "ReplayBufferConfig",
     "make_replay_buffer",
 ]
 
@@ -243,6 +246,31 @@ class ReplayBufferConfig:
     seed: int = 0
 
 
+class SliceBatch(NamedTuple):
+    """Windows of stored trials (see :meth:`TrialReplayBuffer.sample_slices`).
+
+    Attributes:
+        sequences: ``[b, L]`` the stored keys on the window, plus ``trial_step`` (int64).
+        initial_prior: ``[b, P]`` the stored prior belief at each window's first step: the
+            belief the online filter had there.
+        prev_observation, prev_action: ``[b, ...]`` o and a just before the window (zeros for
+            windows starting at a trial start).
+        is_first: ``[b]`` bool, the window starts at a trial start.
+        trial: ``[b]`` int64 storage index of each window's trial.
+    """
+
+    sequences: TensorDict
+    initial_prior: Tensor
+    prev_observation: Tensor
+    prev_action: Tensor
+    is_first: Tensor
+    trial: Tensor
+
+
+def _right_pad(mask: Tensor, like: Tensor) -> Tensor:
+    return mask.reshape(mask.shape + (1,) * (like.ndim - mask.ndim))
+
+
 class TrialReplayBuffer:
     """A ``TensorDictReplayBuffer`` of whole trials: one element is one sequence ``[L]``.
 
@@ -390,22 +418,22 @@ class TrialReplayBuffer:
             raise ValueError(f"sample: batch_size={batch_size} exceeds the {n} stored trials")
         return self.get(torch.randperm(n, generator=self.generator)[:batch_size])
 
-    def sample_slices(self, batch_size: int, slice_len: int) -> tuple[TensorDict, Tensor]:
+    def sample_slices(self, batch_size: int, slice_len: int, min_start: int = 0) -> SliceBatch:
         """``[batch_size, slice_len]`` windows of random trials, with their starting belief.
 
-        Each window starts at a uniform position among a trial's unmasked steps.
+        Each window starts uniformly in ``[min_start, n_valid - slice_len]`` of its trial.
 
         Returns:
-            ``(slices, initial_prior)``: ``slices`` ``[batch_size, slice_len]`` holds the
-            sequence keys plus ``trial_step`` (int64, the step index within the trial);
-            ``initial_prior`` ``[batch_size, K]`` is the stored prior belief (``prior_key``) at
-            each window's first step — the belief the online filter had there. Pass it as
-            ``DBMM.filter(obs, action, mask, initial_prior=initial_prior)`` to continue that
-            filter exactly (for windows starting at step 0 it is the initial prior b̃_0 of the
-            model that collected the data).
+            a :class:`SliceBatch`. Continue the online filter exactly with
+            ``dbmm.filter(s.sequences["observation"], s.sequences["action"], s.sequences["mask"],
+            initial_prior=s.initial_prior)``; for autoregressive models (railway) sample with
+            ``min_start=1`` and also pass ``prev_observation=s.prev_observation,
+            prev_action=s.prev_action`` (``DBMM.filter`` takes one ``is_first`` per batch).
         """
         _positive_int("batch_size", batch_size)
         _positive_int("slice_len", slice_len)
+        if not isinstance(min_start, int) or min_start < 0:
+            raise ValueError(f"min_start={min_start!r}: expected an int >= 0")
         n = len(self)
         if n == 0:
             raise ValueError("sample_slices: the replay buffer is empty")
@@ -414,18 +442,27 @@ class TrialReplayBuffer:
         if data.get(self.prior_key, None) is None:
             raise ValueError(f"sample_slices: the stored trials have no {self.prior_key!r} (run the BeliefFilter)")
         length = data.get(self.mask_key).sum(-1)  # [b]; whole trials: unmasked prefix
-        if (length < slice_len).any():
+        if (length - min_start < slice_len).any():
             raise ValueError(
-                f"sample_slices: slice_len={slice_len} exceeds the shortest sampled trial ({int(length.min())})"
+                f"sample_slices: slice_len={slice_len} (+ min_start={min_start}) exceeds the shortest "
+                f"sampled trial ({int(length.min())} steps)"
             )
         u = torch.rand(batch_size, generator=self.generator)
-        start = (u * (length - slice_len + 1)).long()
+        start = min_start + (u * (length - min_start - slice_len + 1)).long()
         steps = start.unsqueeze(-1) + torch.arange(slice_len)  # [b, slice_len]
-        rows = torch.arange(batch_size).unsqueeze(-1)
-        slices = data[rows, steps]
+        rows = torch.arange(batch_size)
+        slices = data[rows.unsqueeze(-1), steps]
         slices.set("trial_step", steps)
-        initial_prior = data.get(self.prior_key)[torch.arange(batch_size), start]
-        return slices, initial_prior
+        before = (start - 1).clamp_min(0)
+        prev_observation = data.get(self.observation_key)[rows, before]
+        prev_action = data.get(self.action_key)[rows, before]
+        first = start == 0
+        # No o_{-1}/a_{-1} exists at a trial start: zeros, flagged by is_first.
+        prev_observation = torch.where(_right_pad(first, prev_observation), torch.zeros_like(prev_observation),
+                                       prev_observation)
+        prev_action = torch.where(_right_pad(first, prev_action), torch.zeros_like(prev_action), prev_action)
+        return SliceBatch(slices, data.get(self.prior_key)[rows, start], prev_observation, prev_action, first,
+                          trials)
 
     # -------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:

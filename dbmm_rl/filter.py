@@ -111,14 +111,24 @@ class BeliefFilter(Transform):
         return observation_spec
 
     def _parent_spec(self, which: str, key: NestedKey):
-        parent = self.parent
-        if parent is None:
-            return None
-        spec = getattr(parent, which)
-        try:
-            return spec[key]
-        except KeyError:
-            return None
+        """The spec of ``key`` before this transform (cached; ``None`` outside an env)."""
+        cache = self.__dict__.setdefault("_spec_cache", {})
+        if (which, key) not in cache:
+            parent = self.parent
+            spec = None
+            if parent is not None:
+                try:
+                    spec = getattr(parent, which)[key]
+                except KeyError:
+                    spec = None
+            cache[(which, key)] = spec
+        return cache[(which, key)]
+
+    def empty_cache(self) -> None:
+        # torchrl calls this when the transforms around us change.
+        self.__dict__["_spec_cache"] = {}
+        self.__dict__["_reset_keys"] = None
+        super().empty_cache()
 
     # ------------------------------------------------------------ validation
     def _check_observation(self, obs: Tensor | None, batch_shape: torch.Size, rows: Tensor | None) -> Tensor:
@@ -169,11 +179,15 @@ class BeliefFilter(Transform):
 
     # -------------------------------------------------------------- helpers
     def _batch_shape(self, tensordict: TensorDictBase) -> torch.Size:
-        parent = self.parent
-        return parent.batch_size if parent is not None else tensordict.batch_size
+        # The env's batch size (the tensordicts a batch-locked env passes us have it).
+        return tensordict.batch_size
 
     def _reset_mask(self, tensordict: TensorDictBase, batch_shape: torch.Size) -> Tensor | None:
-        reset_keys = self.parent.reset_keys if self.parent is not None else ["_reset"]
+        reset_keys = self.__dict__.get("_reset_keys")
+        if reset_keys is None:
+            parent = self.parent
+            reset_keys = list(parent.reset_keys) if parent is not None else ["_reset"]
+            self.__dict__["_reset_keys"] = reset_keys
         masks = [tensordict.get(k, None) for k in reset_keys]
         masks = [m for m in masks if m is not None]
         if not masks:

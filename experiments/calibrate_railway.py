@@ -1,0 +1,129 @@
+"""Measure how hard the railway benchmark is for the exact Bayes belief.
+
+Runs ``--trials`` uniform-random-policy trials of ``horizon`` steps of the railway model
+(``envs.railway.RailwayParams`` defaults unless overridden), filters them with the exact Bayes
+filter on the true model, and prints JSON with the per-class accuracy of the belief's argmax
+(MCA, one entry per true state; every row t = 0..T−1, belief b_t after o_t), the proper
+cross-entropy −log b_t(s_t), the paper-style CE (torch's CrossEntropyLoss applied to belief
+probabilities as logits, see REFERENCE.md) and the state counts. The paper's exact-belief row
+is [0.934, 0.875, 0.760, 0.893]; the project's tolerance is ±0.05 per class.
+
+``--through-env`` runs the same measurement through :class:`envs.railway.RailwayMaintenanceEnv`
+(batch = trials, ``set_seed(seed)``) instead of the vectorised model simulation.
+
+    python experiments/calibrate_railway.py --trials 500 --seed 0
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+
+import torch
+
+from dbmm_rl.bayes import bayes_update, predict
+from envs.railway import RailwayModel, RailwayParams
+
+PAPER_MCA = (0.934, 0.875, 0.760, 0.893)
+
+
+def simulate_model(model: RailwayModel, trials: int, horizon: int, seed: int):
+    """Uniform-random-policy rollouts of the model with the exact filter.
+
+    Returns:
+        ``(state [trials, horizon] int64, belief [trials, horizon, S] float32)``.
+    """
+    g = torch.Generator().manual_seed(seed)
+    n_states, n_actions = model.n_states, model.n_actions
+    all_first = torch.ones(trials, dtype=torch.bool)
+    none_first = torch.zeros(trials, dtype=torch.bool)
+    state = model.sample_initial_state((trials,), g)
+    obs = model.sample_observation(state, None, None, all_first, g)
+    log_post, _ = bayes_update(torch.log(model.initial_belief).expand(trials, -1),
+                               model.obs_loglik(obs, None, None, all_first))
+    belief = log_post.exp()
+    states, beliefs = [state], [belief]
+    for _ in range(horizon - 1):
+        action = torch.randint(0, n_actions, (trials,), generator=g)
+        next_state = model.sample_transition(state, action, g)
+        next_obs = model.sample_observation(next_state, obs, action, none_first, g)
+        log_prior = torch.log(predict(belief, model.transition, action))
+        log_post, _ = bayes_update(log_prior, model.obs_loglik(next_obs, obs, action, none_first))
+        belief = log_post.exp()
+        state, obs = next_state, next_obs
+        states.append(state)
+        beliefs.append(belief)
+    return torch.stack(states, 1), torch.stack(beliefs, 1)
+
+
+def simulate_env(params: RailwayParams, trials: int, seed: int):
+    """Same measurement through the TorchRL env (policy: uniform actions from a seeded generator)."""
+    from tensordict import TensorDict
+
+    from envs.railway import RailwayMaintenanceEnv
+
+    env = RailwayMaintenanceEnv(params, batch_size=(trials,), seed=seed)
+    g = torch.Generator().manual_seed(seed + 1)
+    td = env.reset()
+    states, beliefs = [td["state"]], [td["exact_belief"]]
+    for _ in range(params.horizon - 1):
+        action = torch.randint(0, env.n_actions, (trials,), generator=g)
+        td = env.step(td.set("action", action))["next"]
+        td = TensorDict({k: td[k] for k in ("observation", "state", "exact_belief", "step_count")},
+                        batch_size=td.batch_size)
+        states.append(td["state"])
+        beliefs.append(td["exact_belief"])
+    return torch.stack(states, 1), torch.stack(beliefs, 1)
+
+
+def belief_metrics(state: torch.Tensor, belief: torch.Tensor) -> dict:
+    """MCA per true class, proper CE, paper-style CE and KL-to-one-hot (= proper CE).
+
+    Args:
+        state: ``[trials, T]`` int64; belief: ``[trials, T, S]`` probabilities.
+    """
+    n_states = belief.shape[-1]
+    s, b = state.reshape(-1), belief.reshape(-1, n_states).double()
+    pred = b.argmax(-1)
+    mca, counts = [], []
+    for k in range(n_states):
+        rows = s == k
+        counts.append(int(rows.sum()))
+        mca.append(float((pred[rows] == k).double().mean()) if rows.any() else math.nan)
+    proper_ce = float(-torch.log(b.gather(-1, s.unsqueeze(-1)).clamp_min(1e-300)).mean())
+    paper_ce = float(torch.nn.functional.cross_entropy(b, s))
+    return {"mca": mca, "state_counts": counts, "accuracy": float((pred == s).double().mean()),
+            # KL(one-hot(s) || b) = −log b(s): the proper CE; the paper's "KL loss" is not specified further.
+            "proper_ce": proper_ce, "kl_onehot": proper_ce, "paper_ce": paper_ce}
+
+
+def measure(params: RailwayParams = RailwayParams(), trials: int = 500, seed: int = 0,
+            through_env: bool = False) -> dict:
+    if through_env:
+        state, belief = simulate_env(params, trials, seed)
+    else:
+        state, belief = simulate_model(RailwayModel(params), trials, params.horizon, seed)
+    out = belief_metrics(state, belief)
+    out["mca_minus_paper"] = [m - p for m, p in zip(out["mca"], PAPER_MCA)]
+    out["within_0.05"] = all(abs(d) <= 0.05 for d in out["mca_minus_paper"])
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--trials", type=int, default=500)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--through-env", action="store_true")
+    args = parser.parse_args()
+    if args.trials < 1:
+        raise ValueError(f"--trials must be positive, got {args.trials}")
+    start = time.perf_counter()
+    result = measure(trials=args.trials, seed=args.seed, through_env=args.through_env)
+    result.update(trials=args.trials, seed=args.seed, through_env=args.through_env, paper_mca=list(PAPER_MCA),
+                  seconds=round(time.perf_counter() - start, 2))
+    print(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()

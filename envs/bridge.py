@@ -76,25 +76,34 @@ def _check_stochastic(name: str, matrix: Tensor) -> None:
         raise ValueError(f"{name} rows must be probability distributions, got {matrix.tolist()}")
 
 
-def _cumulative(probs: Tensor) -> Tensor:
-    """Row-wise CDF with the last column pinned to 1 so that ``u < 1`` always lands in a row."""
-    cdf = probs.cumsum(-1)
-    cdf[..., -1] = 1.0
-    return cdf
+def _cdf_columns(probs: Tensor) -> Tensor:
+    """Inverse-CDF table of the categorical rows of ``probs`` ``[R, K]``: ``[K-1, R]``.
+
+    Column r holds the CDF of row r without its last entry (always 1). Entries after which
+    no probability mass remains are set to +inf, so float rounding of the cumulative sum can
+    never select a zero-probability outcome. Transposed because reducing over the leading
+    (strided) dim is several times faster than over a contiguous dim of size K.
+    """
+    probs64 = probs.double()
+    cdf = probs64.cumsum(-1)[..., :-1]
+    remaining = probs64.flip(-1).cumsum(-1).flip(-1)[..., 1:]  # mass strictly after entry k
+    cdf = torch.where(remaining > 0, cdf, torch.full_like(cdf, float("inf")))
+    return cdf.to(probs.dtype).T.contiguous()
 
 
-def _inverse_cdf(cdf_rows: Tensor, generator: torch.Generator | None) -> Tensor:
-    """One draw per row of ``cdf_rows`` ``[N, K]``: the number of CDF entries ``<= u``."""
-    u = torch.rand(cdf_rows.shape[:-1] + (1,), generator=generator, device=cdf_rows.device,
-                   dtype=cdf_rows.dtype)
-    return (cdf_rows <= u).sum(-1)
+def _inverse_cdf(cdf_columns: Tensor, rows: Tensor, generator: torch.Generator | None) -> Tensor:
+    """One draw from each categorical row ``rows`` (int64, any shape) of a :func:`_cdf_columns`
+    table: the number of CDF entries ``<= u`` with ``u ~ U[0, 1)``."""
+    flat = rows.reshape(-1)
+    u = torch.rand(flat.shape, generator=generator, device=cdf_columns.device, dtype=cdf_columns.dtype)
+    return (cdf_columns.index_select(1, flat) <= u).sum(0).reshape(rows.shape)
 
 
 class BridgeModel(DiscretePOMDP):
     """Bridge POMDP description: ``transition [4, 5, 5]``, ``observation_matrix [5, 3]``.
 
-    Sampling is by inverse CDF on precomputed cumulative rows (one ``torch.rand`` per draw),
-    which is faster than ``torch.multinomial`` for these tiny categorical rows.
+    Sampling is by inverse CDF on precomputed cumulative tables (one ``torch.rand`` per draw),
+    several times faster than ``torch.multinomial`` for these tiny categorical rows.
     """
 
     def __init__(self, params: BridgeParams = BridgeParams(), device: torch.device | str | None = None):
@@ -111,9 +120,9 @@ class BridgeModel(DiscretePOMDP):
         self.n_observations = self.observation_matrix.shape[1]
         # [O, S]: row o is log p(o | s) for all s, so obs_loglik is one gather.
         self._log_obs_by_obs = torch.log(self.observation_matrix).T.contiguous()
-        self._transition_cdf = _cumulative(self.transition).reshape(-1, self.n_states)  # [A*S, S]
-        self._observation_cdf = _cumulative(self.observation_matrix)  # [S, O]
-        self._initial_cdf = _cumulative(self.initial_belief)  # [S]
+        self._transition_cdf = _cdf_columns(self.transition.reshape(-1, self.n_states))  # [S-1, A*S]
+        self._observation_cdf = _cdf_columns(self.observation_matrix)  # [O-1, S]
+        self._initial_cdf = _cdf_columns(self.initial_belief.unsqueeze(0))  # [S-1, 1]
 
     def obs_loglik(self, observation: Tensor, prev_observation: Tensor | None = None,
                    prev_action: Tensor | None = None, is_first: Tensor | None = None) -> Tensor:
@@ -124,14 +133,15 @@ class BridgeModel(DiscretePOMDP):
                            prev_action: Tensor | None = None, is_first: Tensor | None = None,
                            generator: torch.Generator | None = None) -> Tensor:
         """o ~ O[s]: int64 with the shape of ``state``."""
-        return _inverse_cdf(self._observation_cdf[state], generator)
+        return _inverse_cdf(self._observation_cdf, state, generator)
 
     def sample_initial_state(self, shape: tuple[int, ...], generator: torch.Generator | None = None) -> Tensor:
-        return _inverse_cdf(self._initial_cdf.expand(*shape, -1), generator)
+        rows = torch.zeros(shape, dtype=torch.int64, device=self._initial_cdf.device)
+        return _inverse_cdf(self._initial_cdf, rows, generator)
 
     def sample_transition(self, state: Tensor, action: Tensor, generator: torch.Generator | None = None) -> Tensor:
         """s' ~ P[a][s]: int64 with the shape of ``state``."""
-        return _inverse_cdf(self._transition_cdf[action * self.n_states + state], generator)
+        return _inverse_cdf(self._transition_cdf, action * self.n_states + state, generator)
 
 
 class BridgeMaintenanceEnv(BatchedPOMDPEnv):

@@ -40,7 +40,13 @@ discrete-state models; continuous models must override) and :meth:`_state_leaf_s
 Step order (every benchmark): reward of (a_t, s_t) before the transition, s_{t+1} ~ p(·|s_t,
 a_t), o_{t+1} ~ p(·|s_{t+1}, …), then the Bayes update of ``exact_belief``. The env is
 stateful: the current state, observation, belief and step count live on the env, and
-``_reset`` with a ``"_reset"`` mask ``[N, 1]`` redraws only the masked rows.
+``_reset`` with a ``"_reset"`` mask ``[N, 1]`` redraws only the masked rows. Returned tensors
+are never modified in place by the env, so rollouts can keep references to them.
+
+Reproducibility: the env draws only from its own generator (``set_seed``); pass a seeded policy
+(:mod:`dbmm_rl.policies`) to ``rollout``, since TorchRL's default random actions use the global
+RNG. Speed: the per-step tensors are tiny, so ``torch.set_num_threads(1)`` is fastest (see
+``experiments/bench_env.py``).
 """
 from __future__ import annotations
 

@@ -16,6 +16,10 @@ defaults:
 seed: 0          # base seed; every loop's env, policy and update seeds derive from (seed, loop)
 resume: false    # continue from <run dir>/checkpoint.pt if it exists
 device: cpu
+# torch intra-op threads. 1: measured on this 2-core machine, a DBMM step's tiny ops
+# (log_softmax of [500, 5], 100-unit matmuls) run 5× (idle) to 50× (loaded) faster on one
+# thread than on two; null leaves torch's default.
+threads: 1
 
 hydra:
   run:

@@ -130,6 +130,7 @@ def validate_config(cfg: DictConfig | Mapping) -> None:
     _choice(cfg, "loop.buffer", BUFFER_REGIMES)
     _choice(cfg, "loop.storage", STORAGES)
     _boolean(cfg, "loop.progress")
+    _boolean(cfg, "loop.figures")
     _choice(cfg, "logger.name", LOGGER_NAMES)
     _choice(cfg, "collector.name", COLLECTOR_NAMES)
     workers = _number(cfg, "collector.workers", integer=True, low=1)
@@ -164,6 +165,7 @@ def validate_config(cfg: DictConfig | Mapping) -> None:
     if not isinstance(_get(cfg, "env.dbmm"), Mapping):
         raise ValueError(f"config key 'env.dbmm' = {_get(cfg, 'env.dbmm')!r} must be a mapping of build_dbmm kwargs")
     _number(cfg, "seed", integer=True, low=0)
+    _number(cfg, "threads", integer=True, low=1, nullable=True)
     _boolean(cfg, "resume")
     device = _get(cfg, "device")
     try:

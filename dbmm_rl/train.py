@@ -57,7 +57,7 @@ FIGURES = "figures"
 # Columns that measure time: the only ones allowed to differ between two runs with one seed.
 TIMING_COLUMNS = ("collect_seconds", "eval_seconds", "train_seconds")
 # Config keys that may change on resume (they do not change what is computed).
-_RESUME_FREE_KEYS = ("resume", "loop.evaluations", "loop.progress", "logger")
+_RESUME_FREE_KEYS = ("resume", "loop.evaluations", "loop.progress", "loop.figures", "logger", "threads")
 _STREAMS = {"env": 1, "policy": 2, "reference": 3, "sample": 4, "torch": 5, "simulator": 6, "floor": 7}
 
 
@@ -380,6 +380,8 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
         raise ValueError(f"{str(ckpt_path)!r} exists: pass resume=true to continue that run, or choose a new "
                          "hydra.run.dir")
     start = time.perf_counter()
+    if cfg.threads is not None:
+        torch.set_num_threads(int(cfg.threads))
     torch.manual_seed(_derive_seed(cfg.seed, 0, "torch"))  # network initialisation
 
     n_trials = int(cfg.loop.trials)
@@ -476,7 +478,7 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
     tmp = run_dir / f".{SUMMARY}.tmp"
     tmp.write_text(json.dumps(_to_jsonable(summary), indent=2))
     os.replace(tmp, run_dir / SUMMARY)
-    if rows:
+    if rows and cfg.loop.figures:
         from dbmm_rl.plots import plot_run
 
         plot_run(rows, diagnostics, run_dir / FIGURES, discrete=cfg.env.name in C.DISCRETE_ENVS)

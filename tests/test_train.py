@@ -107,8 +107,8 @@ def _check_outputs(cfg, run_dir):
 
 
 def test_same_seed_same_metrics_different_seed_differs(bridge_run, tmp_path):
-    run(_cfg("bridge", "loop.evaluations=3"), tmp_path / "again")
-    run(_cfg("bridge", "loop.evaluations=3", "seed=1"), tmp_path / "other")
+    run(_cfg("bridge", "loop.evaluations=3", "loop.figures=false"), tmp_path / "again")
+    run(_cfg("bridge", "loop.evaluations=3", "seed=1", "loop.figures=false"), tmp_path / "other")
     header, first = _read(bridge_run / "metrics.csv")
     _, again = _read(tmp_path / "again" / "metrics.csv")
     _, other = _read(tmp_path / "other" / "metrics.csv")
@@ -122,7 +122,8 @@ def test_same_seed_same_metrics_different_seed_differs(bridge_run, tmp_path):
 
 def test_sigkill_then_resume_matches_uninterrupted(bridge_run, tmp_path):
     run_dir = tmp_path / "killed"
-    overrides = [f"env.horizon={HORIZON['bridge']}", *SHORT, "loop.evaluations=3", f"hydra.run.dir={run_dir}"]
+    overrides = [f"env.horizon={HORIZON['bridge']}", *SHORT, "loop.evaluations=3", "loop.figures=false",
+                 f"hydra.run.dir={run_dir}"]
     proc = subprocess.Popen([sys.executable, "-m", "dbmm_rl.train", *overrides], cwd=ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     ckpt = run_dir / "checkpoint.pt"
@@ -138,7 +139,7 @@ def test_sigkill_then_resume_matches_uninterrupted(bridge_run, tmp_path):
     proc.wait()
     state_at_kill = load_checkpoint(ckpt)  # the checkpoint on disk is always complete
     assert 1 <= state_at_kill["loop"] <= 3
-    run(_cfg("bridge", "loop.evaluations=3", "resume=true"), run_dir)
+    run(_cfg("bridge", "loop.evaluations=3", "resume=true", "loop.figures=false"), run_dir)
     header, expected = _read(bridge_run / "metrics.csv")
     _, resumed = _read(run_dir / "metrics.csv")
     assert _without_timing(header, resumed) == _without_timing(header, expected)

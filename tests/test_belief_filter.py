@@ -267,6 +267,8 @@ def test_bad_action_and_observation_dtype_shape_raise():
         ("observation", td, nxt.clone().set("observation", torch.tensor([0, 1, 1], dtype=torch.int32)),
          "'observation'.*dtype"),
         ("observation", td, nxt.clone().set("observation", torch.tensor([0, -1, 1])), "'observation'.*outside"),
+        ("observation", td, nxt.clone().set("observation", torch.zeros(3, 1, dtype=torch.int64)),
+         "'observation'.*shape"),
     ]
     for _, root, nxt_td, pattern in cases:
         with pytest.raises(ValueError, match=pattern):
@@ -274,6 +276,18 @@ def test_bad_action_and_observation_dtype_shape_raise():
     # Step before reset: no previous posterior.
     with pytest.raises(ValueError, match="posterior_belief"):
         filt._step(td.clone().exclude("posterior_belief"), nxt.clone())
+
+
+def test_non_finite_continuous_action_raises():
+    env = continuous_env(n=2)
+    filt = BeliefFilter(continuous_dbmm())
+    tenv = TransformedEnv(env, filt)
+    td, nxt = _reset_and_next(tenv, torch.full((2, 1), 0.5))
+    assert torch.isfinite(filt._step(td.clone(), nxt.clone())["posterior_belief"]).all()
+    with pytest.raises(ValueError, match="'action'.*NaN"):
+        filt._step(td.clone().set("action", torch.tensor([[0.5], [float("nan")]])), nxt.clone())
+    with pytest.raises(ValueError, match="'action'.*outside"):
+        filt._step(td.clone().set("action", torch.tensor([[0.5], [1.5]])), nxt.clone())
 
 
 def test_non_finite_belief_from_the_model_raises():

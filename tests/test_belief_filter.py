@@ -312,3 +312,27 @@ def test_forward_outside_env_points_to_dbmm_filter():
     filt = BeliefFilter(exact_bridge_dbmm())
     with pytest.raises(NotImplementedError, match="DBMM.filter"):
         filt(bridge_env(n=1).reset())
+
+
+def test_autoregressive_model_gets_previous_observation():
+    # An autoregressive κ/Q_ψ (railway-style, here on bridge data): the online filter must feed
+    # o_{t-1} from the root tensordict, so it agrees with DBMM.filter on the whole sequence.
+    torch.manual_seed(0)
+    dbmm = build_dbmm(belief="categorical", n_states=4, n_actions=4, observation="categorical", n_observations=3,
+                      architecture="gated", hidden=16, autoregressive_obs=True)
+    assert dbmm.autoregressive
+    env = bridge_env(n=4, horizon=7, seed=2)
+    tenv = TransformedEnv(env, BeliefFilter(dbmm))
+    assert tenv.transform.autoregressive
+    td = tenv.rollout(7, UniformRandomPolicy(tenv.action_spec, seed=3))
+    obs = torch.cat([td["observation"], td["next", "observation"][:, -1:]], 1)
+    act = torch.cat([td["action"], td["action"][:, -1:]], 1)
+    with torch.no_grad():
+        full = dbmm.filter(obs, act)
+    assert (full["posterior_belief"][:, :-1] - td["posterior_belief"]).abs().max() < TOL
+    assert (full["posterior_belief"][:, 1:] - td["next", "posterior_belief"]).abs().max() < TOL
+    # Without o_{t-1} the beliefs differ: the test can tell.
+    with torch.no_grad():
+        _, wrong = dbmm.step(td["posterior_belief"][:, 2], td["action"][:, 2], td["next", "observation"][:, 2],
+                             prev_observation=torch.zeros_like(td["observation"][:, 2]))
+    assert (wrong - td["next", "posterior_belief"][:, 2]).abs().max() > 1e-4

@@ -202,6 +202,14 @@ def test_seeding():
     env.set_seed(123)
     d2 = env.rollout(30, UniformRandomPolicy(env.action_spec, seed=1), break_when_any_done=False)
     assert (d1 == d2).all()
+    # Without a seed the generator is seeded from torch's global RNG.
+    torch.manual_seed(11)
+    e1 = BridgeMaintenanceEnv(batch_size=64)
+    torch.manual_seed(11)
+    e2 = BridgeMaintenanceEnv(batch_size=64)
+    r1 = e1.rollout(10, UniformRandomPolicy(e1.action_spec, seed=0), break_when_any_done=False)
+    r2 = e2.rollout(10, UniformRandomPolicy(e2.action_spec, seed=0), break_when_any_done=False)
+    assert (r1 == r2).all()
 
 
 def test_partial_reset_only_resets_masked_rows():

@@ -47,6 +47,109 @@ from dbmm_rl.transition import TransitionConfig, make_transition
 __all__ = ["DBMM", "build_dbmm"]
 
 
+class _FusedBayesFilter(torch.autograd.Function):
+    """The filter loop of a Bayes-structured DBMM (``BayesTransition`` + ``BayesInference``,
+    depth 1) with a hand-written backward through time.
+
+    Forward, per step (time-major, ``[B, ·]``)::
+
+        b      = exp(log_post[t-1])
+        pred   = gather(b @ M, idx[t-1])                      # Markov-chain prediction
+        hT     = relu(encT[t-1] + b @ W1T);  z = log(pred) + hT @ W2T + b2T
+        log_prior[t] = log_softmax(z)                           # (log_prior[0] = input)
+        p      = exp(log_prior[t])
+        hQ     = relu(encQ[t] + p @ W1Q);    y = log_prior[t] + hQ @ W2Q + b2Q (+ ll[t])
+        log_post[t] = log_softmax(y)
+
+    The backward runs the same recursion in reverse; weight gradients are accumulated once, as
+    one matmul over all stacked steps, after the loop. Autograd would record ~35 nodes per step;
+    avoiding that bookkeeping is what makes the gradient step fast (bench_grad_step.py).
+    Checked against the generic loop by ``torch.autograd.gradcheck`` in tests/test_dbmm.py.
+    """
+
+    @staticmethod
+    def forward(ctx, log_prior0, m_stacked, index, enc_t, w1t, w2t, b2t, enc_q, w1q, w2q, b2q, ll):
+        length, batch = enc_q.shape[:2]
+        lp = log_prior0
+        # Hidden activations are written in place into preallocated [L, B, H] buffers (out=):
+        # stacking per-step tensors afterwards costs a copy as large as the buffers.
+        h_q = enc_q.new_empty(enc_q.shape)
+        h_t = enc_t.new_empty(enc_t.shape)
+        log_priors, priors, log_posts, posts, preds = [], [], [], [], []
+        for t in range(length):
+            if t > 0:
+                b = posts[-1]
+                pred = torch.gather(b @ m_stacked, 1, index[t - 1])
+                h = torch.addmm(enc_t[t - 1], b, w1t, out=h_t[t - 1]).relu_()
+                z = torch.addmm(b2t, h, w2t).add_(torch.log(pred))
+                lp = torch.log_softmax(z, -1)
+                preds.append(pred)
+            p = lp.exp()
+            h = torch.addmm(enc_q[t], p, w1q, out=h_q[t]).relu_()
+            y = torch.addmm(b2q, h, w2q).add_(lp)
+            if ll is not None:
+                y.add_(ll[t])
+            lq = torch.log_softmax(y, -1)
+            log_priors.append(lp)
+            priors.append(p)
+            log_posts.append(lq)
+            posts.append(lq.exp())
+        log_prior, log_post = torch.stack(log_priors), torch.stack(log_posts)
+        prior, post = torch.stack(priors), torch.stack(posts)
+        pred = torch.stack(preds) if length > 1 else log_prior.new_zeros((0,))
+        ctx.save_for_backward(m_stacked, index, w1t, w2t, w1q, w2q, prior, post, h_q, h_t, pred)
+        ctx.has_ll = ll is not None
+        return log_prior, log_post
+
+    @staticmethod
+    def backward(ctx, g_prior, g_post):
+        m_stacked, index, w1t, w2t, w1q, w2q, prior, post, h_q, h_t, pred = ctx.saved_tensors
+        length, batch, k = prior.shape
+        hidden_q, hidden_t = w1q.shape[1], w1t.shape[1]
+        if g_prior is None:
+            g_prior = torch.zeros_like(prior)
+        if g_post is None:
+            g_post = torch.zeros_like(post)
+        w2q_t, w1q_t = w2q.t().contiguous(), w1q.t().contiguous()
+        w2t_t, w1t_t, m_t = w2t.t().contiguous(), w1t.t().contiguous(), m_stacked.t().contiguous()
+        threshold_backward = torch.ops.aten.threshold_backward.grad_input
+        ghq = torch.empty_like(h_q)
+        ght = torch.empty_like(h_t)
+        gbm = prior.new_zeros(max(length - 1, 0), batch, m_stacked.shape[1])
+        gys, gzs = [], []
+        carry = None
+        g_lp0 = None
+        for t in range(length - 1, -1, -1):
+            gq = g_post[t] if carry is None else g_post[t] + carry
+            gy = torch.addcmul(gq, post[t], gq.sum(-1, keepdim=True), value=-1.0)
+            g_hq = threshold_backward(gy @ w2q_t, h_q[t], 0, grad_input=ghq[t])
+            glp = torch.addcmul(g_prior[t] + gy, g_hq @ w1q_t, prior[t])
+            gys.append(gy)
+            if t == 0:
+                g_lp0 = glp
+                break
+            gz = torch.addcmul(glp, prior[t], glp.sum(-1, keepdim=True), value=-1.0)
+            g_ht = threshold_backward(gz @ w2t_t, h_t[t - 1], 0, grad_input=ght[t - 1])
+            g_bm = gbm[t - 1].scatter_(1, index[t - 1], gz / pred[t - 1])
+            gb = torch.addmm(g_ht @ w1t_t, g_bm, m_t)
+            carry = gb * post[t - 1]
+            gzs.append(gz)
+        gy = torch.stack(gys[::-1])  # [L, B, K]
+        g_w2q = h_q.reshape(-1, hidden_q).t() @ gy.reshape(-1, k)
+        g_w1q = prior.reshape(-1, k).t() @ ghq.reshape(-1, hidden_q)
+        g_b2q = gy.sum((0, 1))
+        if length > 1:
+            gz = torch.stack(gzs[::-1])
+            prev_post = post[:-1].reshape(-1, k)
+            g_w2t = h_t.reshape(-1, hidden_t).t() @ gz.reshape(-1, k)
+            g_w1t = prev_post.t() @ ght.reshape(-1, hidden_t)
+            g_b2t = gz.sum((0, 1))
+            g_m = prev_post.t() @ gbm.reshape(-1, m_stacked.shape[1])
+        else:
+            g_w2t, g_w1t, g_b2t, g_m = torch.zeros_like(w2t), torch.zeros_like(w1t), w2t.new_zeros(k), torch.zeros_like(m_stacked)
+        return (g_lp0, g_m, None, ght, g_w1t, g_w2t, g_b2t, ghq, g_w1q, g_w2q, g_b2q, gy if ctx.has_ll else None)
+
+
 class DBMM(nn.Module):
     """A DBMM: ``family``, ``transition`` (T_ω), ``inference`` (Q_ψ), ``observation`` (κ) and b̃_0.
 
@@ -69,6 +172,8 @@ class DBMM(nn.Module):
             init = torch.zeros(family.n_states)  # logits: uniform b̃_0
         else:
             init = torch.cat([torch.zeros(family.dim), torch.full((family.dim,), 0.5413)])  # softplus → 1
+        #: use the fused Bayes-structured filter loop when the networks allow it (same values)
+        self.fused = True
         if learn_initial_prior:
             self.initial_prior_raw = nn.Parameter(init)
         else:
@@ -104,6 +209,22 @@ class DBMM(nn.Module):
         else:
             d = self.family.dim
             self.initial_prior_raw.copy_(torch.cat([belief[:d], torch.log(torch.expm1(belief[d:]))]))
+
+    @torch.no_grad()
+    def load_discrete_model(self, model) -> None:
+        """Plug a known discrete model (``envs.models.DiscretePOMDP`` with an ``obs_loglik`` that
+        depends on o only, e.g. the bridge) into a Bayes-structured DBMM with categorical κ:
+        T_ω's matrices = ``model.transition`` (residual zeroed), κ = the model's observation
+        table, b̃_0 = ``model.initial_belief``. With ``architecture="bayes_kappa"`` (g_ψ = 0 at
+        initialisation) the DBMM is then exactly the Bayes filter of the model.
+        """
+        if not hasattr(self._t, "set_matrices"):
+            raise ValueError("architecture: load_discrete_model needs the Bayes-structured transition")
+        self._t.set_matrices(model.transition)
+        n_obs = self._kappa.n_params
+        table = model.obs_loglik(torch.arange(n_obs)).T  # [K, n_obs]
+        self._kappa.set_table(table)
+        self.initial_prior_raw.copy_(torch.log(model.initial_belief))
 
     def _initial(self, batch_shape) -> tuple[Tensor, Tensor | None]:
         raw = self.initial_prior_raw
@@ -250,16 +371,20 @@ class DBMM(nn.Module):
         prev_act_seq = torch.cat([prev_action.unsqueeze(1), action[:, :-1]], dim=1)
         obs_ll = self._obs_loglik(observation, prev_obs_seq, prev_act_seq, is_first)
 
-        # Time-independent parts, once per call; per-step slices are views (unbind).
-        t_const, q_const = t_net.prepare(), q_net.prepare()
-        t_enc = list(zip(*[e.unbind(1) for e in t_net.encode(action[:, :-1])])) if length > 1 else []
-        q_enc = list(zip(*[e.unbind(1) for e in q_net.encode(observation, prev_obs_seq, is_first, obs_ll)]))
-
         if initial_prior is None:
             prior, log_prior = self._initial((batch,))
         else:
             self.family.validate(initial_prior, "initial_prior")
             prior, log_prior = initial_prior, self._log(initial_prior)
+
+        if self.fused and not open_loop and self._fusable():
+            return self._filter_fused(log_prior, action, observation, prev_obs_seq, is_first, obs_ll)
+
+        # Time-independent parts, once per call; per-step slices are views (unbind).
+        t_const, q_const = t_net.prepare(), q_net.prepare()
+        t_enc = list(zip(*[e.unbind(1) for e in t_net.encode(action[:, :-1])])) if length > 1 else []
+        q_enc = list(zip(*[e.unbind(1) for e in q_net.encode(observation, prev_obs_seq, is_first, obs_ll)]))
+
         ol, log_ol = prior, log_prior
         priors, log_priors, posts, log_posts, ols, log_ols = [], [], [], [], [], []
         for t in range(length):
@@ -286,6 +411,35 @@ class DBMM(nn.Module):
             if self.categorical:
                 out["log_open_loop_prior"] = torch.stack(log_ols, 1)
         return TensorDict(out, batch_size=[batch, length])
+
+    def _fusable(self) -> bool:
+        from dbmm_rl.inference import BayesInference
+        from dbmm_rl.transition import BayesTransition
+        t, q = self._t, self._q
+        return (isinstance(t, BayesTransition) and t.use_residual and len(t.residual.hidden_w) == 0
+                and isinstance(q, BayesInference) and len(q.trunk.hidden_w) == 0)
+
+    def _filter_fused(self, log_prior0, action, observation, prev_obs_seq, is_first, obs_ll) -> TensorDict:
+        """:meth:`filter` through :class:`_FusedBayesFilter` (same values, hand-written backward)."""
+        t_net, q_net = self._t, self._q
+        batch, length = observation.shape[:2]
+        (m_stacked,) = t_net.prepare()
+        # Encodings are computed time-major ([L, B, ·]) so per-step slices are contiguous.
+        if length > 1:
+            index, enc_t = t_net.encode(action[:, :-1].t())
+        else:
+            index = torch.zeros(0, batch, self.family.n_states, dtype=torch.int64)
+            enc_t = torch.zeros(0, batch, t_net.residual.w_belief.shape[1])
+        ll = obs_ll.transpose(0, 1).contiguous() if q_net.uses_obs_loglik else None
+        enc_q = q_net.encode(observation.transpose(0, 1), prev_obs_seq.transpose(0, 1), is_first.t(), ll)[0]
+        res, trunk = t_net.residual, q_net.trunk
+        log_prior, log_post = _FusedBayesFilter.apply(
+            log_prior0.contiguous(), m_stacked, index, enc_t, res.w_belief, res.w_out, res.b_out,
+            enc_q, trunk.w_belief, trunk.w_out, trunk.b_out, ll)
+        log_prior, log_post = log_prior.transpose(0, 1), log_post.transpose(0, 1)
+        return TensorDict({"prior_belief": log_prior.exp(), "posterior_belief": log_post.exp(),
+                           "log_prior_belief": log_prior, "log_posterior_belief": log_post,
+                           "obs_loglik": obs_ll, "is_first": is_first}, batch_size=[batch, length])
 
     def _fill_padding(self, observation: Tensor, mask: Tensor) -> Tensor:
         """Padded observations may be anything: replace them by a valid value, never read them."""

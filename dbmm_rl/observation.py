@@ -159,6 +159,28 @@ class ObservationModel(nn.Module):
         df = 1.0 + F.softplus(raw[..., 2 * d:3 * d])
         return _Squeeze(TruncatedStudentT(df[..., 0], loc[..., 0], scale[..., 0], self.high, validate_args=False))
 
+    @torch.no_grad()
+    def set_table(self, obs_loglik_table: Tensor, floor: float = -60.0) -> None:
+        """Make a non-autoregressive categorical κ equal ``obs_loglik_table`` ``[K, n_obs]``
+        (``log p(o | s)``; ``-inf`` entries become ``floor``, i.e. probability e^-60).
+
+        The first K hidden units become the one-hot of the state, and the output layer reads the
+        table off them (needs ``hidden >= K``). Used to plug in a known model.
+        """
+        k = self.state_input.width
+        if self.kind != "categorical" or self.autoregressive or not isinstance(self.belief, CategoricalBelief):
+            raise ValueError("set_table: needs a non-autoregressive categorical κ with a categorical belief")
+        if tuple(obs_loglik_table.shape) != (k, self.n_params):
+            raise ValueError(f"obs_loglik_table: expected shape {(k, self.n_params)}, got {tuple(obs_loglik_table.shape)}")
+        if self.config.depth != 1 or self.config.hidden < k:
+            raise ValueError("set_table: needs depth 1 and hidden >= n_states")
+        self.w_state.zero_()
+        self.w_state[:, :k] = torch.eye(k)
+        self.b_in.zero_()
+        self.out.weight.zero_()
+        self.out.weight[:, :k] = obs_loglik_table.clamp_min(floor).T
+        self.out.bias.zero_()
+
     # ------------------------------------------------------------------------------ API
     def validate_observation(self, observation: Tensor, key: str = "observation") -> None:
         self.obs_input.key = key

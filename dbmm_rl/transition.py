@@ -74,7 +74,8 @@ def _uniform_(tensor: Tensor, fan_in: int) -> Tensor:
 class DiscreteInput(nn.Module):
     """A discrete input (action or observation index) fed to a first layer: a row lookup.
 
-    ``one_hot(x) @ W`` is ``W[x]``, so no one-hot tensor is ever built.
+    Projected as ``one_hot(x) @ W``: the row lookup ``W[x]`` is the same forward, but its
+    backward (an accumulating ``index_put``) costs ~5 ms per batch on CPU, the matmul ~0.1 ms.
     """
 
     def __init__(self, n: int, key: str):
@@ -93,7 +94,7 @@ class DiscreteInput(nn.Module):
 
     def project(self, x: Tensor, weight: Tensor) -> Tensor:
         """``one_hot(x) @ weight``, ``weight [n, H]`` → ``[..., H]``."""
-        return weight[x]
+        return F.one_hot(x, self.n).to(weight.dtype) @ weight
 
     def features(self, x: Tensor) -> Tensor:
         return F.one_hot(x, self.n).float()

@@ -1,0 +1,110 @@
+"""Benchmark: one DBMM ELBO gradient step (forward + backward + Adam step) on bridge data.
+
+Default: batch 50 × T 100 × hidden 100 (issue 3 item 8 / issue 5 ``grad_step_ms``), the
+default architecture and the enumerated ELBO with the filtering prior. Prints JSON::
+
+    python experiments/bench_grad_step.py [--architecture bayes] [--estimator enumerate]
+        [--threads 1] [--repeats 30] [--scaling] [--variants]
+
+``grad_step_ms`` is the median over ``--repeats`` steps after warm-up; ``compile_s`` is the time of
+the warm-up steps (nothing is compiled by default, so it is just the first-step overhead).
+``--scaling`` adds ``grad_step_ms`` against T (50, 100, 200, 400), batch (50 … 1000) and hidden
+(100 … 400). ``--variants`` times every architecture × estimator × prior.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+
+import torch
+from tensordict import TensorDict
+
+from dbmm_rl.dbmm import build_dbmm
+from dbmm_rl.loss import DBMMLoss
+
+
+def bridge_batch(batch: int, length: int, seed: int = 0) -> TensorDict:
+    """Bridge trials under the ε = 0.2 do-nothing mixture, sampled from the true matrices."""
+    from envs.bridge import BridgeModel
+
+    model = BridgeModel()
+    g = torch.Generator().manual_seed(seed)
+    state = model.sample_initial_state((batch,), g)
+    obs, act = [], []
+    for _ in range(length):
+        obs.append(model.sample_observation(state, generator=g))
+        explore = torch.rand(batch, generator=g) < 0.2
+        a = torch.where(explore, torch.randint(0, 4, (batch,), generator=g), torch.zeros(batch, dtype=torch.int64))
+        act.append(a)
+        state = model.sample_transition(state, a, g)
+    return TensorDict({"observation": torch.stack(obs, 1), "action": torch.stack(act, 1),
+                       "mask": torch.ones(batch, length, dtype=torch.bool)}, batch_size=[batch, length])
+
+
+def time_grad_step(*, batch=50, length=100, hidden=100, architecture="gated", estimator="enumerate",
+                   prior="filtering", repeats=30, warmup=3) -> dict:
+    torch.manual_seed(0)
+    data = bridge_batch(batch, length)
+    model = build_dbmm(belief="categorical", n_states=5, n_actions=4, observation="categorical",
+                       n_observations=3, architecture=architecture, hidden=hidden)
+    loss_fn = DBMMLoss(model, estimator=estimator, prior=prior)
+    optim = torch.optim.Adam(model.parameters(), lr=1e-3)
+
+    def step():
+        out = loss_fn(data)
+        loss = out["loss_nll"] + out["loss_kl"]
+        optim.zero_grad(set_to_none=True)
+        loss.backward()
+        optim.step()
+
+    t0 = time.perf_counter()
+    for _ in range(warmup):
+        step()
+    warm = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        step()
+        times.append((time.perf_counter() - t) * 1e3)
+    return {"grad_step_ms": statistics.median(times), "compile_s": warm, "batch": batch, "T": length,
+            "hidden": hidden, "architecture": architecture, "estimator": estimator, "prior": prior}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--architecture", default="gated")
+    parser.add_argument("--estimator", default="enumerate")
+    parser.add_argument("--prior", default="filtering")
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--repeats", type=int, default=30)
+    parser.add_argument("--scaling", action="store_true")
+    parser.add_argument("--variants", action="store_true")
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    common = dict(architecture=args.architecture, estimator=args.estimator, prior=args.prior)
+    result = time_grad_step(repeats=args.repeats, **common)
+    result["machine"] = {"torch": torch.__version__, "threads": torch.get_num_threads(),
+                         "cpu_count": torch.multiprocessing.cpu_count(), "python": platform.python_version()}
+    if args.variants:
+        result["variants"] = [
+            {k: v for k, v in time_grad_step(architecture=a, estimator=e, prior=p, repeats=args.repeats).items()
+             if k in ("grad_step_ms", "architecture", "estimator", "prior")}
+            for a in ("mlp", "gated", "bayes", "bayes_kappa") for e in ("enumerate", "mc")
+            for p in ("filtering", "open_loop")]
+    if args.scaling:
+        reps = max(5, args.repeats // 3)
+        result["scaling"] = {
+            "T": {t: time_grad_step(length=t, repeats=reps, **common)["grad_step_ms"] for t in (50, 100, 200, 400)},
+            "batch": {b: time_grad_step(batch=b, repeats=reps, **common)["grad_step_ms"]
+                      for b in (50, 100, 250, 500, 1000)},
+            "hidden": {h: time_grad_step(hidden=h, repeats=reps, **common)["grad_step_ms"] for h in (100, 200, 400)},
+        }
+    print(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()

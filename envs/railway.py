@@ -166,7 +166,11 @@ class RailwayModel(DiscretePOMDP):
         is_first = torch.as_tensor(is_first, device=self.device)
         if is_first.dtype != torch.bool:
             raise ValueError(f"key 'is_first' must be a bool tensor, got {is_first.dtype}")
-        is_first = is_first.expand(batch_shape)
+        try:
+            is_first = is_first.expand(batch_shape)
+        except RuntimeError:
+            raise ValueError(f"key 'is_first' has shape {tuple(is_first.shape)}; expected one broadcastable "
+                             f"to the observation batch shape {tuple(batch_shape)}") from None
         if bool(is_first.all()):
             return None, None, is_first
         if prev_observation is None or prev_action is None:

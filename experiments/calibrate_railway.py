@@ -9,7 +9,7 @@ probabilities as logits, see REFERENCE.md) and the state counts. The paper's exa
 is [0.934, 0.875, 0.760, 0.893]; the project's tolerance is ±0.05 per class.
 
 ``--through-env`` runs the same measurement through :class:`envs.railway.RailwayMaintenanceEnv`
-(batch = trials, ``set_seed(seed)``) instead of the vectorised model simulation.
+(batch = trials, env seed ``seed``, policy seed ``seed + 1``) instead of the vectorised model simulation.
 
     python experiments/calibrate_railway.py --trials 500 --seed 0
 """
@@ -58,23 +58,19 @@ def simulate_model(model: RailwayModel, trials: int, horizon: int, seed: int):
 
 
 def simulate_env(params: RailwayParams, trials: int, seed: int):
-    """Same measurement through the TorchRL env (policy: uniform actions from a seeded generator)."""
-    from tensordict import TensorDict
+    """Same measurement through the TorchRL env: ``batch_size=(trials,)``, ``seed``, and the
+    project's :class:`~dbmm_rl.policies.UniformRandomPolicy` seeded with ``seed + 1``.
 
+    Returns:
+        ``(state [trials, horizon] int64, belief [trials, horizon, S] float32)`` of rows t = 0..T−1.
+    """
+    from dbmm_rl.policies import UniformRandomPolicy
     from envs.railway import RailwayMaintenanceEnv
 
     env = RailwayMaintenanceEnv(params, batch_size=(trials,), seed=seed)
-    g = torch.Generator().manual_seed(seed + 1)
-    td = env.reset()
-    states, beliefs = [td["state"]], [td["exact_belief"]]
-    for _ in range(params.horizon - 1):
-        action = torch.randint(0, env.n_actions, (trials,), generator=g)
-        td = env.step(td.set("action", action))["next"]
-        td = TensorDict({k: td[k] for k in ("observation", "state", "exact_belief", "step_count")},
-                        batch_size=td.batch_size)
-        states.append(td["state"])
-        beliefs.append(td["exact_belief"])
-    return torch.stack(states, 1), torch.stack(beliefs, 1)
+    policy = UniformRandomPolicy(env.action_spec, seed=seed + 1)
+    rollout = env.rollout(params.horizon, policy, break_when_any_done=False)
+    return rollout["state"], rollout["exact_belief"]
 
 
 def belief_metrics(state: torch.Tensor, belief: torch.Tensor) -> dict:

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 from typing import NamedTuple
@@ -26,12 +25,10 @@ from torchrl.data.replay_buffers import RoundRobinWriter, SamplerWithoutReplacem
 from torchrl.envs import EnvBase
 
 __all__ = [
-    "CollectorConfig",
     "make_collector",
     "trajectories_to_sequences",
     "TrialReplayBuffer",
     "SliceBatch",
-    "ReplayBufferConfig",
     "make_replay_buffer",
 ]
 
@@ -43,22 +40,6 @@ _SKIP_KEYS = ("collector", "_reset", "_step")
 
 
 # ----------------------------------------------------------------------------- collectors
-@dataclass
-class CollectorConfig:
-    """How trials are collected.
-
-    Attributes:
-        kind: ``"single"`` (torchrl ``Collector``, the default) or ``"multi"``
-            (``MultiSyncCollector`` with ``num_workers`` processes).
-        num_workers: worker processes for ``"multi"``.
-        seed: env seed; with ``"multi"`` worker i uses ``seed + i`` (same seeds, same data).
-    """
-
-    kind: str = "single"
-    num_workers: int = 2
-    seed: int | None = 0
-
-
 def make_collector(
     env: EnvBase | Callable[[], EnvBase],
     policy: Callable | None,
@@ -84,7 +65,8 @@ def make_collector(
         total_frames: steps to collect in total (a multiple of ``frames_per_batch``).
         kind: ``"single"`` or ``"multi"``.
         num_workers: worker processes for ``"multi"``.
-        seed: env seed, set before the first reset. ``"multi"`` worker i uses ``seed + i``,
+        seed: env seed, set before the first reset (reference filters with their own
+            generators, e.g. EnKF/particle filter, are seeded by the caller). ``"multi"`` worker i uses ``seed + i``,
             so its data equal a ``"single"`` collector's with that seed.
         policy_factory: ``policy_factory(s)`` builds the policy seeded with ``s`` (``seed``,
             or ``seed + i`` for worker i); must be picklable for ``"multi"``.
@@ -225,27 +207,6 @@ def _skipped(key: NestedKey) -> bool:
 
 
 # --------------------------------------------------------------------------- replay buffer
-@dataclass
-class ReplayBufferConfig:
-    """Replay buffer of whole trials.
-
-    Attributes:
-        capacity: most trials held; exceeding it raises (no trial is dropped silently).
-        storage: ``"memory"`` (``LazyTensorStorage``) or ``"memmap"`` (``LazyMemmapStorage``
-            in ``scratch_dir``).
-        buffer_mode: ``"all"`` keeps every trial collected so far (bridge); ``"latest"``
-            keeps only the newest loop's trials (continuous): :meth:`TrialReplayBuffer.new_loop`
-            empties it.
-        seed: seed of the sampling generator.
-    """
-
-    capacity: int = 10_000
-    storage: str = "memory"
-    scratch_dir: str | None = None
-    buffer_mode: str = "all"
-    seed: int = 0
-
-
 class SliceBatch(NamedTuple):
     """Windows of stored trials (see :meth:`TrialReplayBuffer.sample_slices`).
 
@@ -277,7 +238,16 @@ class TrialReplayBuffer:
     Sequences are ``[B, L]`` tensordicts as made by :func:`trajectories_to_sequences`
     (``observation``, ``action``, ``mask``, beliefs and ground truth for t = 0..L-1).
 
-    Args: see :class:`ReplayBufferConfig`. The torchrl buffer is ``self.buffer``.
+    Args:
+        capacity: most trials held; exceeding it raises (no trial is dropped silently).
+        storage: ``"memory"`` (``LazyTensorStorage``) or ``"memmap"`` (``LazyMemmapStorage``
+            in ``scratch_dir``).
+        buffer_mode: ``"all"`` keeps every trial collected so far (bridge); ``"latest"`` keeps
+            only the newest loop's trials (continuous): :meth:`new_loop` empties the buffer.
+        seed: seed of the sampling generator.
+        observation_key, action_key, mask_key, prior_key: keys of the stored sequences.
+
+    The torchrl ``TensorDictReplayBuffer`` (one element = one trial ``[L]``) is ``self.buffer``.
 
     Sampling uses the buffer's own ``torch.Generator`` (in :meth:`state_dict`), so a resumed
     run draws the same minibatches as an uninterrupted one.
@@ -503,6 +473,6 @@ class TrialReplayBuffer:
 
 def make_replay_buffer(capacity: int, storage: str = "memory", scratch_dir: str | Path | None = None,
                        buffer_mode: str = "all", seed: int = 0, **keys) -> TrialReplayBuffer:
-    """A :class:`TrialReplayBuffer` (see :class:`ReplayBufferConfig` for the arguments)."""
+    """A :class:`TrialReplayBuffer` of whole trials (see its arguments)."""
     return TrialReplayBuffer(capacity, storage=storage, scratch_dir=scratch_dir,
                              buffer_mode=buffer_mode, seed=seed, **keys)

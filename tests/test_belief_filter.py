@@ -167,8 +167,17 @@ def test_serial_and_parallel_env(batched_cls):
     try:
         policy = UniformRandomPolicy(tenv.full_action_spec, seed=4)
         td = tenv.rollout(9, policy, break_when_any_done=False)
+        # Partial reset across workers: only (worker 0, env 1) and (worker 1, env 0).
+        last = step_mdp(td[..., -1].clone())
+        rows = torch.tensor([[False, True], [True, False]])
+        last.set("_reset", rows.unsqueeze(-1))
+        after = tenv.reset(last.clone())
     finally:
         tenv.close()
+    assert torch.equal(after["posterior_belief"][~rows], last["posterior_belief"][~rows])
+    assert (after["step_count"][rows] == 0).all() and (after["step_count"][~rows] > 0).all()
+    assert (after["prior_belief"][rows] - torch.tensor([1.0, 0, 0, 0, 0])).abs().max() < TOL
+    assert (after["posterior_belief"] - after["exact_belief"]).abs().max() < TOL
     assert td.batch_size == (2, 2, 9)
     for root in ((), ("next",)):
         diff = td.get((*root, "posterior_belief")) - td.get((*root, "exact_belief"))
@@ -238,6 +247,24 @@ def test_missing_skip_posterior_equals_prior():
     with torch.no_grad():
         full = dbmm.filter(obs_seq, act_seq)
     assert torch.allclose(full["posterior_belief"][:, 1:], nxt["posterior_belief"][[0, 2]], atol=1e-5)
+
+
+def test_missing_first_observation_keeps_initial_prior():
+    env = continuous_env(n=3)
+    dbmm = continuous_dbmm()
+    filt = BeliefFilter(dbmm, missing="skip")
+    tenv = TransformedEnv(env, filt)
+    reset = env.reset()
+    reset["observation"][2] = float("nan")
+    out = filt._reset(reset.empty(), reset.clone())
+    prior, post = out["prior_belief"], out["posterior_belief"]
+    assert torch.equal(post[2], prior[2]) and torch.isfinite(post).all()
+    with torch.no_grad():
+        _, expected = dbmm.initial_posterior(reset["observation"][:2])
+    assert torch.allclose(post[:2], expected, atol=1e-6)
+    strict = TransformedEnv(continuous_env(n=3), BeliefFilter(dbmm)).transform
+    with pytest.raises(ValueError, match="'observation'.*NaN"):
+        strict._reset(reset.empty(), reset.clone())
 
 
 def test_out_of_range_observation_raises():

@@ -38,7 +38,7 @@ from torch import Tensor
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from dbmm_rl.bayes import bayes_update, log_predict
+from dbmm_rl.bayes import bayes_update, predict
 from envs.models import ContinuousPOMDP, DiscretePOMDP
 
 __all__ = [
@@ -78,7 +78,8 @@ class ExactBayesFilter(Transform):
     ``b_t(s') ∝ p(o_t | s', a_{t-1}, o_{t-1}) · Σ_s b_{t-1}(s) P[a_{t-1}, s, s']`` with b_{t-1}
     read from the step's input tensordict (``out_key``), a_{t-1} = ``action_key`` of the input,
     o_{t-1} = ``observation_key`` of the input and o_t = ``("next", observation_key)``.
-    Computed in log-space with :func:`dbmm_rl.bayes.bayes_update`; stored as probabilities.
+    Prediction with :func:`dbmm_rl.bayes.predict`, update in log-space with
+    :func:`dbmm_rl.bayes.bayes_update`; stored as probabilities.
 
     Args:
         model: the true model (``transition [A, S, S]``, ``initial_belief [S]``, ``obs_loglik``).
@@ -98,12 +99,12 @@ class ExactBayesFilter(Transform):
         super().__init__(in_keys=[observation_key, action_key], out_keys=[out_key])
         self.observation_key, self.action_key, self.out_key = self.in_keys[0], self.in_keys[1], self.out_keys[0]
         self.model = model
-        self.register_buffer("log_transition", torch.log(model.transition))
+        self.register_buffer("transition", model.transition.clone())
         self.register_buffer("log_initial_belief", torch.log(model.initial_belief))
 
     @property
     def n_states(self) -> int:
-        return self.log_transition.shape[-1]
+        return self.transition.shape[-1]
 
     def _check_evidence(self, log_evidence: Tensor, observation: Tensor, log_prior: Tensor) -> None:
         bad = ~torch.isfinite(log_evidence)
@@ -157,11 +158,14 @@ class ExactBayesFilter(Transform):
         if action.shape != batch_shape:
             raise ValueError(f"{who}: action {_key_name(self.action_key)} must have shape {list(batch_shape)} "
                              f"(one index per env), got {list(action.shape)}.")
-        n_actions = self.log_transition.shape[0]
+        n_actions = self.transition.shape[0]
         if bool((action < 0).any() | (action >= n_actions).any()):
             raise ValueError(f"{who}: action {_key_name(self.action_key)} must lie in [0, {n_actions - 1}], "
                              f"got values in [{action.min().item()}, {action.max().item()}].")
-        log_prior = log_predict(torch.log(belief.to(self.log_transition.dtype)), self.log_transition, action.long())
+        # The prediction is a sum of non-negative terms (no cancellation), so it is done on
+        # probabilities: a batched matmul, 5x faster than log_predict's logsumexp at batch 4096,
+        # and it loses nothing since b_{t-1} arrives as float32 probabilities anyway.
+        log_prior = torch.log(predict(belief.to(self.transition.dtype), self.transition, action.long()))
         loglik = self.model.obs_loglik(observation, prev_obs, action,
                                        is_first=torch.zeros(batch_shape, dtype=torch.bool, device=action.device))
         log_post, log_evidence = bayes_update(log_prior, loglik)

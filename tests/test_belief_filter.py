@@ -160,7 +160,8 @@ def test_observation_spec_extended():
 def test_serial_and_parallel_env(batched_cls):
     # Picklable, and importing only envs.bridge in ParallelEnv's spawned workers.
     factory = partial(BridgeMaintenanceEnv, BridgeParams(horizon=4), batch_size=2)
-    base = batched_cls(2, factory)
+    # fork: no re-import of torch in the workers (spawn pickling is covered by the MultiSyncCollector test)
+    base = batched_cls(2, factory, **({"mp_start_method": "fork"} if batched_cls is ParallelEnv else {}))
     dbmm = exact_bridge_dbmm()
     tenv = TransformedEnv(base, BeliefFilter(dbmm))
     tenv.set_seed(11)

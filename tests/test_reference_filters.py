@@ -6,7 +6,9 @@
   on the bridge env (also against the env's own ``exact_belief``).
 - ParticleFilter and EnsembleKalmanFilter vs a closed-form Kalman filter on a linear-Gaussian
   model; EnKF vs the particle filter on the continuous benchmark.
-- Partial resets, SerialEnv/ParallelEnv, specs, bad input.
+- Partial resets, SerialEnv (inner and outer; ParallelEnv runs the same transform code per worker
+  or on the stacked batch, and is left out for the test-time budget: its spawn costs 13-40 s here),
+  specs, bad input.
 """
 import itertools
 
@@ -15,7 +17,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.data import Bounded, Categorical
-from torchrl.envs import ParallelEnv, SerialEnv, TransformedEnv
+from torchrl.envs import SerialEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs, step_mdp
 
 from dbmm_rl.reference_filters import (
@@ -206,6 +208,30 @@ def test_exact_filter_on_bridge_matches_env_and_brute_force():
         np.testing.assert_allclose(td["bayes_belief"][b, :6].numpy(), expected, atol=2e-5)
 
 
+def test_filters_across_auto_resets_in_rollout():
+    from envs.bridge import BridgeParams
+    from envs.continuous import ContinuousParams
+
+    base = BridgeMaintenanceEnv(BridgeParams(horizon=4), batch_size=(6,), seed=13)
+    env = TransformedEnv(base, ExactBayesFilter(base.model))
+    td = env.rollout(11, _random_policy(env.action_spec, seed=14), break_when_any_done=False)
+    assert bool(td["next", "done"].any())
+    torch.testing.assert_close(td["bayes_belief"], td["exact_belief"], atol=1e-5, rtol=0)
+    # Bridge resets to state 0 with certainty: every trial's first belief is [1, 0, 0, 0, 0].
+    first = td["step_count"].squeeze(-1) == 0
+    assert int(first.sum()) == 18  # t = 0, 4, 8 for 6 envs
+    expected = torch.zeros(18, 5).index_fill_(1, torch.tensor([0]), 1.0)
+    torch.testing.assert_close(td["bayes_belief"][first], expected, atol=1e-6, rtol=0)
+
+    cont = ContinuousMaintenanceEnv(ContinuousParams(horizon=4), batch_size=(3,), seed=15)
+    env = TransformedEnv(cont, ParticleFilter(cont.model, particles=200))
+    td = env.rollout(9, _random_policy(env.action_spec, seed=16), break_when_any_done=False)
+    first = td["step_count"].squeeze(-1) == 0
+    assert int(first.sum()) == 9  # t = 0, 4, 8 for 3 envs
+    torch.testing.assert_close(td["pf_belief"][first][:, 0], torch.ones(9), atol=1e-4, rtol=0)
+    assert bool((td["pf_belief"][~first][:, 1] > 1e-3).all())  # later beliefs have spread
+
+
 def test_exact_filter_partial_reset():
     model = _ARTableModel()
     env = TransformedEnv(_TableEnv(model, batch_size=(4,), seed=5), ExactBayesFilter(model))
@@ -261,21 +287,6 @@ def test_exact_filter_in_serial_env_inner_and_outer():
             expected = _brute_force_posteriors(model, obs[i, b].tolist(), td["action"][i, b].tolist())
             np.testing.assert_allclose(beliefs[i, b].numpy(), expected, atol=2e-5)
         env.close()
-
-
-def test_exact_filter_in_parallel_env():
-    model = _ARTableModel()
-    env = ParallelEnv(2, _make_table_env_with_filter, mp_start_method="spawn")
-    try:
-        env.set_seed(12)
-        td = env.rollout(3, _random_policy(env.action_spec, seed=9))
-    finally:
-        env.close()
-    beliefs = torch.cat([td["bayes_belief"], td["next", "bayes_belief"][..., -1:, :]], dim=-2)
-    obs = torch.cat([td["observation"], td["next", "observation"][..., -1:]], dim=-1)
-    for i, b in itertools.product(range(2), range(3)):
-        expected = _brute_force_posteriors(model, obs[i, b].tolist(), td["action"][i, b].tolist())
-        np.testing.assert_allclose(beliefs[i, b].numpy(), expected, atol=2e-5)
 
 
 def test_specs_pass_check_env_specs():

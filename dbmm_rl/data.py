@@ -100,7 +100,7 @@ def make_collector(
             policy = policy_factory(base_seed)
         return Collector(
             env, policy, frames_per_batch=frames_per_batch, total_frames=total_frames,
-            split_trajs=False, reset_at_each_iter=True,
+            split_trajs=False, reset_at_each_iter=True, auto_register_policy_transforms=False,
         )
     _positive_int("num_workers", num_workers)
     if isinstance(env, EnvBase):
@@ -119,7 +119,9 @@ def make_collector(
         kwargs["policy_factory"] = [partial(policy_factory, base_seed + i) for i in range(num_workers)]
     return MultiSyncCollector(
         env_fns, policy, frames_per_batch=frames_per_batch, total_frames=total_frames,
-        split_trajs=False, cat_results=0, reset_at_each_iter=True, **kwargs,
+        split_trajs=False, cat_results=0, reset_at_each_iter=True,
+        # Keep the collected keys exactly the env's (no implicit InitTracker from torchrl ≥ 0.16).
+        auto_register_policy_transforms=False, **kwargs,
     )
 
 

@@ -214,6 +214,29 @@ def test_slices_with_stored_prior_continue_the_online_filter():
     assert (late.sequences["trial_step"][:, 0] >= 1).all() and not late.is_first.any()
 
 
+def test_autoregressive_slices_continue_the_online_filter():
+    # Railway: κ and Q_ψ read o_{t-1}; a mid-trial window needs it (and a_{t-1}) besides the prior.
+    from envs.railway import RailwayMaintenanceEnv, RailwayParams
+
+    torch.manual_seed(1)
+    dbmm = build_dbmm(belief="categorical", n_states=4, n_actions=3, observation="truncated_student_t",
+                      obs_upper_bound=0.0, architecture="gated", hidden=16, autoregressive_obs=True)
+    env = TransformedEnv(RailwayMaintenanceEnv(RailwayParams(horizon=12), batch_size=4), BeliefFilter(dbmm))
+    collector = make_collector(env, UniformRandomPolicy(env.action_spec, seed=0), frames_per_batch=48,
+                               total_frames=48, seed=3)
+    rb = make_replay_buffer(10, seed=2)
+    rb.extend_rollout(next(iter(collector)))
+    collector.shutdown()
+    batch = rb.sample_slices(8, 5, min_start=1)
+    seq = batch.sequences
+    with torch.no_grad():
+        out = dbmm.filter(seq["observation"], seq["action"], seq["mask"], initial_prior=batch.initial_prior,
+                          prev_observation=batch.prev_observation, prev_action=batch.prev_action)
+        blind = dbmm.filter(seq["observation"], seq["action"], seq["mask"], initial_prior=batch.initial_prior)
+    assert (out["posterior_belief"] - seq["posterior_belief"]).abs().max() < TOL
+    assert (blind["posterior_belief"] - seq["posterior_belief"]).abs().max() > 1e-4
+
+
 def test_memmap_storage_round_trip(tmp_path):
     rb = make_replay_buffer(10, storage="memmap", scratch_dir=tmp_path / "rb")
     data = synthetic_sequences(7, float_obs=True)

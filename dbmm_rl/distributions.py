@@ -18,6 +18,10 @@ the reversed hazard ``pdf / F`` for ``z`` (exact) and a central finite differenc
 differentiable once (no double backward) and runs on the CPU (tensors on another device are
 moved there and back).
 
+Arguments and ``log_prob`` values are validated (``ValueError``) unless ``validate_args=False``
+is passed, whatever torch's global default (torchrl switches it off); with
+``validate_args=False`` a value above ``high`` has log-density ``-inf``.
+
 Sampling is by inverse CDF on the truncated range, in log-space: ``log p = log u + log F(zh)``;
 for ``p < 1/2`` invert the lower tail, otherwise use the symmetry of both laws and invert
 ``q = 1 - p`` (computed as ``-expm1(log p)``) so that neither tail loses precision. ``rsample``
@@ -188,6 +192,10 @@ class _UpperTruncated(Distribution):
     has_rsample = True
 
     def __init__(self, loc, scale, high, extra: tuple = (), validate_args=None):
+        # Validate unless told otherwise: torchrl switches torch's global default off, and a
+        # negative scale or a value above the bound must raise, not turn into NaN or -inf.
+        if validate_args is None:
+            validate_args = True
         params = broadcast_all(loc, scale, high, *extra)
         self.loc, self.scale, self.high = params[:3]
         self._extra = params[3:]

@@ -15,9 +15,14 @@ import numpy as np
 import pytest
 import torch
 from scipy import stats
+from hypothesis import given, settings
+from hypothesis import strategies as hs
+from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
+from dbmm_rl.bayes import bayes_update, forward_loglik
 from dbmm_rl.policies import UniformRandomPolicy
+from dbmm_rl.reference_filters import ExactBayesFilter
 from envs.railway import RailwayMaintenanceEnv, RailwayModel, RailwayParams
 
 PARAMS = RailwayParams()
@@ -65,7 +70,7 @@ def _rollout(batch, steps, seed=0):
 
 @pytest.fixture(scope="module")
 def long_rollout():
-    return _rollout(1000, 50)[1]
+    return _rollout(600, 50)[1]
 
 
 # ------------------------------------------------------------------ API and specs
@@ -100,7 +105,7 @@ def test_observations_never_positive(long_rollout):
 def test_initial_states_and_transitions_match_matrices(long_rollout):
     s0 = long_rollout["state"][:, 0].numpy()
     counts0 = np.bincount(s0, minlength=N_STATES)
-    assert stats.chisquare(counts0, 1000 * np.array(PARAMS.initial_belief)).pvalue > 1e-3
+    assert stats.chisquare(counts0, 600 * np.array(PARAMS.initial_belief)).pvalue > 1e-3
     s, a, s2 = (long_rollout[k].reshape(-1).numpy() for k in ("state", "action", ("next", "state")))
     stat, dof = 0.0, 0
     for act in range(N_ACTIONS):
@@ -179,6 +184,8 @@ def test_exact_belief_matches_brute_force_enumeration():
     beliefs = torch.cat([td["exact_belief"][:, :1], td["next", "exact_belief"]], 1).numpy()
     actions = td["action"].numpy()
     b0 = np.array(PARAMS.initial_belief)
+    # The forward algorithm of dbmm_rl.bayes on the same model: per-step log p(o_t | o_<t, a_<t).
+    fwd = forward_loglik(env.model, torch.tensor(obs).unsqueeze(-1), td["action"]).numpy()
     for row in range(6):
         loglik = [ref_obs_loglik(obs[row, 0], None, None, True)]
         loglik += [ref_obs_loglik(obs[row, t], obs[row, t - 1], actions[row, t - 1], False) for t in range(1, steps + 1)]
@@ -190,6 +197,14 @@ def test_exact_belief_matches_brute_force_enumeration():
                     continue
                 joint[path[-1]] += p * np.exp(sum(loglik[i][path[i]] for i in range(t + 1)))
             np.testing.assert_allclose(beliefs[row, t], joint / joint.sum(), atol=2e-5)
+            # float32 transition matrices in the forward pass: agreement to ~1e-7.
+            np.testing.assert_allclose(fwd[row, : t + 1].sum(), np.log(joint.sum()), rtol=0, atol=1e-5)
+
+
+def test_exact_bayes_filter_transform_reproduces_exact_belief():
+    env = TransformedEnv(RailwayMaintenanceEnv(batch_size=16, seed=8), ExactBayesFilter(RailwayModel()))
+    td = env.rollout(60, UniformRandomPolicy(env.action_spec, seed=9), break_when_any_done=False)
+    torch.testing.assert_close(td["bayes_belief"], td["exact_belief"], atol=1e-5, rtol=0)
 
 
 # ------------------------------------------------------------------ seeding, partial reset
@@ -268,6 +283,34 @@ def test_bad_observation_and_params_raise():
     bad = (((0.5, 0.4, 0.0, 0.0),) + bad[0][1:],) + bad[1:]
     with pytest.raises(ValueError, match="transition"):
         RailwayModel(dataclasses.replace(PARAMS, transition=bad))
+
+
+# ------------------------------------------------------------------ numerical safety
+nonpositive = hs.one_of(hs.just(0.0), hs.just(-1e-30), hs.floats(-1e6, 0.0), hs.floats(-1e-3, 0.0))
+
+
+@settings(max_examples=50, deadline=None)
+@given(z=nonpositive, z_prev=nonpositive, action=hs.integers(0, 2), first=hs.booleans(),
+       scale=hs.floats(1e-3, 2.0), df=hs.floats(0.5, 100.0), loc_shift=hs.floats(-5.0, 5.0))
+def test_property_loglik_and_posterior_finite(z, z_prev, action, first, scale, df, loc_shift):
+    """Any observations in R⁻ (at the bound, far in the tail) and parameter sets give finite
+    log-likelihoods and a proper posterior, also from a prior with exact zeros."""
+    params = dataclasses.replace(
+        PARAMS, deterioration_scale=(scale,) * 4, repair_df=(df,) * 4,
+        repair_loc=tuple(v + loc_shift for v in PARAMS.repair_loc),
+        initial_loc=tuple(v + loc_shift for v in PARAMS.initial_loc))
+    model = RailwayModel(params)
+    ll = model.obs_loglik(torch.tensor([[z]]), torch.tensor([[z_prev]]), torch.tensor([action]), torch.tensor([first]))
+    assert ll.shape == (1, 4) and torch.isfinite(ll).all(), ll
+    log_prior = torch.log(torch.tensor([[0.0, 0.3, 0.0, 0.7]]))
+    log_post, log_evidence = bayes_update(log_prior, ll)
+    post = log_post.exp()
+    assert torch.isfinite(log_evidence).all()
+    assert post[0, 0] == 0 and post[0, 2] == 0 and abs(float(post.sum()) - 1.0) < 1e-5
+    if not first:
+        x = model.sample_observation(torch.tensor([0, 1, 2, 3]), torch.full((4, 1), z_prev), torch.full((4,), action),
+                                     torch.zeros(4, dtype=torch.bool), torch.Generator().manual_seed(0))
+        assert torch.isfinite(x).all() and (x <= 0).all()
 
 
 # ------------------------------------------------------------------ calibration

@@ -23,6 +23,8 @@ step's input), so it is stateless and correct under batched envs, partial resets
 are far too big to travel in rollouts, so they are per-transform buffers. Consequences: a
 transform instance follows exactly one env batch (don't share it between envs), the ensemble is
 re-initialised only for the rows being reset, and a step without a preceding full reset is an error.
+Each has its own seeded ``torch.Generator``: when one filter per ``ParallelEnv`` worker is built,
+give each worker a different ``seed`` or their Monte Carlo noise streams coincide.
 """
 from __future__ import annotations
 
@@ -35,7 +37,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torch import Tensor
-from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from dbmm_rl.bayes import bayes_update, predict
@@ -174,9 +176,9 @@ class ExactBayesFilter(Transform):
         return next_tensordict
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        observation_spec[self.out_key] = Bounded(
-            low=0.0, high=1.0, shape=(*observation_spec.shape, self.n_states),
-            dtype=torch.float32, device=observation_spec.device)
+        # Unbounded like the env's exact_belief: exp(log-posterior) may exceed 1 by an ulp.
+        observation_spec[self.out_key] = Unbounded(
+            shape=(*observation_spec.shape, self.n_states), dtype=torch.float32, device=observation_spec.device)
         return observation_spec
 
 

@@ -173,20 +173,27 @@ def test_gradcheck_log_prob():
     torch.autograd.gradcheck(lambda *p: TruncatedNormal(*p).log_prob(value), (loc, scale, high), eps=1e-6, atol=1e-6)
 
 
-def test_rsample_gradient_is_the_quantile_derivative():
+@pytest.mark.parametrize("family", ["t", "normal"])
+def test_rsample_gradient_is_the_quantile_derivative(family):
     # At a fixed uniform draw u, d x / d θ must equal the derivative of the quantile x(u; θ).
+    names = ("df", "loc", "scale", "high") if family == "t" else ("loc", "scale", "high")
+    cls = TruncatedStudentT if family == "t" else TruncatedNormal
     params = dict(df=3.0, loc=0.5, scale=1.3, high=0.0)
-    for name in ("df", "loc", "scale", "high"):
-        tensors = {k: torch.tensor(v, dtype=torch.float64, requires_grad=(k == name)) for k, v in params.items()}
-        d = TruncatedStudentT(tensors["df"], tensors["loc"], tensors["scale"], tensors["high"])
+    u = torch.rand((5,), generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+
+    def make(values, grad_name=None):
+        return cls(*(torch.tensor(values[k], dtype=torch.float64, requires_grad=(k == grad_name)) for k in names))
+
+    for name in names:
+        d = make(params, name)
         x = d.rsample((5,), generator=torch.Generator().manual_seed(3))
-        grad = torch.autograd.grad(x.sum(), tensors[name])[0]
-        u = torch.rand((5,), generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+        assert torch.allclose(x, d.icdf(u))
+        leaf = {"df": getattr(d, "_extra", (None,))[0] if family == "t" else None,
+                "loc": d.loc, "scale": d.scale, "high": d.high}[name]
+        grad = torch.autograd.grad(x.sum(), leaf)[0]
         h = 1e-6
-        up = dict(params, **{name: params[name] + h})
-        dn = dict(params, **{name: params[name] - h})
-        fd = (TruncatedStudentT(*(torch.tensor(up[k], dtype=torch.float64) for k in ("df", "loc", "scale", "high"))).icdf(u)
-              - TruncatedStudentT(*(torch.tensor(dn[k], dtype=torch.float64) for k in ("df", "loc", "scale", "high"))).icdf(u)) / (2 * h)
+        fd = (make(dict(params, **{name: params[name] + h})).icdf(u)
+              - make(dict(params, **{name: params[name] - h})).icdf(u)) / (2 * h)
         assert float(grad) == pytest.approx(float(fd.sum()), rel=1e-4, abs=1e-6), name
 
 

@@ -26,6 +26,6 @@ hydra:
     dir: outputs/${env.name}/${now:%Y-%m-%d_%H-%M-%S}
   sweep:
     dir: multirun/${env.name}/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: seed=${seed}
+    subdir: ${hydra.job.override_dirname}
   job:
     chdir: false

@@ -123,6 +123,13 @@ def validate_config(cfg: DictConfig | Mapping) -> None:
     _number(cfg, "loop.updates", integer=True, low=0)
     _number(cfg, "loop.epochs", integer=True, low=0, nullable=True)
     _number(cfg, "loop.batch_size", integer=True, low=1)
+    if _number(cfg, "loop.slice_len", integer=True, low=1, nullable=True) is not None:
+        if _get(cfg, "env.dbmm").get("autoregressive_obs", False):
+            raise ValueError("config key 'loop.slice_len' must be null for an autoregressive observation model "
+                             f"(env {env!r}): the loss cannot start a window from o_(t-1)")
+        if _get(cfg, "loop.epochs") is not None:
+            raise ValueError("config key 'loop.slice_len' needs loop.epochs = null (slices are sampled, "
+                             "not enumerated per epoch)")
     trials = _get(cfg, "loop.trials")
     _number(cfg, "loop.simulator_trials", integer=True, low=2, high=trials)
     # Every update samples distinct trials; the buffer holds at least one loop's trials.

@@ -150,11 +150,10 @@ def _seed_transforms(tenv, seed: int) -> None:
             transform.set_seed(seed + i)
 
 
-def _collect(cfg: DictConfig, tenv, policy, dbmm, loop: int) -> TensorDictBase:
+def _collect(cfg: DictConfig, tenv, policy, dbmm, loop: int, horizon: int) -> TensorDictBase:
     """One loop's trials ``[loop.trials, T]`` with the current DBMM filtering online."""
     from dbmm_rl.data import make_collector
 
-    horizon = tenv.base_env.horizon
     n = int(cfg.loop.trials)
     env_seed = _derive_seed(cfg.seed, loop, "env")
     policy_seed = _derive_seed(cfg.seed, loop, "policy")
@@ -266,6 +265,20 @@ def _evaluate(cfg: DictConfig, rollout: TensorDictBase, sequences: TensorDictBas
 
 
 # ----------------------------------------------------------------------------- update
+def _slice_batch(buffer, dbmm, batch_size: int, slice_len: int) -> TensorDictBase:
+    """Windows ``[b, slice_len]`` with ``initial_prior`` = the belief the online filter stored at
+    their start; windows at a trial start use the model's own (trainable) b̃_0 instead."""
+    from tensordict import TensorDict
+
+    sliced = buffer.sample_slices(batch_size, slice_len)
+    seq = sliced.sequences
+    first = sliced.is_first.unsqueeze(-1)
+    initial = torch.where(first, dbmm.initial_prior((batch_size,)), sliced.initial_prior)
+    # Batch [b]: the loss reads [b, L] sequences and the [b, P] starting belief side by side.
+    return TensorDict({"observation": seq["observation"], "action": seq["action"], "mask": seq["mask"],
+                       "initial_prior": initial}, batch_size=[batch_size])
+
+
 def _update(cfg: DictConfig, loss_module, optimizer, scheduler, buffer, global_step: int, loop: int) -> tuple[int, float, int]:
     """Gradient steps of one loop; returns (global step, mean training loss, steps taken)."""
     batch_size = int(cfg.loop.batch_size)
@@ -273,6 +286,10 @@ def _update(cfg: DictConfig, loss_module, optimizer, scheduler, buffer, global_s
         per_epoch = math.ceil(len(buffer) / batch_size)
         n_steps = int(cfg.loop.epochs) * per_epoch
         batches = (mb for _ in range(int(cfg.loop.epochs)) for mb in buffer.epoch(batch_size))
+    elif cfg.loop.slice_len is not None:
+        n_steps = int(cfg.loop.updates)
+        batches = (_slice_batch(buffer, loss_module.dbmm, batch_size, int(cfg.loop.slice_len))
+                   for _ in range(n_steps))
     else:
         n_steps = int(cfg.loop.updates)
         batches = (buffer.sample(batch_size) for _ in range(n_steps))
@@ -379,7 +396,7 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
     if ckpt_path.exists() and not cfg.resume:
         raise ValueError(f"{str(ckpt_path)!r} exists: pass resume=true to continue that run, or choose a new "
                          "hydra.run.dir")
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     if cfg.threads is not None:
         torch.set_num_threads(int(cfg.threads))
     torch.manual_seed(_derive_seed(cfg.seed, 0, "torch"))  # network initialisation
@@ -437,7 +454,7 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
     for loop in loops:
         t0 = time.perf_counter()
         dbmm.eval()
-        rollout = _collect(cfg, tenv, policy, dbmm, loop)
+        rollout = _collect(cfg, tenv, policy, dbmm, loop, probe_env.horizon)
         t1 = time.perf_counter()
         from dbmm_rl.data import trajectories_to_sequences
 
@@ -473,6 +490,8 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
         _write_metrics(run_dir / METRICS, rows, columns)
     summary = {"final": rows[-1] if rows else None, "loops": len(rows),
                "wall_seconds_this_process": time.perf_counter() - start,
+               # CPU time: with threads=1 it is what the wall time would be on an idle machine.
+               "cpu_seconds_this_process": time.process_time() - cpu_start,
                "train_seconds_total": sum(r["train_seconds"] for r in rows),
                "config": container}
     tmp = run_dir / f".{SUMMARY}.tmp"

@@ -171,3 +171,11 @@ def test_bad_config_stops_before_work(tmp_path):
     with pytest.raises(ValueError, match="loop.trials"):
         run(_cfg("bridge", "loop.trials=0"), tmp_path)
     assert not any(tmp_path.iterdir())
+
+
+def test_slice_training_mode(tmp_path):
+    run(_cfg("bridge", "loop.slice_len=10", "loop.figures=false"), tmp_path)
+    header, rows = _read(tmp_path / "metrics.csv")
+    assert len(rows) == 2 and all(math.isfinite(float(v)) for v in rows[-1][:4])
+    with pytest.raises(ValueError, match="loop.slice_len"):
+        run(_cfg("railway", "loop.slice_len=10"), tmp_path / "railway")

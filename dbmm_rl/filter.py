@@ -202,10 +202,19 @@ class BeliefFilter(Transform):
         return x.reshape(-1, *x.shape[len(batch_shape):])
 
     @staticmethod
-    def _fill_missing(obs: Tensor, missing_rows: Tensor, batch_shape: torch.Size) -> Tensor:
-        # The model must not see NaN; the placeholder's result is discarded for those rows.
-        mask = missing_rows.reshape(*batch_shape, *([1] * (obs.ndim - len(batch_shape))))
-        return torch.where(mask, torch.zeros((), dtype=obs.dtype, device=obs.device), obs)
+    def _substitute(x: Tensor, bad: Tensor, batch_shape: torch.Size) -> Tensor:
+        """Replace the rows ``bad`` ``[*B]`` of ``x`` by a valid row (the first good one, else 0).
+
+        The model must never see NaN (missing data) or the placeholders of rows not being reset
+        or stepped; their results are discarded, so any in-domain value will do.
+        """
+        if not bad.any():
+            return x
+        flat, flat_bad = x.reshape(-1, *x.shape[len(batch_shape):]), bad.reshape(-1)
+        good = torch.nonzero(~flat_bad)
+        fill = flat[good[0, 0]] if good.numel() else torch.zeros_like(flat[0])
+        mask = flat_bad.reshape(-1, *([1] * (flat.ndim - 1)))
+        return torch.where(mask, fill, flat).reshape(x.shape)
 
     def _unflat(self, x: Tensor, batch_shape: torch.Size) -> Tensor:
         # contiguous: a model may return expanded views (e.g. b̃_0), which collectors then
@@ -220,8 +229,8 @@ class BeliefFilter(Transform):
             return tensordict_reset
         obs = tensordict_reset.get(self.keys.observation, None)
         missing_rows = self._check_observation(obs, batch_shape, rows)
-        if missing_rows.any():
-            obs = self._fill_missing(obs, missing_rows, batch_shape)
+        unused = missing_rows if rows is None else missing_rows | ~rows
+        obs = self._substitute(obs, unused, batch_shape)
         with torch.no_grad():
             prior, posterior = self.dbmm.initial_posterior(self._flat(obs, batch_shape))
         prior = self._unflat(prior, batch_shape)
@@ -264,12 +273,15 @@ class BeliefFilter(Transform):
         self._check_action(action, batch_shape, rows)
         obs = next_tensordict.get(self.keys.observation, None)
         missing_rows = self._check_observation(obs, batch_shape, rows)
-        if missing_rows.any():
-            obs = self._fill_missing(obs, missing_rows, batch_shape)
+        obs = self._substitute(obs, missing_rows if rows is None else missing_rows | ~rows, batch_shape)
+        if rows is not None:
+            action = self._substitute(action, ~rows, batch_shape)
         prev_obs = None
         if self.autoregressive:
             prev_obs = tensordict.get(self.keys.observation, None)
             self._check_observation(prev_obs, batch_shape, rows)
+            if rows is not None:
+                prev_obs = self._substitute(prev_obs, ~rows, batch_shape)
             prev_obs = self._flat(prev_obs, batch_shape)
         with torch.no_grad():
             prior, posterior = self.dbmm.step(

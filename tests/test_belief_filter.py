@@ -111,6 +111,26 @@ def test_partial_reset_only_resets_masked_rows():
         assert (td["posterior_belief"] - td["exact_belief"]).abs().max() < TOL
 
 
+def test_partial_reset_ignores_placeholders_of_rows_not_reset():
+    # A batched env may return anything for rows it does not reset; only reset rows are read.
+    env = bridge_env(n=3)
+    filt = BeliefFilter(exact_bridge_dbmm(env.model))
+    tenv = TransformedEnv(env, filt)
+    previous = tenv.reset()
+    previous.set("posterior_belief", torch.full((3, 5), 0.2))
+    rows = torch.tensor([False, True, False])
+    reset_td = previous.select("observation").clone()
+    reset_td["observation"] = torch.tensor([99, 1, -5])  # rows 0, 2: out-of-range placeholders
+    inputs = previous.select("posterior_belief").set("_reset", rows.unsqueeze(-1))
+    out = filt._reset(inputs, reset_td)
+    # Kept rows: the caller's beliefs. Reset row: b̃_0 = δ_0, and δ_0 stays after o_0 = 1.
+    assert torch.equal(out["posterior_belief"][~rows], torch.full((2, 5), 0.2))
+    assert torch.allclose(out["posterior_belief"][1], torch.tensor([1.0, 0, 0, 0, 0]), atol=TOL)
+    assert torch.allclose(out["prior_belief"][1], torch.tensor([1.0, 0, 0, 0, 0]), atol=TOL)
+    with pytest.raises(ValueError, match="'observation'.*outside"):
+        filt._reset(previous.select("posterior_belief").set("_reset", torch.ones(3, 1, dtype=torch.bool)), reset_td)
+
+
 def test_filter_holds_the_trainers_module_not_a_copy():
     env = bridge_env(n=3, horizon=20, seed=7)
     dbmm = exact_bridge_dbmm(env.model)

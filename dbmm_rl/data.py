@@ -60,8 +60,8 @@ def make_collector(
         policy: behaviour policy (a ``TensorDictModule`` writing ``action``). For ``"multi"``
             it is copied into every worker: a seeded generator inside it would repeat the same
             action stream in every worker, so prefer ``policy_factory``.
-        frames_per_batch: steps per batch over all envs (and workers); must be a multiple of
-            ``n_envs · horizon`` so that every batch holds whole trials.
+        frames_per_batch: steps per batch over all envs (and workers): ``n_envs · horizon``
+            (per worker) so that every batch row is one whole trial.
         total_frames: steps to collect in total (a multiple of ``frames_per_batch``).
         kind: ``"single"`` or ``"multi"``.
         num_workers: worker processes for ``"multi"``.
@@ -138,10 +138,10 @@ def _check_whole_trials(env: EnvBase, frames_per_batch: int, horizon: int | None
     n_envs = max(1, math.prod(env.batch_size))
     if horizon is None:
         horizon = getattr(env, "horizon", None)
-    if horizon is not None and frames_per_batch % (n_envs * horizon):
+    if horizon is not None and frames_per_batch != n_envs * horizon:
         raise ValueError(
-            f"frames_per_batch={frames_per_batch} (per process) must be a multiple of n_envs × "
-            f"horizon = {n_envs} × {horizon} so that every batch holds whole trials"
+            f"frames_per_batch={frames_per_batch} (per process) must equal n_envs × horizon = "
+            f"{n_envs} × {horizon} so that every batch row is one whole trial"
         )
 
 

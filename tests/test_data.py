@@ -69,9 +69,9 @@ def test_collector_yields_whole_trials_with_exact_beliefs():
 
 
 def test_collector_rejects_partial_trials():
-    with pytest.raises(ValueError, match="whole trials"):
-        make_collector(filtered_bridge_env(), bridge_policy(0), frames_per_batch=N_ENVS * HORIZON + N_ENVS,
-                       total_frames=2 * (N_ENVS * HORIZON + N_ENVS))
+    for frames in (N_ENVS * HORIZON + N_ENVS, 2 * N_ENVS * HORIZON):
+        with pytest.raises(ValueError, match="whole trial"):
+            make_collector(filtered_bridge_env(), bridge_policy(0), frames_per_batch=frames, total_frames=frames)
     with pytest.raises(ValueError, match="kind"):
         make_collector(filtered_bridge_env(), bridge_policy(0), 15, 15, kind="async")
     with pytest.raises(ValueError, match="multiple"):

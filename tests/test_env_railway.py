@@ -341,8 +341,9 @@ def test_exact_belief_accuracy_reproduces_calibration():
     state, belief = calib.simulate_model(RailwayModel(), trials=200, horizon=PARAMS.horizon, seed=2024)
     acc, se = _cluster_se(state, belief)
     assert (se < 0.03).all(), se
-    # The 500-trial figure has its own noise, about sqrt(200/500) of this run's.
-    tolerance = 4.0 * se * np.sqrt(1.0 + 200.0 / 500.0)
+    # The 500-trial figure has its own noise, about sqrt(200/500) of this run's; 3 standard
+    # errors of the difference (at 200 trials se ≈ [0.004, 0.007, 0.013, 0.016]).
+    tolerance = 3.0 * se * np.sqrt(1.0 + 200.0 / 500.0)
     assert (np.abs(acc - DOCUMENTED_MCA_500) <= tolerance).all(), (acc, se)
     assert (np.abs(acc - PAPER_MCA) <= 0.05 + 2.0 * se).all(), (acc, se)
     metrics = calib.belief_metrics(state, belief)

@@ -413,6 +413,11 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
     capacity = n_trials * (int(cfg.loop.evaluations) if cfg.loop.buffer == "all" else 1)
     from dbmm_rl.data import make_replay_buffer
 
+    if cfg.loop.storage == "memmap":
+        # The checkpoint holds the trials; stale memmap files of a killed run must not be reused.
+        import shutil
+
+        shutil.rmtree(run_dir / "buffer", ignore_errors=True)
     buffer = make_replay_buffer(capacity, storage=cfg.loop.storage, scratch_dir=run_dir / "buffer",
                                 buffer_mode="all" if cfg.loop.buffer == "all" else "latest",
                                 seed=_derive_seed(cfg.seed, 0, "sample"))

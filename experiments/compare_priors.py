@@ -1,0 +1,165 @@
+"""Which KL prior and which network structure? Short bridge training runs, measured.
+
+Data: 500 bridge trials × 100 steps under the authors' ε = 0.2 do-nothing mixture, sampled from
+the paper's matrices (training set, seed 0) and a held-out evaluation set of 500 trials (seed 1).
+Each variant trains with Adam on minibatches of whole sequences for a fixed wall-time budget, then
+reports on the evaluation set:
+
+- ``elbo``: enumerated ELBO per step with the *filtering* prior (comparable across variants; the
+  exact model's per-step log-likelihood ``loglik_exact`` is its upper bound), and ``elbo_train``,
+  the variant's own objective;
+- ``ce``: proper cross-entropy −log b(s_true) after aligning learned to true states (``ce_exact``
+  for the exact belief), ``paper_ce`` (the paper's metric), and ``acc_vs_exact``: how often the
+  DBMM's argmax state equals the exact belief's argmax.
+
+Usage::
+
+    python experiments/compare_priors.py --seconds 75 --variants filtering:mlp open_loop:mlp ...
+        [--lr 3e-3] [--batch 50] [--restarts 1] [--matrix-init sticky] [--json out.json]
+
+A variant is ``prior:architecture[:matrix_init]``; architectures as in ``build_dbmm``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict, dataclass
+
+import torch
+from tensordict import TensorDict
+
+
+@dataclass
+class RunConfig:
+    seconds: float = 75.0
+    lr: float = 3e-3
+    batch: int = 50
+    hidden: int = 100
+    n_trials: int = 500
+    horizon: int = 100
+    epsilon: float = 0.2
+    restarts: int = 1
+    anneal_steps: int = 0  # KL weight linearly 0 → 1 over this many steps (0: no annealing)
+    seed: int = 0
+
+
+def sample_bridge(n_trials: int, horizon: int, epsilon: float, seed: int) -> TensorDict:
+    """Trials from the true bridge model, with the exact Bayes belief and log-likelihood."""
+    from dbmm_rl.bayes import forward_loglik
+    from envs.bridge import BridgeModel
+
+    model = BridgeModel()
+    g = torch.Generator().manual_seed(seed)
+    state = model.sample_initial_state((n_trials,), g)
+    states, obs, act = [], [], []
+    for _ in range(horizon):
+        states.append(state)
+        obs.append(model.sample_observation(state, generator=g))
+        explore = torch.rand(n_trials, generator=g) < epsilon
+        a = torch.where(explore, torch.randint(0, 4, (n_trials,), generator=g), torch.zeros(n_trials, dtype=torch.int64))
+        act.append(a)
+        state = model.sample_transition(state, a, g)
+    td = TensorDict({"observation": torch.stack(obs, 1), "action": torch.stack(act, 1),
+                     "state": torch.stack(states, 1)}, batch_size=[n_trials, horizon])
+    td["loglik_exact"] = forward_loglik(model, td["observation"], td["action"])
+    exact = build_true(model).filter(td["observation"], td["action"])
+    td["exact_belief"] = exact["posterior_belief"].detach()
+    return td
+
+
+def build_true(model):
+    from dbmm_rl.dbmm import build_dbmm
+
+    dbmm = build_dbmm(belief="categorical", n_states=5, n_actions=4, observation="categorical",
+                      n_observations=3, architecture="bayes_kappa", hidden=8)
+    dbmm.load_discrete_model(model)
+    return dbmm
+
+
+@torch.no_grad()
+def evaluate(dbmm, data: TensorDict) -> dict:
+    from dbmm_rl import metrics as M
+    from dbmm_rl.loss import elbo_terms
+
+    filtered = dbmm.filter(data["observation"], data["action"])
+    exp_ll, kl = elbo_terms(filtered, "filtering")
+    belief = filtered["posterior_belief"]
+    state, exact = data["state"], data["exact_belief"]
+    perm = M.align_states(state.reshape(-1), belief.argmax(-1).reshape(-1), belief.shape[-1])
+    aligned = M.permute_belief(belief, perm)
+    return {
+        "elbo": (exp_ll - kl).mean().item(),
+        "loglik_exact": data["loglik_exact"].mean().item(),
+        "ce": M.proper_ce(aligned, state).item(),
+        "ce_exact": M.proper_ce(exact, state).item(),
+        "paper_ce": M.paper_ce(aligned, state).item(),
+        "paper_ce_exact": M.paper_ce(exact, state).item(),
+        "acc_vs_exact": (aligned.argmax(-1) == exact.argmax(-1)).float().mean().item(),
+        "kl_exact_dbmm": M.kl_categorical(exact, aligned).item(),
+    }
+
+
+def train_variant(variant: str, train: TensorDict, test: TensorDict, cfg: RunConfig) -> dict:
+    from dbmm_rl.dbmm import build_dbmm
+    from dbmm_rl.loss import DBMMLoss
+
+    parts = variant.split(":")
+    prior, arch = parts[0], parts[1]
+    matrix_init = parts[2] if len(parts) > 2 else "sticky"
+    best = None
+    for restart in range(cfg.restarts):
+        torch.manual_seed(cfg.seed + 1000 * restart)
+        dbmm = build_dbmm(belief="categorical", n_states=5, n_actions=4, observation="categorical",
+                          n_observations=3, architecture=arch, hidden=cfg.hidden, matrix_init=matrix_init)
+        loss_fn = DBMMLoss(dbmm, prior=prior)
+        optim = torch.optim.Adam(dbmm.parameters(), lr=cfg.lr)
+        g = torch.Generator().manual_seed(cfg.seed + restart)
+        start, steps, curve = time.perf_counter(), 0, []
+        while time.perf_counter() - start < cfg.seconds / cfg.restarts:
+            idx = torch.randint(0, train.shape[0], (cfg.batch,), generator=g)
+            if cfg.anneal_steps:
+                loss_fn.kl_weight = min(1.0, steps / cfg.anneal_steps)
+            out = loss_fn(train[idx])
+            optim.zero_grad(set_to_none=True)
+            (out["loss_nll"] + out["loss_kl"]).backward()
+            optim.step()
+            steps += 1
+            if steps % 200 == 0:
+                curve.append((steps, round(evaluate(dbmm, test)["elbo"], 4)))
+        with torch.no_grad():
+            elbo_train = DBMMLoss(dbmm, prior=prior)(test)["elbo"].item()
+        result = {"variant": variant, "restart": restart, "steps": steps,
+                  "ms_per_step": 1e3 * (time.perf_counter() - start) / max(steps, 1),
+                  "elbo_train": elbo_train, **evaluate(dbmm, test), "curve": curve}
+        if best is None or result["elbo"] > best["elbo"]:
+            best = result
+    return best
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--variants", nargs="+", default=[
+        "filtering:mlp", "open_loop:mlp", "filtering:gated", "open_loop:gated",
+        "filtering:bayes", "open_loop:bayes", "filtering:bayes_kappa", "open_loop:bayes_kappa"])
+    parser.add_argument("--json", default=None)
+    parser.add_argument("--threads", type=int, default=1)
+    for name, value in asdict(RunConfig()).items():
+        parser.add_argument(f"--{name.replace('_', '-')}", type=type(value), default=value)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    cfg = RunConfig(**{k: getattr(args, k) for k in asdict(RunConfig())})
+    train = sample_bridge(cfg.n_trials, cfg.horizon, cfg.epsilon, seed=cfg.seed)
+    test = sample_bridge(cfg.n_trials, cfg.horizon, cfg.epsilon, seed=cfg.seed + 1)
+    results = []
+    for variant in args.variants:
+        r = train_variant(variant, train, test, cfg)
+        results.append(r)
+        print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()}), flush=True)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"config": asdict(cfg), "results": results}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()

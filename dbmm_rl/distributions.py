@@ -75,7 +75,8 @@ def _t_log_cdf_np(z: np.ndarray, df: np.ndarray) -> np.ndarray:
         for n in range(_SERIES_TERMS):
             term = term * (a + 0.5 + n) / (a + 1.0 + n) * x
             total = total + term
-        log_1mx = 2.0 * log_abs[tail] - log_den[tail]
+        # log(1 - x) = -log1p(df / z^2): exact 0 (not inf - inf) at z = -inf.
+        log_1mx = -np.log1p(np.exp(log_df[tail] - 2.0 * log_abs[tail]))
         out[tail] = (_LOG_HALF + a * lx + 0.5 * log_1mx - np.log(a) - sps.betaln(a, 0.5)
                      + np.log(total))
     body = (z < 0) & ~tail
@@ -125,7 +126,9 @@ class _StudentTLogCDF(torch.autograd.Function):
         z_np = z.detach().cpu().numpy()
         df_np = df.detach().cpu().numpy()
         out = _t_log_cdf_np(z_np, df_np)
-        grad_z = np.exp(_t_log_pdf_np(z_np, df_np) - out)
+        with np.errstate(invalid="ignore"):
+            # Reversed hazard pdf/F; it tends to df/|z| -> 0 at z = -inf (where the ratio is nan).
+            grad_z = np.where(np.isneginf(z_np), 0.0, np.exp(_t_log_pdf_np(z_np, df_np) - out))
         if ctx.needs_input_grad[1]:
             step = _DF_REL_STEP * df_np
             grad_df = (_t_log_cdf_np(z_np, df_np + step) - _t_log_cdf_np(z_np, df_np - step)) / (2.0 * step)
@@ -260,6 +263,9 @@ class _UpperTruncated(Distribution):
         """Quantile of the truncated law for probabilities ``value`` in (0, 1), no gradient."""
         with torch.no_grad():
             u = torch.as_tensor(value, device=self.loc.device).double()
+            if not bool(((u >= 0) & (u <= 1)).all()):
+                raise ValueError(f"icdf: value must be probabilities in [0, 1], got range "
+                                 f"[{u.min().item()}, {u.max().item()}]")
             return self._quantile_std(u).mul(self.scale.double()).add(self.loc.double()).to(self._dtype)
 
     def _quantile_std(self, u: Tensor) -> Tensor:

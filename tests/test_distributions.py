@@ -127,6 +127,15 @@ def test_extremes_are_finite_with_finite_gradients():
         assert torch.isfinite(x).all() and (x <= high).all()
 
 
+def test_minus_infinity_has_zero_density_and_cdf():
+    for d in (TruncatedStudentT(torch.tensor(3.0), torch.tensor(0.0), torch.tensor(1.0), torch.tensor(0.0)),
+              TruncatedNormal(torch.tensor(0.0), torch.tensor(1.0), torch.tensor(0.0))):
+        assert d.log_prob(torch.tensor(-math.inf)).item() == -math.inf
+        assert d.cdf(torch.tensor(-math.inf)).item() == 0.0
+        with pytest.raises(ValueError, match="icdf"):
+            d.icdf(torch.tensor(1.5))
+
+
 def test_above_bound_raises_or_is_minus_inf():
     d = TruncatedStudentT(torch.tensor(3.0), torch.tensor(0.0), torch.tensor(1.0), torch.tensor(0.0))
     with pytest.raises(ValueError):

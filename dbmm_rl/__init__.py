@@ -25,6 +25,7 @@ _EXPORTS = {
     "build_dbmm": "dbmm_rl.dbmm",
     "DBMMLoss": "dbmm_rl.loss",
     "BeliefFilter": "dbmm_rl.filter",
+    "BeliefFilterKeys": "dbmm_rl.filter",
     # reference filters and behaviour policies
     "ExactBayesFilter": "dbmm_rl.reference_filters",
     "EnsembleKalmanFilter": "dbmm_rl.reference_filters",
@@ -35,6 +36,8 @@ _EXPORTS = {
     "make_collector": "dbmm_rl.data",
     "make_replay_buffer": "dbmm_rl.data",
     "trajectories_to_sequences": "dbmm_rl.data",
+    "TrialReplayBuffer": "dbmm_rl.data",
+    "SliceBatch": "dbmm_rl.data",
 }
 
 __all__ = sorted(_EXPORTS)

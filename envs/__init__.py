@@ -40,10 +40,8 @@ def __dir__():
 
 
 def _register_gym() -> None:
-    try:
-        from envs.gym import register_envs
-    except ImportError:  # pragma: no cover - only while the gym module is absent
-        return
+    from envs.gym import register_envs
+
     register_envs()
 
 

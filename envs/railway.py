@@ -138,7 +138,7 @@ class RailwayModel(DiscretePOMDP):
         self.repair_loc, self.repair_scale, self.repair_df = map(
             vec, (params.repair_loc, params.repair_scale, params.repair_df))
         self.repair_gain = vec(params.repair_gain)
-        # The t = 0 law does not depend on the past: its log-likelihood needs no normaliser per call.
+        # The t = 0 law does not depend on the past: one distribution object over the states [S].
         self._initial_law = TruncatedStudentT(self.initial_df, self.initial_loc, self.initial_scale,
                                               torch.zeros_like(self.initial_loc), validate_args=False)
 
@@ -177,8 +177,14 @@ class RailwayModel(DiscretePOMDP):
             raise ValueError("keys 'prev_observation' and 'prev_action' are required where is_first is False")
         self._check_observation("prev_observation", prev_observation)
         self._check_action(prev_action)
-        z_prev = prev_observation[..., 0].double().expand(batch_shape)
-        return z_prev, prev_action.expand(batch_shape), is_first
+        try:
+            z_prev = prev_observation[..., 0].double().expand(batch_shape)
+            prev_action = prev_action.expand(batch_shape)
+        except RuntimeError:
+            raise ValueError(f"keys 'prev_observation' {tuple(prev_observation.shape)} and 'prev_action' "
+                             f"{tuple(prev_action.shape)} must broadcast to the batch shape {tuple(batch_shape)} "
+                             f"(+ [1] for the observation)") from None
+        return z_prev, prev_action, is_first
 
     # ------------------------------------------------------------------ likelihood
     def obs_loglik(self, observation: Tensor, prev_observation: Tensor | None = None,

@@ -275,6 +275,9 @@ def test_bad_observation_and_params_raise():
         model.obs_loglik(torch.tensor([[-0.5]]), None, torch.tensor([0]), torch.tensor([False]))
     with pytest.raises(ValueError, match="prev_action"):
         model.obs_loglik(torch.tensor([[-0.5]]), torch.tensor([[-0.4]]), torch.tensor([5]), torch.tensor([False]))
+    with pytest.raises(ValueError, match="prev_observation"):
+        model.obs_loglik(torch.tensor([[-0.5], [-0.1]]), torch.tensor([[-0.4], [-0.3], [-0.2]]),
+                         torch.tensor([0, 0, 0]), torch.tensor([False, False]))
     with pytest.raises(ValueError, match="deterioration_scale"):
         RailwayParams(deterioration_scale=(0.1, 0.1, -0.1, 0.1))
     with pytest.raises(ValueError, match="repair_loc"):

@@ -509,7 +509,12 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
     return rows
 
 
-@hydra.main(config_path="../conf", config_name="config", version_base=None)
+# "../conf" resolved against this file rather than left relative: Hydra resolves a relative
+# path against the *calling* module, which for the `dbmm-train` console script is not a file path.
+CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+
+
+@hydra.main(config_path=CONF_DIR, config_name="config", version_base=None)
 def main(cfg: DictConfig) -> None:
     """Hydra entry point (``dbmm-train``, ``python -m dbmm_rl.train``)."""
     from hydra.core.hydra_config import HydraConfig

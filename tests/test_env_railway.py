@@ -309,7 +309,8 @@ def test_property_loglik_and_posterior_finite(z, z_prev, action, first, scale, d
     log_post, log_evidence = bayes_update(log_prior, ll)
     post = log_post.exp()
     assert torch.isfinite(log_evidence).all()
-    assert post[0, 0] == 0 and post[0, 2] == 0 and abs(float(post.sum()) - 1.0) < 1e-5
+    # float32 log-likelihoods of a few hundred nats carry ~3e-5 absolute rounding.
+    assert post[0, 0] == 0 and post[0, 2] == 0 and abs(float(post.sum()) - 1.0) < 1e-4
     if not first:
         x = model.sample_observation(torch.tensor([0, 1, 2, 3]), torch.full((4, 1), z_prev), torch.full((4,), action),
                                      torch.zeros(4, dtype=torch.bool), torch.Generator().manual_seed(0))

@@ -208,6 +208,18 @@ def test_exact_filter_on_bridge_matches_env_and_brute_force():
         np.testing.assert_allclose(td["bayes_belief"][b, :6].numpy(), expected, atol=2e-5)
 
 
+def test_exact_filter_on_railway_matches_env():
+    from envs.railway import RailwayMaintenanceEnv
+
+    # Railway's observation law is autoregressive with its own t = 0 law: this checks that the
+    # transform feeds obs_loglik the previous observation, previous action and is_first.
+    base = RailwayMaintenanceEnv(batch_size=(8,), seed=17)
+    env = TransformedEnv(base, ExactBayesFilter(base.model))
+    td = env.rollout(50, _random_policy(env.action_spec, seed=18), break_when_any_done=False)
+    torch.testing.assert_close(td["bayes_belief"], td["exact_belief"], atol=1e-5, rtol=0)
+    torch.testing.assert_close(td["next", "bayes_belief"], td["next", "exact_belief"], atol=1e-5, rtol=0)
+
+
 def test_filters_across_auto_resets_in_rollout():
     from envs.bridge import BridgeParams
     from envs.continuous import ContinuousParams

@@ -1,4 +1,8 @@
 # @package _global_
+defaults:
+  # Gaussian beliefs: plain MLPs (CLI `model=...` still wins).
+  - override /model: mlp
+
 # Benchmark 2 (paper 4.2, REFERENCE.md, the code's equations): S = A = O = R, a ∈ [0, 1], T=100.
 env:
   name: continuous

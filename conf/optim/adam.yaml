@@ -1,8 +1,9 @@
 # Adam as the authors ran it: betas (0.9, 0.999), element-wise gradient clipping.
-# MEASURED-DEFAULTS (DBMM engineer): the paper's lr 1e-4 with 1000 epochs per update does not fit
-# the 10-minute budget; REFERENCE.md's pilots used 3e-3..1e-2. Set lr from the measurements.
+# lr: the paper's 1e-4 with 1000 epochs per update does not fit the 10-minute budget; 1e-2 at
+# batch 250 (REFERENCE.md pilot; measured in the bridge default run, see conf/config.yaml).
+# MEASURED-DEFAULTS (DBMM engineer): revise from your measurements.
 name: adam
-lr: 3.0e-3
+lr: 1.0e-2
 betas: [0.9, 0.999]
 weight_decay: 0.0
 clip_value: 10.0      # element-wise gradient clipping (Pyro ClippedAdam style); null = off

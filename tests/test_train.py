@@ -74,16 +74,20 @@ def _check_outputs(cfg, run_dir):
             else:
                 assert math.isfinite(value), (name, value)
     col = {name: [float(r[i]) for r in rows] for i, name in enumerate(header)}
-    trials, updates = cfg.loop.trials, cfg.loop.updates
+    trials = cfg.loop.trials
     assert col["loop"] == list(range(cfg.loop.evaluations))
-    assert col["update_steps"] == [updates] * len(rows)
+    if cfg.loop.epochs is None:
+        steps = [cfg.loop.updates] * len(rows)
+    else:  # each epoch visits every stored trial once
+        steps = [cfg.loop.epochs * math.ceil(n / cfg.loop.batch_size) for n in col["buffer_trials"]]
+    assert col["update_steps"] == steps
     if cfg.loop.buffer == "all":
         assert col["buffer_trials"] == [trials * (i + 1) for i in range(len(rows))]
     else:
         assert col["buffer_trials"] == [trials] * len(rows)
     # lr decays per step; KL weight annealed to 1 over the first update
     for i, lr in enumerate(col["lr"]):
-        assert lr == pytest.approx(cfg.optim.lr * cfg.optim.lr_decay ** (updates * (i + 1)), rel=1e-9)
+        assert lr == pytest.approx(cfg.optim.lr * cfg.optim.lr_decay ** sum(steps[: i + 1]), rel=1e-9)
     assert col["kl_weight"][-1] == 1.0
     if cfg.env.name in ("bridge", "railway"):
         # softmax of probabilities over S states: between one-hot right and one-hot wrong

@@ -21,10 +21,15 @@ env:
     observation: gaussian
     autoregressive_obs: false
 
-# The authors' continuous regime: newest loop's trials only, lr decay 0.999 per step.
+# The authors' continuous regime: newest loop's trials only, 10 epochs per update at batch 50
+# (100 steps per loop), lr decay 0.999 per step.
 loop:
   buffer: newest
+  epochs: 10
+  batch_size: 50
 optim:
+  # MEASURED-DEFAULTS (DBMM engineer): 1e-3 untested beyond a 2-loop smoke run; the paper: 1e-4.
+  lr: 1.0e-3
   lr_decay: 0.999
 # Gaussian beliefs: the reparameterised Monte Carlo ELBO (nothing to enumerate).
 loss:

@@ -93,6 +93,7 @@ class BenchConfig:
         grad_batch, grad_length, grad_hidden: the ``grad_step_ms`` problem (issue 5).
         trials, filter_batch: trials of ``collect_s``/``epoch_s``; env batch of the filter ratio.
         filter_steps: transform steps per timed run of the filter ratio.
+        env_steps: rollout length of ``env_steps_per_s``.
         scaling_T, scaling_batch, scaling_hidden: grid of ``scaling`` (one axis varied at a time).
         scaling_repeats: repeats per scaling point.
         ttq_timeout: wall-clock cap of the time-to-quality run (s).
@@ -108,6 +109,7 @@ class BenchConfig:
     trials: int = 500
     filter_batch: int = 4096
     filter_steps: int = 50
+    env_steps: int = 100
     scaling_T: tuple[int, ...] = (50, 100, 200, 400)
     scaling_batch: tuple[int, ...] = (50, 100, 250, 500, 1000)
     scaling_hidden: tuple[int, ...] = (100, 200, 400)
@@ -117,7 +119,7 @@ class BenchConfig:
 
     def __post_init__(self):
         for name in ("repeats", "grad_batch", "grad_length", "grad_hidden", "trials", "filter_batch",
-                     "filter_steps", "scaling_repeats"):
+                     "filter_steps", "env_steps", "scaling_repeats"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"BenchConfig.{name} = {value!r}: expected a positive int")
@@ -147,12 +149,18 @@ def machine_info() -> dict[str, Any]:
             "loadavg": [round(x, 2) for x in os.getloadavg()]}
 
 
-def trainer_config(overrides: tuple[str, ...] | list[str] = ()):
-    """The trainer's composed default config (``conf/``, bridge) with ``overrides``."""
+def trainer_config(overrides: tuple[str, ...] | list[str] = (), trials: int | None = None):
+    """The trainer's composed default config (``conf/``, bridge) with ``overrides`` (and
+    ``loop.trials = trials`` if given), validated like the trainer does."""
     from hydra import compose, initialize_config_dir
 
+    from dbmm_rl.config import validate_config
+
+    extra = [] if trials is None else [f"loop.trials={trials}"]
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base=None):
-        return compose("config", overrides=["loop.progress=false", "loop.figures=false", *overrides])
+        cfg = compose("config", overrides=["loop.progress=false", "loop.figures=false", *extra, *overrides])
+    validate_config(cfg)
+    return cfg
 
 
 def timed(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> dict[str, float]:
@@ -220,7 +228,7 @@ def bench_scaling(cfg, bench: BenchConfig) -> dict[str, dict[int, float]]:
 class _Trainer:
     """The trainer's objects for the default config: DBMM, filtered env, policy, loss, optimiser."""
 
-    def __init__(self, cfg, n_trials: int):
+    def __init__(self, cfg):
         from omegaconf import OmegaConf
 
         from dbmm_rl import config as C
@@ -231,6 +239,7 @@ class _Trainer:
         probe = C.build_env(cfg, batch_size=1, seed=0)
         self.horizon = probe.horizon
         self.dbmm = C.build_dbmm(cfg, probe)
+        n_trials = int(cfg.loop.trials)
         container = OmegaConf.to_container(cfg, resolve=True)
         self.tenv = T._make_filtered_env(container, None, n_trials, dbmm=self.dbmm) \
             if cfg.collector.name == "single" else None
@@ -249,14 +258,14 @@ class _Trainer:
 
 def bench_collect(cfg, bench: BenchConfig, trainer: _Trainer | None = None) -> tuple[dict[str, Any], Any]:
     """``collect_s``: one loop's ``trials`` trials through the trainer's collection; returns the rollout too."""
-    trainer = trainer or _Trainer(cfg, bench.trials)
+    trainer = trainer or _Trainer(cfg)
     loops = iter(range(10**6))
     rollouts = []
     stats = timed(lambda: rollouts.append(trainer.collect(next(loops))), bench.repeats, bench.warmup)
     rollout = rollouts[-1]
     keys = sorted(str(k) for k in rollout["next"].keys())
     return {"collect_s": stats["median_s"], "collect_s_cpu": stats["cpu_median_s"], "collect_min_s": stats["min_s"],
-            "trials": bench.trials, "steps": trainer.horizon, "repeats": bench.repeats,
+            "trials": int(cfg.loop.trials), "steps": trainer.horizon, "repeats": bench.repeats,
             "collector": cfg.collector.name, "next_keys": keys}, rollout
 
 
@@ -267,7 +276,7 @@ def bench_epoch(cfg, bench: BenchConfig, rollout, trainer: _Trainer | None = Non
     from dbmm_rl import train as T
     from dbmm_rl.data import make_replay_buffer, trajectories_to_sequences
 
-    trainer = trainer or _Trainer(cfg, bench.trials)
+    trainer = trainer or _Trainer(cfg)
     sequences = trajectories_to_sequences(rollout)
     buffer = make_replay_buffer(sequences.batch_size[0], seed=0)
     buffer.new_loop()
@@ -288,7 +297,8 @@ def bench_env_throughput(bench: BenchConfig) -> dict[str, Any]:
     import bench_env
 
     with contextlib.redirect_stdout(io.StringIO()):
-        out = bench_env.main(bench_env.BenchConfig(batch=bench.filter_batch, repeats=max(bench.repeats, 3)))
+        out = bench_env.main(bench_env.BenchConfig(batch=bench.filter_batch, steps=bench.env_steps,
+                                                    repeats=max(bench.repeats, 3)))
     return {"env_steps_per_s": out["rollout_steps_per_s_median"], "env_steps_per_s_best": out["rollout_steps_per_s"],
             "env_steps_per_cpu_s": out["rollout_steps_per_cpu_s"],
             "bare_step_steps_per_s": out["bare_step_steps_per_s"], "batch": out["batch"], "steps": out["steps"]}
@@ -449,7 +459,7 @@ def profile_all(cfg, bench: BenchConfig, out_dir: Path) -> dict[str, str]:
     from bench_grad_step import time_grad_step
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    trainer = _Trainer(cfg, bench.trials)
+    trainer = _Trainer(cfg)
     _, rollout = bench_collect(cfg, BenchConfig(repeats=1, warmup=0, trials=bench.trials), trainer)
     jobs = {
         "grad_step": lambda: time_grad_step(batch=bench.grad_batch, length=bench.grad_length, hidden=bench.grad_hidden,
@@ -496,7 +506,7 @@ def run(bench: BenchConfig, log: Callable[[str], None] = lambda s: print(s, file
     """Every benchmark of ``bench``; the JSON-ready result."""
     started = time.perf_counter()
     load_start = [round(x, 2) for x in os.getloadavg()]
-    cfg = trainer_config(bench.overrides)
+    cfg = trainer_config(bench.overrides, trials=bench.trials)
     _set_threads(cfg)
     result: dict[str, Any] = {"mode": "quick" if bench.quick else "full", "bench_config": asdict(bench),
                               "trainer_defaults": {"architecture": cfg.model.architecture, "hidden": cfg.model.hidden,
@@ -512,7 +522,7 @@ def run(bench: BenchConfig, log: Callable[[str], None] = lambda s: print(s, file
     result["grad_step_ms"] = details["grad_step"]["grad_step_ms"]
     result["compile_s"] = 0.0  # nothing in the training path is torch.compile'd
     log("collect ...")
-    trainer = _Trainer(cfg, bench.trials)
+    trainer = _Trainer(cfg)
     details["collect"], rollout = bench_collect(cfg, bench, trainer)
     result["collect_s"] = details["collect"]["collect_s"]
     log("epoch ...")
@@ -707,7 +717,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     else:
         result = run(bench)
         if args.profile:
-            result["profiles"] = profile_all(trainer_config(bench.overrides), bench, Path(args.profile))
+            result["profiles"] = profile_all(trainer_config(bench.overrides, trials=bench.trials), bench,
+                                             Path(args.profile))
     text = json.dumps(result, indent=1, default=str)
     if args.json and not args.from_json:
         Path(args.json).write_text(text + "\n")

@@ -58,7 +58,7 @@ FIGURES = "figures"
 TIMING_COLUMNS = ("collect_seconds", "eval_seconds", "train_seconds")
 # Config keys that may change on resume (they do not change what is computed).
 _RESUME_FREE_KEYS = ("resume", "loop.evaluations", "loop.progress", "loop.figures", "logger", "threads")
-_STREAMS = {"env": 1, "policy": 2, "reference": 3, "sample": 4, "torch": 5, "simulator": 6, "floor": 7}
+_STREAMS = {"env": 1, "policy": 2, "reference": 3, "sample": 4, "torch": 5, "simulator": 6, "floor": 7, "eval": 8}
 
 
 def _derive_seed(seed: int, loop: int, stream: str) -> int:
@@ -194,7 +194,7 @@ def _evaluate(cfg: DictConfig, rollout: TensorDictBase, sequences: TensorDictBas
     diagnostics: dict[str, Any] = {}
     kl_weight = loss_module.kl_weight
     loss_module.kl_weight = 1.0
-    torch.manual_seed(_derive_seed(cfg.seed, loop, "torch"))
+    torch.manual_seed(_derive_seed(cfg.seed, loop, "eval"))  # Monte-Carlo ELBO draws
     out = loss_module(sequences)
     loss_module.kl_weight = kl_weight
     row.update(elbo=out["elbo"].item(), nll=out["nll"].item(), kl=out["kl"].item())

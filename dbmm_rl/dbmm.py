@@ -75,6 +75,8 @@ class _FusedBayesFilter(torch.autograd.Function):
         # stacking per-step tensors afterwards costs a copy as large as the buffers.
         h_q = enc_q.new_empty(enc_q.shape)
         h_t = enc_t.new_empty(enc_t.shape)
+        # κ's log-likelihood enters each step as a per-step output bias of g_ψ: added once here.
+        bias_q = b2q.expand(length, batch, -1) if ll is None else ll + b2q
         log_priors, priors, log_posts, posts, preds = [], [], [], [], []
         for t in range(length):
             if t > 0:
@@ -86,9 +88,7 @@ class _FusedBayesFilter(torch.autograd.Function):
                 preds.append(pred)
             p = lp.exp()
             h = torch.addmm(enc_q[t], p, w1q, out=h_q[t]).relu_()
-            y = torch.addmm(b2q, h, w2q).add_(lp)
-            if ll is not None:
-                y.add_(ll[t])
+            y = torch.addmm(bias_q[t], h, w2q).add_(lp)
             lq = torch.log_softmax(y, -1)
             log_priors.append(lp)
             priors.append(p)
@@ -494,7 +494,7 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
                architecture: str = "gated", hidden: int = 100, depth: int = 1,
                obs_upper_bound: float | None = None, autoregressive_obs: bool = False,
                transition_architecture: str | None = None, inference_architecture: str | None = None,
-               matrix_init: str = "sticky", min_scale: float = 1e-3,
+               matrix_init: str = "sticky", obs_init: str = "random", min_scale: float = 1e-3,
                learn_initial_prior: bool = True) -> DBMM:
     """Build a :class:`DBMM`.
 
@@ -510,7 +510,10 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
             ``inference_architecture`` override the two halves.
         hidden, depth: hidden units and hidden layers of every network (default 1 × 100, ReLU).
         autoregressive_obs: κ reads (s, a_{t-1}, o_{t-1}, is_first), Q_ψ reads o_{t-1} (railway).
-        matrix_init: initial stochastic matrices of the Bayes-structured T_ω.
+        matrix_init: initial stochastic matrices of the Bayes-structured T_ω (``"sticky"``,
+            ``"uniform"``, ``"deteriorating"``).
+        obs_init: ``"random"`` or ``"ordinal"`` (categorical κ: state k emits mostly the k-th
+            observation level, see :meth:`ObservationModel.init_ordinal`).
     """
     presets = {"mlp": ("mlp", "mlp"), "gated": ("gated", "mlp"), "bayes": ("bayes", "bayes"),
                "bayes_kappa": ("bayes", "bayes_kappa")}
@@ -538,4 +541,8 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
                                                        autoregressive_obs),
                              n_observations=n_observations, obs_dim=obs_dim, n_actions=n_actions,
                              action_dim=action_dim)
+    if obs_init == "ordinal":
+        kappa.module.init_ordinal()
+    elif obs_init != "random":
+        raise ValueError(f"obs_init: expected 'random' or 'ordinal', got {obs_init!r}")
     return DBMM(family, transition, inference, kappa, learn_initial_prior=learn_initial_prior)

@@ -160,6 +160,20 @@ class ObservationModel(nn.Module):
         return _Squeeze(TruncatedStudentT(df[..., 0], loc[..., 0], scale[..., 0], self.high, validate_args=False))
 
     @torch.no_grad()
+    def init_ordinal(self, sharpness: float = 2.0) -> None:
+        """Initialise a categorical κ so that latent state k (of K) emits mostly the observation
+        class nearest to ``k (n_obs − 1) / (K − 1)``: states ordered like the observations.
+
+        A structural prior for deterioration problems (bridge: condition states and inspection
+        outcomes are both ordered), paired with ``matrix_init="deteriorating"``; it breaks the
+        label symmetry of a random start in the direction of the true model.
+        """
+        k, n_obs = self.state_input.width, self.n_params
+        centre = torch.arange(k, dtype=torch.float32) * (n_obs - 1) / max(k - 1, 1)
+        logits = -sharpness * (torch.arange(n_obs, dtype=torch.float32) - centre.unsqueeze(-1)) ** 2
+        self.set_table(torch.log_softmax(logits, -1))
+
+    @torch.no_grad()
     def set_table(self, obs_loglik_table: Tensor, floor: float = -60.0) -> None:
         """Make a non-autoregressive categorical κ equal ``obs_loglik_table`` ``[K, n_obs]``
         (``log p(o | s)``; ``-inf`` entries become ``floor``, i.e. probability e^-60).

@@ -44,7 +44,7 @@ def bridge_batch(batch: int, length: int, seed: int = 0) -> TensorDict:
                        "mask": torch.ones(batch, length, dtype=torch.bool)}, batch_size=[batch, length])
 
 
-def time_grad_step(*, batch=50, length=100, hidden=100, architecture="gated", estimator="enumerate",
+def time_grad_step(*, batch=50, length=100, hidden=100, architecture="bayes_kappa", estimator="enumerate",
                    prior="filtering", repeats=30, warmup=3) -> dict:
     torch.manual_seed(0)
     data = bridge_batch(batch, length)
@@ -64,21 +64,26 @@ def time_grad_step(*, batch=50, length=100, hidden=100, architecture="gated", es
     for _ in range(warmup):
         step()
     warm = time.perf_counter() - t0
-    times = []
+    times, cpu = [], []
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.thread_time()
         step()
         times.append((time.perf_counter() - t) * 1e3)
-    return {"grad_step_ms": statistics.median(times), "compile_s": warm, "batch": batch, "T": length,
+        cpu.append((time.thread_time() - c) * 1e3)
+    # cpu_ms (this thread's CPU time) is robust to other processes competing for the cores
+    return {"grad_step_ms": statistics.median(times), "grad_step_min_ms": min(times),
+            "cpu_ms": statistics.median(cpu), "compile_s": warm, "batch": batch, "T": length,
             "hidden": hidden, "architecture": architecture, "estimator": estimator, "prior": prior}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--architecture", default="gated")
+    parser.add_argument("--architecture", default="bayes_kappa")
     parser.add_argument("--estimator", default="enumerate")
     parser.add_argument("--prior", default="filtering")
-    parser.add_argument("--threads", type=int, default=None)
+    # One thread by default: every tensor in the time loop is tiny ([50, 100] at most), so a
+    # second thread only adds an OpenMP barrier per op (milliseconds when the cores are shared).
+    parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--scaling", action="store_true")
     parser.add_argument("--variants", action="store_true")
@@ -92,7 +97,7 @@ def main() -> None:
     if args.variants:
         result["variants"] = [
             {k: v for k, v in time_grad_step(architecture=a, estimator=e, prior=p, repeats=args.repeats).items()
-             if k in ("grad_step_ms", "architecture", "estimator", "prior")}
+             if k in ("grad_step_ms", "cpu_ms", "architecture", "estimator", "prior")}
             for a in ("mlp", "gated", "bayes", "bayes_kappa") for e in ("enumerate", "mc")
             for p in ("filtering", "open_loop")]
     if args.scaling:

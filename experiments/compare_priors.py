@@ -17,7 +17,7 @@ Usage::
     python experiments/compare_priors.py --seconds 75 --variants filtering:mlp open_loop:mlp ...
         [--lr 3e-3] [--batch 50] [--restarts 1] [--matrix-init sticky] [--json out.json]
 
-A variant is ``prior:architecture[:matrix_init]``; architectures as in ``build_dbmm``.
+A variant is ``prior:architecture[:matrix_init[:obs_init]]``; names as in ``build_dbmm``.
 """
 from __future__ import annotations
 
@@ -41,6 +41,7 @@ class RunConfig:
     epsilon: float = 0.2
     restarts: int = 1
     anneal_steps: int = 0  # KL weight linearly 0 → 1 over this many steps (0: no annealing)
+    lr_decay: float = 1.0  # multiplicative lr decay per step
     seed: int = 0
 
 
@@ -107,13 +108,16 @@ def train_variant(variant: str, train: TensorDict, test: TensorDict, cfg: RunCon
     parts = variant.split(":")
     prior, arch = parts[0], parts[1]
     matrix_init = parts[2] if len(parts) > 2 else "sticky"
+    obs_init = parts[3] if len(parts) > 3 else "random"
     best = None
     for restart in range(cfg.restarts):
         torch.manual_seed(cfg.seed + 1000 * restart)
         dbmm = build_dbmm(belief="categorical", n_states=5, n_actions=4, observation="categorical",
-                          n_observations=3, architecture=arch, hidden=cfg.hidden, matrix_init=matrix_init)
+                          n_observations=3, architecture=arch, hidden=cfg.hidden, matrix_init=matrix_init,
+                          obs_init=obs_init)
         loss_fn = DBMMLoss(dbmm, prior=prior)
         optim = torch.optim.Adam(dbmm.parameters(), lr=cfg.lr)
+        schedule = torch.optim.lr_scheduler.ExponentialLR(optim, cfg.lr_decay)
         g = torch.Generator().manual_seed(cfg.seed + restart)
         start, steps, curve = time.perf_counter(), 0, []
         while time.perf_counter() - start < cfg.seconds / cfg.restarts:
@@ -124,6 +128,7 @@ def train_variant(variant: str, train: TensorDict, test: TensorDict, cfg: RunCon
             optim.zero_grad(set_to_none=True)
             (out["loss_nll"] + out["loss_kl"]).backward()
             optim.step()
+            schedule.step()
             steps += 1
             if steps % 200 == 0:
                 curve.append((steps, round(evaluate(dbmm, test)["elbo"], 4)))

@@ -152,3 +152,20 @@ def test_bad_inputs_name_the_key():
         t(_probs(2, K), torch.tensor([0, A]))
     with pytest.raises(ValueError, match="posterior_belief"):
         t(torch.ones(2, K), torch.tensor([0, 1]))
+
+
+def test_structured_initialisations():
+    from dbmm_rl.dbmm import build_dbmm
+
+    model = build_dbmm(belief="categorical", n_states=K, n_actions=A, observation="categorical", n_observations=O,
+                       architecture="bayes_kappa", hidden=8, matrix_init="deteriorating", obs_init="ordinal")
+    table = model.observation.module.enumerated_loglik(torch.arange(O)).T.exp()  # [K, O]
+    torch.testing.assert_close(table.sum(-1), torch.ones(K))
+    # state k emits mostly the level nearest k·(O−1)/(K−1) = 0, .5, 1, 1.5, 2 (ties: the lower)
+    assert table.argmax(-1).tolist() == [0, 0, 1, 1, 2]
+    m = model.transition.module.matrices()
+    assert torch.allclose(torch.tril(m[0], -1), torch.zeros(K, K), atol=2e-3)  # only moves down the chain
+    assert m[0, -1, -1] > 0.99
+    with pytest.raises(ValueError, match="obs_init"):
+        build_dbmm(belief="categorical", n_states=K, n_actions=A, observation="categorical", n_observations=O,
+                   obs_init="clever")

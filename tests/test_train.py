@@ -136,7 +136,7 @@ def test_sigkill_then_resume_matches_uninterrupted(bridge_run, tmp_path):
         time.sleep(0.05)
     assert ckpt.exists(), proc.stderr.read().decode()[-2000:] if proc.poll() is not None else "timeout"
     # a random point after the first checkpoint: mid-collection, -update or -checkpoint write
-    time.sleep(random.uniform(0.0, 2.0))
+    time.sleep(random.uniform(0.0, 0.8))
     killed = proc.poll() is None
     if killed:
         os.kill(proc.pid, signal.SIGKILL)

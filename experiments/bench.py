@@ -57,7 +57,7 @@ if str(EXPERIMENTS) not in sys.path:  # the per-part scripts are plain modules, 
 
 __all__ = ["BenchConfig", "TARGETS", "machine_info", "trainer_config", "timed", "bench_grad_step",
            "bench_scaling", "bench_collect", "bench_epoch", "bench_env_throughput", "bench_filter_ratio",
-           "bench_time_to_quality", "quality_times", "evaluate_targets", "run", "plot_scaling",
+           "bench_time_to_quality", "bench_architectures", "quality_times", "evaluate_targets", "run", "plot_scaling",
            "write_markdown"]
 
 
@@ -360,6 +360,36 @@ def bench_filter_ratio(cfg, bench: BenchConfig) -> dict[str, Any]:
             "architecture": cfg.model.architecture}
 
 
+ARCHITECTURES = ("mlp", "gated", "bayes", "bayes_kappa")
+
+
+def bench_architectures(bench: BenchConfig) -> dict[str, dict[str, float]]:
+    """``grad_step_ms`` and ``filter_ratio`` of every DBMM architecture (the others as the trainer's)."""
+    out = {}
+    for arch in ARCHITECTURES:
+        cfg = trainer_config((*bench.overrides, f"model.architecture={arch}"), trials=bench.trials)
+        g, f = bench_grad_step(cfg, bench), bench_filter_ratio(cfg, bench)
+        out[arch] = {"grad_step_ms": g["grad_step_ms"], "grad_step_ms_cpu": g["grad_step_ms_cpu"],
+                     "filter_ratio": f["filter_ratio"], "belief_filter_step_ms": f["belief_filter_step_ms"],
+                     "exact_filter_step_ms": f["exact_filter_step_ms"]}
+    return out
+
+
+def bench_threads(cfg, bench: BenchConfig, counts: tuple[int, ...] = (1, 2)) -> dict[int, float]:
+    """``grad_step_ms`` with each torch intra-op thread count (the trainer's setting restored after)."""
+    import torch
+
+    before = torch.get_num_threads()
+    out = {}
+    try:
+        for n in counts:
+            torch.set_num_threads(n)
+            out[n] = bench_grad_step(cfg, bench)["grad_step_ms"]
+    finally:
+        torch.set_num_threads(before)
+    return out
+
+
 def quality_times(rows: list[dict[str, float]], paper_tol: float = 0.01, ce_tol: float = 0.02) -> dict[str, Any]:
     """Seconds of trainer work until the bridge quality criteria first hold, from ``metrics.csv`` rows.
 
@@ -541,6 +571,11 @@ def run(bench: BenchConfig, log: Callable[[str], None] = lambda s: print(s, file
 
         details["exact_filter_reference"] = bench_filters.bench_exact(
             bench_filters.BenchConfig(bridge_batch=bench.filter_batch, repeats=3))
+    if not bench.quick:
+        log("grad step and filter ratio of every architecture ...")
+        details["architectures"] = bench_architectures(bench)
+        log("threads ...")
+        details["threads"] = bench_threads(cfg, bench)
     log("scaling ...")
     result["scaling"] = bench_scaling(cfg, bench)
     if bench.quick:
@@ -670,6 +705,17 @@ def write_markdown(result: dict[str, Any], path: Path, plot_path: Path | None, j
         lines.append(f"- `experiments/bench_filters.py` (best of 3): ExactBayesFilter step {r['exact_step_ms']} ms, "
                      f"bridge + ExactBayesFilter rollout {r['exact_rollout_steps_per_s']:.3g} steps/s, bare env "
                      f"{r['bridge_env_rollout_steps_per_s']:.3g} steps/s.")
+    if "architectures" in det:
+        lines += ["", "Other DBMM architectures (`model.architecture=...`, everything else the trainer's default):", "",
+                  "| architecture | grad step (ms) | CPU-time figure | BeliefFilter / exact step at batch "
+                  f"{f['batch']} |", "|---|---|---|---|"]
+        for arch, a in det["architectures"].items():
+            mark = " (default)" if arch == d["architecture"] else ""
+            lines.append(f"| `{arch}`{mark} | {a['grad_step_ms']:.1f} | {a['grad_step_ms_cpu']:.1f} | "
+                         f"{a['filter_ratio']:.2f} ({a['belief_filter_step_ms']:.2f} / {a['exact_filter_step_ms']:.2f} ms) |")
+    if "threads" in det:
+        lines += ["", "Gradient step against torch threads: " + ", ".join(
+            f"{n} thread(s) {float(v):.1f} ms" for n, v in det["threads"].items()) + "."]
     lines += ["", "## Scaling of the gradient step", "",
               f"![grad step scaling]({os.path.relpath(plot_path, path.parent) if plot_path else ''})", "",
               "| axis | size → grad step (ms) |", "|---|---|"]

@@ -127,3 +127,21 @@ def test_time_to_quality_subprocess_tiny():
     assert out["loops_run"] >= 1 and len(out["per_loop"]) == out["loops_run"]
     if out["stopped"] == "finished":
         assert out["loops_run"] == 2
+
+
+def test_full_mode_extras_in_markdown(tiny_result, tmp_path):
+    tiny = bench.BenchConfig(repeats=1, warmup=0, grad_batch=4, grad_length=5, grad_hidden=8, trials=4,
+                             filter_batch=8, filter_steps=2, overrides=TINY_OVERRIDES)
+    result = json.loads(json.dumps(tiny_result))
+    archs = bench.bench_architectures(tiny)
+    assert set(archs) == set(bench.ARCHITECTURES)
+    for a in archs.values():
+        assert a["filter_ratio"] == pytest.approx(a["belief_filter_step_ms"] / a["exact_filter_step_ms"])
+    result["details"]["architectures"] = archs
+    result["details"]["threads"] = bench.bench_threads(bench.trainer_config(TINY_OVERRIDES, trials=4), tiny)
+    md = tmp_path / "B.md"
+    bench.write_markdown(result, md, None, None)
+    text = md.read_text()
+    for arch in bench.ARCHITECTURES:
+        assert f"| `{arch}`" in text
+    assert "2 thread(s)" in text

@@ -194,12 +194,13 @@ class EnsembleKalmanFilterConfig:
         members: ensemble size (the paper's baseline: 1000).
         seed: seed of the filter's own ``torch.Generator`` (independent of the env's).
         max_chunk_elements: env rows are processed in chunks of at most this many ensemble
-            members in total, bounding memory at large batches.
+            members in total (at least one row): bounds memory, and 2^16 keeps the chain of
+            elementwise temporaries in cache (measured 1.3x faster than 2^21 at 500 × 1000).
     """
 
     members: int = 1000
     seed: int = 0
-    max_chunk_elements: int = 2 ** 21
+    max_chunk_elements: int = 2 ** 16
 
     def __post_init__(self):
         if not isinstance(self.members, int) or self.members < 2:
@@ -221,14 +222,16 @@ class ParticleFilterConfig:
         ess_threshold: in (0, 1], used with ``resample="ess"``.
         seed: seed of the filter's own ``torch.Generator``.
         max_chunk_elements: env rows are processed in chunks of at most this many particles in
-            total, bounding memory (500 envs × 10⁵ particles would otherwise need GBs of temporaries).
+            total (at least one row), bounding memory (500 envs × 10⁵ particles would otherwise
+            need GBs of temporaries); 2^16 keeps temporaries in cache (measured 1.5x faster than
+            2^21 at 500 × 10⁴).
     """
 
     particles: int = 100_000
     resample: Literal["always", "ess"] = "ess"
     ess_threshold: float = 0.5
     seed: int = 0
-    max_chunk_elements: int = 2 ** 21
+    max_chunk_elements: int = 2 ** 16
 
     def __post_init__(self):
         if not isinstance(self.particles, int) or self.particles < 2:

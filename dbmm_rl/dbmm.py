@@ -22,6 +22,15 @@ step (one batched call), the actions' and observations' first-layer contribution
 quantities (softmax of the Bayes matrices). The loop itself runs on raw tensors; the TensorDict
 is built once at the end.
 
+Speed: for the Bayes-structured networks (``architecture="bayes"``/``"bayes_kappa"``, depth 1)
+``filter`` runs through :class:`_FusedBayesFilter`, the same recursion with a hand-written
+backward through time (``DBMM.fused = False`` switches back to the generic loop; the tests check
+both agree). Every tensor in the loop is tiny, so run training with ``torch.set_num_threads(1)``:
+with 2 threads each op pays an OpenMP barrier, which costs milliseconds per op when the cores are
+shared (measured: a 4 × 10 filter call took 300 ms with 2 threads on a loaded machine, 2 ms with 1).
+Measured grad step (bridge, batch 50 × T 100 × hidden 100, enumerated ELBO, Adam, 1 thread;
+``experiments/bench_grad_step.py``): see the report / BENCHMARKS.md.
+
 Public API::
 
     model = build_dbmm(belief="categorical", n_states=5, n_actions=4, action_dim=None,
@@ -97,13 +106,13 @@ class _FusedBayesFilter(torch.autograd.Function):
         log_prior, log_post = torch.stack(log_priors), torch.stack(log_posts)
         prior, post = torch.stack(priors), torch.stack(posts)
         pred = torch.stack(preds) if length > 1 else log_prior.new_zeros((0,))
-        ctx.save_for_backward(m_stacked, index, w1t, w2t, w1q, w2q, prior, post, h_q, h_t, pred)
+        ctx.save_for_backward(m_stacked, index, w1t, w2t, w1q, w2q, prior, post, h_q, h_t, pred, log_prior, log_post)
         ctx.has_ll = ll is not None
         return log_prior, log_post
 
     @staticmethod
     def backward(ctx, g_prior, g_post):
-        m_stacked, index, w1t, w2t, w1q, w2q, prior, post, h_q, h_t, pred = ctx.saved_tensors
+        m_stacked, index, w1t, w2t, w1q, w2q, prior, post, h_q, h_t, pred, log_prior, log_post = ctx.saved_tensors
         length, batch, k = prior.shape
         hidden_q, hidden_t = w1q.shape[1], w1t.shape[1]
         if g_prior is None:
@@ -113,6 +122,7 @@ class _FusedBayesFilter(torch.autograd.Function):
         w2q_t, w1q_t = w2q.t().contiguous(), w1q.t().contiguous()
         w2t_t, w1t_t, m_t = w2t.t().contiguous(), w1t.t().contiguous(), m_stacked.t().contiguous()
         threshold_backward = torch.ops.aten.threshold_backward.grad_input
+        lsm_backward = torch._log_softmax_backward_data  # g − softmax · Σ g, one kernel
         ghq = torch.empty_like(h_q)
         ght = torch.empty_like(h_t)
         gbm = prior.new_zeros(max(length - 1, 0), batch, m_stacked.shape[1])
@@ -121,14 +131,14 @@ class _FusedBayesFilter(torch.autograd.Function):
         g_lp0 = None
         for t in range(length - 1, -1, -1):
             gq = g_post[t] if carry is None else g_post[t] + carry
-            gy = torch.addcmul(gq, post[t], gq.sum(-1, keepdim=True), value=-1.0)
+            gy = lsm_backward(gq, log_post[t], -1, gq.dtype)
             g_hq = threshold_backward(gy @ w2q_t, h_q[t], 0, grad_input=ghq[t])
             glp = torch.addcmul(g_prior[t] + gy, g_hq @ w1q_t, prior[t])
             gys.append(gy)
             if t == 0:
                 g_lp0 = glp
                 break
-            gz = torch.addcmul(glp, prior[t], glp.sum(-1, keepdim=True), value=-1.0)
+            gz = lsm_backward(glp, log_prior[t], -1, glp.dtype)
             g_ht = threshold_backward(gz @ w2t_t, h_t[t - 1], 0, grad_input=ght[t - 1])
             g_bm = gbm[t - 1].scatter_(1, index[t - 1], gz / pred[t - 1])
             gb = torch.addmm(g_ht @ w1t_t, g_bm, m_t)
@@ -494,8 +504,8 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
                architecture: str = "gated", hidden: int = 100, depth: int = 1,
                obs_upper_bound: float | None = None, autoregressive_obs: bool = False,
                transition_architecture: str | None = None, inference_architecture: str | None = None,
-               matrix_init: str = "sticky", obs_init: str = "random", min_scale: float = 1e-3,
-               learn_initial_prior: bool = True) -> DBMM:
+               matrix_init: str = "sticky", obs_init: str = "random", residual: bool = True,
+               min_scale: float = 1e-3, learn_initial_prior: bool = True) -> DBMM:
     """Build a :class:`DBMM`.
 
     Args:
@@ -514,6 +524,9 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
             ``"uniform"``, ``"deteriorating"``).
         obs_init: ``"random"`` or ``"ordinal"`` (categorical κ: state k emits mostly the k-th
             observation level, see :meth:`ObservationModel.init_ordinal`).
+        residual: Bayes-structured networks only: False freezes the residual r of T_ω and the
+            correction g_ψ of Q_ψ at zero, leaving the pure structured model (stochastic matrices,
+            exact Bayes update for κ); it cannot overfit through the residual MLPs.
     """
     presets = {"mlp": ("mlp", "mlp"), "gated": ("gated", "mlp"), "bayes": ("bayes", "bayes"),
                "bayes_kappa": ("bayes", "bayes_kappa")}
@@ -541,6 +554,15 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
                                                        autoregressive_obs),
                              n_observations=n_observations, obs_dim=obs_dim, n_actions=n_actions,
                              action_dim=action_dim)
+    if not residual:
+        if t_arch != "bayes" or q_arch not in ("bayes", "bayes_kappa"):
+            raise ValueError("residual: residual=False needs the Bayes-structured architecture")
+        for net in (transition.module.residual, inference.module.trunk):
+            for p in net.parameters():
+                p.requires_grad_(False)
+            net.w_out.zero_()
+            net.b_out.zero_()
+        inference.module.w_obs.requires_grad_(False)
     if obs_init == "ordinal":
         kappa.module.init_ordinal()
     elif obs_init != "random":

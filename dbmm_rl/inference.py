@@ -11,6 +11,11 @@ Parameterisations, wrapped by :func:`make_inference` into a ``TensorDictModule``
   correction. It reads the enumerated ``obs_loglik`` ``[..., K]`` (the DBMM computes it anyway);
   the Bayes step itself is :func:`dbmm_rl.bayes.bayes_update`.
 
+Measured on the bridge (``experiments/compare_priors.py``, filtering prior, 90 s each): ``bayes_kappa``
+reaches ELBO −0.424 per step where ``bayes`` (which must first learn log κ inside g_ψ) is at −0.474
+and the paper's ``mlp`` at −0.481 (exact model: −0.410); ``bayes_kappa`` is the recommended
+choice for categorical beliefs.
+
 Like the transition networks, each network splits into ``encode`` (observation-dependent,
 time-independent: once per sequence), ``prepare`` (weights only) and ``step`` (the per-step part).
 ``is_first`` (bool ``[...]``) tells autoregressive models that ``o_{t-1}`` does not exist.

@@ -24,8 +24,30 @@ KL prior (``prior``):
 - ``"open_loop"``: the paper's chain ``b̃_ω,t = T_ω(b̃_ω,t-1, a_{t-1})`` propagated without
   observations (as eq. vlb_bdmm is printed).
 
-Default choice (measured with ``experiments/compare_priors.py``, see the numbers there and in
-the report): filtering prior, enumerated estimator.
+Default choice: filtering prior, enumerated estimator, measured with
+``experiments/compare_priors.py`` (bridge, 500 training trials × 100 steps, ε = 0.2 policy; held-out
+500 trials on which the exact model scores log-likelihood −0.410 per step, proper CE 0.326,
+paper-CE 1.0635). Adam 3e-3, batch 50, 90 s per variant on a 2-core machine shared with other jobs
+(100–260 steps only, so these are early-training numbers)::
+
+    prior      arch         ELBO    CE     paper-CE  argmax = exact
+    filtering  mlp         −0.481   0.93   1.110     0.831
+    open_loop  mlp         −0.871   1.33   1.542     0.876
+    filtering  gated       −0.495   0.74   1.108     0.836
+    open_loop  gated       −0.879   1.44   1.572     0.868
+    filtering  bayes       −0.474   1.33   1.116     0.822
+    open_loop  bayes       −0.699   1.09   1.205     0.783
+    filtering  bayes_kappa −0.424   0.76   1.084     0.881
+    open_loop  bayes_kappa −0.664   1.08   1.174     0.799
+
+(ELBO: the enumerated bound with the filtering prior, comparable across variants.) The
+open-loop prior is worse for every architecture, as the derivation in REFERENCE.md predicts: its
+optimal posterior ignores past observations. Longer runs of ``bayes_kappa`` (filtering prior):
+batch 50, lr 3e-3, ~950 steps: ELBO −0.4133, paper-CE 1.079, CE 0.95; batch 250, lr 1e-2,
+1500 steps: ELBO −0.4118 (0.4 % from exact). Started *at* the true model the held-out ELBO drifts
+from −0.4100 to −0.4117 in 600 steps (the residual networks fit the 500 training trials), so the
+remaining gap is as much finite data as local optimum. Proper CE stays 2–3× exact: the learned
+hidden states are a different, almost equally likely HMM (label mixing), see the report.
 
 Outputs (``TensorDict`` with batch size ``[]``): ``loss_nll`` and ``loss_kl`` (``kl_weight`` ×
 KL; the trainer sums ``loss_*``), and detached ``elbo``, ``nll``, ``kl``: per step, the mean over

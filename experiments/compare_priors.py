@@ -17,7 +17,8 @@ Usage::
     python experiments/compare_priors.py --seconds 75 --variants filtering:mlp open_loop:mlp ...
         [--lr 3e-3] [--batch 50] [--restarts 1] [--matrix-init sticky] [--json out.json]
 
-A variant is ``prior:architecture[:matrix_init[:obs_init]]``; names as in ``build_dbmm``.
+A variant is ``prior:architecture[:matrix_init[:obs_init[:noresidual]]]``; names as in
+``build_dbmm`` (``noresidual``: ``residual=False``).
 """
 from __future__ import annotations
 
@@ -109,14 +110,15 @@ def train_variant(variant: str, train: TensorDict, test: TensorDict, cfg: RunCon
     prior, arch = parts[0], parts[1]
     matrix_init = parts[2] if len(parts) > 2 else "sticky"
     obs_init = parts[3] if len(parts) > 3 else "random"
+    residual = not (len(parts) > 4 and parts[4] == "noresidual")
     best = None
     for restart in range(cfg.restarts):
         torch.manual_seed(cfg.seed + 1000 * restart)
         dbmm = build_dbmm(belief="categorical", n_states=5, n_actions=4, observation="categorical",
                           n_observations=3, architecture=arch, hidden=cfg.hidden, matrix_init=matrix_init,
-                          obs_init=obs_init)
+                          obs_init=obs_init, residual=residual)
         loss_fn = DBMMLoss(dbmm, prior=prior)
-        optim = torch.optim.Adam(dbmm.parameters(), lr=cfg.lr)
+        optim = torch.optim.Adam([p for p in dbmm.parameters() if p.requires_grad], lr=cfg.lr)
         schedule = torch.optim.lr_scheduler.ExponentialLR(optim, cfg.lr_decay)
         g = torch.Generator().manual_seed(cfg.seed + restart)
         start, steps, curve = time.perf_counter(), 0, []

@@ -276,9 +276,10 @@ def systematic_resample(log_weights: Tensor, generator: torch.Generator | None =
     cdf = torch.softmax(log_weights.to(torch.float64), dim=-1).cumsum(-1)
     cdf[:, -1] = 1.0
     offsets = torch.rand(rows, 1, generator=generator, dtype=torch.float64, device=device)
-    # The points (u + k)/N are sorted, so instead of a binary search per point (searchsorted:
-    # cache-bound, ~10x slower at N = 1e5) count the points below each cdf value in closed form,
-    # #{k : (u + k)/N < c} = clamp(ceil(N c - u), 0, N), and repeat each index that many times.
+    # The points (u + k)/N are sorted, so instead of a binary search per point (searchsorted,
+    # cache-missing at N = 1e5; this is linear and measured 1.3x faster at 20 × 1e5) count the
+    # points below each cdf value in closed form, #{k : (u + k)/N < c} = clamp(ceil(N c - u), 0, N),
+    # and repeat each index that many times.
     below = torch.ceil(cdf * n - offsets).clamp_(0, n).to(torch.int64)
     counts = torch.diff(below, dim=-1, prepend=torch.zeros(rows, 1, dtype=torch.int64, device=device))
     flat = torch.repeat_interleave(torch.arange(rows * n, device=device), counts.reshape(-1), output_size=rows * n)
@@ -289,8 +290,9 @@ class _ScalarEnsembleFilter(Transform):
     """Plumbing shared by the EnKF and the particle filter: an ensemble buffer per env row.
 
     The ensemble ``[n_envs, members, 1]`` (``n_envs`` = the flattened batch) is a non-persistent
-    buffer of the transform; subclasses implement the analysis step ``_assimilate`` and
-    ``_moments``. Writes (mean, std) ``[*batch, 2]`` float32 to ``out_key``.
+    buffer of the transform; subclasses implement the analysis step ``_assimilate``, which also
+    writes the per-row (mean, std) ``moments [n_envs, 2]`` that go to ``out_key`` as float32
+    ``[*batch, 2]``.
     """
 
     _who = "ensemble filter"

@@ -96,8 +96,7 @@ def test_run_tiny_has_every_key(tiny_result):
     assert d["grad_step"]["architecture"] == cfg.model.architecture
     assert (d["grad_step"]["batch"], d["grad_step"]["T"], d["grad_step"]["hidden"]) == (4, 5, 8)
     assert d["collect"]["trials"] == 4 and d["collect"]["steps"] == 5
-    assert "('posterior_belief',)" in d["collect"]["next_keys"] or "posterior_belief" in d["collect"]["next_keys"]
-    assert "bayes_belief" in d["collect"]["next_keys"]
+    assert {"posterior_belief", "prior_belief", "bayes_belief"} <= set(d["collect"]["next_keys"])
     # 4 trials of 5 steps → 6 observations; batch 2 → 2 gradient steps per epoch
     assert d["epoch"]["sequence_length"] == 6 and d["epoch"]["steps_per_epoch"] == math.ceil(4 / 2)
     f = d["filter"]

@@ -58,6 +58,7 @@ FIGURES = "figures"
 TIMING_COLUMNS = ("collect_seconds", "eval_seconds", "train_seconds")
 # Config keys that may change on resume (they do not change what is computed).
 _RESUME_FREE_KEYS = ("resume", "loop.evaluations", "loop.progress", "loop.figures", "logger", "threads")
+_NOT_BUFFERED = ("bayes_belief", "enkf_belief", "pf_belief", "done", "terminated", "truncated", "step_count")
 _STREAMS = {"env": 1, "policy": 2, "reference": 3, "sample": 4, "torch": 5, "simulator": 6, "floor": 7, "eval": 8}
 
 
@@ -467,7 +468,9 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
         row, diagnostics = _evaluate(cfg, rollout, sequences, dbmm, loss_module, model, loop)
         t2 = time.perf_counter()
         buffer.new_loop()
-        buffer.extend(sequences)
+        # Reference beliefs and done flags are evaluation-only; leaving them out keeps the buffer
+        # (and every checkpoint, which holds it) a quarter smaller.
+        buffer.extend(sequences.exclude(*_NOT_BUFFERED))
         dbmm.train()
         torch.manual_seed(_derive_seed(cfg.seed, loop, "torch"))
         buffer.generator.manual_seed(_derive_seed(cfg.seed, loop, "sample"))

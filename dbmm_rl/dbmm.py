@@ -23,9 +23,11 @@ quantities (softmax of the Bayes matrices). The loop itself runs on raw tensors;
 is built once at the end.
 
 Speed: for the Bayes-structured networks (``architecture="bayes"``/``"bayes_kappa"``, depth 1)
-``filter`` runs through :class:`_FusedBayesFilter`, the same recursion with a hand-written
-backward through time (``DBMM.fused = False`` switches back to the generic loop; the tests check
-both agree). Every tensor in the loop is tiny, so run training with ``torch.set_num_threads(1)``:
+``filter`` runs through :class:`_FusedBayesFilterNumpy` (or :class:`_FusedBayesFilter`, its
+torch twin: ``DBMM.fused = "torch"``), the same recursion with a hand-written backward through
+time; ``DBMM.fused = False`` switches back to the generic autograd loop; the tests check all
+three agree. Measured (bridge batch 50 × T 100 × hidden 100, forward + backward of the loop, CPU
+ms on a shared 2-core machine): generic autograd loop ≈ 45, torch fused ≈ 29, NumPy fused ≈ 23. Every tensor in the loop is tiny, so run training with ``torch.set_num_threads(1)``:
 with 2 threads each op pays an OpenMP barrier, which costs milliseconds per op when the cores are
 shared (measured: a 4 × 10 filter call took 300 ms with 2 threads on a loaded machine, 2 ms with 1).
 Measured grad step (bridge, batch 50 × T 100 × hidden 100, enumerated ELBO, Adam, 1 thread;
@@ -42,6 +44,7 @@ Public API::
 """
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDict
@@ -160,6 +163,132 @@ class _FusedBayesFilter(torch.autograd.Function):
         return (g_lp0, g_m, None, ght, g_w1t, g_w2t, g_b2t, ghq, g_w1q, g_w2q, g_b2q, gy if ctx.has_ll else None)
 
 
+def _np(x: Tensor) -> np.ndarray:
+    """A NumPy view of a CPU tensor's data (no copy when already contiguous)."""
+    return x.detach().contiguous().numpy()
+
+
+def _np_log_softmax(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(log_softmax(z), softmax(z))`` over the last axis, in place on ``z``."""
+    z -= z.max(-1, keepdims=True)
+    e = np.exp(z)
+    s = e.sum(-1, keepdims=True)
+    z -= np.log(s)
+    e /= s
+    return z, e
+
+
+class _FusedBayesFilterNumpy(torch.autograd.Function):
+    """:class:`_FusedBayesFilter` with the time loop in NumPy (same inputs, outputs, gradients).
+
+    Every per-step array is ``[B, ≤ 100]``: NumPy's per-call overhead (~0.5 µs) is a fraction of
+    torch's dispatcher (~2–5 µs), and the loop is nothing but small calls.
+    """
+
+    @staticmethod
+    def forward(ctx, log_prior0, m_stacked, index, enc_t, w1t, w2t, b2t, enc_q, w1q, w2q, b2q, ll):
+        length, batch, hq = enc_q.shape
+        k = log_prior0.shape[1]
+        bias = (ll + b2q) if ll is not None else b2q.expand(length, batch, k)
+        m, i_, et, eq = _np(m_stacked), _np(index), _np(enc_t), _np(enc_q)
+        w1t_, w2t_, b2t_, w1q_, w2q_ = _np(w1t), _np(w2t), _np(b2t), _np(w1q), _np(w2q)
+        bias = _np(bias)
+        dtype = eq.dtype
+        log_prior = np.empty((length, batch, k), dtype)
+        log_post = np.empty((length, batch, k), dtype)
+        prior = np.empty((length, batch, k), dtype)
+        post = np.empty((length, batch, k), dtype)
+        h_q = np.empty((length, batch, hq), dtype)
+        h_t = np.empty(et.shape, dtype)
+        pred = np.empty((max(length - 1, 0), batch, k), dtype)
+        log_prior[0] = _np(log_prior0)
+        np.exp(log_prior[0], out=prior[0])
+        for t in range(length):
+            if t > 0:
+                b = post[t - 1]
+                pr = np.take_along_axis(b @ m, i_[t - 1], 1)
+                pred[t - 1] = pr
+                h = np.matmul(b, w1t_, out=h_t[t - 1])
+                h += et[t - 1]
+                np.maximum(h, 0, out=h)
+                z = h @ w2t_
+                z += b2t_
+                with np.errstate(divide="ignore"):  # log 0 = −inf: an impossible transition
+                    z += np.log(pr)
+                lp, p = _np_log_softmax(z)
+                log_prior[t] = lp
+                prior[t] = p
+            h = np.matmul(prior[t], w1q_, out=h_q[t])
+            h += eq[t]
+            np.maximum(h, 0, out=h)
+            y = h @ w2q_
+            y += bias[t]
+            y += log_prior[t]
+            lq, q = _np_log_softmax(y)
+            log_post[t] = lq
+            post[t] = q
+        tensors = [torch.from_numpy(a) for a in (prior, post, h_q, h_t, pred)]
+        ctx.save_for_backward(m_stacked, index, w1t, w2t, w1q, w2q, *tensors)
+        ctx.has_ll = ll is not None
+        return torch.from_numpy(log_prior), torch.from_numpy(log_post)
+
+    @staticmethod
+    def backward(ctx, g_prior, g_post):
+        m_stacked, index, w1t, w2t, w1q, w2q, prior_t, post_t, h_q_t, h_t_t, pred_t = ctx.saved_tensors
+        prior, post, h_q, h_t, pred = (x.numpy() for x in (prior_t, post_t, h_q_t, h_t_t, pred_t))
+        length, batch, k = prior.shape
+        gp = np.zeros_like(prior) if g_prior is None else _np(g_prior)
+        gq_all = np.zeros_like(post) if g_post is None else _np(g_post)
+        w2q_t, w1q_t = np.ascontiguousarray(_np(w2q).T), np.ascontiguousarray(_np(w1q).T)
+        w2t_t, w1t_t = np.ascontiguousarray(_np(w2t).T), np.ascontiguousarray(_np(w1t).T)
+        m_t = np.ascontiguousarray(_np(m_stacked).T)
+        idx = _np(index)
+        gy_all = np.empty_like(post)
+        ghq = np.empty_like(h_q)
+        gz_all = np.empty((max(length - 1, 0), batch, k), prior.dtype)
+        ght = np.empty_like(h_t)
+        gbm = np.zeros((max(length - 1, 0), batch, m_stacked.shape[1]), prior.dtype)
+        carry = None
+        g_lp0 = None
+        for t in range(length - 1, -1, -1):
+            gq = gq_all[t] if carry is None else gq_all[t] + carry
+            gy = gy_all[t]
+            np.subtract(gq, post[t] * gq.sum(-1, keepdims=True), out=gy)
+            g_h = np.matmul(gy, w2q_t, out=ghq[t])
+            g_h *= h_q[t] > 0
+            glp = gp[t] + gy
+            glp += (g_h @ w1q_t) * prior[t]
+            if t == 0:
+                g_lp0 = glp
+                break
+            gz = gz_all[t - 1]
+            np.subtract(glp, prior[t] * glp.sum(-1, keepdims=True), out=gz)
+            g_h = np.matmul(gz, w2t_t, out=ght[t - 1])
+            g_h *= h_t[t - 1] > 0
+            np.put_along_axis(gbm[t - 1], idx[t - 1], gz / pred[t - 1], 1)
+            gb = g_h @ w1t_t
+            gb += gbm[t - 1] @ m_t
+            gb *= post[t - 1]
+            carry = gb
+        gy, ghq_, h_q_ = torch.from_numpy(gy_all), torch.from_numpy(ghq), h_q_t
+        hidden_q, hidden_t = w1q.shape[1], w1t.shape[1]
+        g_w2q = h_q_.reshape(-1, hidden_q).t() @ gy.reshape(-1, k)
+        g_w1q = prior_t.reshape(-1, k).t() @ ghq_.reshape(-1, hidden_q)
+        g_b2q = gy.sum((0, 1))
+        ght_ = torch.from_numpy(ght)
+        if length > 1:
+            gz, gbm_ = torch.from_numpy(gz_all), torch.from_numpy(gbm)
+            prev_post = post_t[:-1].reshape(-1, k)
+            g_w2t = h_t_t.reshape(-1, hidden_t).t() @ gz.reshape(-1, k)
+            g_w1t = prev_post.t() @ ght_.reshape(-1, hidden_t)
+            g_b2t = gz.sum((0, 1))
+            g_m = prev_post.t() @ gbm_.reshape(-1, m_stacked.shape[1])
+        else:
+            g_w2t, g_w1t, g_b2t, g_m = torch.zeros_like(w2t), torch.zeros_like(w1t), w2t.new_zeros(k), torch.zeros_like(m_stacked)
+        return (torch.from_numpy(g_lp0), g_m, None, ght_, g_w1t, g_w2t, g_b2t, ghq_, g_w1q, g_w2q, g_b2q,
+                gy if ctx.has_ll else None)
+
+
 class DBMM(nn.Module):
     """A DBMM: ``family``, ``transition`` (T_ω), ``inference`` (Q_ψ), ``observation`` (κ) and b̃_0.
 
@@ -182,8 +311,9 @@ class DBMM(nn.Module):
             init = torch.zeros(family.n_states)  # logits: uniform b̃_0
         else:
             init = torch.cat([torch.zeros(family.dim), torch.full((family.dim,), 0.5413)])  # softplus → 1
-        #: use the fused Bayes-structured filter loop when the networks allow it (same values)
-        self.fused = True
+        #: fused Bayes-structured filter loop when the networks allow it (same values):
+        #: "numpy" (default, fastest measured), "torch", or False (the generic autograd loop)
+        self.fused: str | bool = "numpy"
         if learn_initial_prior:
             self.initial_prior_raw = nn.Parameter(init)
         else:
@@ -443,7 +573,10 @@ class DBMM(nn.Module):
         ll = obs_ll.transpose(0, 1).contiguous() if q_net.uses_obs_loglik else None
         enc_q = q_net.encode(observation.transpose(0, 1), prev_obs_seq.transpose(0, 1), is_first.t(), ll)[0]
         res, trunk = t_net.residual, q_net.trunk
-        log_prior, log_post = _FusedBayesFilter.apply(
+        if self.fused not in ("numpy", "torch", True):
+            raise ValueError(f"fused: expected 'numpy', 'torch' or False, got {self.fused!r}")
+        fn = _FusedBayesFilterNumpy if self.fused == "numpy" else _FusedBayesFilter
+        log_prior, log_post = fn.apply(
             log_prior0.contiguous(), m_stacked, index, enc_t, res.w_belief, res.w_out, res.b_out,
             enc_q, trunk.w_belief, trunk.w_out, trunk.b_out, ll)
         log_prior, log_post = log_prior.transpose(0, 1), log_post.transpose(0, 1)

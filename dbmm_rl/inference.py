@@ -74,7 +74,7 @@ class _InferenceBase(nn.Module):
         return ()
 
     def _context(self, observation: Tensor, prev_observation: Tensor | None, is_first: Tensor | None) -> Tensor:
-        enc = self.obs_input.project(observation, self.w_obs) + self.trunk.b_in
+        enc = self.obs_input.project(observation, self.w_obs, self.trunk.b_in)
         if self.autoregressive:
             if prev_observation is None or is_first is None:
                 raise ValueError("prev_observation: this inference network is autoregressive and needs "

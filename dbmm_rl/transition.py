@@ -92,9 +92,13 @@ class DiscreteInput(nn.Module):
             raise ValueError(f"{self.key}: expected indices in [0, {self.n}), got range "
                              f"[{int(x.min())}, {int(x.max())}]")
 
-    def project(self, x: Tensor, weight: Tensor) -> Tensor:
-        """``one_hot(x) @ weight``, ``weight [n, H]`` → ``[..., H]``."""
-        return F.one_hot(x, self.n).to(weight.dtype) @ weight
+    def project(self, x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
+        """``one_hot(x) @ weight (+ bias)``, ``weight [n, H]`` → ``[..., H]``."""
+        if not (torch.is_grad_enabled() and (weight.requires_grad or (bias is not None and bias.requires_grad))):
+            # no backward needed (online filtering): a row lookup in the biased table, one kernel
+            return (weight if bias is None else weight + bias)[x]
+        out = F.one_hot(x, self.n).to(weight.dtype) @ weight
+        return out if bias is None else out + bias
 
     def features(self, x: Tensor) -> Tensor:
         return F.one_hot(x, self.n).float()
@@ -118,8 +122,9 @@ class ContinuousInput(nn.Module):
         if torch.isnan(x).any():
             raise ValueError(f"{self.key}: contains NaN")
 
-    def project(self, x: Tensor, weight: Tensor) -> Tensor:
-        return x @ weight
+    def project(self, x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
+        out = x @ weight
+        return out if bias is None else out + bias
 
     def features(self, x: Tensor) -> Tensor:
         return x
@@ -177,9 +182,10 @@ class _Trunk(nn.Module):
                 self.b_out.zero_()
 
     def step(self, belief_features: Tensor, encoded: Tensor) -> Tensor:
-        h = torch.relu(torch.addmm(encoded, belief_features, self.w_belief))
+        # in-place relu_: addmm's backward does not need its output
+        h = torch.addmm(encoded, belief_features, self.w_belief).relu_()
         for w, b in zip(self.hidden_w, self.hidden_b):
-            h = torch.relu(torch.addmm(b, h, w))
+            h = torch.addmm(b, h, w).relu_()
         return torch.addmm(self.b_out, h, self.w_out)
 
 
@@ -231,7 +237,7 @@ class MLPTransition(_TransitionBase):
         self.head = _Head(family, config.min_scale)
 
     def encode(self, action: Tensor) -> tuple:
-        return (self.action_input.project(action, self.trunk.w_context) + self.trunk.b_in,)
+        return (self.action_input.project(action, self.trunk.w_context, self.trunk.b_in),)
 
     def step(self, belief, log_belief, encoded, const):
         return self.head(self.trunk.step(belief, encoded[0]))
@@ -270,7 +276,7 @@ class GatedTransition(_TransitionBase):
         self.head = _Head(family, config.min_scale)
 
     def encode(self, action: Tensor) -> tuple:
-        return (self.action_input.project(action, self.w_context) + self.b_in,)
+        return (self.action_input.project(action, self.w_context, self.b_in),)
 
     def step(self, belief, log_belief, encoded, const):
         z = torch.addmm(encoded[0], belief, self.w_belief)
@@ -348,7 +354,7 @@ class BayesTransition(_TransitionBase):
     def encode(self, action: Tensor) -> tuple:
         k = self.n_states
         index = action.unsqueeze(-1) * k + torch.arange(k, device=action.device)
-        enc = self.action_input.project(action, self.residual.w_context) + self.residual.b_in
+        enc = self.action_input.project(action, self.residual.w_context, self.residual.b_in)
         return index, enc
 
     def step(self, belief, log_belief, encoded, const):

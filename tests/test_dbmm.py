@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from dbmm_rl.bayes import bayes_update, predict
-from dbmm_rl.dbmm import _FusedBayesFilter, build_dbmm
+from dbmm_rl.dbmm import _FusedBayesFilter, _FusedBayesFilterNumpy, build_dbmm
 from envs.bridge import BridgeModel
 
 
@@ -61,8 +61,9 @@ def test_filter_equals_repeated_step(arch):
         torch.testing.assert_close(post, td["posterior_belief"][:, t], atol=1e-5, rtol=1e-5)
 
 
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
 @pytest.mark.parametrize("arch", ["bayes", "bayes_kappa"])
-def test_fused_loop_matches_generic_loop_values_and_gradients(arch):
+def test_fused_loop_matches_generic_loop_values_and_gradients(arch, backend):
     model = perturb(bridge(arch, hidden=6)).double()
     obs, act = bridge_data(3, 6, seed=1)
     g = torch.Generator().manual_seed(3)
@@ -73,10 +74,10 @@ def test_fused_loop_matches_generic_loop_values_and_gradients(arch):
         td = model.filter(obs, act)
         return (td["log_prior_belief"] * w1).sum() + (td["posterior_belief"] * w2).sum()
 
-    fused, generic = objective(True), objective(False)
+    fused, generic = objective(backend), objective(False)
     torch.testing.assert_close(fused, generic)
     params = list(model.parameters())
-    g_fused = torch.autograd.grad(objective(True), params, allow_unused=True)
+    g_fused = torch.autograd.grad(objective(backend), params, allow_unused=True)
     g_generic = torch.autograd.grad(objective(False), params, allow_unused=True)
     for (name, _), a, b in zip(model.named_parameters(), g_fused, g_generic):
         assert (a is None) == (b is None), name
@@ -84,7 +85,8 @@ def test_fused_loop_matches_generic_loop_values_and_gradients(arch):
             torch.testing.assert_close(a, b, msg=name)
 
 
-def test_fused_function_gradcheck():
+@pytest.mark.parametrize("function", [_FusedBayesFilter, _FusedBayesFilterNumpy])
+def test_fused_function_gradcheck(function):
     g = torch.Generator().manual_seed(0)
     b, k, a, h, length = 2, 3, 2, 4, 4
     d = dict(dtype=torch.float64)
@@ -95,7 +97,7 @@ def test_fused_function_gradcheck():
     args = [lp0, m, index]
     for shape in [(length - 1, b, h), (k, h), (h, k), (k,), (length, b, h), (k, h), (h, k), (k,), (length, b, k)]:
         args.append(torch.randn(*shape, generator=g, **d).requires_grad_())
-    assert torch.autograd.gradcheck(lambda *x: _FusedBayesFilter.apply(*x), args, eps=1e-6, atol=1e-5)
+    assert torch.autograd.gradcheck(lambda *x: function.apply(*x), args, eps=1e-6, atol=1e-5)
 
 
 def exact_bayes_filter(model, obs, act):
@@ -110,7 +112,7 @@ def exact_bayes_filter(model, obs, act):
     return torch.stack(out, 1)
 
 
-@pytest.mark.parametrize("fused", [True, False])
+@pytest.mark.parametrize("fused", ["numpy", "torch", False])
 def test_true_bridge_model_reproduces_exact_belief(fused):
     true = BridgeModel()
     model = bridge("bayes_kappa")
@@ -216,3 +218,23 @@ def test_bad_input_names_the_key():
         cont.filter(bad, torch.rand(2, 5, 1))
     with pytest.raises(ValueError, match="architecture"):
         bridge("transformer")
+
+
+def test_no_residual_model_is_the_bayes_filter_of_its_own_hmm():
+    model = bridge("bayes_kappa", residual=False)
+    trainable = {n for n, p in model.named_parameters() if p.requires_grad}
+    assert not any("residual" in n or "trunk" in n for n in trainable)
+    with torch.no_grad():
+        model.transition.module.matrix_logits.normal_()
+    obs, act = bridge_data(4, 12, seed=11)
+    td = model.filter(obs, act)
+    kappa = model.observation.module.enumerated_loglik(obs)  # [B, L, K]
+    matrices = model.transition.module.matrices()
+    log_b = torch.log(model.initial_prior((4,)))
+    for t in range(12):
+        if t > 0:
+            log_b = torch.log(predict(log_b.exp(), matrices, act[:, t - 1]))
+        log_b, _ = bayes_update(log_b, kappa[:, t])
+        torch.testing.assert_close(td["posterior_belief"][:, t], log_b.exp(), atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="residual"):
+        bridge("gated", residual=False)

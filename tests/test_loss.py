@@ -32,7 +32,7 @@ def batch(obs, act, mask=None):
     return td
 
 
-@pytest.mark.parametrize("fused", [True, False])
+@pytest.mark.parametrize("fused", ["numpy", "torch", False])
 def test_enumerated_elbo_of_true_model_is_exact_loglik(fused):
     true = BridgeModel()
     model = bridge("bayes_kappa")

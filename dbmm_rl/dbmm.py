@@ -384,8 +384,7 @@ class DBMM(nn.Module):
 
     def _validate_action(self, action: Tensor, batch_shape, key="action") -> None:
         net_input = self._t.action_input
-        net_input.key = key
-        net_input.validate(action)
+        net_input.validate(action, key)
         expected = tuple(batch_shape) + (() if hasattr(net_input, "n") else (net_input.dim,))
         if tuple(action.shape) != expected:
             raise ValueError(f"{key}: expected shape {expected}, got {tuple(action.shape)}")

@@ -197,8 +197,7 @@ class ObservationModel(nn.Module):
 
     # ------------------------------------------------------------------------------ API
     def validate_observation(self, observation: Tensor, key: str = "observation") -> None:
-        self.obs_input.key = key
-        self.obs_input.validate(observation)
+        self.obs_input.validate(observation, key)
         if self.kind.startswith("truncated") and (observation > self.high).any():
             raise ValueError(f"{key}: expected values <= obs_upper_bound = {float(self.high)}")
 

@@ -84,12 +84,13 @@ class DiscreteInput(nn.Module):
         self.key = key
         self.width = n
 
-    def validate(self, x: Tensor) -> None:
+    def validate(self, x: Tensor, key: str | None = None) -> None:
+        key = key or self.key
         if not isinstance(x, Tensor) or x.dtype != torch.int64:
-            raise ValueError(f"{self.key}: expected an int64 index tensor in [0, {self.n}), got "
+            raise ValueError(f"{key}: expected an int64 index tensor in [0, {self.n}), got "
                              f"{getattr(x, 'dtype', type(x))}")
         if x.numel() and (x.min() < 0 or x.max() >= self.n):
-            raise ValueError(f"{self.key}: expected indices in [0, {self.n}), got range "
+            raise ValueError(f"{key}: expected indices in [0, {self.n}), got range "
                              f"[{int(x.min())}, {int(x.max())}]")
 
     def project(self, x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
@@ -113,14 +114,15 @@ class ContinuousInput(nn.Module):
         self.key = key
         self.width = dim
 
-    def validate(self, x: Tensor) -> None:
+    def validate(self, x: Tensor, key: str | None = None) -> None:
+        key = key or self.key
         if not isinstance(x, Tensor) or not x.is_floating_point():
-            raise ValueError(f"{self.key}: expected a floating tensor [..., {self.dim}], got "
+            raise ValueError(f"{key}: expected a floating tensor [..., {self.dim}], got "
                              f"{getattr(x, 'dtype', type(x))}")
         if x.shape[-1:] != (self.dim,):
-            raise ValueError(f"{self.key}: expected last dimension {self.dim}, got shape {tuple(x.shape)}")
+            raise ValueError(f"{key}: expected last dimension {self.dim}, got shape {tuple(x.shape)}")
         if torch.isnan(x).any():
-            raise ValueError(f"{self.key}: contains NaN")
+            raise ValueError(f"{key}: contains NaN")
 
     def project(self, x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
         out = x @ weight

@@ -101,7 +101,8 @@ class DBMMLoss(LossModule):
 
     Input keys (``set_keys``): ``observation`` ``[B, L, ...]``, ``action`` ``[B, L, ...]``, ``mask``
     ``[B, L]`` (optional, False on padding), ``initial_prior`` ``[B, P]`` (optional, for slices that
-    start mid-trial).
+    start mid-trial), ``prev_observation`` / ``prev_action`` ``[B, ...]`` (optional: o_{-1}, a_{-1}
+    of such slices for autoregressive models; their presence means t = 0 is not a trial's first step).
     """
 
     @dataclass
@@ -110,6 +111,8 @@ class DBMMLoss(LossModule):
         action: NestedKey = "action"
         mask: NestedKey = "mask"
         initial_prior: NestedKey = "initial_prior"
+        prev_observation: NestedKey = "prev_observation"
+        prev_action: NestedKey = "prev_action"
 
     default_keys = _AcceptedKeys
     # The MC estimator must really sample (LossModule.forward otherwise runs deterministically).
@@ -152,8 +155,11 @@ class DBMMLoss(LossModule):
         action = self._get(tensordict, "action")
         mask = self._get(tensordict, "mask", required=False)
         initial_prior = self._get(tensordict, "initial_prior", required=False)
+        prev_observation = self._get(tensordict, "prev_observation", required=False)
+        prev_action = self._get(tensordict, "prev_action", required=False)
         filtered = self.dbmm.filter(observation, action, mask=mask, initial_prior=initial_prior,
-                                    open_loop=self.prior == "open_loop")
+                                    open_loop=self.prior == "open_loop", prev_observation=prev_observation,
+                                    prev_action=prev_action)
         weights = (torch.ones(filtered.batch_size, dtype=filtered["prior_belief"].dtype) if mask is None
                    else mask.to(filtered["prior_belief"].dtype))
         n_steps = weights.sum().clamp_min(1.0)

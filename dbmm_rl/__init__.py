@@ -30,6 +30,9 @@ _EXPORTS = {
     "ExactBayesFilter": "dbmm_rl.reference_filters",
     "EnsembleKalmanFilter": "dbmm_rl.reference_filters",
     "ParticleFilter": "dbmm_rl.reference_filters",
+    "EnsembleKalmanFilterConfig": "dbmm_rl.reference_filters",
+    "ParticleFilterConfig": "dbmm_rl.reference_filters",
+    "systematic_resample": "dbmm_rl.reference_filters",
     "UniformRandomPolicy": "dbmm_rl.policies",
     "EpsilonDoNothingPolicy": "dbmm_rl.policies",
     # data

@@ -47,7 +47,13 @@ batch 50, lr 3e-3, ~950 steps: ELBO −0.4133, paper-CE 1.079, CE 0.95; batch 25
 1500 steps: ELBO −0.4118 (0.4 % from exact). Started *at* the true model the held-out ELBO drifts
 from −0.4100 to −0.4117 in 600 steps (the residual networks fit the 500 training trials), so the
 remaining gap is as much finite data as local optimum. Proper CE stays 2–3× exact: the learned
-hidden states are a different, almost equally likely HMM (label mixing), see the report.
+hidden states are a different, almost equally likely HMM (label mixing: two learned states both
+emitting mostly o = 0, say). Also measured (batch 250, lr 1e-2, 150–300 s): ``bayes`` −0.4128 /
+paper-CE 1.0725 / CE 0.83 after 270 steps; ``matrix_init="deteriorating"`` + ``obs_init="ordinal"``
+−0.4123 / 1.126 / 0.73 (better CE, worse paper-CE); ``residual=False`` slower (−0.4138 after 355
+steps); KL annealing 0 → 1 over 300 steps hurts with the filtering prior (−0.473, CE 2.34 at
+272 steps: with a small KL weight the posterior collapses onto the likeliest state). The paper's
+gated networks do not survive lr 1e-2 (stuck at −0.880); they need the smaller lr 3e-3.
 
 Outputs (``TensorDict`` with batch size ``[]``): ``loss_nll`` and ``loss_kl`` (``kl_weight`` ×
 KL; the trainer sums ``loss_*``), and detached ``elbo``, ``nll``, ``kl``: per step, the mean over

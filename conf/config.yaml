@@ -2,10 +2,10 @@
 # Default: the bridge benchmark. Groups mirror the code: env (envs/), model (dbmm_rl/dbmm.py),
 # loss (dbmm_rl/loss.py), optim, loop (dbmm_rl/train.py), logger, collector (dbmm_rl/data.py).
 defaults:
-  # Bayes-structured networks (not the paper's gated MLPs): measured on the bridge default run
-  # (20 loops, bayes, Adam 1e-2, batch 250, 100 steps per loop) ELBO -0.4192 vs true -0.4184 and
-  # paper-CE 1.0764 vs exact 1.0710 at loop 19, at 67 ms CPU per step against the gated net's
-  # 131 ms (REFERENCE.md pilots agree: 1.071 vs 1.103 paper-CE). `model=dbmm` is the paper's.
+  # Bayes-structured networks (not the paper's gated MLPs), measured on the bridge default run
+  # (20 loops, Adam 1e-2, batch 250, 100 steps per loop; seeds 0-2): final ELBO within 0.1-0.5 %
+  # of the true model's log-likelihood, paper-CE within 0.5-1.6 % of the exact belief's, proper
+  # CE 2.0-3.7x exact; 67 ms CPU per step against the gated net's 131 ms. `model=dbmm`: the paper's.
   - model: bayes
   - loss: elbo
   - optim: adam

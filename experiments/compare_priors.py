@@ -12,9 +12,12 @@ reports on the evaluation set:
   for the exact belief), ``paper_ce`` (the paper's metric), and ``acc_vs_exact``: how often the
   DBMM's argmax state equals the exact belief's argmax.
 
+``--env railway`` runs the same comparison on the railway benchmark (uniform random policy,
+T = 50, truncated Student-t autoregressive κ) and adds per-class accuracy ``mca``.
+
 Usage::
 
-    python experiments/compare_priors.py --seconds 75 --variants filtering:mlp open_loop:mlp ...
+    python experiments/compare_priors.py [--env railway] --seconds 75 --variants filtering:mlp open_loop:mlp ...
         [--lr 3e-3] [--batch 50] [--restarts 1] [--matrix-init sticky] [--json out.json]
 
 A variant is ``prior:architecture[:matrix_init[:obs_init[:noresidual]]]``; names as in
@@ -70,6 +73,54 @@ def sample_bridge(n_trials: int, horizon: int, epsilon: float, seed: int) -> Ten
     return td
 
 
+def sample_railway(n_trials: int, horizon: int, epsilon: float, seed: int) -> TensorDict:
+    """Railway trials (uniform random policy, the paper's) with the exact belief and log-likelihood."""
+    from dbmm_rl.bayes import bayes_update, forward_loglik, log_predict
+    from envs.railway import RailwayModel
+
+    model = RailwayModel()
+    g = torch.Generator().manual_seed(seed)
+    state = model.sample_initial_state((n_trials,), g)
+    states, obs, act = [], [], []
+    prev_o = prev_a = None
+    for t in range(horizon):
+        states.append(state)
+        o = model.sample_observation(state, prev_o, prev_a, torch.full((n_trials,), t == 0), generator=g)
+        a = torch.randint(0, 3, (n_trials,), generator=g)
+        obs.append(o)
+        act.append(a)
+        prev_o, prev_a = o, a
+        state = model.sample_transition(state, a, g)
+    td = TensorDict({"observation": torch.stack(obs, 1), "action": torch.stack(act, 1),
+                     "state": torch.stack(states, 1)}, batch_size=[n_trials, horizon])
+    o, a = td["observation"], td["action"]
+    td["loglik_exact"] = forward_loglik(model, o, a)
+    log_b, beliefs = torch.log(model.initial_belief).expand(n_trials, -1), []
+    first, later = torch.ones(n_trials, dtype=torch.bool), torch.zeros(n_trials, dtype=torch.bool)
+    for t in range(horizon):
+        if t == 0:
+            loglik = model.obs_loglik(o[:, 0], None, None, first)
+        else:
+            log_b = log_predict(log_b, torch.log(model.transition), a[:, t - 1])
+            loglik = model.obs_loglik(o[:, t], o[:, t - 1], a[:, t - 1], later)
+        log_b, _ = bayes_update(log_b, loglik)
+        beliefs.append(log_b.exp())
+    td["exact_belief"] = torch.stack(beliefs, 1)
+    return td
+
+
+def build_variant(env: str, arch: str, hidden: int, matrix_init: str, obs_init: str, residual: bool):
+    from dbmm_rl.dbmm import build_dbmm
+
+    if env == "bridge":
+        return build_dbmm(belief="categorical", n_states=5, n_actions=4, observation="categorical",
+                          n_observations=3, architecture=arch, hidden=hidden, matrix_init=matrix_init,
+                          obs_init=obs_init, residual=residual)
+    return build_dbmm(belief="categorical", n_states=4, n_actions=3, observation="truncated_student_t",
+                      obs_upper_bound=0.0, autoregressive_obs=True, architecture=arch, hidden=hidden,
+                      matrix_init=matrix_init, residual=residual)
+
+
 def build_true(model):
     from dbmm_rl.dbmm import build_dbmm
 
@@ -88,9 +139,14 @@ def evaluate(dbmm, data: TensorDict) -> dict:
     exp_ll, kl = elbo_terms(filtered, "filtering")
     belief = filtered["posterior_belief"]
     state, exact = data["state"], data["exact_belief"]
-    perm = M.align_states(state.reshape(-1), belief.argmax(-1).reshape(-1), belief.shape[-1])
+    k = belief.shape[-1]
+    perm = M.align_states(state.reshape(-1), belief.argmax(-1).reshape(-1), k)
     aligned = M.permute_belief(belief, perm)
+    mca = M.multiclass_accuracy(state.reshape(-1), aligned.argmax(-1).reshape(-1), k)
+    mca_exact = M.multiclass_accuracy(state.reshape(-1), exact.argmax(-1).reshape(-1), k)
     return {
+        "mca": [round(x, 3) for x in mca.tolist()],
+        "mca_exact": [round(x, 3) for x in mca_exact.tolist()],
         "elbo": (exp_ll - kl).mean().item(),
         "loglik_exact": data["loglik_exact"].mean().item(),
         "ce": M.proper_ce(aligned, state).item(),
@@ -102,8 +158,7 @@ def evaluate(dbmm, data: TensorDict) -> dict:
     }
 
 
-def train_variant(variant: str, train: TensorDict, test: TensorDict, cfg: RunConfig) -> dict:
-    from dbmm_rl.dbmm import build_dbmm
+def train_variant(variant: str, train: TensorDict, test: TensorDict, cfg: RunConfig, env: str = "bridge") -> dict:
     from dbmm_rl.loss import DBMMLoss
 
     parts = variant.split(":")
@@ -114,9 +169,7 @@ def train_variant(variant: str, train: TensorDict, test: TensorDict, cfg: RunCon
     best = None
     for restart in range(cfg.restarts):
         torch.manual_seed(cfg.seed + 1000 * restart)
-        dbmm = build_dbmm(belief="categorical", n_states=5, n_actions=4, observation="categorical",
-                          n_observations=3, architecture=arch, hidden=cfg.hidden, matrix_init=matrix_init,
-                          obs_init=obs_init, residual=residual)
+        dbmm = build_variant(env, arch, cfg.hidden, matrix_init, obs_init, residual)
         loss_fn = DBMMLoss(dbmm, prior=prior)
         optim = torch.optim.Adam([p for p in dbmm.parameters() if p.requires_grad], lr=cfg.lr)
         schedule = torch.optim.lr_scheduler.ExponentialLR(optim, cfg.lr_decay)
@@ -150,17 +203,21 @@ def main() -> None:
         "filtering:mlp", "open_loop:mlp", "filtering:gated", "open_loop:gated",
         "filtering:bayes", "open_loop:bayes", "filtering:bayes_kappa", "open_loop:bayes_kappa"])
     parser.add_argument("--json", default=None)
+    parser.add_argument("--env", choices=["bridge", "railway"], default="bridge")
     parser.add_argument("--threads", type=int, default=1)
     for name, value in asdict(RunConfig()).items():
         parser.add_argument(f"--{name.replace('_', '-')}", type=type(value), default=value)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     cfg = RunConfig(**{k: getattr(args, k) for k in asdict(RunConfig())})
-    train = sample_bridge(cfg.n_trials, cfg.horizon, cfg.epsilon, seed=cfg.seed)
-    test = sample_bridge(cfg.n_trials, cfg.horizon, cfg.epsilon, seed=cfg.seed + 1)
+    sampler = sample_bridge if args.env == "bridge" else sample_railway
+    if args.env == "railway" and cfg.horizon == RunConfig.horizon:
+        cfg.horizon = 50  # the railway benchmark's horizon
+    train = sampler(cfg.n_trials, cfg.horizon, cfg.epsilon, seed=cfg.seed)
+    test = sampler(cfg.n_trials, cfg.horizon, cfg.epsilon, seed=cfg.seed + 1)
     results = []
     for variant in args.variants:
-        r = train_variant(variant, train, test, cfg)
+        r = train_variant(variant, train, test, cfg, args.env)
         results.append(r)
         print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()}), flush=True)
     if args.json:

@@ -41,6 +41,17 @@ _EXPORTS = {
     "trajectories_to_sequences": "dbmm_rl.data",
     "TrialReplayBuffer": "dbmm_rl.data",
     "SliceBatch": "dbmm_rl.data",
+    # training loop, configuration, checkpoints
+    "run": "dbmm_rl.train",
+    "validate_config": "dbmm_rl.config",
+    "save_checkpoint": "dbmm_rl.checkpoint",
+    "load_checkpoint": "dbmm_rl.checkpoint",
+    "CheckpointError": "dbmm_rl.checkpoint",
+    # evaluation metrics
+    **{name: "dbmm_rl.metrics" for name in (
+        "paper_ce", "proper_ce", "kl_categorical", "align_states", "permute_belief",
+        "multiclass_accuracy", "kl_gaussian", "mse", "gaussian_pit", "pit_ks",
+        "reliability_bins", "gen_tv", "gen_w1")},
 }
 
 __all__ = sorted(_EXPORTS)

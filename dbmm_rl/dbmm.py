@@ -637,7 +637,7 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
                obs_upper_bound: float | None = None, autoregressive_obs: bool = False,
                transition_architecture: str | None = None, inference_architecture: str | None = None,
                matrix_init: str = "sticky", obs_init: str = "random", residual: bool = True,
-               min_scale: float = 1e-3, learn_initial_prior: bool = True) -> DBMM:
+               min_scale: float = 1e-3, learn_initial_prior: bool = True, obs_mean: str = "free") -> DBMM:
     """Build a :class:`DBMM`.
 
     Args:
@@ -659,6 +659,9 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
         residual: Bayes-structured networks only: False freezes the residual r of T_ω and the
             correction g_ψ of Q_ψ at zero, leaving the pure structured model (stochastic matrices,
             exact Bayes update for κ); it cannot overfit through the residual MLPs.
+        obs_mean: Gaussian κ with a Gaussian belief: ``"free"`` (MLP location), ``"identity"``
+            (location = state, learned std) or ``"identity_residual"`` (state + zero-initialised
+            MLP residual); see :mod:`dbmm_rl.observation`.
     """
     presets = {"mlp": ("mlp", "mlp"), "gated": ("gated", "mlp"), "bayes": ("bayes", "bayes"),
                "bayes_kappa": ("bayes", "bayes_kappa")}
@@ -683,7 +686,7 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
                                obs_dim=obs_dim, autoregressive=autoregressive_obs,
                                config=InferenceConfig(q_arch, hidden, depth, min_scale))
     kappa = make_observation(family, ObservationConfig(observation, hidden, depth, min_scale, obs_upper_bound,
-                                                       autoregressive_obs),
+                                                       autoregressive_obs, obs_mean=obs_mean),
                              n_observations=n_observations, obs_dim=obs_dim, n_actions=n_actions,
                              action_dim=action_dim)
     if not residual:

@@ -40,6 +40,7 @@ from dbmm_rl.transition import DiscreteInput, _uniform_, make_input
 __all__ = ["ObservationConfig", "ObservationModel", "make_observation", "OBS_FAMILIES"]
 
 OBS_FAMILIES = ("categorical", "gaussian", "truncated_normal", "truncated_student_t")
+OBS_MEANS = ("free", "identity", "identity_residual")
 
 
 @dataclass
@@ -52,6 +53,7 @@ class ObservationConfig:
     min_scale: float = 1e-3
     obs_upper_bound: float | None = None
     autoregressive: bool = False
+    obs_mean: str = "free"  # Gaussian κ with a Gaussian belief: "free" | "identity" | "identity_residual"
 
 
 class ObservationModel(nn.Module):
@@ -81,6 +83,18 @@ class ObservationModel(nn.Module):
                     raise ValueError(f"obs_dim: truncated families are univariate, got {obs_dim}")
             self.obs_input = make_input(None, obs_dim, "observation")
             n_params = 2 * obs_dim + (obs_dim if self.kind == "truncated_student_t" else 0)
+        if config.obs_mean not in OBS_MEANS:
+            raise ValueError(f"obs_mean: expected one of {OBS_MEANS}, got {config.obs_mean!r}")
+        self.obs_mean = config.obs_mean
+        if self.obs_mean != "free":
+            if self.kind != "gaussian" or isinstance(belief, CategoricalBelief) or config.autoregressive:
+                raise ValueError(f"obs_mean: {self.obs_mean!r} needs a non-autoregressive gaussian observation "
+                                 f"model with a gaussian belief, got observation={self.kind!r}, belief={belief!r}")
+            if belief.dim != obs_dim:
+                raise ValueError(f"obs_mean: {self.obs_mean!r} needs n_states == obs_dim, got {belief.dim} "
+                                 f"and {obs_dim}")
+            if self.obs_mean == "identity":
+                n_params = obs_dim  # the std only
         self.obs_dim = obs_dim
         self.n_params = n_params
         if self.autoregressive and not isinstance(belief, CategoricalBelief):
@@ -101,6 +115,11 @@ class ObservationModel(nn.Module):
             self.w_first = nn.Parameter(_uniform_(torch.empty(h), fan_in))
         self.hidden_layers = nn.ModuleList([nn.Linear(h, h) for _ in range(config.depth - 1)])
         self.out = nn.Linear(h, n_params)
+        if self.obs_mean == "identity_residual":
+            # the residual starts at zero: at initialisation κ is centred on the state
+            with torch.no_grad():
+                self.out.weight[:obs_dim].zero_()
+                self.out.bias[:obs_dim].zero_()
         if self.autoregressive and self.kind != "categorical":
             n_a = self.action_input.n if isinstance(self.action_input, DiscreteInput) else 1
             self.ar_coef = nn.Parameter(torch.ones(belief.n_states, n_a))
@@ -142,12 +161,22 @@ class ObservationModel(nn.Module):
             first, prev = first.unsqueeze(-1), prev.unsqueeze(-1)
         return (1 - first) * coef * prev
 
-    def distribution(self, raw: Tensor, skip: Tensor | None = None):
-        """The likelihood for raw parameters ``[..., n_params]`` (batch shape ``[...]``)."""
+    def distribution(self, raw: Tensor, skip: Tensor | None = None, state: Tensor | None = None):
+        """The likelihood for raw parameters ``[..., n_params]`` (batch shape ``[...]``); ``state``
+        ``[..., D]`` is the location's base for ``obs_mean`` ``"identity"`` / ``"identity_residual"``."""
         d = self.obs_dim
         if self.kind == "categorical":
             return torch.distributions.Categorical(logits=raw, validate_args=False)
-        loc = raw[..., :d]
+        if self.obs_mean != "free":
+            if state is None:
+                raise ValueError(f"state: obs_mean={self.obs_mean!r} needs the state [..., {d}]")
+            if self.obs_mean == "identity":
+                scale = F.softplus(raw[..., :d]) + self.config.min_scale
+                return torch.distributions.Independent(torch.distributions.Normal(
+                    state.expand_as(scale), scale, validate_args=False), 1)
+            loc = state + raw[..., :d]
+        else:
+            loc = raw[..., :d]
         if skip is not None:
             loc = loc + skip.unsqueeze(-1)
         scale = F.softplus(raw[..., d:2 * d]) + self.config.min_scale
@@ -233,7 +262,8 @@ class ObservationModel(nn.Module):
     def _dist(self, state, prev_observation, prev_action, is_first):
         state_enc = self.state_input.project(state, self.w_state)
         ctx = self._context(prev_observation, prev_action, is_first)
-        return self.distribution(self._raw(state_enc, ctx), self._skip(state, prev_observation, prev_action, is_first))
+        return self.distribution(self._raw(state_enc, ctx), self._skip(state, prev_observation, prev_action, is_first),
+                                 state if self.obs_mean != "free" else None)
 
     @torch.no_grad()
     def sample(self, state: Tensor, prev_observation: Tensor | None = None, prev_action: Tensor | None = None,

@@ -742,7 +742,7 @@ def write_markdown(result: dict[str, Any], path: Path, plot_path: Path | None, j
         lines.append(f"| {axis} | " + ", ".join(f"{k}: {float(v):.1f}" for k, v in points.items()) + " |")
     lines += ["", "## Commands", "", "```",
               "python experiments/bench.py --json bench.json --markdown BENCHMARKS.md "
-              "--plot docs/figures/bench_scaling.png   # full (~15 min with the trainer run)",
+              "--plot docs/figures/bench_scaling.png   # full, ~6 min (mostly the trainer run)",
               "python experiments/bench.py --quick --json /tmp/bench_quick.json                  # < 50 s idle",
               "python experiments/bench.py --quick --profile /tmp/bench_profile                   # + cProfile dumps",
               "```", "",

@@ -612,6 +612,7 @@ def plot_scaling(result: dict[str, Any], path: Path) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker  # noqa: F401  (matplotlib.ticker below)
 
     scaling = result["scaling"]
     labels = {"T": "sequence length T", "batch": "batch (sequences)", "hidden": "hidden units"}
@@ -625,7 +626,9 @@ def plot_scaling(result: dict[str, Any], path: Path) -> Path:
         ax.set_xlabel(label)
         ax.set_ylabel("grad step (ms)")
         ax.set_xticks(xs, [str(x) for x in xs])
-        ax.minorticks_off()
+        ax.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
+        ax.yaxis.set_major_formatter(matplotlib.ticker.FormatStrFormatter("%g"))
+        ax.yaxis.set_minor_formatter(matplotlib.ticker.FormatStrFormatter("%g"))
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
     d = result["trainer_defaults"]

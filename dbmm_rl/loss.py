@@ -55,6 +55,13 @@ steps); KL annealing 0 → 1 over 300 steps hurts with the filtering prior (−0
 272 steps: with a small KL weight the posterior collapses onto the likeliest state). The paper's
 gated networks do not survive lr 1e-2 (stuck at −0.880); they need the smaller lr 3e-3.
 
+Railway (``compare_priors.py --env railway``: 500 + 500 trials × 50 steps, uniform policy,
+truncated Student-t autoregressive κ, Adam 3e-3, batch 50, 200 s; exact: log-likelihood 1.2636
+per step, proper CE 0.294, per-class accuracy [0.940, 0.870, 0.747, 0.892]): filtering prior with
+``bayes_kappa``, 1627 steps: ELBO 1.2526, CE 0.305 (1.04× exact), per-class accuracy
+[0.946, 0.848, 0.746, 0.917], KL(exact ‖ DBMM) 0.011; the paper's ``gated``, 1083 steps: ELBO 1.102,
+CE 1.058 (3.6×), per-class accuracy [0.968, 0.374, 0.029, 0.000].
+
 Outputs (``TensorDict`` with batch size ``[]``): ``loss_nll`` and ``loss_kl`` (``kl_weight`` ×
 KL; the trainer sums ``loss_*``), and detached ``elbo``, ``nll``, ``kl``: per step, the mean over
 unmasked steps. ``kl_weight`` is a plain attribute (KL annealing: set it between steps).

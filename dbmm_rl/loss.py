@@ -60,7 +60,9 @@ truncated Student-t autoregressive κ, Adam 3e-3, batch 50, 200 s; exact: log-li
 per step, proper CE 0.294, per-class accuracy [0.940, 0.870, 0.747, 0.892]): filtering prior with
 ``bayes_kappa``, 1627 steps: ELBO 1.2526, CE 0.305 (1.04× exact), per-class accuracy
 [0.946, 0.848, 0.746, 0.917], KL(exact ‖ DBMM) 0.011; the paper's ``gated``, 1083 steps: ELBO 1.102,
-CE 1.058 (3.6×), per-class accuracy [0.968, 0.374, 0.029, 0.000].
+CE 1.058 (3.6×), per-class accuracy [0.968, 0.374, 0.029, 0.000]; ``bayes`` (g_ψ must learn log κ
+itself) collapses (3326 steps: ELBO 1.095, CE 15.3, accuracy [1.0, 0.02, 0.00, 0.04]); the open-loop
+prior with ``bayes_kappa``: ELBO 1.138, CE 2.03.
 
 Outputs (``TensorDict`` with batch size ``[]``): ``loss_nll`` and ``loss_kl`` (``kl_weight`` ×
 KL; the trainer sums ``loss_*``), and detached ``elbo``, ``nll``, ``kl``: per step, the mean over

@@ -10,6 +10,12 @@ Parameterisations, wrapped by :func:`make_inference` into a ``TensorDictModule``
   initialisation this *is* the Bayes update for the learned observation model κ; ``g_ψ`` learns the
   correction. It reads the enumerated ``obs_loglik`` ``[..., K]`` (the DBMM computes it anyway);
   the Bayes step itself is :func:`dbmm_rl.bayes.bayes_update`.
+- ``"kalman"`` (Gaussian beliefs, observations of the state's dimension): the Kalman form of the
+  Bayes update for an observation centred on the state (κ with ``obs_mean="identity"``), with
+  the gain learned: ``k = sigmoid(g_ψ(b̃, o))``, ``loc = m̃ + k (o − m̃)``,
+  ``scale = s̃ √(1 − k) + min_scale``. It is exact for ``o ~ N(s, r²)`` when
+  ``k = s̃² / (s̃² + r²)``; the network only has to learn the noise level r as a function of the
+  belief (and o), not the whole update.
 
 Measured on the bridge (``experiments/compare_priors.py``, filtering prior, 90 s each): ``bayes_kappa``
 reaches ELBO −0.424 per step where ``bayes`` (which must first learn log κ inside g_ψ) is at −0.474
@@ -29,17 +35,17 @@ from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 
 from dbmm_rl.bayes import bayes_update
-from dbmm_rl.beliefs import BeliefFamily, CategoricalBelief
-from dbmm_rl.transition import _Head, _Trunk, _uniform_, flat_step, make_input
+from dbmm_rl.beliefs import BeliefFamily, CategoricalBelief, GaussianBelief
+from dbmm_rl.transition import ContinuousInput, _Head, _Trunk, _uniform_, flat_step, make_input
 
-__all__ = ["InferenceConfig", "MLPInference", "BayesInference", "make_inference"]
+__all__ = ["InferenceConfig", "MLPInference", "BayesInference", "KalmanInference", "make_inference"]
 
 
 @dataclass
 class InferenceConfig:
     """Hyper-parameters of the belief inference network."""
 
-    architecture: str = "mlp"  # "mlp" | "bayes" | "bayes_kappa"
+    architecture: str = "mlp"  # "mlp" | "bayes" | "bayes_kappa" | "kalman" (Gaussian beliefs)
     hidden: int = 100
     depth: int = 1
     min_scale: float = 1e-3
@@ -146,6 +152,32 @@ class BayesInference(_InferenceBase):
         return log_post.exp(), log_post
 
 
+class KalmanInference(_InferenceBase):
+    """``k = sigmoid(g_ψ(b̃, o))``, ``b = (m̃ + k (o − m̃), s̃ √(1 − k) + min_scale)`` ``[..., 2D]``."""
+
+    def __init__(self, family, obs_input, prev_input, config):
+        if not isinstance(family, GaussianBelief):
+            raise ValueError("architecture: 'kalman' inference needs a gaussian belief")
+        if not isinstance(obs_input, ContinuousInput) or obs_input.width != family.dim:
+            raise ValueError(f"architecture: 'kalman' inference needs continuous observations of the belief's "
+                             f"dimension {family.dim}, got width {obs_input.width}")
+        super().__init__(family, obs_input, prev_input, config, zero_out=False)
+        # one gain logit per dimension (not the head's loc/scale pair)
+        self.trunk = _Trunk(family.param_dim, 0, config.hidden, config.depth, family.dim)
+        self.min_scale = config.min_scale
+
+    def encode(self, observation, prev_observation=None, is_first=None, obs_loglik=None) -> tuple:
+        return self._context(observation, prev_observation, is_first), observation
+
+    def step(self, prior, log_prior, encoded, const):
+        logit = self.trunk.step(prior, encoded[0])
+        loc, scale = self.family.split(prior)
+        gain = torch.sigmoid(logit)
+        # 1 − sigmoid(x) = sigmoid(−x): no cancellation when the gain is near 1
+        post_scale = scale * torch.sigmoid(-logit).sqrt() + self.min_scale
+        return self.family.join(loc + gain * (encoded[1] - loc), post_scale), None
+
+
 def make_inference(family: BeliefFamily, *, n_observations: int | None = None, obs_dim: int | None = None,
                    autoregressive: bool = False, config: InferenceConfig | None = None,
                    prior_key="prior_belief", observation_key="observation",
@@ -160,8 +192,10 @@ def make_inference(family: BeliefFamily, *, n_observations: int | None = None, o
         net = MLPInference(family, obs_input, prev_input, config)
     elif config.architecture in ("bayes", "bayes_kappa"):
         net = BayesInference(family, obs_input, prev_input, config, use_obs_loglik=config.architecture == "bayes_kappa")
+    elif config.architecture == "kalman":
+        net = KalmanInference(family, obs_input, prev_input, config)
     else:
-        raise ValueError(f"architecture: expected 'mlp', 'bayes' or 'bayes_kappa', got {config.architecture!r}")
+        raise ValueError(f"architecture: expected 'mlp', 'bayes', 'bayes_kappa' or 'kalman', got {config.architecture!r}")
     in_keys = [prior_key, observation_key]
     if autoregressive:
         in_keys += [prev_observation_key, is_first_key]

@@ -24,6 +24,7 @@ _EXPORTS = {
     "DBMM": "dbmm_rl.dbmm",
     "build_dbmm": "dbmm_rl.dbmm",
     "DBMMLoss": "dbmm_rl.loss",
+    "elbo_terms": "dbmm_rl.loss",
     "BeliefFilter": "dbmm_rl.filter",
     "BeliefFilterKeys": "dbmm_rl.filter",
     # reference filters and behaviour policies

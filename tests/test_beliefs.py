@@ -7,17 +7,6 @@ import torch
 from dbmm_rl.beliefs import CategoricalBelief, GaussianBelief
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # Tensors here are tiny: with 2 threads every op pays an OpenMP barrier, which costs
-    # milliseconds when the cores are shared with other processes.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-
 def test_categorical_kl_matches_torch_and_handles_zeros():
     fam = CategoricalBelief(4)
     g = torch.Generator().manual_seed(0)

@@ -8,16 +8,6 @@ from dbmm_rl.dbmm import _FusedBayesFilter, _FusedBayesFilterNumpy, build_dbmm
 from envs.bridge import BridgeModel
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # Tensors here are tiny: with 2 threads every op pays an OpenMP barrier, which costs
-    # milliseconds when the cores are shared with other processes.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 ARCHS = ["mlp", "gated", "bayes", "bayes_kappa"]
 
 

@@ -14,17 +14,6 @@ from envs.bridge import BridgeModel
 from tests.test_dbmm import bridge, bridge_data, perturb  # noqa: E402
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # Tensors here are tiny: with 2 threads every op pays an OpenMP barrier, which costs
-    # milliseconds when the cores are shared with other processes.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-
 def batch(obs, act, mask=None):
     td = TensorDict({"observation": obs, "action": act}, batch_size=obs.shape[:2])
     if mask is not None:

@@ -11,16 +11,6 @@ from dbmm_rl.observation import ObservationConfig, make_observation
 from dbmm_rl.transition import TransitionConfig, make_transition
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # Tensors here are tiny: with 2 threads every op pays an OpenMP barrier, which costs
-    # milliseconds when the cores are shared with other processes.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 K, A, O = 5, 4, 3
 
 

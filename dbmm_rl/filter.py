@@ -23,7 +23,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torch import Tensor
-from torchrl.data import Composite, Unbounded
+from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 __all__ = ["BeliefFilter", "BeliefFilterKeys"]
@@ -342,7 +342,14 @@ def _check_tensor(key, value: Tensor, spec, batch_shape: torch.Size, rows: Tenso
     if flat.is_floating_point() and not torch.isfinite(flat).all():
         bad = "NaN" if torch.isnan(flat).any() else "inf"
         raise ValueError(f"BeliefFilter: {key!r} contains {bad} values")
-    if not item_spec.expand(flat.shape[0], *item_spec.shape).is_in(flat):
+    if isinstance(item_spec, Categorical) and item_spec.mask is None:
+        # two reductions instead of expanding the spec and its is_in machinery (~10 % of a
+        # collection step); same domain: n == -1 means unbounded
+        n = item_spec.space.n
+        inside = bool(flat.min() >= 0) and (n == -1 or bool(flat.max() < n))
+    else:
+        inside = item_spec.expand(flat.shape[0], *item_spec.shape).is_in(flat)
+    if not inside:
         raise ValueError(
             f"BeliefFilter: {key!r} has values outside its spec {item_spec} "
             f"(min {flat.min().item()}, max {flat.max().item()})"

@@ -95,12 +95,13 @@ class DiscreteInput(nn.Module):
 
     def project(self, x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
         """``one_hot(x) @ weight (+ bias)``, ``x [...]`` int64, ``weight [n, H]``, ``bias [H]`` → ``[..., H]``."""
-        if not (torch.is_grad_enabled() and (weight.requires_grad or (bias is not None and bias.requires_grad))):
-            # no backward needed (online filtering): a row lookup in the biased table, one kernel
-            return (weight if bias is None else weight + bias)[x]
         # One-hot rows sum to 1, so one_hot(x) @ (W + b) == one_hot(x) @ W + b exactly: folding
         # the bias into the [n, H] table saves a pass over [..., H] and its gradient reduction.
         table = weight if bias is None else weight + bias
+        if not (torch.is_grad_enabled() and table.requires_grad):
+            # no backward needed (online filtering): a row gather, one kernel, same values;
+            # index_select is cheaper than advanced indexing's generic path
+            return table.index_select(0, x.reshape(-1)).reshape(*x.shape, table.shape[-1])
         return F.one_hot(x, self.n).to(weight.dtype) @ table
 
     def features(self, x: Tensor) -> Tensor:

@@ -280,16 +280,21 @@ class GatedTransition(_TransitionBase):
         self.min_scale = config.min_scale
         self.head = _Head(family, config.min_scale)
 
+    def prepare(self) -> tuple:
+        # The gate and proposal second layers as one block-diagonal [2H, 2·out] matmul, once per
+        # sequence: one addmm and one split per step instead of two addmms on four slices (each
+        # slice's backward allocates and sums a zero gradient of the full tensor).
+        return (torch.block_diag(self.w_gate, self.w_prop), torch.cat([self.b_gate, self.b_prop]))
+
     def encode(self, action: Tensor) -> tuple:
         return (self.action_input.project(action, self.w_context, self.b_in),)
 
     def step(self, belief, log_belief, encoded, const):
+        w2, b2 = const
         z = torch.addmm(encoded[0], belief, self.w_belief)
-        h = torch.relu(z[:, : 2 * self.hidden])
-        linear = z[:, 2 * self.hidden:]
-        gate = torch.sigmoid(torch.addmm(self.b_gate, h[:, : self.hidden], self.w_gate))
-        proposal = torch.addmm(self.b_prop, h[:, self.hidden:], self.w_prop)
-        mixed = torch.lerp(linear, proposal, gate)
+        pre, linear = z.split([2 * self.hidden, self.out], dim=1)
+        gate_raw, proposal = torch.addmm(b2, torch.relu(pre), w2).split([self.out, self.out], dim=1)
+        mixed = torch.lerp(linear, proposal, torch.sigmoid(gate_raw))
         if isinstance(self.family, CategoricalBelief):
             return self.head(mixed)
         scale = F.softplus(torch.addmm(self.b_scale, torch.relu(proposal), self.w_scale)) + self.min_scale

@@ -23,9 +23,9 @@ env:
     # κ's location (dbmm_rl/observation.py): free | identity | identity_residual. The sensor
     # measures the state with noise (paper 4.2), so μ_κ(s) = s: it pins the latent to the state's
     # scale, which the ELBO alone does not (any invertible reparametrisation is as good).
-    # Measured, seed 0, 6 loops of 200 trials (PF 2000 / EnKF 200), last loop mse_dbmm vs mse_pf
-    # 0.0019, mse_obs 0.014: free 3.18 (1.06, 2.0, 2.7, ... grows), identity_residual 1.67 (the residual
-    # drifts the same way after loop 2), identity 0.0060.
+    # Measured (mlp inference), seed 0, 6 loops of 200 trials (PF 2000 / EnKF 200), last-loop
+    # mse_dbmm (mse_pf 0.0019, mse_obs 0.014): free 3.18 (1.06, 2.0, 2.7, ...: grows),
+    # identity_residual 1.67 (the residual drifts the same way after loop 2), identity 0.0060.
     obs_mean: identity
     # Q_ψ (dbmm_rl/inference.py): "kalman" = the Gaussian Bayes update with a learned gain,
     # loc = m̃ + k (o − m̃), scale = s̃ √(1 − k). Measured with obs_mean=identity, 500 trials per

@@ -23,3 +23,14 @@ env:
 
 loop:
   buffer: all
+  batch_size: 50
+  updates: 200
+# Measured (seed 0, 10 loops, dbmm-train env=railway loop.evaluations=10 …): with Adam 3e-3,
+# batch 50, 200 steps per loop and no KL annealing, loop 8 reached proper CE 0.299 vs exact
+# 0.290 (1.03x) and per-class accuracy [0.933, 0.883, 0.727, 0.890] vs exact ≈ [0.94, 0.87,
+# 0.75, 0.89]; the bridge optimiser (1e-2, batch 250, 100 steps, annealing) stayed at 3.7x
+# after 5 loops, and 100 steps per loop at 3e-3 reached 1.31x after 8 loops.
+optim:
+  lr: 3.0e-3
+loss:
+  kl_anneal_steps: 0

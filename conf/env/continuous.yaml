@@ -31,6 +31,10 @@ env:
     # loc = m̃ + k (o − m̃), scale = s̃ √(1 − k). Measured with obs_mean=identity, 500 trials per
     # loop, seed 0, mse_dbmm at loops 4 / 7: mlp 0.0051 / 0.0039 (posterior sd 0.066 ≈ constant
     # against the PF's 0.041), kalman 0.0037 / 0.0023 (mse_pf 0.0019-0.0020).
+    # Default run (seed 0, 20 loops, PF 10^4 / EnKF 1000, 16 min): last loop mse_dbmm 0.00220,
+    # mse_pf 0.00192 (1.15x), mse_enkf 0.00193, mse_obs 0.0140; loops 10-18 at 1.14-1.16x. About
+    # 40 % of the gap is t = 0: b̃_0 learns at Adam's lr-limited pace (N(0.16, 0.93) after 20 loops
+    # against the reset N(1, 1e-5)).
     inference_architecture: kalman
 
 # The authors' continuous regime: newest loop's trials only, 10 epochs per update at batch 50

@@ -34,7 +34,8 @@ env:
     # Default run (seed 0, 20 loops, PF 10^4 / EnKF 1000, 16 min): last loop mse_dbmm 0.00220,
     # mse_pf 0.00192 (1.15x), mse_enkf 0.00193, mse_obs 0.0140; loops 10-18 at 1.14-1.16x. About
     # 40 % of the gap is t = 0: b̃_0 learns at Adam's lr-limited pace (N(0.16, 0.93) after 20 loops
-    # against the reset N(1, 1e-5)).
+    # against the reset N(1, 1e-5)), but Adam lr x30 for b̃_0 alone (learns N(0.99, 0.07)) ended
+    # no better (1.16x at loop 19). Seed 1 (PF 2000 / EnKF 200): 1.12x at loop 19 (0.00215 / 0.00193).
     inference_architecture: kalman
 
 # The authors' continuous regime: newest loop's trials only, 10 epochs per update at batch 50

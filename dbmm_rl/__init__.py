@@ -22,6 +22,8 @@ _EXPORTS = {
     "CategoricalBelief": "dbmm_rl.beliefs",
     "GaussianBelief": "dbmm_rl.beliefs",
     "DBMM": "dbmm_rl.dbmm",
+    "KalmanInference": "dbmm_rl.inference",
+    "OBS_MEANS": "dbmm_rl.observation",
     "build_dbmm": "dbmm_rl.dbmm",
     "DBMMLoss": "dbmm_rl.loss",
     "elbo_terms": "dbmm_rl.loss",

@@ -59,6 +59,30 @@ from dbmm_rl.transition import TransitionConfig, make_transition
 __all__ = ["DBMM", "build_dbmm"]
 
 
+def _weight_gradients(prior: Tensor, post: Tensor, h_q: Tensor, gy: Tensor, ghq: Tensor, h_t: Tensor,
+                      gz: Tensor | None, ght: Tensor, gbm: Tensor, w1t: Tensor, w2t: Tensor,
+                      m_stacked: Tensor) -> tuple[Tensor, ...]:
+    """Parameter gradients of the fused filter from its per-step gradients (both backends).
+
+    ``prior``/``post`` ``[L, B, K]``; ``h_q``/``ghq`` ``[L, B, Hq]`` and ``gy`` ``[L, B, K]`` of Q_ψ;
+    ``h_t``/``ght`` ``[L-1, B, Ht]``, ``gz`` ``[L-1, B, K]`` (None when L = 1) and ``gbm`` of T_ω.
+    Returns ``(g_m, g_w1t, g_w2t, g_b2t, g_w1q, g_w2q, g_b2q)``.
+    """
+    k = prior.shape[-1]
+    g_w2q = h_q.reshape(-1, h_q.shape[-1]).t() @ gy.reshape(-1, k)
+    g_w1q = prior.reshape(-1, k).t() @ ghq.reshape(-1, ghq.shape[-1])
+    g_b2q = gy.sum((0, 1))
+    if gz is None:
+        return (torch.zeros_like(m_stacked), torch.zeros_like(w1t), torch.zeros_like(w2t), w2t.new_zeros(k),
+                g_w1q, g_w2q, g_b2q)
+    prev_post = post[:-1].reshape(-1, k)
+    g_w2t = h_t.reshape(-1, h_t.shape[-1]).t() @ gz.reshape(-1, k)
+    g_w1t = prev_post.t() @ ght.reshape(-1, ght.shape[-1])
+    g_b2t = gz.sum((0, 1))
+    g_m = prev_post.t() @ gbm.reshape(-1, m_stacked.shape[1])
+    return g_m, g_w1t, g_w2t, g_b2t, g_w1q, g_w2q, g_b2q
+
+
 class _FusedBayesFilter(torch.autograd.Function):
     """The filter loop of a Bayes-structured DBMM (``BayesTransition`` + ``BayesInference``,
     depth 1) with a hand-written backward through time.
@@ -117,7 +141,6 @@ class _FusedBayesFilter(torch.autograd.Function):
     def backward(ctx, g_prior, g_post):
         m_stacked, index, w1t, w2t, w1q, w2q, prior, post, h_q, h_t, pred, log_prior, log_post = ctx.saved_tensors
         length, batch, k = prior.shape
-        hidden_q, hidden_t = w1q.shape[1], w1t.shape[1]
         if g_prior is None:
             g_prior = torch.zeros_like(prior)
         if g_post is None:
@@ -148,18 +171,9 @@ class _FusedBayesFilter(torch.autograd.Function):
             carry = gb * post[t - 1]
             gzs.append(gz)
         gy = torch.stack(gys[::-1])  # [L, B, K]
-        g_w2q = h_q.reshape(-1, hidden_q).t() @ gy.reshape(-1, k)
-        g_w1q = prior.reshape(-1, k).t() @ ghq.reshape(-1, hidden_q)
-        g_b2q = gy.sum((0, 1))
-        if length > 1:
-            gz = torch.stack(gzs[::-1])
-            prev_post = post[:-1].reshape(-1, k)
-            g_w2t = h_t.reshape(-1, hidden_t).t() @ gz.reshape(-1, k)
-            g_w1t = prev_post.t() @ ght.reshape(-1, hidden_t)
-            g_b2t = gz.sum((0, 1))
-            g_m = prev_post.t() @ gbm.reshape(-1, m_stacked.shape[1])
-        else:
-            g_w2t, g_w1t, g_b2t, g_m = torch.zeros_like(w2t), torch.zeros_like(w1t), w2t.new_zeros(k), torch.zeros_like(m_stacked)
+        gz = torch.stack(gzs[::-1]) if length > 1 else None
+        g_m, g_w1t, g_w2t, g_b2t, g_w1q, g_w2q, g_b2q = _weight_gradients(
+            prior, post, h_q, gy, ghq, h_t, gz, ght, gbm, w1t, w2t, m_stacked)
         return (g_lp0, g_m, None, ght, g_w1t, g_w2t, g_b2t, ghq, g_w1q, g_w2q, g_b2q, gy if ctx.has_ll else None)
 
 
@@ -270,21 +284,10 @@ class _FusedBayesFilterNumpy(torch.autograd.Function):
             gb += gbm[t - 1] @ m_t
             gb *= post[t - 1]
             carry = gb
-        gy, ghq_, h_q_ = torch.from_numpy(gy_all), torch.from_numpy(ghq), h_q_t
-        hidden_q, hidden_t = w1q.shape[1], w1t.shape[1]
-        g_w2q = h_q_.reshape(-1, hidden_q).t() @ gy.reshape(-1, k)
-        g_w1q = prior_t.reshape(-1, k).t() @ ghq_.reshape(-1, hidden_q)
-        g_b2q = gy.sum((0, 1))
-        ght_ = torch.from_numpy(ght)
-        if length > 1:
-            gz, gbm_ = torch.from_numpy(gz_all), torch.from_numpy(gbm)
-            prev_post = post_t[:-1].reshape(-1, k)
-            g_w2t = h_t_t.reshape(-1, hidden_t).t() @ gz.reshape(-1, k)
-            g_w1t = prev_post.t() @ ght_.reshape(-1, hidden_t)
-            g_b2t = gz.sum((0, 1))
-            g_m = prev_post.t() @ gbm_.reshape(-1, m_stacked.shape[1])
-        else:
-            g_w2t, g_w1t, g_b2t, g_m = torch.zeros_like(w2t), torch.zeros_like(w1t), w2t.new_zeros(k), torch.zeros_like(m_stacked)
+        gy, ghq_, ght_ = torch.from_numpy(gy_all), torch.from_numpy(ghq), torch.from_numpy(ght)
+        gz = torch.from_numpy(gz_all) if length > 1 else None
+        g_m, g_w1t, g_w2t, g_b2t, g_w1q, g_w2q, g_b2q = _weight_gradients(
+            prior_t, post_t, h_q_t, gy, ghq_, h_t_t, gz, ght_, torch.from_numpy(gbm), w1t, w2t, m_stacked)
         return (torch.from_numpy(g_lp0), g_m, None, ght_, g_w1t, g_w2t, g_b2t, ghq_, g_w1q, g_w2q, g_b2q,
                 gy if ctx.has_ll else None)
 

@@ -310,6 +310,9 @@ class DBMM(nn.Module):
         self.transition = transition
         self.inference = inference
         self.observation = observation
+        #: the :func:`build_dbmm` keyword arguments that rebuild this architecture (JSON-serialisable;
+        #: None for a DBMM assembled by hand)
+        self.build_kwargs: dict | None = None
         if isinstance(family, CategoricalBelief):
             init = torch.zeros(family.n_states)  # logits: uniform b̃_0
         else:
@@ -323,6 +326,16 @@ class DBMM(nn.Module):
             self.register_buffer("initial_prior_raw", init)
 
     # -------------------------------------------------------------------------- helpers
+    @property
+    def device(self) -> torch.device:
+        """The device of the model's parameters (every tensor the model creates goes there)."""
+        return self.initial_prior_raw.device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """The floating dtype of the model's parameters."""
+        return self.initial_prior_raw.dtype
+
     @property
     def autoregressive(self) -> bool:
         return bool(self.observation.module.autoregressive or self.inference.module.autoregressive)
@@ -666,6 +679,7 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
             (location = state, learned std) or ``"identity_residual"`` (state + zero-initialised
             MLP residual); see :mod:`dbmm_rl.observation`.
     """
+    build_kwargs = {k: v for k, v in locals().items()}
     presets = {"mlp": ("mlp", "mlp"), "gated": ("gated", "mlp"), "bayes": ("bayes", "bayes"),
                "bayes_kappa": ("bayes", "bayes_kappa")}
     if architecture not in presets:
@@ -705,4 +719,6 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
         kappa.module.init_ordinal()
     elif obs_init != "random":
         raise ValueError(f"obs_init: expected 'random' or 'ordinal', got {obs_init!r}")
-    return DBMM(family, transition, inference, kappa, learn_initial_prior=learn_initial_prior)
+    model = DBMM(family, transition, inference, kappa, learn_initial_prior=learn_initial_prior)
+    model.build_kwargs = build_kwargs
+    return model

@@ -228,3 +228,23 @@ def test_no_residual_model_is_the_bayes_filter_of_its_own_hmm():
         torch.testing.assert_close(td["posterior_belief"][:, t], log_b.exp(), atol=1e-5, rtol=1e-5)
     with pytest.raises(ValueError, match="residual"):
         bridge("gated", residual=False)
+
+
+@pytest.mark.parametrize("kwargs", [
+    dict(belief="categorical", n_states=5, n_actions=4, observation="categorical", n_observations=3,
+         architecture="bayes_kappa", hidden=8),
+    dict(belief="categorical", n_states=4, n_actions=3, observation="truncated_student_t", obs_upper_bound=2.0,
+         autoregressive_obs=True, architecture="gated", hidden=8),
+    dict(belief="gaussian", n_states=1, action_dim=1, observation="gaussian", architecture="mlp",
+         obs_mean="identity", inference_architecture="kalman", hidden=8),
+])
+def test_build_kwargs_rebuild_an_identical_architecture(kwargs):
+    import json
+    model = build_dbmm(**kwargs)
+    rebuilt = build_dbmm(**json.loads(json.dumps(model.build_kwargs)))
+    assert model.build_kwargs == rebuilt.build_kwargs
+    assert {k: v.shape for k, v in model.state_dict().items()} == {k: v.shape for k, v in rebuilt.state_dict().items()}
+    rebuilt.load_state_dict(model.state_dict())
+    assert model.build_kwargs["hidden"] == 8 and model.build_kwargs["architecture"] == kwargs["architecture"]
+    assert model.device == torch.device("cpu") and model.dtype == torch.float32
+    assert model.double().dtype == torch.float64

@@ -21,6 +21,15 @@ from torch import Tensor
 __all__ = ["BeliefFamily", "CategoricalBelief", "GaussianBelief"]
 
 
+def has_values(x: Tensor) -> bool:
+    """Whether ``x`` holds data that checks can read (not a ``meta`` tensor, which has only a shape).
+
+    >>> has_values(torch.zeros(2)), has_values(torch.zeros(2, device="meta"))
+    (True, False)
+    """
+    return x.device.type != "meta"
+
+
 class BeliefFamily(abc.ABC):
     """The parameterisation of a belief distribution over the latent state."""
 
@@ -59,7 +68,7 @@ class BeliefFamily(abc.ABC):
         """An uninformative belief ``[*batch_shape, param_dim]``."""
 
     @abc.abstractmethod
-    def point_mass(self, state: Tensor) -> Tensor:
+    def point_mass(self, state: Tensor, dtype: torch.dtype | None = None) -> Tensor:
         """The belief that puts all its mass on ``state``."""
 
     def validate(self, params: Tensor, key: str = "belief") -> None:
@@ -70,7 +79,7 @@ class BeliefFamily(abc.ABC):
         if params.shape[-1:] != (self.param_dim,):
             raise ValueError(f"{key}: expected last dimension {self.param_dim}, got shape "
                              f"{tuple(params.shape)}")
-        if torch.isnan(params).any():
+        if has_values(params) and torch.isnan(params).any():
             raise ValueError(f"{key}: contains NaN")
 
 
@@ -114,12 +123,14 @@ class CategoricalBelief(BeliefFamily):
     def uniform(self, batch_shape, dtype=torch.float32, device=None) -> Tensor:
         return torch.full((*batch_shape, self.n_states), 1.0 / self.n_states, dtype=dtype, device=device)
 
-    def point_mass(self, state: Tensor) -> Tensor:
-        return torch.nn.functional.one_hot(state, self.n_states).float()
+    def point_mass(self, state: Tensor, dtype: torch.dtype | None = None) -> Tensor:
+        return torch.nn.functional.one_hot(state, self.n_states).to(dtype or torch.get_default_dtype())
 
     def validate(self, params: Tensor, key: str = "belief") -> None:
         super().validate(params, key)
-        if (params < 0).any() or not torch.allclose(params.sum(-1), torch.ones((), dtype=params.dtype), atol=1e-4):
+        if not has_values(params):
+            return
+        if (params < 0).any() or not torch.allclose(params.sum(-1), torch.ones((), dtype=params.dtype, device=params.device), atol=1e-4):
             raise ValueError(f"{key}: expected probabilities summing to 1 over the last dimension")
 
 
@@ -171,10 +182,11 @@ class GaussianBelief(BeliefFamily):
         loc = torch.zeros((*batch_shape, self.dim), dtype=dtype, device=device)
         return self.join(loc, torch.ones_like(loc))
 
-    def point_mass(self, state: Tensor) -> Tensor:
+    def point_mass(self, state: Tensor, dtype: torch.dtype | None = None) -> Tensor:
+        state = state if dtype is None else state.to(dtype)
         return self.join(state, torch.zeros_like(state))
 
     def validate(self, params: Tensor, key: str = "belief") -> None:
         super().validate(params, key)
-        if (self.split(params)[1] < 0).any():
+        if has_values(params) and (self.split(params)[1] < 0).any():
             raise ValueError(f"{key}: expected a non-negative scale in the second half of the last dimension")

@@ -44,7 +44,6 @@ Public API::
 """
 from __future__ import annotations
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDict
@@ -53,243 +52,11 @@ from torch import Tensor, nn
 
 from dbmm_rl.beliefs import BeliefFamily, CategoricalBelief, GaussianBelief
 from dbmm_rl.inference import InferenceConfig, make_inference
+from dbmm_rl.recursion import backend_for, fused_bayes_filter
 from dbmm_rl.observation import OBS_FAMILIES, ObservationConfig, make_observation
 from dbmm_rl.transition import TransitionConfig, make_transition
 
 __all__ = ["DBMM", "build_dbmm"]
-
-
-def _weight_gradients(prior: Tensor, post: Tensor, h_q: Tensor, gy: Tensor, ghq: Tensor, h_t: Tensor,
-                      gz: Tensor | None, ght: Tensor, gbm: Tensor, w1t: Tensor, w2t: Tensor,
-                      m_stacked: Tensor) -> tuple[Tensor, ...]:
-    """Parameter gradients of the fused filter from its per-step gradients (both backends).
-
-    ``prior``/``post`` ``[L, B, K]``; ``h_q``/``ghq`` ``[L, B, Hq]`` and ``gy`` ``[L, B, K]`` of Q_ψ;
-    ``h_t``/``ght`` ``[L-1, B, Ht]``, ``gz`` ``[L-1, B, K]`` (None when L = 1) and ``gbm`` of T_ω.
-    Returns ``(g_m, g_w1t, g_w2t, g_b2t, g_w1q, g_w2q, g_b2q)``.
-    """
-    k = prior.shape[-1]
-    g_w2q = h_q.reshape(-1, h_q.shape[-1]).t() @ gy.reshape(-1, k)
-    g_w1q = prior.reshape(-1, k).t() @ ghq.reshape(-1, ghq.shape[-1])
-    g_b2q = gy.sum((0, 1))
-    if gz is None:
-        return (torch.zeros_like(m_stacked), torch.zeros_like(w1t), torch.zeros_like(w2t), w2t.new_zeros(k),
-                g_w1q, g_w2q, g_b2q)
-    prev_post = post[:-1].reshape(-1, k)
-    g_w2t = h_t.reshape(-1, h_t.shape[-1]).t() @ gz.reshape(-1, k)
-    g_w1t = prev_post.t() @ ght.reshape(-1, ght.shape[-1])
-    g_b2t = gz.sum((0, 1))
-    g_m = prev_post.t() @ gbm.reshape(-1, m_stacked.shape[1])
-    return g_m, g_w1t, g_w2t, g_b2t, g_w1q, g_w2q, g_b2q
-
-
-class _FusedBayesFilter(torch.autograd.Function):
-    """The filter loop of a Bayes-structured DBMM (``BayesTransition`` + ``BayesInference``,
-    depth 1) with a hand-written backward through time.
-
-    Forward, per step (time-major, ``[B, ·]``)::
-
-        b      = exp(log_post[t-1])
-        pred   = gather(b @ M, idx[t-1])                      # Markov-chain prediction
-        hT     = relu(encT[t-1] + b @ W1T);  z = log(pred) + hT @ W2T + b2T
-        log_prior[t] = log_softmax(z)                           # (log_prior[0] = input)
-        p      = exp(log_prior[t])
-        hQ     = relu(encQ[t] + p @ W1Q);    y = log_prior[t] + hQ @ W2Q + b2Q (+ ll[t])
-        log_post[t] = log_softmax(y)
-
-    The backward runs the same recursion in reverse; weight gradients are accumulated once, as
-    one matmul over all stacked steps, after the loop. Autograd would record ~35 nodes per step;
-    avoiding that bookkeeping is what makes the gradient step fast (bench_grad_step.py).
-    Checked against the generic loop by ``torch.autograd.gradcheck`` in tests/test_dbmm.py.
-    """
-
-    @staticmethod
-    def forward(ctx, log_prior0, m_stacked, index, enc_t, w1t, w2t, b2t, enc_q, w1q, w2q, b2q, ll):
-        length, batch = enc_q.shape[:2]
-        lp = log_prior0
-        # Hidden activations are written in place into preallocated [L, B, H] buffers (out=):
-        # stacking per-step tensors afterwards costs a copy as large as the buffers.
-        h_q = enc_q.new_empty(enc_q.shape)
-        h_t = enc_t.new_empty(enc_t.shape)
-        # κ's log-likelihood enters each step as a per-step output bias of g_ψ: added once here.
-        bias_q = b2q.expand(length, batch, -1) if ll is None else ll + b2q
-        log_priors, priors, log_posts, posts, preds = [], [], [], [], []
-        for t in range(length):
-            if t > 0:
-                b = posts[-1]
-                pred = torch.gather(b @ m_stacked, 1, index[t - 1])
-                h = torch.addmm(enc_t[t - 1], b, w1t, out=h_t[t - 1]).relu_()
-                z = torch.addmm(b2t, h, w2t).add_(torch.log(pred))
-                lp = torch.log_softmax(z, -1)
-                preds.append(pred)
-            p = lp.exp()
-            h = torch.addmm(enc_q[t], p, w1q, out=h_q[t]).relu_()
-            y = torch.addmm(bias_q[t], h, w2q).add_(lp)
-            lq = torch.log_softmax(y, -1)
-            log_priors.append(lp)
-            priors.append(p)
-            log_posts.append(lq)
-            posts.append(lq.exp())
-        log_prior, log_post = torch.stack(log_priors), torch.stack(log_posts)
-        prior, post = torch.stack(priors), torch.stack(posts)
-        pred = torch.stack(preds) if length > 1 else log_prior.new_zeros((0,))
-        ctx.save_for_backward(m_stacked, index, w1t, w2t, w1q, w2q, prior, post, h_q, h_t, pred, log_prior, log_post)
-        ctx.has_ll = ll is not None
-        return log_prior, log_post
-
-    @staticmethod
-    def backward(ctx, g_prior, g_post):
-        m_stacked, index, w1t, w2t, w1q, w2q, prior, post, h_q, h_t, pred, log_prior, log_post = ctx.saved_tensors
-        length, batch, k = prior.shape
-        if g_prior is None:
-            g_prior = torch.zeros_like(prior)
-        if g_post is None:
-            g_post = torch.zeros_like(post)
-        w2q_t, w1q_t = w2q.t().contiguous(), w1q.t().contiguous()
-        w2t_t, w1t_t, m_t = w2t.t().contiguous(), w1t.t().contiguous(), m_stacked.t().contiguous()
-        threshold_backward = torch.ops.aten.threshold_backward.grad_input
-        lsm_backward = torch._log_softmax_backward_data  # g − softmax · Σ g, one kernel
-        ghq = torch.empty_like(h_q)
-        ght = torch.empty_like(h_t)
-        gbm = prior.new_zeros(max(length - 1, 0), batch, m_stacked.shape[1])
-        gys, gzs = [], []
-        carry = None
-        g_lp0 = None
-        for t in range(length - 1, -1, -1):
-            gq = g_post[t] if carry is None else g_post[t] + carry
-            gy = lsm_backward(gq, log_post[t], -1, gq.dtype)
-            g_hq = threshold_backward(gy @ w2q_t, h_q[t], 0, grad_input=ghq[t])
-            glp = torch.addcmul(g_prior[t] + gy, g_hq @ w1q_t, prior[t])
-            gys.append(gy)
-            if t == 0:
-                g_lp0 = glp
-                break
-            gz = lsm_backward(glp, log_prior[t], -1, glp.dtype)
-            g_ht = threshold_backward(gz @ w2t_t, h_t[t - 1], 0, grad_input=ght[t - 1])
-            g_bm = gbm[t - 1].scatter_(1, index[t - 1], gz / pred[t - 1])
-            gb = torch.addmm(g_ht @ w1t_t, g_bm, m_t)
-            carry = gb * post[t - 1]
-            gzs.append(gz)
-        gy = torch.stack(gys[::-1])  # [L, B, K]
-        gz = torch.stack(gzs[::-1]) if length > 1 else None
-        g_m, g_w1t, g_w2t, g_b2t, g_w1q, g_w2q, g_b2q = _weight_gradients(
-            prior, post, h_q, gy, ghq, h_t, gz, ght, gbm, w1t, w2t, m_stacked)
-        return (g_lp0, g_m, None, ght, g_w1t, g_w2t, g_b2t, ghq, g_w1q, g_w2q, g_b2q, gy if ctx.has_ll else None)
-
-
-def _np(x: Tensor) -> np.ndarray:
-    """A NumPy view of a CPU tensor's data (no copy when already contiguous)."""
-    return x.detach().contiguous().numpy()
-
-
-def _np_log_softmax(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(log_softmax(z), softmax(z))`` over the last axis, in place on ``z``."""
-    z -= z.max(-1, keepdims=True)
-    e = np.exp(z)
-    s = e.sum(-1, keepdims=True)
-    z -= np.log(s)
-    e /= s
-    return z, e
-
-
-class _FusedBayesFilterNumpy(torch.autograd.Function):
-    """:class:`_FusedBayesFilter` with the time loop in NumPy (same inputs, outputs, gradients).
-
-    Every per-step array is ``[B, ≤ 100]``: NumPy's per-call overhead (~0.5 µs) is a fraction of
-    torch's dispatcher (~2–5 µs), and the loop is nothing but small calls.
-    """
-
-    @staticmethod
-    def forward(ctx, log_prior0, m_stacked, index, enc_t, w1t, w2t, b2t, enc_q, w1q, w2q, b2q, ll):
-        length, batch, hq = enc_q.shape
-        k = log_prior0.shape[1]
-        bias = (ll + b2q) if ll is not None else b2q.expand(length, batch, k)
-        m, i_, et, eq = _np(m_stacked), _np(index), _np(enc_t), _np(enc_q)
-        w1t_, w2t_, b2t_, w1q_, w2q_ = _np(w1t), _np(w2t), _np(b2t), _np(w1q), _np(w2q)
-        bias = _np(bias)
-        dtype = eq.dtype
-        log_prior = np.empty((length, batch, k), dtype)
-        log_post = np.empty((length, batch, k), dtype)
-        prior = np.empty((length, batch, k), dtype)
-        post = np.empty((length, batch, k), dtype)
-        h_q = np.empty((length, batch, hq), dtype)
-        h_t = np.empty(et.shape, dtype)
-        pred = np.empty((max(length - 1, 0), batch, k), dtype)
-        log_prior[0] = _np(log_prior0)
-        np.exp(log_prior[0], out=prior[0])
-        for t in range(length):
-            if t > 0:
-                b = post[t - 1]
-                pr = np.take_along_axis(b @ m, i_[t - 1], 1)
-                pred[t - 1] = pr
-                h = np.matmul(b, w1t_, out=h_t[t - 1])
-                h += et[t - 1]
-                np.maximum(h, 0, out=h)
-                z = h @ w2t_
-                z += b2t_
-                with np.errstate(divide="ignore"):  # log 0 = −inf: an impossible transition
-                    z += np.log(pr)
-                lp, p = _np_log_softmax(z)
-                log_prior[t] = lp
-                prior[t] = p
-            h = np.matmul(prior[t], w1q_, out=h_q[t])
-            h += eq[t]
-            np.maximum(h, 0, out=h)
-            y = h @ w2q_
-            y += bias[t]
-            y += log_prior[t]
-            lq, q = _np_log_softmax(y)
-            log_post[t] = lq
-            post[t] = q
-        tensors = [torch.from_numpy(a) for a in (prior, post, h_q, h_t, pred)]
-        ctx.save_for_backward(m_stacked, index, w1t, w2t, w1q, w2q, *tensors)
-        ctx.has_ll = ll is not None
-        return torch.from_numpy(log_prior), torch.from_numpy(log_post)
-
-    @staticmethod
-    def backward(ctx, g_prior, g_post):
-        m_stacked, index, w1t, w2t, w1q, w2q, prior_t, post_t, h_q_t, h_t_t, pred_t = ctx.saved_tensors
-        prior, post, h_q, h_t, pred = (x.numpy() for x in (prior_t, post_t, h_q_t, h_t_t, pred_t))
-        length, batch, k = prior.shape
-        gp = np.zeros_like(prior) if g_prior is None else _np(g_prior)
-        gq_all = np.zeros_like(post) if g_post is None else _np(g_post)
-        w2q_t, w1q_t = np.ascontiguousarray(_np(w2q).T), np.ascontiguousarray(_np(w1q).T)
-        w2t_t, w1t_t = np.ascontiguousarray(_np(w2t).T), np.ascontiguousarray(_np(w1t).T)
-        m_t = np.ascontiguousarray(_np(m_stacked).T)
-        idx = _np(index)
-        gy_all = np.empty_like(post)
-        ghq = np.empty_like(h_q)
-        gz_all = np.empty((max(length - 1, 0), batch, k), prior.dtype)
-        ght = np.empty_like(h_t)
-        gbm = np.zeros((max(length - 1, 0), batch, m_stacked.shape[1]), prior.dtype)
-        carry = None
-        g_lp0 = None
-        for t in range(length - 1, -1, -1):
-            gq = gq_all[t] if carry is None else gq_all[t] + carry
-            gy = gy_all[t]
-            np.subtract(gq, post[t] * gq.sum(-1, keepdims=True), out=gy)
-            g_h = np.matmul(gy, w2q_t, out=ghq[t])
-            g_h *= h_q[t] > 0
-            glp = gp[t] + gy
-            glp += (g_h @ w1q_t) * prior[t]
-            if t == 0:
-                g_lp0 = glp
-                break
-            gz = gz_all[t - 1]
-            np.subtract(glp, prior[t] * glp.sum(-1, keepdims=True), out=gz)
-            g_h = np.matmul(gz, w2t_t, out=ght[t - 1])
-            g_h *= h_t[t - 1] > 0
-            np.put_along_axis(gbm[t - 1], idx[t - 1], gz / pred[t - 1], 1)
-            gb = g_h @ w1t_t
-            gb += gbm[t - 1] @ m_t
-            gb *= post[t - 1]
-            carry = gb
-        gy, ghq_, ght_ = torch.from_numpy(gy_all), torch.from_numpy(ghq), torch.from_numpy(ght)
-        gz = torch.from_numpy(gz_all) if length > 1 else None
-        g_m, g_w1t, g_w2t, g_b2t, g_w1q, g_w2q, g_b2q = _weight_gradients(
-            prior_t, post_t, h_q_t, gy, ghq_, h_t_t, gz, ght_, torch.from_numpy(gbm), w1t, w2t, m_stacked)
-        return (torch.from_numpy(g_lp0), g_m, None, ght_, g_w1t, g_w2t, g_b2t, ghq_, g_w1q, g_w2q, g_b2q,
-                gy if ctx.has_ll else None)
 
 
 class DBMM(nn.Module):
@@ -413,14 +180,15 @@ class DBMM(nn.Module):
 
     def _zero_observation(self, batch_shape) -> Tensor:
         if self._kappa.kind == "categorical":
-            return torch.zeros(batch_shape, dtype=torch.int64)
-        fill = 0.0 if self._kappa.kind == "gaussian" else float(self._kappa.high)
-        return torch.full((*batch_shape, self._kappa.obs_dim), fill)
+            return torch.zeros(batch_shape, dtype=torch.int64, device=self.device)
+        if self._kappa.kind == "gaussian":
+            return torch.zeros((*batch_shape, self._kappa.obs_dim), dtype=self.dtype, device=self.device)
+        return self._kappa.high.to(self.dtype).expand(*batch_shape, self._kappa.obs_dim).clone()
 
     def _zero_action(self, batch_shape) -> Tensor:
         if hasattr(self._t.action_input, "n"):
-            return torch.zeros(batch_shape, dtype=torch.int64)
-        return torch.zeros(*batch_shape, self._t.action_input.dim)
+            return torch.zeros(batch_shape, dtype=torch.int64, device=self.device)
+        return torch.zeros(*batch_shape, self._t.action_input.dim, dtype=self.dtype, device=self.device)
 
     def _obs_loglik(self, observation, prev_observation, prev_action, is_first) -> Tensor | None:
         """κ's ``log p(o | s)`` for every state ``[..., K]`` (categorical beliefs) or None."""
@@ -442,7 +210,7 @@ class DBMM(nn.Module):
             prior, log_prior = self._initial(batch_shape)
         else:
             prior, log_prior = initial_prior, self._log(initial_prior)
-        first = torch.ones(batch_shape, dtype=torch.bool)
+        first = torch.ones(batch_shape, dtype=torch.bool, device=self.device)
         prev_obs, prev_act = self._zero_observation(batch_shape), self._zero_action(batch_shape)
         obs_ll = self._obs_loglik(observation, prev_obs, prev_act, first)
         posterior, _ = self._q_step(prior, log_prior, observation, prev_obs, first, obs_ll)
@@ -471,7 +239,7 @@ class DBMM(nn.Module):
         self.family.validate(posterior_belief, "posterior_belief")
         self._validate_action(action, batch_shape)
         self._validate_observation(observation, batch_shape)
-        first = torch.zeros(batch_shape, dtype=torch.bool)
+        first = torch.zeros(batch_shape, dtype=torch.bool, device=self.device)
         if self.autoregressive:
             if prev_observation is None:
                 raise ValueError("prev_observation: required by an autoregressive DBMM")
@@ -515,7 +283,7 @@ class DBMM(nn.Module):
         self._validate_action(action, (batch, length))
         t_net, q_net = self._t, self._q
 
-        is_first = torch.zeros(batch, length, dtype=torch.bool)
+        is_first = torch.zeros(batch, length, dtype=torch.bool, device=self.device)
         if prev_observation is None:
             is_first[:, 0] = True
             prev_observation = self._zero_observation((batch,))
@@ -583,17 +351,14 @@ class DBMM(nn.Module):
         if length > 1:
             index, enc_t = t_net.encode(action[:, :-1].t())
         else:
-            index = torch.zeros(0, batch, self.family.n_states, dtype=torch.int64)
-            enc_t = torch.zeros(0, batch, t_net.residual.w_belief.shape[1])
+            index = torch.zeros(0, batch, self.family.n_states, dtype=torch.int64, device=self.device)
+            enc_t = torch.zeros(0, batch, t_net.residual.w_belief.shape[1], dtype=self.dtype, device=self.device)
         ll = obs_ll.transpose(0, 1).contiguous() if q_net.uses_obs_loglik else None
         enc_q = q_net.encode(observation.transpose(0, 1), prev_obs_seq.transpose(0, 1), is_first.t(), ll)[0]
         res, trunk = t_net.residual, q_net.trunk
-        if self.fused not in ("numpy", "torch", True):
-            raise ValueError(f"fused: expected 'numpy', 'torch' or False, got {self.fused!r}")
-        fn = _FusedBayesFilterNumpy if self.fused == "numpy" else _FusedBayesFilter
-        log_prior, log_post = fn.apply(
+        log_prior, log_post = fused_bayes_filter(
             log_prior0.contiguous(), m_stacked, index, enc_t, res.w_belief, res.w_out, res.b_out,
-            enc_q, trunk.w_belief, trunk.w_out, trunk.b_out, ll)
+            enc_q, trunk.w_belief, trunk.w_out, trunk.b_out, ll, backend=backend_for(self.fused, self.device))
         log_prior, log_post = log_prior.transpose(0, 1), log_post.transpose(0, 1)
         return TensorDict({"prior_belief": log_prior.exp(), "posterior_belief": log_post.exp(),
                            "log_prior_belief": log_prior, "log_posterior_belief": log_post,
@@ -632,9 +397,9 @@ class DBMM(nn.Module):
         prev_obs, prev_act = self._zero_observation((batch,)), self._zero_action((batch,))
         states, observations, beliefs = [], [], []
         for t in range(length):
-            first = torch.full((batch,), t == 0, dtype=torch.bool)
+            first = torch.full((batch,), t == 0, dtype=torch.bool, device=self.device)
             if t > 0:
-                source = fam.point_mass(states[-1]) if mode == "state" else belief
+                source = fam.point_mass(states[-1], self.dtype) if mode == "state" else belief
                 belief = self._t.log_forward(source, None, action[:, t - 1])[0]
                 prev_act = action[:, t - 1]
             state = fam.sample(belief, generator)

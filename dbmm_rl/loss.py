@@ -175,7 +175,8 @@ class DBMMLoss(LossModule):
         filtered = self.dbmm.filter(observation, action, mask=mask, initial_prior=initial_prior,
                                     open_loop=self.prior == "open_loop", prev_observation=prev_observation,
                                     prev_action=prev_action)
-        weights = (torch.ones(filtered.batch_size, dtype=filtered["prior_belief"].dtype) if mask is None
+        weights = (torch.ones(filtered.batch_size, dtype=filtered["prior_belief"].dtype,
+                              device=filtered.device or filtered["prior_belief"].device) if mask is None
                    else mask.to(filtered["prior_belief"].dtype))
         n_steps = weights.sum().clamp_min(1.0)
         if self.estimator == "enumerate":

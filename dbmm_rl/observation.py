@@ -34,7 +34,7 @@ import torch.nn.functional as F
 from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 
-from dbmm_rl.beliefs import BeliefFamily, CategoricalBelief
+from dbmm_rl.beliefs import BeliefFamily, CategoricalBelief, has_values
 from dbmm_rl.transition import DiscreteInput, _uniform_, make_input
 
 __all__ = ["ObservationConfig", "ObservationModel", "make_observation", "OBS_FAMILIES"]
@@ -227,7 +227,7 @@ class ObservationModel(nn.Module):
     # ------------------------------------------------------------------------------ API
     def validate_observation(self, observation: Tensor, key: str = "observation") -> None:
         self.obs_input.validate(observation, key)
-        if self.kind.startswith("truncated") and (observation > self.high).any():
+        if self.kind.startswith("truncated") and has_values(observation) and (observation > self.high).any():
             raise ValueError(f"{key}: expected values <= obs_upper_bound = {float(self.high)}")
 
     def enumerated_loglik(self, observation: Tensor, prev_observation: Tensor | None = None,
@@ -275,7 +275,7 @@ class ObservationModel(nn.Module):
             return torch.multinomial(probs, 1, generator=generator).reshape(dist.probs.shape[:-1])
         if self.kind == "gaussian":
             base = dist.base_dist
-            noise = torch.randn(base.loc.shape, generator=generator, dtype=base.loc.dtype)
+            noise = torch.randn(base.loc.shape, generator=generator, dtype=base.loc.dtype, device=base.loc.device)
             return base.loc + base.scale * noise
         return dist.sample(generator=generator)
 

@@ -38,7 +38,7 @@ import torch.nn.functional as F
 from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 
-from dbmm_rl.beliefs import BeliefFamily, CategoricalBelief, GaussianBelief
+from dbmm_rl.beliefs import BeliefFamily, CategoricalBelief, GaussianBelief, has_values
 
 __all__ = [
     "TransitionConfig",
@@ -89,7 +89,7 @@ class DiscreteInput(nn.Module):
         if not isinstance(x, Tensor) or x.dtype != torch.int64:
             raise ValueError(f"{key}: expected an int64 index tensor in [0, {self.n}), got "
                              f"{getattr(x, 'dtype', type(x))}")
-        if x.numel() and (x.min() < 0 or x.max() >= self.n):
+        if x.numel() and has_values(x) and (x.min() < 0 or x.max() >= self.n):
             raise ValueError(f"{key}: expected indices in [0, {self.n}), got range "
                              f"[{int(x.min())}, {int(x.max())}]")
 
@@ -124,7 +124,7 @@ class ContinuousInput(nn.Module):
                              f"{getattr(x, 'dtype', type(x))}")
         if x.shape[-1:] != (self.dim,):
             raise ValueError(f"{key}: expected last dimension {self.dim}, got shape {tuple(x.shape)}")
-        if torch.isnan(x).any():
+        if has_values(x) and torch.isnan(x).any():
             raise ValueError(f"{key}: contains NaN")
 
     def project(self, x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:

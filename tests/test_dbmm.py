@@ -4,7 +4,8 @@ import pytest
 import torch
 
 from dbmm_rl.bayes import bayes_update, predict
-from dbmm_rl.dbmm import _FusedBayesFilter, _FusedBayesFilterNumpy, build_dbmm
+from dbmm_rl.dbmm import build_dbmm
+from dbmm_rl.recursion import fused_bayes_filter
 from envs.bridge import BridgeModel
 
 
@@ -75,8 +76,9 @@ def test_fused_loop_matches_generic_loop_values_and_gradients(arch, backend):
             torch.testing.assert_close(a, b, msg=name)
 
 
-@pytest.mark.parametrize("function", [_FusedBayesFilter, _FusedBayesFilterNumpy])
-def test_fused_function_gradcheck(function):
+@pytest.mark.parametrize("gaps", [False, True])
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+def test_fused_function_gradcheck(backend, gaps):
     g = torch.Generator().manual_seed(0)
     b, k, a, h, length = 2, 3, 2, 4, 4
     d = dict(dtype=torch.float64)
@@ -87,7 +89,11 @@ def test_fused_function_gradcheck(function):
     args = [lp0, m, index]
     for shape in [(length - 1, b, h), (k, h), (h, k), (k,), (length, b, h), (k, h), (h, k), (k,), (length, b, k)]:
         args.append(torch.randn(*shape, generator=g, **d).requires_grad_())
-    assert torch.autograd.gradcheck(lambda *x: function.apply(*x), args, eps=1e-6, atol=1e-5)
+    observed = torch.rand(b, length, generator=g) > 0.4 if gaps else None
+    if gaps:
+        observed[0, 1] = False  # at least one gap
+    assert torch.autograd.gradcheck(
+        lambda *x: fused_bayes_filter(*x, observed=observed, backend=backend), args, eps=1e-6, atol=1e-5)
 
 
 def exact_bayes_filter(model, obs, act):

@@ -50,7 +50,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 
-from dbmm_rl.beliefs import BeliefFamily, CategoricalBelief, GaussianBelief
+from dbmm_rl.beliefs import BeliefFamily, CategoricalBelief, GaussianBelief, has_values
 from dbmm_rl.inference import InferenceConfig, make_inference
 from dbmm_rl.recursion import backend_for, fused_bayes_filter
 from dbmm_rl.observation import OBS_FAMILIES, ObservationConfig, make_observation
@@ -230,7 +230,8 @@ class DBMM(nn.Module):
             posterior_belief: b_{t-1} ``[*batch, P]``.
             action: a_{t-1}, int64 ``[*batch]`` or float ``[*batch, 1]``.
             observation: o_t.
-            prev_observation: o_{t-1} (autoregressive models only).
+            prev_observation: o_{t-1} (autoregressive models only); a NaN row means o_{t-1} is
+                missing and the step uses the "no previous observation" branch (as at t = 0).
 
         Returns:
             ``(prior [*batch, P], posterior [*batch, P])``.
@@ -243,6 +244,11 @@ class DBMM(nn.Module):
         if self.autoregressive:
             if prev_observation is None:
                 raise ValueError("prev_observation: required by an autoregressive DBMM")
+            if prev_observation.is_floating_point() and has_values(prev_observation):
+                # a missing o_{t-1} (NaN row): the step has no previous observation, as at t = 0
+                first = torch.isnan(prev_observation).any(-1)
+                if first.any():
+                    prev_observation = self._fill_padding(prev_observation, ~first)
             self._validate_observation(prev_observation, batch_shape, "prev_observation")
         prior, log_prior = self._t.log_forward(posterior_belief, self._log(posterior_belief), action)
         obs_ll = self._obs_loglik(observation, prev_observation, action, first)
@@ -252,7 +258,8 @@ class DBMM(nn.Module):
     # ---------------------------------------------------------------------- sequences
     def filter(self, observation: Tensor, action: Tensor, mask: Tensor | None = None,
                initial_prior: Tensor | None = None, *, open_loop: bool = False,
-               prev_observation: Tensor | None = None, prev_action: Tensor | None = None) -> TensorDict:
+               prev_observation: Tensor | None = None, prev_action: Tensor | None = None,
+               observed: Tensor | None = None) -> TensorDict:
         """Filter a batch of sequences: one loop over time, vectorised over the batch.
 
         Args:
@@ -263,13 +270,27 @@ class DBMM(nn.Module):
             open_loop: also propagate the paper's open-loop chain ``b̃_ω,t = T_ω(b̃_ω,t-1, a_{t-1})``
                 (no observations) into ``open_loop_prior``.
             prev_observation, prev_action: ``[B, ...]`` o_{-1}, a_{-1} for autoregressive models on
-                slices that start mid-trial; without them t = 0 is a trial's first step.
+                slices that start mid-trial; without them t = 0 is a trial's first step. A NaN row
+                of a float ``prev_observation`` means o_{-1} is missing.
+            observed: bool ``[B, L]``, False where o_t is missing: there the posterior is the prior
+                (no Bayes update) and the observation value is a placeholder that no network reads.
+                For autoregressive models the step after a missing observation has no o_{t-1}: it
+                is treated like a trial's first step (``is_first`` True), i.e. κ and Q_ψ use their
+                "no previous observation" branch rather than a guessed value.
 
         Returns:
             ``TensorDict[B, L]`` with ``prior_belief``, ``posterior_belief`` ``[B, L, P]``; for
             categorical beliefs also ``log_prior_belief``, ``log_posterior_belief`` and
             ``obs_loglik`` ``[B, L, K]`` (κ for every state); ``open_loop_prior`` (and its log) if
-            requested; ``is_first`` ``[B, L]``.
+            requested; ``is_first`` ``[B, L]`` (True where o_{t-1} is not available: a trial's
+            first step or the step after a missing observation); ``observed`` ``[B, L]``.
+
+        >>> model = build_dbmm(belief="categorical", n_states=3, n_actions=2, observation="categorical",
+        ...                    n_observations=2, architecture="bayes_kappa", hidden=4)
+        >>> obs, act = torch.tensor([[0, 1, 1]]), torch.tensor([[1, 0, 0]])
+        >>> td = model.filter(obs, act, observed=torch.tensor([[True, False, True]]))
+        >>> td.batch_size, torch.equal(td["posterior_belief"][0, 1], td["prior_belief"][0, 1])
+        (torch.Size([1, 3]), True)
         """
         if observation.dim() < 2:
             raise ValueError(f"observation: expected [B, L, ...], got shape {tuple(observation.shape)}")
@@ -279,6 +300,11 @@ class DBMM(nn.Module):
                 raise ValueError(f"mask: expected a bool tensor of shape {(batch, length)}, got "
                                  f"{getattr(mask, 'dtype', type(mask))} {tuple(getattr(mask, 'shape', ()))}")
             observation = self._fill_padding(observation, mask)
+        if observed is not None:
+            if not isinstance(observed, Tensor) or observed.dtype != torch.bool or tuple(observed.shape) != (batch, length):
+                raise ValueError(f"observed: expected a bool tensor of shape {(batch, length)}, got "
+                                 f"{getattr(observed, 'dtype', type(observed))} {tuple(getattr(observed, 'shape', ()))}")
+            observation = self._fill_padding(observation, observed)
         self._validate_observation(observation, (batch, length))
         self._validate_action(action, (batch, length))
         t_net, q_net = self._t, self._q
@@ -290,6 +316,14 @@ class DBMM(nn.Module):
             prev_action = self._zero_action((batch,))
         elif prev_action is None:
             raise ValueError("prev_action: required together with prev_observation")
+        elif prev_observation.is_floating_point() and has_values(prev_observation):
+            prev_missing = torch.isnan(prev_observation).any(-1)
+            if prev_missing.any():
+                is_first[:, 0] = prev_missing
+                prev_observation = self._fill_padding(prev_observation.unsqueeze(1), ~prev_missing.unsqueeze(1))[:, 0]
+        if observed is not None:
+            # no o_{t-1} after a gap: the step uses the networks' "first step" branch
+            is_first[:, 1:] |= ~observed[:, :-1]
         prev_obs_seq = torch.cat([prev_observation.unsqueeze(1), observation[:, :-1]], dim=1)
         prev_act_seq = torch.cat([prev_action.unsqueeze(1), action[:, :-1]], dim=1)
         obs_ll = self._obs_loglik(observation, prev_obs_seq, prev_act_seq, is_first)
@@ -301,7 +335,8 @@ class DBMM(nn.Module):
             prior, log_prior = initial_prior, self._log(initial_prior)
 
         if self.fused and not open_loop and self._fusable():
-            return self._filter_fused(log_prior, action, observation, prev_obs_seq, is_first, obs_ll)
+            return self._filter_fused(log_prior, action, observation, prev_obs_seq, is_first, obs_ll, observed)
+        seen = None if observed is None else observed.unbind(1)
 
         # Time-independent parts, once per call; per-step slices are views (unbind).
         t_const, q_const = t_net.prepare(), q_net.prepare()
@@ -316,6 +351,10 @@ class DBMM(nn.Module):
                 if open_loop:
                     ol, log_ol = t_net.step(ol, log_ol, t_enc[t - 1], t_const)
             post, log_post = q_net.step(prior, log_prior, q_enc[t], q_const)
+            if seen is not None:
+                keep = seen[t].unsqueeze(-1)
+                post = torch.where(keep, post, prior)
+                log_post = None if log_post is None else torch.where(keep, log_post, log_prior)
             priors.append(prior)
             posts.append(post)
             log_priors.append(log_prior)
@@ -325,7 +364,7 @@ class DBMM(nn.Module):
                 log_ols.append(log_ol)
 
         out = {"prior_belief": torch.stack(priors, 1), "posterior_belief": torch.stack(posts, 1),
-               "is_first": is_first}
+               "is_first": is_first, "observed": self._observed(observed, batch, length)}
         if self.categorical:
             out.update(log_prior_belief=torch.stack(log_priors, 1), log_posterior_belief=torch.stack(log_posts, 1),
                        obs_loglik=obs_ll)
@@ -342,7 +381,13 @@ class DBMM(nn.Module):
         return (isinstance(t, BayesTransition) and t.use_residual and len(t.residual.hidden_w) == 0
                 and isinstance(q, BayesInference) and len(q.trunk.hidden_w) == 0)
 
-    def _filter_fused(self, log_prior0, action, observation, prev_obs_seq, is_first, obs_ll) -> TensorDict:
+    def _observed(self, observed: Tensor | None, batch: int, length: int) -> Tensor:
+        if observed is None:
+            return torch.ones(batch, length, dtype=torch.bool, device=self.device)
+        return observed
+
+    def _filter_fused(self, log_prior0, action, observation, prev_obs_seq, is_first, obs_ll,
+                      observed=None) -> TensorDict:
         """:meth:`filter` through :class:`_FusedBayesFilter` (same values, hand-written backward)."""
         t_net, q_net = self._t, self._q
         batch, length = observation.shape[:2]
@@ -358,16 +403,19 @@ class DBMM(nn.Module):
         res, trunk = t_net.residual, q_net.trunk
         log_prior, log_post = fused_bayes_filter(
             log_prior0.contiguous(), m_stacked, index, enc_t, res.w_belief, res.w_out, res.b_out,
-            enc_q, trunk.w_belief, trunk.w_out, trunk.b_out, ll, backend=backend_for(self.fused, self.device))
+            enc_q, trunk.w_belief, trunk.w_out, trunk.b_out, ll, observed=observed,
+            backend=backend_for(self.fused, self.device))
         log_prior, log_post = log_prior.transpose(0, 1), log_post.transpose(0, 1)
         return TensorDict({"prior_belief": log_prior.exp(), "posterior_belief": log_post.exp(),
                            "log_prior_belief": log_prior, "log_posterior_belief": log_post,
-                           "obs_loglik": obs_ll, "is_first": is_first}, batch_size=[batch, length])
+                           "obs_loglik": obs_ll, "is_first": is_first,
+                           "observed": self._observed(observed, batch, length)}, batch_size=[batch, length])
 
     def _fill_padding(self, observation: Tensor, mask: Tensor) -> Tensor:
-        """Padded observations may be anything: replace them by a valid value, never read them."""
+        """Padded or missing observations (``mask`` False) may be anything (NaN): replace them by a
+        valid value so that no network reads the placeholder."""
         fill = self._zero_observation(())
-        m = mask if observation.dim() == 2 else mask.unsqueeze(-1)
+        m = mask if observation.dim() == mask.dim() else mask.unsqueeze(-1)
         return torch.where(m, observation, fill.to(observation.dtype))
 
     @torch.no_grad()

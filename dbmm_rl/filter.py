@@ -54,8 +54,9 @@ class BeliefFilter(Transform):
             ``dbmm.autoregressive`` if the module has it, else False.
         missing: ``"error"`` (default): a NaN observation raises ``ValueError``. ``"skip"``:
             a NaN observation counts as missing data and the posterior equals the prior for
-            that row (no update). Infinite observations always raise. ``"skip"`` is refused
-            for autoregressive models, whose next likelihood would need the missing value.
+            that row (no update). Infinite observations always raise. For autoregressive
+            models the step after a gap has no o_{t-1} and uses the model's "no previous
+            observation" branch, as :meth:`DBMM.filter <dbmm_rl.dbmm.DBMM.filter>` does.
 
     Shapes (env batch ``[*B]``): ``observation [*B, *obs]``, ``action [*B, *act]``, beliefs
     ``[*B, param_dim]``. Batched envs, ``SerialEnv``/``ParallelEnv`` (with the filter outside)
@@ -78,11 +79,6 @@ class BeliefFilter(Transform):
             raise ValueError(f"missing={missing!r}: expected one of {_MISSING_MODES}")
         if autoregressive is None:
             autoregressive = bool(getattr(dbmm, "autoregressive", False))
-        if missing == "skip" and autoregressive:
-            raise ValueError(
-                "missing='skip' is not supported for autoregressive observation models: the "
-                "likelihood of the step after a gap needs the missing o_{t-1}"
-            )
         self.keys = BeliefFilterKeys(observation_key, action_key, prior_key, posterior_key)
         super().__init__(in_keys=[observation_key, action_key], out_keys=[prior_key, posterior_key])
         # A registered submodule is still the caller's object (no copy): ``.to()`` and

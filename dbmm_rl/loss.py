@@ -96,6 +96,10 @@ def elbo_terms(filtered: TensorDictBase, prior: str = "filtering") -> tuple[Tens
     key = "log_prior_belief" if prior == "filtering" else "log_open_loop_prior"
     log_post = filtered["log_posterior_belief"]
     exp_ll = _expected_loglik(filtered["posterior_belief"], filtered["obs_loglik"])
+    observed = filtered.get("observed", None)
+    if observed is not None:
+        # a missing observation has no likelihood term (and KL(prior ‖ prior) = 0)
+        exp_ll = torch.where(observed, exp_ll, torch.zeros_like(exp_ll))
     kl = CategoricalBelief.kl_log(log_post, filtered[key])
     return exp_ll, kl
 
@@ -128,6 +132,7 @@ class DBMMLoss(LossModule):
         initial_prior: NestedKey = "initial_prior"
         prev_observation: NestedKey = "prev_observation"
         prev_action: NestedKey = "prev_action"
+        observed: NestedKey = "observed"
 
     default_keys = _AcceptedKeys
     # The MC estimator must really sample (LossModule.forward otherwise runs deterministically).
@@ -172,12 +177,13 @@ class DBMMLoss(LossModule):
         initial_prior = self._get(tensordict, "initial_prior", required=False)
         prev_observation = self._get(tensordict, "prev_observation", required=False)
         prev_action = self._get(tensordict, "prev_action", required=False)
+        observed = self._get(tensordict, "observed", required=False)
         filtered = self.dbmm.filter(observation, action, mask=mask, initial_prior=initial_prior,
                                     open_loop=self.prior == "open_loop", prev_observation=prev_observation,
-                                    prev_action=prev_action)
-        weights = (torch.ones(filtered.batch_size, dtype=filtered["prior_belief"].dtype,
-                              device=filtered.device or filtered["prior_belief"].device) if mask is None
-                   else mask.to(filtered["prior_belief"].dtype))
+                                    prev_action=prev_action, observed=observed)
+        # the mean runs over the steps that carry an observation: neither padding nor missing
+        keep = filtered["observed"] if mask is None else filtered["observed"] & mask
+        weights = keep.to(filtered["prior_belief"].dtype)
         n_steps = weights.sum().clamp_min(1.0)
         if self.estimator == "enumerate":
             exp_ll, kl = elbo_terms(filtered, self.prior)
@@ -186,6 +192,8 @@ class DBMMLoss(LossModule):
         elif isinstance(self.dbmm.family, CategoricalBelief):
             nll_value, kl_value, loss_nll_steps, loss_kl_steps = self._mc_categorical(filtered, weights)
         else:
+            keep = filtered["observed"] if mask is None else filtered["observed"] & mask
+            observation = self.dbmm._fill_padding(observation, keep)
             nll_value, kl_value, loss_nll_steps, loss_kl_steps = self._mc_gaussian(filtered, observation)
 
         def mean(x: Tensor) -> Tensor:
@@ -206,6 +214,7 @@ class DBMMLoss(LossModule):
         samples = torch.multinomial(flat, self.n_samples, replacement=True, generator=self.generator)
         samples = samples.reshape(*post.shape[:-1], self.n_samples)  # [B, L, N]
         log_k = obs_ll.gather(-1, samples)
+        log_k = torch.where(filtered["observed"].unsqueeze(-1), log_k, torch.zeros_like(log_k))
         log_q = log_post.gather(-1, samples)
         if self.analytic_kl:
             kl_sample = CategoricalBelief.kl_log(log_post, log_p).unsqueeze(-1).expand_as(log_q)
@@ -229,6 +238,7 @@ class DBMMLoss(LossModule):
         states = fam.rsample(expanded, self.generator)  # [N, B, L, D]
         obs = observation.unsqueeze(0).expand(self.n_samples, *observation.shape)
         log_k = self.dbmm._kappa.loglik(obs, states).mean(0)
+        log_k = torch.where(filtered["observed"], log_k, torch.zeros_like(log_k))
         if self.analytic_kl:
             kl = fam.kl(post, prior)
         else:

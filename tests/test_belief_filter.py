@@ -348,10 +348,9 @@ def test_non_finite_belief_from_the_model_raises():
         tenv.reset()
 
 
-def test_skip_refused_for_autoregressive_models():
+def test_skip_accepted_for_autoregressive_models_and_bad_mode_refused():
     dbmm = exact_bridge_dbmm()
-    with pytest.raises(ValueError, match="autoregressive"):
-        BeliefFilter(dbmm, missing="skip", autoregressive=True)
+    assert BeliefFilter(dbmm, missing="skip", autoregressive=True).missing == "skip"
     with pytest.raises(ValueError, match="missing"):
         BeliefFilter(dbmm, missing="ignore")
 
@@ -384,3 +383,23 @@ def test_autoregressive_model_gets_previous_observation():
         _, wrong = dbmm.step(td["posterior_belief"][:, 2], td["action"][:, 2], td["next", "observation"][:, 2],
                              prev_observation=torch.zeros_like(td["observation"][:, 2]))
     assert (wrong - td["next", "posterior_belief"][:, 2]).abs().max() > 1e-4
+
+
+def test_autoregressive_skip_online_equals_filter_with_gaps():
+    # railway: κ reads o_{t-1}; a NaN observation is missing, the next step has no o_{t-1}
+    from envs import RailwayMaintenanceEnv
+    env = RailwayMaintenanceEnv(batch_size=(3,), seed=1)
+    torch.manual_seed(0)
+    dbmm = build_dbmm(belief="categorical", n_states=4, n_actions=3, observation="truncated_student_t",
+                      obs_upper_bound=0.0, autoregressive_obs=True, architecture="bayes_kappa", hidden=8)
+    tenv = TransformedEnv(env, Compose(CorruptObservation(row=1, at=3, value=float("nan")),
+                                       BeliefFilter(dbmm, missing="skip")))
+    td = tenv.rollout(6, UniformRandomPolicy(tenv.action_spec, seed=0))
+    obs = torch.cat([td["observation"], td["next", "observation"][:, -1:]], 1)
+    act = torch.cat([td["action"], td["action"][:, -1:]], 1)
+    observed = ~torch.isnan(obs).any(-1)
+    assert not observed[1, 3] and observed.sum() == observed.numel() - 1
+    with torch.no_grad():
+        full = dbmm.filter(obs, act, observed=observed)
+    torch.testing.assert_close(full["posterior_belief"][:, 1:], td["next", "posterior_belief"], atol=1e-5, rtol=1e-5)
+    assert torch.equal(td["next", "posterior_belief"][1, 2], td["next", "prior_belief"][1, 2])

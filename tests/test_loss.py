@@ -178,3 +178,102 @@ def test_bad_input_names_the_key():
         DBMMLoss(model, prior="smoothing")
     with pytest.raises(ValueError, match="estimator"):
         DBMMLoss(model, estimator="iwae")
+
+
+def forward_algorithm_with_gaps(true, obs, act, observed):
+    """Independent reference: log p(observed o's | actions) of the true bridge HMM, [B]."""
+    alpha = true.initial_belief.expand(obs.shape[0], -1).double()
+    table = true.obs_loglik(torch.arange(3)).double().exp()  # [n_obs, K] p(o | s)
+    trans = true.transition.double()  # [A, K, K]
+    total = torch.zeros(obs.shape[0], dtype=torch.float64)
+    for t in range(obs.shape[1]):
+        if t > 0:
+            alpha = torch.einsum("bk,bkj->bj", alpha, trans[act[:, t - 1]])
+        like = table[obs[:, t]]  # [B, K]
+        joint = alpha * like
+        evidence = joint.sum(-1)
+        seen = observed[:, t]
+        total = total + torch.where(seen, evidence.log(), torch.zeros_like(evidence))
+        alpha = torch.where(seen.unsqueeze(-1), joint / evidence.unsqueeze(-1), alpha)
+    return total
+
+
+@pytest.mark.parametrize("fused", ["numpy", "torch", False])
+def test_enumerated_elbo_with_gaps_is_loglik_with_those_steps_skipped(fused):
+    true = BridgeModel()
+    model = bridge("bayes_kappa")
+    model.load_discrete_model(true)
+    model.fused = fused
+    obs, act = bridge_data(16, 40, seed=7)
+    g = torch.Generator().manual_seed(1)
+    observed = torch.rand(16, 40, generator=g) > 0.3
+    observed[:, 0] = False  # a gap at the very first step too
+    placeholder = torch.where(observed, obs, torch.randint(0, 3, obs.shape, generator=g))
+    exact = forward_algorithm_with_gaps(true, obs, act, observed)
+    filtered = model.filter(placeholder, act, observed=observed)
+    exp_ll, kl = elbo_terms(filtered)
+    torch.testing.assert_close((exp_ll - kl).sum(1).double(), exact, atol=1e-4, rtol=0)
+    torch.testing.assert_close((exp_ll - kl).double(), (exp_ll - kl).double() * observed, atol=1e-6, rtol=0)
+    # the masked step's posterior is its prior, exactly
+    assert torch.equal(filtered["posterior_belief"][~observed], filtered["prior_belief"][~observed])
+    out = DBMMLoss(model)(batch(placeholder, act).set("observed", observed))
+    assert out["elbo"].item() == pytest.approx(exact.sum().item() / observed.sum().item(), abs=1e-5)
+    # the placeholders are never read: another placeholder gives the same numbers
+    other = torch.where(observed, obs, (obs + 1) % 3)
+    torch.testing.assert_close(model.filter(other, act, observed=observed)["posterior_belief"],
+                               filtered["posterior_belief"], atol=0, rtol=0)
+
+
+def test_fused_loop_with_gaps_matches_generic_gradients():
+    model = perturb(bridge("bayes_kappa"), 0.3)
+    obs, act = bridge_data(6, 12, seed=8)
+    observed = torch.rand(6, 12, generator=torch.Generator().manual_seed(2)) > 0.4
+    params = [p for p in model.parameters() if p.requires_grad]
+    grads = {}
+    for fused in ("numpy", "torch", False):
+        model.fused = fused
+        out = DBMMLoss(model)(batch(obs, act).set("observed", observed))
+        grads[fused] = torch.autograd.grad(out["loss_nll"] + out["loss_kl"], params, allow_unused=True)
+    for fused in ("numpy", "torch"):
+        for a, b in zip(grads[fused], grads[False]):
+            if b is not None:
+                torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-5)
+
+
+def test_gaussian_mc_elbo_with_gaps_drops_the_likelihood_term():
+    model = build_dbmm(belief="gaussian", n_states=1, action_dim=1, observation="gaussian", architecture="mlp",
+                       obs_mean="identity", inference_architecture="kalman", hidden=8)
+    g = torch.Generator().manual_seed(0)
+    obs, act = torch.randn(4, 6, 1, generator=g), torch.rand(4, 6, 1, generator=g)
+    observed = torch.ones(4, 6, dtype=torch.bool)
+    observed[1, 2] = observed[3, 0] = False
+    nan_obs = obs.clone()
+    nan_obs[~observed] = float("nan")
+    loss = DBMMLoss(model, generator=torch.Generator().manual_seed(0))
+    out = loss(batch(nan_obs, act).set("observed", observed))
+    assert torch.isfinite(out["elbo"])
+    td = model.filter(nan_obs, act, observed=observed)
+    assert torch.equal(td["posterior_belief"][~observed], td["prior_belief"][~observed])
+
+
+def test_autoregressive_gap_uses_the_first_step_branch():
+    model = perturb(build_dbmm(belief="categorical", n_states=3, n_actions=2, observation="truncated_student_t",
+                               obs_upper_bound=2.0, autoregressive_obs=True, architecture="bayes_kappa", hidden=8))
+    g = torch.Generator().manual_seed(0)
+    obs, act = 2.0 - 2 * torch.rand(2, 6, 1, generator=g), torch.randint(0, 2, (2, 6), generator=g)
+    observed = torch.ones(2, 6, dtype=torch.bool)
+    observed[0, 2] = False
+    nan_obs = obs.clone()
+    nan_obs[0, 2] = float("nan")
+    td = model.filter(nan_obs, act, observed=observed)
+    assert td["is_first"][0, 3] and not td["is_first"][1, 3] and td["is_first"][:, 0].all()
+    # κ at the step after the gap is κ's first-step law: the trial restarted from o_3 on ...
+    restart = model._kappa.enumerated_loglik(obs[0, 3], obs[0, 2], act[0, 2], torch.tensor(True))
+    torch.testing.assert_close(td["obs_loglik"][0, 3], restart)
+    # ... and the online step with a NaN o_{t-1} does the same as filter
+    prior, post = model.initial_posterior(obs[:, 0])
+    for t in range(1, 6):
+        prev = nan_obs[:, t - 1]
+        prior, post_new = model.step(post, act[:, t - 1], obs[:, t], prev_observation=prev)
+        post = torch.where(observed[:, t].unsqueeze(-1), post_new, prior)
+        torch.testing.assert_close(post, td["posterior_belief"][:, t], atol=1e-5, rtol=1e-5)

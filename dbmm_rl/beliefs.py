@@ -8,7 +8,18 @@ network features, compare two beliefs (KL), sample latent states from it and sco
 - :class:`GaussianBelief` ``(dim=D)``: diagonal Gaussian, parameters ``cat(loc, scale)``
   ``[..., 2D]``. Latent states are float ``[..., D]``.
 
-A mixture or a flow can be added by subclassing :class:`BeliefFamily`.
+A family owns everything that depends on the parameterisation: the networks' output head
+(:meth:`BeliefFamily.head`), the initial prior's raw parameter (:meth:`~BeliefFamily.initial_raw`,
+:meth:`~BeliefFamily.from_raw`, :meth:`~BeliefFamily.to_raw`), KL, sampling (and the
+Monte-Carlo draws of the ELBO, :meth:`~BeliefFamily.mc_states`), and whether the belief can be
+enumerated (``enumerable``: the ELBO and κ's likelihood are then computed for every state).
+A new family is one subclass plus one entry in :data:`BELIEF_FAMILIES`
+(e.g. :class:`~dbmm_rl.belief_mixture.MixtureGaussianBelief`).
+
+>>> fam = GaussianBelief(1)
+>>> params, _ = fam.head(torch.zeros(2, fam.raw_dim), min_scale=1e-3)
+>>> params.shape, fam.kl(params, params)
+(torch.Size([2, 2]), tensor([0., 0.]))
 """
 from __future__ import annotations
 
@@ -16,9 +27,13 @@ import abc
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["BeliefFamily", "CategoricalBelief", "GaussianBelief"]
+__all__ = ["BELIEF_FAMILIES", "BeliefFamily", "CategoricalBelief", "GaussianBelief", "has_values"]
+
+#: softplus⁻¹(1): the raw scale of a unit standard deviation
+_RAW_UNIT_SCALE = 0.5413
 
 
 def has_values(x: Tensor) -> bool:
@@ -39,6 +54,54 @@ class BeliefFamily(abc.ABC):
     has_rsample: bool
     #: shape of one latent state (``()`` for an index, ``(D,)`` for a vector)
     state_shape: tuple[int, ...]
+    #: whether the belief is over finitely many states that the ELBO can enumerate
+    enumerable: bool = False
+    #: whether :meth:`kl` is exact (False: a bound; the loss then estimates KL by Monte Carlo)
+    has_analytic_kl: bool = True
+    #: the gated transition's Gaussian branch: a separate scale from the proposal (the DMM's)
+    gated_scale_branch: bool = False
+
+    @property
+    def raw_dim(self) -> int:
+        """Width of the unconstrained network output that :meth:`head` maps to a belief."""
+        return self.param_dim
+
+    @property
+    def state_input(self) -> tuple[int | None, int | None]:
+        """``(n_states, None)`` for index states, ``(None, dim)`` for vector states (κ's input)."""
+        return (None, self.state_shape[0])
+
+    @abc.abstractmethod
+    def head(self, raw: Tensor, min_scale: float) -> tuple[Tensor, Tensor | None]:
+        """Network output ``[..., raw_dim]`` → ``(belief [..., param_dim], log-probabilities or None)``."""
+
+    def log_params(self, params: Tensor) -> Tensor | None:
+        """The log-probabilities the networks carry next to an enumerable belief (else None)."""
+        return None
+
+    @abc.abstractmethod
+    def initial_raw(self) -> Tensor:
+        """The raw parameter ``[raw_dim]`` of the default initial prior b̃_0."""
+
+    @abc.abstractmethod
+    def from_raw(self, raw: Tensor) -> tuple[Tensor, Tensor | None]:
+        """Raw initial-prior parameter → ``(belief, log-probabilities or None)``."""
+
+    @abc.abstractmethod
+    def to_raw(self, params: Tensor) -> Tensor:
+        """Inverse of :meth:`from_raw` (for setting b̃_0 to a given belief)."""
+
+    def mc_states(self, params: Tensor, n: int, generator: torch.Generator | None = None
+                  ) -> tuple[Tensor, Tensor]:
+        """Draws for the Monte-Carlo ELBO: ``(states [n, ..., C, *state_shape], weights [..., C])``.
+
+        ``E_b[f(s)] ≈ Σ_c weights_c · mean_n f(states[n, ..., c])``. A single reparameterised
+        family has C = 1 and weight 1; a mixture enumerates its components (C of them) and
+        reparameterises within each, so no score-function gradient is needed.
+        """
+        expanded = params.unsqueeze(0).expand(n, *params.shape)
+        states = self.rsample(expanded, generator).unsqueeze(-1 - len(self.state_shape))
+        return states, torch.ones_like(params[..., :1])
 
     def features(self, params: Tensor) -> Tensor:
         """Network input for a belief ``[..., param_dim]`` (probabilities or ``(loc, scale)``)."""
@@ -88,6 +151,7 @@ class CategoricalBelief(BeliefFamily):
 
     has_rsample = False
     state_shape = ()
+    enumerable = True
 
     def __init__(self, n_states: int):
         if n_states < 1:
@@ -97,6 +161,27 @@ class CategoricalBelief(BeliefFamily):
 
     def __repr__(self) -> str:
         return f"CategoricalBelief(n_states={self.n_states})"
+
+    @property
+    def state_input(self) -> tuple[int | None, int | None]:
+        return (self.n_states, None)
+
+    def head(self, raw: Tensor, min_scale: float) -> tuple[Tensor, Tensor]:
+        log_p = torch.log_softmax(raw, dim=-1)
+        return log_p.exp(), log_p
+
+    def log_params(self, params: Tensor) -> Tensor:
+        return torch.log(params)
+
+    def initial_raw(self) -> Tensor:
+        return torch.zeros(self.n_states)  # logits: uniform b̃_0
+
+    def from_raw(self, raw: Tensor) -> tuple[Tensor, Tensor]:
+        log_p = torch.log_softmax(raw, -1)
+        return log_p.exp(), log_p
+
+    def to_raw(self, params: Tensor) -> Tensor:
+        return torch.log(params)
 
     @staticmethod
     def kl_log(log_q: Tensor, log_p: Tensor) -> Tensor:
@@ -138,6 +223,7 @@ class GaussianBelief(BeliefFamily):
     """Diagonal Gaussian belief over ``R^dim``; parameters ``cat(loc, scale)`` ``[..., 2·dim]``."""
 
     has_rsample = True
+    gated_scale_branch = True
 
     def __init__(self, dim: int):
         if dim < 1:
@@ -148,6 +234,26 @@ class GaussianBelief(BeliefFamily):
 
     def __repr__(self) -> str:
         return f"GaussianBelief(dim={self.dim})"
+
+    @property
+    def n_states(self) -> int:
+        return self.dim
+
+    def head(self, raw: Tensor, min_scale: float) -> tuple[Tensor, None]:
+        d = self.dim
+        loc, raw_scale = raw[..., :d], raw[..., d:]
+        return torch.cat([loc, F.softplus(raw_scale) + min_scale], dim=-1), None
+
+    def initial_raw(self) -> Tensor:
+        return torch.cat([torch.zeros(self.dim), torch.full((self.dim,), _RAW_UNIT_SCALE)])  # N(0, 1)
+
+    def from_raw(self, raw: Tensor) -> tuple[Tensor, None]:
+        d = self.dim
+        return torch.cat([raw[:d], F.softplus(raw[d:])]), None
+
+    def to_raw(self, params: Tensor) -> Tensor:
+        d = self.dim
+        return torch.cat([params[:d], torch.log(torch.expm1(params[d:]))])
 
     def split(self, params: Tensor) -> tuple[Tensor, Tensor]:
         """``(loc, scale)``, each ``[..., D]``."""
@@ -190,3 +296,7 @@ class GaussianBelief(BeliefFamily):
         super().validate(params, key)
         if has_values(params) and (self.split(params)[1] < 0).any():
             raise ValueError(f"{key}: expected a non-negative scale in the second half of the last dimension")
+
+
+#: belief families by name (``build_dbmm(belief=...)``); constructor ``(n_states, **options)``
+BELIEF_FAMILIES: dict[str, type[BeliefFamily]] = {"categorical": CategoricalBelief, "gaussian": GaussianBelief}

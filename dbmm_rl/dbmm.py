@@ -50,7 +50,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 
-from dbmm_rl.beliefs import BeliefFamily, CategoricalBelief, GaussianBelief, has_values
+from dbmm_rl.beliefs import BELIEF_FAMILIES, BeliefFamily, has_values
 from dbmm_rl.inference import InferenceConfig, make_inference
 from dbmm_rl.recursion import backend_for, fused_bayes_filter
 from dbmm_rl.observation import OBS_FAMILIES, ObservationConfig, make_observation
@@ -63,7 +63,7 @@ class DBMM(nn.Module):
     """A DBMM: ``family``, ``transition`` (T_ω), ``inference`` (Q_ψ), ``observation`` (κ) and b̃_0.
 
     Args:
-        family: the belief family (:class:`CategoricalBelief` or :class:`GaussianBelief`).
+        family: the belief family (a :class:`~dbmm_rl.beliefs.BeliefFamily`).
         transition, inference, observation: ``TensorDictModule`` s from
             :func:`~dbmm_rl.transition.make_transition`, :func:`~dbmm_rl.inference.make_inference`,
             :func:`~dbmm_rl.observation.make_observation`.
@@ -80,10 +80,7 @@ class DBMM(nn.Module):
         #: the :func:`build_dbmm` keyword arguments that rebuild this architecture (JSON-serialisable;
         #: None for a DBMM assembled by hand)
         self.build_kwargs: dict | None = None
-        if isinstance(family, CategoricalBelief):
-            init = torch.zeros(family.n_states)  # logits: uniform b̃_0
-        else:
-            init = torch.cat([torch.zeros(family.dim), torch.full((family.dim,), 0.5413)])  # softplus → 1
+        init = family.initial_raw()
         #: fused Bayes-structured filter loop when the networks allow it (same values):
         #: "numpy" (default, fastest measured), "torch", or False (the generic autograd loop)
         self.fused: str | bool = "numpy"
@@ -109,7 +106,9 @@ class DBMM(nn.Module):
 
     @property
     def categorical(self) -> bool:
-        return isinstance(self.family, CategoricalBelief)
+        """Whether the belief is enumerable (categorical): the filter then returns log-beliefs and
+        κ's log-likelihood of every state."""
+        return self.family.enumerable
 
     @property
     def _t(self):
@@ -127,11 +126,7 @@ class DBMM(nn.Module):
     def set_initial_prior(self, belief: Tensor) -> None:
         """Set b̃_0 to ``belief`` ``[P]`` (probabilities or ``cat(loc, scale)``)."""
         self.family.validate(belief, "initial_prior")
-        if self.categorical:
-            self.initial_prior_raw.copy_(torch.log(belief))
-        else:
-            d = self.family.dim
-            self.initial_prior_raw.copy_(torch.cat([belief[:d], torch.log(torch.expm1(belief[d:]))]))
+        self.initial_prior_raw.copy_(self.family.to_raw(belief))
 
     @torch.no_grad()
     def load_discrete_model(self, model) -> None:
@@ -150,20 +145,16 @@ class DBMM(nn.Module):
         self.initial_prior_raw.copy_(torch.log(model.initial_belief))
 
     def _initial(self, batch_shape) -> tuple[Tensor, Tensor | None]:
-        raw = self.initial_prior_raw
-        if self.categorical:
-            log_p = torch.log_softmax(raw, -1)
-            return log_p.exp().expand(*batch_shape, -1), log_p.expand(*batch_shape, -1)
-        d = self.family.dim
-        params = torch.cat([raw[:d], F.softplus(raw[d:])])
-        return params.expand(*batch_shape, -1), None
+        params, log_params = self.family.from_raw(self.initial_prior_raw)
+        return (params.expand(*batch_shape, -1),
+                None if log_params is None else log_params.expand(*batch_shape, -1))
 
     def initial_prior(self, batch_shape=()) -> Tensor:
         """b̃_0 ``[*batch_shape, P]``."""
         return self._initial(tuple(batch_shape))[0]
 
     def _log(self, belief: Tensor) -> Tensor | None:
-        return torch.log(belief) if self.categorical else None
+        return self.family.log_params(belief)
 
     def _validate_action(self, action: Tensor, batch_shape, key="action") -> None:
         net_input = self._t.action_input
@@ -174,16 +165,12 @@ class DBMM(nn.Module):
 
     def _validate_observation(self, observation: Tensor, batch_shape, key="observation") -> None:
         self._kappa.validate_observation(observation, key)
-        expected = tuple(batch_shape) + (() if self._kappa.kind == "categorical" else (self._kappa.obs_dim,))
+        expected = tuple(batch_shape) + self._kappa.family.event_shape
         if tuple(observation.shape) != expected:
             raise ValueError(f"{key}: expected shape {expected}, got {tuple(observation.shape)}")
 
     def _zero_observation(self, batch_shape) -> Tensor:
-        if self._kappa.kind == "categorical":
-            return torch.zeros(batch_shape, dtype=torch.int64, device=self.device)
-        if self._kappa.kind == "gaussian":
-            return torch.zeros((*batch_shape, self._kappa.obs_dim), dtype=self.dtype, device=self.device)
-        return self._kappa.high.to(self.dtype).expand(*batch_shape, self._kappa.obs_dim).clone()
+        return self._kappa.placeholder(tuple(batch_shape), self.dtype, self.device)
 
     def _zero_action(self, batch_shape) -> Tensor:
         if hasattr(self._t.action_input, "n"):
@@ -204,7 +191,7 @@ class DBMM(nn.Module):
             observation: o_0, int64 ``[*batch]`` or float ``[*batch, obs_dim]``.
         """
         kappa = self._kappa
-        batch_shape = observation.shape if kappa.kind == "categorical" else observation.shape[:-1]
+        batch_shape = observation.shape[:observation.dim() - len(kappa.family.event_shape)]
         self._validate_observation(observation, batch_shape)
         if initial_prior is None:
             prior, log_prior = self._initial(batch_shape)
@@ -466,11 +453,14 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
                obs_upper_bound: float | None = None, autoregressive_obs: bool = False,
                transition_architecture: str | None = None, inference_architecture: str | None = None,
                matrix_init: str = "sticky", obs_init: str = "random", residual: bool = True,
-               min_scale: float = 1e-3, learn_initial_prior: bool = True, obs_mean: str = "free") -> DBMM:
+               min_scale: float = 1e-3, learn_initial_prior: bool = True, obs_mean: str = "free",
+               n_components: int | None = None) -> DBMM:
     """Build a :class:`DBMM`.
 
     Args:
-        belief: ``"categorical"`` (``n_states`` = K latent states) or ``"gaussian"`` (``n_states`` = D).
+        belief: a name in :data:`~dbmm_rl.beliefs.BELIEF_FAMILIES`: ``"categorical"`` (``n_states`` =
+            K latent states), ``"gaussian"`` (``n_states`` = D) or ``"mixture"`` (a mixture of
+            ``n_components`` diagonal Gaussians over ``R^n_states``).
         n_actions / action_dim: discrete action count, or continuous action dimension (exactly one).
         observation: κ's family, one of ``categorical``, ``gaussian``, ``truncated_normal``,
             ``truncated_student_t``; ``n_observations`` for categorical, ``obs_dim`` otherwise,
@@ -491,6 +481,12 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
         obs_mean: Gaussian κ with a Gaussian belief: ``"free"`` (MLP location), ``"identity"``
             (location = state, learned std) or ``"identity_residual"`` (state + zero-initialised
             MLP residual); see :mod:`dbmm_rl.observation`.
+        n_components: the mixture belief's number of components (default 2; other families take none).
+
+    >>> model = build_dbmm(belief="categorical", n_states=5, n_actions=4, observation="categorical",
+    ...                    n_observations=3, architecture="bayes_kappa")
+    >>> model.build_kwargs["architecture"], model.family
+    ('bayes_kappa', CategoricalBelief(n_states=5))
     """
     build_kwargs = {k: v for k, v in locals().items()}
     presets = {"mlp": ("mlp", "mlp"), "gated": ("gated", "mlp"), "bayes": ("bayes", "bayes"),
@@ -500,12 +496,13 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
     t_arch, q_arch = presets[architecture]
     t_arch = transition_architecture or t_arch
     q_arch = inference_architecture or q_arch
-    if belief == "categorical":
-        family: BeliefFamily = CategoricalBelief(n_states)
-    elif belief == "gaussian":
-        family = GaussianBelief(n_states)
-    else:
-        raise ValueError(f"belief: expected 'categorical' or 'gaussian', got {belief!r}")
+    if belief not in BELIEF_FAMILIES:
+        raise ValueError(f"belief: expected one of {sorted(BELIEF_FAMILIES)}, got {belief!r}")
+    options = {} if n_components is None else {"n_components": n_components}
+    try:
+        family: BeliefFamily = BELIEF_FAMILIES[belief](n_states, **options)
+    except TypeError:
+        raise ValueError(f"n_components: the {belief!r} belief takes no n_components, got {n_components!r}") from None
     if observation not in OBS_FAMILIES:
         raise ValueError(f"observation: expected one of {OBS_FAMILIES}, got {observation!r}")
     if (n_actions is None) == (action_dim is None):

@@ -35,7 +35,7 @@ from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 
 from dbmm_rl.bayes import bayes_update
-from dbmm_rl.beliefs import BeliefFamily, CategoricalBelief, GaussianBelief
+from dbmm_rl.beliefs import BeliefFamily, GaussianBelief
 from dbmm_rl.transition import ContinuousInput, _Head, _Trunk, _uniform_, flat_step, make_input
 
 __all__ = ["InferenceConfig", "MLPInference", "BayesInference", "KalmanInference", "make_inference"]
@@ -62,7 +62,7 @@ class _InferenceBase(nn.Module):
         self.family = family
         self.obs_input = obs_input
         self.prev_input = prev_input
-        out_dim = family.param_dim
+        out_dim = family.raw_dim
         context = obs_input.width + (prev_input.width + 1 if prev_input is not None else 0)
         self.trunk = _Trunk(family.param_dim, 0, config.hidden, config.depth, out_dim, zero_out=zero_out)
         fan_in = family.param_dim + context
@@ -112,8 +112,8 @@ class _InferenceBase(nn.Module):
             if not extra:
                 raise ValueError("obs_loglik: the 'bayes_kappa' inference network needs obs_loglik [..., K]")
             obs_loglik = extra.pop(0)
-        if log_prior is None and isinstance(self.family, CategoricalBelief):
-            log_prior = torch.log(prior)
+        if log_prior is None:
+            log_prior = self.family.log_params(prior)
         encoded = self.encode(observation, prev_observation, is_first, obs_loglik)
         return flat_step(self.step, self.prepare(), prior, log_prior, encoded)
 
@@ -132,7 +132,7 @@ class BayesInference(_InferenceBase):
     """``b = softmax(log b̃ [+ log κ(o|s)] + g_ψ(b̃, o))``, ``g_ψ`` zero-initialised."""
 
     def __init__(self, family, obs_input, prev_input, config, use_obs_loglik: bool = False):
-        if not isinstance(family, CategoricalBelief):
+        if not family.enumerable:
             raise ValueError("architecture: Bayes-structured inference needs a categorical belief")
         super().__init__(family, obs_input, prev_input, config, zero_out=True)
         self.uses_obs_loglik = use_obs_loglik

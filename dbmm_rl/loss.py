@@ -79,7 +79,7 @@ from torch import Tensor
 from torchrl.envs.utils import ExplorationType
 from torchrl.objectives import LossModule
 
-from dbmm_rl.beliefs import CategoricalBelief, GaussianBelief
+from dbmm_rl.beliefs import CategoricalBelief
 from dbmm_rl.dbmm import DBMM
 
 __all__ = ["DBMMLoss", "elbo_terms"]
@@ -142,7 +142,7 @@ class DBMMLoss(LossModule):
                  kl_weight: float = 1.0, n_samples: int = 1, score_cost: str = "sequence",
                  analytic_kl: bool | None = None, generator: torch.Generator | None = None):
         super().__init__()
-        categorical = isinstance(dbmm.family, CategoricalBelief)
+        categorical = dbmm.family.enumerable
         estimator = estimator or ("enumerate" if categorical else "mc")
         if estimator not in ("enumerate", "mc"):
             raise ValueError(f"estimator: expected 'enumerate' or 'mc', got {estimator!r}")
@@ -160,7 +160,7 @@ class DBMMLoss(LossModule):
         self.kl_weight = float(kl_weight)
         self.n_samples = n_samples
         self.score_cost = score_cost
-        self.analytic_kl = (not categorical) if analytic_kl is None else analytic_kl
+        self.analytic_kl = (not categorical and dbmm.family.has_analytic_kl) if analytic_kl is None else analytic_kl
         self.generator = generator
 
     def _get(self, tensordict: TensorDictBase, name: str, required: bool = True):
@@ -189,12 +189,11 @@ class DBMMLoss(LossModule):
             exp_ll, kl = elbo_terms(filtered, self.prior)
             nll_value, kl_value = -exp_ll, kl
             loss_nll_steps, loss_kl_steps = nll_value, kl_value
-        elif isinstance(self.dbmm.family, CategoricalBelief):
+        elif self.dbmm.family.enumerable:
             nll_value, kl_value, loss_nll_steps, loss_kl_steps = self._mc_categorical(filtered, weights)
         else:
-            keep = filtered["observed"] if mask is None else filtered["observed"] & mask
             observation = self.dbmm._fill_padding(observation, keep)
-            nll_value, kl_value, loss_nll_steps, loss_kl_steps = self._mc_gaussian(filtered, observation)
+            nll_value, kl_value, loss_nll_steps, loss_kl_steps = self._mc_continuous(filtered, observation)
 
         def mean(x: Tensor) -> Tensor:
             return (x * weights).sum() / n_steps
@@ -230,17 +229,20 @@ class DBMMLoss(LossModule):
         surrogate_kl = kl_sample if self.analytic_kl else kl_sample + log_q * cost_kl
         return (-log_k.mean(-1)).detach(), kl_sample.mean(-1).detach(), surrogate_nll.mean(-1), surrogate_kl.mean(-1)
 
-    def _mc_gaussian(self, filtered: TensorDictBase, observation: Tensor):
-        fam: GaussianBelief = self.dbmm.family
+    def _mc_continuous(self, filtered: TensorDictBase, observation: Tensor):
+        """Reparameterised estimator: the family's draws ``s`` (and, for a mixture, component
+        weights summed exactly); ``E_q[log κ(o | s)]`` is evaluated on the samples."""
+        fam = self.dbmm.family
         post = filtered["posterior_belief"]
         prior = filtered["prior_belief" if self.prior == "filtering" else "open_loop_prior"]
-        expanded = post.unsqueeze(0).expand(self.n_samples, *post.shape)
-        states = fam.rsample(expanded, self.generator)  # [N, B, L, D]
-        obs = observation.unsqueeze(0).expand(self.n_samples, *observation.shape)
-        log_k = self.dbmm._kappa.loglik(obs, states).mean(0)
+        states, weights = fam.mc_states(post, self.n_samples, self.generator)  # [N, B, L, C, D], [B, L, C]
+        obs = observation.unsqueeze(-2).unsqueeze(0).expand(self.n_samples, *observation.shape[:-1], 1,
+                                                              observation.shape[-1])
+        log_k = (self.dbmm._kappa.loglik(obs, states).mean(0) * weights).sum(-1)
         log_k = torch.where(filtered["observed"], log_k, torch.zeros_like(log_k))
         if self.analytic_kl:
             kl = fam.kl(post, prior)
         else:
-            kl = (fam.log_prob(expanded, states) - fam.log_prob(prior.unsqueeze(0).expand_as(expanded), states)).mean(0)
+            q, p = post.unsqueeze(-2), prior.unsqueeze(-2)
+            kl = ((fam.log_prob(q, states) - fam.log_prob(p, states)).mean(0) * weights).sum(-1)
         return (-log_k).detach(), kl.detach(), -log_k, kl

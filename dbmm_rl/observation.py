@@ -34,13 +34,186 @@ import torch.nn.functional as F
 from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 
-from dbmm_rl.beliefs import BeliefFamily, CategoricalBelief, has_values
-from dbmm_rl.transition import DiscreteInput, _uniform_, make_input
+from dbmm_rl.beliefs import BeliefFamily, has_values
+from dbmm_rl.transition import _uniform_, make_input
 
-__all__ = ["ObservationConfig", "ObservationModel", "make_observation", "OBS_FAMILIES"]
+__all__ = ["ObservationConfig", "ObservationModel", "make_observation", "OBS_FAMILIES", "OBS_MEANS",
+           "ObservationFamily", "CategoricalObservation", "GaussianObservation", "TruncatedNormalObservation",
+           "TruncatedStudentTObservation"]
 
-OBS_FAMILIES = ("categorical", "gaussian", "truncated_normal", "truncated_student_t")
 OBS_MEANS = ("free", "identity", "identity_residual")
+
+
+class ObservationFamily:
+    """A likelihood family of κ: how raw network outputs become ``p(o | ·)``.
+
+    Subclasses set ``discrete`` (categorical observations: int64 ``[...]``) and implement
+    :meth:`n_params`, :meth:`distribution`, :meth:`sample`. Continuous families read a location
+    ``loc [..., obs_dim]`` that the observation model computes (MLP output, or the state itself
+    for ``obs_mean="identity"``, plus the autoregressive skip) and the remaining raw outputs.
+
+    >>> fam = GaussianObservation(obs_dim=1)
+    >>> dist = fam.distribution(torch.zeros(2, 1), torch.zeros(2, fam.n_params(0)))  # N(0, softplus(0)²)
+    >>> dist.log_prob(torch.zeros(2, 1)).shape
+    torch.Size([2])
+    """
+
+    discrete = False
+    #: whether the family has an upper bound (kept as a buffer on the model's device)
+    bounded = False
+    name: str
+
+    def __init__(self, *, n_observations: int | None = None, obs_dim: int = 1,
+                 upper_bound: float | None = None, min_scale: float = 1e-3):
+        self.n_observations = n_observations
+        self.obs_dim = obs_dim
+        self.upper_bound = upper_bound
+        self.min_scale = min_scale
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(obs_dim={self.obs_dim})"
+
+    @property
+    def event_shape(self) -> tuple[int, ...]:
+        """Shape of one observation: ``()`` for a class index, ``(obs_dim,)`` otherwise."""
+        return () if self.discrete else (self.obs_dim,)
+
+    def make_input(self, key: str) -> nn.Module:
+        """The network input encoding of an observation (one-hot or the vector itself)."""
+        return make_input(self.n_observations if self.discrete else None,
+                          None if self.discrete else self.obs_dim, key)
+
+    def n_params(self, location_params: int) -> int:
+        """Raw outputs the network produces: ``location_params`` for the location + the rest."""
+        raise NotImplementedError
+
+    def distribution(self, loc: Tensor | None, raw: Tensor, bound: Tensor | None = None):
+        """The likelihood for location ``loc`` and the raw non-location outputs ``raw``
+        (``bound``: the truncation bound as a tensor on the model's device)."""
+        raise NotImplementedError
+
+    def sample(self, dist, generator: torch.Generator | None) -> Tensor:
+        return dist.sample(generator=generator)
+
+    def enumerated_log_prob(self, dist, observation: Tensor) -> Tensor:
+        """``log p(o | s)`` ``[..., K]`` for a distribution whose batch ends in the K states."""
+        return dist.dist.log_prob(observation)  # univariate: [..., 1] broadcasts against [..., K]
+
+    def validate(self, observation: Tensor, key: str) -> None:
+        """Domain checks beyond dtype and shape (e.g. the truncation bound)."""
+
+    def placeholder(self, batch_shape: tuple[int, ...], dtype: torch.dtype, device) -> Tensor:
+        """A valid observation that stands in for padding or a missing value (never read)."""
+        return torch.zeros((*batch_shape, self.obs_dim), dtype=dtype, device=device)
+
+    def _scale(self, raw: Tensor) -> Tensor:
+        return F.softplus(raw[..., :self.obs_dim]) + self.min_scale
+
+
+class CategoricalObservation(ObservationFamily):
+    """``n_observations`` classes; the raw outputs are the logits."""
+
+    discrete = True
+    name = "categorical"
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        if self.n_observations is None:
+            raise ValueError("n_observations: required for a categorical observation model")
+
+    def __repr__(self) -> str:
+        return f"CategoricalObservation(n_observations={self.n_observations})"
+
+    def n_params(self, location_params: int) -> int:
+        return self.n_observations
+
+    def distribution(self, loc, raw, bound=None):
+        return torch.distributions.Categorical(logits=raw, validate_args=False)
+
+    def sample(self, dist, generator):
+        probs = dist.probs.reshape(-1, dist.probs.shape[-1])
+        return torch.multinomial(probs, 1, generator=generator).reshape(dist.probs.shape[:-1])
+
+    def enumerated_log_prob(self, dist, observation):
+        return dist.log_prob(observation.unsqueeze(-1))
+
+    def placeholder(self, batch_shape, dtype, device):
+        return torch.zeros(batch_shape, dtype=torch.int64, device=device)
+
+
+class GaussianObservation(ObservationFamily):
+    """Diagonal Gaussian ``N(loc, scale²)`` over ``[..., obs_dim]``."""
+
+    name = "gaussian"
+
+    def n_params(self, location_params: int) -> int:
+        return location_params + self.obs_dim
+
+    def distribution(self, loc, raw, bound=None):
+        scale = self._scale(raw)
+        return torch.distributions.Independent(torch.distributions.Normal(loc.expand_as(scale), scale,
+                                                                          validate_args=False), 1)
+
+    def sample(self, dist, generator):
+        base = dist.base_dist
+        noise = torch.randn(base.loc.shape, generator=generator, dtype=base.loc.dtype, device=base.loc.device)
+        return base.loc + base.scale * noise
+
+    def enumerated_log_prob(self, dist, observation):
+        return dist.log_prob(observation.unsqueeze(-2))
+
+
+class _Truncated(ObservationFamily):
+    """Univariate families upper-truncated at ``upper_bound`` (:mod:`dbmm_rl.distributions`)."""
+
+    bounded = True
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        if self.upper_bound is None:
+            raise ValueError(f"obs_upper_bound: required for the {self.name} observation model")
+        if self.obs_dim != 1:
+            raise ValueError(f"obs_dim: truncated families are univariate, got {self.obs_dim}")
+
+    def validate(self, observation, key):
+        if has_values(observation) and (observation > self.upper_bound).any():
+            raise ValueError(f"{key}: expected values <= obs_upper_bound = {float(self.upper_bound)}")
+
+    def placeholder(self, batch_shape, dtype, device):
+        return torch.full((*batch_shape, self.obs_dim), float(self.upper_bound), dtype=dtype, device=device)
+
+
+class TruncatedNormalObservation(_Truncated):
+    name = "truncated_normal"
+
+    def n_params(self, location_params: int) -> int:
+        return location_params + self.obs_dim
+
+    def distribution(self, loc, raw, bound=None):
+        from dbmm_rl.distributions import TruncatedNormal
+        return _Squeeze(TruncatedNormal(loc[..., 0], self._scale(raw)[..., 0], bound, validate_args=False))
+
+
+class TruncatedStudentTObservation(_Truncated):
+    """The degrees of freedom are a network output, ``1 + softplus``."""
+
+    name = "truncated_student_t"
+
+    def n_params(self, location_params: int) -> int:
+        return location_params + 2 * self.obs_dim
+
+    def distribution(self, loc, raw, bound=None):
+        from dbmm_rl.distributions import TruncatedStudentT
+        d = self.obs_dim
+        df = 1.0 + F.softplus(raw[..., d:2 * d])
+        return _Squeeze(TruncatedStudentT(df[..., 0], loc[..., 0], self._scale(raw)[..., 0], bound,
+                                          validate_args=False))
+
+
+#: observation families by name (``build_dbmm(observation=...)``)
+OBS_FAMILIES: dict[str, type[ObservationFamily]] = {
+    f.name: f for f in (CategoricalObservation, GaussianObservation, TruncatedNormalObservation,
+                        TruncatedStudentTObservation)}
 
 
 @dataclass
@@ -63,45 +236,32 @@ class ObservationModel(nn.Module):
                  obs_dim: int = 1, n_actions: int | None = None, action_dim: int | None = None):
         super().__init__()
         if config.family not in OBS_FAMILIES:
-            raise ValueError(f"observation: expected one of {OBS_FAMILIES}, got {config.family!r}")
+            raise ValueError(f"observation: expected one of {sorted(OBS_FAMILIES)}, got {config.family!r}")
         if config.depth < 1:
             raise ValueError(f"depth: expected >= 1, got {config.depth}")
         self.belief = belief
         self.config = config
-        self.kind = config.family
+        self.kind = config.family  # the family's name
+        self.family = OBS_FAMILIES[config.family](n_observations=n_observations, obs_dim=obs_dim,
+                                                  upper_bound=config.obs_upper_bound, min_scale=config.min_scale)
         self.autoregressive = config.autoregressive
-        if self.kind == "categorical":
-            if n_observations is None:
-                raise ValueError("n_observations: required for a categorical observation model")
-            self.obs_input = make_input(n_observations, None, "observation")
-            n_params = n_observations
-        else:
-            if self.kind.startswith("truncated"):
-                if config.obs_upper_bound is None:
-                    raise ValueError(f"obs_upper_bound: required for the {self.kind} observation model")
-                if obs_dim != 1:
-                    raise ValueError(f"obs_dim: truncated families are univariate, got {obs_dim}")
-            self.obs_input = make_input(None, obs_dim, "observation")
-            n_params = 2 * obs_dim + (obs_dim if self.kind == "truncated_student_t" else 0)
+        self.obs_input = self.family.make_input("observation")
+        n_params = self.family.n_params(0 if config.obs_mean == "identity" else obs_dim)
         if config.obs_mean not in OBS_MEANS:
             raise ValueError(f"obs_mean: expected one of {OBS_MEANS}, got {config.obs_mean!r}")
         self.obs_mean = config.obs_mean
         if self.obs_mean != "free":
-            if self.kind != "gaussian" or isinstance(belief, CategoricalBelief) or config.autoregressive:
-                raise ValueError(f"obs_mean: {self.obs_mean!r} needs a non-autoregressive gaussian observation "
-                                 f"model with a gaussian belief, got observation={self.kind!r}, belief={belief!r}")
-            if belief.dim != obs_dim:
-                raise ValueError(f"obs_mean: {self.obs_mean!r} needs n_states == obs_dim, got {belief.dim} "
+            if self.family.discrete or belief.enumerable or config.autoregressive:
+                raise ValueError(f"obs_mean: {self.obs_mean!r} needs a non-autoregressive continuous observation "
+                                 f"model with a continuous belief, got observation={self.kind!r}, belief={belief!r}")
+            if belief.state_shape != (obs_dim,):
+                raise ValueError(f"obs_mean: {self.obs_mean!r} needs n_states == obs_dim, got {belief.state_shape} "
                                  f"and {obs_dim}")
-            if self.obs_mean == "identity":
-                n_params = obs_dim  # the std only
         self.obs_dim = obs_dim
         self.n_params = n_params
-        if self.autoregressive and not isinstance(belief, CategoricalBelief):
+        if self.autoregressive and not belief.enumerable:
             raise ValueError("autoregressive_obs: supported with categorical beliefs only")
-        categorical_state = isinstance(belief, CategoricalBelief)
-        self.state_input = make_input(belief.n_states if categorical_state else None,
-                                      None if categorical_state else belief.dim, "state")
+        self.state_input = make_input(*belief.state_input, "state")
         h = config.hidden
         fan_in = self.state_input.width
         if self.autoregressive:
@@ -120,11 +280,18 @@ class ObservationModel(nn.Module):
             with torch.no_grad():
                 self.out.weight[:obs_dim].zero_()
                 self.out.bias[:obs_dim].zero_()
-        if self.autoregressive and self.kind != "categorical":
-            n_a = self.action_input.n if isinstance(self.action_input, DiscreteInput) else 1
+        if self._has_skip:
+            n_a = getattr(self.action_input, "n", 1)
             self.ar_coef = nn.Parameter(torch.ones(belief.n_states, n_a))
-        if self.kind.startswith("truncated"):
+        if self.family.bounded:
             self.register_buffer("high", torch.tensor(float(config.obs_upper_bound)))
+        else:
+            self.high = None
+
+    @property
+    def _has_skip(self) -> bool:
+        # continuous autoregressive families: a learned linear skip β[s, a]·o_{t-1} on the location
+        return self.autoregressive and not self.family.discrete
 
     # ------------------------------------------------------------------------- parameters
     def _context(self, prev_observation, prev_action, is_first) -> Tensor | None:
@@ -149,9 +316,9 @@ class ObservationModel(nn.Module):
 
     def _skip(self, state: Tensor | None, prev_observation, prev_action, is_first) -> Tensor | None:
         """``(1 − first)·β[s, a]·o_{t-1}`` ``[..., K or 1]`` for continuous AR families."""
-        if not (self.autoregressive and self.kind != "categorical"):
+        if not self._has_skip:
             return None
-        a = prev_action if isinstance(self.action_input, DiscreteInput) else torch.zeros_like(prev_action[..., 0]).long()
+        a = prev_action if hasattr(self.action_input, "n") else torch.zeros_like(prev_action[..., 0]).long()
         coef = self.ar_coef.T[a]  # [..., K]
         if state is not None:
             coef = coef.gather(-1, state.unsqueeze(-1)).squeeze(-1)
@@ -165,28 +332,16 @@ class ObservationModel(nn.Module):
         """The likelihood for raw parameters ``[..., n_params]`` (batch shape ``[...]``); ``state``
         ``[..., D]`` is the location's base for ``obs_mean`` ``"identity"`` / ``"identity_residual"``."""
         d = self.obs_dim
-        if self.kind == "categorical":
-            return torch.distributions.Categorical(logits=raw, validate_args=False)
-        if self.obs_mean != "free":
-            if state is None:
-                raise ValueError(f"state: obs_mean={self.obs_mean!r} needs the state [..., {d}]")
-            if self.obs_mean == "identity":
-                scale = F.softplus(raw[..., :d]) + self.config.min_scale
-                return torch.distributions.Independent(torch.distributions.Normal(
-                    state.expand_as(scale), scale, validate_args=False), 1)
-            loc = state + raw[..., :d]
-        else:
-            loc = raw[..., :d]
+        if self.family.discrete:
+            return self.family.distribution(None, raw, self.high)
+        if self.obs_mean != "free" and state is None:
+            raise ValueError(f"state: obs_mean={self.obs_mean!r} needs the state [..., {d}]")
+        if self.obs_mean == "identity":
+            return self.family.distribution(state, raw, self.high)
+        loc = raw[..., :d] if self.obs_mean == "free" else state + raw[..., :d]
         if skip is not None:
             loc = loc + skip.unsqueeze(-1)
-        scale = F.softplus(raw[..., d:2 * d]) + self.config.min_scale
-        if self.kind == "gaussian":
-            return torch.distributions.Independent(torch.distributions.Normal(loc, scale, validate_args=False), 1)
-        from dbmm_rl.distributions import TruncatedNormal, TruncatedStudentT
-        if self.kind == "truncated_normal":
-            return _Squeeze(TruncatedNormal(loc[..., 0], scale[..., 0], self.high, validate_args=False))
-        df = 1.0 + F.softplus(raw[..., 2 * d:3 * d])
-        return _Squeeze(TruncatedStudentT(df[..., 0], loc[..., 0], scale[..., 0], self.high, validate_args=False))
+        return self.family.distribution(loc, raw[..., d:], self.high)
 
     @torch.no_grad()
     def init_ordinal(self, sharpness: float = 2.0) -> None:
@@ -211,7 +366,7 @@ class ObservationModel(nn.Module):
         table off them (needs ``hidden >= K``). Used to plug in a known model.
         """
         k = self.state_input.width
-        if self.kind != "categorical" or self.autoregressive or not isinstance(self.belief, CategoricalBelief):
+        if not self.family.discrete or self.autoregressive or not self.belief.enumerable:
             raise ValueError("set_table: needs a non-autoregressive categorical κ with a categorical belief")
         if tuple(obs_loglik_table.shape) != (k, self.n_params):
             raise ValueError(f"obs_loglik_table: expected shape {(k, self.n_params)}, got {tuple(obs_loglik_table.shape)}")
@@ -227,32 +382,27 @@ class ObservationModel(nn.Module):
     # ------------------------------------------------------------------------------ API
     def validate_observation(self, observation: Tensor, key: str = "observation") -> None:
         self.obs_input.validate(observation, key)
-        if self.kind.startswith("truncated") and has_values(observation) and (observation > self.high).any():
-            raise ValueError(f"{key}: expected values <= obs_upper_bound = {float(self.high)}")
+        self.family.validate(observation, key)
+
+    def placeholder(self, batch_shape: tuple[int, ...], dtype: torch.dtype, device) -> Tensor:
+        """A valid stand-in observation ``[*batch_shape, ...]`` for padding and missing values."""
+        return self.family.placeholder(batch_shape, dtype, device)
 
     def enumerated_loglik(self, observation: Tensor, prev_observation: Tensor | None = None,
                           prev_action: Tensor | None = None, is_first: Tensor | None = None) -> Tensor:
         """``log p(o | s)`` for every latent state: ``[..., K]`` (categorical beliefs only)."""
-        if not isinstance(self.belief, CategoricalBelief):
+        if not self.belief.enumerable:
             raise ValueError("enumerated_loglik: needs a categorical belief")
         ctx = self._context(prev_observation, prev_action, is_first)
         if ctx is None:
             # κ is a table over states: compute it once, then gather.
             raw = self._raw(self.w_state, None)  # [K, n_params]
-            if self.kind == "categorical":
+            if self.family.discrete:
                 return torch.log_softmax(raw, -1).T[observation]  # [..., K]
-            return self._enumerated_log_prob(self.distribution(raw), observation)
+            return self.family.enumerated_log_prob(self.distribution(raw), observation)
         raw = self._raw(self.w_state, ctx.unsqueeze(-2))  # [..., K, n_params]
         dist = self.distribution(raw, self._skip(None, prev_observation, prev_action, is_first))
-        if self.kind == "categorical":
-            return dist.log_prob(observation.unsqueeze(-1))
-        return self._enumerated_log_prob(dist, observation)
-
-    def _enumerated_log_prob(self, dist, observation: Tensor) -> Tensor:
-        # the distribution's batch ends in K; observations [..., obs_dim] broadcast against it
-        if self.kind == "gaussian":
-            return dist.log_prob(observation.unsqueeze(-2))
-        return dist.dist.log_prob(observation)  # univariate: [..., 1] broadcasts against [..., K]
+        return self.family.enumerated_log_prob(dist, observation)
 
     def loglik(self, observation: Tensor, state: Tensor, prev_observation: Tensor | None = None,
                prev_action: Tensor | None = None, is_first: Tensor | None = None) -> Tensor:
@@ -269,21 +419,13 @@ class ObservationModel(nn.Module):
     def sample(self, state: Tensor, prev_observation: Tensor | None = None, prev_action: Tensor | None = None,
                is_first: Tensor | None = None, generator: torch.Generator | None = None) -> Tensor:
         """Draw ``o ~ p_κ(· | state)``: int64 ``[...]`` or float ``[..., obs_dim]``."""
-        dist = self._dist(state, prev_observation, prev_action, is_first)
-        if self.kind == "categorical":
-            probs = dist.probs.reshape(-1, dist.probs.shape[-1])
-            return torch.multinomial(probs, 1, generator=generator).reshape(dist.probs.shape[:-1])
-        if self.kind == "gaussian":
-            base = dist.base_dist
-            noise = torch.randn(base.loc.shape, generator=generator, dtype=base.loc.dtype, device=base.loc.device)
-            return base.loc + base.scale * noise
-        return dist.sample(generator=generator)
+        return self.family.sample(self._dist(state, prev_observation, prev_action, is_first), generator)
 
     def forward(self, observation: Tensor, *extra: Tensor) -> Tensor:
         """TensorDict entry: ``(observation[, prev_observation, prev_action, is_first])`` → ``[..., K]``
         for categorical beliefs; ``(observation, state[, ...])`` → ``[...]`` for Gaussian beliefs."""
         self.validate_observation(observation)
-        if isinstance(self.belief, CategoricalBelief):
+        if self.belief.enumerable:
             return self.enumerated_loglik(observation, *extra)
         return self.loglik(observation, *extra)
 
@@ -310,7 +452,7 @@ def make_observation(belief: BeliefFamily, config: ObservationConfig, *, n_obser
     net = ObservationModel(belief, config, n_observations=n_observations, obs_dim=obs_dim,
                            n_actions=n_actions, action_dim=action_dim)
     in_keys = [observation_key]
-    if not isinstance(belief, CategoricalBelief):
+    if not belief.enumerable:
         in_keys.append(state_key)
     if config.autoregressive:
         in_keys += [prev_observation_key, prev_action_key, is_first_key]

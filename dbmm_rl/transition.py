@@ -38,7 +38,7 @@ import torch.nn.functional as F
 from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 
-from dbmm_rl.beliefs import BeliefFamily, CategoricalBelief, GaussianBelief, has_values
+from dbmm_rl.beliefs import BeliefFamily, has_values
 
 __all__ = [
     "TransitionConfig",
@@ -149,15 +149,10 @@ class _Head(nn.Module):
         super().__init__()
         self.family = family
         self.min_scale = min_scale
-        self.out_dim = family.param_dim
+        self.out_dim = family.raw_dim
 
     def forward(self, raw: Tensor) -> tuple[Tensor, Tensor | None]:
-        if isinstance(self.family, CategoricalBelief):
-            log_p = torch.log_softmax(raw, dim=-1)
-            return log_p.exp(), log_p
-        d = self.family.dim
-        loc, raw_scale = raw[..., :d], raw[..., d:]
-        return torch.cat([loc, F.softplus(raw_scale) + self.min_scale], dim=-1), None
+        return self.family.head(raw, self.min_scale)
 
 
 class _Trunk(nn.Module):
@@ -226,8 +221,8 @@ class _TransitionBase(nn.Module):
     def log_forward(self, belief: Tensor, log_belief: Tensor | None, action: Tensor):
         """``(prior, log_prior)``; ``log_belief`` defaults to ``log(belief)`` for categorical beliefs."""
         self.action_input.validate(action)
-        if log_belief is None and isinstance(self.family, CategoricalBelief):
-            log_belief = torch.log(belief)
+        if log_belief is None:
+            log_belief = self.family.log_params(belief)
         return flat_step(self.step, self.prepare(), belief, log_belief, self.encode(action))
 
 
@@ -238,7 +233,7 @@ class MLPTransition(_TransitionBase):
         super().__init__()
         self.family = family
         self.action_input = action_input
-        self.trunk = _Trunk(family.param_dim, action_input.width, config.hidden, config.depth, family.param_dim)
+        self.trunk = _Trunk(family.param_dim, action_input.width, config.hidden, config.depth, family.raw_dim)
         self.head = _Head(family, config.min_scale)
 
     def encode(self, action: Tensor) -> tuple:
@@ -264,7 +259,8 @@ class GatedTransition(_TransitionBase):
         self.family = family
         self.action_input = action_input
         p, c, h = family.param_dim, action_input.width, config.hidden
-        out = family.param_dim if isinstance(family, CategoricalBelief) else family.dim
+        # with a separate scale branch the gate mixes the location only
+        out = family.raw_dim // 2 if family.gated_scale_branch else family.raw_dim
         self.hidden, self.out = h, out
         fan_in = p + c
         self.w_belief = nn.Parameter(_uniform_(torch.empty(p, 2 * h + out), fan_in))
@@ -274,7 +270,7 @@ class GatedTransition(_TransitionBase):
         self.b_gate = nn.Parameter(_uniform_(torch.empty(out), h))
         self.w_prop = nn.Parameter(_uniform_(torch.empty(h, out), h))
         self.b_prop = nn.Parameter(_uniform_(torch.empty(out), h))
-        if isinstance(family, GaussianBelief):
+        if family.gated_scale_branch:
             self.w_scale = nn.Parameter(_uniform_(torch.empty(out, out), out))
             self.b_scale = nn.Parameter(_uniform_(torch.empty(out), out))
         self.min_scale = config.min_scale
@@ -295,7 +291,7 @@ class GatedTransition(_TransitionBase):
         pre, linear = z.split([2 * self.hidden, self.out], dim=1)
         gate_raw, proposal = torch.addmm(b2, torch.relu(pre), w2).split([self.out, self.out], dim=1)
         mixed = torch.lerp(linear, proposal, torch.sigmoid(gate_raw))
-        if isinstance(self.family, CategoricalBelief):
+        if not self.family.gated_scale_branch:
             return self.head(mixed)
         scale = F.softplus(torch.addmm(self.b_scale, torch.relu(proposal), self.w_scale)) + self.min_scale
         return torch.cat([mixed, scale], dim=-1), None
@@ -333,7 +329,7 @@ class BayesTransition(_TransitionBase):
 
     def __init__(self, family: BeliefFamily, action_input: nn.Module, config: TransitionConfig):
         super().__init__()
-        if not isinstance(family, CategoricalBelief) or not isinstance(action_input, DiscreteInput):
+        if not family.enumerable or not isinstance(action_input, DiscreteInput):
             raise ValueError("architecture: 'bayes' transition needs a categorical belief and discrete actions")
         self.family = family
         self.action_input = action_input

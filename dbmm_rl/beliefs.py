@@ -24,13 +24,14 @@ A new family is one subclass plus one entry in :data:`BELIEF_FAMILIES`
 from __future__ import annotations
 
 import abc
+import importlib
 import math
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["BELIEF_FAMILIES", "BeliefFamily", "CategoricalBelief", "GaussianBelief", "has_values"]
+__all__ = ["BELIEF_FAMILIES", "belief_family", "BeliefFamily", "CategoricalBelief", "GaussianBelief", "has_values"]
 
 #: softplus⁻¹(1): the raw scale of a unit standard deviation
 _RAW_UNIT_SCALE = 0.5413
@@ -298,5 +299,22 @@ class GaussianBelief(BeliefFamily):
             raise ValueError(f"{key}: expected a non-negative scale in the second half of the last dimension")
 
 
-#: belief families by name (``build_dbmm(belief=...)``); constructor ``(n_states, **options)``
-BELIEF_FAMILIES: dict[str, type[BeliefFamily]] = {"categorical": CategoricalBelief, "gaussian": GaussianBelief}
+#: belief families by name (``build_dbmm(belief=...)``): ``"module:Class"``, imported on first use
+#: so that a family's module may import this one; constructor ``(n_states, **options)``
+BELIEF_FAMILIES: dict[str, str] = {
+    "categorical": "dbmm_rl.beliefs:CategoricalBelief",
+    "gaussian": "dbmm_rl.beliefs:GaussianBelief",
+    "mixture": "dbmm_rl.belief_mixture:MixtureGaussianBelief",
+}
+
+
+def belief_family(name: str) -> type[BeliefFamily]:
+    """The class registered under ``name`` in :data:`BELIEF_FAMILIES`.
+
+    >>> belief_family("gaussian")(2)
+    GaussianBelief(dim=2)
+    """
+    if name not in BELIEF_FAMILIES:
+        raise ValueError(f"belief: expected one of {sorted(BELIEF_FAMILIES)}, got {name!r}")
+    module, cls = BELIEF_FAMILIES[name].split(":")
+    return getattr(importlib.import_module(module), cls)

@@ -50,7 +50,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 
-from dbmm_rl.beliefs import BELIEF_FAMILIES, BeliefFamily, has_values
+from dbmm_rl.beliefs import BeliefFamily, belief_family, has_values
 from dbmm_rl.inference import InferenceConfig, make_inference
 from dbmm_rl.recursion import backend_for, fused_bayes_filter
 from dbmm_rl.observation import OBS_FAMILIES, ObservationConfig, make_observation
@@ -496,11 +496,10 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
     t_arch, q_arch = presets[architecture]
     t_arch = transition_architecture or t_arch
     q_arch = inference_architecture or q_arch
-    if belief not in BELIEF_FAMILIES:
-        raise ValueError(f"belief: expected one of {sorted(BELIEF_FAMILIES)}, got {belief!r}")
+    family_cls = belief_family(belief)
     options = {} if n_components is None else {"n_components": n_components}
     try:
-        family: BeliefFamily = BELIEF_FAMILIES[belief](n_states, **options)
+        family: BeliefFamily = family_cls(n_states, **options)
     except TypeError:
         raise ValueError(f"n_components: the {belief!r} belief takes no n_components, got {n_components!r}") from None
     if observation not in OBS_FAMILIES:

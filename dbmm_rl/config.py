@@ -247,6 +247,9 @@ def dbmm_kwargs(cfg: DictConfig, env) -> dict[str, Any]:
     else:
         kwargs["n_states"] = 1 if n_latent is None else n_latent
         kwargs["action_dim"] = env.action_spec.shape[-1]
+        space = getattr(env.action_spec, "space", None)
+        if getattr(space, "low", None) is not None:  # bounded actions: the DBMM refuses others
+            kwargs["action_bounds"] = [float(space.low.min()), float(space.high.max())]
     if kwargs["observation"] == "categorical":
         kwargs["n_observations"] = env.model.n_observations
     else:

@@ -156,15 +156,22 @@ class DBMM(nn.Module):
     def _log(self, belief: Tensor) -> Tensor | None:
         return self.family.log_params(belief)
 
+    def _check_dtype(self, x: Tensor, key: str) -> None:
+        if isinstance(x, Tensor) and x.is_floating_point() and x.dtype != self.dtype:
+            raise ValueError(f"{key}: expected dtype {self.dtype} (the model's), got {x.dtype}; convert the "
+                             f"data or the model (model.to({x.dtype}))")
+
     def _validate_action(self, action: Tensor, batch_shape, key="action") -> None:
         net_input = self._t.action_input
         net_input.validate(action, key)
+        self._check_dtype(action, key)
         expected = tuple(batch_shape) + (() if hasattr(net_input, "n") else (net_input.dim,))
         if tuple(action.shape) != expected:
             raise ValueError(f"{key}: expected shape {expected}, got {tuple(action.shape)}")
 
     def _validate_observation(self, observation: Tensor, batch_shape, key="observation") -> None:
         self._kappa.validate_observation(observation, key)
+        self._check_dtype(observation, key)
         expected = tuple(batch_shape) + self._kappa.family.event_shape
         if tuple(observation.shape) != expected:
             raise ValueError(f"{key}: expected shape {expected}, got {tuple(observation.shape)}")
@@ -454,7 +461,7 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
                transition_architecture: str | None = None, inference_architecture: str | None = None,
                matrix_init: str = "sticky", obs_init: str = "random", residual: bool = True,
                min_scale: float = 1e-3, learn_initial_prior: bool = True, obs_mean: str = "free",
-               n_components: int | None = None) -> DBMM:
+               n_components: int | None = None, action_bounds: tuple[float, float] | list | None = None) -> DBMM:
     """Build a :class:`DBMM`.
 
     Args:
@@ -482,6 +489,8 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
             (location = state, learned std) or ``"identity_residual"`` (state + zero-initialised
             MLP residual); see :mod:`dbmm_rl.observation`.
         n_components: the mixture belief's number of components (default 2; other families take none).
+        action_bounds: ``(low, high)`` of continuous actions (the env's action space); actions
+            outside it are refused with a ``ValueError``. None: no range check.
 
     >>> model = build_dbmm(belief="categorical", n_states=5, n_actions=4, observation="categorical",
     ...                    n_observations=3, architecture="bayes_kappa")
@@ -506,7 +515,13 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
         raise ValueError(f"observation: expected one of {OBS_FAMILIES}, got {observation!r}")
     if (n_actions is None) == (action_dim is None):
         raise ValueError(f"n_actions/action_dim: give exactly one, got {n_actions!r}/{action_dim!r}")
-    transition = make_transition(family, n_actions=n_actions, action_dim=action_dim,
+    if action_bounds is not None:
+        if action_dim is None or len(action_bounds) != 2 or not float(action_bounds[0]) <= float(action_bounds[1]):
+            raise ValueError(f"action_bounds: expected (low, high) with low <= high for continuous actions, "
+                             f"got {action_bounds!r}")
+        action_bounds = (float(action_bounds[0]), float(action_bounds[1]))
+        build_kwargs["action_bounds"] = list(action_bounds)
+    transition = make_transition(family, n_actions=n_actions, action_dim=action_dim, action_bounds=action_bounds,
                                  config=TransitionConfig(t_arch, hidden, depth, min_scale, matrix_init))
     inference = make_inference(family, n_observations=n_observations if observation == "categorical" else None,
                                obs_dim=obs_dim, autoregressive=autoregressive_obs,

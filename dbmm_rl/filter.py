@@ -88,6 +88,32 @@ class BeliefFilter(Transform):
         self.missing = missing
 
     # ------------------------------------------------------------------ specs
+    def set_container(self, container) -> None:
+        super().set_container(container)
+        self.check_specs()
+
+    def check_specs(self) -> None:
+        """Raise ``ValueError`` if the DBMM does not fit the parent env's observation/action specs.
+
+        Checked when the transform is appended to an env (``set_container``): the observation's
+        dtype and, for categorical observations, the number of classes (for continuous ones the
+        dimension), and the same for actions. The message names the DBMM's expectation and the
+        env's spec. A module without a DBMM's ``observation``/``transition`` networks is not checked.
+        """
+        parent = self.parent
+        kappa = getattr(getattr(self.dbmm, "observation", None), "module", None)
+        trans = getattr(getattr(self.dbmm, "transition", None), "module", None)
+        if parent is None or kappa is None or trans is None:
+            return
+        for key, net_input, which in ((self.keys.observation, kappa.obs_input, "full_observation_spec"),
+                                      (self.keys.action, trans.action_input, "full_action_spec")):
+            try:
+                spec = getattr(parent, which)[key]
+            except KeyError:
+                raise ValueError(f"BeliefFilter: the env has no {key!r} in its {which.replace('full_', '')}; "
+                                 f"the DBMM reads {key!r}") from None
+            _check_input_against_spec(key, net_input, spec, getattr(self.dbmm, "dtype", None))
+
     @property
     def param_dim(self) -> int:
         return int(self.dbmm.family.param_dim)
@@ -350,3 +376,20 @@ def _check_tensor(key, value: Tensor, spec, batch_shape: torch.Size, rows: Tenso
             f"BeliefFilter: {key!r} has values outside its spec {item_spec} "
             f"(min {flat.min().item()}, max {flat.max().item()})"
         )
+
+
+def _check_input_against_spec(key, net_input, spec, model_dtype) -> None:
+    """The DBMM's expectation for ``key`` (a Discrete/ContinuousInput) against the env's spec."""
+    n = getattr(net_input, "n", None)
+    if n is not None:
+        expected = f"int64 indices in [0, {n})"
+        spec_n = getattr(getattr(spec, "space", None), "n", None)
+        if spec.dtype != torch.int64 or spec_n is None or (spec_n != -1 and spec_n != n):
+            raise ValueError(f"BeliefFilter: the DBMM expects {key!r} as {expected}, but the env's spec is "
+                             f"{type(spec).__name__}(dtype={spec.dtype}, n={spec_n}, shape={tuple(spec.shape)})")
+        return
+    expected = f"{model_dtype} vectors of dimension {net_input.dim}"
+    if not spec.dtype.is_floating_point or (model_dtype is not None and spec.dtype != model_dtype) \
+            or tuple(spec.shape[-1:]) != (net_input.dim,):
+        raise ValueError(f"BeliefFilter: the DBMM expects {key!r} as {expected}, but the env's spec is "
+                         f"{type(spec).__name__}(dtype={spec.dtype}, shape={tuple(spec.shape)})")

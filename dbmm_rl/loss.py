@@ -79,7 +79,7 @@ from torch import Tensor
 from torchrl.envs.utils import ExplorationType
 from torchrl.objectives import LossModule
 
-from dbmm_rl.beliefs import CategoricalBelief
+from dbmm_rl.beliefs import CategoricalBelief, has_values
 from dbmm_rl.dbmm import DBMM
 
 __all__ = ["DBMMLoss", "elbo_terms"]
@@ -121,7 +121,18 @@ class DBMMLoss(LossModule):
     Input keys (``set_keys``): ``observation`` ``[B, L, ...]``, ``action`` ``[B, L, ...]``, ``mask``
     ``[B, L]`` (optional, False on padding), ``initial_prior`` ``[B, P]`` (optional, for slices that
     start mid-trial), ``prev_observation`` / ``prev_action`` ``[B, ...]`` (optional: o_{-1}, a_{-1}
-    of such slices for autoregressive models; their presence means t = 0 is not a trial's first step).
+    of such slices for autoregressive models; their presence means t = 0 is not a trial's first step),
+    ``observed`` ``[B, L]`` (optional bool, False where the observation is missing: no likelihood
+    term there, and the per-step means run over observed, unpadded steps only).
+
+    >>> from dbmm_rl.dbmm import build_dbmm
+    >>> model = build_dbmm(belief="categorical", n_states=3, n_actions=2, observation="categorical",
+    ...                    n_observations=2, architecture="bayes_kappa", hidden=4)
+    >>> loss = DBMMLoss(model)
+    >>> td = TensorDict({"observation": torch.tensor([[0, 1, 1]]), "action": torch.tensor([[1, 0, 0]])}, [1, 3])
+    >>> out = loss(td)
+    >>> sorted(out.keys()) == sorted(loss.out_keys), bool(out["elbo"] < 0)
+    (True, True)
     """
 
     @dataclass
@@ -163,6 +174,23 @@ class DBMMLoss(LossModule):
         self.analytic_kl = (not categorical and dbmm.family.has_analytic_kl) if analytic_kl is None else analytic_kl
         self.generator = generator
 
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        """The keys :meth:`forward` reads (``observation``, ``action`` required; the rest optional)."""
+        keys = self.tensor_keys
+        return [keys.observation, keys.action, keys.mask, keys.observed, keys.initial_prior,
+                keys.prev_observation, keys.prev_action]
+
+    @property
+    def out_keys(self) -> list[str]:
+        """The keys of the returned ``TensorDict`` (the ``loss_*`` entries are summed by the trainer)."""
+        return ["loss_nll", "loss_kl", "elbo", "nll", "kl"]
+
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}(family={self.dbmm.family}, estimator={self.estimator!r}, "
+                f"prior={self.prior!r}, kl_weight={self.kl_weight}, n_samples={self.n_samples}, "
+                f"analytic_kl={self.analytic_kl}, in_keys={self.in_keys}, out_keys={self.out_keys})")
+
     def _get(self, tensordict: TensorDictBase, name: str, required: bool = True):
         key = getattr(self.tensor_keys, name)
         value = tensordict.get(key, None)
@@ -184,6 +212,11 @@ class DBMMLoss(LossModule):
         # the mean runs over the steps that carry an observation: neither padding nor missing
         keep = filtered["observed"] if mask is None else filtered["observed"] & mask
         weights = keep.to(filtered["prior_belief"].dtype)
+        if has_values(keep) and not keep.any():
+            what = "mask" if mask is not None and not mask.any() else "observed"
+            key = getattr(self.tensor_keys, what)
+            raise ValueError(f"{key!r}: no step to score (all False); expected at least one unpadded, "
+                             f"observed step in the batch")
         n_steps = weights.sum().clamp_min(1.0)
         if self.estimator == "enumerate":
             exp_ll, kl = elbo_terms(filtered, self.prior)

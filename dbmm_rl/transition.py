@@ -109,13 +109,15 @@ class DiscreteInput(nn.Module):
 
 
 class ContinuousInput(nn.Module):
-    """A continuous input ``[..., dim]`` fed to a first layer."""
+    """A continuous input ``[..., dim]`` fed to a first layer; ``bounds = (low, high)`` (optional)
+    is the closed interval every value must lie in (e.g. the env's action space)."""
 
-    def __init__(self, dim: int, key: str):
+    def __init__(self, dim: int, key: str, bounds: tuple[float, float] | None = None):
         super().__init__()
         self.dim = dim
         self.key = key
         self.width = dim
+        self.bounds = None if bounds is None else (float(bounds[0]), float(bounds[1]))
 
     def validate(self, x: Tensor, key: str | None = None) -> None:
         key = key or self.key
@@ -124,8 +126,15 @@ class ContinuousInput(nn.Module):
                              f"{getattr(x, 'dtype', type(x))}")
         if x.shape[-1:] != (self.dim,):
             raise ValueError(f"{key}: expected last dimension {self.dim}, got shape {tuple(x.shape)}")
-        if has_values(x) and torch.isnan(x).any():
+        if not has_values(x):
+            return
+        if torch.isnan(x).any():
             raise ValueError(f"{key}: contains NaN")
+        if torch.isinf(x).any():
+            raise ValueError(f"{key}: contains inf; expected finite values")
+        if self.bounds is not None and x.numel() and (x.min() < self.bounds[0] or x.max() > self.bounds[1]):
+            raise ValueError(f"{key}: expected values in [{self.bounds[0]}, {self.bounds[1]}], got range "
+                             f"[{float(x.min())}, {float(x.max())}]")
 
     def project(self, x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
         out = x @ weight
@@ -135,10 +144,16 @@ class ContinuousInput(nn.Module):
         return x
 
 
-def make_input(n: int | None, dim: int | None, key: str) -> nn.Module:
+def make_input(n: int | None, dim: int | None, key: str, bounds: tuple[float, float] | None = None) -> nn.Module:
+    """A :class:`DiscreteInput` (``n`` categories) or a :class:`ContinuousInput` (``dim``).
+
+    >>> make_input(None, 1, "action", bounds=(0.0, 1.0)).validate(torch.tensor([[0.5]]))
+    >>> make_input(3, None, "observation").width
+    3
+    """
     if (n is None) == (dim is None):
         raise ValueError(f"{key}: give exactly one of a number of categories or a dimension")
-    return DiscreteInput(n, key) if n is not None else ContinuousInput(dim, key)
+    return DiscreteInput(n, key) if n is not None else ContinuousInput(dim, key, bounds)
 
 
 # ----------------------------------------------------------------------------------- helpers
@@ -378,10 +393,18 @@ _ARCHITECTURES = {"mlp": MLPTransition, "gated": GatedTransition, "bayes": Bayes
 
 def make_transition(family: BeliefFamily, *, n_actions: int | None = None, action_dim: int | None = None,
                     config: TransitionConfig | None = None, belief_key="posterior_belief",
-                    action_key="action", out_key="prior_belief") -> TensorDictModule:
-    """Build the belief transition as a ``TensorDictModule`` ``(belief_key, action_key) → out_key``."""
+                    action_key="action", out_key="prior_belief",
+                    action_bounds: tuple[float, float] | None = None) -> TensorDictModule:
+    """Build the belief transition as a ``TensorDictModule`` ``(belief_key, action_key) → out_key``.
+
+    >>> from dbmm_rl.beliefs import CategoricalBelief
+    >>> t = make_transition(CategoricalBelief(3), n_actions=2, config=TransitionConfig("bayes", hidden=4))
+    >>> t.module(torch.tensor([[1.0, 0.0, 0.0]]), torch.tensor([1])).shape
+    torch.Size([1, 3])
+    """
     config = config or TransitionConfig()
     if config.architecture not in _ARCHITECTURES:
         raise ValueError(f"architecture: expected one of {sorted(_ARCHITECTURES)}, got {config.architecture!r}")
-    net = _ARCHITECTURES[config.architecture](family, make_input(n_actions, action_dim, str(action_key)), config)
+    action_input = make_input(n_actions, action_dim, str(action_key), action_bounds)
+    net = _ARCHITECTURES[config.architecture](family, action_input, config)
     return TensorDictModule(net, in_keys=[belief_key, action_key], out_keys=[out_key])

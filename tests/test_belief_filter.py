@@ -403,3 +403,31 @@ def test_autoregressive_skip_online_equals_filter_with_gaps():
         full = dbmm.filter(obs, act, observed=observed)
     torch.testing.assert_close(full["posterior_belief"][:, 1:], td["next", "posterior_belief"], atol=1e-5, rtol=1e-5)
     assert torch.equal(td["next", "posterior_belief"][1, 2], td["next", "prior_belief"][1, 2])
+
+
+@pytest.mark.parametrize("case", ["bridge_on_continuous", "actions_3_on_4", "observations_5_on_3", "float64"])
+def test_dbmm_checked_against_env_specs_when_appended(case):
+    if case == "bridge_on_continuous":
+        env, dbmm, match = continuous_env(), exact_bridge_dbmm(), "'observation'.*int64.*float32"
+    else:
+        env = bridge_env(n=2)
+        kw = dict(belief="categorical", n_states=4, n_actions=4, observation="categorical", n_observations=3,
+                  architecture="gated", hidden=8)
+        if case == "actions_3_on_4":
+            kw["n_actions"], match = 3, r"'action'.*\[0, 3\).*n=4"
+        elif case == "observations_5_on_3":
+            kw["n_observations"], match = 5, r"'observation'.*\[0, 5\).*n=3"
+        else:
+            env, match = continuous_env(), "'observation'.*float64.*float32"
+            kw = dict(belief="gaussian", n_states=1, action_dim=1, observation="gaussian", architecture="mlp", hidden=8)
+        dbmm = build_dbmm(**kw)
+        if case == "float64":
+            dbmm = dbmm.double()
+    with pytest.raises(ValueError, match=match):
+        TransformedEnv(env, BeliefFilter(dbmm))
+
+
+def test_matching_dbmm_accepted_and_outputs_carry_no_gradient():
+    tenv = TransformedEnv(continuous_env(n=2), BeliefFilter(continuous_dbmm()))
+    td = tenv.rollout(3, UniformRandomPolicy(tenv.action_spec, seed=0))
+    assert not td["next", "posterior_belief"].requires_grad

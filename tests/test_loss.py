@@ -277,3 +277,71 @@ def test_autoregressive_gap_uses_the_first_step_branch():
         prior, post_new = model.step(post, act[:, t - 1], obs[:, t], prev_observation=prev)
         post = torch.where(observed[:, t].unsqueeze(-1), post_new, prior)
         torch.testing.assert_close(post, td["posterior_belief"][:, t], atol=1e-5, rtol=1e-5)
+
+
+def continuous_model(**kw):
+    torch.manual_seed(0)
+    return build_dbmm(belief="gaussian", n_states=1, action_dim=1, observation="gaussian", architecture="mlp",
+                      obs_mean="identity", hidden=8, action_bounds=(0.0, 1.0), **kw)
+
+
+def continuous_batch(seed=0, batch_size=3, length=5):
+    g = torch.Generator().manual_seed(seed)
+    return TensorDict({"observation": torch.randn(batch_size, length, 1, generator=g),
+                       "action": torch.rand(batch_size, length, 1, generator=g)}, [batch_size, length])
+
+
+@pytest.mark.parametrize("case, match", [
+    ("inf", "observation.*inf.*expected finite"),
+    ("float64", "observation.*float32.*float64"),
+    ("action_out_of_range", r"action.*\[0.0, 1.0\].*2.0"),
+    ("all_masked", "mask.*all False"),
+    ("all_missing", "observed.*all False"),
+])
+def test_continuous_loss_bad_input_raises_naming_the_key(case, match):
+    loss = DBMMLoss(continuous_model())
+    td = continuous_batch()
+    if case == "inf":
+        td["observation"][1, 2] = float("inf")
+    elif case == "float64":
+        td["observation"] = td["observation"].double()
+    elif case == "action_out_of_range":
+        td["action"][0, 1] = 2.0
+    elif case == "all_masked":
+        td["mask"] = torch.zeros(3, 5, dtype=torch.bool)
+    else:
+        td["observed"] = torch.zeros(3, 5, dtype=torch.bool)
+    with pytest.raises(ValueError, match=match):
+        loss(td)
+
+
+def test_loss_repr_and_keys():
+    loss = DBMMLoss(continuous_model())
+    assert loss.in_keys[:2] == ["observation", "action"] and "observed" in loss.in_keys
+    assert loss.out_keys == ["loss_nll", "loss_kl", "elbo", "nll", "kl"]
+    text = repr(loss)
+    assert "estimator='mc'" in text and "in_keys" in text and "GaussianBelief" in text
+    loss.set_keys(observation="obs")
+    assert loss.in_keys[0] == "obs"
+
+
+def test_gaussian_mc_expected_loglik_matches_closed_form():
+    # κ with identity mean and a state-independent std r: E_{s~N(m, v)}[log N(o; s, r²)] =
+    # −½ log(2π r²) − ((o − m)² + v) / (2 r²). Evaluating κ at the posterior mean misses v / (2 r²).
+    model = continuous_model(inference_architecture="mlp")
+    kappa = model._kappa
+    with torch.no_grad():
+        kappa.w_state.zero_()  # κ's hidden layer no longer sees the state: r is a constant
+        kappa.out.bias.fill_(-1.5)  # r = softplus(·) + min_scale ≈ 0.2 (against a posterior sd ~ 1)
+        model._q.head.min_scale = 0.8  # wide posteriors: v / (2 r²) is large
+    td = continuous_batch(seed=3, batch_size=4, length=6)
+    filtered = model.filter(td["observation"], td["action"])
+    m, sd = model.family.split(filtered["posterior_belief"])
+    r = kappa.distribution(kappa._raw(kappa.state_input.project(m, kappa.w_state), None), state=m).base_dist.scale
+    o = td["observation"]
+    closed = (-0.5 * torch.log(2 * torch.pi * r**2) - ((o - m) ** 2 + sd**2) / (2 * r**2)).mean()
+    loss = DBMMLoss(model, n_samples=4000, generator=torch.Generator().manual_seed(0))
+    nll = loss(td)["nll"]
+    assert (-nll).item() == pytest.approx(closed.item(), rel=0.02)
+    at_mean = (-0.5 * torch.log(2 * torch.pi * r**2) - (o - m) ** 2 / (2 * r**2)).mean()
+    assert abs(at_mean.item() - closed.item()) > 0.2 * abs(closed.item())  # the test can tell the two apart

@@ -23,15 +23,11 @@ quantities (softmax of the Bayes matrices). The loop itself runs on raw tensors;
 is built once at the end.
 
 Speed: for the Bayes-structured networks (``architecture="bayes"``/``"bayes_kappa"``, depth 1)
-``filter`` runs through :class:`_FusedBayesFilterNumpy` (or :class:`_FusedBayesFilter`, its
-torch twin: ``DBMM.fused = "torch"``), the same recursion with a hand-written backward through
-time; ``DBMM.fused = False`` switches back to the generic autograd loop; the tests check all
-three agree. Measured (bridge batch 50 × T 100 × hidden 100, forward + backward of the loop, CPU
-ms on a shared 2-core machine): generic autograd loop ≈ 45, torch fused ≈ 29, NumPy fused ≈ 23. Every tensor in the loop is tiny, so run training with ``torch.set_num_threads(1)``:
-with 2 threads each op pays an OpenMP barrier, which costs milliseconds per op when the cores are
-shared (measured: a 4 × 10 filter call took 300 ms with 2 threads on a loaded machine, 2 ms with 1).
-Measured grad step (bridge, batch 50 × T 100 × hidden 100, enumerated ELBO, Adam, 1 thread;
-``experiments/bench_grad_step.py``): see the report / BENCHMARKS.md.
+``filter`` runs through :mod:`dbmm_rl.recursion`, the same recursion with a hand-written backward
+through time (NumPy on CPU, torch elsewhere; ``DBMM.fused = "torch"`` forces torch); ``DBMM.fused
+= False`` switches back to the generic autograd loop, the reference; the tests check they agree.
+Run training with ``torch.set_num_threads(1)``: every tensor in the loop is tiny (why:
+docs/EXPERIMENTS.md, "Filter loop speed").
 
 Public API::
 
@@ -68,6 +64,13 @@ class DBMM(nn.Module):
             :func:`~dbmm_rl.transition.make_transition`, :func:`~dbmm_rl.inference.make_inference`,
             :func:`~dbmm_rl.observation.make_observation`.
         learn_initial_prior: whether b̃_0 is a parameter (True) or fixed at its initial value.
+
+    >>> model = build_dbmm(belief="gaussian", n_states=1, action_dim=1, observation="gaussian",
+    ...                    architecture="mlp", hidden=8)
+    >>> prior, posterior = model.initial_posterior(torch.zeros(2, 1))
+    >>> prior, posterior = model.step(posterior, torch.full((2, 1), 0.5), torch.ones(2, 1))
+    >>> posterior.shape, model.dtype
+    (torch.Size([2, 2]), torch.float32)
     """
 
     def __init__(self, family: BeliefFamily, transition: TensorDictModule, inference: TensorDictModule,
@@ -82,7 +85,8 @@ class DBMM(nn.Module):
         self.build_kwargs: dict | None = None
         init = family.initial_raw()
         #: fused Bayes-structured filter loop when the networks allow it (same values):
-        #: "numpy" (default, fastest measured), "torch", or False (the generic autograd loop)
+        #: "numpy" (default: NumPy on CPU, torch on other devices), "torch", or False (the generic
+        #: autograd loop)
         self.fused: str | bool = "numpy"
         if learn_initial_prior:
             self.initial_prior_raw = nn.Parameter(init)

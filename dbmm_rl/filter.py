@@ -33,7 +33,11 @@ _MISSING_MODES = ("error", "skip")
 
 @dataclass
 class BeliefFilterKeys:
-    """Keys the filter reads and writes (all configurable)."""
+    """Keys the filter reads and writes (all configurable).
+
+                                                           >>> BeliefFilterKeys(observation="obs").posterior_belief
+                                                           'posterior_belief'
+                                                           """
 
     observation: NestedKey = "observation"
     action: NestedKey = "action"
@@ -62,6 +66,16 @@ class BeliefFilter(Transform):
     ``[*B, param_dim]``. Batched envs, ``SerialEnv``/``ParallelEnv`` (with the filter outside)
     and partial resets (``"_reset"`` masks: only reset rows get a new initial belief) are
     supported. No gradients flow: the filter runs under ``torch.no_grad()``.
+
+    >>> from torchrl.envs import TransformedEnv
+    >>> from envs import BridgeMaintenanceEnv
+    >>> from dbmm_rl.dbmm import build_dbmm
+    >>> env = BridgeMaintenanceEnv(batch_size=(2,), seed=0)
+    >>> dbmm = build_dbmm(belief="categorical", n_states=5, n_actions=4, observation="categorical",
+    ...                   n_observations=3, architecture="bayes_kappa", hidden=8)
+    >>> td = TransformedEnv(env, BeliefFilter(dbmm)).rollout(3)
+    >>> td["next", "posterior_belief"].shape
+    torch.Size([2, 3, 5])
     """
 
     def __init__(

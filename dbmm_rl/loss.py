@@ -20,49 +20,12 @@ KL prior (``prior``):
 
 - ``"filtering"``: ``p_t = T_ω(b_{t-1}, a_{t-1})``, the filter's own prior: the bound's optimum
   over posteriors is the Bayes posterior and its value ``log Σ_s p_t(s) κ(o_t | s)``, the one-step
-  predictive log-likelihood (REFERENCE.md, "Which prior in the KL term").
+  predictive log-likelihood (docs/training.md).
 - ``"open_loop"``: the paper's chain ``b̃_ω,t = T_ω(b̃_ω,t-1, a_{t-1})`` propagated without
   observations (as eq. vlb_bdmm is printed).
 
-Default choice: filtering prior, enumerated estimator, measured with
-``experiments/compare_priors.py`` (bridge, 500 training trials × 100 steps, ε = 0.2 policy; held-out
-500 trials on which the exact model scores log-likelihood −0.410 per step, proper CE 0.326,
-paper-CE 1.0635). Adam 3e-3, batch 50, 90 s per variant on a 2-core machine shared with other jobs
-(100–260 steps only, so these are early-training numbers)::
-
-    prior      arch         ELBO    CE     paper-CE  argmax = exact
-    filtering  mlp         −0.481   0.93   1.110     0.831
-    open_loop  mlp         −0.871   1.33   1.542     0.876
-    filtering  gated       −0.495   0.74   1.108     0.836
-    open_loop  gated       −0.879   1.44   1.572     0.868
-    filtering  bayes       −0.474   1.33   1.116     0.822
-    open_loop  bayes       −0.699   1.09   1.205     0.783
-    filtering  bayes_kappa −0.424   0.76   1.084     0.881
-    open_loop  bayes_kappa −0.664   1.08   1.174     0.799
-
-(ELBO: the enumerated bound with the filtering prior, comparable across variants.) The
-open-loop prior is worse for every architecture, as the derivation in REFERENCE.md predicts: its
-optimal posterior ignores past observations. Longer runs of ``bayes_kappa`` (filtering prior):
-batch 50, lr 3e-3, ~950 steps: ELBO −0.4133, paper-CE 1.079, CE 0.95; batch 250, lr 1e-2,
-1500 steps: ELBO −0.4118 (0.4 % from exact). Started *at* the true model the held-out ELBO drifts
-from −0.4100 to −0.4117 in 600 steps (the residual networks fit the 500 training trials), so the
-remaining gap is as much finite data as local optimum. Proper CE stays 2–3× exact: the learned
-hidden states are a different, almost equally likely HMM (label mixing: two learned states both
-emitting mostly o = 0, say). Also measured (batch 250, lr 1e-2, 150–300 s): ``bayes`` −0.4128 /
-paper-CE 1.0725 / CE 0.83 after 270 steps; ``matrix_init="deteriorating"`` + ``obs_init="ordinal"``
-−0.4123 / 1.126 / 0.73 (better CE, worse paper-CE); ``residual=False`` slower (−0.4138 after 355
-steps); KL annealing 0 → 1 over 300 steps hurts with the filtering prior (−0.473, CE 2.34 at
-272 steps: with a small KL weight the posterior collapses onto the likeliest state). The paper's
-gated networks do not survive lr 1e-2 (stuck at −0.880); they need the smaller lr 3e-3.
-
-Railway (``compare_priors.py --env railway``: 500 + 500 trials × 50 steps, uniform policy,
-truncated Student-t autoregressive κ, Adam 3e-3, batch 50, 200 s; exact: log-likelihood 1.2636
-per step, proper CE 0.294, per-class accuracy [0.940, 0.870, 0.747, 0.892]): filtering prior with
-``bayes_kappa``, 1627 steps: ELBO 1.2526, CE 0.305 (1.04× exact), per-class accuracy
-[0.946, 0.848, 0.746, 0.917], KL(exact ‖ DBMM) 0.011; the paper's ``gated``, 1083 steps: ELBO 1.102,
-CE 1.058 (3.6×), per-class accuracy [0.968, 0.374, 0.029, 0.000]; ``bayes`` (g_ψ must learn log κ
-itself) collapses (3326 steps: ELBO 1.095, CE 15.3, accuracy [1.0, 0.02, 0.00, 0.04]); the open-loop
-prior with ``bayes_kappa``: ELBO 1.138, CE 2.03.
+Default: filtering prior, enumerated estimator (why: docs/training.md for the derivation,
+docs/EXPERIMENTS.md "Prior in the KL term" for the measurements).
 
 Outputs (``TensorDict`` with batch size ``[]``): ``loss_nll`` and ``loss_kl`` (``kl_weight`` ×
 KL; the trainer sums ``loss_*``), and detached ``elbo``, ``nll``, ``kl``: per step, the mean over
@@ -92,7 +55,15 @@ def _expected_loglik(belief: Tensor, obs_loglik: Tensor) -> Tensor:
 
 
 def elbo_terms(filtered: TensorDictBase, prior: str = "filtering") -> tuple[Tensor, Tensor]:
-    """Enumerated ``(expected log-likelihood, KL)`` ``[B, L]`` from a categorical ``DBMM.filter`` output."""
+    """Enumerated ``(expected log-likelihood, KL)`` ``[B, L]`` from a categorical ``DBMM.filter`` output.
+
+                                                                                                         >>> from dbmm_rl.dbmm import build_dbmm
+                                                                                                         >>> model = build_dbmm(belief="categorical", n_states=2, n_actions=1, observation="categorical",
+                                                                                                         ...                    n_observations=2, architecture="bayes_kappa", hidden=4)
+                                                                                                         >>> exp_ll, kl = elbo_terms(model.filter(torch.tensor([[0, 1]]), torch.tensor([[0, 0]])))
+                                                                                                         >>> exp_ll.shape, bool((kl >= 0).all())
+                                                                                                         (torch.Size([1, 2]), True)
+                                                                                                         """
     key = "log_prior_belief" if prior == "filtering" else "log_open_loop_prior"
     log_post = filtered["log_posterior_belief"]
     exp_ll = _expected_loglik(filtered["posterior_belief"], filtered["obs_loglik"])

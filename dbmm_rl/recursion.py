@@ -348,6 +348,18 @@ def fused_bayes_filter(log_prior0: Tensor, m_stacked: Tensor, index: Tensor, enc
 
     Returns:
         ``(log_prior, log_post)``, each ``[L, B, K]`` (time-major).
+
+    >>> k, b, h, length = 2, 1, 3, 2
+    >>> z = torch.zeros
+    >>> lp0 = torch.log(torch.full((b, k), 0.5))
+    >>> m = torch.eye(k)                                  # one action: stay
+    >>> index = torch.arange(k).expand(length - 1, b, k)
+    >>> log_prior, log_post = fused_bayes_filter(lp0, m, index, z(length - 1, b, h), z(k, h), z(h, k), z(k),
+    ...                                          z(length, b, h), z(k, h), z(h, k), z(k), None)
+    >>> log_post.exp()                                    # no likelihood: the belief stays uniform
+    tensor([[[0.5000, 0.5000]],
+    <BLANKLINE>
+            [[0.5000, 0.5000]]])
     """
     if backend not in _OPS:
         raise ValueError(f"backend: expected one of {BACKENDS}, got {backend!r}")

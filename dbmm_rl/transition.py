@@ -26,7 +26,7 @@ loop only does what depends on the previous belief:
 - ``forward(belief, action) -> prior`` = ``step(belief, log(belief), encode(action), prepare())``.
 
 Hot-loop note: weights are stored as ``[in, out]`` so that each layer is a single ``addmm``; the
-per-step cost is a handful of kernels (measured in ``experiments/bench_grad_step.py``).
+per-step cost is a handful of kernels (``experiments/bench_grad_step.py`` times it).
 """
 from __future__ import annotations
 
@@ -53,7 +53,11 @@ __all__ = [
 
 @dataclass
 class TransitionConfig:
-    """Hyper-parameters of the belief transition network."""
+    """Hyper-parameters of the belief transition network.
+
+                                                         >>> TransitionConfig("bayes", hidden=8).matrix_init
+                                                         'sticky'
+                                                         """
 
     architecture: str = "gated"  # "mlp" | "gated" | "bayes"
     hidden: int = 100
@@ -76,6 +80,9 @@ class DiscreteInput(nn.Module):
 
     Projected as ``one_hot(x) @ W``: the row lookup ``W[x]`` is the same forward, but its
     backward (an accumulating ``index_put``) costs ~5 ms per batch on CPU, the matmul ~0.1 ms.
+
+    >>> DiscreteInput(3, "action").project(torch.tensor([2]), torch.eye(3)).tolist()
+    [[0.0, 0.0, 1.0]]
     """
 
     def __init__(self, n: int, key: str):
@@ -110,7 +117,13 @@ class DiscreteInput(nn.Module):
 
 class ContinuousInput(nn.Module):
     """A continuous input ``[..., dim]`` fed to a first layer; ``bounds = (low, high)`` (optional)
-    is the closed interval every value must lie in (e.g. the env's action space)."""
+    is the closed interval every value must lie in (e.g. the env's action space).
+
+                                                                                 >>> ContinuousInput(1, "action", bounds=(0.0, 1.0)).validate(torch.tensor([[2.0]]))
+                                                                                 Traceback (most recent call last):
+                                                                                 ...
+                                                                                 ValueError: action: expected values in [0.0, 1.0], got range [2.0, 2.0]
+                                                                                 """
 
     def __init__(self, dim: int, key: str, bounds: tuple[float, float] | None = None):
         super().__init__()
@@ -209,7 +222,12 @@ def _flat(x: Tensor | None, lead: int) -> Tensor | None:
 
 
 def flat_step(step, const, belief: Tensor, log_belief: Tensor | None, encoded: tuple):
-    """Apply a ``[B, ·]`` step function to a belief with arbitrary leading batch dimensions."""
+    """Apply a ``[B, ·]`` step function to a belief with arbitrary leading batch dimensions.
+
+                                                                                            >>> step = lambda b, log_b, enc, const: (b * 2, None)
+                                                                                            >>> flat_step(step, (), torch.ones(2, 3, 4), None, ())[0].shape
+                                                                                            torch.Size([2, 3, 4])
+                                                                                            """
     lead = belief.shape[:-1]
     n = len(lead)
     out = step(_flat(belief, n), _flat(log_belief, n), tuple(_flat(e, n) for e in encoded), const)
@@ -242,7 +260,13 @@ class _TransitionBase(nn.Module):
 
 
 class MLPTransition(_TransitionBase):
-    """``T_ω(b, a) = head(MLP([features(b), a]))``."""
+    """``T_ω(b, a) = head(MLP([features(b), a]))``.
+
+                                                   >>> from dbmm_rl.beliefs import GaussianBelief
+                                                   >>> t = make_transition(GaussianBelief(1), action_dim=1, config=TransitionConfig("mlp", hidden=4))
+                                                   >>> t.module(torch.tensor([[0.0, 1.0]]), torch.tensor([[0.5]])).shape
+                                                   torch.Size([1, 2])
+                                                   """
 
     def __init__(self, family: BeliefFamily, action_input: nn.Module, config: TransitionConfig):
         super().__init__()
@@ -265,6 +289,11 @@ class GatedTransition(_TransitionBase):
     linear ``l = W_l x``; output ``(1 − g)·l + g·p`` → head. For Gaussian beliefs the scale is
     ``softplus(W_s relu(p_scale)) + min_scale`` as in the DMM. The three first layers share one
     fused ``[P, 2H + O]`` matrix so a step costs one matmul for all of them.
+
+    >>> from dbmm_rl.beliefs import CategoricalBelief
+    >>> t = make_transition(CategoricalBelief(3), n_actions=2, config=TransitionConfig("gated", hidden=4))
+    >>> round(float(t.module(torch.full((1, 3), 1 / 3), torch.tensor([0])).detach().sum()), 5)
+    1.0
     """
 
     def __init__(self, family: BeliefFamily, action_input: nn.Module, config: TransitionConfig):
@@ -313,7 +342,12 @@ class GatedTransition(_TransitionBase):
 
 
 def initial_matrix_logits(n_actions: int, n_states: int, kind: str) -> Tensor:
-    """Logits ``[A, K, K]`` of the initial per-action stochastic matrices (see TransitionConfig)."""
+    """Logits ``[A, K, K]`` of the initial per-action stochastic matrices (see TransitionConfig).
+
+                                                                                                 >>> torch.softmax(initial_matrix_logits(1, 2, "sticky"), -1)[0]
+                                                                                                 tensor([[0.8000, 0.2000],
+                                                                                                         [0.2000, 0.8000]])
+                                                                                                 """
     k = n_states
     if kind == "uniform":
         m = torch.full((k, k), 1.0 / k)
@@ -340,6 +374,12 @@ class BayesTransition(_TransitionBase):
     ``M = softmax(W, -1)`` ``[A, K, K]`` are learned stochastic matrices (row = current state);
     the residual MLP ``r`` is zero-initialised, so at initialisation (and whenever ``r = 0``) this
     is the exact prediction step of a Markov chain. :meth:`set_matrices` plugs in known matrices.
+
+    >>> from dbmm_rl.beliefs import CategoricalBelief
+    >>> t = make_transition(CategoricalBelief(2), n_actions=1, config=TransitionConfig("bayes", hidden=4)).module
+    >>> t.set_matrices(torch.tensor([[[0.9, 0.1], [0.0, 1.0]]]))
+    >>> t(torch.tensor([[1.0, 0.0]]), torch.tensor([0])).detach()       # r = 0: one Markov-chain step
+    tensor([[0.9000, 0.1000]])
     """
 
     def __init__(self, family: BeliefFamily, action_input: nn.Module, config: TransitionConfig):

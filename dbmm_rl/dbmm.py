@@ -260,6 +260,10 @@ class DBMM(nn.Module):
                observed: Tensor | None = None) -> TensorDict:
         """Filter a batch of sequences: one loop over time, vectorised over the batch.
 
+        The outputs carry an autograd graph when the parameters require gradients (training);
+        for evaluation or serving call it under ``torch.no_grad()`` / ``torch.inference_mode()``
+        (the ``BeliefFilter`` transform always does).
+
         Args:
             observation: o_0..o_{L-1}, int64 ``[B, L]`` or float ``[B, L, obs_dim]``.
             action: a_0..a_{L-1}, int64 ``[B, L]`` or float ``[B, L, 1]`` (the last is unused).

@@ -49,9 +49,9 @@ def has_values(x: Tensor) -> bool:
 class BeliefFamily(abc.ABC):
     """The parameterisation of a belief distribution over the latent state.
 
-                                                                           >>> issubclass(CategoricalBelief, BeliefFamily), CategoricalBelief.enumerable
-                                                                           (True, True)
-                                                                           """
+    >>> issubclass(CategoricalBelief, BeliefFamily), CategoricalBelief.enumerable
+    (True, True)
+    """
 
     #: size of the last dimension of a belief tensor
     param_dim: int
@@ -154,11 +154,11 @@ class BeliefFamily(abc.ABC):
 class CategoricalBelief(BeliefFamily):
     """Belief over ``n_states`` discrete states, parameterised by its probabilities ``[..., K]``.
 
-                                                                                                 >>> fam = CategoricalBelief(3)
-                                                                                                 >>> b = torch.tensor([0.2, 0.3, 0.5])
-                                                                                                 >>> round(float(fam.kl(b, fam.uniform(()))), 4), fam.point_mass(torch.tensor(2)).tolist()
-                                                                                                 (0.069, [0.0, 0.0, 1.0])
-                                                                                                 """
+    >>> fam = CategoricalBelief(3)
+    >>> b = torch.tensor([0.2, 0.3, 0.5])
+    >>> round(float(fam.kl(b, fam.uniform(()))), 4), fam.point_mass(torch.tensor(2)).tolist()
+    (0.069, [0.0, 0.0, 1.0])
+    """
 
     has_rsample = False
     state_shape = ()
@@ -233,11 +233,11 @@ class CategoricalBelief(BeliefFamily):
 class GaussianBelief(BeliefFamily):
     """Diagonal Gaussian belief over ``R^dim``; parameters ``cat(loc, scale)`` ``[..., 2·dim]``.
 
-                                                                                                >>> fam = GaussianBelief(1)
-                                                                                                >>> b = torch.tensor([0.5, 2.0])                 # loc, scale
-                                                                                                >>> fam.split(b), round(float(fam.log_prob(b, torch.tensor([0.5]))), 4)
-                                                                                                ((tensor([0.5000]), tensor([2.])), -1.6121)
-                                                                                                """
+    >>> fam = GaussianBelief(1)
+    >>> b = torch.tensor([0.5, 2.0])                 # loc, scale
+    >>> fam.split(b), round(float(fam.log_prob(b, torch.tensor([0.5]))), 4)
+    ((tensor([0.5000]), tensor([2.])), -1.6121)
+    """
 
     has_rsample = True
     gated_scale_branch = True

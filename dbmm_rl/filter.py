@@ -35,9 +35,9 @@ _MISSING_MODES = ("error", "skip")
 class BeliefFilterKeys:
     """Keys the filter reads and writes (all configurable).
 
-                                                           >>> BeliefFilterKeys(observation="obs").posterior_belief
-                                                           'posterior_belief'
-                                                           """
+    >>> BeliefFilterKeys(observation="obs").posterior_belief
+    'posterior_belief'
+    """
 
     observation: NestedKey = "observation"
     action: NestedKey = "action"

@@ -43,9 +43,9 @@ __all__ = ["InferenceConfig", "MLPInference", "BayesInference", "KalmanInference
 class InferenceConfig:
     """Hyper-parameters of the belief inference network.
 
-                                                        >>> InferenceConfig("bayes_kappa").hidden
-                                                        100
-                                                        """
+    >>> InferenceConfig("bayes_kappa").hidden
+    100
+    """
 
     architecture: str = "mlp"  # "mlp" | "bayes" | "bayes_kappa" | "kalman" (Gaussian beliefs)
     hidden: int = 100
@@ -123,11 +123,11 @@ class _InferenceBase(nn.Module):
 class MLPInference(_InferenceBase):
     """``Q_ψ(b̃, o) = head(MLP([features(b̃), o_t[, o_{t-1}, is_first]]))``.
 
-                                                                            >>> from dbmm_rl.beliefs import CategoricalBelief
-                                                                            >>> q = make_inference(CategoricalBelief(3), n_observations=2, config=InferenceConfig("mlp", hidden=4))
-                                                                            >>> round(float(q.module(torch.full((1, 3), 1 / 3), torch.tensor([1])).detach().sum()), 5)
-                                                                            1.0
-                                                                            """
+    >>> from dbmm_rl.beliefs import CategoricalBelief
+    >>> q = make_inference(CategoricalBelief(3), n_observations=2, config=InferenceConfig("mlp", hidden=4))
+    >>> round(float(q.module(torch.full((1, 3), 1 / 3), torch.tensor([1])).detach().sum()), 5)
+    1.0
+    """
 
     def __init__(self, family, obs_input, prev_input, config):
         super().__init__(family, obs_input, prev_input, config, zero_out=False)
@@ -139,12 +139,12 @@ class MLPInference(_InferenceBase):
 class BayesInference(_InferenceBase):
     """``b = softmax(log b̃ [+ log κ(o|s)] + g_ψ(b̃, o))``, ``g_ψ`` zero-initialised.
 
-                                                                                     >>> from dbmm_rl.beliefs import CategoricalBelief
-                                                                                     >>> q = make_inference(CategoricalBelief(2), n_observations=2, config=InferenceConfig("bayes_kappa", hidden=4))
-                                                                                     >>> loglik = torch.log(torch.tensor([[0.9, 0.3]]))            # κ(o | s) for both states
-                                                                                     >>> q.module(torch.tensor([[0.5, 0.5]]), torch.tensor([0]), loglik).detach()   # g_ψ = 0: Bayes' rule
-                                                                                     tensor([[0.7500, 0.2500]])
-                                                                                     """
+    >>> from dbmm_rl.beliefs import CategoricalBelief
+    >>> q = make_inference(CategoricalBelief(2), n_observations=2, config=InferenceConfig("bayes_kappa", hidden=4))
+    >>> loglik = torch.log(torch.tensor([[0.9, 0.3]]))            # κ(o | s) for both states
+    >>> q.module(torch.tensor([[0.5, 0.5]]), torch.tensor([0]), loglik).detach()   # g_ψ = 0: Bayes' rule
+    tensor([[0.7500, 0.2500]])
+    """
 
     def __init__(self, family, obs_input, prev_input, config, use_obs_loglik: bool = False):
         if not family.enumerable:
@@ -170,12 +170,12 @@ class BayesInference(_InferenceBase):
 class KalmanInference(_InferenceBase):
     """``k = sigmoid(g_ψ(b̃, o))``, ``b = (m̃ + k (o − m̃), s̃ √(1 − k) + min_scale)`` ``[..., 2D]``.
 
-                                                                                                     >>> from dbmm_rl.beliefs import GaussianBelief
-                                                                                                     >>> q = make_inference(GaussianBelief(1), obs_dim=1, config=InferenceConfig("kalman", hidden=4))
-                                                                                                     >>> post = q.module(torch.tensor([[0.0, 1.0]]), torch.tensor([[1.0]]))
-                                                                                                     >>> bool(0 < post[0, 0] < 1), bool(post[0, 1] < 1)            # between prior mean and o; narrower
-                                                                                                     (True, True)
-                                                                                                     """
+    >>> from dbmm_rl.beliefs import GaussianBelief
+    >>> q = make_inference(GaussianBelief(1), obs_dim=1, config=InferenceConfig("kalman", hidden=4))
+    >>> post = q.module(torch.tensor([[0.0, 1.0]]), torch.tensor([[1.0]]))
+    >>> bool(0 < post[0, 0] < 1), bool(post[0, 1] < 1)            # between prior mean and o; narrower
+    (True, True)
+    """
 
     def __init__(self, family, obs_input, prev_input, config):
         if not isinstance(family, GaussianBelief):
@@ -207,10 +207,10 @@ def make_inference(family: BeliefFamily, *, n_observations: int | None = None, o
                    obs_loglik_key="obs_loglik", out_key="posterior_belief") -> TensorDictModule:
     """Build the belief inference as a ``TensorDictModule``.
 
-                                                            >>> from dbmm_rl.beliefs import CategoricalBelief
-                                                            >>> make_inference(CategoricalBelief(3), n_observations=2).in_keys
-                                                            ['prior_belief', 'observation']
-                                                            """
+    >>> from dbmm_rl.beliefs import CategoricalBelief
+    >>> make_inference(CategoricalBelief(3), n_observations=2).in_keys
+    ['prior_belief', 'observation']
+    """
     config = config or InferenceConfig()
     obs_input = make_input(n_observations, None if n_observations is not None else obs_dim, str(observation_key))
     prev_input = (make_input(n_observations, None if n_observations is not None else obs_dim,

@@ -57,13 +57,13 @@ def _expected_loglik(belief: Tensor, obs_loglik: Tensor) -> Tensor:
 def elbo_terms(filtered: TensorDictBase, prior: str = "filtering") -> tuple[Tensor, Tensor]:
     """Enumerated ``(expected log-likelihood, KL)`` ``[B, L]`` from a categorical ``DBMM.filter`` output.
 
-                                                                                                         >>> from dbmm_rl.dbmm import build_dbmm
-                                                                                                         >>> model = build_dbmm(belief="categorical", n_states=2, n_actions=1, observation="categorical",
-                                                                                                         ...                    n_observations=2, architecture="bayes_kappa", hidden=4)
-                                                                                                         >>> exp_ll, kl = elbo_terms(model.filter(torch.tensor([[0, 1]]), torch.tensor([[0, 0]])))
-                                                                                                         >>> exp_ll.shape, bool((kl >= 0).all())
-                                                                                                         (torch.Size([1, 2]), True)
-                                                                                                         """
+    >>> from dbmm_rl.dbmm import build_dbmm
+    >>> model = build_dbmm(belief="categorical", n_states=2, n_actions=1, observation="categorical",
+    ...                    n_observations=2, architecture="bayes_kappa", hidden=4)
+    >>> exp_ll, kl = elbo_terms(model.filter(torch.tensor([[0, 1]]), torch.tensor([[0, 0]])))
+    >>> exp_ll.shape, bool((kl >= 0).all())
+    (torch.Size([1, 2]), True)
+    """
     key = "log_prior_belief" if prior == "filtering" else "log_open_loop_prior"
     log_post = filtered["log_posterior_belief"]
     exp_ll = _expected_loglik(filtered["posterior_belief"], filtered["obs_loglik"])

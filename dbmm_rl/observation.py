@@ -113,10 +113,10 @@ class ObservationFamily:
 class CategoricalObservation(ObservationFamily):
     """``n_observations`` classes; the raw outputs are the logits.
 
-                                                                  >>> fam = CategoricalObservation(n_observations=3)
-                                                                  >>> fam.event_shape, fam.placeholder((2,), torch.float32, "cpu").tolist()
-                                                                  ((), [0, 0])
-                                                                  """
+    >>> fam = CategoricalObservation(n_observations=3)
+    >>> fam.event_shape, fam.placeholder((2,), torch.float32, "cpu").tolist()
+    ((), [0, 0])
+    """
 
     discrete = True
     name = "categorical"
@@ -149,10 +149,10 @@ class CategoricalObservation(ObservationFamily):
 class GaussianObservation(ObservationFamily):
     """Diagonal Gaussian ``N(loc, scale²)`` over ``[..., obs_dim]``.
 
-                                                                    >>> fam = GaussianObservation(obs_dim=2)
-                                                                    >>> fam.event_shape, fam.n_params(2)
-                                                                    ((2,), 4)
-                                                                    """
+    >>> fam = GaussianObservation(obs_dim=2)
+    >>> fam.event_shape, fam.n_params(2)
+    ((2,), 4)
+    """
 
     name = "gaussian"
 
@@ -207,15 +207,15 @@ class TruncatedNormalObservation(_Truncated):
 class TruncatedStudentTObservation(_Truncated):
     """The degrees of freedom are a network output, ``1 + softplus``.
 
-                                                                     >>> fam = TruncatedNormalObservation(upper_bound=0.0)
-                                                                     >>> d = fam.distribution(torch.zeros(1, 1), torch.zeros(1, 1), torch.tensor(0.0))
-                                                                     >>> bool(d.log_prob(torch.tensor([[-0.5]])) > d.log_prob(torch.tensor([[-3.0]])))
-                                                                     True
+    >>> fam = TruncatedNormalObservation(upper_bound=0.0)
+    >>> d = fam.distribution(torch.zeros(1, 1), torch.zeros(1, 1), torch.tensor(0.0))
+    >>> bool(d.log_prob(torch.tensor([[-0.5]])) > d.log_prob(torch.tensor([[-3.0]])))
+    True
 
-                                                                     >>> fam = TruncatedStudentTObservation(upper_bound=0.0)
-                                                                     >>> fam.n_params(1), fam.placeholder((1,), torch.float32, "cpu").tolist()
-                                                                     (3, [[0.0]])
-                                                                     """
+    >>> fam = TruncatedStudentTObservation(upper_bound=0.0)
+    >>> fam.n_params(1), fam.placeholder((1,), torch.float32, "cpu").tolist()
+    (3, [[0.0]])
+    """
 
     name = "truncated_student_t"
 
@@ -240,9 +240,9 @@ OBS_FAMILIES: dict[str, type[ObservationFamily]] = {
 class ObservationConfig:
     """Hyper-parameters of the observation model.
 
-                                                 >>> ObservationConfig("truncated_student_t", obs_upper_bound=0.0).family
-                                                 'truncated_student_t'
-                                                 """
+    >>> ObservationConfig("truncated_student_t", obs_upper_bound=0.0).family
+    'truncated_student_t'
+    """
 
     family: str = "categorical"
     hidden: int = 100
@@ -256,11 +256,11 @@ class ObservationConfig:
 class ObservationModel(nn.Module):
     """κ as an MLP from (state[, a_{t-1}, o_{t-1}, is_first]) to the likelihood's parameters.
 
-                                                                                             >>> from dbmm_rl.beliefs import CategoricalBelief
-                                                                                             >>> kappa = ObservationModel(CategoricalBelief(3), ObservationConfig("categorical", hidden=4), n_observations=2)
-                                                                                             >>> kappa.enumerated_loglik(torch.tensor([0, 1])).shape           # log p(o | s) for every state
-                                                                                             torch.Size([2, 3])
-                                                                                             """
+    >>> from dbmm_rl.beliefs import CategoricalBelief
+    >>> kappa = ObservationModel(CategoricalBelief(3), ObservationConfig("categorical", hidden=4), n_observations=2)
+    >>> kappa.enumerated_loglik(torch.tensor([0, 1])).shape           # log p(o | s) for every state
+    torch.Size([2, 3])
+    """
 
     def __init__(self, belief: BeliefFamily, config: ObservationConfig, *, n_observations: int | None = None,
                  obs_dim: int = 1, n_actions: int | None = None, action_dim: int | None = None):
@@ -480,10 +480,10 @@ def make_observation(belief: BeliefFamily, config: ObservationConfig, *, n_obser
                      out_key="obs_loglik") -> TensorDictModule:
     """Build κ as a ``TensorDictModule`` writing ``obs_loglik``.
 
-                                                                >>> from dbmm_rl.beliefs import GaussianBelief
-                                                                >>> make_observation(GaussianBelief(1), ObservationConfig("gaussian", hidden=4)).in_keys
-                                                                ['observation', 'state']
-                                                                """
+    >>> from dbmm_rl.beliefs import GaussianBelief
+    >>> make_observation(GaussianBelief(1), ObservationConfig("gaussian", hidden=4)).in_keys
+    ['observation', 'state']
+    """
     net = ObservationModel(belief, config, n_observations=n_observations, obs_dim=obs_dim,
                            n_actions=n_actions, action_dim=action_dim)
     in_keys = [observation_key]

@@ -55,9 +55,9 @@ __all__ = [
 class TransitionConfig:
     """Hyper-parameters of the belief transition network.
 
-                                                         >>> TransitionConfig("bayes", hidden=8).matrix_init
-                                                         'sticky'
-                                                         """
+    >>> TransitionConfig("bayes", hidden=8).matrix_init
+    'sticky'
+    """
 
     architecture: str = "gated"  # "mlp" | "gated" | "bayes"
     hidden: int = 100
@@ -119,11 +119,11 @@ class ContinuousInput(nn.Module):
     """A continuous input ``[..., dim]`` fed to a first layer; ``bounds = (low, high)`` (optional)
     is the closed interval every value must lie in (e.g. the env's action space).
 
-                                                                                 >>> ContinuousInput(1, "action", bounds=(0.0, 1.0)).validate(torch.tensor([[2.0]]))
-                                                                                 Traceback (most recent call last):
-                                                                                 ...
-                                                                                 ValueError: action: expected values in [0.0, 1.0], got range [2.0, 2.0]
-                                                                                 """
+    >>> ContinuousInput(1, "action", bounds=(0.0, 1.0)).validate(torch.tensor([[2.0]]))
+    Traceback (most recent call last):
+    ...
+    ValueError: action: expected values in [0.0, 1.0], got range [2.0, 2.0]
+    """
 
     def __init__(self, dim: int, key: str, bounds: tuple[float, float] | None = None):
         super().__init__()
@@ -224,10 +224,10 @@ def _flat(x: Tensor | None, lead: int) -> Tensor | None:
 def flat_step(step, const, belief: Tensor, log_belief: Tensor | None, encoded: tuple):
     """Apply a ``[B, ·]`` step function to a belief with arbitrary leading batch dimensions.
 
-                                                                                            >>> step = lambda b, log_b, enc, const: (b * 2, None)
-                                                                                            >>> flat_step(step, (), torch.ones(2, 3, 4), None, ())[0].shape
-                                                                                            torch.Size([2, 3, 4])
-                                                                                            """
+    >>> step = lambda b, log_b, enc, const: (b * 2, None)
+    >>> flat_step(step, (), torch.ones(2, 3, 4), None, ())[0].shape
+    torch.Size([2, 3, 4])
+    """
     lead = belief.shape[:-1]
     n = len(lead)
     out = step(_flat(belief, n), _flat(log_belief, n), tuple(_flat(e, n) for e in encoded), const)
@@ -262,11 +262,11 @@ class _TransitionBase(nn.Module):
 class MLPTransition(_TransitionBase):
     """``T_ω(b, a) = head(MLP([features(b), a]))``.
 
-                                                   >>> from dbmm_rl.beliefs import GaussianBelief
-                                                   >>> t = make_transition(GaussianBelief(1), action_dim=1, config=TransitionConfig("mlp", hidden=4))
-                                                   >>> t.module(torch.tensor([[0.0, 1.0]]), torch.tensor([[0.5]])).shape
-                                                   torch.Size([1, 2])
-                                                   """
+    >>> from dbmm_rl.beliefs import GaussianBelief
+    >>> t = make_transition(GaussianBelief(1), action_dim=1, config=TransitionConfig("mlp", hidden=4))
+    >>> t.module(torch.tensor([[0.0, 1.0]]), torch.tensor([[0.5]])).shape
+    torch.Size([1, 2])
+    """
 
     def __init__(self, family: BeliefFamily, action_input: nn.Module, config: TransitionConfig):
         super().__init__()
@@ -344,10 +344,10 @@ class GatedTransition(_TransitionBase):
 def initial_matrix_logits(n_actions: int, n_states: int, kind: str) -> Tensor:
     """Logits ``[A, K, K]`` of the initial per-action stochastic matrices (see TransitionConfig).
 
-                                                                                                 >>> torch.softmax(initial_matrix_logits(1, 2, "sticky"), -1)[0]
-                                                                                                 tensor([[0.8000, 0.2000],
-                                                                                                         [0.2000, 0.8000]])
-                                                                                                 """
+    >>> torch.softmax(initial_matrix_logits(1, 2, "sticky"), -1)[0]
+    tensor([[0.8000, 0.2000],
+            [0.2000, 0.8000]])
+    """
     k = n_states
     if kind == "uniform":
         m = torch.full((k, k), 1.0 / k)

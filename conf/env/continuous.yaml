@@ -17,7 +17,8 @@ env:
     pf:
       particles: 10000
   dbmm:
-    belief: gaussian
+    belief: gaussian   # gaussian | mixture (mixture of n_components Gaussians; needs an mlp inference net)
+    n_components: null # mixture only (null: 2)
     observation: gaussian
     autoregressive_obs: false
     # κ's location (dbmm_rl/observation.py): free | identity | identity_residual. The sensor

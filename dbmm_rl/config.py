@@ -194,16 +194,17 @@ def _env_class(name: str) -> tuple[Callable, type]:
     return RailwayMaintenanceEnv, RailwayParams
 
 
-def build_env(cfg: DictConfig, batch_size: int, seed: int):
+def build_env(cfg: DictConfig, batch_size: int, seed: int, ground_truth: bool = False):
     """The benchmark env of ``cfg.env.name`` with ``batch_size`` parallel trials.
 
-    ``cfg.env.horizon`` (if not null) replaces the benchmark's own horizon (short test runs).
+    ``cfg.env.horizon`` (if not null) replaces the benchmark's own horizon (short test runs);
+    ``ground_truth=True`` makes the env emit ``state`` (and ``exact_belief``) for evaluation.
     """
     env_cls, params_cls = _env_class(cfg.env.name)
     kwargs = {}
     if cfg.env.get("horizon") is not None:
         kwargs["params"] = dataclasses.replace(params_cls(), horizon=int(cfg.env.horizon))
-    return env_cls(batch_size=(batch_size,), device=cfg.device, seed=seed, **kwargs)
+    return env_cls(batch_size=(batch_size,), device=cfg.device, seed=seed, ground_truth=ground_truth, **kwargs)
 
 
 def build_policy(cfg: DictConfig, env, seed: int):

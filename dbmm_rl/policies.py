@@ -4,7 +4,7 @@
   ``Bounded``: uniform on ``[low, high]``).
 * :class:`EpsilonDoNothingPolicy`: the authors' ε-mixture — with probability ε a uniform
   random action, otherwise the do-nothing action. This (ε = 0.2) produced the paper's bridge
-  numbers (REFERENCE.md benchmark 1).
+  numbers (docs/benchmarks.md).
 
 Both read nothing, write ``action`` (key configurable), draw from their own
 ``torch.Generator`` (seeded) and can be passed to ``env.rollout`` or a torchrl ``Collector``.

@@ -40,7 +40,7 @@ from torch import Tensor
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from dbmm_rl.bayes import bayes_update, predict
+from envs.inference import exact_filter_step
 from envs.models import ContinuousPOMDP, DiscretePOMDP
 
 __all__ = [
@@ -79,9 +79,14 @@ class ExactBayesFilter(Transform):
     At reset: ``b_0(s) ∝ initial_belief(s) · p(o_0 | s)`` (``is_first=True``). At each step:
     ``b_t(s') ∝ p(o_t | s', a_{t-1}, o_{t-1}) · Σ_s b_{t-1}(s) P[a_{t-1}, s, s']`` with b_{t-1}
     read from the step's input tensordict (``out_key``), a_{t-1} = ``action_key`` of the input,
-    o_{t-1} = ``observation_key`` of the input and o_t = ``("next", observation_key)``.
-    Prediction with :func:`dbmm_rl.bayes.predict`, update in log-space with
-    :func:`dbmm_rl.bayes.bayes_update`; stored as probabilities.
+    o_{t-1} = ``observation_key`` of the input and o_t = ``("next", observation_key)``. Both
+    are :func:`envs.inference.exact_filter_step`, the recursion the env's ``exact_belief`` and
+    :func:`envs.inference.exact_filter` run; stored as float32 probabilities.
+
+    Computed once per rollout: when the env below already emits ``exact_belief`` (an env built
+    with ``ground_truth=True`` whose ``model`` is this filter's model, read through the
+    default ``observation`` key), that tensor is written to ``out_key`` instead of being
+    recomputed — the same numbers, since both come from the same function.
 
     Args:
         model: the true model (``transition [A, S, S]``, ``initial_belief [S]``, ``obs_loglik``).
@@ -92,7 +97,16 @@ class ExactBayesFilter(Transform):
         ValueError: an observation impossible under every state (the posterior would be NaN), a
             missing belief at step (env not reset through this transform), a non-integer or
             out-of-range action.
+
+    >>> from torchrl.envs import TransformedEnv
+    >>> from envs.bridge import BridgeMaintenanceEnv
+    >>> base = BridgeMaintenanceEnv(batch_size=(2,), seed=0)
+    >>> env = TransformedEnv(base, ExactBayesFilter(base.model))
+    >>> env.rollout(4)["next", "bayes_belief"].shape
+    torch.Size([2, 4, 5])
     """
+
+    _ENV_KEY = "exact_belief"
 
     def __init__(self, model: DiscretePOMDP, *, observation_key: NestedKey = "observation",
                  action_key: NestedKey = "action", out_key: NestedKey = "bayes_belief"):
@@ -101,18 +115,28 @@ class ExactBayesFilter(Transform):
         super().__init__(in_keys=[observation_key, action_key], out_keys=[out_key])
         self.observation_key, self.action_key, self.out_key = self.in_keys[0], self.in_keys[1], self.out_keys[0]
         self.model = model
-        self.register_buffer("transition", model.transition.clone())
-        self.register_buffer("log_initial_belief", torch.log(model.initial_belief))
 
     @property
     def n_states(self) -> int:
-        return self.transition.shape[-1]
+        return self.model.n_states
 
-    def _check_evidence(self, log_evidence: Tensor, observation: Tensor, log_prior: Tensor) -> None:
+    def _env_belief(self, tensordict: TensorDictBase) -> Tensor | None:
+        """The env's own ``exact_belief`` in ``tensordict`` if it is this filter's quantity, else None."""
+        if self.observation_key != "observation":
+            return None
+        try:
+            base = self.parent.base_env if self.parent is not None else None
+        except AttributeError:  # not attached to an env (used stand-alone)
+            base = None
+        if getattr(base, "model", None) is not self.model:
+            return None
+        return tensordict.get(self._ENV_KEY, None)
+
+    def _check_evidence(self, log_evidence: Tensor, observation: Tensor, predicted: Tensor) -> None:
         bad = ~torch.isfinite(log_evidence)
         if bool(bad.any()):
             idx = bad.nonzero()[0].tolist()
-            if bool(torch.isneginf(log_prior).all(-1)[bad].any()):
+            if bool((predicted == 0).all(-1)[bad].any()):
                 raise ValueError(
                     f"ExactBayesFilter: the belief {_key_name(self.out_key)} at batch index {idx} is all "
                     f"zeros; was the env reset through this transform?")
@@ -124,6 +148,10 @@ class ExactBayesFilter(Transform):
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         batch_shape = tensordict_reset.batch_size
+        env_belief = self._env_belief(tensordict_reset)
+        if env_belief is not None:
+            tensordict_reset.set(self.out_key, env_belief)
+            return tensordict_reset
         n = batch_shape.numel()
         observation = _get(tensordict_reset, self.observation_key, "ExactBayesFilter")
         obs_shape = observation.shape[len(batch_shape):]
@@ -132,22 +160,22 @@ class ExactBayesFilter(Transform):
         # Only reset rows are filtered: the other rows may hold anything (their belief is carried
         # over from the input by TorchRL's reset merge), so they must not raise.
         obs_rows = flat_obs if mask is None else flat_obs[mask]
-        rows = obs_rows.shape[0]
-        loglik = self.model.obs_loglik(obs_rows, None, None,
-                                       is_first=torch.ones(rows, dtype=torch.bool, device=flat_obs.device))
-        log_prior = self.log_initial_belief.expand(rows, -1)
-        log_post, log_evidence = bayes_update(log_prior, loglik)
-        self._check_evidence(log_evidence, obs_rows, log_prior)
+        log_evidence, filtered, predicted = exact_filter_step(self.model, None, obs_rows)
+        self._check_evidence(log_evidence, obs_rows, predicted)
         if mask is None:
-            belief = log_post.exp()
+            belief = filtered
         else:
-            belief = self.log_initial_belief.exp().expand(n, -1).clone()
-            belief[mask] = log_post.exp().to(belief.dtype)
+            belief = self.model.initial_belief.expand(n, -1).clone()
+            belief[mask] = filtered.to(belief.dtype)
         tensordict_reset.set(self.out_key, belief.to(torch.float32).reshape(*batch_shape, self.n_states))
         return tensordict_reset
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         who = "ExactBayesFilter"
+        env_belief = self._env_belief(next_tensordict)
+        if env_belief is not None:
+            next_tensordict.set(self.out_key, env_belief)
+            return next_tensordict
         belief = _get(tensordict, self.out_key, who, " (the previous belief); reset the env through the "
                       "TransformedEnv that holds this transform before stepping")
         action = _get(tensordict, self.action_key, who)
@@ -160,19 +188,17 @@ class ExactBayesFilter(Transform):
         if action.shape != batch_shape:
             raise ValueError(f"{who}: action {_key_name(self.action_key)} must have shape {list(batch_shape)} "
                              f"(one index per env), got {list(action.shape)}.")
-        n_actions = self.transition.shape[0]
+        n_actions = self.model.n_actions
         if bool((action < 0).any() | (action >= n_actions).any()):
             raise ValueError(f"{who}: action {_key_name(self.action_key)} must lie in [0, {n_actions - 1}], "
                              f"got values in [{action.min().item()}, {action.max().item()}].")
-        # The prediction is a sum of non-negative terms (no cancellation), so it is done on
-        # probabilities: a batched matmul, 5x faster than log_predict's logsumexp at batch 4096,
-        # and it loses nothing since b_{t-1} arrives as float32 probabilities anyway.
-        log_prior = torch.log(predict(belief.to(self.transition.dtype), self.transition, action.long()))
-        loglik = self.model.obs_loglik(observation, prev_obs, action,
-                                       is_first=torch.zeros(batch_shape, dtype=torch.bool, device=action.device))
-        log_post, log_evidence = bayes_update(log_prior, loglik)
-        self._check_evidence(log_evidence, observation, log_prior)
-        next_tensordict.set(self.out_key, log_post.exp().to(torch.float32))
+        n = batch_shape.numel()
+        obs_shape = observation.shape[len(batch_shape):]
+        log_evidence, filtered, predicted = exact_filter_step(
+            self.model, belief.reshape(n, self.n_states).to(self.model.transition.dtype),
+            observation.reshape(n, *obs_shape), prev_obs.reshape(n, *obs_shape), action.reshape(n).long())
+        self._check_evidence(log_evidence, observation.reshape(n, *obs_shape), predicted)
+        next_tensordict.set(self.out_key, filtered.to(torch.float32).reshape(*batch_shape, self.n_states))
         return next_tensordict
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
@@ -216,7 +242,7 @@ class ParticleFilterConfig:
 
     Attributes:
         particles: number of particles per env (gold standard: 100 000; 10 000 is ample for MSE
-            over 500 trials, see REFERENCE.md).
+            over 500 trials, see docs/benchmarks.md).
         resample: ``"always"`` (every step) or ``"ess"`` (a row is resampled when its effective
             sample size drops below ``ess_threshold * particles``).
         ess_threshold: in (0, 1], used with ``resample="ess"``.

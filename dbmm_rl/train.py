@@ -58,7 +58,9 @@ FIGURES = "figures"
 TIMING_COLUMNS = ("collect_seconds", "eval_seconds", "train_seconds")
 # Config keys that may change on resume (they do not change what is computed).
 _RESUME_FREE_KEYS = ("resume", "loop.evaluations", "loop.progress", "loop.figures", "logger", "threads")
-_NOT_BUFFERED = ("bayes_belief", "enkf_belief", "pf_belief", "done", "terminated", "truncated", "step_count")
+# Ground truth (state, exact_belief) is for evaluation only: not stored, so not in checkpoints.
+_NOT_BUFFERED = ("bayes_belief", "enkf_belief", "pf_belief", "done", "terminated", "truncated", "step_count",
+                 "state", "exact_belief")
 _STREAMS = {"env": 1, "policy": 2, "reference": 3, "sample": 4, "torch": 5, "simulator": 6, "floor": 7, "eval": 8}
 
 
@@ -96,27 +98,9 @@ def simulate_observations(model, action: Tensor, generator: torch.Generator) -> 
     Returns:
         ``[N, L, *obs_shape]`` observations (the noise-floor sample of the simulator metric).
     """
-    from envs.models import DiscretePOMDP
+    from envs.inference import sample_trajectory
 
-    n, length = action.shape[:2]
-    discrete = isinstance(model, DiscretePOMDP)
-    state = model.sample_initial_state((n,), generator)
-    if discrete:
-        first = torch.ones(n, dtype=torch.bool)
-        obs = model.sample_observation(state, None, None, first, generator)
-    else:
-        obs = model.sample_observation(state, generator)
-    out = [obs]
-    not_first = torch.zeros(n, dtype=torch.bool)
-    for t in range(1, length):
-        a = action[:, t - 1]
-        state = model.sample_transition(state, a, generator)
-        if discrete:
-            obs = model.sample_observation(state, obs, a, not_first, generator)
-        else:
-            obs = model.sample_observation(state, generator)
-        out.append(obs)
-    return torch.stack(out, 1)
+    return sample_trajectory(model, action, generator)["observation"]
 
 
 # ----------------------------------------------------------------------------- collection
@@ -131,7 +115,9 @@ def _make_filtered_env(cfg_container: dict, model_state: dict | None, n_trials: 
     from dbmm_rl.filter import BeliefFilter
 
     cfg = OmegaConf.create(cfg_container)
-    env = C.build_env(cfg, batch_size=n_trials, seed=0)
+    # Ground truth (state, exact belief) for the evaluation; the env's exact belief is reused by
+    # the ExactBayesFilter, so it is computed once.
+    env = C.build_env(cfg, batch_size=n_trials, seed=0, ground_truth=True)
     if dbmm is None:
         dbmm = C.build_dbmm(cfg, env)
         dbmm.load_state_dict(model_state)

@@ -1,8 +1,15 @@
-"""The paper's three benchmark POMDPs as batched TorchRL environments.
+"""The paper's three benchmark POMDPs as batched TorchRL environments, with their known-model
+inference (:mod:`envs.inference`) and truncated laws (:mod:`envs.distributions`).
 
-Exports are lazy (PEP 562) so that importing a model description does not import every env.
-Importing this package registers the single-trial gymnasium versions
-(``gymnasium.make("dbmm/BridgeMaintenance-v0")`` etc.).
+This package is the lower layer: it never imports :mod:`dbmm_rl`. Exports are lazy (PEP 562)
+so that importing a model description does not import every env. Importing this package
+registers the single-trial gymnasium versions (``gymnasium.make("dbmm/BridgeMaintenance-v0")``
+etc.).
+
+>>> import envs
+>>> env = envs.BridgeMaintenanceEnv(batch_size=(2,), seed=0)
+>>> env.rollout(3)["next", "observation"].shape
+torch.Size([2, 3])
 """
 from __future__ import annotations
 
@@ -22,6 +29,13 @@ _EXPORTS = {
     "RailwayModel": "envs.railway",
     "RailwayMaintenanceEnv": "envs.railway",
     "register_envs": "envs.gym",
+    "exact_filter": "envs.inference",
+    "exact_filter_step": "envs.inference",
+    "ExactFilterResult": "envs.inference",
+    "forward_loglik": "envs.inference",
+    "sample_trajectory": "envs.inference",
+    "TruncatedNormal": "envs.distributions",
+    "TruncatedStudentT": "envs.distributions",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -24,7 +24,7 @@ Matrix = tuple[tuple[float, ...], ...]
 
 @dataclass(frozen=True)
 class BridgeParams:
-    """Parameters of the bridge benchmark (paper appendix A.1, REFERENCE.md benchmark 1).
+    """Parameters of the bridge benchmark (paper appendix A.1; docs/benchmarks.md).
 
     Attributes:
         transition: ``[A][S][S']``, ``transition[a][s][s'] = p(s' | s, a)`` (paper's P_{a+1}).
@@ -33,6 +33,9 @@ class BridgeParams:
         action_state_reward: ``[A][S]`` reward (= −cost) of taking a in s.
         inspection_reward: reward (= −cost) of the inspection made every step.
         horizon: steps per trial.
+
+    >>> BridgeParams().horizon, BridgeParams(horizon=10).observation[4]
+    (100, (0.0, 0.0, 1.0))
     """
 
     transition: tuple[Matrix, ...] = (
@@ -104,6 +107,12 @@ class BridgeModel(DiscretePOMDP):
 
     Sampling is by inverse CDF on precomputed cumulative tables (one ``torch.rand`` per draw),
     several times faster than ``torch.multinomial`` for these tiny categorical rows.
+
+    >>> model = BridgeModel()
+    >>> model.n_states, model.n_actions, model.n_observations
+    (5, 4, 3)
+    >>> model.obs_loglik(torch.tensor([2])).exp()  # p(o = 2 | s) for every s
+    tensor([[0.0000, 0.2000, 0.2500, 0.7000, 1.0000]])
     """
 
     def __init__(self, params: BridgeParams = BridgeParams(), device: torch.device | str | None = None):
@@ -149,14 +158,22 @@ class BridgeMaintenanceEnv(BatchedPOMDPEnv):
 
     ``observation`` int64 ``[N]`` in 0..2, ``action`` int64 ``[N]`` in 0..3, ``reward`` float32
     ``[N, 1]`` = ``action_state_reward[a, s] + inspection_reward`` for the pre-transition s,
-    ``state`` int64 ``[N]``, ``exact_belief`` float32 ``[N, 5]``. Horizon 100.
+    ``state`` int64 ``[N]``, ``exact_belief`` float32 ``[N, 5]`` (with ``ground_truth=True``).
+    Horizon 100.
+
+    >>> env = BridgeMaintenanceEnv(batch_size=(3,), seed=0, ground_truth=True)
+    >>> td = env.reset()
+    >>> td["state"].tolist(), td["exact_belief"][0].tolist()
+    ([0, 0, 0], [1.0, 0.0, 0.0, 0.0, 0.0])
     """
 
     def __init__(self, params: BridgeParams = BridgeParams(), batch_size: int | tuple[int, ...] = (1,),
-                 device: torch.device | str | None = None, seed: int | None = None):
+                 device: torch.device | str | None = None, seed: int | None = None,
+                 ground_truth: bool = False):
         self.params = params
         model = BridgeModel(params, device=device)
-        super().__init__(model, horizon=params.horizon, batch_size=batch_size, device=device, seed=seed)
+        super().__init__(model, horizon=params.horizon, batch_size=batch_size, device=device, seed=seed,
+                         ground_truth=ground_truth)
         self._reward_table = (torch.tensor(params.action_state_reward, dtype=torch.float32, device=self.device)
                               + params.inspection_reward).reshape(-1)  # [A*S]
 

@@ -1,6 +1,6 @@
 """Benchmark 2: continuous maintenance, S = R, A = [0, 1], O = R.
 
-Follows the equations of the code behind the paper's figures (REFERENCE.md benchmark 2), not
+Follows the equations of the code behind the paper's figures (docs/benchmarks.md), not
 the printed ones: the deterioration shift is 0.1 (the paper prints 1, a typo).
 
 * deterioration mean ``m_d(s) = max(0, s − 0.5·exp(−5s) − 0.1)``,
@@ -29,7 +29,7 @@ _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 @dataclass(frozen=True)
 class ContinuousParams:
-    """Parameters of the continuous benchmark (REFERENCE.md benchmark 2, the code's version).
+    """Parameters of the continuous benchmark (docs/benchmarks.md: the authors' code's version).
 
     Attributes:
         initial_mean, initial_std: s_0 ~ N(initial_mean, initial_std²).
@@ -39,6 +39,9 @@ class ContinuousParams:
         obs_std_scale, obs_std_rate: observation std = scale·exp(rate·s).
         condition_cost, action_cost: reward = −condition_cost·(1 − clip(s, 0, 1)) − action_cost·a².
         horizon: steps per trial.
+
+    >>> ContinuousParams().decay_shift, ContinuousParams().horizon
+    (0.1, 100)
     """
 
     initial_mean: float = 1.0
@@ -58,7 +61,13 @@ class ContinuousParams:
 
 
 class ContinuousMaintenanceModel(ContinuousPOMDP):
-    """Continuous maintenance POMDP description. States, actions, observations are ``[..., 1]``."""
+    """Continuous maintenance POMDP description. States, actions, observations are ``[..., 1]``.
+
+    >>> model = ContinuousMaintenanceModel()
+    >>> mean, std = model.transition_mean_std(torch.tensor([[1.0]]), torch.tensor([[1.0]]))
+    >>> round(mean.item(), 4), round(std.item(), 4)  # full repair: N(0.96, 0.02²)
+    (0.96, 0.02)
+    """
 
     def __init__(self, params: ContinuousParams = ContinuousParams(), device: torch.device | str | None = None):
         self.params = params
@@ -110,13 +119,19 @@ class ContinuousMaintenanceEnv(BatchedPOMDPEnv):
     ``observation``, ``state`` float32 ``[N, 1]``; ``action`` float32 ``[N, 1]`` in [0, 1]
     (``Bounded``); ``reward`` float32 ``[N, 1]``. No ``exact_belief`` (use the reference
     particle filter). Horizon 100.
+
+    >>> env = ContinuousMaintenanceEnv(batch_size=(2,), seed=0)
+    >>> env.rollout(4)["next", "reward"].shape
+    torch.Size([2, 4, 1])
     """
 
     def __init__(self, params: ContinuousParams = ContinuousParams(), batch_size: int | tuple[int, ...] = (1,),
-                 device: torch.device | str | None = None, seed: int | None = None):
+                 device: torch.device | str | None = None, seed: int | None = None,
+                 ground_truth: bool = False):
         self.params = params
         model = ContinuousMaintenanceModel(params, device=device)
-        super().__init__(model, horizon=params.horizon, batch_size=batch_size, device=device, seed=seed)
+        super().__init__(model, horizon=params.horizon, batch_size=batch_size, device=device, seed=seed,
+                         ground_truth=ground_truth)
 
     def _observation_leaf_spec(self) -> TensorSpec:
         return Unbounded(shape=(1,), dtype=torch.float32, device=self.device)

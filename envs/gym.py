@@ -6,6 +6,17 @@ batched TorchRL env run with ``batch_size=(1,)``, so the physics, the reward and
 belief are the very code of :mod:`envs` (nothing is re-implemented here). Any
 :class:`~envs._base.BatchedPOMDPEnv` subclass works, given as a class or an
 ``"module:Class"`` string (imported lazily, so registration imports no env module).
+Each id's ``max_episode_steps`` is the benchmark's horizon.
+
+Registration. Gymnasium 1.x has no plugin loading, so the ids exist once :mod:`envs` has been
+imported (``import envs``) — or, with nothing imported, through gymnasium's own module prefix:
+``gymnasium.make("envs:dbmm/BridgeMaintenance-v0")``. The package also declares the
+``gymnasium.envs`` entry point (:func:`register_envs`) for tools that load that group.
+
+>>> import gymnasium, envs
+>>> env = gymnasium.make("dbmm/BridgeMaintenance-v0")
+>>> env.spec.max_episode_steps, env.reset(seed=0)[1]["state"]
+(100, 0)
 
 Spaces are derived from the specs: ``Categorical(n)`` → ``Discrete(n)``, ``Bounded`` /
 ``Unbounded`` → ``Box``. ``info`` carries the ground truth: ``state`` and, for
@@ -21,13 +32,20 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-__all__ = ["POMDPGymEnv", "register_envs", "GYM_IDS"]
+__all__ = ["POMDPGymEnv", "register_envs", "GYM_IDS", "MAX_EPISODE_STEPS"]
 
 #: gymnasium id → ``"module:Class"`` of the batched TorchRL env it wraps.
 GYM_IDS = {
     "dbmm/BridgeMaintenance-v0": "envs.bridge:BridgeMaintenanceEnv",
     "dbmm/ContinuousMaintenance-v0": "envs.continuous:ContinuousMaintenanceEnv",
     "dbmm/RailwayMaintenance-v0": "envs.railway:RailwayMaintenanceEnv",
+}
+#: gymnasium id → the benchmark's horizon (its params' default; a test checks they agree).
+#: Written out so that registration imports no env module (torch, torchrl).
+MAX_EPISODE_STEPS = {
+    "dbmm/BridgeMaintenance-v0": 100,
+    "dbmm/ContinuousMaintenance-v0": 100,
+    "dbmm/RailwayMaintenance-v0": 50,
 }
 
 
@@ -57,6 +75,11 @@ def _to_space(spec) -> spaces.Space:
 class POMDPGymEnv(gymnasium.Env):
     """One trial of a :class:`~envs._base.BatchedPOMDPEnv` as a gymnasium env.
 
+    >>> env = POMDPGymEnv("envs.bridge:BridgeMaintenanceEnv")
+    >>> obs, info = env.reset(seed=0)
+    >>> sorted(info), env.step(0)[1]
+    (['exact_belief', 'state', 'step_count'], -4.0)
+
     Args:
         env_class: the batched env class, or its ``"module:Class"`` path.
         **env_kwargs: passed to ``env_class`` (e.g. ``params=...``); ``batch_size`` is fixed to 1.
@@ -75,7 +98,10 @@ class POMDPGymEnv(gymnasium.Env):
         if "batch_size" in env_kwargs:
             raise ValueError("batch_size: a gymnasium env runs a single trial; do not pass batch_size")
         self._torch = torch
-        self.env = _resolve(env_class)(batch_size=(1,), **env_kwargs)
+        if "ground_truth" in env_kwargs:
+            raise ValueError("ground_truth: a gymnasium env always reports the ground truth in info; do not pass it")
+        # Ground truth goes to ``info``, where gymnasium keeps what the agent is not meant to see.
+        self.env = _resolve(env_class)(batch_size=(1,), ground_truth=True, **env_kwargs)
         self.model = self.env.model
         self.horizon = self.env.horizon
         self.observation_space = _to_space(self.env.observation_spec["observation"][0])
@@ -125,8 +151,14 @@ class POMDPGymEnv(gymnasium.Env):
 
 
 def register_envs() -> None:
-    """Register the ``dbmm/*-v0`` gymnasium ids (idempotent; imports no env module)."""
+    """Register the ``dbmm/*-v0`` gymnasium ids (idempotent; imports no env module).
+
+    >>> register_envs()
+    >>> gymnasium.spec("dbmm/RailwayMaintenance-v0").max_episode_steps
+    50
+    """
     for gym_id, env_class in GYM_IDS.items():
         if gym_id in gymnasium.registry:
             continue
-        gymnasium.register(id=gym_id, entry_point="envs.gym:POMDPGymEnv", kwargs={"env_class": env_class})
+        gymnasium.register(id=gym_id, entry_point="envs.gym:POMDPGymEnv", kwargs={"env_class": env_class},
+                           max_episode_steps=MAX_EPISODE_STEPS[gym_id])

@@ -19,10 +19,26 @@ class DiscretePOMDP(abc.ABC):
     Attributes:
         transition: ``[A, S, S]``, ``transition[a, s, s'] = p(s' | s, a)``.
         initial_belief: ``[S]`` distribution of the first state.
+        autoregressive: True if the observation law depends on the previous observation
+            (then the likelihood of o_t right after a missing o_{t-1} is undefined).
+
+    A subclass supplies the tables and the observation law:
+
+    >>> import torch
+    >>> class Coin(DiscretePOMDP):
+    ...     transition = torch.tensor([[[0.9, 0.1], [0.1, 0.9]]])
+    ...     initial_belief = torch.tensor([0.5, 0.5])
+    ...     def obs_loglik(self, observation, prev_observation=None, prev_action=None, is_first=None):
+    ...         return torch.tensor([[0.8, 0.2], [0.2, 0.8]]).log()[observation]
+    ...     def sample_observation(self, state, prev_observation, prev_action, is_first, generator=None):
+    ...         return torch.bernoulli(torch.tensor([0.2, 0.8])[state], generator=generator).long()
+    >>> Coin().n_states, Coin().n_actions, Coin().sample_initial_state((3,), torch.Generator().manual_seed(0)).shape
+    (2, 1, torch.Size([3]))
     """
 
     transition: Tensor
     initial_belief: Tensor
+    autoregressive: bool = False
 
     @property
     def n_states(self) -> int:
@@ -54,7 +70,13 @@ class DiscretePOMDP(abc.ABC):
 
 
 class ContinuousPOMDP(abc.ABC):
-    """A POMDP with a scalar continuous state, Gaussian transitions and an observation law."""
+    """A POMDP with a scalar continuous state, Gaussian transitions and an observation law.
+
+    >>> from envs.continuous import ContinuousMaintenanceModel
+    >>> model = ContinuousMaintenanceModel()
+    >>> isinstance(model, ContinuousPOMDP), model.sample_initial_state((2,)).shape
+    (True, torch.Size([2, 1]))
+    """
 
     @abc.abstractmethod
     def sample_initial_state(self, shape: tuple[int, ...], generator: torch.Generator | None = None) -> Tensor:

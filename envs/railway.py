@@ -24,7 +24,7 @@ import torch
 from torch import Tensor
 from torchrl.data import TensorSpec, Unbounded
 
-from dbmm_rl.distributions import TruncatedStudentT
+from envs.distributions import TruncatedStudentT
 from envs._base import BatchedPOMDPEnv
 from envs.models import DiscretePOMDP
 
@@ -41,14 +41,17 @@ class RailwayParams:
     Attributes:
         transition: ``[A][S][S']``, ``transition[a][s][s'] = p(s' | s, a)``; a0 deterioration,
             a1 minor repair, a2 major repair.
-        initial_belief: ``[S]`` distribution of s_0 (REFERENCE.md).
+        initial_belief: ``[S]`` distribution of s_0 (docs/benchmarks.md).
         initial_loc, initial_scale, initial_df: ``[S]`` μ_0|s, σ_0|s, ν_0|s of the t = 0 law.
         deterioration_loc, deterioration_scale, deterioration_df: ``[S]`` μ_d|s, σ_d|s, ν_d|s of
             the increment z_t − z_{t−1} after a0.
         repair_loc, repair_scale, repair_df: ``[S]`` μ_r|s, σ_r|s, ν_r|s of z_t after a1/a2.
         repair_gain: ``[A]`` k_a multiplying z_{t−1} in the repair law (entry 0 unused).
-        action_state_reward: ``[A][S]`` reward (= −cost) of taking a in s (REFERENCE.md).
+        action_state_reward: ``[A][S]`` reward (= −cost) of taking a in s (docs/benchmarks.md).
         horizon: steps per trial.
+
+    >>> RailwayParams().horizon, RailwayParams().initial_belief
+    (50, (0.315, 0.401, 0.193, 0.091))
     """
 
     transition: tuple[Matrix, ...] = (
@@ -114,7 +117,14 @@ class RailwayModel(DiscretePOMDP):
 
     Observations are float32 ``[..., 1]`` (≤ 0); ``prev_action`` int64 ``[...]``; ``is_first``
     bool ``[...]``. Likelihoods are evaluated in float64 by :class:`TruncatedStudentT`.
+
+    >>> model = RailwayModel()
+    >>> z0 = model.sample_observation(torch.tensor([0, 3]), generator=torch.Generator().manual_seed(0))
+    >>> z0.shape, bool((z0 <= 0).all()), model.obs_loglik(z0).shape
+    (torch.Size([2, 1]), True, torch.Size([2, 4]))
     """
+
+    autoregressive = True
 
     def __init__(self, params: RailwayParams = RailwayParams(), device: torch.device | str | None = None):
         self.params = params
@@ -254,14 +264,20 @@ class RailwayMaintenanceEnv(BatchedPOMDPEnv):
 
     ``observation`` float32 ``[N, 1]`` (≤ 0), ``action`` int64 ``[N]`` in 0..2, ``reward``
     float32 ``[N, 1]`` = ``action_state_reward[a, s]`` for the pre-transition s, ``state`` int64
-    ``[N]``, ``exact_belief`` float32 ``[N, 4]``. Horizon 50.
+    ``[N]``, ``exact_belief`` float32 ``[N, 4]`` (with ``ground_truth=True``). Horizon 50.
+
+    >>> env = RailwayMaintenanceEnv(batch_size=(2,), seed=0)
+    >>> env.rollout(3)["next", "observation"].shape
+    torch.Size([2, 3, 1])
     """
 
     def __init__(self, params: RailwayParams = RailwayParams(), batch_size: int | tuple[int, ...] = (1,),
-                 device: torch.device | str | None = None, seed: int | None = None):
+                 device: torch.device | str | None = None, seed: int | None = None,
+                 ground_truth: bool = False):
         self.params = params
         model = RailwayModel(params, device=device)
-        super().__init__(model, horizon=params.horizon, batch_size=batch_size, device=device, seed=seed)
+        super().__init__(model, horizon=params.horizon, batch_size=batch_size, device=device, seed=seed,
+                         ground_truth=ground_truth)
         self._reward_table = torch.tensor(params.action_state_reward, dtype=torch.float32,
                                           device=self.device).reshape(-1)  # [A*S]
 

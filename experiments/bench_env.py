@@ -37,7 +37,7 @@ def main(cfg: BenchConfig) -> dict:
     from envs.bridge import BridgeMaintenanceEnv
 
     torch.set_num_threads(cfg.threads)
-    env = BridgeMaintenanceEnv(batch_size=cfg.batch, seed=cfg.seed)
+    env = BridgeMaintenanceEnv(batch_size=cfg.batch, seed=cfg.seed, ground_truth=True)  # with its exact belief
     policy = UniformRandomPolicy(env.action_spec, seed=cfg.seed)
     env.rollout(3, policy, break_when_any_done=False)  # warm-up
 

@@ -5,7 +5,7 @@ Runs ``--trials`` uniform-random-policy trials of ``horizon`` steps of the railw
 filter on the true model, and prints JSON with the per-class accuracy of the belief's argmax
 (MCA, one entry per true state; every row t = 0..T−1, belief b_t after o_t), the proper
 cross-entropy −log b_t(s_t), the paper-style CE (torch's CrossEntropyLoss applied to belief
-probabilities as logits, see REFERENCE.md) and the state counts. The paper's exact-belief row
+probabilities as logits, see docs/benchmarks.md) and the state counts. The paper's exact-belief row
 is [0.934, 0.875, 0.760, 0.893]; the project's tolerance is ±0.05 per class.
 
 ``--through-env`` runs the same measurement through :class:`envs.railway.RailwayMaintenanceEnv`
@@ -22,7 +22,7 @@ import time
 
 import torch
 
-from dbmm_rl.bayes import bayes_update, predict
+from envs.inference import exact_filter, sample_trajectory
 from envs.railway import RailwayModel, RailwayParams
 
 PAPER_MCA = (0.934, 0.875, 0.760, 0.893)
@@ -34,27 +34,11 @@ def simulate_model(model: RailwayModel, trials: int, horizon: int, seed: int):
     Returns:
         ``(state [trials, horizon] int64, belief [trials, horizon, S] float32)``.
     """
-    g = torch.Generator().manual_seed(seed)
-    n_states, n_actions = model.n_states, model.n_actions
-    all_first = torch.ones(trials, dtype=torch.bool)
-    none_first = torch.zeros(trials, dtype=torch.bool)
-    state = model.sample_initial_state((trials,), g)
-    obs = model.sample_observation(state, None, None, all_first, g)
-    log_post, _ = bayes_update(torch.log(model.initial_belief).expand(trials, -1),
-                               model.obs_loglik(obs, None, None, all_first))
-    belief = log_post.exp()
-    states, beliefs = [state], [belief]
-    for _ in range(horizon - 1):
-        action = torch.randint(0, n_actions, (trials,), generator=g)
-        next_state = model.sample_transition(state, action, g)
-        next_obs = model.sample_observation(next_state, obs, action, none_first, g)
-        log_prior = torch.log(predict(belief, model.transition, action))
-        log_post, _ = bayes_update(log_prior, model.obs_loglik(next_obs, obs, action, none_first))
-        belief = log_post.exp()
-        state, obs = next_state, next_obs
-        states.append(state)
-        beliefs.append(belief)
-    return torch.stack(states, 1), torch.stack(beliefs, 1)
+    def uniform(observation, t, g):
+        return torch.randint(0, model.n_actions, (trials,), generator=g)
+
+    td = sample_trajectory(model, uniform, torch.Generator().manual_seed(seed), n=trials, length=horizon)
+    return td["state"], exact_filter(model, td["observation"], td["action"]).filtered
 
 
 def simulate_env(params: RailwayParams, trials: int, seed: int):
@@ -67,7 +51,7 @@ def simulate_env(params: RailwayParams, trials: int, seed: int):
     from dbmm_rl.policies import UniformRandomPolicy
     from envs.railway import RailwayMaintenanceEnv
 
-    env = RailwayMaintenanceEnv(params, batch_size=(trials,), seed=seed)
+    env = RailwayMaintenanceEnv(params, batch_size=(trials,), seed=seed, ground_truth=True)
     policy = UniformRandomPolicy(env.action_spec, seed=seed + 1)
     rollout = env.rollout(params.horizon, policy, break_when_any_done=False)
     return rollout["state"], rollout["exact_belief"]

@@ -49,64 +49,41 @@ class RunConfig:
     seed: int = 0
 
 
+def _with_exact_belief(model, td: TensorDict) -> TensorDict:
+    """Add the true model's exact belief and per-step log-likelihood (one exact-filter pass)."""
+    from envs.inference import exact_filter
+
+    result = exact_filter(model, td["observation"], td["action"])
+    td["loglik_exact"] = result.log_evidence
+    td["exact_belief"] = result.filtered
+    return td
+
+
 def sample_bridge(n_trials: int, horizon: int, epsilon: float, seed: int) -> TensorDict:
-    """Trials from the true bridge model, with the exact Bayes belief and log-likelihood."""
-    from dbmm_rl.bayes import forward_loglik
+    """Trials from the true bridge model under the authors' ε do-nothing mixture, with the exact
+    Bayes belief and log-likelihood."""
     from envs.bridge import BridgeModel
+    from envs.inference import sample_trajectory
+
+    def policy(observation, t, g):
+        explore = torch.rand(n_trials, generator=g) < epsilon
+        return torch.where(explore, torch.randint(0, 4, (n_trials,), generator=g),
+                           torch.zeros(n_trials, dtype=torch.int64))
 
     model = BridgeModel()
-    g = torch.Generator().manual_seed(seed)
-    state = model.sample_initial_state((n_trials,), g)
-    states, obs, act = [], [], []
-    for _ in range(horizon):
-        states.append(state)
-        obs.append(model.sample_observation(state, generator=g))
-        explore = torch.rand(n_trials, generator=g) < epsilon
-        a = torch.where(explore, torch.randint(0, 4, (n_trials,), generator=g), torch.zeros(n_trials, dtype=torch.int64))
-        act.append(a)
-        state = model.sample_transition(state, a, g)
-    td = TensorDict({"observation": torch.stack(obs, 1), "action": torch.stack(act, 1),
-                     "state": torch.stack(states, 1)}, batch_size=[n_trials, horizon])
-    td["loglik_exact"] = forward_loglik(model, td["observation"], td["action"])
-    exact = build_true(model).filter(td["observation"], td["action"])
-    td["exact_belief"] = exact["posterior_belief"].detach()
-    return td
+    td = sample_trajectory(model, policy, torch.Generator().manual_seed(seed), n=n_trials, length=horizon)
+    return _with_exact_belief(model, td)
 
 
 def sample_railway(n_trials: int, horizon: int, epsilon: float, seed: int) -> TensorDict:
     """Railway trials (uniform random policy, the paper's) with the exact belief and log-likelihood."""
-    from dbmm_rl.bayes import bayes_update, forward_loglik, log_predict
+    from envs.inference import sample_trajectory
     from envs.railway import RailwayModel
 
     model = RailwayModel()
-    g = torch.Generator().manual_seed(seed)
-    state = model.sample_initial_state((n_trials,), g)
-    states, obs, act = [], [], []
-    prev_o = prev_a = None
-    for t in range(horizon):
-        states.append(state)
-        o = model.sample_observation(state, prev_o, prev_a, torch.full((n_trials,), t == 0), generator=g)
-        a = torch.randint(0, 3, (n_trials,), generator=g)
-        obs.append(o)
-        act.append(a)
-        prev_o, prev_a = o, a
-        state = model.sample_transition(state, a, g)
-    td = TensorDict({"observation": torch.stack(obs, 1), "action": torch.stack(act, 1),
-                     "state": torch.stack(states, 1)}, batch_size=[n_trials, horizon])
-    o, a = td["observation"], td["action"]
-    td["loglik_exact"] = forward_loglik(model, o, a)
-    log_b, beliefs = torch.log(model.initial_belief).expand(n_trials, -1), []
-    first, later = torch.ones(n_trials, dtype=torch.bool), torch.zeros(n_trials, dtype=torch.bool)
-    for t in range(horizon):
-        if t == 0:
-            loglik = model.obs_loglik(o[:, 0], None, None, first)
-        else:
-            log_b = log_predict(log_b, torch.log(model.transition), a[:, t - 1])
-            loglik = model.obs_loglik(o[:, t], o[:, t - 1], a[:, t - 1], later)
-        log_b, _ = bayes_update(log_b, loglik)
-        beliefs.append(log_b.exp())
-    td["exact_belief"] = torch.stack(beliefs, 1)
-    return td
+    uniform = lambda observation, t, g: torch.randint(0, 3, (n_trials,), generator=g)  # noqa: E731
+    td = sample_trajectory(model, uniform, torch.Generator().manual_seed(seed), n=n_trials, length=horizon)
+    return _with_exact_belief(model, td)
 
 
 def build_variant(env: str, arch: str, hidden: int, matrix_init: str, obs_init: str, residual: bool):
@@ -119,15 +96,6 @@ def build_variant(env: str, arch: str, hidden: int, matrix_init: str, obs_init: 
     return build_dbmm(belief="categorical", n_states=4, n_actions=3, observation="truncated_student_t",
                       obs_upper_bound=0.0, autoregressive_obs=True, architecture=arch, hidden=hidden,
                       matrix_init=matrix_init, residual=residual)
-
-
-def build_true(model):
-    from dbmm_rl.dbmm import build_dbmm
-
-    dbmm = build_dbmm(belief="categorical", n_states=5, n_actions=4, observation="categorical",
-                      n_observations=3, architecture="bayes_kappa", hidden=8)
-    dbmm.load_discrete_model(model)
-    return dbmm
 
 
 @torch.no_grad()

@@ -11,9 +11,9 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as hs
 
-from dbmm_rl.distributions import TruncatedNormal, TruncatedStudentT, student_t_log_cdf
+import mpmath
 
-mpmath = pytest.importorskip("mpmath")
+from envs.distributions import TruncatedNormal, TruncatedStudentT, student_t_log_cdf
 
 T_CASES = [  # df, loc, scale, high
     (3.0, 0.0, 1.0, 0.0),
@@ -47,6 +47,53 @@ def mp_t_log_cdf(z, df):
     x = df / (df + z ** 2)
     tail = mpmath.betainc(df / 2, mpmath.mpf(1) / 2, 0, x, regularized=True) / 2
     return float(mpmath.log(tail if z < 0 else 1 - tail))
+
+
+def mp_t_log_prob(value, df, loc, scale, high):
+    """High-precision log-density of the upper-truncated Student-t."""
+    mpmath.mp.dps = 50
+    v, df, loc, scale = (mpmath.mpf(x) for x in (value, df, loc, scale))
+    z = (v - loc) / scale
+    log_pdf = (mpmath.loggamma((df + 1) / 2) - mpmath.loggamma(df / 2) - mpmath.log(df * mpmath.pi) / 2
+               - (df + 1) / 2 * mpmath.log(1 + z ** 2 / df))
+    return float(log_pdf - mpmath.log(scale) - mp_t_log_cdf((mpmath.mpf(high) - loc) / scale, float(df)))
+
+
+def mp_normal_log_prob(value, loc, scale, high):
+    mpmath.mp.dps = 50
+    v, loc, scale = (mpmath.mpf(x) for x in (value, loc, scale))
+    z, zh = (v - loc) / scale, (mpmath.mpf(high) - loc) / scale
+    return float(-z ** 2 / 2 - mpmath.log(2 * mpmath.pi) / 2 - mpmath.log(scale) - mpmath.log(mpmath.ncdf(zh)))
+
+
+# ------------------------------------------------------------------ far tails against mpmath
+@pytest.mark.parametrize("value", [-1e99, -3e100, -1e101, -1e150, -1e200, -1e300])
+@pytest.mark.parametrize("df", [0.7, 3.0, 50.0])
+def test_student_t_far_tail_log_prob_matches_mpmath(value, df):
+    """Both sides of the |z| > 1e100 branch of the density, and a normaliser far in the tail."""
+    for loc, scale, high in ((0.0, 1.0, 0.0), (2.0, 0.5, -1e120)):
+        if value > high:
+            continue
+        got = t_dist(df, loc, scale, high).log_prob(torch.tensor(value, dtype=torch.float64)).item()
+        assert got == pytest.approx(mp_t_log_prob(value, df, loc, scale, high), rel=1e-12)
+
+
+@pytest.mark.parametrize("value, loc, scale, high", [(-1e6, 0.0, 1.0, 0.0), (-1e100, 0.0, 1.0, 0.0),
+                                                     (-1e150, 3.0, 2.0, -1e140), (-40.0, 3.0, 0.1, 0.0)])
+def test_normal_far_tail_log_prob_matches_mpmath(value, loc, scale, high):
+    got = n_dist(loc, scale, high).log_prob(torch.tensor(value, dtype=torch.float64)).item()
+    assert got == pytest.approx(mp_normal_log_prob(value, loc, scale, high), rel=1e-12)
+
+
+def test_far_tail_extremes_match_mpmath_in_float32():
+    """The railway's float32 path: values and bounds far out stay finite *and* right."""
+    d = TruncatedStudentT(torch.tensor([3.0, 1.0, 4.0, 0.5]), torch.tensor([0.0, 0.0, 10.0, -1.0]),
+                          torch.tensor([1.0, 0.01, 1e-3, 5.0]), torch.zeros(4))
+    value = torch.tensor([-1e6, 0.0, -1e3, -1e8])
+    got = d.log_prob(value)
+    want = [mp_t_log_prob(v, df, loc, sc, 0.0) for v, df, loc, sc in
+            zip(value.tolist(), [3.0, 1.0, 4.0, 0.5], [0.0, 0.0, 10.0, -1.0], [1.0, 0.01, 1e-3, 5.0])]
+    np.testing.assert_allclose(got.double().numpy(), want, rtol=1e-6)
 
 
 # ------------------------------------------------------------------ against SciPy

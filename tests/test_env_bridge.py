@@ -27,7 +27,7 @@ COST = np.array(BridgeParams().action_state_reward)  # [A, S]
 
 
 def _rollout(batch, steps, seed=0, policy_cls=UniformRandomPolicy, **kwargs):
-    env = BridgeMaintenanceEnv(batch_size=batch, seed=seed)
+    env = BridgeMaintenanceEnv(batch_size=batch, seed=seed, ground_truth=True)
     policy = policy_cls(env.action_spec, seed=seed + 1, **kwargs)
     return env, env.rollout(steps, policy, break_when_any_done=False)
 
@@ -54,7 +54,7 @@ def _chi2_pvalue(counts: np.ndarray, probs: np.ndarray) -> float:
 
 
 def test_check_env_specs_and_keys():
-    env = BridgeMaintenanceEnv(batch_size=4, seed=0)
+    env = BridgeMaintenanceEnv(batch_size=4, seed=0, ground_truth=True)
     check_env_specs(env)
     assert env.n_states == 5 and env.n_actions == 4 and env.horizon == 100
     assert set(env.ground_truth_keys) == {"state", "exact_belief"}
@@ -92,7 +92,7 @@ def test_observation_frequencies_match_matrix(uniform_rollout):
 
 
 def test_reset_state_and_initial_observation():
-    env = BridgeMaintenanceEnv(batch_size=20000, seed=3)
+    env = BridgeMaintenanceEnv(batch_size=20000, seed=3, ground_truth=True)
     td = env.reset()
     assert (td["state"] == 0).all() and (td["step_count"] == 0).all()
     freq = torch.bincount(td["observation"], minlength=3).double() / 20000
@@ -136,7 +136,7 @@ def test_exact_belief_matches_path_enumeration():
     [(EpsilonDoNothingPolicy, {"epsilon": 0.2}, 1.066, 0.331), (UniformRandomPolicy, {}, 1.155, 0.512)],
 )
 def test_reference_figures(policy_cls, kwargs, paper_ce_ref, proper_ce_ref):
-    """REFERENCE.md: 500 trials × 100 steps; ε = 0.2: paper-CE 1.066, proper CE 0.331;
+    """docs/benchmarks.md: 500 trials × 100 steps; ε = 0.2: paper-CE 1.066, proper CE 0.331;
     uniform random: paper-CE 1.155, proper CE 0.512 (beliefs b_1..b_100 after each step)."""
     _, td = _rollout(500, 100, seed=0, policy_cls=policy_cls, **kwargs)
     belief = td["next", "exact_belief"]  # [500, 100, 5]
@@ -154,7 +154,7 @@ def test_reference_figures(policy_cls, kwargs, paper_ce_ref, proper_ce_ref):
     assert abs(paper_ce.item() - paper_ce_ref) < 4 * se_paper + 5e-4, (paper_ce, se_paper)
     assert abs(proper.mean().item() - proper_ce_ref) < 4 * se_proper + 5e-4, (proper.mean(), se_proper)
     if policy_cls is EpsilonDoNothingPolicy:
-        # Per-class argmax accuracy, REFERENCE.md [0.963, 0.367, 0.435, 0.079, 0.990]; loose
+        # Per-class argmax accuracy, docs/benchmarks.md [0.963, 0.367, 0.435, 0.079, 0.990]; loose
         # tolerance because steps within a trial are correlated.
         s, pred = state.reshape(-1), belief.reshape(-1, 5).argmax(-1)
         acc = torch.stack([(pred[s == k] == k).float().mean() for k in range(5)])
@@ -183,7 +183,7 @@ def test_horizon_truncates(uniform_rollout):
 
 
 def test_rollout_auto_resets_after_horizon():
-    env = BridgeMaintenanceEnv(batch_size=3, seed=0)
+    env = BridgeMaintenanceEnv(batch_size=3, seed=0, ground_truth=True)
     td = env.rollout(150, UniformRandomPolicy(env.action_spec, seed=0), break_when_any_done=False)
     assert torch.equal(td["step_count"][0, :, 0], torch.cat([torch.arange(100), torch.arange(50)]))
     assert (td["state"][:, 100] == 0).all()
@@ -193,7 +193,7 @@ def test_seeding():
     _, a = _rollout(64, 30, seed=7)
     _, b = _rollout(64, 30, seed=7)
     assert (a == b).all()
-    env = BridgeMaintenanceEnv(batch_size=64, seed=8)
+    env = BridgeMaintenanceEnv(batch_size=64, seed=8, ground_truth=True)
     c = env.rollout(30, UniformRandomPolicy(env.action_spec, seed=8), break_when_any_done=False)
     assert not torch.equal(a["next", "state"], c["next", "state"])
     # Re-seeding the same env replays it.
@@ -204,16 +204,16 @@ def test_seeding():
     assert (d1 == d2).all()
     # Without a seed the generator is seeded from torch's global RNG.
     torch.manual_seed(11)
-    e1 = BridgeMaintenanceEnv(batch_size=64)
+    e1 = BridgeMaintenanceEnv(batch_size=64, ground_truth=True)
     torch.manual_seed(11)
-    e2 = BridgeMaintenanceEnv(batch_size=64)
+    e2 = BridgeMaintenanceEnv(batch_size=64, ground_truth=True)
     r1 = e1.rollout(10, UniformRandomPolicy(e1.action_spec, seed=0), break_when_any_done=False)
     r2 = e2.rollout(10, UniformRandomPolicy(e2.action_spec, seed=0), break_when_any_done=False)
     assert (r1 == r2).all()
 
 
 def test_partial_reset_only_resets_masked_rows():
-    env = BridgeMaintenanceEnv(batch_size=6, seed=0)
+    env = BridgeMaintenanceEnv(batch_size=6, seed=0, ground_truth=True)
     env.reset()
     for _ in range(10):
         td = env.step(TensorDict({"action": torch.zeros(6, dtype=torch.int64)}, [6]))
@@ -243,27 +243,28 @@ def test_partial_reset_only_resets_masked_rows():
     ],
 )
 def test_bad_actions_raise(action):
-    env = BridgeMaintenanceEnv(batch_size=4, seed=0)
+    env = BridgeMaintenanceEnv(batch_size=4, seed=0, ground_truth=True)
     env.reset()
     with pytest.raises(ValueError, match="'action'.*expected.*Categorical"):
         env.step(TensorDict({"action": action}, [4]))
 
 
 def test_missing_action_raises():
-    env = BridgeMaintenanceEnv(batch_size=4, seed=0)
+    env = BridgeMaintenanceEnv(batch_size=4, seed=0, ground_truth=True)
     env.reset()
     with pytest.raises(ValueError, match="'action'"):
         env._step(TensorDict({}, [4]))
 
 
 def test_device_respected():
-    env = BridgeMaintenanceEnv(batch_size=4, seed=0, device="cpu")
+    env = BridgeMaintenanceEnv(batch_size=4, seed=0, device="cpu", ground_truth=True)
     assert env.device == torch.device("cpu")
     td = env.rollout(3, UniformRandomPolicy(env.action_spec, seed=0))
     assert all(v.device == torch.device("cpu") for v in td.values(True, True))
     assert env.model.transition.device == torch.device("cpu")
-    with pytest.raises(ValueError, match="batch_size"):
-        BridgeMaintenanceEnv(batch_size=(2, 3))
+    for bad in ((0,), (2, -1), "4"):
+        with pytest.raises(ValueError, match="batch_size"):
+            BridgeMaintenanceEnv(batch_size=bad)
 
 
 def test_model_sampling_directly():
@@ -316,7 +317,7 @@ class _ARModel(DiscretePOMDP):
 
 class _AREnv(BatchedPOMDPEnv):
     def __init__(self, batch_size, seed):
-        super().__init__(_ARModel(), horizon=5, batch_size=batch_size, seed=seed)
+        super().__init__(_ARModel(), horizon=5, batch_size=batch_size, seed=seed, ground_truth=True)
 
     def _observation_leaf_spec(self):
         return Unbounded(shape=(1,), dtype=torch.float32)

@@ -1,5 +1,5 @@
 """Continuous maintenance env: one-step moments against the closed form (written here in
-NumPy from REFERENCE.md benchmark 2), observation noise, reward, seeding, resets, API."""
+NumPy from the equations in docs/benchmarks.md), observation noise, reward, seeding, resets, API."""
 from __future__ import annotations
 
 import math
@@ -17,7 +17,7 @@ from envs.models import ContinuousPOMDP
 
 
 def closed_form(s, a):
-    """REFERENCE.md: N((1−a)·m_d(s) + 0.96a, sqrt(((1−a)σ_d(s))² + (0.02a)²)), float64."""
+    """docs/benchmarks.md: N((1−a)·m_d(s) + 0.96a, sqrt(((1−a)σ_d(s))² + (0.02a)²)), float64."""
     s, a = np.asarray(s, np.float64), np.asarray(a, np.float64)
     m_d = np.maximum(0.0, s - 0.5 * np.exp(-5 * s) - 0.1)
     sd_d = 0.5 * (np.maximum(0.0, s) - np.maximum(0.0, m_d)) + 0.02
@@ -26,12 +26,12 @@ def closed_form(s, a):
 
 @pytest.fixture(scope="module")
 def rollout():
-    env = ContinuousMaintenanceEnv(batch_size=1024, seed=0)
+    env = ContinuousMaintenanceEnv(batch_size=1024, seed=0, ground_truth=True)
     return env.rollout(100, UniformRandomPolicy(env.action_spec, seed=1), break_when_any_done=False)
 
 
 def test_check_env_specs_and_keys():
-    env = ContinuousMaintenanceEnv(batch_size=4, seed=0)
+    env = ContinuousMaintenanceEnv(batch_size=4, seed=0, ground_truth=True)
     check_env_specs(env)
     assert env.horizon == 100 and env.ground_truth_keys == ("state",)
     assert isinstance(env.model, ContinuousPOMDP)
@@ -57,7 +57,7 @@ def test_model_moments_closed_form_values():
 
 
 def test_reset_distribution():
-    env = ContinuousMaintenanceEnv(batch_size=20000, seed=2)
+    env = ContinuousMaintenanceEnv(batch_size=20000, seed=2, ground_truth=True)
     td = env.reset()
     s0 = td["state"].double()
     assert abs(s0.mean().item() - 1.0) < 5 * 1e-5 / math.sqrt(20000)
@@ -70,7 +70,7 @@ def test_reset_distribution():
 @pytest.mark.parametrize("a", [0.0, 0.5, 1.0])
 def test_one_step_mean_std_fixed_action(a):
     n = 40000
-    env = ContinuousMaintenanceEnv(batch_size=n, seed=3)
+    env = ContinuousMaintenanceEnv(batch_size=n, seed=3, ground_truth=True)
     td0 = env.reset()
     nxt = env.step(TensorDict({"action": torch.full((n, 1), a)}, [n]))["next"]
     mean, std = closed_form(td0["state"].numpy(), a)
@@ -131,7 +131,7 @@ def test_horizon_truncates(rollout):
 
 def test_seeding():
     def run(seed):
-        env = ContinuousMaintenanceEnv(batch_size=32, seed=seed)
+        env = ContinuousMaintenanceEnv(batch_size=32, seed=seed, ground_truth=True)
         return env.rollout(20, UniformRandomPolicy(env.action_spec, seed=0), break_when_any_done=False)
 
     a, b, c = run(5), run(5), run(6)
@@ -140,7 +140,7 @@ def test_seeding():
 
 
 def test_partial_reset():
-    env = ContinuousMaintenanceEnv(batch_size=4, seed=0)
+    env = ContinuousMaintenanceEnv(batch_size=4, seed=0, ground_truth=True)
     env.reset()
     for _ in range(20):
         td = env.step(TensorDict({"action": torch.zeros(4, 1)}, [4]))
@@ -161,14 +161,14 @@ def test_partial_reset():
      torch.zeros(4, 1, dtype=torch.float64), torch.zeros(4), torch.zeros(4, 1, dtype=torch.int64)],
 )
 def test_bad_actions_raise(action):
-    env = ContinuousMaintenanceEnv(batch_size=4, seed=0)
+    env = ContinuousMaintenanceEnv(batch_size=4, seed=0, ground_truth=True)
     env.reset()
     with pytest.raises(ValueError, match="'action'.*expected.*Bounded"):
         env.step(TensorDict({"action": action}, [4]))
 
 
 def test_device_respected():
-    env = ContinuousMaintenanceEnv(batch_size=4, seed=0, device="cpu")
+    env = ContinuousMaintenanceEnv(batch_size=4, seed=0, device="cpu", ground_truth=True)
     td = env.rollout(3, UniformRandomPolicy(env.action_spec, seed=0))
     assert env.device == torch.device("cpu")
     assert all(v.device == torch.device("cpu") for v in td.values(True, True))

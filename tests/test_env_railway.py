@@ -63,7 +63,7 @@ def ref_obs_loglik(z, z_prev, prev_action, first, p=PARAMS):
 
 
 def _rollout(batch, steps, seed=0):
-    env = RailwayMaintenanceEnv(batch_size=batch, seed=seed)
+    env = RailwayMaintenanceEnv(batch_size=batch, seed=seed, ground_truth=True)
     policy = UniformRandomPolicy(env.action_spec, seed=seed + 1)
     return env, env.rollout(steps, policy, break_when_any_done=False)
 
@@ -75,7 +75,7 @@ def long_rollout():
 
 # ------------------------------------------------------------------ API and specs
 def test_check_env_specs_and_keys():
-    env = RailwayMaintenanceEnv(batch_size=4, seed=0)
+    env = RailwayMaintenanceEnv(batch_size=4, seed=0, ground_truth=True)
     check_env_specs(env)
     assert env.n_states == 4 and env.n_actions == 3 and env.horizon == 50
     assert set(env.ground_truth_keys) == {"state", "exact_belief"}
@@ -125,7 +125,7 @@ def test_initial_states_and_transitions_match_matrices(long_rollout):
 
 
 def test_first_step_law_matches_truncated_student_t():
-    env = RailwayMaintenanceEnv(batch_size=6000, seed=3)
+    env = RailwayMaintenanceEnv(batch_size=6000, seed=3, ground_truth=True)
     td = env.reset()
     z, s = td["observation"][:, 0].double().numpy(), td["state"].numpy()
     for k in range(N_STATES):
@@ -202,7 +202,7 @@ def test_exact_belief_matches_brute_force_enumeration():
 
 
 def test_exact_bayes_filter_transform_reproduces_exact_belief():
-    env = TransformedEnv(RailwayMaintenanceEnv(batch_size=16, seed=8), ExactBayesFilter(RailwayModel()))
+    env = TransformedEnv(RailwayMaintenanceEnv(batch_size=16, seed=8, ground_truth=True), ExactBayesFilter(RailwayModel()))
     td = env.rollout(60, UniformRandomPolicy(env.action_spec, seed=9), break_when_any_done=False)
     torch.testing.assert_close(td["bayes_belief"], td["exact_belief"], atol=1e-5, rtol=0)
 
@@ -218,7 +218,7 @@ def test_same_seed_same_trajectories_different_seed_differs():
 
 
 def test_partial_reset_redraws_only_masked_rows():
-    env = RailwayMaintenanceEnv(batch_size=4, seed=2)
+    env = RailwayMaintenanceEnv(batch_size=4, seed=2, ground_truth=True)
     policy = UniformRandomPolicy(env.action_spec, seed=3)
     td = env.reset()
     for _ in range(5):
@@ -242,7 +242,7 @@ def test_partial_reset_redraws_only_masked_rows():
 
 
 def test_rollout_auto_resets_after_horizon_with_first_step_law():
-    env = RailwayMaintenanceEnv(batch_size=3, seed=6)
+    env = RailwayMaintenanceEnv(batch_size=3, seed=6, ground_truth=True)
     td = env.rollout(55, UniformRandomPolicy(env.action_spec, seed=7), break_when_any_done=False)
     assert torch.equal(td["step_count"][0, :, 0], torch.cat([torch.arange(50), torch.arange(5)]))
     for row in range(3):  # row 50 starts a new trial: belief from the t = 0 law and b̃_0 only
@@ -253,7 +253,7 @@ def test_rollout_auto_resets_after_horizon_with_first_step_law():
 
 # ------------------------------------------------------------------ bad input
 def test_bad_action_raises():
-    env = RailwayMaintenanceEnv(batch_size=2, seed=0)
+    env = RailwayMaintenanceEnv(batch_size=2, seed=0, ground_truth=True)
     td = env.reset()
     with pytest.raises(ValueError, match="action"):
         env.step(td.set("action", torch.tensor([0, 3])))

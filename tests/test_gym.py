@@ -2,7 +2,8 @@
 they run the very same model code as the batched envs (identical trajectories)."""
 from __future__ import annotations
 
-import importlib.util
+import subprocess
+import sys
 
 import gymnasium
 import numpy as np
@@ -11,9 +12,10 @@ import torch
 from gymnasium.utils.env_checker import check_env
 from tensordict import TensorDict
 
-from envs.bridge import BridgeMaintenanceEnv
-from envs.continuous import ContinuousMaintenanceEnv
-from envs.gym import GYM_IDS, POMDPGymEnv, register_envs
+from envs.bridge import BridgeMaintenanceEnv, BridgeParams
+from envs.continuous import ContinuousMaintenanceEnv, ContinuousParams
+from envs.gym import GYM_IDS, MAX_EPISODE_STEPS, POMDPGymEnv, register_envs
+from envs.railway import RailwayMaintenanceEnv, RailwayParams
 
 register_envs()
 
@@ -26,18 +28,52 @@ def test_register_is_idempotent_and_lazy():
     assert gymnasium.registry["dbmm/RailwayMaintenance-v0"].kwargs["env_class"] == "envs.railway:RailwayMaintenanceEnv"
 
 
-@pytest.mark.parametrize("gym_id", ["dbmm/BridgeMaintenance-v0", "dbmm/ContinuousMaintenance-v0"])
+_FRESH_MAKE = """
+import sys, gymnasium
+from importlib.metadata import entry_points
+assert "envs" not in sys.modules
+{load}
+for gym_id in {gym_ids!r}:
+    env = gymnasium.make({prefix!r} + gym_id)
+    obs, info = env.reset(seed=0)
+    print(gym_id, env.spec.max_episode_steps, "state" in info)
+"""
+
+
+@pytest.mark.parametrize("mode", ["module_prefix", "entry_point"])
+def test_make_in_a_fresh_process_without_importing_envs(mode):
+    """Gymnasium's module prefix works with nothing imported; the declared entry point
+    (``gymnasium.envs`` group, which gymnasium < 1.0 loads itself) registers every id."""
+    load = "for ep in entry_points(group='gymnasium.envs'):\n    ep.load()()" if mode == "entry_point" else ""
+    script = _FRESH_MAKE.format(load=load, gym_ids=list(GYM_IDS), prefix="envs:" if mode == "module_prefix" else "")
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split("\n")[:3] == [f"{gym_id} {MAX_EPISODE_STEPS[gym_id]} True" for gym_id in GYM_IDS]
+
+
+def test_max_episode_steps_is_the_horizon():
+    horizons = {"dbmm/BridgeMaintenance-v0": BridgeParams().horizon,
+                "dbmm/ContinuousMaintenance-v0": ContinuousParams().horizon,
+                "dbmm/RailwayMaintenance-v0": RailwayParams().horizon}
+    assert MAX_EPISODE_STEPS == horizons
+    for gym_id, horizon in horizons.items():
+        assert gymnasium.spec(gym_id).max_episode_steps == horizon
+        assert gymnasium.make(gym_id).unwrapped.horizon == horizon
+
+
+@pytest.mark.parametrize("gym_id", list(GYM_IDS))
 def test_env_checker_and_episode(gym_id):
     env = gymnasium.make(gym_id)
     check_env(env.unwrapped, skip_render_check=True)
     obs, info = env.reset(seed=0)
     assert env.observation_space.contains(obs)
     assert "state" in info and info["step_count"] == 0
-    for t in range(100):
+    horizon = MAX_EPISODE_STEPS[gym_id]
+    for t in range(horizon):
         obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
         assert env.observation_space.contains(obs) and isinstance(reward, float)
-        assert not terminated and truncated == (t == 99)
-    assert info["step_count"] == 100
+        assert not terminated and truncated == (t == horizon - 1)
+    assert info["step_count"] == horizon
 
 
 def test_bridge_info_and_spaces():
@@ -59,30 +95,40 @@ def test_continuous_spaces():
 
 
 @pytest.mark.parametrize("env_cls, gym_id", [(BridgeMaintenanceEnv, "dbmm/BridgeMaintenance-v0"),
-                                             (ContinuousMaintenanceEnv, "dbmm/ContinuousMaintenance-v0")])
+                                             (ContinuousMaintenanceEnv, "dbmm/ContinuousMaintenance-v0"),
+                                             (RailwayMaintenanceEnv, "dbmm/RailwayMaintenance-v0")])
 def test_same_trajectory_as_batched_env(env_cls, gym_id):
     gym_env = gymnasium.make(gym_id)
     gym_env.action_space.seed(0)
     actions = [gym_env.action_space.sample() for _ in range(30)]
     obs, info = gym_env.reset(seed=42)
-    gym_obs, gym_states = [obs], [info["state"]]
+    gym_obs, gym_states, gym_rewards = [obs], [info["state"]], []
+    gym_beliefs = [info.get("exact_belief")]
     for action in actions:
-        obs, _, _, _, info = gym_env.step(action)
+        obs, reward, _, _, info = gym_env.step(action)
         gym_obs.append(obs)
         gym_states.append(info["state"])
+        gym_rewards.append(reward)
+        gym_beliefs.append(info.get("exact_belief"))
 
-    batched = env_cls(batch_size=1, seed=42)
+    batched = env_cls(batch_size=1, seed=42, ground_truth=True)
     td = batched.reset()
-    obs_, states_ = [td["observation"][0]], [td["state"][0]]
+    obs_, states_, rewards_ = [td["observation"][0]], [td["state"][0]], []
+    beliefs_ = [td.get("exact_belief", None)]
     for action in actions:
         a = torch.as_tensor(np.asarray(action)).reshape(batched.action_spec.shape).to(batched.action_spec.dtype)
         nxt = batched.step(TensorDict({"action": a}, [1]))["next"]
         obs_.append(nxt["observation"][0])
         states_.append(nxt["state"][0])
+        rewards_.append(float(nxt["reward"][0, 0]))
+        beliefs_.append(nxt.get("exact_belief", None))
     np.testing.assert_array_equal(np.array(gym_obs, dtype=np.float64).ravel(),
                                   torch.stack(obs_).double().numpy().ravel())
     np.testing.assert_array_equal(np.array(gym_states, dtype=np.float64).ravel(),
                                   torch.stack(states_).double().numpy().ravel())
+    assert gym_rewards == rewards_
+    if batched.is_discrete:
+        np.testing.assert_array_equal(np.stack(gym_beliefs), torch.cat(beliefs_).numpy())
 
 
 def test_seeded_reset_is_reproducible():
@@ -107,7 +153,6 @@ def test_batch_size_rejected():
         POMDPGymEnv(BridgeMaintenanceEnv, batch_size=(4,))
 
 
-@pytest.mark.skipif(importlib.util.find_spec("envs.railway") is None, reason="envs/railway.py not written yet")
 def test_railway_make_and_step():
     env = gymnasium.make("dbmm/RailwayMaintenance-v0")
     obs, info = env.reset(seed=0)

@@ -64,8 +64,9 @@ class _ARTableModel(DiscretePOMDP):
 
 
 class _TableEnv(BatchedPOMDPEnv):
-    def __init__(self, model=None, batch_size=(4,), seed=0):
-        super().__init__(_ARTableModel() if model is None else model, horizon=50, batch_size=batch_size, seed=seed)
+    def __init__(self, model=None, batch_size=(4,), seed=0, ground_truth=True):
+        super().__init__(_ARTableModel() if model is None else model, horizon=50, batch_size=batch_size, seed=seed,
+                         ground_truth=ground_truth)
 
     def _observation_leaf_spec(self):
         return Categorical(self.model.n_obs, shape=(), dtype=torch.int64)
@@ -191,17 +192,20 @@ def test_exact_filter_matches_brute_force_on_autoregressive_model():
     for b in range(5):
         expected = _brute_force_posteriors(env.base_env.model, obs[b].tolist(), act[b].tolist())
         np.testing.assert_allclose(beliefs[b].numpy(), expected, atol=2e-5)
-    # The env's own Bayes posterior runs on the same model: both must agree.
-    torch.testing.assert_close(beliefs, _trajectory(td, "exact_belief"), atol=1e-5, rtol=0)
+    # The env's own Bayes posterior (another model object, so the transform computes its own)
+    # runs the same recursion: both must agree to the last bit.
+    assert torch.equal(beliefs, _trajectory(td, "exact_belief"))
 
 
 def test_exact_filter_on_bridge_matches_env_and_brute_force():
-    base = BridgeMaintenanceEnv(batch_size=(16,), seed=3)
-    env = TransformedEnv(base, ExactBayesFilter(base.model))
+    from envs.bridge import BridgeModel
+
+    base = BridgeMaintenanceEnv(batch_size=(16,), seed=3, ground_truth=True)
+    env = TransformedEnv(base, ExactBayesFilter(BridgeModel()))  # its own model: computes, not reuses
     td = env.rollout(100, _random_policy(env.action_spec, seed=4))
     assert td.shape == (16, 100)
-    torch.testing.assert_close(td["bayes_belief"], td["exact_belief"], atol=1e-5, rtol=0)
-    torch.testing.assert_close(td["next", "bayes_belief"], td["next", "exact_belief"], atol=1e-5, rtol=0)
+    assert torch.equal(td["bayes_belief"], td["exact_belief"])
+    assert torch.equal(td["next", "bayes_belief"], td["next", "exact_belief"])
     obs, act = td["observation"][:, :6], td["action"][:, :6]
     for b in range(4):
         expected = _brute_force_posteriors(base.model, obs[b].tolist(), act[b].tolist())
@@ -213,22 +217,54 @@ def test_exact_filter_on_railway_matches_env():
 
     # Railway's observation law is autoregressive with its own t = 0 law: this checks that the
     # transform feeds obs_loglik the previous observation, previous action and is_first.
-    base = RailwayMaintenanceEnv(batch_size=(8,), seed=17)
-    env = TransformedEnv(base, ExactBayesFilter(base.model))
+    from envs.railway import RailwayModel
+
+    base = RailwayMaintenanceEnv(batch_size=(8,), seed=17, ground_truth=True)
+    env = TransformedEnv(base, ExactBayesFilter(RailwayModel()))
     td = env.rollout(50, _random_policy(env.action_spec, seed=18), break_when_any_done=False)
-    torch.testing.assert_close(td["bayes_belief"], td["exact_belief"], atol=1e-5, rtol=0)
-    torch.testing.assert_close(td["next", "bayes_belief"], td["next", "exact_belief"], atol=1e-5, rtol=0)
+    assert torch.equal(td["bayes_belief"], td["exact_belief"])
+    assert torch.equal(td["next", "bayes_belief"], td["next", "exact_belief"])
+
+
+def test_exact_filter_reuses_the_env_belief_instead_of_computing_it_twice():
+    from envs.bridge import BridgeModel
+
+    def counting(model):
+        calls = []
+        original = model.obs_loglik
+        model.obs_loglik = lambda *args, **kwargs: calls.append(1) or original(*args, **kwargs)
+        return calls
+
+    base = BridgeMaintenanceEnv(batch_size=(4,), seed=0, ground_truth=True)
+    calls = counting(base.model)
+    env = TransformedEnv(base, ExactBayesFilter(base.model))
+    td = env.rollout(10, _random_policy(env.action_spec, seed=1))
+    assert len(calls) == 11  # one Bayes update per reset/step: the env's, reused by the transform
+    assert torch.equal(td["next", "bayes_belief"], td["next", "exact_belief"])
+    other = TransformedEnv(BridgeMaintenanceEnv(batch_size=(4,), seed=0, ground_truth=True),
+                           ExactBayesFilter(BridgeModel()))
+    assert torch.equal(other.rollout(10, _random_policy(env.action_spec, seed=1))["next", "bayes_belief"],
+                       td["next", "bayes_belief"])
+    # Without ground truth the env computes nothing and the transform is the only computation.
+    base = BridgeMaintenanceEnv(batch_size=(4,), seed=0)
+    calls = counting(base.model)
+    env = TransformedEnv(base, ExactBayesFilter(base.model))
+    td2 = env.rollout(10, _random_policy(env.action_spec, seed=1))
+    assert len(calls) == 11 and "exact_belief" not in td2["next"].keys()
+    assert torch.equal(td2["next", "bayes_belief"], td["next", "bayes_belief"])
 
 
 def test_filters_across_auto_resets_in_rollout():
     from envs.bridge import BridgeParams
     from envs.continuous import ContinuousParams
 
-    base = BridgeMaintenanceEnv(BridgeParams(horizon=4), batch_size=(6,), seed=13)
-    env = TransformedEnv(base, ExactBayesFilter(base.model))
+    from envs.bridge import BridgeModel
+
+    base = BridgeMaintenanceEnv(BridgeParams(horizon=4), batch_size=(6,), seed=13, ground_truth=True)
+    env = TransformedEnv(base, ExactBayesFilter(BridgeModel(BridgeParams(horizon=4))))
     td = env.rollout(11, _random_policy(env.action_spec, seed=14), break_when_any_done=False)
     assert bool(td["next", "done"].any())
-    torch.testing.assert_close(td["bayes_belief"], td["exact_belief"], atol=1e-5, rtol=0)
+    assert torch.equal(td["bayes_belief"], td["exact_belief"])
     # Bridge resets to state 0 with certainty: every trial's first belief is [1, 0, 0, 0, 0].
     first = td["step_count"].squeeze(-1) == 0
     assert int(first.sum()) == 18  # t = 0, 4, 8 for 6 envs
@@ -366,20 +402,20 @@ def test_enkf_matches_kalman_filter():
 
 
 def test_enkf_close_to_particle_filter_on_continuous_env():
-    base = ContinuousMaintenanceEnv(batch_size=(4,), seed=21)
+    base = ContinuousMaintenanceEnv(batch_size=(4,), seed=21, ground_truth=True)
     env = TransformedEnv(base, EnsembleKalmanFilter(base.model, seed=1))
     env.append_transform(ParticleFilter(base.model, particles=20_000, seed=2))
     td = env.rollout(20, _random_policy(env.action_spec, seed=22))
     enkf, pf = _trajectory(td, "enkf_belief"), _trajectory(td, "pf_belief")
     state = _trajectory(td, "state")[..., 0]
-    # REFERENCE.md: posterior sd ≈ 0.04, 1000-member EnKF within RMSE 0.002 of the exact mean.
+    # docs/benchmarks.md: posterior sd ≈ 0.04, 1000-member EnKF within RMSE 0.002 of the exact mean.
     assert (enkf[..., 0] - pf[..., 0]).pow(2).mean().sqrt() < 0.006
     assert (enkf[:, 1:, 1] - pf[:, 1:, 1]).pow(2).mean().sqrt() < 0.005
     assert (pf[..., 0] - state).pow(2).mean() < (_trajectory(td, "observation")[..., 0] - state).pow(2).mean()
 
 
 def test_ensemble_filters_partial_reset_and_seed():
-    base = ContinuousMaintenanceEnv(batch_size=(4,), seed=31)
+    base = ContinuousMaintenanceEnv(batch_size=(4,), seed=31, ground_truth=True)
     model = base.model
     pf = ParticleFilter(model, particles=500, seed=5)
     env = TransformedEnv(base, pf)
@@ -407,7 +443,7 @@ def test_ensemble_filters_partial_reset_and_seed():
 
 
 def test_enkf_partial_reset():
-    base = ContinuousMaintenanceEnv(batch_size=(3,), seed=41)
+    base = ContinuousMaintenanceEnv(batch_size=(3,), seed=41, ground_truth=True)
     enkf = EnsembleKalmanFilter(base.model, members=200)
     env = TransformedEnv(base, enkf)
     policy = _random_policy(env.action_spec, seed=42)

@@ -1,10 +1,10 @@
 # @package _global_
-# Benchmark 1 (paper 4.1, REFERENCE.md): bridge maintenance, |S|=5, |A|=4, |O|=3, T=100.
+# Benchmark 1 (paper 4.1, docs/benchmarks.md): bridge maintenance, |S|=5, |A|=4, |O|=3, T=100.
 env:
   name: bridge
   horizon: null      # null: the benchmark's own (bridge 100, continuous 100, railway 50)
   # The authors' behaviour policy: ε=0.2 uniform random, otherwise do nothing (action 0).
-  # REFERENCE.md: the paper's bridge numbers come from this mixture, not from uniform random.
+  # docs/benchmarks.md: the paper's bridge numbers come from this mixture, not from uniform random.
   policy:
     name: epsilon_do_nothing
     epsilon: 0.2

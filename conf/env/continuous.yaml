@@ -3,14 +3,14 @@ defaults:
   # Gaussian beliefs: plain MLPs (CLI `model=...` still wins).
   - override /model: mlp
 
-# Benchmark 2 (paper 4.2, REFERENCE.md, the code's equations): S = A = O = R, a ∈ [0, 1], T=100.
+# Benchmark 2 (paper 4.2, docs/benchmarks.md: the code's equations): S = A = O = R, a ∈ [0, 1], T=100.
 env:
   name: continuous
   horizon: null      # null: the benchmark's own (bridge 100, continuous 100, railway 50)
   policy:
     name: uniform
   # Gold standard per loop: bootstrap particle filter with 10^4 particles per trial
-  # (REFERENCE.md: ample for the MSE over 500 trials); the paper's EnKF with 1000 members.
+  # (docs/benchmarks.md: ample for the MSE over 500 trials); the paper's EnKF with 1000 members.
   reference_filters:
     enkf:
       members: 1000

@@ -48,6 +48,12 @@ class UniformRandomPolicy(TensorDictModuleBase):
         action_key: key written.
 
     Writes ``action`` of shape ``[*batch, *event_shape]`` (see the module docstring).
+
+    >>> from envs.bridge import BridgeMaintenanceEnv
+    >>> env = BridgeMaintenanceEnv(batch_size=(3,), seed=0)
+    >>> policy = UniformRandomPolicy(env.action_spec, seed=0)
+    >>> env.rollout(5, policy)["action"].shape
+    torch.Size([3, 5])
     """
 
     def __init__(self, action_spec: TensorSpec, generator: torch.Generator | None = None,
@@ -108,6 +114,14 @@ class EpsilonDoNothingPolicy(UniformRandomPolicy):
         action_spec, generator, seed, action_key: as :class:`UniformRandomPolicy`.
         epsilon: probability of the random action, in [0, 1] (the authors' 0.2).
         do_nothing: the do-nothing action value (index 0 for the benchmarks); must be in the spec.
+
+    >>> from envs.bridge import BridgeMaintenanceEnv
+    >>> env = BridgeMaintenanceEnv(batch_size=(1000,), seed=0)
+    >>> policy = EpsilonDoNothingPolicy(env.action_spec, epsilon=0.2, seed=0)
+    >>> from tensordict import TensorDict
+    >>> action = policy(TensorDict({}, batch_size=[1000]))["action"]
+    >>> 0.8 < (action == 0).float().mean().item() < 0.9  # 0.8 + 0.2 / 4 = 0.85
+    True
     """
 
     def __init__(self, action_spec: TensorSpec, epsilon: float = 0.2, do_nothing: int | float = 0,

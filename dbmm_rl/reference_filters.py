@@ -222,6 +222,9 @@ class EnsembleKalmanFilterConfig:
         max_chunk_elements: env rows are processed in chunks of at most this many ensemble
             members in total (at least one row): bounds memory, and 2^16 keeps the chain of
             elementwise temporaries in cache (measured 1.3x faster than 2^21 at 500 × 1000).
+
+    >>> EnsembleKalmanFilterConfig(members=50).members
+    50
     """
 
     members: int = 1000
@@ -251,6 +254,9 @@ class ParticleFilterConfig:
             total (at least one row), bounding memory (500 envs × 10⁵ particles would otherwise
             need GBs of temporaries); 2^16 keeps temporaries in cache (measured 1.5x faster than
             2^21 at 500 × 10⁴).
+
+    >>> ParticleFilterConfig(particles=1000, resample="always").ess_threshold
+    0.5
     """
 
     particles: int = 100_000
@@ -295,6 +301,10 @@ def systematic_resample(log_weights: Tensor, generator: torch.Generator | None =
 
     Returns:
         ``[rows, N]`` int64 ancestor indices, sorted within each row.
+
+    >>> weights = torch.tensor([[0.5, 0.25, 0.25, 0.0]]).log()
+    >>> systematic_resample(weights, torch.Generator().manual_seed(0)).tolist()  # 2, 1, 1, 0 copies
+    [[0, 0, 1, 2]]
     """
     rows, n = log_weights.shape
     device = log_weights.device
@@ -436,6 +446,13 @@ class EnsembleKalmanFilter(_ScalarEnsembleFilter):
         model: a scalar :class:`~envs.models.ContinuousPOMDP`.
         config: :class:`EnsembleKalmanFilterConfig`; keyword overrides (``members=...``) allowed.
         observation_key, action_key, out_key: keys (observation and action float ``[*batch, 1]``).
+
+    >>> from torchrl.envs import TransformedEnv
+    >>> from envs.continuous import ContinuousMaintenanceEnv
+    >>> base = ContinuousMaintenanceEnv(batch_size=(2,), seed=0)
+    >>> env = TransformedEnv(base, EnsembleKalmanFilter(base.model, members=100))
+    >>> env.rollout(3)["next", "enkf_belief"].shape  # (mean, std)
+    torch.Size([2, 3, 2])
     """
 
     _who = "EnsembleKalmanFilter"
@@ -471,6 +488,14 @@ class ParticleFilter(_ScalarEnsembleFilter):
 
     Raises:
         ValueError: an observation with zero likelihood under every particle, NaN/inf input.
+
+    >>> from torchrl.envs import TransformedEnv
+    >>> from envs.continuous import ContinuousMaintenanceEnv
+    >>> base = ContinuousMaintenanceEnv(batch_size=(2,), seed=0)
+    >>> env = TransformedEnv(base, ParticleFilter(base.model, particles=500))
+    >>> mean_std = env.reset()["pf_belief"]  # b_0 from o_0: s_0 is 1 up to 1e-5
+    >>> torch.allclose(mean_std[:, 0], torch.ones(2), atol=1e-3)
+    True
     """
 
     _who = "ParticleFilter"

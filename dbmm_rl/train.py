@@ -96,7 +96,13 @@ def simulate_observations(model, action: Tensor, generator: torch.Generator) -> 
         action: ``[N, L]`` int64 or ``[N, L, 1]`` float; ``action[:, t]`` follows o_t (the last unused).
 
     Returns:
-        ``[N, L, *obs_shape]`` observations (the noise-floor sample of the simulator metric).
+        ``[N, L, *obs_shape]`` observations (the noise-floor sample of the simulator metric):
+        those of :func:`envs.inference.sample_trajectory`.
+
+    >>> from envs.bridge import BridgeModel
+    >>> action = torch.zeros(4, 10, dtype=torch.int64)
+    >>> simulate_observations(BridgeModel(), action, torch.Generator().manual_seed(0)).shape
+    torch.Size([4, 10])
     """
     from envs.inference import sample_trajectory
 

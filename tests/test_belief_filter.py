@@ -46,7 +46,7 @@ def exact_bridge_dbmm(model: BridgeModel | None = None, hidden: int = 8):
 
 
 def bridge_env(n: int = 4, horizon: int = 8, seed: int = 0) -> BridgeMaintenanceEnv:
-    return BridgeMaintenanceEnv(BridgeParams(horizon=horizon), batch_size=n, seed=seed)
+    return BridgeMaintenanceEnv(BridgeParams(horizon=horizon), batch_size=n, seed=seed, ground_truth=True)
 
 
 def test_exact_dbmm_reproduces_exact_belief_over_rollout_with_resets():
@@ -179,7 +179,7 @@ def test_observation_spec_extended():
 @pytest.mark.parametrize("batched_cls", [SerialEnv, ParallelEnv])
 def test_serial_and_parallel_env(batched_cls):
     # Picklable, and importing only envs.bridge in ParallelEnv's spawned workers.
-    factory = partial(BridgeMaintenanceEnv, BridgeParams(horizon=4), batch_size=2)
+    factory = partial(BridgeMaintenanceEnv, BridgeParams(horizon=4), batch_size=2, ground_truth=True)
     # fork: no re-import of torch in the workers (spawn pickling is covered by the MultiSyncCollector test)
     base = batched_cls(2, factory, **({"mp_start_method": "fork"} if batched_cls is ParallelEnv else {}))
     dbmm = exact_bridge_dbmm()

@@ -32,7 +32,7 @@ def filtered_bridge_env(n: int = N_ENVS, horizon: int = HORIZON, exact: bool = T
         torch.manual_seed(seed)
         dbmm = build_dbmm(belief="categorical", n_states=5, n_actions=4, observation="categorical",
                           n_observations=3, architecture="gated", hidden=16)
-    return TransformedEnv(BridgeMaintenanceEnv(BridgeParams(horizon=horizon), batch_size=n), BeliefFilter(dbmm))
+    return TransformedEnv(BridgeMaintenanceEnv(BridgeParams(horizon=horizon), batch_size=n, ground_truth=True), BeliefFilter(dbmm))
 
 
 def bridge_policy(seed: int, n: int = N_ENVS):
@@ -221,7 +221,7 @@ def test_autoregressive_slices_continue_the_online_filter():
     torch.manual_seed(1)
     dbmm = build_dbmm(belief="categorical", n_states=4, n_actions=3, observation="truncated_student_t",
                       obs_upper_bound=0.0, architecture="gated", hidden=16, autoregressive_obs=True)
-    env = TransformedEnv(RailwayMaintenanceEnv(RailwayParams(horizon=12), batch_size=4), BeliefFilter(dbmm))
+    env = TransformedEnv(RailwayMaintenanceEnv(RailwayParams(horizon=12), batch_size=4, ground_truth=True), BeliefFilter(dbmm))
     collector = make_collector(env, UniformRandomPolicy(env.action_spec, seed=0), frames_per_batch=48,
                                total_frames=48, seed=3)
     rb = make_replay_buffer(10, seed=2)

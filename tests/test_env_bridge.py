@@ -19,6 +19,7 @@ from torchrl.envs.utils import check_env_specs
 from dbmm_rl.policies import EpsilonDoNothingPolicy, UniformRandomPolicy
 from envs._base import BatchedPOMDPEnv
 from envs.bridge import BridgeMaintenanceEnv, BridgeModel, BridgeParams
+from envs.inference import sample_trajectory
 from envs.models import DiscretePOMDP
 
 P = np.array(BridgeParams().transition)  # [A, S, S]
@@ -347,3 +348,46 @@ def test_base_class_autoregressive_observation_law():
         np.testing.assert_allclose(got, expected, atol=1e-5)
     np.testing.assert_array_equal(td["next", "reward"].squeeze(-1).numpy(),
                                   -(td["state"] + td["action"]).float().numpy())
+
+
+# --------------------------------------------------------------------------- ground truth, batch shapes
+@pytest.mark.parametrize("env_cls", ["bridge", "railway", "continuous"])
+def test_ground_truth_is_opt_in(env_cls):
+    from envs.continuous import ContinuousMaintenanceEnv
+    from envs.railway import RailwayMaintenanceEnv
+
+    cls = {"bridge": BridgeMaintenanceEnv, "railway": RailwayMaintenanceEnv, "continuous": ContinuousMaintenanceEnv}[env_cls]
+    env = cls(batch_size=(3,), seed=0)
+    # What a policy built from the env's observation keys would read: nothing true.
+    assert sorted(env.observation_keys) == ["observation", "step_count"] and env.ground_truth_keys == ()
+    td = env.rollout(4, UniformRandomPolicy(env.action_spec, seed=1))
+    leaves = {k if isinstance(k, str) else k[-1] for k in td.keys(True, True)}
+    assert not {"state", "exact_belief"} & leaves
+    truth = cls(batch_size=(3,), seed=0, ground_truth=True)
+    assert set(truth.ground_truth_keys) == ({"state", "exact_belief"} if truth.is_discrete else {"state"})
+    assert set(truth.ground_truth_keys) <= set(truth.observation_keys)
+    td_truth = truth.rollout(4, UniformRandomPolicy(env.action_spec, seed=1))
+    # Ground truth adds keys but changes no draw.
+    assert torch.equal(td_truth["next", "observation"], td["next", "observation"])
+    with pytest.raises(ValueError, match="ground_truth"):
+        cls(batch_size=(3,), ground_truth="yes")
+
+
+@pytest.mark.parametrize("batch_size", [(), (2, 3)])
+def test_unbatched_and_multidim_batch(batch_size):
+    env = BridgeMaintenanceEnv(batch_size=batch_size, seed=4, ground_truth=True)
+    check_env_specs(env)
+    env.set_seed(4)  # check_env_specs drew from the env's generator
+    td = env.rollout(100, UniformRandomPolicy(env.action_spec, seed=5), break_when_any_done=False)
+    assert td.batch_size == (*batch_size, 100)
+    assert td["next", "exact_belief"].shape == (*batch_size, 100, 5) and td["action"].shape == (*batch_size, 100)
+    assert bool(td["next", "truncated"][..., -1, 0].all()) and not bool(td["next", "truncated"][..., :-1, :].any())
+    # The same trials as a flat batch of prod(batch_size) rows with the same seeds.
+    n = max(1, int(np.prod(batch_size)))
+    flat = BridgeMaintenanceEnv(batch_size=(n,), seed=4, ground_truth=True)
+    actions = td["action"].reshape(n, 100)
+    traj = sample_trajectory(flat.model, actions, torch.Generator().manual_seed(4))
+    assert torch.equal(traj["observation"], td["observation"].reshape(n, 100))
+    assert torch.equal(traj["state"], td["state"].reshape(n, 100))
+    rewards = flat._reward_table[actions * 5 + traj["state"]]
+    assert torch.equal(rewards, td["next", "reward"].reshape(n, 100))

@@ -6,7 +6,7 @@ Measures env steps per second (batch × steps / wall time) for
   * ``bare_step``: a loop calling the env's ``_step`` directly (the physics + Bayes update
     alone), to separate TorchRL's overhead.
 Prints one JSON line (wall-clock figures, and figures per second of this process's CPU time,
-which are what an idle machine gives when other jobs share the cores). Target (issue 2): ≥ 1 000 000 env steps/s on 2 cores.
+which are what an idle machine gives when other jobs share the cores). Target: ≥ 1 000 000 env steps/s on 2 cores.
 
     python experiments/bench_env.py [--batch 4096] [--steps 100] [--repeats 5] [--threads 1]
 """

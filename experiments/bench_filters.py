@@ -2,7 +2,7 @@
 
 Measures
   * ``exact_step_ms``: one :class:`ExactBayesFilter` ``_step`` on bridge data at batch 4096
-    (the transform alone; the denominator of the BeliefFilter/exact-filter ratio of issue 5);
+    (the transform alone; the denominator of the BeliefFilter/exact-filter ratio);
   * ``exact_rollout_steps_per_s``: ``TransformedEnv(BridgeMaintenanceEnv(4096), ExactBayesFilter)``
     rollout of 100 steps, env steps per second (and the bare env for comparison);
   * ``continuous``: wall time of 500 trials × 100 steps on the continuous env

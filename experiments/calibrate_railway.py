@@ -33,6 +33,10 @@ def simulate_model(model: RailwayModel, trials: int, horizon: int, seed: int):
 
     Returns:
         ``(state [trials, horizon] int64, belief [trials, horizon, S] float32)``.
+
+    >>> state, belief = simulate_model(RailwayModel(), trials=3, horizon=5, seed=0)
+    >>> state.shape, belief.shape
+    (torch.Size([3, 5]), torch.Size([3, 5, 4]))
     """
     def uniform(observation, t, g):
         return torch.randint(0, model.n_actions, (trials,), generator=g)
@@ -62,6 +66,10 @@ def belief_metrics(state: torch.Tensor, belief: torch.Tensor) -> dict:
 
     Args:
         state: ``[trials, T]`` int64; belief: ``[trials, T, S]`` probabilities.
+
+    >>> out = belief_metrics(torch.tensor([[0, 1]]), torch.tensor([[[0.9, 0.1], [0.4, 0.6]]]))
+    >>> out["mca"], out["accuracy"]
+    ([1.0, 1.0], 1.0)
     """
     n_states = belief.shape[-1]
     s, b = state.reshape(-1), belief.reshape(-1, n_states).double()

@@ -61,7 +61,12 @@ def _with_exact_belief(model, td: TensorDict) -> TensorDict:
 
 def sample_bridge(n_trials: int, horizon: int, epsilon: float, seed: int) -> TensorDict:
     """Trials from the true bridge model under the authors' ε do-nothing mixture, with the exact
-    Bayes belief and log-likelihood."""
+    Bayes belief and log-likelihood.
+
+    >>> td = sample_bridge(n_trials=2, horizon=4, epsilon=0.2, seed=0)
+    >>> td["exact_belief"].shape, td["loglik_exact"].shape
+    (torch.Size([2, 4, 5]), torch.Size([2, 4]))
+    """
     from envs.bridge import BridgeModel
     from envs.inference import sample_trajectory
 

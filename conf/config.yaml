@@ -2,6 +2,8 @@
 # Default: the bridge benchmark. Groups mirror the code: env (envs/), model (dbmm_rl/dbmm.py),
 # loss (dbmm_rl/loss.py), optim, loop (dbmm_rl/train.py), logger, collector (dbmm_rl/data.py).
 defaults:
+  # The schema (dbmm_rl/config.py TrainConfig): unknown keys and wrongly typed values are refused.
+  - train_schema
   # Bayes-structured networks (not the paper's gated MLPs), measured on the bridge default run
   # (20 loops, Adam 1e-2, batch 250, 100 steps per loop; seeds 0-2): final ELBO within 0.1-0.5 %
   # of the true model's log-likelihood, paper-CE within 0.5-1.6 % of the exact belief's, proper
@@ -33,3 +35,39 @@ hydra:
     subdir: ${hydra.job.override_dirname}
   job:
     chdir: false
+  help:
+    app_name: dbmm-train
+    template: |-
+      dbmm-train: train a Deep Belief Markov Model online on a benchmark POMDP and evaluate it
+      against the known-model filters after every loop (the paper's Algorithm 1).
+
+      Usage: dbmm-train [GROUP=OPTION ...] [KEY=VALUE ...]
+
+      == Config groups (choose one option each, e.g. env=railway) ==
+      $APP_CONFIG_GROUPS
+      == Main overrides ==
+        seed=0                  base seed; every loop's random streams derive from (seed, loop)
+        loop.evaluations=20     evaluation loops (collect, evaluate, update)
+        loop.trials=500         trials collected per loop
+        loop.updates=100        gradient steps per loop (loop.epochs=N: N epochs instead)
+        loop.batch_size=250     sequences per minibatch
+        optim.lr=0.01           Adam learning rate
+        model.hidden=100        hidden units of every network
+        env.horizon=20          shorter trials than the benchmark's own (quick runs)
+        device=cpu              torch device (cuda needs a CUDA build of torch)
+        threads=1               torch intra-op threads
+        resume=true             continue the run in hydra.run.dir from its checkpoint
+        loop.progress=false     no progress bars; loop.figures=false: no PNG figures
+        hydra.run.dir=DIR       run directory (default outputs/<env>/<date>_<time>/)
+
+      == Outputs (in the run directory) ==
+        metrics.csv             one row per loop: ELBO, belief quality against the truth and the
+                                reference filters, learned-simulator distance, timings
+        summary.json            last row, wall and CPU time, the full config
+        checkpoint.pt           model, optimiser, replay buffer, RNG states (exact resume)
+        figures/*.png           learning curves and the last loop's diagnostics
+        logs/                   the csv or tensorboard logger's files
+        .hydra/                 the composed config and the overrides of the run
+
+      Print the composed config with `dbmm-train [overrides] --cfg job`; Hydra's own flags
+      with `dbmm-train --hydra-help`. Documentation: README.md and docs/ of the project.

@@ -1,236 +1,558 @@
-"""Configuration of a training run: validation before any work, and builders from a config.
+"""Configuration of a training run: schemas, validation before any work, builders from a config.
 
-:func:`validate_config` checks a composed Hydra config (``conf/``) and raises ``ValueError``
+The config groups of ``conf/`` have dataclass schemas (:class:`TrainConfig` and its parts),
+registered in Hydra's ``ConfigStore`` by :func:`register_configs`: Hydra refuses an unknown key
+or a value of the wrong type while composing. Each field's allowed values come from the
+module that implements the choice (env names from :mod:`dbmm_rl.benchmarks`, architectures
+from :mod:`dbmm_rl.dbmm`, estimators and priors from :mod:`dbmm_rl.loss`, ...), and its range
+is field metadata.
+
+:func:`validate_config` checks a composed config (or a plain mapping) against the schema, then
+the few rules that tie fields together, and finally builds a one-trial env, the behaviour
+policy, the DBMM and the loss on the CPU, so that a model that does not fit the benchmark is
+refused with the config keys to change. It raises :class:`ConfigError` (a ``ValueError``)
 naming the offending key, its value and what is allowed. The ``build_*`` functions turn a
-validated config into the objects the trainer runs: env, behaviour policy, reference filters,
-DBMM, loss, optimiser and lr schedule.
+validated config into the objects the trainer runs.
+
+>>> from omegaconf import OmegaConf
+>>> OmegaConf.structured(LoopConfig).keys() == {f.name for f in dataclasses.fields(LoopConfig)}
+True
+>>> _check_schema(CollectorConfig, {"name": "multi", "workers": 0}, "collector")
+Traceback (most recent call last):
+    ...
+dbmm_rl.config.ConfigError: config key 'collector.workers' = 0 must be >= 1
 """
 from __future__ import annotations
 
 import dataclasses
+import importlib
+import inspect
 import math
-from collections.abc import Mapping
-from typing import Any, Callable
+import typing
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Optional  # noqa: UP035 (OmegaConf reads these annotations)
 
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import MISSING, DictConfig, OmegaConf
 
 __all__ = [
-    "ENV_NAMES",
-    "MODEL_NAMES",
+    "ConfigError",
+    "LOGGERS",
+    "OPTIMIZERS",
+    "LOSSES",
+    "MODELS",
+    "ModelConfig",
+    "LossConfig",
+    "OptimConfig",
+    "LoopConfig",
+    "LoggerConfig",
+    "CollectorConfig",
+    "PolicyConfig",
+    "EnvConfig",
+    "TrainConfig",
+    "register_configs",
     "validate_config",
     "build_env",
     "build_policy",
     "build_reference_filters",
+    "dbmm_kwargs",
     "build_dbmm",
     "build_loss",
     "build_optimizer",
     "build_lr_scheduler",
+    "build_logger",
     "kl_weight_at",
 ]
 
-ENV_NAMES = ("bridge", "continuous", "railway")
-MODEL_NAMES = ("dbmm",)
-MODEL_ARCHITECTURES = ("mlp", "gated", "bayes", "bayes_kappa")
-LOSS_NAMES = ("elbo",)
-ESTIMATORS = ("enumerate", "mc")
-PRIORS = ("filtering", "open_loop")
-OPTIM_NAMES = ("adam",)
-LOGGER_NAMES = ("csv", "tensorboard")
-COLLECTOR_NAMES = ("single", "multi")
-POLICY_NAMES = ("uniform", "epsilon_do_nothing")
-BUFFER_REGIMES = ("all", "newest")
-STORAGES = ("memory", "memmap")
-REFERENCE_FILTERS = {"bridge": ("exact",), "railway": ("exact",), "continuous": ("enkf", "pf")}
-DISCRETE_ENVS = ("bridge", "railway")
+
+class ConfigError(ValueError):
+    """A config value that cannot run; the message names the key, the value and what is allowed.
+
+    ``dbmm-train`` prints the message alone (no traceback) and exits with status 2.
+    """
 
 
-def _get(cfg: Mapping, dotted: str) -> Any:
-    node: Any = cfg
-    for part in dotted.split("."):
-        if not isinstance(node, Mapping) or part not in node:
-            raise ValueError(f"config key {dotted!r} is missing")
-        node = node[part]
-    return node
+# ------------------------------------------------------------------------- choice registries
+@dataclass(frozen=True)
+class LoggerChoice:
+    """A torchrl logger class (``"module:Name"``) and the optional package it needs."""
+
+    target: str
+    needs: str | None = None  # importable module the logger needs
+    extra: str | None = None  # the dbmm-rl extra that installs it
 
 
-def _choice(cfg: Mapping, key: str, allowed: tuple[str, ...]) -> str:
-    value = _get(cfg, key)
-    if value not in allowed:
-        raise ValueError(f"config key {key!r} = {value!r} is not allowed; allowed: {', '.join(allowed)}")
-    return value
+# Choices implemented here (the other choices are read from the modules that implement them).
+LOGGERS = {
+    "csv": LoggerChoice("torchrl.record.loggers:CSVLogger"),
+    "tensorboard": LoggerChoice("torchrl.record.loggers:TensorboardLogger", needs="tensorboard",
+                                extra="tensorboard"),
+}
+OPTIMIZERS = {"adam": "torch.optim:Adam"}
+LOSSES = {"elbo": "dbmm_rl.loss:DBMMLoss"}
+MODELS = {"dbmm": "dbmm_rl.dbmm:build_dbmm"}
 
 
-def _number(cfg: Mapping, key: str, *, integer: bool = False, low: float | None = None, high: float | None = None,
-            low_open: bool = False, high_open: bool = False, nullable: bool = False) -> Any:
-    value = _get(cfg, key)
-    if value is None and nullable:
-        return None
-    kind = "an int" if integer else "a number"
+def _resolve(target: str) -> Any:
+    module, _, name = target.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def _registry(module: str, name: str) -> Callable[[], tuple[str, ...]]:
+    """The keys of ``module.name``, read when a config is checked (modules import lazily)."""
+    return lambda: tuple(getattr(importlib.import_module(module), name))
+
+
+# ----------------------------------------------------------------------------------- schemas
+def _field(default: Any = MISSING, *, choices: Callable[[], Iterable[str]] | Iterable[str] | None = None,
+           low: float | None = None, high: float | None = None, low_open: bool = False,
+           high_open: bool = False, length: int | None = None) -> Any:
+    """A schema field; ``MISSING`` (the default): the YAML group file must set it."""
+    meta = {"choices": choices, "low": low, "high": high, "low_open": low_open, "high_open": high_open,
+            "length": length}
+    if isinstance(default, list):
+        return field(default_factory=lambda: list(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass
+class ModelConfig:
+    """Group ``model`` (``conf/model/``): the DBMM's networks, see :func:`dbmm_rl.dbmm.build_dbmm`."""
+
+    name: str = _field(choices=MODELS)
+    architecture: str = _field(choices=_registry("dbmm_rl.dbmm", "ARCHITECTURES"))
+    hidden: int = _field(low=1)
+    depth: int = _field(low=1)
+    matrix_init: str = _field()
+    min_scale: float = _field(low=0.0, low_open=True)
+    learn_initial_prior: bool = _field()
+    n_latent: Optional[int] = _field(low=1)
+
+
+@dataclass
+class LossConfig:
+    """Group ``loss`` (``conf/loss/``): :class:`~dbmm_rl.loss.DBMMLoss` and KL annealing."""
+
+    name: str = _field(choices=LOSSES)
+    estimator: str = _field(choices=_registry("dbmm_rl.loss", "ESTIMATORS"))
+    prior: str = _field(choices=_registry("dbmm_rl.loss", "PRIORS"))
+    kl_anneal_start: float = _field(low=0.0, high=1.0)
+    kl_anneal_steps: int = _field(low=0)
+
+
+@dataclass
+class OptimConfig:
+    """Group ``optim`` (``conf/optim/``): optimiser, clipping, lr decay per gradient step."""
+
+    name: str = _field(choices=OPTIMIZERS)
+    lr: float = _field(low=0.0, low_open=True)
+    betas: List[float] = _field(low=0.0, high=1.0, high_open=True, length=2)
+    weight_decay: float = _field(low=0.0)
+    clip_value: Optional[float] = _field(low=0.0, low_open=True)
+    lr_decay: float = _field(low=0.0, high=1.0, low_open=True)
+
+
+@dataclass
+class LoopConfig:
+    """Group ``loop`` (``conf/loop/``): the evaluation loops of Algorithm 1 and the replay buffer."""
+
+    evaluations: int = _field(low=1)
+    trials: int = _field(low=1)
+    updates: int = _field(low=0)
+    epochs: Optional[int] = _field(low=0)
+    batch_size: int = _field(low=1)
+    slice_len: Optional[int] = _field(low=1)
+    buffer: str = _field(choices=_registry("dbmm_rl.data", "_BUFFER_MODES"))
+    storage: str = _field(choices=_registry("dbmm_rl.data", "_STORAGES"))
+    simulator_trials: int = _field(low=2)
+    progress: bool = _field()
+    figures: bool = _field()
+
+
+@dataclass
+class LoggerConfig:
+    """Group ``logger`` (``conf/logger/``): the torchrl logger beside ``metrics.csv``."""
+
+    name: str = _field(choices=LOGGERS)
+
+
+@dataclass
+class CollectorConfig:
+    """Group ``collector`` (``conf/collector/``): one process, or torchrl's multi-process collector."""
+
+    name: str = _field(choices=_registry("dbmm_rl.data", "_COLLECTOR_KINDS"))
+    workers: int = _field(low=1)
+
+
+@dataclass
+class PolicyConfig:
+    """``env.policy``: the behaviour policy (:data:`dbmm_rl.policies.POLICIES`) and its arguments."""
+
+    name: str = _field(choices=_registry("dbmm_rl.policies", "POLICIES"))
+    epsilon: Optional[float] = _field(None, low=0.0, high=1.0)
+    do_nothing: Any = _field(None)  # an action index (discrete actions) or an action value
+
+
+@dataclass
+class EnvConfig:
+    """Group ``env`` (``conf/env/``): the benchmark and what it fixes about the DBMM.
+
+    ``reference_filters`` maps each of the benchmark's reference filters to its options;
+    ``dbmm`` holds :func:`~dbmm_rl.dbmm.build_dbmm` arguments of the benchmark (belief family,
+    observation family, ...).
+    """
+
+    name: str = _field(choices=_registry("dbmm_rl.benchmarks", "BENCHMARKS"))
+    horizon: Optional[int] = _field(low=1)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    reference_filters: Dict[str, Any] = _field()
+    dbmm: Dict[str, Any] = _field()
+
+
+@dataclass
+class TrainConfig:
+    """The ``dbmm-train`` config (``conf/config.yaml``): the groups plus the run-wide keys."""
+
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+    collector: CollectorConfig = field(default_factory=CollectorConfig)
+    env: EnvConfig = field(default_factory=EnvConfig)
+    seed: int = _field(low=0)
+    resume: bool = _field()
+    device: str = _field()
+    threads: Optional[int] = _field(low=1)
+
+
+def register_configs() -> None:
+    """Store the schemas in Hydra's ``ConfigStore``: ``train_schema`` (the primary config's
+    first default) and one ``<group>_schema`` node per group for other apps' configs."""
+    from hydra.core.config_store import ConfigStore
+
+    store = ConfigStore.instance()
+    store.store(name="train_schema", node=TrainConfig)
+    for name, schema in (("model", ModelConfig), ("loss", LossConfig), ("optim", OptimConfig),
+                         ("loop", LoopConfig), ("logger", LoggerConfig), ("collector", CollectorConfig),
+                         ("env", EnvConfig)):
+        store.store(name=f"{name}_schema", node=schema)
+
+
+register_configs()
+
+
+# ---------------------------------------------------------------------------------- checking
+_WORDS = {2: "two", 3: "three"}
+
+
+def _allowed(choices: Any) -> tuple[str, ...]:
+    return tuple(choices() if callable(choices) else choices)
+
+
+def _check_value(hint: Any, value: Any, key: str, meta: Mapping[str, Any]) -> None:
+    """One field: its type (strict: no string is taken for a number), choices and range."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    nullable = origin is typing.Union and type(None) in args
+    if nullable:
+        hint = next(a for a in args if a is not type(None))
+        origin, args = typing.get_origin(hint), typing.get_args(hint)
+        if value is None:
+            return
+    if hint is Any:
+        return
+    or_null = " or null" if nullable else ""
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"config key {key!r} = {value!r} must be true or false{or_null}")
+        return
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"config key {key!r} = {value!r} must be a string{or_null}")
+        if meta.get("choices") is not None and value not in (allowed := _allowed(meta["choices"])):
+            raise ConfigError(f"config key {key!r} = {value!r} is not allowed; allowed: {', '.join(allowed)}")
+        return
+    if origin in (dict, Dict):
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"config key {key!r} = {value!r} must be a mapping")
+        return
+    if origin in (list, List):
+        length, low, high = meta.get("length"), meta.get("low"), meta.get("high")
+        ok = isinstance(value, (list, tuple)) and (length is None or len(value) == length)
+        ok = ok and all(_in_range(v, meta) for v in value)
+        if not ok:
+            count = _WORDS.get(length, str(length)) if length else "a list of"
+            bounds = f" in [{low:g}, {high:g}{')' if meta.get('high_open') else ']'}" if low is not None else ""
+            raise ConfigError(f"config key {key!r} = {value!r} must be {count} numbers{bounds}")
+        return
+    integer = hint is int
     ok_type = isinstance(value, int) if integer else isinstance(value, (int, float))
     if isinstance(value, bool) or not ok_type or (not integer and not math.isfinite(value)):
-        raise ValueError(f"config key {key!r} = {value!r} must be {kind}{' or null' if nullable else ''}")
-    if low is not None and (value <= low if low_open else value < low):
-        raise ValueError(f"config key {key!r} = {value!r} must be {'>' if low_open else '>='} {low}")
-    if high is not None and (value >= high if high_open else value > high):
-        raise ValueError(f"config key {key!r} = {value!r} must be {'<' if high_open else '<='} {high}")
-    return value
+        raise ConfigError(f"config key {key!r} = {value!r} must be {'an int' if integer else 'a number'}{or_null}")
+    low, high = meta.get("low"), meta.get("high")
+    if low is not None and (value <= low if meta.get("low_open") else value < low):
+        raise ConfigError(f"config key {key!r} = {value!r} must be {'>' if meta.get('low_open') else '>='} {low}")
+    if high is not None and (value >= high if meta.get("high_open") else value > high):
+        raise ConfigError(f"config key {key!r} = {value!r} must be {'<' if meta.get('high_open') else '<='} {high}")
 
 
-def _boolean(cfg: Mapping, key: str) -> bool:
-    value = _get(cfg, key)
-    if not isinstance(value, bool):
-        raise ValueError(f"config key {key!r} = {value!r} must be true or false")
-    return value
+def _in_range(value: Any, meta: Mapping[str, Any]) -> bool:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        return False
+    low, high = meta.get("low"), meta.get("high")
+    if low is not None and (value <= low if meta.get("low_open") else value < low):
+        return False
+    return high is None or (value < high if meta.get("high_open") else value <= high)
+
+
+def _check_schema(schema: type, node: Any, path: str = "") -> None:
+    """``node`` (a plain mapping) against the dataclass ``schema``: keys, types, choices, ranges."""
+    if not isinstance(node, Mapping):
+        raise ConfigError(f"config key {path!r} = {node!r} must be a mapping")
+    hints = typing.get_type_hints(schema)
+    fields = dataclasses.fields(schema)
+    names = [f.name for f in fields]
+    for key in node:
+        if key not in names:
+            where = f"{path}.{key}" if path else key
+            raise ConfigError(f"config key {where!r} is not a key of {path or 'the config'!r}; "
+                              f"allowed: {', '.join(names)}")
+    for f in fields:
+        key = f"{path}.{f.name}" if path else f.name
+        if f.name not in node:
+            has_default = f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING
+            if has_default and f.default != MISSING and not dataclasses.is_dataclass(hints[f.name]):
+                continue
+            raise ConfigError(f"config key {key!r} is missing")
+        if dataclasses.is_dataclass(hints[f.name]):
+            _check_schema(hints[f.name], node[f.name], key)
+        else:
+            _check_value(hints[f.name], node[f.name], key, f.metadata)
 
 
 def validate_config(cfg: DictConfig | Mapping) -> None:
-    """Check a composed config before any work is done.
+    """Check a composed ``dbmm-train`` config before any work is done.
+
+    Order: the schema (:class:`TrainConfig`: keys, types, choices, ranges), the device and the
+    logger's optional package, the rules between fields, then a one-trial build of env, policy,
+    DBMM and loss on the CPU (global RNG state untouched).
 
     Raises:
-        ValueError: naming the first bad key, its value, and the allowed values or range.
+        ConfigError: naming the first bad key, its value, and the allowed values or range.
+
+    >>> validate_config({"seed": 0})
+    Traceback (most recent call last):
+        ...
+    dbmm_rl.config.ConfigError: config key 'model' is missing
     """
     if isinstance(cfg, DictConfig):
         cfg = OmegaConf.to_container(cfg, resolve=True)
-    env = _choice(cfg, "env.name", ENV_NAMES)
-    _choice(cfg, "model.name", MODEL_NAMES)
-    _choice(cfg, "model.architecture", MODEL_ARCHITECTURES)
-    _number(cfg, "model.hidden", integer=True, low=1)
-    _number(cfg, "model.depth", integer=True, low=1)
-    _number(cfg, "model.min_scale", low=0.0, low_open=True)
-    _boolean(cfg, "model.learn_initial_prior")
-    _number(cfg, "model.n_latent", integer=True, low=1, nullable=True)
-    _number(cfg, "env.horizon", integer=True, low=1, nullable=True)
-    _choice(cfg, "loss.name", LOSS_NAMES)
-    _choice(cfg, "loss.estimator", ESTIMATORS)
-    _choice(cfg, "loss.prior", PRIORS)
-    if env == "continuous" and _get(cfg, "loss.estimator") == "enumerate":
-        raise ValueError("config key 'loss.estimator' = 'enumerate' is not allowed for env 'continuous' "
-                         "(Gaussian beliefs cannot be enumerated); allowed: mc")
-    _number(cfg, "loss.kl_anneal_start", low=0.0, high=1.0)
-    _number(cfg, "loss.kl_anneal_steps", integer=True, low=0)
-    _choice(cfg, "optim.name", OPTIM_NAMES)
-    _number(cfg, "optim.lr", low=0.0, low_open=True)
-    betas = _get(cfg, "optim.betas")
-    if not isinstance(betas, (list, tuple)) or len(betas) != 2 or not all(
-            isinstance(b, (int, float)) and not isinstance(b, bool) and 0.0 <= b < 1.0 for b in betas):
-        raise ValueError(f"config key 'optim.betas' = {betas!r} must be two numbers in [0, 1)")
-    _number(cfg, "optim.weight_decay", low=0.0)
-    _number(cfg, "optim.clip_value", low=0.0, low_open=True, nullable=True)
-    _number(cfg, "optim.lr_decay", low=0.0, high=1.0, low_open=True)
-    _number(cfg, "loop.evaluations", integer=True, low=1)
-    _number(cfg, "loop.trials", integer=True, low=1)
-    _number(cfg, "loop.updates", integer=True, low=0)
-    _number(cfg, "loop.epochs", integer=True, low=0, nullable=True)
-    _number(cfg, "loop.batch_size", integer=True, low=1)
-    if _number(cfg, "loop.slice_len", integer=True, low=1, nullable=True) is not None:
-        if _get(cfg, "env.dbmm").get("autoregressive_obs", False):
-            raise ValueError("config key 'loop.slice_len' must be null for an autoregressive observation model "
-                             f"(env {env!r}): the loss cannot start a window from o_(t-1)")
-        if _get(cfg, "loop.epochs") is not None:
-            raise ValueError("config key 'loop.slice_len' needs loop.epochs = null (slices are sampled, "
-                             "not enumerated per epoch)")
-    trials = _get(cfg, "loop.trials")
-    _number(cfg, "loop.simulator_trials", integer=True, low=2, high=trials)
+    _check_schema(TrainConfig, cfg)
+    _check_device(cfg["device"])
+    _check_logger(cfg["logger"]["name"])
+    _check_fields(cfg)
+    _check_builds(cfg)
+
+
+def _check_device(device: str) -> None:
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as err:
+        raise ConfigError(f"config key 'device' = {device!r} is not a torch device: {err}") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ConfigError(f"config key 'device' = {device!r}: CUDA is not available (this torch build or "
+                              "machine has no CUDA device, torch.cuda.is_available() is False); use device=cpu")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ConfigError(f"config key 'device' = {device!r}: this machine has {torch.cuda.device_count()} "
+                              "CUDA device(s)")
+    if dev.type == "mps" and not torch.backends.mps.is_available():
+        raise ConfigError(f"config key 'device' = {device!r}: MPS is not available on this machine; use device=cpu")
+
+
+def _check_logger(name: str) -> None:
+    choice = LOGGERS[name]
+    if choice.needs is None:
+        return
+    try:
+        importlib.import_module(choice.needs)
+    except ImportError:
+        raise ConfigError(f"config key 'logger.name' = {name!r} needs the {choice.needs!r} package, which is not "
+                          f"installed: install the [{choice.extra}] extra "
+                          f"(pip install -c constraints.txt \"dbmm-rl[{choice.extra}]\") or use logger=csv") from None
+
+
+def _check_fields(cfg: Mapping) -> None:
+    """The rules that tie two or more fields together."""
+    from dbmm_rl.benchmarks import get
+
+    bench = get(cfg["env"]["name"])
+    loop = cfg["loop"]
+    trials = loop["trials"]
     # Every update samples distinct trials; the buffer holds at least one loop's trials.
-    _number(cfg, "loop.batch_size", integer=True, low=1, high=trials)
-    _choice(cfg, "loop.buffer", BUFFER_REGIMES)
-    _choice(cfg, "loop.storage", STORAGES)
-    _boolean(cfg, "loop.progress")
-    _boolean(cfg, "loop.figures")
-    _choice(cfg, "logger.name", LOGGER_NAMES)
-    _choice(cfg, "collector.name", COLLECTOR_NAMES)
-    workers = _number(cfg, "collector.workers", integer=True, low=1)
-    if _get(cfg, "collector.name") == "multi":
+    if loop["batch_size"] > trials:
+        raise ConfigError(f"config key 'loop.batch_size' = {loop['batch_size']!r} must be <= {trials} (loop.trials)")
+    if loop["simulator_trials"] > trials:
+        raise ConfigError(f"config key 'loop.simulator_trials' = {loop['simulator_trials']!r} must be <= {trials} "
+                          "(loop.trials)")
+    if loop["slice_len"] is not None:
+        if cfg["env"]["dbmm"].get("autoregressive_obs", False):
+            raise ConfigError("config key 'loop.slice_len' must be null for an autoregressive observation model "
+                              f"(env {bench.name!r}): the loss cannot start a window from o_(t-1)")
+        if loop["epochs"] is not None:
+            raise ConfigError("config key 'loop.slice_len' needs loop.epochs = null (slices are sampled, "
+                              "not enumerated per epoch)")
+    collector = cfg["collector"]
+    if collector["name"] == "multi":
+        workers = collector["workers"]
         if workers < 2:
-            raise ValueError(f"config key 'collector.workers' = {workers!r} must be >= 2 with collector 'multi'")
-        if _get(cfg, "loop.trials") % workers:
-            raise ValueError(f"config key 'loop.trials' = {_get(cfg, 'loop.trials')!r} must be divisible by "
-                             f"collector.workers = {workers}")
-    policy = _choice(cfg, "env.policy.name", POLICY_NAMES)
-    if policy == "epsilon_do_nothing":
-        _number(cfg, "env.policy.epsilon", low=0.0, high=1.0)
-        if env == "continuous":
-            _number(cfg, "env.policy.do_nothing", low=0.0, high=1.0)
-        else:
-            _number(cfg, "env.policy.do_nothing", integer=True, low=0)
-    filters = _get(cfg, "env.reference_filters")
-    if not isinstance(filters, Mapping):
-        raise ValueError(f"config key 'env.reference_filters' = {filters!r} must be a mapping name -> options")
-    required = REFERENCE_FILTERS[env]
+            raise ConfigError(f"config key 'collector.workers' = {workers!r} must be >= 2 with collector 'multi'")
+        if trials % workers:
+            raise ConfigError(f"config key 'loop.trials' = {trials!r} must be divisible by "
+                              f"collector.workers = {workers}")
+    filters = cfg["env"]["reference_filters"]
+    required = bench.reference_filters
     for name in filters:
         if name not in required:
-            raise ValueError(f"config key 'env.reference_filters.{name}' is not allowed for env {env!r}; "
-                             f"allowed: {', '.join(required)}")
-    for name in required:
+            raise ConfigError(f"config key 'env.reference_filters.{name}' is not allowed for env {bench.name!r}; "
+                              f"allowed: {', '.join(required)}")
+    for name, spec in required.items():
         if name not in filters:
-            raise ValueError(f"config key 'env.reference_filters.{name}' is missing: env {env!r} needs "
-                             f"{', '.join(required)} for its metrics")
-    if env == "continuous":
-        _number(cfg, "env.reference_filters.enkf.members", integer=True, low=2)
-        _number(cfg, "env.reference_filters.pf.particles", integer=True, low=2)
-    if not isinstance(_get(cfg, "env.dbmm"), Mapping):
-        raise ValueError(f"config key 'env.dbmm' = {_get(cfg, 'env.dbmm')!r} must be a mapping of build_dbmm kwargs")
-    _number(cfg, "seed", integer=True, low=0)
-    _number(cfg, "threads", integer=True, low=1, nullable=True)
-    _boolean(cfg, "resume")
-    device = _get(cfg, "device")
+            raise ConfigError(f"config key 'env.reference_filters.{name}' is missing: env {bench.name!r} needs "
+                              f"{', '.join(required)} for its metrics")
+        options = filters[name] or {}
+        if not isinstance(options, Mapping):
+            raise ConfigError(f"config key 'env.reference_filters.{name}' = {options!r} must be a mapping of options")
+        try:
+            spec.check(options)
+        except (TypeError, ValueError) as err:
+            raise ConfigError(f"config key 'env.reference_filters.{name}' = {dict(options)!r}: {err}") from None
+    _check_dbmm_keys(cfg)
+
+
+def _check_dbmm_keys(cfg: Mapping) -> None:
+    """``env.dbmm``: ``build_dbmm`` arguments the env or the ``model`` group do not set."""
+    from dbmm_rl import beliefs, observation
+    from dbmm_rl.dbmm import build_dbmm as _build
+
+    from_env = ("n_states", "n_actions", "action_dim", "n_observations", "obs_dim")
+    from_model = tuple(k for k in cfg["model"] if k not in ("name", "n_latent"))
+    allowed = [k for k in inspect.signature(_build).parameters if k not in from_env + from_model]
+    choices = {"belief": tuple(beliefs.FAMILIES), "observation": observation.OBS_FAMILIES,
+               "obs_mean": observation.OBS_MEANS}
+    for key, value in cfg["env"]["dbmm"].items():
+        if key not in allowed:
+            where = "set by the model group" if key in from_model else "not a build_dbmm argument"
+            raise ConfigError(f"config key 'env.dbmm.{key}' is not allowed ({where}); allowed: {', '.join(allowed)}")
+        if key in choices and value not in choices[key]:
+            raise ConfigError(f"config key 'env.dbmm.{key}' = {value!r} is not allowed; "
+                              f"allowed: {', '.join(choices[key])}")
+
+
+def _model_group_options(architectures: Iterable[str]) -> list[str]:
+    """``model=<option>`` choices of ``conf/model/`` whose architecture is one of ``architectures``."""
     try:
-        torch.device(device)
-    except (RuntimeError, TypeError) as err:
-        raise ValueError(f"config key 'device' = {device!r} is not a torch device: {err}") from None
+        from importlib.resources import files
+
+        directory = files("dbmm_rl.conf") / "model"
+        options = sorted(p.name[:-5] for p in directory.iterdir() if p.name.endswith(".yaml"))
+    except (ModuleNotFoundError, FileNotFoundError, NotADirectoryError):
+        return []
+    wanted = set(architectures)
+    out = []
+    for option in options:
+        node = OmegaConf.create((directory / f"{option}.yaml").read_text())
+        arch = node.get("architecture")
+        if arch is None and "dbmm" in node.get("defaults", []):
+            arch = OmegaConf.create((directory / "dbmm.yaml").read_text()).get("architecture")
+        if arch in wanted:
+            out.append(option)
+    return out
+
+
+def _check_builds(cfg: Mapping) -> None:
+    """Build a one-trial env, the policy, the DBMM and the loss on the CPU; turn a builder's
+    refusal into a message naming the config keys to change."""
+    from dbmm_rl.benchmarks import get
+    from dbmm_rl.dbmm import ARCHITECTURES
+
+    bench = get(cfg["env"]["name"])
+    probe = OmegaConf.create({**cfg, "device": "cpu"})
+    with torch.random.fork_rng(devices=[]), torch.no_grad():
+        env = build_env(probe, batch_size=1, seed=0)
+        try:
+            build_policy(probe, env, seed=0)
+        except (TypeError, ValueError) as err:
+            raise ConfigError(f"config key 'env.policy' = {dict(cfg['env']['policy'])!r} does not fit env "
+                              f"{bench.name!r}: {err}") from None
+        try:
+            dbmm = build_dbmm(probe, env)
+        except ValueError as err:
+            arch = cfg["model"]["architecture"]
+            fits = []
+            for other in ARCHITECTURES:
+                trial = OmegaConf.create({**cfg, "device": "cpu"})
+                trial.model.architecture = other
+                try:
+                    build_dbmm(trial, env)
+                    fits.append(other)
+                except ValueError:
+                    pass
+            if not fits:
+                raise ConfigError(f"config keys 'env.dbmm' = {dict(cfg['env']['dbmm'])!r} do not build a DBMM for "
+                                  f"env {bench.name!r}: {err}") from None
+            options = _model_group_options(fits)
+            hint = f" (config group 'model': {', '.join(f'model={o}' for o in options)})" if options else ""
+            raise ConfigError(f"config key 'model.architecture' = {arch!r} (config group 'model') does not fit env "
+                              f"{bench.name!r}: {err}; allowed model.architecture for this env: "
+                              f"{', '.join(fits)}{hint}") from None
+        try:
+            bench.metrics.check_model(dbmm, env.model)
+        except ValueError as err:
+            raise ConfigError(f"config key 'model.n_latent' = {cfg['model']['n_latent']!r}: {err}") from None
+        try:
+            build_loss(probe, dbmm)
+        except ValueError as err:
+            raise ConfigError(f"config key 'loss.estimator' = {cfg['loss']['estimator']!r} / 'loss.prior' = "
+                              f"{cfg['loss']['prior']!r} does not fit env {bench.name!r}: {err}") from None
 
 
 # ---------------------------------------------------------------------------------- builders
-def _env_class(name: str) -> tuple[Callable, type]:
-    """(env class, its parameter dataclass)."""
-    if name == "bridge":
-        from envs.bridge import BridgeMaintenanceEnv, BridgeParams
-        return BridgeMaintenanceEnv, BridgeParams
-    if name == "continuous":
-        from envs.continuous import ContinuousMaintenanceEnv, ContinuousParams
-        return ContinuousMaintenanceEnv, ContinuousParams
-    from envs.railway import RailwayMaintenanceEnv, RailwayParams
-    return RailwayMaintenanceEnv, RailwayParams
-
-
 def build_env(cfg: DictConfig, batch_size: int, seed: int):
     """The benchmark env of ``cfg.env.name`` with ``batch_size`` parallel trials.
 
     ``cfg.env.horizon`` (if not null) replaces the benchmark's own horizon (short test runs).
     """
-    env_cls, params_cls = _env_class(cfg.env.name)
-    kwargs = {}
-    if cfg.env.get("horizon") is not None:
-        kwargs["params"] = dataclasses.replace(params_cls(), horizon=int(cfg.env.horizon))
-    return env_cls(batch_size=(batch_size,), device=cfg.device, seed=seed, **kwargs)
+    from dbmm_rl.benchmarks import get
+
+    return get(cfg.env.name).make_env(batch_size, seed=seed, device=cfg.device, horizon=cfg.env.get("horizon"))
 
 
 def build_policy(cfg: DictConfig, env, seed: int):
-    """The behaviour policy of ``cfg.env.policy``, with its own seeded generator."""
-    from dbmm_rl.policies import EpsilonDoNothingPolicy, UniformRandomPolicy
+    """The behaviour policy of ``cfg.env.policy``, with its own seeded generator.
 
-    policy = cfg.env.policy
-    if policy.name == "uniform":
-        return UniformRandomPolicy(env.action_spec, seed=seed)
-    return EpsilonDoNothingPolicy(env.action_spec, epsilon=float(policy.epsilon), do_nothing=policy.do_nothing,
-                                  seed=seed)
+    Arguments left null in the config take the policy's own defaults.
+    """
+    from dbmm_rl.policies import POLICIES
+
+    policy = OmegaConf.to_container(cfg.env.policy, resolve=True)
+    cls = POLICIES[policy.pop("name")]
+    kwargs = {k: v for k, v in policy.items() if v is not None}
+    accepted = inspect.signature(cls).parameters
+    for key in kwargs:
+        if key not in accepted:
+            raise ValueError(f"env.policy.{key} is not an argument of {cls.__name__}")
+    return cls(env.action_spec, seed=seed, **kwargs)
 
 
 def build_reference_filters(cfg: DictConfig, env, seed: int) -> list:
     """Known-model filters of ``cfg.env.reference_filters`` (transforms) on ``env.model``."""
-    from dbmm_rl import reference_filters as rf
+    from dbmm_rl.benchmarks import get
 
-    out = []
-    for name, options in cfg.env.reference_filters.items():
-        options = dict(options or {})
-        if name == "exact":
-            out.append(rf.ExactBayesFilter(env.model, **options))
-        elif name == "enkf":
-            out.append(rf.EnsembleKalmanFilter(env.model, seed=seed, **options))
-        elif name == "pf":
-            out.append(rf.ParticleFilter(env.model, seed=seed + 1, **options))
-    return out
+    specs = get(cfg.env.name).reference_filters
+    return [specs[name].build(env.model, seed, dict(options or {}))
+            for name, options in cfg.env.reference_filters.items()]
 
 
 def dbmm_kwargs(cfg: DictConfig, env) -> dict[str, Any]:
@@ -256,23 +578,19 @@ def dbmm_kwargs(cfg: DictConfig, env) -> dict[str, Any]:
 
 def build_dbmm(cfg: DictConfig, env):
     """The DBMM for ``env`` (its spaces) with the architecture of ``cfg.model``."""
-    from dbmm_rl.dbmm import build_dbmm as _build
-
-    return _build(**dbmm_kwargs(cfg, env))
+    return _resolve(MODELS[cfg.model.name])(**dbmm_kwargs(cfg, env))
 
 
 def build_loss(cfg: DictConfig, dbmm):
     """:class:`~dbmm_rl.loss.DBMMLoss` with the estimator and prior of ``cfg.loss``."""
-    from dbmm_rl.loss import DBMMLoss
-
-    estimator = cfg.loss.estimator
-    return DBMMLoss(dbmm, estimator=estimator, prior=cfg.loss.prior)
+    return _resolve(LOSSES[cfg.loss.name])(dbmm, estimator=cfg.loss.estimator, prior=cfg.loss.prior)
 
 
 def build_optimizer(cfg: DictConfig, parameters) -> torch.optim.Optimizer:
     """Adam with ``cfg.optim`` lr, betas and weight decay (clipping is done by the trainer)."""
-    return torch.optim.Adam(parameters, lr=float(cfg.optim.lr), betas=tuple(float(b) for b in cfg.optim.betas),
-                            weight_decay=float(cfg.optim.weight_decay))
+    return _resolve(OPTIMIZERS[cfg.optim.name])(parameters, lr=float(cfg.optim.lr),
+                                                betas=tuple(float(b) for b in cfg.optim.betas),
+                                                weight_decay=float(cfg.optim.weight_decay))
 
 
 def build_lr_scheduler(cfg: DictConfig, optimizer: torch.optim.Optimizer):
@@ -280,8 +598,18 @@ def build_lr_scheduler(cfg: DictConfig, optimizer: torch.optim.Optimizer):
     return torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=float(cfg.optim.lr_decay))
 
 
+def build_logger(cfg: DictConfig, log_dir: str):
+    """The torchrl logger of ``cfg.logger.name`` writing under ``log_dir``."""
+    return _resolve(LOGGERS[cfg.logger.name].target)(exp_name="dbmm", log_dir=str(log_dir))
+
+
 def kl_weight_at(cfg: DictConfig, step: int) -> float:
-    """KL annealing: linear from ``loss.kl_anneal_start`` to 1 over ``loss.kl_anneal_steps`` steps."""
+    """KL annealing: linear from ``loss.kl_anneal_start`` to 1 over ``loss.kl_anneal_steps`` steps.
+
+    >>> cfg = OmegaConf.create({"loss": {"kl_anneal_start": 0.2, "kl_anneal_steps": 10}})
+    >>> [kl_weight_at(cfg, s) for s in (0, 5, 10)]
+    [0.2, 0.6, 1.0]
+    """
     steps = int(cfg.loss.kl_anneal_steps)
     start = float(cfg.loss.kl_anneal_start)
     if steps <= 0 or step >= steps:

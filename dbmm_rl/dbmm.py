@@ -56,7 +56,10 @@ from dbmm_rl.inference import InferenceConfig, make_inference
 from dbmm_rl.observation import OBS_FAMILIES, ObservationConfig, make_observation
 from dbmm_rl.transition import TransitionConfig, make_transition
 
-__all__ = ["DBMM", "build_dbmm"]
+__all__ = ["DBMM", "build_dbmm", "ARCHITECTURES"]
+
+# build_dbmm presets: architecture -> (transition architecture, inference architecture).
+ARCHITECTURES = {"mlp": ("mlp", "mlp"), "gated": ("gated", "mlp"), "bayes": ("bayes", "bayes"), "bayes_kappa": ("bayes", "bayes_kappa")}
 
 
 def _weight_gradients(prior: Tensor, post: Tensor, h_q: Tensor, gy: Tensor, ghq: Tensor, h_t: Tensor,
@@ -666,8 +669,7 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
             (location = state, learned std) or ``"identity_residual"`` (state + zero-initialised
             MLP residual); see :mod:`dbmm_rl.observation`.
     """
-    presets = {"mlp": ("mlp", "mlp"), "gated": ("gated", "mlp"), "bayes": ("bayes", "bayes"),
-               "bayes_kappa": ("bayes", "bayes_kappa")}
+    presets = ARCHITECTURES
     if architecture not in presets:
         raise ValueError(f"architecture: expected one of {sorted(presets)}, got {architecture!r}")
     t_arch, q_arch = presets[architecture]

@@ -82,7 +82,10 @@ from torchrl.objectives import LossModule
 from dbmm_rl.beliefs import CategoricalBelief, GaussianBelief
 from dbmm_rl.dbmm import DBMM
 
-__all__ = ["DBMMLoss", "elbo_terms"]
+__all__ = ["DBMMLoss", "elbo_terms", "ESTIMATORS", "PRIORS"]
+
+ESTIMATORS = ("enumerate", "mc")
+PRIORS = ("filtering", "open_loop")
 
 
 def _expected_loglik(belief: Tensor, obs_loglik: Tensor) -> Tensor:
@@ -139,11 +142,11 @@ class DBMMLoss(LossModule):
         super().__init__()
         categorical = isinstance(dbmm.family, CategoricalBelief)
         estimator = estimator or ("enumerate" if categorical else "mc")
-        if estimator not in ("enumerate", "mc"):
+        if estimator not in ESTIMATORS:
             raise ValueError(f"estimator: expected 'enumerate' or 'mc', got {estimator!r}")
         if estimator == "enumerate" and not categorical:
             raise ValueError("estimator: 'enumerate' needs a categorical belief; use 'mc'")
-        if prior not in ("filtering", "open_loop"):
+        if prior not in PRIORS:
             raise ValueError(f"prior: expected 'filtering' or 'open_loop', got {prior!r}")
         if score_cost not in ("sequence", "local"):
             raise ValueError(f"score_cost: expected 'sequence' or 'local', got {score_cost!r}")

@@ -10,6 +10,8 @@ learned beliefs are aligned to the true states (:func:`align_states`,
 """
 from __future__ import annotations
 
+import abc
+
 import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
@@ -31,6 +33,12 @@ __all__ = [
     "pit_ks",
     "gen_tv",
     "gen_w1",
+    "SimulatorMetric",
+    "ObservationTV",
+    "ObservationW1",
+    "MetricSuite",
+    "DiscreteBeliefMetrics",
+    "GaussianBeliefMetrics",
 ]
 
 # Smallest probability used inside a log: a belief that puts exactly 0 on the true state
@@ -277,3 +285,197 @@ def gen_w1(obs_a: Tensor, obs_b: Tensor) -> Tensor:
     cdf_a = torch.searchsorted(a, points, right=True).double() / a.shape[1]
     cdf_b = torch.searchsorted(b, points, right=True).double() / b.shape[1]
     return ((cdf_a - cdf_b).abs() * widths).sum(-1).mean()
+
+
+# ---------------------------------------------------------------------------------- suites
+class SimulatorMetric(abc.ABC):
+    """The learned model as a simulator: a distance between observation samples.
+
+    Called with the DBMM's generated observations, a second sample of the true env (the noise
+    floor: what two samples of the same law score) and the evaluation trials' observations,
+    all ``[N, L, ...]`` and driven by the same actions.
+    """
+
+    #: ``(distance, distance of the noise floor)`` column names.
+    columns: tuple[str, str]
+
+    @abc.abstractmethod
+    def distance(self, obs_a: Tensor, obs_b: Tensor, model) -> Tensor:
+        """Scalar distance between two ``[N, L, ...]`` observation samples."""
+
+    def __call__(self, generated: Tensor, floor: Tensor, observed: Tensor, model) -> dict[str, float]:
+        return {self.columns[0]: self.distance(generated, observed, model).item(),
+                self.columns[1]: self.distance(floor, observed, model).item()}
+
+
+class ObservationTV(SimulatorMetric):
+    """:func:`gen_tv` for categorical observations (``model.n_observations`` symbols).
+
+    >>> obs = torch.tensor([[0, 1], [1, 1]])
+    >>> ObservationTV()(obs, obs, obs, model=type("M", (), {"n_observations": 2}))
+    {'gen_tv': 0.0, 'gen_tv_floor': 0.0}
+    """
+
+    columns = ("gen_tv", "gen_tv_floor")
+
+    def distance(self, obs_a: Tensor, obs_b: Tensor, model) -> Tensor:
+        return gen_tv(obs_a, obs_b, model.n_observations)
+
+
+class ObservationW1(SimulatorMetric):
+    """:func:`gen_w1` for real-valued observations.
+
+    >>> a, b = torch.zeros(4, 3, 1), torch.ones(4, 3, 1)
+    >>> ObservationW1()(a, b, b, model=None)
+    {'gen_w1': 1.0, 'gen_w1_floor': 0.0}
+    """
+
+    columns = ("gen_w1", "gen_w1_floor")
+
+    def distance(self, obs_a: Tensor, obs_b: Tensor, model) -> Tensor:
+        return gen_w1(obs_a, obs_b)
+
+
+class MetricSuite(abc.ABC):
+    """What one evaluation loop of a benchmark reports about the DBMM's beliefs.
+
+    A suite scores the beliefs of a rollout (``rollout["next"]``: b_1..b_T against the true
+    state and the reference filters' beliefs) and names its ``metrics.csv`` columns; its
+    :attr:`simulator` scores the learned model as a simulator. The trainer adds the ELBO
+    columns before and its own bookkeeping columns after.
+    """
+
+    #: ``"discrete"`` (categorical beliefs: CE, confusion, reliability figures) or ``"continuous"``.
+    kind: str
+    #: Columns printed after every loop (besides the ELBO).
+    headline: tuple[str, ...]
+
+    def __init__(self, simulator: SimulatorMetric):
+        self.simulator = simulator
+
+    @abc.abstractmethod
+    def belief_columns(self, n_states: int | None) -> list[str]:
+        """The belief-quality columns, in file order."""
+
+    def columns(self, n_states: int | None = None) -> list[str]:
+        """Belief-quality then simulator columns."""
+        return [*self.belief_columns(n_states), *self.simulator.columns]
+
+    def check_model(self, dbmm, model) -> None:
+        """Raise ``ValueError`` if the suite cannot score ``dbmm``'s beliefs on ``model``."""
+
+    @abc.abstractmethod
+    def score_beliefs(self, rollout, sequences, dbmm, model) -> tuple[dict[str, float], dict]:
+        """``(row, diagnostics)``: the belief-quality columns and what the figures need.
+
+        Args:
+            rollout: the collected ``[N, T]`` rollout (beliefs under ``("next", ...)``).
+            sequences: the same trials as ``[N, T + 1]`` training sequences.
+            dbmm: the DBMM that filtered the rollout online.
+            model: the env's model description.
+        """
+
+
+class DiscreteBeliefMetrics(MetricSuite):
+    """Categorical beliefs against the true state and the exact Bayes belief (``bayes_belief``).
+
+    Learned states are aligned to the true ones (:func:`align_states`) before every
+    comparison. Columns: the exact model's predictive log-likelihood per step, proper and paper
+    CE, KL(exact ‖ DBMM), per-class and overall accuracy of DBMM and exact beliefs.
+
+    >>> DiscreteBeliefMetrics(ObservationTV()).columns(2)[:3]
+    ['loglik_exact', 'ce_dbmm', 'ce_exact']
+    """
+
+    kind = "discrete"
+    headline = ("paper_ce_dbmm", "paper_ce_exact", "ce_dbmm", "ce_exact")
+
+    def belief_columns(self, n_states: int | None) -> list[str]:
+        if n_states is None:
+            raise ValueError("n_states: the discrete metric columns need the env's state count")
+        cols = ["loglik_exact", "ce_dbmm", "ce_exact", "paper_ce_dbmm", "paper_ce_exact", "kl_exact_dbmm"]
+        cols += [f"mca_dbmm_{k}" for k in range(n_states)] + [f"mca_exact_{k}" for k in range(n_states)]
+        return cols + ["accuracy_dbmm", "accuracy_exact"]
+
+    def check_model(self, dbmm, model) -> None:
+        if dbmm.family.param_dim != model.n_states:
+            raise ValueError(f"the DBMM's {dbmm.family.param_dim} latent states must equal the env's "
+                             f"{model.n_states} states for the aligned discrete metrics (null: the env's)")
+
+    def score_beliefs(self, rollout, sequences, dbmm, model) -> tuple[dict[str, float], dict]:
+        from dbmm_rl.bayes import forward_loglik
+
+        row: dict[str, float] = {}
+        nxt = rollout["next"]
+        n_states = model.n_states
+        state = nxt["state"]
+        exact = nxt["bayes_belief"]
+        learned = nxt["posterior_belief"]
+        if learned.shape[-1] != n_states:
+            raise ValueError(f"model.n_latent = {learned.shape[-1]} must equal the env's {n_states} states "
+                             "for the aligned discrete metrics")
+        row["loglik_exact"] = forward_loglik(model, sequences["observation"], sequences["action"]).mean().item()
+        perm = align_states(state, learned.argmax(-1), n_states)
+        aligned = permute_belief(learned, perm)
+        row["ce_dbmm"] = proper_ce(aligned, state).item()
+        row["ce_exact"] = proper_ce(exact, state).item()
+        row["paper_ce_dbmm"] = paper_ce(aligned, state).item()
+        row["paper_ce_exact"] = paper_ce(exact, state).item()
+        row["kl_exact_dbmm"] = kl_categorical(exact, aligned).item()
+        pred_dbmm, pred_exact = aligned.argmax(-1), exact.argmax(-1)
+        mca_dbmm = multiclass_accuracy(state, pred_dbmm, n_states)
+        mca_exact = multiclass_accuracy(state, pred_exact, n_states)
+        for k in range(n_states):
+            row[f"mca_dbmm_{k}"] = mca_dbmm[k].item()
+            row[f"mca_exact_{k}"] = mca_exact[k].item()
+        row["accuracy_dbmm"] = (pred_dbmm == state).double().mean().item()
+        row["accuracy_exact"] = (pred_exact == state).double().mean().item()
+        conf_d, freq_d, _ = reliability_bins(aligned, state)
+        conf_e, freq_e, _ = reliability_bins(exact, state)
+        diagnostics = {
+            "confusion": {"exact": confusion_matrix(state, pred_exact, n_states).tolist(),
+                          "DBMM (aligned)": confusion_matrix(state, pred_dbmm, n_states).tolist()},
+            "bin_confidence": {"DBMM": conf_d.tolist(), "exact": conf_e.tolist()},
+            "bin_frequency": {"DBMM": freq_d.tolist(), "exact": freq_e.tolist()},
+            "permutation": perm.tolist(),
+        }
+        return row, diagnostics
+
+
+class GaussianBeliefMetrics(MetricSuite):
+    """Gaussian beliefs on a scalar state against the truth, the EnKF (``enkf_belief``) and the
+    particle filter (``pf_belief``, the gold standard), both ``(mean, std)``.
+
+    Columns: MSE of the raw observation, the DBMM mean, EnKF and PF means; KL(PF ‖ ·) of the
+    DBMM and the EnKF; Kolmogorov–Smirnov distance of their PIT values from uniform.
+
+    >>> GaussianBeliefMetrics(ObservationW1()).columns()[:2]
+    ['mse_obs', 'mse_dbmm']
+    """
+
+    kind = "continuous"
+    headline = ("mse_dbmm", "mse_pf", "mse_obs")
+
+    def belief_columns(self, n_states: int | None) -> list[str]:
+        return ["mse_obs", "mse_dbmm", "mse_enkf", "mse_pf", "kl_dbmm", "kl_enkf", "pit_ks_dbmm", "pit_ks_enkf"]
+
+    def score_beliefs(self, rollout, sequences, dbmm, model) -> tuple[dict[str, float], dict]:
+        row: dict[str, float] = {}
+        nxt = rollout["next"]
+        state = nxt["state"]
+        obs = nxt["observation"]
+        loc, scale = dbmm.family.split(nxt["posterior_belief"])
+        enkf, pf = nxt["enkf_belief"], nxt["pf_belief"]
+        row["mse_obs"] = mse(obs, state).item()
+        row["mse_dbmm"] = mse(loc, state).item()
+        row["mse_enkf"] = mse(enkf[..., :1], state).item()
+        row["mse_pf"] = mse(pf[..., :1], state).item()
+        pf_std = pf[..., 1:].clamp_min(1e-6)
+        enkf_std = enkf[..., 1:].clamp_min(1e-6)
+        row["kl_dbmm"] = kl_gaussian(pf[..., :1], pf_std, loc, scale).mean().item()
+        row["kl_enkf"] = kl_gaussian(pf[..., :1], pf_std, enkf[..., :1], enkf_std).mean().item()
+        pit_dbmm = gaussian_pit(state, loc, scale)
+        pit_enkf = gaussian_pit(state, enkf[..., :1], enkf_std)
+        row["pit_ks_dbmm"] = pit_ks(pit_dbmm).item()
+        row["pit_ks_enkf"] = pit_ks(pit_enkf).item()
+        return row, {"pit": {"DBMM": pit_dbmm.flatten().float(), "EnKF": pit_enkf.flatten().float()}}

@@ -135,3 +135,6 @@ class EpsilonDoNothingPolicy(UniformRandomPolicy):
                              torch.full((), self.do_nothing, dtype=random_action.dtype, device=self.device))
         tensordict.set(self.action_key, action)
         return tensordict
+
+
+POLICIES = {"uniform": UniformRandomPolicy, "epsilon_do_nothing": EpsilonDoNothingPolicy}  # by config name

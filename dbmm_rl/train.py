@@ -18,7 +18,7 @@ optimiser, lr schedule, replay buffer, RNG states and the rows so far: a run kil
 point and resumed with ``resume=true`` reproduces the uninterrupted run's ``metrics.csv``.
 
 Entry points: ``dbmm-train`` / ``python -m dbmm_rl.train`` (Hydra CLI, e.g.
-``dbmm-train env=continuous seed=1 loop.evaluations=5 hydra.run.dir=runs/c1``), or
+``dbmm-train env=<benchmark> seed=1 loop.evaluations=5 hydra.run.dir=runs/r1``), or
 :func:`run` with a composed config and a run directory.
 """
 from __future__ import annotations
@@ -28,6 +28,7 @@ import json
 import logging
 import math
 import os
+import sys
 import time
 from collections.abc import Mapping
 from functools import partial
@@ -43,10 +44,10 @@ from torch import Tensor
 from tqdm.auto import tqdm
 
 from dbmm_rl import config as C
-from dbmm_rl import metrics as M
+from dbmm_rl.benchmarks import get as get_benchmark
 from dbmm_rl.checkpoint import CheckpointError, capture_rng_state, load_checkpoint, restore_rng_state, save_checkpoint
 
-__all__ = ["main", "run", "metric_columns", "TIMING_COLUMNS", "simulate_observations"]
+__all__ = ["main", "run", "evaluate", "metric_columns", "TIMING_COLUMNS", "simulate_observations"]
 
 log = logging.getLogger(__name__)
 
@@ -69,20 +70,15 @@ def _derive_seed(seed: int, loop: int, stream: str) -> int:
 
 
 def metric_columns(env_name: str, n_states: int | None = None) -> list[str]:
-    """Columns of ``metrics.csv`` for an env kind, in file order."""
-    cols = ["loop", "elbo", "nll", "kl"]
-    if env_name in C.DISCRETE_ENVS:
-        cols += ["loglik_exact", "ce_dbmm", "ce_exact", "paper_ce_dbmm", "paper_ce_exact", "kl_exact_dbmm"]
-        cols += [f"mca_dbmm_{k}" for k in range(n_states)] + [f"mca_exact_{k}" for k in range(n_states)]
-        cols += ["accuracy_dbmm", "accuracy_exact"]
-    else:
-        cols += ["mse_obs", "mse_dbmm", "mse_enkf", "mse_pf", "kl_dbmm", "kl_enkf", "pit_ks_dbmm", "pit_ks_enkf"]
-    if env_name == "bridge":
-        cols += ["gen_tv", "gen_tv_floor"]
-    else:
-        cols += ["gen_w1", "gen_w1_floor"]
-    cols += ["buffer_trials", "update_steps", "train_loss", "lr", "kl_weight", *TIMING_COLUMNS]
-    return cols
+    """Columns of ``metrics.csv`` for a benchmark, in file order: the ELBO, the benchmark's metric
+    suite (:mod:`dbmm_rl.benchmarks`), then the loop's bookkeeping and timing columns.
+
+    >>> from dbmm_rl.benchmarks import BENCHMARKS
+    >>> {tuple(metric_columns(name, n_states=4)[:4]) for name in BENCHMARKS}
+    {('loop', 'elbo', 'nll', 'kl')}
+    """
+    return ["loop", "elbo", "nll", "kl", *get_benchmark(env_name).metrics.columns(n_states),
+            "buffer_trials", "update_steps", "train_loss", "lr", "kl_weight", *TIMING_COLUMNS]
 
 
 # ----------------------------------------------------------------------------- simulation
@@ -182,86 +178,42 @@ def _collect(cfg: DictConfig, tenv, policy, dbmm, loop: int, horizon: int) -> Te
 
 # ----------------------------------------------------------------------------- evaluation
 @torch.no_grad()
-def _evaluate(cfg: DictConfig, rollout: TensorDictBase, sequences: TensorDictBase, dbmm, loss_module,
-              model, loop: int) -> tuple[dict[str, float], dict[str, Any]]:
+def evaluate(cfg: DictConfig, rollout: TensorDictBase, sequences: TensorDictBase, dbmm, loss_module,
+             model, loop: int) -> tuple[dict[str, float], dict[str, Any]]:
     """Metrics of one loop on its freshly collected trials, and the diagnostics for figures.
 
-    Beliefs are scored over b_1..b_T (``("next", ...)``); the ELBO and the exact log-likelihood
-    over the whole sequences o_0..o_T, both per step.
-    """
-    from dbmm_rl.bayes import forward_loglik
+    The ELBO (``kl_weight`` 1, Monte-Carlo draws seeded from ``(seed, loop)``) over the whole
+    sequences o_0..o_T per step; then the benchmark's metric suite: belief quality over
+    b_1..b_T (``("next", ...)``) and the DBMM as a simulator driven by the trials' actions,
+    against a fresh sample of the true env (the noise floor).
 
+    Args:
+        rollout: ``[N, T]`` collected trials with the online DBMM and reference beliefs.
+        sequences: the same trials as ``[N, T + 1]`` sequences (``trajectories_to_sequences``).
+        dbmm, loss_module: the model being trained and its :class:`~dbmm_rl.loss.DBMMLoss`.
+        model: the env's model description (``env.model``).
+
+    Returns:
+        ``(row, diagnostics)``: the loop's metric columns (all but the trainer's bookkeeping) and
+        the last loop's figure data.
+    """
+    suite = get_benchmark(cfg.env.name).metrics
     row: dict[str, float] = {}
-    diagnostics: dict[str, Any] = {}
     kl_weight = loss_module.kl_weight
     loss_module.kl_weight = 1.0
     torch.manual_seed(_derive_seed(cfg.seed, loop, "eval"))  # Monte-Carlo ELBO draws
     out = loss_module(sequences)
     loss_module.kl_weight = kl_weight
     row.update(elbo=out["elbo"].item(), nll=out["nll"].item(), kl=out["kl"].item())
-    nxt = rollout["next"]
-    if cfg.env.name in C.DISCRETE_ENVS:
-        n_states = model.n_states
-        state = nxt["state"]
-        exact = nxt["bayes_belief"]
-        learned = nxt["posterior_belief"]
-        if learned.shape[-1] != n_states:
-            raise ValueError(f"model.n_latent = {learned.shape[-1]} must equal the env's {n_states} states "
-                             "for the aligned discrete metrics")
-        row["loglik_exact"] = forward_loglik(model, sequences["observation"], sequences["action"]).mean().item()
-        perm = M.align_states(state, learned.argmax(-1), n_states)
-        aligned = M.permute_belief(learned, perm)
-        row["ce_dbmm"] = M.proper_ce(aligned, state).item()
-        row["ce_exact"] = M.proper_ce(exact, state).item()
-        row["paper_ce_dbmm"] = M.paper_ce(aligned, state).item()
-        row["paper_ce_exact"] = M.paper_ce(exact, state).item()
-        row["kl_exact_dbmm"] = M.kl_categorical(exact, aligned).item()
-        pred_dbmm, pred_exact = aligned.argmax(-1), exact.argmax(-1)
-        mca_dbmm = M.multiclass_accuracy(state, pred_dbmm, n_states)
-        mca_exact = M.multiclass_accuracy(state, pred_exact, n_states)
-        for k in range(n_states):
-            row[f"mca_dbmm_{k}"] = mca_dbmm[k].item()
-            row[f"mca_exact_{k}"] = mca_exact[k].item()
-        row["accuracy_dbmm"] = (pred_dbmm == state).double().mean().item()
-        row["accuracy_exact"] = (pred_exact == state).double().mean().item()
-        diagnostics["confusion"] = {"exact": M.confusion_matrix(state, pred_exact, n_states).tolist(),
-                                    "DBMM (aligned)": M.confusion_matrix(state, pred_dbmm, n_states).tolist()}
-        conf_d, freq_d, _ = M.reliability_bins(aligned, state)
-        conf_e, freq_e, _ = M.reliability_bins(exact, state)
-        diagnostics["bin_confidence"] = {"DBMM": conf_d.tolist(), "exact": conf_e.tolist()}
-        diagnostics["bin_frequency"] = {"DBMM": freq_d.tolist(), "exact": freq_e.tolist()}
-        diagnostics["permutation"] = perm.tolist()
-    else:
-        state = nxt["state"]
-        obs = nxt["observation"]
-        loc, scale = dbmm.family.split(nxt["posterior_belief"])
-        enkf, pf = nxt["enkf_belief"], nxt["pf_belief"]
-        row["mse_obs"] = M.mse(obs, state).item()
-        row["mse_dbmm"] = M.mse(loc, state).item()
-        row["mse_enkf"] = M.mse(enkf[..., :1], state).item()
-        row["mse_pf"] = M.mse(pf[..., :1], state).item()
-        pf_std = pf[..., 1:].clamp_min(1e-6)
-        row["kl_dbmm"] = M.kl_gaussian(pf[..., :1], pf_std, loc, scale).mean().item()
-        row["kl_enkf"] = M.kl_gaussian(pf[..., :1], pf_std, enkf[..., :1], enkf[..., 1:].clamp_min(1e-6)).mean().item()
-        pit_dbmm = M.gaussian_pit(state, loc, scale)
-        pit_enkf = M.gaussian_pit(state, enkf[..., :1], enkf[..., 1:].clamp_min(1e-6))
-        row["pit_ks_dbmm"] = M.pit_ks(pit_dbmm).item()
-        row["pit_ks_enkf"] = M.pit_ks(pit_enkf).item()
-        diagnostics["pit"] = {"DBMM": pit_dbmm.flatten().float(), "EnKF": pit_enkf.flatten().float()}
+    beliefs, diagnostics = suite.score_beliefs(rollout, sequences, dbmm, model)
+    row.update(beliefs)
     # The learned model as a simulator: same actions as the evaluation trials.
     n_sim = int(cfg.loop.simulator_trials)
     action = sequences["action"][:n_sim]
     env_obs = sequences["observation"][:n_sim]
     generated = dbmm.generate(action, torch.Generator().manual_seed(_derive_seed(cfg.seed, loop, "simulator")))
     floor_obs = simulate_observations(model, action, torch.Generator().manual_seed(_derive_seed(cfg.seed, loop, "floor")))
-    gen_obs = generated["observation"]
-    if cfg.env.name == "bridge":
-        n_obs = model.n_observations
-        row["gen_tv"] = M.gen_tv(gen_obs, env_obs, n_obs).item()
-        row["gen_tv_floor"] = M.gen_tv(floor_obs, env_obs, n_obs).item()
-    else:
-        row["gen_w1"] = M.gen_w1(gen_obs, env_obs).item()
-        row["gen_w1_floor"] = M.gen_w1(floor_obs, env_obs).item()
+    row.update(suite.simulator(generated["observation"], floor_obs, env_obs, model))
     return row, diagnostics
 
 
@@ -454,6 +406,7 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
         log.info("resume=true but no checkpoint in %s: starting a new run", run_dir)
 
     columns = metric_columns(cfg.env.name, getattr(model, "n_states", None))
+    benchmark = get_benchmark(cfg.env.name)
     logger = _make_logger(cfg, run_dir)
     loops = tqdm(range(first_loop, int(cfg.loop.evaluations)), desc="loops", initial=first_loop,
                  total=int(cfg.loop.evaluations), disable=not cfg.loop.progress)
@@ -465,7 +418,7 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
         from dbmm_rl.data import trajectories_to_sequences
 
         sequences = trajectories_to_sequences(rollout)
-        row, diagnostics = _evaluate(cfg, rollout, sequences, dbmm, loss_module, model, loop)
+        row, diagnostics = evaluate(cfg, rollout, sequences, dbmm, loss_module, model, loop)
         t2 = time.perf_counter()
         buffer.new_loop()
         # Reference beliefs and done flags are evaluation-only; leaving them out keeps the buffer
@@ -489,8 +442,7 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
         _write_metrics(run_dir / METRICS, rows, columns)
         for key, value in row.items():
             logger.log_scalar(key, float(value), step=loop)
-        headline = ("paper_ce_dbmm", "paper_ce_exact", "ce_dbmm", "ce_exact") if cfg.env.name in C.DISCRETE_ENVS \
-            else ("mse_dbmm", "mse_pf", "mse_obs")
+        headline = benchmark.metrics.headline
         loops.set_postfix({k: f"{row[k]:.4f}" for k in ("elbo", *headline)})
         log.info("loop %d: %s", loop, ", ".join(f"{k}={row[k]:.4f}" for k in ("elbo", *headline)))
 
@@ -508,21 +460,28 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
     if rows and cfg.loop.figures:
         from dbmm_rl.plots import plot_run
 
-        plot_run(rows, diagnostics, run_dir / FIGURES, discrete=cfg.env.name in C.DISCRETE_ENVS)
+        plot_run(rows, diagnostics, run_dir / FIGURES, discrete=benchmark.metrics.kind == "discrete")
     return rows
 
 
-# "../conf" resolved against this file rather than left relative: Hydra resolves a relative
-# path against the *calling* module, which for the `dbmm-train` console script is not a file path.
-CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+# conf/ ships inside the package (pyproject.toml maps it to dbmm_rl.conf): found the same way
+# from a checkout's editable install and from an installed wheel.
+CONF_PATH = "pkg://dbmm_rl.conf"
 
 
-@hydra.main(config_path=CONF_DIR, config_name="config", version_base=None)
+@hydra.main(config_path=CONF_PATH, config_name="config", version_base=None)
 def main(cfg: DictConfig) -> None:
-    """Hydra entry point (``dbmm-train``, ``python -m dbmm_rl.train``)."""
+    """Hydra entry point (``dbmm-train``, ``python -m dbmm_rl.train``; ``--help`` lists the groups).
+
+    A config error is printed as one message, without a traceback, and exits with status 2.
+    """
     from hydra.core.hydra_config import HydraConfig
 
-    C.validate_config(cfg)
+    try:
+        C.validate_config(cfg)
+    except C.ConfigError as err:
+        print(f"dbmm-train: config error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
     run(cfg, HydraConfig.get().runtime.output_dir)
 
 

@@ -24,7 +24,7 @@ def test_defaults_validate(env):
 
 def test_env_files_retune_groups_and_cli_wins():
     cont = _compose("env=continuous")
-    assert cont.loop.buffer == "newest" and cont.optim.lr_decay == 0.999 and cont.loss.estimator == "mc"
+    assert cont.loop.buffer == "latest" and cont.optim.lr_decay == 0.999 and cont.loss.estimator == "mc"
     assert cont.env.reference_filters.enkf.members == 1000 and cont.env.reference_filters.pf.particles == 10000
     bridge = _compose()
     assert bridge.loop.buffer == "all" and bridge.env.policy.name == "epsilon_do_nothing"
@@ -49,7 +49,7 @@ def test_env_files_retune_groups_and_cli_wins():
     ("optim.lr_decay", 1.5, r"'optim.lr_decay' = 1.5 must be <= 1.0"),
     ("logger.name", "wandb", r"'logger.name' = 'wandb' is not allowed; allowed: csv, tensorboard"),
     ("collector.name", "async", r"'collector.name' = 'async' is not allowed; allowed: single, multi"),
-    ("loop.buffer", "some", r"'loop.buffer' = 'some' is not allowed; allowed: all, newest"),
+    ("loop.buffer", "some", r"'loop.buffer' = 'some' is not allowed; allowed: all, latest"),
     ("env.policy.name", "greedy", r"'env.policy.name' = 'greedy' is not allowed"),
     ("seed", -1, r"'seed' = -1 must be >= 0"),
     ("resume", "yes", r"'resume' = 'yes' must be true or false"),
@@ -110,3 +110,162 @@ def test_builders_env_policy_optimizer():
     opt.step()
     sched.step()
     assert opt.param_groups[0]["lr"] == pytest.approx(0.25)
+
+
+# ------------------------------------------------------------------ schemas and registries
+def test_schema_refuses_unknown_keys_and_wrong_types_while_composing():
+    from hydra.errors import ConfigCompositionException
+    from omegaconf.errors import ValidationError
+
+    with pytest.raises((ConfigCompositionException, ValidationError), match="trials"):
+        _compose("loop.trials=many")
+    with pytest.raises(ConfigCompositionException, match="trialz"):
+        _compose("loop.trialz=3")
+
+
+def test_packaged_config_module_composes_like_the_directory():
+    from hydra import initialize_config_module
+
+    with initialize_config_module(config_module="dbmm_rl.conf", version_base=None):
+        packaged = compose("config", overrides=["env=railway"])
+    assert OmegaConf.to_container(packaged) == OmegaConf.to_container(_compose("env=railway"))
+
+
+def test_choices_come_from_the_implementing_modules(monkeypatch):
+    from dbmm_rl import dbmm, loss
+
+    cfg = OmegaConf.to_container(_compose(), resolve=True)
+    cfg["model"]["architecture"] = "rnn"
+    with pytest.raises(C.ConfigError, match="allowed: " + ", ".join(dbmm.ARCHITECTURES) + "$"):
+        C.validate_config(cfg)
+    monkeypatch.setattr(loss, "PRIORS", ("filtering", "open_loop", "smoothing"))
+    cfg = OmegaConf.to_container(_compose(), resolve=True)
+    cfg["loss"]["prior"] = "future"
+    with pytest.raises(C.ConfigError, match="allowed: filtering, open_loop, smoothing"):
+        C.validate_config(cfg)
+
+
+def test_a_new_benchmark_is_one_registry_entry(monkeypatch):
+    import dataclasses
+
+    from dbmm_rl import benchmarks
+    from dbmm_rl.train import metric_columns
+
+    monkeypatch.setitem(benchmarks.BENCHMARKS, "bridge_short",
+                        dataclasses.replace(benchmarks.get("bridge"), name="bridge_short"))
+    cfg = OmegaConf.to_container(_compose(), resolve=True)
+    cfg["env"]["name"] = "bridge_short"
+    C.validate_config(cfg)
+    assert metric_columns("bridge_short", 5) == metric_columns("bridge", 5)
+    with pytest.raises(ValueError, match="registered: bridge, continuous, railway, bridge_short"):
+        benchmarks.get("moon")
+
+
+@pytest.mark.parametrize("env", ["bridge", "continuous", "railway"])
+def test_registry_builds_what_the_config_names(env):
+    from dbmm_rl import benchmarks
+
+    cfg = _compose(f"env={env}", "env.horizon=7")
+    built = C.build_env(cfg, batch_size=2, seed=0)
+    bench = benchmarks.get(env)
+    assert type(built) is bench.env_class and built.horizon == 7
+    assert isinstance(built.model, bench.model_kind)
+    filters = C.build_reference_filters(cfg, built, seed=0)
+    assert [type(f) for f in filters] == [spec.transform for spec in bench.reference_filters.values()]
+
+
+# ------------------------------------------------------------------ cross-field checks
+def _container(*overrides):
+    return OmegaConf.to_container(_compose(*overrides), resolve=True)
+
+
+def test_device_cuda_refused_without_cuda(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(C.ConfigError, match=r"'device' = 'cuda'.*CUDA is not available.*device=cpu"):
+        C.validate_config(_container("device=cuda"))
+    # with a CUDA device present the same config passes (the probe builds run on the CPU)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    C.validate_config(_container("device=cuda"))
+    with pytest.raises(C.ConfigError, match=r"'device' = 'cuda:3'.*1 CUDA device"):
+        C.validate_config(_container("device=cuda:3"))
+
+
+def test_tensorboard_logger_needs_its_extra(monkeypatch):
+    import sys
+    import types
+
+    monkeypatch.setitem(sys.modules, "tensorboard", None)  # import fails
+    with pytest.raises(C.ConfigError, match=r"'logger.name' = 'tensorboard'.*\[tensorboard\] extra"):
+        C.validate_config(_container("logger=tensorboard"))
+    monkeypatch.setitem(sys.modules, "tensorboard", types.ModuleType("tensorboard"))
+    C.validate_config(_container("logger=tensorboard"))
+
+
+def test_model_that_does_not_fit_the_env_names_group_key_and_allowed():
+    with pytest.raises(C.ConfigError) as info:
+        C.validate_config(_container("env=continuous", "model=bayes"))
+    message = str(info.value)
+    assert "'model.architecture' = 'bayes'" in message and "config group 'model'" in message
+    assert "allowed model.architecture for this env: mlp, gated" in message and "model=mlp" in message
+    C.validate_config(_container("env=continuous", "model=mlp"))
+
+
+def test_n_latent_must_match_discrete_metrics():
+    with pytest.raises(C.ConfigError, match=r"'model.n_latent' = 3: .*3 latent states must equal the env's 5"):
+        C.validate_config(_container("model.n_latent=3"))
+    C.validate_config(_container("model.n_latent=5"))
+    C.validate_config(_container("env=continuous", "model.n_latent=1"))
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["+env.reference_filters.exact.observation_kee=x"],
+     r"'env.reference_filters.exact'.*option 'observation_kee' is not allowed; allowed: observation_key"),
+    (["env=continuous", "env.reference_filters.pf.particles=1"], r"'env.reference_filters.pf'.*particles must be"),
+    (["+env.dbmm.hidden=3"], r"'env.dbmm.hidden' is not allowed \(set by the model group\)"),
+    (["+env.dbmm.colour=red"], r"'env.dbmm.colour' is not allowed \(not a build_dbmm argument\)"),
+    (["env.dbmm.observation=poisson"], r"'env.dbmm.observation' = 'poisson' is not allowed; allowed: categorical, "),
+    (["env.policy.name=uniform"], r"'env.policy'.*epsilon is not an argument of UniformRandomPolicy"),
+    (["env.policy.do_nothing=7"], r"'env.policy'.*do_nothing must be an action index in \[0, 4\)"),
+    (["loop.simulator_trials=600"], r"'loop.simulator_trials' = 600 must be <= 500"),
+    (["env=railway", "loop.slice_len=5"], r"'loop.slice_len' must be null for an autoregressive"),
+])
+def test_cross_field_checks(overrides, message):
+    with pytest.raises(C.ConfigError, match=message):
+        C.validate_config(_container(*overrides))
+
+
+def test_validation_leaves_the_global_rng_alone():
+    torch.manual_seed(123)
+    expected = torch.rand(3)
+    torch.manual_seed(123)
+    C.validate_config(_compose())
+    assert torch.equal(torch.rand(3), expected)
+
+
+# ------------------------------------------------------------------ the command line
+def _cli(*args, cwd):
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "dbmm_rl.train", *args], cwd=cwd, capture_output=True,
+                          text=True, timeout=300)
+
+
+def test_cli_config_error_prints_the_message_alone(tmp_path):
+    result = _cli("env=continuous", "model=bayes", f"hydra.run.dir={tmp_path / 'run'}", cwd=tmp_path)
+    assert result.returncode == 2
+    assert "Traceback" not in result.stderr + result.stdout
+    assert result.stderr.strip().splitlines() == [result.stderr.strip()]  # one line
+    assert "config error: config key 'model.architecture' = 'bayes'" in result.stderr
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+def test_cli_help_lists_groups_overrides_and_outputs(tmp_path):
+    result = _cli("--help", cwd=tmp_path)
+    assert result.returncode == 0
+    out = result.stdout
+    assert "env: bridge, continuous, railway" in out and "model: bayes, bayes_kappa, dbmm, mlp" in out
+    for text in ("loop.evaluations=20", "seed=0", "metrics.csv", "checkpoint.pt", "outputs/<env>/<date>_<time>/"):
+        assert text in out
+    assert "powered by Hydra" not in out

@@ -41,7 +41,7 @@ env:
 # The authors' continuous regime: newest loop's trials only, 10 epochs per update at batch 50
 # (100 steps per loop), lr decay 0.999 per step.
 loop:
-  buffer: newest
+  buffer: latest
   epochs: 10
   batch_size: 50
 optim:

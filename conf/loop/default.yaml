@@ -12,7 +12,7 @@ batch_size: 250       # sequences per minibatch (the authors: 50)
 # null: whole trials. An int: windows of that many steps starting at a random step, filtered
 # from the belief the online filter stored there (non-autoregressive models only).
 slice_len: null
-buffer: all           # all: every trial so far (discrete) | newest: the newest loop only
+buffer: all           # all: every trial so far (discrete) | latest: the newest loop only
 storage: memory       # memory | memmap (on-disk buffer under <run dir>/buffer)
 # The learned-simulator check (gen_tv / gen_w1): trials generated from the DBMM per loop.
 simulator_trials: ${loop.trials}

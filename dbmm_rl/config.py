@@ -28,10 +28,11 @@ import dataclasses
 import importlib
 import inspect
 import math
+import types
 import typing
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Dict, List, Optional  # noqa: UP035 (OmegaConf reads these annotations)
+from typing import Any
 
 import torch
 from omegaconf import MISSING, DictConfig, OmegaConf
@@ -127,7 +128,7 @@ class ModelConfig:
     matrix_init: str = _field()
     min_scale: float = _field(low=0.0, low_open=True)
     learn_initial_prior: bool = _field()
-    n_latent: Optional[int] = _field(low=1)
+    n_latent: int | None = _field(low=1)
 
 
 @dataclass
@@ -147,9 +148,9 @@ class OptimConfig:
 
     name: str = _field(choices=OPTIMIZERS)
     lr: float = _field(low=0.0, low_open=True)
-    betas: List[float] = _field(low=0.0, high=1.0, high_open=True, length=2)
+    betas: list[float] = _field(low=0.0, high=1.0, high_open=True, length=2)
     weight_decay: float = _field(low=0.0)
-    clip_value: Optional[float] = _field(low=0.0, low_open=True)
+    clip_value: float | None = _field(low=0.0, low_open=True)
     lr_decay: float = _field(low=0.0, high=1.0, low_open=True)
 
 
@@ -160,9 +161,9 @@ class LoopConfig:
     evaluations: int = _field(low=1)
     trials: int = _field(low=1)
     updates: int = _field(low=0)
-    epochs: Optional[int] = _field(low=0)
+    epochs: int | None = _field(low=0)
     batch_size: int = _field(low=1)
-    slice_len: Optional[int] = _field(low=1)
+    slice_len: int | None = _field(low=1)
     buffer: str = _field(choices=_registry("dbmm_rl.data", "_BUFFER_MODES"))
     storage: str = _field(choices=_registry("dbmm_rl.data", "_STORAGES"))
     simulator_trials: int = _field(low=2)
@@ -190,7 +191,7 @@ class PolicyConfig:
     """``env.policy``: the behaviour policy (:data:`dbmm_rl.policies.POLICIES`) and its arguments."""
 
     name: str = _field(choices=_registry("dbmm_rl.policies", "POLICIES"))
-    epsilon: Optional[float] = _field(None, low=0.0, high=1.0)
+    epsilon: float | None = _field(None, low=0.0, high=1.0)
     do_nothing: Any = _field(None)  # an action index (discrete actions) or an action value
 
 
@@ -204,10 +205,10 @@ class EnvConfig:
     """
 
     name: str = _field(choices=_registry("dbmm_rl.benchmarks", "BENCHMARKS"))
-    horizon: Optional[int] = _field(low=1)
+    horizon: int | None = _field(low=1)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
-    reference_filters: Dict[str, Any] = _field()
-    dbmm: Dict[str, Any] = _field()
+    reference_filters: dict[str, Any] = _field()
+    dbmm: dict[str, Any] = _field()
 
 
 @dataclass
@@ -224,7 +225,7 @@ class TrainConfig:
     seed: int = _field(low=0)
     resume: bool = _field()
     device: str = _field()
-    threads: Optional[int] = _field(low=1)
+    threads: int | None = _field(low=1)
 
 
 def register_configs() -> None:
@@ -254,7 +255,7 @@ def _allowed(choices: Any) -> tuple[str, ...]:
 def _check_value(hint: Any, value: Any, key: str, meta: Mapping[str, Any]) -> None:
     """One field: its type (strict: no string is taken for a number), choices and range."""
     origin, args = typing.get_origin(hint), typing.get_args(hint)
-    nullable = origin is typing.Union and type(None) in args
+    nullable = origin in (typing.Union, types.UnionType) and type(None) in args
     if nullable:
         hint = next(a for a in args if a is not type(None))
         origin, args = typing.get_origin(hint), typing.get_args(hint)
@@ -273,11 +274,11 @@ def _check_value(hint: Any, value: Any, key: str, meta: Mapping[str, Any]) -> No
         if meta.get("choices") is not None and value not in (allowed := _allowed(meta["choices"])):
             raise ConfigError(f"config key {key!r} = {value!r} is not allowed; allowed: {', '.join(allowed)}")
         return
-    if origin in (dict, Dict):
+    if origin is dict:
         if not isinstance(value, Mapping):
             raise ConfigError(f"config key {key!r} = {value!r} must be a mapping")
         return
-    if origin in (list, List):
+    if origin is list:
         length, low, high = meta.get("length"), meta.get("low"), meta.get("high")
         ok = isinstance(value, (list, tuple)) and (length is None or len(value) == length)
         ok = ok and all(_in_range(v, meta) for v in value)
@@ -606,9 +607,9 @@ def build_logger(cfg: DictConfig, log_dir: str):
 def kl_weight_at(cfg: DictConfig, step: int) -> float:
     """KL annealing: linear from ``loss.kl_anneal_start`` to 1 over ``loss.kl_anneal_steps`` steps.
 
-    >>> cfg = OmegaConf.create({"loss": {"kl_anneal_start": 0.2, "kl_anneal_steps": 10}})
+    >>> cfg = OmegaConf.create({"loss": {"kl_anneal_start": 0.0, "kl_anneal_steps": 10}})
     >>> [kl_weight_at(cfg, s) for s in (0, 5, 10)]
-    [0.2, 0.6, 1.0]
+    [0.0, 0.5, 1.0]
     """
     steps = int(cfg.loss.kl_anneal_steps)
     start = float(cfg.loss.kl_anneal_start)

@@ -49,14 +49,16 @@ PROB_FLOOR = 1e-12
 
 def _check_belief(belief: Tensor, name: str) -> None:
     if belief.ndim < 1 or not torch.is_floating_point(belief):
-        raise ValueError(f"{name} must be a float tensor [..., n_states], got dtype {belief.dtype} shape {tuple(belief.shape)}")
+        raise ValueError(f"{name} must be a float tensor [..., n_states], got dtype {belief.dtype} "
+                         f"shape {tuple(belief.shape)}")
     if not torch.isfinite(belief).all():
         raise ValueError(f"{name} contains non-finite values")
 
 
 def _check_labels(belief: Tensor, state: Tensor, name: str = "state") -> None:
     if state.shape != belief.shape[:-1]:
-        raise ValueError(f"{name} must have shape {tuple(belief.shape[:-1])} (the belief's leading shape), got {tuple(state.shape)}")
+        raise ValueError(f"{name} must have shape {tuple(belief.shape[:-1])} (the belief's leading shape), "
+                         f"got {tuple(state.shape)}")
     if state.dtype not in (torch.int64, torch.int32, torch.int16, torch.int8, torch.uint8):
         raise ValueError(f"{name} must be an integer tensor of state indices, got {state.dtype}")
 
@@ -120,7 +122,8 @@ def confusion_matrix(true_label: Tensor, pred_label: Tensor, n_true: int, n_pred
     """``C[i, j]`` = number of positions with true label i and predicted label j: ``[n_true, n_pred]``."""
     n_pred = n_true if n_pred is None else n_pred
     if true_label.shape != pred_label.shape:
-        raise ValueError(f"true_label and pred_label must have the same shape, got {tuple(true_label.shape)} and {tuple(pred_label.shape)}")
+        raise ValueError(f"true_label and pred_label must have the same shape, got {tuple(true_label.shape)} "
+                         f"and {tuple(pred_label.shape)}")
     t = true_label.reshape(-1).long()
     p = pred_label.reshape(-1).long()
     if t.numel() and (t.min() < 0 or t.max() >= n_true):
@@ -194,7 +197,8 @@ def kl_gaussian(mean_p: Tensor, std_p: Tensor, mean_q: Tensor, std_q: Tensor) ->
 def mse(prediction: Tensor, target: Tensor) -> Tensor:
     """Mean squared error over all elements (shapes must match)."""
     if prediction.shape != target.shape:
-        raise ValueError(f"prediction and target must have the same shape, got {tuple(prediction.shape)} and {tuple(target.shape)}")
+        raise ValueError(f"prediction and target must have the same shape, got {tuple(prediction.shape)} "
+                         f"and {tuple(target.shape)}")
     return ((prediction.double() - target.double()) ** 2).mean()
 
 
@@ -252,7 +256,8 @@ def gen_tv(obs_a: Tensor, obs_b: Tensor, n_obs: int) -> Tensor:
         scalar ``mean_t ½ Σ_o |p_a,t(o) - p_b,t(o)|``.
     """
     if obs_a.ndim != 2 or obs_b.ndim != 2 or obs_a.shape[1] != obs_b.shape[1]:
-        raise ValueError(f"obs_a and obs_b must be [N, T] and [M, T], got {tuple(obs_a.shape)} and {tuple(obs_b.shape)}")
+        raise ValueError(f"obs_a and obs_b must be [N, T] and [M, T], got {tuple(obs_a.shape)} "
+                         f"and {tuple(obs_b.shape)}")
 
     def histogram(obs: Tensor) -> Tensor:
         one_hot = torch.nn.functional.one_hot(obs.long(), n_obs).double()  # [N, T, O]
@@ -276,7 +281,8 @@ def gen_w1(obs_a: Tensor, obs_b: Tensor) -> Tensor:
     obs_a = obs_a.squeeze(-1) if obs_a.ndim == 3 else obs_a
     obs_b = obs_b.squeeze(-1) if obs_b.ndim == 3 else obs_b
     if obs_a.ndim != 2 or obs_b.ndim != 2 or obs_a.shape[1] != obs_b.shape[1]:
-        raise ValueError(f"obs_a and obs_b must be [N, T] and [M, T], got {tuple(obs_a.shape)} and {tuple(obs_b.shape)}")
+        raise ValueError(f"obs_a and obs_b must be [N, T] and [M, T], got {tuple(obs_a.shape)} "
+                         f"and {tuple(obs_b.shape)}")
     a = obs_a.double().T.contiguous().sort(-1).values  # [T, N]
     b = obs_b.double().T.contiguous().sort(-1).values  # [T, M]
     grid = torch.cat([a, b], -1).sort(-1).values  # [T, N + M]
@@ -361,7 +367,7 @@ class MetricSuite(abc.ABC):
         """Belief-quality then simulator columns."""
         return [*self.belief_columns(n_states), *self.simulator.columns]
 
-    def check_model(self, dbmm, model) -> None:
+    def check_model(self, dbmm, model) -> None:  # noqa: B027 (optional hook, no check by default)
         """Raise ``ValueError`` if the suite cannot score ``dbmm``'s beliefs on ``model``."""
 
     @abc.abstractmethod

@@ -212,7 +212,8 @@ def evaluate(cfg: DictConfig, rollout: TensorDictBase, sequences: TensorDictBase
     action = sequences["action"][:n_sim]
     env_obs = sequences["observation"][:n_sim]
     generated = dbmm.generate(action, torch.Generator().manual_seed(_derive_seed(cfg.seed, loop, "simulator")))
-    floor_obs = simulate_observations(model, action, torch.Generator().manual_seed(_derive_seed(cfg.seed, loop, "floor")))
+    floor_obs = simulate_observations(model, action,
+                                      torch.Generator().manual_seed(_derive_seed(cfg.seed, loop, "floor")))
     row.update(suite.simulator(generated["observation"], floor_obs, env_obs, model))
     return row, diagnostics
 

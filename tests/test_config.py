@@ -35,7 +35,8 @@ def test_env_files_retune_groups_and_cli_wins():
 @pytest.mark.parametrize("key, value, message", [
     ("env.name", "moon", r"'env.name' = 'moon' is not allowed; allowed: bridge, continuous, railway"),
     ("model.name", "lstm", r"'model.name' = 'lstm' is not allowed; allowed: dbmm"),
-    ("model.architecture", "rnn", r"'model.architecture' = 'rnn' is not allowed; allowed: mlp, gated, bayes, bayes_kappa"),
+    ("model.architecture", "rnn",
+     r"'model.architecture' = 'rnn' is not allowed; allowed: mlp, gated, bayes, bayes_kappa"),
     ("loop.batch_size", 501, r"'loop.batch_size' = 501 must be <= 500"),
     ("loss.name", "mse", r"'loss.name' = 'mse' is not allowed; allowed: elbo"),
     ("loss.prior", "future", r"'loss.prior' = 'future' is not allowed; allowed: filtering, open_loop"),

@@ -16,7 +16,7 @@ def test_every_export_resolves(package):
 
 def test_unknown_attribute_is_an_attribute_error():
     with pytest.raises(AttributeError, match="no_such_name"):
-        dbmm_rl.no_such_name
+        _ = dbmm_rl.no_such_name
 
 
 def test_gymnasium_ids_registered_on_import():

@@ -46,6 +46,14 @@ class ReferenceFilter:
             ``None`` to take the allowed keys from the transform's keyword arguments.
         seed_offset: the filter's seed is the loop's reference seed plus this; ``None``: the
             filter draws no random numbers.
+
+    >>> pf = get("continuous").reference_filters["pf"]
+    >>> pf.option_names()
+    ('particles', 'resample', 'ess_threshold', 'max_chunk_elements')
+    >>> pf.check({"particles": 1})
+    Traceback (most recent call last):
+        ...
+    ValueError: ParticleFilterConfig.particles must be an int >= 2, got 1.
     """
 
     transform: type
@@ -89,6 +97,12 @@ class Benchmark:
         reference_filters: name (key of ``env.reference_filters``) → :class:`ReferenceFilter`;
             every one is required, since the metric suite reads their beliefs.
         metrics: the :class:`~dbmm_rl.metrics.MetricSuite` scoring each evaluation loop.
+        doc: one line for listings.
+
+    >>> bridge = get("bridge")
+    >>> env = bridge.make_env(4, seed=0, horizon=10)
+    >>> env.batch_size, env.horizon, bridge.discrete, bridge.metrics.simulator.columns
+    (torch.Size([4]), 10, True, ('gen_tv', 'gen_tv_floor'))
     """
 
     name: str
@@ -117,7 +131,14 @@ _EXACT = ReferenceFilter(ExactBayesFilter)
 
 
 def register(benchmark: Benchmark) -> Benchmark:
-    """Add ``benchmark`` to :data:`BENCHMARKS` (the config's ``env.name`` choices)."""
+    """Add ``benchmark`` to :data:`BENCHMARKS` (the config's ``env.name`` choices).
+
+    >>> import dataclasses
+    >>> short = register(dataclasses.replace(get("bridge"), name="bridge_copy"))
+    >>> "bridge_copy" in BENCHMARKS
+    True
+    >>> del BENCHMARKS["bridge_copy"]
+    """
     if benchmark.name in BENCHMARKS:
         raise ValueError(f"benchmark {benchmark.name!r} is already registered")
     BENCHMARKS[benchmark.name] = benchmark

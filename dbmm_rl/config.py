@@ -71,6 +71,9 @@ class ConfigError(ValueError):
     """A config value that cannot run; the message names the key, the value and what is allowed.
 
     ``dbmm-train`` prints the message alone (no traceback) and exits with status 2.
+
+    >>> issubclass(ConfigError, ValueError)
+    True
     """
 
 
@@ -213,7 +216,14 @@ class EnvConfig:
 
 @dataclass
 class TrainConfig:
-    """The ``dbmm-train`` config (``conf/config.yaml``): the groups plus the run-wide keys."""
+    """The ``dbmm-train`` config (``conf/config.yaml``): the groups plus the run-wide keys.
+
+    Every value is ``MISSING`` here: the defaults live in the YAML files of ``conf/``.
+
+    >>> schema = OmegaConf.structured(TrainConfig)
+    >>> OmegaConf.is_missing(schema.loop, "trials"), list(schema)[:3]
+    (True, ['model', 'loss', 'optim'])
+    """
 
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
@@ -230,7 +240,14 @@ class TrainConfig:
 
 def register_configs() -> None:
     """Store the schemas in Hydra's ``ConfigStore``: ``train_schema`` (the primary config's
-    first default) and one ``<group>_schema`` node per group for other apps' configs."""
+    first default) and one ``<group>_schema`` node per group for other apps' configs.
+
+    Runs when this module is imported; calling it again replaces the nodes with themselves.
+
+    >>> from hydra.core.config_store import ConfigStore
+    >>> {"train_schema.yaml", "model_schema.yaml"} <= set(ConfigStore.instance().repo)
+    True
+    """
     from hydra.core.config_store import ConfigStore
 
     store = ConfigStore.instance()
@@ -524,6 +541,13 @@ def build_env(cfg: DictConfig, batch_size: int, seed: int):
     """The benchmark env of ``cfg.env.name`` with ``batch_size`` parallel trials.
 
     ``cfg.env.horizon`` (if not null) replaces the benchmark's own horizon (short test runs).
+
+    >>> from hydra import compose, initialize_config_module
+    >>> with initialize_config_module("dbmm_rl.conf", version_base=None):
+    ...     cfg = compose("config", overrides=["env=railway", "env.horizon=5"])
+    >>> env = build_env(cfg, batch_size=2, seed=0)
+    >>> env.batch_size, env.horizon
+    (torch.Size([2]), 5)
     """
     from dbmm_rl.benchmarks import get
 
@@ -534,6 +558,13 @@ def build_policy(cfg: DictConfig, env, seed: int):
     """The behaviour policy of ``cfg.env.policy``, with its own seeded generator.
 
     Arguments left null in the config take the policy's own defaults.
+
+    >>> from hydra import compose, initialize_config_module
+    >>> with initialize_config_module("dbmm_rl.conf", version_base=None):
+    ...     cfg = compose("config")
+    >>> policy = build_policy(cfg, build_env(cfg, batch_size=3, seed=0), seed=1)
+    >>> type(policy).__name__, policy.epsilon
+    ('EpsilonDoNothingPolicy', 0.2)
     """
     from dbmm_rl.policies import POLICIES
 
@@ -548,7 +579,14 @@ def build_policy(cfg: DictConfig, env, seed: int):
 
 
 def build_reference_filters(cfg: DictConfig, env, seed: int) -> list:
-    """Known-model filters of ``cfg.env.reference_filters`` (transforms) on ``env.model``."""
+    """Known-model filters of ``cfg.env.reference_filters`` (transforms) on ``env.model``.
+
+    >>> from hydra import compose, initialize_config_module
+    >>> with initialize_config_module("dbmm_rl.conf", version_base=None):
+    ...     cfg = compose("config", overrides=["env=continuous", "env.reference_filters.pf.particles=100"])
+    >>> [type(f).__name__ for f in build_reference_filters(cfg, build_env(cfg, 2, seed=0), seed=0)]
+    ['EnsembleKalmanFilter', 'ParticleFilter']
+    """
     from dbmm_rl.benchmarks import get
 
     specs = get(cfg.env.name).reference_filters
@@ -578,7 +616,17 @@ def dbmm_kwargs(cfg: DictConfig, env) -> dict[str, Any]:
 
 
 def build_dbmm(cfg: DictConfig, env):
-    """The DBMM for ``env`` (its spaces) with the architecture of ``cfg.model``."""
+    """The DBMM for ``env`` (its spaces) with the architecture of ``cfg.model``.
+
+    >>> from hydra import compose, initialize_config_module
+    >>> with initialize_config_module("dbmm_rl.conf", version_base=None):
+    ...     cfg = compose("config", overrides=["model.hidden=8"])
+    >>> dbmm = build_dbmm(cfg, build_env(cfg, batch_size=1, seed=0))
+    >>> loss = build_loss(cfg, dbmm)
+    >>> optimizer = build_optimizer(cfg, loss.parameters())
+    >>> type(dbmm.family).__name__, loss.estimator, optimizer.param_groups[0]["lr"]
+    ('CategoricalBelief', 'enumerate', 0.01)
+    """
     return _resolve(MODELS[cfg.model.name])(**dbmm_kwargs(cfg, env))
 
 

@@ -7,6 +7,10 @@ leading dimension or keep any leading shape ``[...]``: every function reduces ov
 States learned without supervision are identifiable only up to a permutation, so the
 learned beliefs are aligned to the true states (:func:`align_states`,
 :func:`permute_belief`) before per-class accuracy, cross-entropy or KL against the truth.
+
+A benchmark's metric suite (:class:`MetricSuite`: :class:`DiscreteBeliefMetrics`,
+:class:`GaussianBeliefMetrics`, each with a :class:`SimulatorMetric`) turns these functions into
+the columns of one ``metrics.csv`` row; :mod:`dbmm_rl.benchmarks` names each benchmark's suite.
 """
 from __future__ import annotations
 
@@ -76,6 +80,9 @@ def paper_ce(belief: Tensor, state: Tensor) -> Tensor:
 
     Returns:
         scalar mean over all leading positions.
+
+    >>> paper_ce(torch.full((2, 5), 0.2), torch.tensor([0, 3])).item()  # log 5
+    1.6094...
     """
     _check_belief(belief, "belief")
     _check_labels(belief, state)
@@ -91,6 +98,9 @@ def proper_ce(belief: Tensor, state: Tensor) -> Tensor:
 
     Returns:
         scalar mean over all leading positions.
+
+    >>> proper_ce(torch.tensor([[0.5, 0.5], [0.9, 0.1]]), torch.tensor([0, 0])).item()  # (log 2 + log 1/0.9) / 2
+    0.3992...
     """
     _check_belief(belief, "belief")
     _check_labels(belief, state)
@@ -106,6 +116,9 @@ def kl_categorical(p: Tensor, q: Tensor) -> Tensor:
     Args:
         p: ``[..., S]`` reference probabilities (e.g. the exact belief).
         q: ``[..., S]`` approximating probabilities (e.g. the DBMM belief, aligned).
+
+    >>> kl_categorical(torch.tensor([[1.0, 0.0]]), torch.tensor([[0.5, 0.5]])).item()  # log 2
+    0.6931...
     """
     _check_belief(p, "p")
     _check_belief(q, "q")
@@ -119,7 +132,12 @@ def kl_categorical(p: Tensor, q: Tensor) -> Tensor:
 
 
 def confusion_matrix(true_label: Tensor, pred_label: Tensor, n_true: int, n_pred: int | None = None) -> Tensor:
-    """``C[i, j]`` = number of positions with true label i and predicted label j: ``[n_true, n_pred]``."""
+    """``C[i, j]`` = number of positions with true label i and predicted label j: ``[n_true, n_pred]``.
+
+    >>> confusion_matrix(torch.tensor([0, 0, 1]), torch.tensor([0, 1, 1]), 2)
+    tensor([[1, 1],
+            [0, 1]])
+    """
     n_pred = n_true if n_pred is None else n_pred
     if true_label.shape != pred_label.shape:
         raise ValueError(f"true_label and pred_label must have the same shape, got {tuple(true_label.shape)} "
@@ -148,6 +166,9 @@ def align_states(true_state: Tensor, pred_state: Tensor, n_states: int) -> Tenso
     Returns:
         ``[n_states]`` int64 permutation ``perm`` with ``perm[k]`` = the true state that
         learned state ``k`` stands for.
+
+    >>> align_states(torch.tensor([0, 0, 1, 2]), torch.tensor([2, 2, 0, 1]), 3)  # learned 2 is true 0
+    tensor([1, 2, 0])
     """
     conf = confusion_matrix(true_state, pred_state, n_states).numpy()
     true_idx, pred_idx = linear_sum_assignment(conf, maximize=True)
@@ -161,6 +182,9 @@ def permute_belief(belief: Tensor, perm: Tensor) -> Tensor:
 
     Args:
         belief: ``[..., S]``; perm: ``[S]`` from :func:`align_states`.
+
+    >>> permute_belief(torch.tensor([0.1, 0.2, 0.7]), torch.tensor([1, 2, 0]))
+    tensor([0.7000, 0.1000, 0.2000])
     """
     if perm.shape != belief.shape[-1:]:
         raise ValueError(f"perm must have shape [{belief.shape[-1]}], got {tuple(perm.shape)}")
@@ -180,13 +204,20 @@ def multiclass_accuracy(true_state: Tensor, pred_state: Tensor, n_states: int) -
 
     Returns:
         ``[n_states]`` float64; NaN for a class that never occurs.
+
+    >>> multiclass_accuracy(torch.tensor([0, 0, 1, 1]), torch.tensor([0, 1, 1, 1]), 3)
+    tensor([0.5000, 1.0000,    nan], dtype=torch.float64)
     """
     conf = confusion_matrix(true_state, pred_state, n_states).double()
     return conf.diagonal() / conf.sum(1)
 
 
 def kl_gaussian(mean_p: Tensor, std_p: Tensor, mean_q: Tensor, std_q: Tensor) -> Tensor:
-    """``KL(N(mean_p, std_p²) ‖ N(mean_q, std_q²))`` elementwise (same broadcast shape)."""
+    """``KL(N(mean_p, std_p²) ‖ N(mean_q, std_q²))`` elementwise (same broadcast shape).
+
+    >>> kl_gaussian(torch.tensor(0.0), torch.tensor(1.0), torch.tensor(1.0), torch.tensor(1.0))
+    tensor(0.5000, dtype=torch.float64)
+    """
     for name, value in (("std_p", std_p), ("std_q", std_q)):
         if not (value > 0).all():
             raise ValueError(f"{name} must be positive everywhere")
@@ -195,7 +226,11 @@ def kl_gaussian(mean_p: Tensor, std_p: Tensor, mean_q: Tensor, std_q: Tensor) ->
 
 
 def mse(prediction: Tensor, target: Tensor) -> Tensor:
-    """Mean squared error over all elements (shapes must match)."""
+    """Mean squared error over all elements (shapes must match).
+
+    >>> mse(torch.tensor([1.0, 2.0]), torch.tensor([1.0, 4.0])).item()
+    2.0
+    """
     if prediction.shape != target.shape:
         raise ValueError(f"prediction and target must have the same shape, got {tuple(prediction.shape)} "
                          f"and {tuple(target.shape)}")
@@ -213,6 +248,10 @@ def reliability_bins(belief: Tensor, state: Tensor, n_bins: int = 10) -> tuple[T
 
     Returns:
         ``(mean_probability [n_bins], event_frequency [n_bins], count [n_bins])``, NaN for empty bins.
+
+    >>> mean_p, freq, count = reliability_bins(torch.tensor([[0.95, 0.05]]), torch.tensor([0]), n_bins=2)
+    >>> freq.tolist(), count.tolist()  # the 0.05 pair missed, the 0.95 pair hit
+    ([0.0, 1.0], [1.0, 1.0])
     """
     _check_belief(belief, "belief")
     _check_labels(belief, state)
@@ -226,7 +265,11 @@ def reliability_bins(belief: Tensor, state: Tensor, n_bins: int = 10) -> tuple[T
 
 
 def gaussian_pit(value: Tensor, mean: Tensor, std: Tensor) -> Tensor:
-    """Probability integral transform ``Φ((value - mean) / std)`` elementwise: in [0, 1]."""
+    """Probability integral transform ``Φ((value - mean) / std)`` elementwise: in [0, 1].
+
+    >>> gaussian_pit(torch.tensor([0.0, 1.0]), torch.zeros(2), torch.ones(2))
+    tensor([0.5000, 0.8413], dtype=torch.float64)
+    """
     z = (value.double() - mean.double()) / std.double()
     return 0.5 * torch.special.erfc(-z / 2**0.5)
 
@@ -235,6 +278,9 @@ def pit_ks(pit: Tensor) -> Tensor:
     """Kolmogorov–Smirnov distance of PIT values (any shape, flattened) from Uniform[0, 1].
 
     ``D = max_i max(i/n - u_(i), u_(i) - (i-1)/n)`` over the sorted values ``u_(1..n)``.
+
+    >>> pit_ks(torch.tensor([0.25, 0.75])).item()
+    0.25
     """
     u = pit.reshape(-1).double().sort().values
     n = u.numel()
@@ -254,6 +300,9 @@ def gen_tv(obs_a: Tensor, obs_b: Tensor, n_obs: int) -> Tensor:
 
     Returns:
         scalar ``mean_t ½ Σ_o |p_a,t(o) - p_b,t(o)|``.
+
+    >>> gen_tv(torch.tensor([[0, 1]]), torch.tensor([[0, 0]]), n_obs=2).item()  # step 0 agrees, step 1 does not
+    0.5
     """
     if obs_a.ndim != 2 or obs_b.ndim != 2 or obs_a.shape[1] != obs_b.shape[1]:
         raise ValueError(f"obs_a and obs_b must be [N, T] and [M, T], got {tuple(obs_a.shape)} "
@@ -277,6 +326,9 @@ def gen_w1(obs_a: Tensor, obs_b: Tensor) -> Tensor:
 
     Returns:
         scalar mean over T of W1.
+
+    >>> gen_w1(torch.zeros(3, 2), torch.full((4, 2), 0.5)).item()
+    0.5
     """
     obs_a = obs_a.squeeze(-1) if obs_a.ndim == 3 else obs_a
     obs_b = obs_b.squeeze(-1) if obs_b.ndim == 3 else obs_b

@@ -3,6 +3,10 @@
 The public API is exported lazily (PEP 562), so ``import dbmm_rl.bayes`` from the
 environments does not pull in the trainer, Hydra or matplotlib, and the package has no import
 cycles with :mod:`envs`.
+
+>>> import dbmm_rl
+>>> sorted(dbmm_rl.BENCHMARKS) == sorted(dbmm_rl.benchmarks.BENCHMARKS)
+True
 """
 from __future__ import annotations
 
@@ -44,9 +48,16 @@ _EXPORTS = {
     "trajectories_to_sequences": "dbmm_rl.data",
     "TrialReplayBuffer": "dbmm_rl.data",
     "SliceBatch": "dbmm_rl.data",
-    # training loop, configuration, checkpoints
+    # benchmarks, training loop, configuration, checkpoints
+    "BENCHMARKS": "dbmm_rl.benchmarks",
+    "Benchmark": "dbmm_rl.benchmarks",
+    "ReferenceFilter": "dbmm_rl.benchmarks",
     "run": "dbmm_rl.train",
+    "evaluate": "dbmm_rl.train",
+    "metric_columns": "dbmm_rl.train",
     "validate_config": "dbmm_rl.config",
+    "ConfigError": "dbmm_rl.config",
+    "TrainConfig": "dbmm_rl.config",
     "save_checkpoint": "dbmm_rl.checkpoint",
     "load_checkpoint": "dbmm_rl.checkpoint",
     "CheckpointError": "dbmm_rl.checkpoint",
@@ -54,7 +65,8 @@ _EXPORTS = {
     **{name: "dbmm_rl.metrics" for name in (
         "paper_ce", "proper_ce", "kl_categorical", "align_states", "permute_belief",
         "multiclass_accuracy", "kl_gaussian", "mse", "gaussian_pit", "pit_ks",
-        "reliability_bins", "gen_tv", "gen_w1")},
+        "reliability_bins", "gen_tv", "gen_w1", "MetricSuite", "DiscreteBeliefMetrics",
+        "GaussianBeliefMetrics", "SimulatorMetric", "ObservationTV", "ObservationW1")},
 }
 
 __all__ = sorted(_EXPORTS)

@@ -44,7 +44,6 @@ from torch import Tensor
 from tqdm.auto import tqdm
 
 from dbmm_rl import config as C
-from dbmm_rl.benchmarks import get as get_benchmark
 from dbmm_rl.checkpoint import CheckpointError, capture_rng_state, load_checkpoint, restore_rng_state, save_checkpoint
 
 __all__ = ["main", "run", "evaluate", "metric_columns", "TIMING_COLUMNS", "simulate_observations"]
@@ -77,6 +76,8 @@ def metric_columns(env_name: str, n_states: int | None = None) -> list[str]:
     >>> {tuple(metric_columns(name, n_states=4)[:4]) for name in BENCHMARKS}
     {('loop', 'elbo', 'nll', 'kl')}
     """
+    from dbmm_rl.benchmarks import get as get_benchmark  # imports the envs: not needed for --help
+
     return ["loop", "elbo", "nll", "kl", *get_benchmark(env_name).metrics.columns(n_states),
             "buffer_trials", "update_steps", "train_loss", "lr", "kl_weight", *TIMING_COLUMNS]
 
@@ -197,6 +198,8 @@ def evaluate(cfg: DictConfig, rollout: TensorDictBase, sequences: TensorDictBase
         ``(row, diagnostics)``: the loop's metric columns (all but the trainer's bookkeeping) and
         the last loop's figure data.
     """
+    from dbmm_rl.benchmarks import get as get_benchmark
+
     suite = get_benchmark(cfg.env.name).metrics
     row: dict[str, float] = {}
     kl_weight = loss_module.kl_weight
@@ -405,6 +408,8 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
         log.info("resumed %s at loop %d (%d trials in the buffer)", ckpt_path, first_loop, len(buffer))
     elif cfg.resume:
         log.info("resume=true but no checkpoint in %s: starting a new run", run_dir)
+
+    from dbmm_rl.benchmarks import get as get_benchmark
 
     columns = metric_columns(cfg.env.name, getattr(model, "n_states", None))
     benchmark = get_benchmark(cfg.env.name)

@@ -239,23 +239,20 @@ class TrainConfig:
 
 
 def register_configs() -> None:
-    """Store the schemas in Hydra's ``ConfigStore``: ``train_schema`` (the primary config's
-    first default) and one ``<group>_schema`` node per group for other apps' configs.
+    """Store :class:`TrainConfig` in Hydra's ``ConfigStore`` as ``train_schema``, the first
+    entry of ``conf/config.yaml``'s defaults list.
 
-    Runs when this module is imported; calling it again replaces the nodes with themselves.
+    Runs when this module is imported; calling it again replaces the node with itself. Another
+    app's primary schema reuses the group dataclasses (``model: ModelConfig = field(...)``)
+    and is stored under its own name the same way.
 
     >>> from hydra.core.config_store import ConfigStore
-    >>> {"train_schema.yaml", "model_schema.yaml"} <= set(ConfigStore.instance().repo)
+    >>> "train_schema.yaml" in ConfigStore.instance().repo
     True
     """
     from hydra.core.config_store import ConfigStore
 
-    store = ConfigStore.instance()
-    store.store(name="train_schema", node=TrainConfig)
-    for name, schema in (("model", ModelConfig), ("loss", LossConfig), ("optim", OptimConfig),
-                         ("loop", LoopConfig), ("logger", LoggerConfig), ("collector", CollectorConfig),
-                         ("env", EnvConfig)):
-        store.store(name=f"{name}_schema", node=schema)
+    ConfigStore.instance().store(name="train_schema", node=TrainConfig)
 
 
 register_configs()

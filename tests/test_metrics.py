@@ -184,3 +184,73 @@ def test_reliability_bins_match_loop():
         assert count[k].item() == len(ps)
         assert mean_p[k].item() == pytest.approx(np.mean(ps))
         assert freq[k].item() == pytest.approx(np.mean(hits))
+
+
+# ------------------------------------------------------------------ metric suites
+def _rollout(env, filters, steps=8):
+    from torchrl.envs import Compose, TransformedEnv
+
+    from dbmm_rl.data import trajectories_to_sequences
+    from dbmm_rl.policies import UniformRandomPolicy
+
+    tenv = TransformedEnv(env, Compose(*filters))
+    rollout = tenv.rollout(steps, UniformRandomPolicy(env.action_spec, seed=0), break_when_any_done=False)
+    return rollout, trajectories_to_sequences(rollout)
+
+
+def test_discrete_suite_scores_a_relabelled_exact_belief_as_exact():
+    from envs import BridgeMaintenanceEnv
+
+    from dbmm_rl.reference_filters import ExactBayesFilter
+
+    env = BridgeMaintenanceEnv(batch_size=(40,), seed=0)
+    rollout, sequences = _rollout(env, [ExactBayesFilter(env.model)])
+    exact = rollout["next", "bayes_belief"]
+    # the "learned" belief is the exact one with its states relabelled: alignment must undo it
+    perm = torch.tensor([2, 0, 4, 1, 3])
+    rollout["next", "posterior_belief"] = exact[..., perm]
+    suite = metrics.DiscreteBeliefMetrics(metrics.ObservationTV())
+    row, diagnostics = suite.score_beliefs(rollout, sequences, None, env.model)
+    assert sorted(row) == sorted(suite.belief_columns(5))
+    assert row["ce_dbmm"] == pytest.approx(row["ce_exact"], rel=1e-6)
+    assert row["paper_ce_dbmm"] == pytest.approx(row["paper_ce_exact"], rel=1e-6)
+    assert row["kl_exact_dbmm"] == pytest.approx(0.0, abs=1e-9)
+    assert row["accuracy_dbmm"] == row["accuracy_exact"]
+    assert row["ce_exact"] < math.log(5)  # the exact filter beats a uniform belief
+    assert diagnostics["confusion"]["exact"] == diagnostics["confusion"]["DBMM (aligned)"]
+    with pytest.raises(ValueError, match="must equal the env's 5 states"):
+        rollout["next", "posterior_belief"] = exact[..., :3]
+        suite.score_beliefs(rollout, sequences, None, env.model)
+
+
+def test_gaussian_suite_scores_the_particle_filter_belief_as_the_particle_filter():
+    import types
+
+    from envs import ContinuousMaintenanceEnv
+
+    from dbmm_rl.beliefs import GaussianBelief
+    from dbmm_rl.reference_filters import EnsembleKalmanFilter, ParticleFilter
+
+    env = ContinuousMaintenanceEnv(batch_size=(30,), seed=0)
+    filters = [EnsembleKalmanFilter(env.model, seed=0, members=50), ParticleFilter(env.model, seed=1, particles=200)]
+    rollout, sequences = _rollout(env, filters)
+    pf = rollout["next", "pf_belief"]
+    rollout["next", "posterior_belief"] = torch.cat([pf[..., :1], pf[..., 1:].clamp_min(1e-6)], -1)
+    dbmm = types.SimpleNamespace(family=GaussianBelief(1))
+    suite = metrics.GaussianBeliefMetrics(metrics.ObservationW1())
+    row, diagnostics = suite.score_beliefs(rollout, sequences, dbmm, env.model)
+    assert sorted(row) == sorted(suite.belief_columns(None))
+    assert row["mse_dbmm"] == pytest.approx(row["mse_pf"], rel=1e-6)
+    assert row["kl_dbmm"] == pytest.approx(0.0, abs=1e-9)
+    assert row["mse_pf"] < row["mse_obs"]  # filtering beats reading the noisy sensor
+    assert diagnostics["pit"]["DBMM"].shape == (30 * 8,)
+
+
+def test_simulator_metrics_compare_against_the_observed_sample():
+    observed = torch.tensor([[0, 1, 2], [0, 1, 2]])
+    shifted = torch.tensor([[1, 1, 2], [1, 1, 2]])
+    model = type("M", (), {"n_observations": 3})
+    assert metrics.ObservationTV()(shifted, observed, observed, model) == {"gen_tv": pytest.approx(1 / 3),
+                                                                            "gen_tv_floor": 0.0}
+    real = torch.zeros(5, 4, 1)
+    assert metrics.ObservationW1()(real + 2.0, real - 0.5, real, None) == {"gen_w1": 2.0, "gen_w1_floor": 0.5}

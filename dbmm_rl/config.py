@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import importlib.resources
 import inspect
 import math
 import types
@@ -38,6 +39,8 @@ import torch
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 __all__ = [
+    "CONF_PATH",
+    "CONF_DIR",
     "ConfigError",
     "LOGGERS",
     "OPTIMIZERS",
@@ -65,6 +68,13 @@ __all__ = [
     "build_logger",
     "kl_weight_at",
 ]
+
+
+# Where every Hydra app of the package finds its primary config (conf/ ships as dbmm_rl.conf):
+# ``@hydra.main(config_path=CONF_PATH, config_name=..., version_base=None)``; CONF_DIR is the
+# same directory on disk (for ``initialize_config_dir``), in a checkout or an installed wheel.
+CONF_PATH = "pkg://dbmm_rl.conf"
+CONF_DIR = str(importlib.resources.files("dbmm_rl.conf"))
 
 
 class ConfigError(ValueError):

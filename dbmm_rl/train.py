@@ -472,10 +472,10 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
 
 # conf/ ships inside the package (pyproject.toml maps it to dbmm_rl.conf): found the same way
 # from a checkout's editable install and from an installed wheel.
-CONF_PATH = "pkg://dbmm_rl.conf"
+CONF_DIR = C.CONF_DIR
 
 
-@hydra.main(config_path=CONF_PATH, config_name="config", version_base=None)
+@hydra.main(config_path=C.CONF_PATH, config_name="config", version_base=None)
 def main(cfg: DictConfig) -> None:
     """Hydra entry point (``dbmm-train``, ``python -m dbmm_rl.train``; ``--help`` lists the groups).
 

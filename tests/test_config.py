@@ -6,7 +6,7 @@ from omegaconf import OmegaConf
 
 from dbmm_rl import config as C
 
-CONF_DIR = str((__import__("pathlib").Path(__file__).parents[1] / "conf").resolve())
+CONF_DIR = C.CONF_DIR  # the packaged conf/ (dbmm_rl.conf)
 
 
 def _compose(*overrides):

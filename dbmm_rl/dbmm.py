@@ -51,7 +51,10 @@ from dbmm_rl.recursion import backend_for, fused_bayes_filter
 from dbmm_rl.observation import OBS_FAMILIES, ObservationConfig, make_observation
 from dbmm_rl.transition import TransitionConfig, make_transition
 
-__all__ = ["DBMM", "build_dbmm"]
+__all__ = ["DBMM", "build_dbmm", "ARCHITECTURES"]
+
+# build_dbmm presets: architecture -> (transition architecture, inference architecture).
+ARCHITECTURES = {"mlp": ("mlp", "mlp"), "gated": ("gated", "mlp"), "bayes": ("bayes", "bayes"), "bayes_kappa": ("bayes", "bayes_kappa")}
 
 
 class DBMM(nn.Module):
@@ -505,8 +508,7 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
     ('bayes_kappa', CategoricalBelief(n_states=5))
     """
     build_kwargs = {k: v for k, v in locals().items()}
-    presets = {"mlp": ("mlp", "mlp"), "gated": ("gated", "mlp"), "bayes": ("bayes", "bayes"),
-               "bayes_kappa": ("bayes", "bayes_kappa")}
+    presets = ARCHITECTURES
     if architecture not in presets:
         raise ValueError(f"architecture: expected one of {sorted(presets)}, got {architecture!r}")
     t_arch, q_arch = presets[architecture]

@@ -7,8 +7,14 @@ leading dimension or keep any leading shape ``[...]``: every function reduces ov
 States learned without supervision are identifiable only up to a permutation, so the
 learned beliefs are aligned to the true states (:func:`align_states`,
 :func:`permute_belief`) before per-class accuracy, cross-entropy or KL against the truth.
+
+A benchmark's metric suite (:class:`MetricSuite`: :class:`DiscreteBeliefMetrics`,
+:class:`GaussianBeliefMetrics`, each with a :class:`SimulatorMetric`) turns these functions into
+the columns of one ``metrics.csv`` row; :mod:`dbmm_rl.benchmarks` names each benchmark's suite.
 """
 from __future__ import annotations
+
+import abc
 
 import numpy as np
 import torch
@@ -31,6 +37,12 @@ __all__ = [
     "pit_ks",
     "gen_tv",
     "gen_w1",
+    "SimulatorMetric",
+    "ObservationTV",
+    "ObservationW1",
+    "MetricSuite",
+    "DiscreteBeliefMetrics",
+    "GaussianBeliefMetrics",
 ]
 
 # Smallest probability used inside a log: a belief that puts exactly 0 on the true state
@@ -41,14 +53,16 @@ PROB_FLOOR = 1e-12
 
 def _check_belief(belief: Tensor, name: str) -> None:
     if belief.ndim < 1 or not torch.is_floating_point(belief):
-        raise ValueError(f"{name} must be a float tensor [..., n_states], got dtype {belief.dtype} shape {tuple(belief.shape)}")
+        raise ValueError(f"{name} must be a float tensor [..., n_states], got dtype {belief.dtype} "
+                         f"shape {tuple(belief.shape)}")
     if not torch.isfinite(belief).all():
         raise ValueError(f"{name} contains non-finite values")
 
 
 def _check_labels(belief: Tensor, state: Tensor, name: str = "state") -> None:
     if state.shape != belief.shape[:-1]:
-        raise ValueError(f"{name} must have shape {tuple(belief.shape[:-1])} (the belief's leading shape), got {tuple(state.shape)}")
+        raise ValueError(f"{name} must have shape {tuple(belief.shape[:-1])} (the belief's leading shape), "
+                         f"got {tuple(state.shape)}")
     if state.dtype not in (torch.int64, torch.int32, torch.int16, torch.int8, torch.uint8):
         raise ValueError(f"{name} must be an integer tensor of state indices, got {state.dtype}")
 
@@ -66,6 +80,9 @@ def paper_ce(belief: Tensor, state: Tensor) -> Tensor:
 
     Returns:
         scalar mean over all leading positions.
+
+    >>> paper_ce(torch.full((2, 5), 0.2), torch.tensor([0, 3])).item()  # log 5
+    1.6094...
     """
     _check_belief(belief, "belief")
     _check_labels(belief, state)
@@ -81,6 +98,9 @@ def proper_ce(belief: Tensor, state: Tensor) -> Tensor:
 
     Returns:
         scalar mean over all leading positions.
+
+    >>> proper_ce(torch.tensor([[0.5, 0.5], [0.9, 0.1]]), torch.tensor([0, 0])).item()  # (log 2 + log 1/0.9) / 2
+    0.3992...
     """
     _check_belief(belief, "belief")
     _check_labels(belief, state)
@@ -96,6 +116,9 @@ def kl_categorical(p: Tensor, q: Tensor) -> Tensor:
     Args:
         p: ``[..., S]`` reference probabilities (e.g. the exact belief).
         q: ``[..., S]`` approximating probabilities (e.g. the DBMM belief, aligned).
+
+    >>> kl_categorical(torch.tensor([[1.0, 0.0]]), torch.tensor([[0.5, 0.5]])).item()  # log 2
+    0.6931...
     """
     _check_belief(p, "p")
     _check_belief(q, "q")
@@ -109,10 +132,16 @@ def kl_categorical(p: Tensor, q: Tensor) -> Tensor:
 
 
 def confusion_matrix(true_label: Tensor, pred_label: Tensor, n_true: int, n_pred: int | None = None) -> Tensor:
-    """``C[i, j]`` = number of positions with true label i and predicted label j: ``[n_true, n_pred]``."""
+    """``C[i, j]`` = number of positions with true label i and predicted label j: ``[n_true, n_pred]``.
+
+    >>> confusion_matrix(torch.tensor([0, 0, 1]), torch.tensor([0, 1, 1]), 2)
+    tensor([[1, 1],
+            [0, 1]])
+    """
     n_pred = n_true if n_pred is None else n_pred
     if true_label.shape != pred_label.shape:
-        raise ValueError(f"true_label and pred_label must have the same shape, got {tuple(true_label.shape)} and {tuple(pred_label.shape)}")
+        raise ValueError(f"true_label and pred_label must have the same shape, got {tuple(true_label.shape)} "
+                         f"and {tuple(pred_label.shape)}")
     t = true_label.reshape(-1).long()
     p = pred_label.reshape(-1).long()
     if t.numel() and (t.min() < 0 or t.max() >= n_true):
@@ -137,6 +166,9 @@ def align_states(true_state: Tensor, pred_state: Tensor, n_states: int) -> Tenso
     Returns:
         ``[n_states]`` int64 permutation ``perm`` with ``perm[k]`` = the true state that
         learned state ``k`` stands for.
+
+    >>> align_states(torch.tensor([0, 0, 1, 2]), torch.tensor([2, 2, 0, 1]), 3)  # learned 2 is true 0
+    tensor([1, 2, 0])
     """
     conf = confusion_matrix(true_state, pred_state, n_states).numpy()
     true_idx, pred_idx = linear_sum_assignment(conf, maximize=True)
@@ -150,6 +182,9 @@ def permute_belief(belief: Tensor, perm: Tensor) -> Tensor:
 
     Args:
         belief: ``[..., S]``; perm: ``[S]`` from :func:`align_states`.
+
+    >>> permute_belief(torch.tensor([0.1, 0.2, 0.7]), torch.tensor([1, 2, 0]))
+    tensor([0.7000, 0.1000, 0.2000])
     """
     if perm.shape != belief.shape[-1:]:
         raise ValueError(f"perm must have shape [{belief.shape[-1]}], got {tuple(perm.shape)}")
@@ -169,13 +204,20 @@ def multiclass_accuracy(true_state: Tensor, pred_state: Tensor, n_states: int) -
 
     Returns:
         ``[n_states]`` float64; NaN for a class that never occurs.
+
+    >>> multiclass_accuracy(torch.tensor([0, 0, 1, 1]), torch.tensor([0, 1, 1, 1]), 3)
+    tensor([0.5000, 1.0000,    nan], dtype=torch.float64)
     """
     conf = confusion_matrix(true_state, pred_state, n_states).double()
     return conf.diagonal() / conf.sum(1)
 
 
 def kl_gaussian(mean_p: Tensor, std_p: Tensor, mean_q: Tensor, std_q: Tensor) -> Tensor:
-    """``KL(N(mean_p, std_p²) ‖ N(mean_q, std_q²))`` elementwise (same broadcast shape)."""
+    """``KL(N(mean_p, std_p²) ‖ N(mean_q, std_q²))`` elementwise (same broadcast shape).
+
+    >>> kl_gaussian(torch.tensor(0.0), torch.tensor(1.0), torch.tensor(1.0), torch.tensor(1.0))
+    tensor(0.5000, dtype=torch.float64)
+    """
     for name, value in (("std_p", std_p), ("std_q", std_q)):
         if not (value > 0).all():
             raise ValueError(f"{name} must be positive everywhere")
@@ -184,9 +226,14 @@ def kl_gaussian(mean_p: Tensor, std_p: Tensor, mean_q: Tensor, std_q: Tensor) ->
 
 
 def mse(prediction: Tensor, target: Tensor) -> Tensor:
-    """Mean squared error over all elements (shapes must match)."""
+    """Mean squared error over all elements (shapes must match).
+
+    >>> mse(torch.tensor([1.0, 2.0]), torch.tensor([1.0, 4.0])).item()
+    2.0
+    """
     if prediction.shape != target.shape:
-        raise ValueError(f"prediction and target must have the same shape, got {tuple(prediction.shape)} and {tuple(target.shape)}")
+        raise ValueError(f"prediction and target must have the same shape, got {tuple(prediction.shape)} "
+                         f"and {tuple(target.shape)}")
     return ((prediction.double() - target.double()) ** 2).mean()
 
 
@@ -201,6 +248,10 @@ def reliability_bins(belief: Tensor, state: Tensor, n_bins: int = 10) -> tuple[T
 
     Returns:
         ``(mean_probability [n_bins], event_frequency [n_bins], count [n_bins])``, NaN for empty bins.
+
+    >>> mean_p, freq, count = reliability_bins(torch.tensor([[0.95, 0.05]]), torch.tensor([0]), n_bins=2)
+    >>> freq.tolist(), count.tolist()  # the 0.05 pair missed, the 0.95 pair hit
+    ([0.0, 1.0], [1.0, 1.0])
     """
     _check_belief(belief, "belief")
     _check_labels(belief, state)
@@ -214,7 +265,11 @@ def reliability_bins(belief: Tensor, state: Tensor, n_bins: int = 10) -> tuple[T
 
 
 def gaussian_pit(value: Tensor, mean: Tensor, std: Tensor) -> Tensor:
-    """Probability integral transform ``Φ((value - mean) / std)`` elementwise: in [0, 1]."""
+    """Probability integral transform ``Φ((value - mean) / std)`` elementwise: in [0, 1].
+
+    >>> gaussian_pit(torch.tensor([0.0, 1.0]), torch.zeros(2), torch.ones(2))
+    tensor([0.5000, 0.8413], dtype=torch.float64)
+    """
     z = (value.double() - mean.double()) / std.double()
     return 0.5 * torch.special.erfc(-z / 2**0.5)
 
@@ -223,6 +278,9 @@ def pit_ks(pit: Tensor) -> Tensor:
     """Kolmogorov–Smirnov distance of PIT values (any shape, flattened) from Uniform[0, 1].
 
     ``D = max_i max(i/n - u_(i), u_(i) - (i-1)/n)`` over the sorted values ``u_(1..n)``.
+
+    >>> pit_ks(torch.tensor([0.25, 0.75])).item()
+    0.25
     """
     u = pit.reshape(-1).double().sort().values
     n = u.numel()
@@ -242,9 +300,13 @@ def gen_tv(obs_a: Tensor, obs_b: Tensor, n_obs: int) -> Tensor:
 
     Returns:
         scalar ``mean_t ½ Σ_o |p_a,t(o) - p_b,t(o)|``.
+
+    >>> gen_tv(torch.tensor([[0, 1]]), torch.tensor([[0, 0]]), n_obs=2).item()  # step 0 agrees, step 1 does not
+    0.5
     """
     if obs_a.ndim != 2 or obs_b.ndim != 2 or obs_a.shape[1] != obs_b.shape[1]:
-        raise ValueError(f"obs_a and obs_b must be [N, T] and [M, T], got {tuple(obs_a.shape)} and {tuple(obs_b.shape)}")
+        raise ValueError(f"obs_a and obs_b must be [N, T] and [M, T], got {tuple(obs_a.shape)} "
+                         f"and {tuple(obs_b.shape)}")
 
     def histogram(obs: Tensor) -> Tensor:
         one_hot = torch.nn.functional.one_hot(obs.long(), n_obs).double()  # [N, T, O]
@@ -264,11 +326,15 @@ def gen_w1(obs_a: Tensor, obs_b: Tensor) -> Tensor:
 
     Returns:
         scalar mean over T of W1.
+
+    >>> gen_w1(torch.zeros(3, 2), torch.full((4, 2), 0.5)).item()
+    0.5
     """
     obs_a = obs_a.squeeze(-1) if obs_a.ndim == 3 else obs_a
     obs_b = obs_b.squeeze(-1) if obs_b.ndim == 3 else obs_b
     if obs_a.ndim != 2 or obs_b.ndim != 2 or obs_a.shape[1] != obs_b.shape[1]:
-        raise ValueError(f"obs_a and obs_b must be [N, T] and [M, T], got {tuple(obs_a.shape)} and {tuple(obs_b.shape)}")
+        raise ValueError(f"obs_a and obs_b must be [N, T] and [M, T], got {tuple(obs_a.shape)} "
+                         f"and {tuple(obs_b.shape)}")
     a = obs_a.double().T.contiguous().sort(-1).values  # [T, N]
     b = obs_b.double().T.contiguous().sort(-1).values  # [T, M]
     grid = torch.cat([a, b], -1).sort(-1).values  # [T, N + M]
@@ -277,3 +343,197 @@ def gen_w1(obs_a: Tensor, obs_b: Tensor) -> Tensor:
     cdf_a = torch.searchsorted(a, points, right=True).double() / a.shape[1]
     cdf_b = torch.searchsorted(b, points, right=True).double() / b.shape[1]
     return ((cdf_a - cdf_b).abs() * widths).sum(-1).mean()
+
+
+# ---------------------------------------------------------------------------------- suites
+class SimulatorMetric(abc.ABC):
+    """The learned model as a simulator: a distance between observation samples.
+
+    Called with the DBMM's generated observations, a second sample of the true env (the noise
+    floor: what two samples of the same law score) and the evaluation trials' observations,
+    all ``[N, L, ...]`` and driven by the same actions.
+    """
+
+    #: ``(distance, distance of the noise floor)`` column names.
+    columns: tuple[str, str]
+
+    @abc.abstractmethod
+    def distance(self, obs_a: Tensor, obs_b: Tensor, model) -> Tensor:
+        """Scalar distance between two ``[N, L, ...]`` observation samples."""
+
+    def __call__(self, generated: Tensor, floor: Tensor, observed: Tensor, model) -> dict[str, float]:
+        return {self.columns[0]: self.distance(generated, observed, model).item(),
+                self.columns[1]: self.distance(floor, observed, model).item()}
+
+
+class ObservationTV(SimulatorMetric):
+    """:func:`gen_tv` for categorical observations (``model.n_observations`` symbols).
+
+    >>> obs = torch.tensor([[0, 1], [1, 1]])
+    >>> ObservationTV()(obs, obs, obs, model=type("M", (), {"n_observations": 2}))
+    {'gen_tv': 0.0, 'gen_tv_floor': 0.0}
+    """
+
+    columns = ("gen_tv", "gen_tv_floor")
+
+    def distance(self, obs_a: Tensor, obs_b: Tensor, model) -> Tensor:
+        return gen_tv(obs_a, obs_b, model.n_observations)
+
+
+class ObservationW1(SimulatorMetric):
+    """:func:`gen_w1` for real-valued observations.
+
+    >>> a, b = torch.zeros(4, 3, 1), torch.ones(4, 3, 1)
+    >>> ObservationW1()(a, b, b, model=None)
+    {'gen_w1': 1.0, 'gen_w1_floor': 0.0}
+    """
+
+    columns = ("gen_w1", "gen_w1_floor")
+
+    def distance(self, obs_a: Tensor, obs_b: Tensor, model) -> Tensor:
+        return gen_w1(obs_a, obs_b)
+
+
+class MetricSuite(abc.ABC):
+    """What one evaluation loop of a benchmark reports about the DBMM's beliefs.
+
+    A suite scores the beliefs of a rollout (``rollout["next"]``: b_1..b_T against the true
+    state and the reference filters' beliefs) and names its ``metrics.csv`` columns; its
+    :attr:`simulator` scores the learned model as a simulator. The trainer adds the ELBO
+    columns before and its own bookkeeping columns after.
+    """
+
+    #: ``"discrete"`` (categorical beliefs: CE, confusion, reliability figures) or ``"continuous"``.
+    kind: str
+    #: Columns printed after every loop (besides the ELBO).
+    headline: tuple[str, ...]
+
+    def __init__(self, simulator: SimulatorMetric):
+        self.simulator = simulator
+
+    @abc.abstractmethod
+    def belief_columns(self, n_states: int | None) -> list[str]:
+        """The belief-quality columns, in file order."""
+
+    def columns(self, n_states: int | None = None) -> list[str]:
+        """Belief-quality then simulator columns."""
+        return [*self.belief_columns(n_states), *self.simulator.columns]
+
+    def check_model(self, dbmm, model) -> None:  # noqa: B027 (optional hook, no check by default)
+        """Raise ``ValueError`` if the suite cannot score ``dbmm``'s beliefs on ``model``."""
+
+    @abc.abstractmethod
+    def score_beliefs(self, rollout, sequences, dbmm, model) -> tuple[dict[str, float], dict]:
+        """``(row, diagnostics)``: the belief-quality columns and what the figures need.
+
+        Args:
+            rollout: the collected ``[N, T]`` rollout (beliefs under ``("next", ...)``).
+            sequences: the same trials as ``[N, T + 1]`` training sequences.
+            dbmm: the DBMM that filtered the rollout online.
+            model: the env's model description.
+        """
+
+
+class DiscreteBeliefMetrics(MetricSuite):
+    """Categorical beliefs against the true state and the exact Bayes belief (``bayes_belief``).
+
+    Learned states are aligned to the true ones (:func:`align_states`) before every
+    comparison. Columns: the exact model's predictive log-likelihood per step, proper and paper
+    CE, KL(exact ‖ DBMM), per-class and overall accuracy of DBMM and exact beliefs.
+
+    >>> DiscreteBeliefMetrics(ObservationTV()).columns(2)[:3]
+    ['loglik_exact', 'ce_dbmm', 'ce_exact']
+    """
+
+    kind = "discrete"
+    headline = ("paper_ce_dbmm", "paper_ce_exact", "ce_dbmm", "ce_exact")
+
+    def belief_columns(self, n_states: int | None) -> list[str]:
+        if n_states is None:
+            raise ValueError("n_states: the discrete metric columns need the env's state count")
+        cols = ["loglik_exact", "ce_dbmm", "ce_exact", "paper_ce_dbmm", "paper_ce_exact", "kl_exact_dbmm"]
+        cols += [f"mca_dbmm_{k}" for k in range(n_states)] + [f"mca_exact_{k}" for k in range(n_states)]
+        return cols + ["accuracy_dbmm", "accuracy_exact"]
+
+    def check_model(self, dbmm, model) -> None:
+        if dbmm.family.param_dim != model.n_states:
+            raise ValueError(f"the DBMM's {dbmm.family.param_dim} latent states must equal the env's "
+                             f"{model.n_states} states for the aligned discrete metrics (null: the env's)")
+
+    def score_beliefs(self, rollout, sequences, dbmm, model) -> tuple[dict[str, float], dict]:
+        from dbmm_rl.bayes import forward_loglik
+
+        row: dict[str, float] = {}
+        nxt = rollout["next"]
+        n_states = model.n_states
+        state = nxt["state"]
+        exact = nxt["bayes_belief"]
+        learned = nxt["posterior_belief"]
+        if learned.shape[-1] != n_states:
+            raise ValueError(f"model.n_latent = {learned.shape[-1]} must equal the env's {n_states} states "
+                             "for the aligned discrete metrics")
+        row["loglik_exact"] = forward_loglik(model, sequences["observation"], sequences["action"]).mean().item()
+        perm = align_states(state, learned.argmax(-1), n_states)
+        aligned = permute_belief(learned, perm)
+        row["ce_dbmm"] = proper_ce(aligned, state).item()
+        row["ce_exact"] = proper_ce(exact, state).item()
+        row["paper_ce_dbmm"] = paper_ce(aligned, state).item()
+        row["paper_ce_exact"] = paper_ce(exact, state).item()
+        row["kl_exact_dbmm"] = kl_categorical(exact, aligned).item()
+        pred_dbmm, pred_exact = aligned.argmax(-1), exact.argmax(-1)
+        mca_dbmm = multiclass_accuracy(state, pred_dbmm, n_states)
+        mca_exact = multiclass_accuracy(state, pred_exact, n_states)
+        for k in range(n_states):
+            row[f"mca_dbmm_{k}"] = mca_dbmm[k].item()
+            row[f"mca_exact_{k}"] = mca_exact[k].item()
+        row["accuracy_dbmm"] = (pred_dbmm == state).double().mean().item()
+        row["accuracy_exact"] = (pred_exact == state).double().mean().item()
+        conf_d, freq_d, _ = reliability_bins(aligned, state)
+        conf_e, freq_e, _ = reliability_bins(exact, state)
+        diagnostics = {
+            "confusion": {"exact": confusion_matrix(state, pred_exact, n_states).tolist(),
+                          "DBMM (aligned)": confusion_matrix(state, pred_dbmm, n_states).tolist()},
+            "bin_confidence": {"DBMM": conf_d.tolist(), "exact": conf_e.tolist()},
+            "bin_frequency": {"DBMM": freq_d.tolist(), "exact": freq_e.tolist()},
+            "permutation": perm.tolist(),
+        }
+        return row, diagnostics
+
+
+class GaussianBeliefMetrics(MetricSuite):
+    """Gaussian beliefs on a scalar state against the truth, the EnKF (``enkf_belief``) and the
+    particle filter (``pf_belief``, the gold standard), both ``(mean, std)``.
+
+    Columns: MSE of the raw observation, the DBMM mean, EnKF and PF means; KL(PF ‖ ·) of the
+    DBMM and the EnKF; Kolmogorov–Smirnov distance of their PIT values from uniform.
+
+    >>> GaussianBeliefMetrics(ObservationW1()).columns()[:2]
+    ['mse_obs', 'mse_dbmm']
+    """
+
+    kind = "continuous"
+    headline = ("mse_dbmm", "mse_pf", "mse_obs")
+
+    def belief_columns(self, n_states: int | None) -> list[str]:
+        return ["mse_obs", "mse_dbmm", "mse_enkf", "mse_pf", "kl_dbmm", "kl_enkf", "pit_ks_dbmm", "pit_ks_enkf"]
+
+    def score_beliefs(self, rollout, sequences, dbmm, model) -> tuple[dict[str, float], dict]:
+        row: dict[str, float] = {}
+        nxt = rollout["next"]
+        state = nxt["state"]
+        obs = nxt["observation"]
+        loc, scale = dbmm.family.split(nxt["posterior_belief"])
+        enkf, pf = nxt["enkf_belief"], nxt["pf_belief"]
+        row["mse_obs"] = mse(obs, state).item()
+        row["mse_dbmm"] = mse(loc, state).item()
+        row["mse_enkf"] = mse(enkf[..., :1], state).item()
+        row["mse_pf"] = mse(pf[..., :1], state).item()
+        pf_std = pf[..., 1:].clamp_min(1e-6)
+        enkf_std = enkf[..., 1:].clamp_min(1e-6)
+        row["kl_dbmm"] = kl_gaussian(pf[..., :1], pf_std, loc, scale).mean().item()
+        row["kl_enkf"] = kl_gaussian(pf[..., :1], pf_std, enkf[..., :1], enkf_std).mean().item()
+        pit_dbmm = gaussian_pit(state, loc, scale)
+        pit_enkf = gaussian_pit(state, enkf[..., :1], enkf_std)
+        row["pit_ks_dbmm"] = pit_ks(pit_dbmm).item()
+        row["pit_ks_enkf"] = pit_ks(pit_enkf).item()
+        return row, {"pit": {"DBMM": pit_dbmm.flatten().float(), "EnKF": pit_enkf.flatten().float()}}

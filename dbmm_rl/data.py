@@ -21,7 +21,7 @@ from tensordict.utils import NestedKey
 from torch import Tensor
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.data.replay_buffers import RoundRobinWriter, SamplerWithoutReplacement
+from torchrl.data.replay_buffers import RoundRobinWriter, SamplerWithoutReplacement, SliceSampler
 from torchrl.envs import EnvBase
 
 __all__ = [
@@ -220,6 +220,8 @@ class SliceBatch(NamedTuple):
             windows starting at a trial start).
         is_first: ``[b]`` bool, the window starts at a trial start.
         trial: ``[b]`` int64 storage index of each window's trial.
+        prev_observed: ``[b]`` bool, ``prev_observation`` was observed (``None`` when the
+            trials carry no ``observed`` key; False at a trial start).
     """
 
     sequences: TensorDict
@@ -228,6 +230,7 @@ class SliceBatch(NamedTuple):
     prev_action: Tensor
     is_first: Tensor
     trial: Tensor
+    prev_observed: Tensor | None = None
 
 
 def _right_pad(mask: Tensor, like: Tensor) -> Tensor:
@@ -238,7 +241,9 @@ class TrialReplayBuffer:
     """A ``TensorDictReplayBuffer`` of whole trials: one element is one sequence ``[L]``.
 
     Sequences are ``[B, L]`` tensordicts as made by :func:`trajectories_to_sequences`
-    (``observation``, ``action``, ``mask``, beliefs and ground truth for t = 0..L-1).
+    (``observation``, ``action``, ``mask``, beliefs and ground truth for t = 0..L-1, and
+    optionally ``observed``: bool ``[B, L]``, False where the observation is missing and its
+    value a placeholder, e.g. NaN).
 
     Args:
         capacity: most trials held; exceeding it raises (no trial is dropped silently).
@@ -247,18 +252,35 @@ class TrialReplayBuffer:
         buffer_mode: ``"all"`` keeps every trial collected so far (bridge); ``"latest"`` keeps
             only the newest loop's trials (continuous): :meth:`new_loop` empties the buffer.
         seed: seed of the sampling generator.
-        observation_key, action_key, mask_key, prior_key: keys of the stored sequences.
+        observation_key, action_key, mask_key, prior_key, observed_key: keys of the stored
+            sequences.
 
     The torchrl ``TensorDictReplayBuffer`` (one element = one trial ``[L]``) is ``self.buffer``.
+    Whole trials are drawn by its ``SamplerWithoutReplacement``; windows by a torchrl
+    ``SliceSampler`` over an index of the stored steps. Both draw from the buffer's own
+    ``torch.Generator`` (``self.generator``); the generator and the sampler's position are in
+    :meth:`state_dict`, so a restored buffer draws the same minibatches as the original.
 
-    Sampling uses the buffer's own ``torch.Generator`` (in :meth:`state_dict`), so a resumed
-    run draws the same minibatches as an uninterrupted one.
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> rb = TrialReplayBuffer(capacity=10, seed=0)
+        >>> trials = TensorDict({"observation": torch.randint(3, (6, 4)),
+        ...                      "action": torch.zeros(6, 4, dtype=torch.int64),
+        ...                      "mask": torch.ones(6, 4, dtype=torch.bool)}, batch_size=[6, 4])
+        >>> rb.extend(trials).tolist()
+        [0, 1, 2, 3, 4, 5]
+        >>> [batch.batch_size[0] for batch in rb.epoch(4)]  # every trial once, shuffled
+        [4, 2]
+        >>> rb.sample(3).batch_size
+        torch.Size([3, 4])
     """
 
     def __init__(self, capacity: int, storage: str = "memory", scratch_dir: str | Path | None = None,
                  buffer_mode: str = "all", seed: int = 0,
                  observation_key: NestedKey = "observation", action_key: NestedKey = "action",
-                 mask_key: NestedKey = "mask", prior_key: NestedKey = "prior_belief"):
+                 mask_key: NestedKey = "mask", prior_key: NestedKey = "prior_belief",
+                 observed_key: NestedKey = "observed"):
         _positive_int("capacity", capacity)
         if storage not in _STORAGES:
             raise ValueError(f"storage={storage!r}: expected one of {_STORAGES}")
@@ -274,23 +296,38 @@ class TrialReplayBuffer:
         self.storage_kind = storage
         self.buffer_mode = buffer_mode
         self.observation_key, self.action_key = observation_key, action_key
-        self.mask_key, self.prior_key = mask_key, prior_key
+        self.mask_key, self.prior_key, self.observed_key = mask_key, prior_key, observed_key
         self.generator = torch.Generator().manual_seed(int(seed))
+        # drop_last=False: an epoch ends with the remainder batch; ``sample`` skips remainders itself.
         self.buffer = TensorDictReplayBuffer(
-            storage=backend, writer=RoundRobinWriter(), sampler=SamplerWithoutReplacement(),
-            batch_size=None,
+            storage=backend, writer=RoundRobinWriter(), sampler=SamplerWithoutReplacement(drop_last=False),
+            batch_size=None, generator=self.generator,
         )
+        self.buffer.set_rng(self.generator)
         self._schema: dict | None = None
+        self._lengths = torch.zeros(0, dtype=torch.long)  # [N] unmasked prefix length of each trial
+        self._step_index: tuple[tuple[int, int], TensorDictReplayBuffer] | None = None
         self.loops_added = 0
 
     def __len__(self) -> int:
         return len(self.buffer)
+
+    def seed(self, seed: int) -> None:
+        """Reseed the sampling generator and start a fresh permutation of the trials.
+
+        (Reseeding ``self.generator`` alone would leave the sampler's current permutation,
+        drawn with the old seed, in use.)
+        """
+        self.generator.manual_seed(int(seed))
+        self.buffer.sampler._empty()
 
     # ----------------------------------------------------------------- writing
     def new_loop(self) -> None:
         """Mark the start of an evaluation loop's data; in ``"latest"`` mode drop older trials."""
         if self.buffer_mode == "latest" and len(self):
             self.buffer.empty()
+            self._lengths = self._lengths[:0]
+            self._step_index = None
         self.loops_added += 1
 
     def extend_rollout(self, rollout: TensorDictBase) -> Tensor:
@@ -301,12 +338,16 @@ class TrialReplayBuffer:
         """Add ``[B, L]`` sequences; returns their ``[B]`` storage indices.
 
         Everything is validated before anything is written, so a ``ValueError`` (wrong batch
-        dims, a key/shape/dtype differing from what the buffer holds, NaN/inf observations or
-        actions, a non-bool mask, full buffer) leaves the buffer unchanged.
+        dims, a key/shape/dtype differing from what the buffer holds, NaN/inf observations at
+        observed steps or actions, a non-bool mask or ``observed``, full buffer) leaves the
+        buffer unchanged.
         """
         self._validate(sequences)
         # Clone so later in-place edits of the caller's (e.g. collector's) tensors don't reach us.
-        return self.buffer.extend(sequences.detach().clone().cpu())
+        index = self.buffer.extend(sequences.detach().clone().cpu())
+        self._lengths = torch.cat([self._lengths, sequences.get(self.mask_key).sum(-1).cpu().long()])
+        self._step_index = None
+        return index
 
     def _validate(self, seq: TensorDictBase) -> None:
         if not isinstance(seq, TensorDictBase):
@@ -319,19 +360,24 @@ class TrialReplayBuffer:
             if seq.get(key, None) is None:
                 raise ValueError(f"extend: key {key!r} is missing")
         mask = seq.get(self.mask_key)
-        if mask.dtype != torch.bool or mask.shape != seq.batch_size:
-            raise ValueError(
-                f"extend: key {self.mask_key!r} must be bool {tuple(seq.batch_size)}, got "
-                f"{mask.dtype} {tuple(mask.shape)}"
-            )
+        observed = seq.get(self.observed_key, None)
+        for key, flag in ((self.mask_key, mask), (self.observed_key, observed)):
+            if flag is not None and (flag.dtype != torch.bool or flag.shape != seq.batch_size):
+                raise ValueError(
+                    f"extend: key {key!r} must be bool {tuple(seq.batch_size)}, got "
+                    f"{flag.dtype} {tuple(flag.shape)}"
+                )
         for key in (self.observation_key, self.action_key):
             value = seq.get(key)
             if value.is_floating_point():
-                # Padding (mask False) may hold anything; real steps must be finite.
-                valid = value[mask]
+                # Padding (mask False) and missing observations (observed False) may hold anything;
+                # every other step must be finite.
+                read = mask & observed if key == self.observation_key and observed is not None else mask
+                valid = value[read]
                 if not torch.isfinite(valid).all():
                     bad = "NaN" if torch.isnan(valid).any() else "inf"
-                    raise ValueError(f"extend: key {key!r} contains {bad} values at unmasked steps")
+                    where = "observed, unmasked" if read is not mask else "unmasked"
+                    raise ValueError(f"extend: key {key!r} contains {bad} values at {where} steps")
         schema = {
             key: (tuple(value.shape[1:]), value.dtype)
             for key, value in seq.items(True, True)
@@ -365,35 +411,83 @@ class TrialReplayBuffer:
         """Every stored trial ``[N, L]``, in storage order."""
         return self.get(torch.arange(len(self)))
 
+    def _draw(self, batch_size: int) -> TensorDict:
+        """The sampler's next ``[≤ batch_size, L]`` trials of its current permutation."""
+        data = self.buffer.sample(batch_size).exclude("index")
+        # A memmap storage hands out views of its files: copy, as ``get`` does.
+        return data.clone() if self.storage_kind == "memmap" else data
+
+    def _remaining(self) -> int | None:
+        """Trials left in the sampler's current permutation (``None``: no permutation of the
+        current contents yet; the sampler draws one at its next call)."""
+        sampler = self.buffer.sampler
+        order = sampler._sample_list
+        if order is None or sampler.len_storage != len(self):
+            return None
+        return int(order.numel())
+
     def epoch(self, batch_size: int, drop_last: bool = False) -> Iterator[TensorDict]:
         """Minibatches ``[batch_size, L]`` of whole sequences: each trial exactly once, shuffled.
 
         The permutation is drawn from the buffer's generator, so successive epochs differ and
-        a restored buffer continues the same sequence of permutations.
+        a restored buffer continues the same sequence of permutations. With ``drop_last`` the
+        last, smaller minibatch is drawn but not yielded.
         """
         _positive_int("batch_size", batch_size)
         n = len(self)
         if n == 0:
             raise ValueError("epoch: the replay buffer is empty")
-        order = torch.randperm(n, generator=self.generator)
+        remaining = self._remaining()
+        if remaining is not None and remaining != n:
+            # A pass left half-way (an interrupted epoch, or ``sample``): start a new one.
+            self.buffer.sampler._empty()
         for start in range(0, n, batch_size):
-            index = order[start:start + batch_size]
-            if drop_last and index.numel() < batch_size:
+            batch = self._draw(batch_size)
+            if drop_last and batch.batch_size[0] < batch_size:
                 return
-            yield self.get(index)
+            yield batch
 
     def sample(self, batch_size: int) -> TensorDict:
-        """``[batch_size, L]`` distinct trials drawn uniformly (with replacement across calls)."""
+        """``[batch_size, L]`` distinct trials: the next minibatch of a shuffled pass over the
+        buffer (each trial at most once per pass; a new pass starts when fewer than
+        ``batch_size`` trials are left in the current one)."""
         _positive_int("batch_size", batch_size)
         n = len(self)
         if batch_size > n:
             raise ValueError(f"sample: batch_size={batch_size} exceeds the {n} stored trials")
-        return self.get(torch.randperm(n, generator=self.generator)[:batch_size])
+        remaining = self._remaining()
+        if remaining is not None and remaining < batch_size:
+            self.buffer.sampler._empty()
+        return self._draw(batch_size)
+
+    def _steps(self, slice_len: int, min_start: int) -> TensorDictReplayBuffer:
+        """A replay buffer over the stored steps ``t >= min_start`` (keys ``trial``, ``step``),
+        sampled by a ``SliceSampler``; rebuilt when the buffer's contents change."""
+        key = (slice_len, min_start)
+        if self._step_index is not None and self._step_index[0] == key:
+            return self._step_index[1]
+        counts = (self._lengths - min_start).clamp_min(0)
+        trial = torch.repeat_interleave(torch.arange(len(counts)), counts)
+        offsets = torch.cumsum(counts, 0) - counts
+        step = min_start + torch.arange(trial.numel()) - offsets[trial]
+        index = TensorDictReplayBuffer(
+            storage=LazyTensorStorage(max(1, trial.numel())),
+            # Uniform trial, then uniform start in [min_start, length - slice_len]. init_key=None:
+            # its ``is_init`` would flag every window start; ``is_first`` (t = 0) is what matters.
+            sampler=SliceSampler(slice_len=slice_len, traj_key="trial", strict_length=True,
+                                 init_key=None, truncated_key=None),
+            batch_size=None, generator=self.generator,
+        )
+        index.set_rng(self.generator)
+        index.extend(TensorDict({"trial": trial, "step": step}, batch_size=[trial.numel()]))
+        self._step_index = (key, index)
+        return index
 
     def sample_slices(self, batch_size: int, slice_len: int, min_start: int = 0) -> SliceBatch:
         """``[batch_size, slice_len]`` windows of random trials, with their starting belief.
 
-        Each window starts uniformly in ``[min_start, n_valid - slice_len]`` of its trial.
+        A torchrl ``SliceSampler`` picks each window's trial uniformly and its start uniformly
+        in ``[min_start, n_valid - slice_len]`` of that trial.
 
         Returns:
             a :class:`SliceBatch`. Continue the online filter exactly with
@@ -409,47 +503,52 @@ class TrialReplayBuffer:
         n = len(self)
         if n == 0:
             raise ValueError("sample_slices: the replay buffer is empty")
-        trials = torch.randint(n, (batch_size,), generator=self.generator)
-        data = self.get(trials)
-        if data.get(self.prior_key, None) is None:
+        if self._schema is not None and self.prior_key not in self._schema:
             raise ValueError(f"sample_slices: the stored trials have no {self.prior_key!r} (run the BeliefFilter)")
-        length = data.get(self.mask_key).sum(-1)  # [b]; whole trials: unmasked prefix
-        if (length - min_start < slice_len).any():
+        shortest = int(self._lengths.min())
+        if shortest - min_start < slice_len:
             raise ValueError(
                 f"sample_slices: slice_len={slice_len} (+ min_start={min_start}) exceeds the shortest "
-                f"sampled trial ({int(length.min())} steps)"
+                f"stored trial ({shortest} steps)"
             )
-        u = torch.rand(batch_size, generator=self.generator)
-        start = min_start + (u * (length - min_start - slice_len + 1)).long()
-        steps = start.unsqueeze(-1) + torch.arange(slice_len)  # [b, slice_len]
+        picked = self._steps(slice_len, min_start).sample(batch_size * slice_len)
+        trials = picked["trial"].reshape(batch_size, slice_len)[:, 0]
+        steps = picked["step"].reshape(batch_size, slice_len)
+        start = steps[:, 0]
+        data = self.get(trials)
         rows = torch.arange(batch_size)
         slices = data[rows.unsqueeze(-1), steps]
         slices.set("trial_step", steps)
         before = (start - 1).clamp_min(0)
-        prev_observation = data.get(self.observation_key)[rows, before]
-        prev_action = data.get(self.action_key)[rows, before]
         first = start == 0
         # No o_{-1}/a_{-1} exists at a trial start: zeros, flagged by is_first.
+        prev_observation = data.get(self.observation_key)[rows, before]
+        prev_action = data.get(self.action_key)[rows, before]
         prev_observation = torch.where(_right_pad(first, prev_observation), torch.zeros_like(prev_observation),
                                        prev_observation)
         prev_action = torch.where(_right_pad(first, prev_action), torch.zeros_like(prev_action), prev_action)
+        observed = data.get(self.observed_key, None)
+        prev_observed = None if observed is None else observed[rows, before] & ~first
         return SliceBatch(slices, data.get(self.prior_key)[rows, start], prev_observation, prev_action, first,
-                          trials)
+                          trials, prev_observed)
 
     # -------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:
-        """Trials (as plain tensors, loadable with ``torch.load(weights_only=True)``), RNG and mode."""
+        """Trials (as plain tensors, loadable with ``torch.load(weights_only=True)``), RNG,
+        the sampler's permutation and the mode."""
         data = self.all() if len(self) else None
         return {
             "trials": None if data is None else data.to_dict(),
             "n_trials": len(self),
             "generator": self.generator.get_state(),
+            "sampler": dict(self.buffer.sampler.state_dict()),
             "buffer_mode": self.buffer_mode,
             "loops_added": self.loops_added,
         }
 
     def load_state_dict(self, state: dict) -> None:
-        """Replace the contents with a :meth:`state_dict`'s: same trials in the same order."""
+        """Replace the contents with a :meth:`state_dict`'s: same trials in the same order, same
+        next minibatches."""
         for key in ("trials", "n_trials", "generator", "buffer_mode"):
             if key not in state:
                 raise ValueError(f"load_state_dict: key {key!r} missing from the replay-buffer state")
@@ -467,14 +566,24 @@ class TrialReplayBuffer:
                 )
         self.buffer.empty()
         self._schema = None
+        self._lengths = self._lengths[:0]
+        self._step_index = None
         if trials is not None:
             self.extend(trials)
         self.generator.set_state(state["generator"])
+        if state.get("sampler") is not None:
+            self.buffer.sampler.load_state_dict(state["sampler"])
         self.loops_added = int(state.get("loops_added", 0))
 
 
 def make_replay_buffer(capacity: int, storage: str = "memory", scratch_dir: str | Path | None = None,
                        buffer_mode: str = "all", seed: int = 0, **keys) -> TrialReplayBuffer:
-    """A :class:`TrialReplayBuffer` of whole trials (see its arguments)."""
+    """A :class:`TrialReplayBuffer` of whole trials (see its arguments).
+
+    Examples:
+        >>> rb = make_replay_buffer(100, buffer_mode="latest", seed=1)
+        >>> len(rb), rb.buffer_mode
+        (0, 'latest')
+    """
     return TrialReplayBuffer(capacity, storage=storage, scratch_dir=scratch_dir,
                              buffer_mode=buffer_mode, seed=seed, **keys)

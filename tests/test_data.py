@@ -314,3 +314,83 @@ def test_extend_rejects_bad_data_and_keeps_contents():
     padded["observation"][0, 3] = float("nan")
     padded["mask"][0, 3] = False
     make_replay_buffer(5).extend(padded)
+
+
+def test_epoch_and_sample_follow_a_seeded_permutation_without_replacement():
+    # Independent computation: the first epoch is torch.randperm with the buffer's seed, the next
+    # epoch the next permutation of that generator.
+    rb = make_replay_buffer(50, seed=11)
+    rb.extend(synthetic_sequences(13))
+    g = torch.Generator().manual_seed(11)
+    for _ in range(2):
+        expected = torch.randperm(13, generator=g)
+        got = torch.cat([b["trial_id"][:, 0] for b in rb.epoch(5)])
+        assert torch.equal(got, expected)
+    # sample(): full batches of a shuffled pass; a remainder (13 = 3 * 4 + 1) starts a new pass.
+    rb.seed(5)
+    g.manual_seed(5)
+    first, second = torch.randperm(13, generator=g), torch.randperm(13, generator=g)
+    draws = [rb.sample(4)["trial_id"][:, 0] for _ in range(4)]
+    assert torch.equal(torch.cat(draws[:3]), first[:12]) and torch.equal(draws[3], second[:4])
+    assert "index" not in rb.sample(4).keys()
+
+
+def test_state_dict_mid_pass_gives_the_same_next_batches(tmp_path):
+    rb = make_replay_buffer(40, seed=2)
+    rb.extend(synthetic_sequences(17))
+    rb.sample(5)  # half-way through a pass
+    torch.save(rb.state_dict(), tmp_path / "rb.pt")
+    restored = make_replay_buffer(40, seed=123)
+    restored.load_state_dict(torch.load(tmp_path / "rb.pt", weights_only=True))
+    for _ in range(5):
+        assert torch.equal(rb.sample(5)["trial_id"], restored.sample(5)["trial_id"])
+    a, b = rb.sample_slices(6, 3), restored.sample_slices(6, 3)
+    assert torch.equal(a.trial, b.trial) and torch.equal(a.sequences["trial_step"], b.sequences["trial_step"])
+    for x, y in zip(rb.epoch(4), restored.epoch(4)):
+        assert torch.equal(x["trial_id"], y["trial_id"])
+
+
+def test_slices_are_uniform_over_trials_and_starts():
+    # Every (trial, start) pair with start in [min_start, length - slice_len] is equally likely.
+    rb = make_replay_buffer(10, seed=0)
+    data = synthetic_sequences(3, length=6)
+    data["mask"][2, 4:] = False  # trial 2 has 4 valid steps
+    rb.extend(data)
+    batch = rb.sample_slices(6000, 2, min_start=1)
+    pairs = batch.trial * 10 + batch.sequences["trial_step"][:, 0]
+    counts = torch.bincount(pairs, minlength=30).double()
+    allowed = {0: [1, 2, 3, 4], 1: [1, 2, 3, 4], 2: [1, 2]}
+    expected = torch.zeros(30, dtype=torch.double)
+    for trial, starts in allowed.items():
+        for s in starts:
+            expected[trial * 10 + s] = 6000 / 3 / len(starts)
+    assert (counts[expected == 0] == 0).all()
+    assert ((counts - expected).abs()[expected > 0] < 5 * expected[expected > 0].sqrt()).all()
+    with pytest.raises(ValueError, match="shortest"):
+        rb.sample_slices(2, 4, min_start=1)
+
+
+def test_observed_key_is_stored_and_returned():
+    rb = make_replay_buffer(10, seed=0)
+    data = synthetic_sequences(4, float_obs=True)
+    observed = torch.ones(4, 4, dtype=torch.bool)
+    observed[1, 2] = observed[3, 0] = False
+    data["observed"] = observed
+    data["observation"][1, 2] = float("nan")  # a missing observation's placeholder
+    rb.extend(data)
+    assert torch.equal(rb.all()["observed"], observed)
+    assert rb.sample(2)["observed"].shape == (2, 4)
+    batch = rb.sample_slices(40, 2)
+    steps, trials = batch.sequences["trial_step"], batch.trial
+    assert torch.equal(batch.sequences["observed"], observed[trials.unsqueeze(-1), steps])
+    start = steps[:, 0]
+    expected_prev = observed[trials, (start - 1).clamp_min(0)] & (start > 0)
+    assert torch.equal(batch.prev_observed, expected_prev)
+    # NaN is accepted only where observed is False
+    bad = synthetic_sequences(1, float_obs=True).set("observed", torch.ones(1, 4, dtype=torch.bool))
+    bad["observation"][0, 1] = float("nan")
+    with pytest.raises(ValueError, match="'observation'.*NaN.*observed"):
+        rb.extend(bad)
+    with pytest.raises(ValueError, match="'observed' must be bool"):
+        rb.extend(synthetic_sequences(1, float_obs=True).set("observed", torch.ones(1, 4)))
+    assert len(rb) == 4

@@ -24,6 +24,10 @@ device: cpu
 # (log_softmax of [500, 5], 100-unit matmuls) run 5× (idle) to 50× (loaded) faster on one
 # thread than on two; null leaves torch's default.
 threads: 1
+checkpoint:
+  # true: checkpoint.pt holds the replay buffer, so resume=true reproduces the run exactly
+  # (it grows with the buffer). false: model, optimiser and metrics only; such a run cannot resume.
+  buffer: true
 
 hydra:
   run:

@@ -8,8 +8,14 @@ a temporary file in the same directory, flushed and fsynced, then moved over the
 A truncated or corrupt file raises :class:`CheckpointError` naming the path and the defect,
 before anything reaches ``torch.load``.
 
+The file gets the mode of the run's other outputs (0666 less the umask, usually 0644), not
+the 0600 of a temporary file.
+
 RNG helpers capture and restore torch's, numpy's and Python's global generators and any named
 ``torch.Generator`` (env, policy, reference filters).
+
+:func:`fault_point` marks places where tests interrupt a run deterministically
+(environment variable ``DBMM_RL_FAULT``).
 """
 from __future__ import annotations
 
@@ -17,26 +23,68 @@ import hashlib
 import io
 import os
 import random
+import signal
 import struct
 import tempfile
+from collections import Counter
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 import torch
 
-__all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "capture_rng_state", "restore_rng_state"]
+__all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "capture_rng_state", "restore_rng_state",
+           "fault_point", "FAULT_ENV"]
 
 _MAGIC = b"DBMMCKPT\x01"
 _HEADER = struct.Struct(f"<{len(_MAGIC)}s32sQ")  # magic, sha256, payload length
+
+
+FAULT_ENV = "DBMM_RL_FAULT"
+_fault_hits: Counter = Counter()
 
 
 class CheckpointError(ValueError):
     """A checkpoint file is missing, truncated, corrupt or of an unknown format."""
 
 
+def fault_point(label: str) -> None:
+    """Send this process a signal the n-th time ``label`` is reached, if asked to.
+
+    ``DBMM_RL_FAULT="<label>:<n>:<SIGNAL>"`` (``SIGNAL`` one of ``KILL``, ``INT``, ``TERM``)
+    lets a test interrupt a run at an exact point, e.g. ``checkpoint_write:2:KILL`` kills the
+    process inside its second checkpoint write. Unset (the normal case), this does nothing.
+
+    Examples:
+        >>> fault_point("checkpoint_write")  # DBMM_RL_FAULT unset: no effect
+    """
+    spec = os.environ.get(FAULT_ENV)
+    if not spec:
+        return
+    parts = spec.split(":")
+    if len(parts) != 3 or not parts[1].isdigit() or parts[2] not in ("KILL", "INT", "TERM"):
+        raise ValueError(f"{FAULT_ENV}={spec!r}: expected '<label>:<n>:<KILL|INT|TERM>'")
+    _fault_hits[label] += 1
+    if parts[0] == label and int(parts[1]) == _fault_hits[label]:
+        os.kill(os.getpid(), getattr(signal, "SIG" + parts[2]))
+
+
+def _file_mode() -> int:
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
 def save_checkpoint(path: str | os.PathLike, state: Mapping[str, Any]) -> None:
-    """Write ``state`` to ``path`` atomically (temporary file + fsync + ``os.replace``)."""
+    """Write ``state`` to ``path`` atomically (temporary file + fsync + ``os.replace``).
+
+    Examples:
+        >>> import tempfile, torch
+        >>> path = Path(tempfile.mkdtemp()) / "checkpoint.pt"
+        >>> save_checkpoint(path, {"loop": 3, "weights": torch.zeros(2)})
+        >>> load_checkpoint(path)["loop"]
+        3
+    """
     path = Path(path)
     buffer = io.BytesIO()
     torch.save(dict(state), buffer)
@@ -50,6 +98,8 @@ def save_checkpoint(path: str | os.PathLike, state: Mapping[str, Any]) -> None:
             handle.write(payload)
             handle.flush()
             os.fsync(handle.fileno())
+        os.chmod(tmp_name, _file_mode())
+        fault_point("checkpoint_write")
         os.replace(tmp_name, path)
     except BaseException:
         if os.path.exists(tmp_name):
@@ -64,7 +114,7 @@ def save_checkpoint(path: str | os.PathLike, state: Mapping[str, Any]) -> None:
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
-    """Read a checkpoint written by :func:`save_checkpoint`.
+    """Read a checkpoint written by :func:`save_checkpoint` (example there).
 
     Raises:
         CheckpointError: the file is missing, shorter than its header says (truncated), its
@@ -95,7 +145,17 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
 
 
 def capture_rng_state(generators: Mapping[str, torch.Generator] | None = None) -> dict[str, Any]:
-    """Global torch / numpy / Python RNG states plus the states of named torch generators."""
+    """Global torch / numpy / Python RNG states plus the states of named torch generators.
+
+    Examples:
+        >>> import torch
+        >>> g = torch.Generator().manual_seed(0)
+        >>> state = capture_rng_state({"env": g})
+        >>> first = torch.rand(2, generator=g)
+        >>> restore_rng_state(state, {"env": g})
+        >>> torch.equal(torch.rand(2, generator=g), first)
+        True
+    """
     np_name, np_keys, np_pos, np_gauss, np_cached = np.random.get_state()
     py_version, py_state, py_gauss = random.getstate()
     return {
@@ -108,7 +168,8 @@ def capture_rng_state(generators: Mapping[str, torch.Generator] | None = None) -
 
 
 def restore_rng_state(state: Mapping[str, Any], generators: Mapping[str, torch.Generator] | None = None) -> None:
-    """Inverse of :func:`capture_rng_state`; every named generator must be present in ``state``."""
+    """Inverse of :func:`capture_rng_state` (example there); every named generator must be
+    present in ``state``."""
     torch.set_rng_state(state["torch"])
     np_state = state["numpy"]
     np.random.set_state((np_state["name"], np_state["keys"].numpy().astype(np.uint32), np_state["pos"],

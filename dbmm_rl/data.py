@@ -57,9 +57,11 @@ def make_collector(
         env: the (transformed, batched) env, or a picklable zero-argument factory (a top-level
             function or ``functools.partial``: ``"multi"`` workers are spawned). ``"multi"``
             needs a factory.
-        policy: behaviour policy (a ``TensorDictModule`` writing ``action``). For ``"multi"``
-            it is copied into every worker: a seeded generator inside it would repeat the same
-            action stream in every worker, so prefer ``policy_factory``.
+        policy: behaviour policy (a ``TensorDictModule`` writing ``action``), or ``None`` (with
+            no ``policy_factory``) for torchrl's random policy: uniform over the action spec,
+            drawn from torch's global generator (seed it with ``torch.manual_seed``). For
+            ``"multi"`` it is copied into every worker: a seeded generator inside it would
+            repeat the same action stream in every worker, so prefer ``policy_factory``.
         frames_per_batch: steps per batch over all envs (and workers): ``n_envs · horizon``
             (per worker) so that every batch row is one whole trial.
         total_frames: steps to collect in total (a multiple of ``frames_per_batch``).
@@ -77,6 +79,14 @@ def make_collector(
     the previous batch (the auto-reset after a trial's last step happens before the trainer's
     update). The BeliefFilter in a ``"multi"`` worker filters with a pickled copy of the DBMM
     made when the workers start: build a new collector after each training update.
+
+    Examples:
+        >>> from envs.bridge import BridgeMaintenanceEnv, BridgeParams
+        >>> env = BridgeMaintenanceEnv(BridgeParams(horizon=5), batch_size=3)
+        >>> collector = make_collector(env, None, frames_per_batch=15, total_frames=15, seed=0)
+        >>> batch = next(iter(collector)); collector.shutdown()
+        >>> batch.batch_size  # 3 whole trials of 5 steps, random actions
+        torch.Size([3, 5])
     """
     if kind not in _COLLECTOR_KINDS:
         raise ValueError(f"kind={kind!r}: expected one of {_COLLECTOR_KINDS}")
@@ -86,8 +96,8 @@ def make_collector(
         raise ValueError(
             f"total_frames={total_frames} must be a multiple of frames_per_batch={frames_per_batch}"
         )
-    if (policy is None) == (policy_factory is None):
-        raise ValueError("give exactly one of policy and policy_factory")
+    if policy is not None and policy_factory is not None:
+        raise ValueError("give at most one of policy and policy_factory")
     base_seed = 0 if seed is None else int(seed)
     if kind == "single":
         if not isinstance(env, EnvBase):
@@ -96,7 +106,7 @@ def make_collector(
         if seed is not None:
             # Before the Collector exists: it resets the env on construction.
             env.set_seed(base_seed)
-        if policy is None:
+        if policy_factory is not None:
             policy = policy_factory(base_seed)
         return Collector(
             env, policy, frames_per_batch=frames_per_batch, total_frames=total_frames,
@@ -163,6 +173,13 @@ def trajectories_to_sequences(td: TensorDictBase, mask_key: NestedKey = "mask") 
 
     Raises ``ValueError`` if ``td`` is not ``[B, T]`` with ``"next"``, or if a row does not
     start at a trial start (``step_count`` ≠ 0 at t = 0) or contains a trial boundary.
+
+    Examples:
+        >>> from envs.bridge import BridgeMaintenanceEnv, BridgeParams
+        >>> env = BridgeMaintenanceEnv(BridgeParams(horizon=4), batch_size=2)
+        >>> sequences = trajectories_to_sequences(env.rollout(4, break_when_any_done=False))
+        >>> sequences.batch_size, sequences["mask"].all().item()
+        (torch.Size([2, 5]), True)
     """
     if td.batch_dims != 2:
         raise ValueError(f"trajectories_to_sequences: expected a [B, T] rollout, got batch {tuple(td.batch_size)}")

@@ -28,8 +28,11 @@ import json
 import logging
 import math
 import os
+import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -44,9 +47,11 @@ from tqdm.auto import tqdm
 
 from dbmm_rl import config as C
 from dbmm_rl import metrics as M
-from dbmm_rl.checkpoint import CheckpointError, capture_rng_state, load_checkpoint, restore_rng_state, save_checkpoint
+from dbmm_rl.checkpoint import (CheckpointError, capture_rng_state, fault_point, load_checkpoint, restore_rng_state,
+                                save_checkpoint)
 
-__all__ = ["main", "run", "metric_columns", "TIMING_COLUMNS", "simulate_observations"]
+__all__ = ["main", "run", "build_parts", "TrainingParts", "collect", "update", "metric_columns", "TIMING_COLUMNS",
+           "simulate_observations", "TrainingInterrupted"]
 
 log = logging.getLogger(__name__)
 
@@ -57,7 +62,8 @@ FIGURES = "figures"
 # Columns that measure time: the only ones allowed to differ between two runs with one seed.
 TIMING_COLUMNS = ("collect_seconds", "eval_seconds", "train_seconds")
 # Config keys that may change on resume (they do not change what is computed).
-_RESUME_FREE_KEYS = ("resume", "loop.evaluations", "loop.progress", "loop.figures", "logger", "threads")
+_RESUME_FREE_KEYS = ("resume", "loop.evaluations", "loop.progress", "loop.figures", "logger", "threads",
+                     "checkpoint.buffer")
 _NOT_BUFFERED = ("bayes_belief", "enkf_belief", "pf_belief", "done", "terminated", "truncated", "step_count")
 _STREAMS = {"env": 1, "policy": 2, "reference": 3, "sample": 4, "torch": 5, "simulator": 6, "floor": 7, "eval": 8}
 
@@ -151,17 +157,76 @@ def _seed_transforms(tenv, seed: int) -> None:
             transform.set_seed(seed + i)
 
 
-def _collect(cfg: DictConfig, tenv, policy, dbmm, loop: int, horizon: int) -> TensorDictBase:
-    """One loop's trials ``[loop.trials, T]`` with the current DBMM filtering online."""
+@dataclass
+class TrainingParts:
+    """The objects one training run works with, built from its config by :func:`build_parts`.
+
+    Attributes:
+        dbmm: the DBMM being trained.
+        env: ``TransformedEnv(env, Compose(BeliefFilter(dbmm), *reference filters))`` with
+            ``loop.trials`` batched envs (``None`` for ``collector=multi``: the workers build
+            their own).
+        policy: the behaviour policy on ``env`` (``None`` for ``collector=multi``).
+        model: the env's known model (for the exact log-likelihood and the simulator metric).
+        horizon: steps per trial T.
+        loss_module, optimizer, scheduler: the ELBO loss, its Adam optimiser and lr schedule.
+    """
+
+    dbmm: Any
+    env: Any
+    policy: Any
+    model: Any
+    horizon: int
+    loss_module: Any
+    optimizer: torch.optim.Optimizer
+    scheduler: Any
+
+
+def build_parts(cfg: DictConfig) -> TrainingParts:
+    """The DBMM, filtered env, policy, loss, optimiser and lr schedule of ``cfg`` (validated).
+
+    Examples:
+        >>> from hydra import compose, initialize_config_dir
+        >>> with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
+        ...     cfg = compose("config", overrides=["loop.trials=4", "env.horizon=5",
+        ...                                        "loop.batch_size=2", "loop.updates=3"])
+        >>> parts = build_parts(cfg)
+        >>> rollout = collect(cfg, parts.env, parts.policy, parts.dbmm, loop=0, horizon=parts.horizon)
+        >>> rollout.batch_size
+        torch.Size([4, 5])
+    """
+    C.validate_config(cfg)
+    container = OmegaConf.to_container(cfg, resolve=True)
+    probe_env = C.build_env(cfg, batch_size=1, seed=0)
+    dbmm = C.build_dbmm(cfg, probe_env)
+    n_trials = int(cfg.loop.trials)
+    env = _make_filtered_env(container, None, n_trials, dbmm=dbmm) if cfg.collector.name == "single" else None
+    policy = C.build_policy(cfg, env.base_env, seed=0) if env is not None else None
+    loss_module = C.build_loss(cfg, dbmm)
+    optimizer = C.build_optimizer(cfg, [p for p in loss_module.parameters() if p.requires_grad])
+    scheduler = C.build_lr_scheduler(cfg, optimizer)
+    return TrainingParts(dbmm=dbmm, env=env, policy=policy, model=probe_env.model, horizon=probe_env.horizon,
+                         loss_module=loss_module, optimizer=optimizer, scheduler=scheduler)
+
+
+def collect(cfg: DictConfig, env, policy, dbmm, loop: int, horizon: int) -> TensorDictBase:
+    """One loop's trials ``[loop.trials, T]`` with the current DBMM filtering online.
+
+    Every random stream (env, policy, reference filters) is seeded from ``(cfg.seed, loop)``, so
+    a loop's data depend only on the seed, the loop index and the DBMM's parameters.
+    ``collector=single`` runs ``env``/``policy`` (see :class:`TrainingParts`);
+    ``collector=multi`` starts ``collector.workers`` processes that build their own env and a
+    copy of ``dbmm``, and stops them when the trials are in (example: :func:`build_parts`).
+    """
     from dbmm_rl.data import make_collector
 
     n = int(cfg.loop.trials)
     env_seed = _derive_seed(cfg.seed, loop, "env")
     policy_seed = _derive_seed(cfg.seed, loop, "policy")
     if cfg.collector.name == "single":
-        _seed_transforms(tenv, _derive_seed(cfg.seed, loop, "reference"))
+        _seed_transforms(env, _derive_seed(cfg.seed, loop, "reference"))
         policy.generator.manual_seed(policy_seed)
-        collector = make_collector(tenv, policy, frames_per_batch=n * horizon, total_frames=n * horizon,
+        collector = make_collector(env, policy, frames_per_batch=n * horizon, total_frames=n * horizon,
                                    kind="single", seed=env_seed, horizon=horizon)
     else:
         container = OmegaConf.to_container(cfg, resolve=True)
@@ -276,12 +341,36 @@ def _slice_batch(buffer, dbmm, batch_size: int, slice_len: int) -> TensorDictBas
     first = sliced.is_first.unsqueeze(-1)
     initial = torch.where(first, dbmm.initial_prior((batch_size,)), sliced.initial_prior)
     # Batch [b]: the loss reads [b, L] sequences and the [b, P] starting belief side by side.
-    return TensorDict({"observation": seq["observation"], "action": seq["action"], "mask": seq["mask"],
-                       "initial_prior": initial}, batch_size=[batch_size])
+    batch = {"observation": seq["observation"], "action": seq["action"], "mask": seq["mask"],
+             "initial_prior": initial}
+    if "observed" in seq.keys():
+        batch["observed"] = seq["observed"]
+    return TensorDict(batch, batch_size=[batch_size])
 
 
-def _update(cfg: DictConfig, loss_module, optimizer, scheduler, buffer, global_step: int, loop: int) -> tuple[int, float, int]:
-    """Gradient steps of one loop; returns (global step, mean training loss, steps taken)."""
+def update(cfg: DictConfig, loss_module, optimizer, scheduler, buffer, global_step: int, loop: int) -> tuple[int, float, int]:
+    """One loop's gradient steps on minibatches of ``buffer``; returns (global step, mean training
+    loss, steps taken).
+
+    ``loop.epochs`` set: that many passes over the buffer; else ``loop.updates`` steps on whole
+    trials (``loop.slice_len`` null) or on windows. The KL weight follows its annealing schedule
+    by ``global_step``; gradients are clipped element-wise at ``optim.clip_value``.
+
+    Examples:
+        >>> from hydra import compose, initialize_config_dir
+        >>> from dbmm_rl.data import make_replay_buffer, trajectories_to_sequences
+        >>> with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
+        ...     cfg = compose("config", overrides=["loop.trials=4", "env.horizon=5",
+        ...                                        "loop.batch_size=2", "loop.updates=3"])
+        >>> parts = build_parts(cfg)
+        >>> buffer = make_replay_buffer(4)
+        >>> _ = buffer.extend(trajectories_to_sequences(
+        ...     collect(cfg, parts.env, parts.policy, parts.dbmm, loop=0, horizon=parts.horizon)))
+        >>> step, loss, steps = update(cfg, parts.loss_module, parts.optimizer, parts.scheduler, buffer,
+        ...                            global_step=0, loop=0)
+        >>> step, steps
+        (3, 3)
+    """
     batch_size = int(cfg.loop.batch_size)
     if cfg.loop.epochs is not None:
         per_epoch = math.ceil(len(buffer) / batch_size)
@@ -378,16 +467,104 @@ def _to_jsonable(obj: Any) -> Any:
     return obj
 
 
+# ----------------------------------------------------------------------------- interruption
+class TrainingInterrupted(KeyboardInterrupt):
+    """SIGINT/SIGTERM stopped :func:`run` between two loops; the outputs of the loops done are
+    written. ``str(err)`` is the one line saying how to resume; ``err.loops_done`` counts them."""
+
+    def __init__(self, message: str, loops_done: int, signal_name: str):
+        super().__init__(message)
+        self.loops_done, self.signal_name = loops_done, signal_name
+
+
+class _Interrupted(Exception):
+    """Raised by the signal handler inside a loop: that loop's work is dropped."""
+
+
+class _SignalGuard:
+    """SIGINT/SIGTERM → :class:`_Interrupted`, except inside :meth:`deferred` blocks (the
+    metrics/checkpoint writes), which finish first."""
+
+    def __init__(self):
+        self.received: int | None = None
+        self._deferring = False
+
+    def _handle(self, signum, frame):
+        if self.received is None:
+            self.received = signum
+        if not self._deferring:
+            raise _Interrupted()
+
+    @contextmanager
+    def installed(self) -> Iterator[None]:
+        import signal
+        import threading
+
+        if threading.current_thread() is not threading.main_thread():  # handlers need the main thread
+            yield
+            return
+        previous = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            yield
+        finally:
+            for s, handler in previous.items():
+                signal.signal(s, handler)
+
+    @contextmanager
+    def deferred(self) -> Iterator[None]:
+        self._deferring = True
+        try:
+            yield
+        finally:
+            self._deferring = False
+        if self.received is not None:
+            raise _Interrupted()
+
+    def hold(self) -> None:
+        """Defer every later signal (while the final outputs are written)."""
+        self._deferring = True
+
+
 # ----------------------------------------------------------------------------- the loop
+def _write_figures(rows: list[dict], diagnostics: Mapping, cfg: DictConfig, run_dir: Path) -> None:
+    from dbmm_rl.plots import plot_run
+
+    plot_run(rows, diagnostics, run_dir / FIGURES, discrete=cfg.env.name in C.DISCRETE_ENVS,
+             title=f"{cfg.env.name}, seed {cfg.seed}")
+
+
+def _resume_command(run_dir: Path) -> str:
+    return f"dbmm-train <the same overrides> resume=true hydra.run.dir={run_dir}"
+
+
+def _checkpoint_buffer(cfg: DictConfig) -> bool:
+    section = cfg.get("checkpoint", None)
+    value = True if section is None else section.get("buffer", True)
+    if not isinstance(value, bool):
+        raise ValueError(f"checkpoint.buffer={value!r}: expected true (exact resume) or false (smaller "
+                         "checkpoints without the replay buffer)")
+    return value
+
+
 def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
     """Run (or resume) the training loop of ``cfg`` in ``run_dir``; returns the metrics rows.
 
+    After every loop ``metrics.csv`` and then ``checkpoint.pt`` are written atomically (a kill
+    leaves ``metrics.csv`` at most one loop ahead of the checkpoint, never behind), then the
+    figures. SIGINT/SIGTERM inside a loop drops that loop's work; during the writes it waits
+    for them to finish. Either way ``metrics.csv``, ``summary.json`` and the figures of the
+    loops done are written and :class:`TrainingInterrupted` is raised (``dbmm-train`` prints
+    its message, how to resume, and exits with status 130).
+
     Raises:
         ValueError: a bad config (before any work), ``resume=false`` with a checkpoint already
-            in ``run_dir``, or ``resume=true`` with a different config.
+            in ``run_dir``, ``resume=true`` with a different config or with a checkpoint that
+            holds no replay buffer (``checkpoint.buffer=false``).
         CheckpointError: ``resume=true`` and the checkpoint is truncated or corrupt.
+        TrainingInterrupted: SIGINT or SIGTERM.
     """
     C.validate_config(cfg)
+    keep_buffer = _checkpoint_buffer(cfg)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     ckpt_path = run_dir / CHECKPOINT
@@ -402,17 +579,12 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
         torch.set_num_threads(int(cfg.threads))
     torch.manual_seed(_derive_seed(cfg.seed, 0, "torch"))  # network initialisation
 
+    parts = build_parts(cfg)
+    dbmm, tenv, policy, model = parts.dbmm, parts.env, parts.policy, parts.model
+    loss_module, optimizer, scheduler = parts.loss_module, parts.optimizer, parts.scheduler
     n_trials = int(cfg.loop.trials)
-    probe_env = C.build_env(cfg, batch_size=1, seed=0)
-    dbmm = C.build_dbmm(cfg, probe_env)
-    tenv = _make_filtered_env(container, None, n_trials, dbmm=dbmm) if cfg.collector.name == "single" else None
-    policy = C.build_policy(cfg, tenv.base_env, seed=0) if tenv is not None else None
-    model = probe_env.model
-    loss_module = C.build_loss(cfg, dbmm)
-    optimizer = C.build_optimizer(cfg, [p for p in loss_module.parameters() if p.requires_grad])
-    scheduler = C.build_lr_scheduler(cfg, optimizer)
     capacity = n_trials * (int(cfg.loop.evaluations) if cfg.loop.buffer == "all" else 1)
-    from dbmm_rl.data import make_replay_buffer
+    from dbmm_rl.data import make_replay_buffer, trajectories_to_sequences
 
     if cfg.loop.storage == "memmap":
         # The checkpoint holds the trials; stale memmap files of a killed run must not be reused.
@@ -438,13 +610,18 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
         if len(state["rows"]) != state["loop"]:
             raise CheckpointError(f"checkpoint {str(ckpt_path)!r}: {len(state['rows'])} metrics rows for "
                                   f"{state['loop']} finished loops")
+        if state["buffer"] is None and state["loop"] < int(cfg.loop.evaluations):
+            raise ValueError(f"resume=true: {str(ckpt_path)!r} was written with checkpoint.buffer=false and holds "
+                             "no replay buffer, so the run cannot continue as it would have; start a new "
+                             "hydra.run.dir (the model weights in the checkpoint can still be loaded)")
         dbmm.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
-        if capacity < int(state["buffer"]["n_trials"]):
-            raise ValueError(f"resume=true: loop.evaluations = {cfg.loop.evaluations} leaves a buffer of "
-                             f"{capacity} trials, the checkpoint holds {state['buffer']['n_trials']}")
-        buffer.load_state_dict(state["buffer"])
+        if state["buffer"] is not None:
+            if capacity < int(state["buffer"]["n_trials"]):
+                raise ValueError(f"resume=true: loop.evaluations = {cfg.loop.evaluations} leaves a buffer of "
+                                 f"{capacity} trials, the checkpoint holds {state['buffer']['n_trials']}")
+            buffer.load_state_dict(state["buffer"])
         restore_rng_state(state["rng"], generators)
         rows = list(state["rows"])
         diagnostics = state.get("diagnostics", {})
@@ -455,60 +632,78 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
 
     columns = metric_columns(cfg.env.name, getattr(model, "n_states", None))
     logger = _make_logger(cfg, run_dir)
-    loops = tqdm(range(first_loop, int(cfg.loop.evaluations)), desc="loops", initial=first_loop,
-                 total=int(cfg.loop.evaluations), disable=not cfg.loop.progress)
-    for loop in loops:
-        t0 = time.perf_counter()
-        dbmm.eval()
-        rollout = _collect(cfg, tenv, policy, dbmm, loop, probe_env.horizon)
-        t1 = time.perf_counter()
-        from dbmm_rl.data import trajectories_to_sequences
+    guard = _SignalGuard()
+    interrupted: str | None = None
+    with guard.installed():
+        try:
+            loops = tqdm(range(first_loop, int(cfg.loop.evaluations)), desc="loops", initial=first_loop,
+                         total=int(cfg.loop.evaluations), disable=not cfg.loop.progress)
+            for loop in loops:
+                t0 = time.perf_counter()
+                dbmm.eval()
+                rollout = collect(cfg, tenv, policy, dbmm, loop, parts.horizon)
+                t1 = time.perf_counter()
+                sequences = trajectories_to_sequences(rollout)
+                row, loop_diagnostics = _evaluate(cfg, rollout, sequences, dbmm, loss_module, model, loop)
+                t2 = time.perf_counter()
+                buffer.new_loop()
+                # Reference beliefs and done flags are evaluation-only; leaving them out keeps the
+                # buffer (and every checkpoint, which holds it) a quarter smaller.
+                buffer.extend(sequences.exclude(*_NOT_BUFFERED))
+                dbmm.train()
+                torch.manual_seed(_derive_seed(cfg.seed, loop, "torch"))
+                buffer.seed(_derive_seed(cfg.seed, loop, "sample"))
+                fault_point("update")
+                global_step, train_loss, steps = update(cfg, loss_module, optimizer, scheduler, buffer,
+                                                        global_step, loop)
+                t3 = time.perf_counter()
+                row.update(loop=loop, buffer_trials=len(buffer), update_steps=steps, train_loss=train_loss,
+                           lr=optimizer.param_groups[0]["lr"], kl_weight=float(loss_module.kl_weight),
+                           collect_seconds=t1 - t0, eval_seconds=t2 - t1, train_seconds=t3 - t2)
+                done = [*rows, {c: row[c] for c in columns}]
+                with guard.deferred():
+                    # metrics.csv first: after a kill in between it is one loop ahead of the checkpoint
+                    # (the resumed run rewrites that row identically), never behind.
+                    _write_metrics(run_dir / METRICS, done, columns)
+                    save_checkpoint(ckpt_path, {
+                        "format": 1, "config": container, "loop": loop + 1, "global_step": global_step,
+                        "model": dbmm.state_dict(), "optimizer": optimizer.state_dict(),
+                        "scheduler": scheduler.state_dict(), "buffer": buffer.state_dict() if keep_buffer else None,
+                        "rows": done, "diagnostics": loop_diagnostics, "rng": capture_rng_state(generators),
+                    })
+                    rows, diagnostics = done, loop_diagnostics
+                fault_point("after_checkpoint")
+                for key, value in row.items():
+                    logger.log_scalar(key, float(value), step=loop)
+                if cfg.loop.figures:
+                    _write_figures(rows, diagnostics, cfg, run_dir)
+                headline = ("paper_ce_dbmm", "paper_ce_exact", "ce_dbmm", "ce_exact") \
+                    if cfg.env.name in C.DISCRETE_ENVS else ("mse_dbmm", "mse_pf", "mse_obs")
+                loops.set_postfix({k: f"{row[k]:.4f}" for k in ("elbo", *headline)})
+                log.info("loop %d: %s", loop, ", ".join(f"{k}={row[k]:.4f}" for k in ("elbo", *headline)))
+        except _Interrupted:
+            import signal
 
-        sequences = trajectories_to_sequences(rollout)
-        row, diagnostics = _evaluate(cfg, rollout, sequences, dbmm, loss_module, model, loop)
-        t2 = time.perf_counter()
-        buffer.new_loop()
-        # Reference beliefs and done flags are evaluation-only; leaving them out keeps the buffer
-        # (and every checkpoint, which holds it) a quarter smaller.
-        buffer.extend(sequences.exclude(*_NOT_BUFFERED))
-        dbmm.train()
-        torch.manual_seed(_derive_seed(cfg.seed, loop, "torch"))
-        buffer.generator.manual_seed(_derive_seed(cfg.seed, loop, "sample"))
-        global_step, train_loss, steps = _update(cfg, loss_module, optimizer, scheduler, buffer, global_step, loop)
-        t3 = time.perf_counter()
-        row.update(loop=loop, buffer_trials=len(buffer), update_steps=steps, train_loss=train_loss,
-                   lr=optimizer.param_groups[0]["lr"], kl_weight=float(loss_module.kl_weight),
-                   collect_seconds=t1 - t0, eval_seconds=t2 - t1, train_seconds=t3 - t2)
-        rows.append({c: row[c] for c in columns})
-        save_checkpoint(ckpt_path, {
-            "format": 1, "config": container, "loop": loop + 1, "global_step": global_step,
-            "model": dbmm.state_dict(), "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-            "buffer": buffer.state_dict(), "rows": rows, "diagnostics": diagnostics,
-            "rng": capture_rng_state(generators),
-        })
-        _write_metrics(run_dir / METRICS, rows, columns)
-        for key, value in row.items():
-            logger.log_scalar(key, float(value), step=loop)
-        headline = ("paper_ce_dbmm", "paper_ce_exact", "ce_dbmm", "ce_exact") if cfg.env.name in C.DISCRETE_ENVS \
-            else ("mse_dbmm", "mse_pf", "mse_obs")
-        loops.set_postfix({k: f"{row[k]:.4f}" for k in ("elbo", *headline)})
-        log.info("loop %d: %s", loop, ", ".join(f"{k}={row[k]:.4f}" for k in ("elbo", *headline)))
-
-    if not (run_dir / METRICS).exists() and rows:
-        _write_metrics(run_dir / METRICS, rows, columns)
-    summary = {"final": rows[-1] if rows else None, "loops": len(rows),
-               "wall_seconds_this_process": time.perf_counter() - start,
-               # CPU time: with threads=1 it is what the wall time would be on an idle machine.
-               "cpu_seconds_this_process": time.process_time() - cpu_start,
-               "train_seconds_total": sum(r["train_seconds"] for r in rows),
-               "config": container}
-    tmp = run_dir / f".{SUMMARY}.tmp"
-    tmp.write_text(json.dumps(_to_jsonable(summary), indent=2))
-    os.replace(tmp, run_dir / SUMMARY)
-    if rows and cfg.loop.figures:
-        from dbmm_rl.plots import plot_run
-
-        plot_run(rows, diagnostics, run_dir / FIGURES, discrete=cfg.env.name in C.DISCRETE_ENVS)
+            interrupted = signal.Signals(guard.received).name
+        guard.hold()  # a second Ctrl-C must not cut the final outputs short
+        if rows:
+            _write_metrics(run_dir / METRICS, rows, columns)
+        summary = {"final": rows[-1] if rows else None, "loops": len(rows),
+                   "loops_planned": int(cfg.loop.evaluations), "interrupted": interrupted,
+                   "wall_seconds_this_process": time.perf_counter() - start,
+                   # CPU time: with threads=1 it is what the wall time would be on an idle machine.
+                   "cpu_seconds_this_process": time.process_time() - cpu_start,
+                   "train_seconds_total": sum(r["train_seconds"] for r in rows),
+                   "config": container}
+        tmp = run_dir / f".{SUMMARY}.tmp"
+        tmp.write_text(json.dumps(_to_jsonable(summary), indent=2))
+        os.replace(tmp, run_dir / SUMMARY)
+        if rows and cfg.loop.figures and (interrupted or not (run_dir / FIGURES).exists()):
+            _write_figures(rows, diagnostics, cfg, run_dir)
+    if interrupted:
+        raise TrainingInterrupted(
+            f"{interrupted}: stopped after {len(rows)} of {cfg.loop.evaluations} loops (outputs written to "
+            f"{run_dir}); resume with: {_resume_command(run_dir)}", len(rows), interrupted)
     return rows
 
 
@@ -523,7 +718,11 @@ def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
     C.validate_config(cfg)
-    run(cfg, HydraConfig.get().runtime.output_dir)
+    try:
+        run(cfg, HydraConfig.get().runtime.output_dir)
+    except TrainingInterrupted as stop:
+        print(stop, file=sys.stderr)
+        sys.exit(130)
 
 
 if __name__ == "__main__":

@@ -394,3 +394,19 @@ def test_observed_key_is_stored_and_returned():
     with pytest.raises(ValueError, match="'observed' must be bool"):
         rb.extend(synthetic_sequences(1, float_obs=True).set("observed", torch.ones(1, 4)))
     assert len(rb) == 4
+
+
+def test_make_collector_without_policy_uses_a_random_policy():
+    # torchrl's convention: policy=None → uniform random actions from the action spec.
+    torch.manual_seed(0)
+    collector = make_collector(filtered_bridge_env(), None, frames_per_batch=N_ENVS * HORIZON,
+                               total_frames=N_ENVS * HORIZON, seed=0)
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert batch.batch_size == (N_ENVS, HORIZON)
+    action = batch["action"]
+    assert action.dtype == torch.int64 and ((0 <= action) & (action < 4)).all()
+    assert len(action.unique()) > 1  # not a constant policy
+    with pytest.raises(ValueError, match="at most one"):
+        make_collector(filtered_bridge_env(), bridge_policy(0), N_ENVS * HORIZON, N_ENVS * HORIZON,
+                       policy_factory=bridge_policy)

@@ -1,20 +1,22 @@
 """The training loop end to end on short configs: outputs, semantics, reproducibility, resume."""
+import collections
 import csv
+import json
 import math
 import os
-import random
 import signal
+import stat
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-from dbmm_rl.checkpoint import CheckpointError, load_checkpoint
-from dbmm_rl.train import TIMING_COLUMNS, metric_columns, run
+from dbmm_rl.checkpoint import FAULT_ENV, CheckpointError, load_checkpoint
+from dbmm_rl.data import make_replay_buffer, trajectories_to_sequences
+from dbmm_rl.train import TIMING_COLUMNS, TrainingInterrupted, build_parts, collect, metric_columns, run, update
 
 ROOT = Path(__file__).parents[1]
 CONF_DIR = str((ROOT / "conf").resolve())
@@ -42,22 +44,29 @@ def _without_timing(header, rows):
     return [[r[i] for i in keep] for r in rows]
 
 
+_REFERENCE_RUNS: dict = {}
+
+
 @pytest.fixture(scope="module")
-def bridge_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("bridge")
-    run(_cfg("bridge", "loop.evaluations=3"), out)
-    return out
+def reference_run(tmp_path_factory):
+    """``reference_run(env)``: the run directory of an uninterrupted 3-loop run (made once)."""
+    def get(env):
+        if env not in _REFERENCE_RUNS:
+            out = tmp_path_factory.mktemp(env)
+            run(_cfg(env, "loop.evaluations=3"), out)
+            _REFERENCE_RUNS[env] = out
+        return _REFERENCE_RUNS[env]
+    return get
 
 
-@pytest.mark.parametrize("env", ["continuous", "railway"])
-def test_end_to_end_writes_metrics(env, tmp_path):
-    cfg = _cfg(env)
-    run(cfg, tmp_path)
-    _check_outputs(cfg, tmp_path)
+@pytest.fixture(scope="module")
+def bridge_run(reference_run):
+    return reference_run("bridge")
 
 
-def test_end_to_end_bridge(bridge_run):
-    _check_outputs(_cfg("bridge", "loop.evaluations=3"), bridge_run)
+@pytest.mark.parametrize("env", ["bridge", "continuous", "railway"])
+def test_end_to_end_writes_metrics(env, reference_run):
+    _check_outputs(_cfg(env, "loop.evaluations=3"), reference_run(env))
 
 
 def _check_outputs(cfg, run_dir):
@@ -124,37 +133,88 @@ def test_same_seed_same_metrics_different_seed_differs(bridge_run, tmp_path):
     assert torch.equal(a["observation"], b["observation"]) and torch.equal(a["action"], b["action"])
 
 
-def test_sigkill_then_resume_matches_uninterrupted(bridge_run, tmp_path):
-    run_dir = tmp_path / "killed"
-    overrides = [f"env.horizon={HORIZON['bridge']}", *SHORT, "loop.evaluations=3", "loop.figures=false",
-                 f"hydra.run.dir={run_dir}"]
-    proc = subprocess.Popen([sys.executable, "-m", "dbmm_rl.train", *overrides], cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    ckpt = run_dir / "checkpoint.pt"
-    deadline = time.time() + 240
-    while not ckpt.exists() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.05)
-    assert ckpt.exists(), proc.stderr.read().decode()[-2000:] if proc.poll() is not None else "timeout"
-    # a random point after the first checkpoint: mid-collection, -update or -checkpoint write
-    time.sleep(random.uniform(0.0, 0.8))
-    killed = proc.poll() is None
-    if killed:
-        os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
-    state_at_kill = load_checkpoint(ckpt)  # the checkpoint on disk is always complete
-    assert 1 <= state_at_kill["loop"] <= 3
-    run(_cfg("bridge", "loop.evaluations=3", "resume=true", "loop.figures=false"), run_dir)
-    header, expected = _read(bridge_run / "metrics.csv")
+def _start(env, fault, run_dir, *extra):
+    """``dbmm-train`` in a subprocess that ``DBMM_RL_FAULT=fault`` interrupts at an exact point."""
+    overrides = [f"env={env}", f"env.horizon={HORIZON[env]}", *SHORT, "loop.evaluations=3",
+                 f"hydra.run.dir={run_dir}", *_ENV_EXTRA.get(env, []), *extra]
+    environ = {**os.environ, FAULT_ENV: fault}
+    return subprocess.run([sys.executable, "-m", "dbmm_rl.train", *overrides], cwd=ROOT, env=environ,
+                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, timeout=300)
+
+
+_ENV_EXTRA = {"continuous": ["env.reference_filters.pf.particles=300", "env.reference_filters.enkf.members=100"]}
+
+
+def _assert_resume_reproduces(env, run_dir, reference, *extra):
+    run(_cfg(env, "loop.evaluations=3", "resume=true", *extra), run_dir)
+    header, expected = _read(reference / "metrics.csv")
     _, resumed = _read(run_dir / "metrics.csv")
     assert _without_timing(header, resumed) == _without_timing(header, expected)
     # no lost or duplicated trials: the buffer equals the uninterrupted run's, trial by trial
-    a = load_checkpoint(bridge_run / "checkpoint.pt")
-    b = load_checkpoint(ckpt)
-    assert b["buffer"]["n_trials"] == a["buffer"]["n_trials"] == 3 * 16
+    a = load_checkpoint(reference / "checkpoint.pt")
+    b = load_checkpoint(run_dir / "checkpoint.pt")
+    assert b["buffer"]["n_trials"] == a["buffer"]["n_trials"]
     for key in ("observation", "action", "state"):
         assert torch.equal(a["buffer"]["trials"][key], b["buffer"]["trials"][key])
     for name, value in a["model"].items():
         assert torch.equal(value, b["model"][name]), name
+
+
+@pytest.mark.parametrize("env, fault, loops_in_checkpoint, rows_in_metrics", [
+    ("bridge", "after_checkpoint:2:KILL", 2, 2),      # right after loop 1's checkpoint
+    ("railway", "checkpoint_write:2:KILL", 1, 2),     # inside loop 1's checkpoint write
+    ("continuous", "after_checkpoint:1:KILL", 1, 1),
+])
+def test_sigkill_then_resume_matches_uninterrupted(env, fault, loops_in_checkpoint, rows_in_metrics,
+                                                   reference_run, tmp_path):
+    reference = reference_run(env)
+    run_dir = tmp_path / "killed"
+    figures = ["loop.figures=true"] if env == "bridge" else ["loop.figures=false"]
+    proc = _start(env, fault, run_dir, *figures)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
+    # killed before the run finished: no summary, the checkpoint and metrics.csv of the loops done
+    assert not (run_dir / "summary.json").exists()
+    state_at_kill = load_checkpoint(run_dir / "checkpoint.pt")  # the checkpoint on disk is always complete
+    assert state_at_kill["loop"] == loops_in_checkpoint
+    assert len(_read(run_dir / "metrics.csv")[1]) == rows_in_metrics  # never behind the checkpoint
+    stale = list(run_dir.glob(".checkpoint.pt.*.tmp"))
+    assert len(stale) == (1 if fault.startswith("checkpoint_write") else 0)
+    if env == "bridge":  # figures are written after every loop, not only at the end
+        assert {"elbo.png", "ce.png", "confusion.png", "reliability.png"} <= \
+            {p.name for p in (run_dir / "figures").glob("*.png")}
+    _assert_resume_reproduces(env, run_dir, reference, *figures)
+    assert not list(run_dir.glob(".checkpoint.pt.*.tmp"))
+
+
+def test_sigint_inside_the_checkpoint_write_finishes_it_and_exits_130(tmp_path):
+    run_dir = tmp_path / "int"
+    proc = _start("bridge", "checkpoint_write:2:INT", run_dir, "loop.figures=true")
+    assert proc.returncode == 130, proc.stderr[-2000:]
+    last = proc.stderr.strip().splitlines()[-1]
+    assert "SIGINT" in last and "resume=true" in last and str(run_dir) in last
+    assert "Traceback" not in proc.stderr
+    # the write in progress was completed: loop 1's checkpoint and metrics, no temporary file
+    assert load_checkpoint(run_dir / "checkpoint.pt")["loop"] == 2
+    assert len(_read(run_dir / "metrics.csv")[1]) == 2
+    assert not list(run_dir.glob(".checkpoint.pt.*.tmp"))
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["loops"] == 2 and summary["interrupted"] == "SIGINT"
+    assert {"elbo.png", "ce.png"} <= {p.name for p in (run_dir / "figures").glob("*.png")}
+
+
+def test_sigterm_during_an_update_drops_that_loop(tmp_path, monkeypatch):
+    # In process: run() raises TrainingInterrupted after writing the outputs of the loops done.
+    monkeypatch.setenv(FAULT_ENV, "update:2:TERM")  # inside loop 1's update
+    monkeypatch.setattr("dbmm_rl.checkpoint._fault_hits", collections.Counter())
+    handler = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(TrainingInterrupted, match="SIGTERM: stopped after 1 of 2 loops") as err:
+        run(_cfg("bridge", "loop.figures=false"), tmp_path)
+    assert err.value.loops_done == 1 and err.value.signal_name == "SIGTERM"
+    assert load_checkpoint(tmp_path / "checkpoint.pt")["loop"] == 1
+    assert len(_read(tmp_path / "metrics.csv")[1]) == 1
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["loops"] == 1 and summary["interrupted"] == "SIGTERM"
+    assert signal.getsignal(signal.SIGTERM) is handler  # the caller's handler is restored
 
 
 def test_existing_checkpoint_needs_resume_and_corrupt_checkpoint_is_clear(bridge_run, tmp_path):
@@ -183,3 +243,46 @@ def test_slice_training_mode(tmp_path):
     assert len(rows) == 2 and all(math.isfinite(float(v)) for v in rows[-1][:4])
     with pytest.raises(ValueError, match="loop.slice_len"):
         run(_cfg("railway", "loop.slice_len=10"), tmp_path / "railway")
+
+
+def test_training_improves_the_elbo_and_changes_the_parameters():
+    # Same data before and after: one loop's trials, the ELBO of the initial and of the trained DBMM.
+    cfg = _cfg("bridge", "loop.updates=40", "loop.batch_size=16")
+    torch.manual_seed(0)
+    parts = build_parts(cfg)
+    parts.dbmm.eval()
+    rollout = collect(cfg, parts.env, parts.policy, parts.dbmm, loop=0, horizon=parts.horizon)
+    sequences = trajectories_to_sequences(rollout)
+    initial = {k: v.clone() for k, v in parts.dbmm.state_dict().items()}
+
+    def elbo():
+        parts.loss_module.kl_weight = 1.0
+        with torch.no_grad():
+            return parts.loss_module(sequences)["elbo"].item()
+
+    before = elbo()
+    buffer = make_replay_buffer(16, seed=0)
+    buffer.extend(sequences)
+    parts.dbmm.train()
+    step, train_loss, steps = update(cfg, parts.loss_module, parts.optimizer, parts.scheduler, buffer, 0, 0)
+    assert step == steps == 40 and math.isfinite(train_loss)
+    after = elbo()
+    # a uniform-belief start scores about -1.1 nats per step; 40 Adam steps gain well over 0.1
+    assert after > before + 0.1, (before, after)
+    changed = [k for k, v in parts.dbmm.state_dict().items() if not torch.equal(v, initial[k])]
+    assert len(changed) >= len(initial) // 2, changed
+
+
+def test_checkpoint_mode_size_and_buffer_false(bridge_run, tmp_path):
+    umask = os.umask(0)
+    os.umask(umask)
+    mode = stat.S_IMODE((bridge_run / "checkpoint.pt").stat().st_mode)
+    assert mode == 0o666 & ~umask == stat.S_IMODE((bridge_run / "metrics.csv").stat().st_mode)
+    run(_cfg("bridge", "checkpoint.buffer=false", "loop.figures=false"), tmp_path)
+    small = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert small["buffer"] is None and small["loop"] == 2 and len(small["rows"]) == 2
+    assert (tmp_path / "checkpoint.pt").stat().st_size < (bridge_run / "checkpoint.pt").stat().st_size / 2
+    with pytest.raises(ValueError, match="checkpoint.buffer=false"):
+        run(_cfg("bridge", "loop.evaluations=3", "resume=true", "checkpoint.buffer=false"), tmp_path)
+    with pytest.raises(ValueError, match="checkpoint.buffer"):
+        run(_cfg("bridge", "checkpoint.buffer=3"), tmp_path / "bad")

@@ -1,7 +1,7 @@
 """Benchmark: one DBMM ELBO gradient step (forward + backward + Adam step) on bridge data.
 
-Default: batch 50 × T 100 × hidden 100 (issue 3 item 8 / issue 5 ``grad_step_ms``), the
-default architecture and the enumerated ELBO with the filtering prior. Prints JSON::
+Default: batch 50 × T 100 × hidden 100 (the ``grad_step_ms`` figure of ``bench.py``), the
+``bayes_kappa`` architecture and the enumerated ELBO with the filtering prior. Prints JSON::
 
     python experiments/bench_grad_step.py [--architecture bayes] [--estimator enumerate]
         [--threads 1] [--repeats 30] [--scaling] [--variants]
@@ -10,6 +10,9 @@ default architecture and the enumerated ELBO with the filtering prior. Prints JS
 the warm-up steps (nothing is compiled by default, so it is just the first-step overhead).
 ``--scaling`` adds ``grad_step_ms`` against T (50, 100, 200, 400), batch (50 … 1000) and hidden
 (100 … 400). ``--variants`` times every architecture × estimator × prior.
+
+``measure``, ``scaling`` and ``threads`` are the parts ``bench.py`` runs with the trainer's
+config (its architecture, estimator and prior).
 """
 from __future__ import annotations
 
@@ -27,7 +30,12 @@ from dbmm_rl.loss import DBMMLoss
 
 
 def bridge_batch(batch: int, length: int, seed: int = 0) -> TensorDict:
-    """Bridge trials under the ε = 0.2 do-nothing mixture, sampled from the true matrices."""
+    """Bridge trials under the ε = 0.2 do-nothing mixture, sampled from the true matrices.
+
+    Examples:
+        >>> bridge_batch(2, 3).batch_size
+        torch.Size([2, 3])
+    """
     from envs.bridge import BridgeModel
 
     model = BridgeModel()
@@ -46,6 +54,13 @@ def bridge_batch(batch: int, length: int, seed: int = 0) -> TensorDict:
 
 def time_grad_step(*, batch=50, length=100, hidden=100, architecture="bayes_kappa", estimator="enumerate",
                    prior="filtering", repeats=30, warmup=3) -> dict:
+    """Median wall milliseconds of one ELBO gradient step (forward, backward, Adam) on bridge data.
+
+    Examples:
+        >>> out = time_grad_step(batch=2, length=3, hidden=4, repeats=1, warmup=0)
+        >>> out["grad_step_ms"] > 0, out["T"]
+        (True, 3)
+    """
     torch.manual_seed(0)
     data = bridge_batch(batch, length)
     model = build_dbmm(belief="categorical", n_states=5, n_actions=4, observation="categorical",
@@ -74,6 +89,50 @@ def time_grad_step(*, batch=50, length=100, hidden=100, architecture="bayes_kapp
     return {"grad_step_ms": statistics.median(times), "grad_step_min_ms": min(times),
             "cpu_ms": statistics.median(cpu), "compile_s": warm, "batch": batch, "T": length,
             "hidden": hidden, "architecture": architecture, "estimator": estimator, "prior": prior}
+
+
+
+# ----------------------------------------------------------------------------- parts of bench.py
+def measure(cfg, bench) -> dict:
+    """``grad_step_ms`` with the trainer's architecture / estimator / prior (``cfg.model``, ``cfg.loss``)
+    on the ``bench.grad_*`` problem; ``grad_step_ms_cpu`` scales it by the share of a core the
+    process got (the idle-machine figure)."""
+    from bench_common import cpu_share
+
+    out, share = cpu_share(lambda: time_grad_step(
+        batch=bench.grad_batch, length=bench.grad_length, hidden=bench.grad_hidden,
+        architecture=cfg.model.architecture, estimator=cfg.loss.estimator, prior=cfg.loss.prior,
+        repeats=max(bench.repeats, 5), warmup=max(bench.warmup, 1)))
+    return {"grad_step_ms": out["grad_step_ms"], "grad_step_ms_cpu": out["grad_step_ms"] * min(share, 1.0),
+            "warmup_s": out["compile_s"], "cpu_share": share,
+            **{k: out[k] for k in ("batch", "T", "hidden", "architecture", "estimator", "prior")}}
+
+
+def scaling(cfg, bench) -> dict:
+    """``grad_step_ms`` along T, batch and hidden (the others at the ``bench.grad_*`` sizes)."""
+    common = dict(architecture=cfg.model.architecture, estimator=cfg.loss.estimator, prior=cfg.loss.prior,
+                  repeats=bench.scaling_repeats, warmup=1)
+    base = dict(batch=bench.grad_batch, length=bench.grad_length, hidden=bench.grad_hidden)
+
+    def point(**change) -> float:
+        return round(time_grad_step(**{**base, **change}, **common)["grad_step_ms"], 3)
+
+    return {"T": {t: point(length=t) for t in bench.scaling_T},
+            "batch": {b: point(batch=b) for b in bench.scaling_batch},
+            "hidden": {h: point(hidden=h) for h in bench.scaling_hidden}}
+
+
+def threads(cfg, bench, counts: tuple[int, ...] = (1, 2)) -> dict:
+    """``grad_step_ms`` with each torch intra-op thread count (the previous setting restored after)."""
+    before = torch.get_num_threads()
+    out = {}
+    try:
+        for n in counts:
+            torch.set_num_threads(n)
+            out[n] = measure(cfg, bench)["grad_step_ms"]
+    finally:
+        torch.set_num_threads(before)
+    return out
 
 
 def main() -> None:

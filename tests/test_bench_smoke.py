@@ -1,4 +1,4 @@
-"""Smoke and logic tests of ``experiments/bench.py`` (correctness only: no timing assertions).
+"""Smoke and logic tests of ``experiments/bench.py`` and its parts (correctness only: no timing assertions).
 
 The benchmark helpers run on tiny problems (4 trials of 5 steps, batch 8) through the same code
 paths as the real measurement; the time-to-quality bookkeeping and the target verdicts are
@@ -17,6 +17,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "experiments"))
 
 import bench  # noqa: E402
+import bench_common  # noqa: E402
+import bench_grad_step  # noqa: E402
+import bench_render  # noqa: E402
+import bench_trainer  # noqa: E402
 
 TINY_OVERRIDES = ("env.horizon=5", "loop.batch_size=2", "loop.updates=2", "loop.evaluations=2")
 
@@ -32,7 +36,7 @@ def test_quality_times_counts_work_before_the_evaluation_that_meets_the_criterio
             _row(1.08, 1.06, 0.40, 0.33, collect=2, evaluate=0.5, train=20),   # 1.9 % off: not yet
             _row(1.07, 1.06, 0.336, 0.33, collect=3, evaluate=1.0, train=30),  # 0.94 %, CE 1.8 %
             _row(1.20, 1.06, 0.50, 0.33)]                                       # later regressions ignored
-    out = bench.quality_times(rows)
+    out = bench_trainer.quality_times(rows)
     # loops 0 and 1 complete (1 + 0.5 + 10 + 2 + 0.5 + 20), then loop 2's collection and evaluation
     assert out["time_to_quality_s"] == pytest.approx(34.0 + 4.0)
     assert out["quality_loop"] == 2 and out["quality_update_steps"] == 200
@@ -41,10 +45,10 @@ def test_quality_times_counts_work_before_the_evaluation_that_meets_the_criterio
 
 def test_quality_times_first_row_and_never():
     rows = [_row(1.065, 1.06, 1.0, 0.33, collect=2, evaluate=1)]
-    out = bench.quality_times(rows)
+    out = bench_trainer.quality_times(rows)
     assert out["time_to_quality_s"] == pytest.approx(3.0) and out["quality_update_steps"] == 0
     assert out["time_to_ce2_s"] is None and out["ce2_loop"] is None
-    assert bench.quality_times([])["time_to_quality_s"] is None
+    assert bench_trainer.quality_times([])["time_to_quality_s"] is None
 
 
 def test_evaluate_targets_directions_and_missing_values():
@@ -60,14 +64,14 @@ def test_evaluate_targets_directions_and_missing_values():
 
 def test_bench_config_rejects_bad_values():
     with pytest.raises(ValueError, match="repeats"):
-        bench.BenchConfig(repeats=0)
+        bench_common.BenchConfig(repeats=0)
     with pytest.raises(ValueError, match="ttq_timeout"):
-        bench.BenchConfig(ttq_timeout=0)
+        bench_common.BenchConfig(ttq_timeout=0)
 
 
 def test_timed_counts_calls():
     calls = []
-    stats = bench.timed(lambda: calls.append(1), repeats=3, warmup=2)
+    stats = bench_common.timed(lambda: calls.append(1), repeats=3, warmup=2)
     assert len(calls) == 5 and stats["repeats"] == 3
     assert 0 <= stats["min_s"] <= stats["median_s"]
 
@@ -77,11 +81,31 @@ def tiny_result(tmp_path_factory):
     cfg = dict(quick=True, repeats=1, warmup=0, grad_batch=4, grad_length=5, grad_hidden=8, trials=4,
                filter_batch=8, filter_steps=2, env_steps=5, scaling_T=(3, 5), scaling_batch=(2, 4), scaling_hidden=(4, 8),
                scaling_repeats=1, overrides=TINY_OVERRIDES)
-    return bench.run(bench.BenchConfig(**cfg), log=lambda s: None)
+    return bench.run(bench_common.BenchConfig(**cfg), log=lambda s: None)
+
+
+# The JSON keys of `bench.py --quick` (top level and per part), as the benchmark has always written them.
+QUICK_KEYS = {"bench_config", "bench_wall_s", "collect_s", "compile_s", "details", "env_steps_per_s", "epoch_s",
+              "filter_ratio", "grad_step_ms", "loadavg_end", "loadavg_start", "machine", "mode", "scaling", "targets",
+              "time_to_ce2_s", "time_to_quality_s", "trainer_defaults"}
+QUICK_DETAIL_KEYS = {
+    "grad_step": {"T", "architecture", "batch", "cpu_share", "estimator", "grad_step_ms", "grad_step_ms_cpu",
+                  "hidden", "prior", "warmup_s"},
+    "collect": {"collect_min_s", "collect_s", "collect_s_cpu", "collector", "next_keys", "repeats", "steps", "trials"},
+    "epoch": {"batch_size", "epoch_min_s", "epoch_s", "epoch_s_cpu", "ms_per_step", "sequence_length",
+              "steps_per_epoch", "trials"},
+    "env": {"bare_step_steps_per_s", "batch", "env_steps_per_cpu_s", "env_steps_per_s", "env_steps_per_s_best",
+            "steps"},
+    "filter": {"architecture", "batch", "belief_filter_step_ms", "dbmm_step_ms", "exact_filter_step_ms",
+               "filter_ratio", "transform_overhead_ms"},
+}
 
 
 def test_run_tiny_has_every_key(tiny_result):
     r = tiny_result
+    assert set(r) == QUICK_KEYS
+    assert {k: set(v) for k, v in r["details"].items()} == QUICK_DETAIL_KEYS
+    assert set(r["bench_config"]) == {f.name for f in bench_common.BenchConfig.__dataclass_fields__.values()}
     for key in ("grad_step_ms", "epoch_s", "compile_s", "collect_s", "env_steps_per_s", "filter_ratio",
                 "time_to_quality_s", "time_to_ce2_s", "scaling", "targets", "machine", "loadavg_start"):
         assert key in r, key
@@ -92,7 +116,7 @@ def test_run_tiny_has_every_key(tiny_result):
         assert key in r["machine"]
     d = r["details"]
     # the trainer's defaults, not the benchmark script's own
-    cfg = bench.trainer_config(TINY_OVERRIDES, trials=4)
+    cfg = bench_common.trainer_config(TINY_OVERRIDES, trials=4)
     assert d["grad_step"]["architecture"] == cfg.model.architecture
     assert (d["grad_step"]["batch"], d["grad_step"]["T"], d["grad_step"]["hidden"]) == (4, 5, 8)
     assert d["collect"]["trials"] == 4 and d["collect"]["steps"] == 5
@@ -107,20 +131,20 @@ def test_run_tiny_has_every_key(tiny_result):
 
 def test_markdown_and_plot_keep_findings(tiny_result, tmp_path):
     md, png = tmp_path / "BENCHMARKS.md", tmp_path / "fig" / "scaling.png"
-    bench.write_markdown(tiny_result, md, bench.plot_scaling(tiny_result, png), "x.json")
+    bench_render.write_markdown(tiny_result, md, bench_render.plot_scaling(tiny_result, png), "x.json")
     assert png.exists() and png.stat().st_size > 1000
     text = md.read_text()
     for key in bench.TARGETS:
         assert f"`{key}`" in text
-    assert "fig/scaling.png" in text and bench.FINDINGS_MARKER in text
+    assert "fig/scaling.png" in text and bench_render.FINDINGS_MARKER in text
     md.write_text(text + "\nhand-written finding\n")
     # regenerate from the JSON round trip (keys become strings)
-    bench.write_markdown(json.loads(json.dumps(tiny_result)), md, png, "x.json")
+    bench_render.write_markdown(json.loads(json.dumps(tiny_result)), md, png, "x.json")
     assert md.read_text().count("hand-written finding") == 1
 
 
 def test_time_to_quality_subprocess_tiny():
-    out = bench.bench_time_to_quality(bench.BenchConfig(
+    out = bench_trainer.time_to_quality(bench_common.BenchConfig(
         ttq_timeout=120, overrides=(*TINY_OVERRIDES, "loop.trials=4", "loop.simulator_trials=4")))
     assert out["stopped"] in ("finished", "both criteria met")
     assert out["loops_run"] >= 1 and len(out["per_loop"]) == out["loops_run"]
@@ -129,18 +153,18 @@ def test_time_to_quality_subprocess_tiny():
 
 
 def test_full_mode_extras_in_markdown(tiny_result, tmp_path):
-    tiny = bench.BenchConfig(repeats=1, warmup=0, grad_batch=4, grad_length=5, grad_hidden=8, trials=4,
+    tiny = bench_common.BenchConfig(repeats=1, warmup=0, grad_batch=4, grad_length=5, grad_hidden=8, trials=4,
                              filter_batch=8, filter_steps=2, overrides=TINY_OVERRIDES)
     result = json.loads(json.dumps(tiny_result))
-    archs = bench.bench_architectures(tiny)
-    assert set(archs) == set(bench.ARCHITECTURES)
+    archs = bench_trainer.architectures(tiny)
+    assert set(archs) == set(bench_trainer.ARCHITECTURES)
     for a in archs.values():
         assert a["filter_ratio"] == pytest.approx(a["belief_filter_step_ms"] / a["exact_filter_step_ms"])
     result["details"]["architectures"] = archs
-    result["details"]["threads"] = bench.bench_threads(bench.trainer_config(TINY_OVERRIDES, trials=4), tiny)
+    result["details"]["threads"] = bench_grad_step.threads(bench_common.trainer_config(TINY_OVERRIDES, trials=4), tiny)
     md = tmp_path / "B.md"
-    bench.write_markdown(result, md, None, None)
+    bench_render.write_markdown(result, md, None, None)
     text = md.read_text()
-    for arch in bench.ARCHITECTURES:
+    for arch in bench_trainer.ARCHITECTURES:
         assert f"| `{arch}`" in text
     assert "2 thread(s)" in text

@@ -13,7 +13,9 @@ Every figure runs the project's own code paths with the trainer's defaults (comp
   ``BeliefFilter`` / ``ExactBayesFilter`` step at batch 4096; the default trainer in a subprocess
   until ``paper_ce_dbmm`` is within 1 % of exact (proper CE within 2 %) (``bench_trainer.py``);
 * ``env_steps_per_s``: bridge env rollout at batch 4096 (``bench_env.py``);
-* ``compile_s``: 0 (nothing is compiled; the first-step overhead is ``warmup_s``).
+* ``compile_s``: 0 (nothing is compiled; the first-step overhead is ``warmup_s``);
+* full mode also: every architecture, thread counts, and ``collector=single`` against
+  ``collector=multi`` on bridge and continuous (``details.collectors``).
 
 Each timing is the median of ``repeats`` runs after warm-up. The machine may be shared: the
 load average at start and end is recorded, and with one torch thread the process CPU time of
@@ -132,6 +134,8 @@ def run(bench: BenchConfig, log: Callable[[str], None] = lambda s: print(s, file
             bench_filters.BenchConfig(bridge_batch=bench.filter_batch, repeats=3))
         details["architectures"] = bench_trainer.architectures(bench)
         details["threads"] = bench_grad_step.threads(cfg, bench)
+        log("collector=single against collector=multi ...")
+        details["collectors"] = bench_trainer.collectors(bench)
     log("scaling ...")
     result["scaling"] = bench_grad_step.scaling(cfg, bench)
     if not bench.quick:

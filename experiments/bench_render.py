@@ -148,6 +148,12 @@ def write_markdown(result: dict[str, Any], path: Path, plot_path: Path | None, j
             mark = " (default)" if arch == d["architecture"] else ""
             lines.append(f"| `{arch}`{mark} | {a['grad_step_ms']:.1f} | {a['grad_step_ms_cpu']:.1f} | "
                          f"{a['filter_ratio']:.2f} ({a['belief_filter_step_ms']:.2f} / {a['exact_filter_step_ms']:.2f} ms) |")
+    if "collectors" in det:
+        lines += ["", "One loop's collection, `collector=single` against `collector=multi` (2 worker processes "
+                      "started per loop):", "", "| env | single (s) | multi (s) | speed-up |", "|---|---|---|---|"]
+        for env, c in det["collectors"].items():
+            lines.append(f"| {env} | {float(c['single_s']):.2f} | {float(c['multi_s']):.2f} | "
+                         f"{float(c['speedup_multi']):.2f}× |")
     if "threads" in det:
         lines += ["", "Gradient step against torch threads: " + ", ".join(
             f"{n} thread(s) {float(v):.1f} ms" for n, v in det["threads"].items()) + "."]

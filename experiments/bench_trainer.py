@@ -4,7 +4,7 @@ Each part runs the trainer's own code paths (``dbmm_rl.train.build_parts`` / ``c
 ``update``) with the trainer's config; ``bench.py`` runs them and maps their results to its
 JSON keys. Run alone for one part::
 
-    python experiments/bench_trainer.py collect|epoch|filter|ttq [--quick] [overrides ...]
+    python experiments/bench_trainer.py collect|epoch|filter|ttq|collectors [--quick] [overrides ...]
 """
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ from typing import Any
 from bench_common import ROOT, BenchConfig, set_threads, timed, trainer_config
 
 __all__ = ["collect", "epoch", "filter_ratio", "architectures", "quality_times", "time_to_quality", "profile_all",
-           "ARCHITECTURES"]
+           "collectors", "ARCHITECTURES"]
 
 
 def _parts(cfg):
@@ -285,9 +285,31 @@ def profile_all(cfg, bench: BenchConfig, out_dir: Path) -> dict[str, str]:
     return paths
 
 
+def collectors(bench: BenchConfig, envs: tuple[str, ...] = ("bridge", "continuous"), workers: int = 2) -> dict:
+    """Wall seconds of one loop's collection with ``collector=single`` and ``collector=multi``
+    (``workers`` processes, started and stopped inside every loop as the trainer does), per env.
+
+    ``multi`` pays a fixed worker start-up (imports, env and DBMM construction) per loop, so it
+    is faster only when a loop's collection is long against that: with the heavy particle
+    filter of the continuous benchmark and free cores, not for the bridge.
+    """
+    out = {}
+    for env in envs:
+        row = {}
+        for kind in ("single", "multi"):
+            extra = [f"collector={kind}"] + ([f"collector.workers={workers}"] if kind == "multi" else [])
+            cfg = trainer_config((*bench.overrides, f"env={env}", *extra), trials=bench.trials)
+            parts = _parts(cfg)
+            stats = timed(lambda: _collect_once(cfg, parts, 0), repeats=1, warmup=0)
+            row[f"{kind}_s"] = stats["median_s"]
+        row["speedup_multi"] = row["single_s"] / row["multi_s"]
+        out[env] = row
+    return out
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("part", choices=("collect", "epoch", "filter", "ttq"))
+    parser.add_argument("part", choices=("collect", "epoch", "filter", "ttq", "collectors"))
     parser.add_argument("--quick", action="store_true", help="fewer repeats")
     parser.add_argument("overrides", nargs="*", help="Hydra overrides of the trainer config")
     args = parser.parse_args(argv)
@@ -295,6 +317,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     cfg = trainer_config(bench.overrides, trials=bench.trials)
     if args.part == "ttq":
         out = time_to_quality(bench)
+    elif args.part == "collectors":
+        out = collectors(bench)
     elif args.part == "filter":
         out = filter_ratio(cfg, bench)
     else:

@@ -162,9 +162,13 @@ def test_full_mode_extras_in_markdown(tiny_result, tmp_path):
         assert a["filter_ratio"] == pytest.approx(a["belief_filter_step_ms"] / a["exact_filter_step_ms"])
     result["details"]["architectures"] = archs
     result["details"]["threads"] = bench_grad_step.threads(bench_common.trainer_config(TINY_OVERRIDES, trials=4), tiny)
+    result["details"]["collectors"] = bench_trainer.collectors(tiny, envs=("bridge",))
+    c = result["details"]["collectors"]["bridge"]
+    assert c["speedup_multi"] == pytest.approx(c["single_s"] / c["multi_s"])
     md = tmp_path / "B.md"
     bench_render.write_markdown(result, md, None, None)
     text = md.read_text()
     for arch in bench_trainer.ARCHITECTURES:
         assert f"| `{arch}`" in text
     assert "2 thread(s)" in text
+    assert "| bridge |" in text

@@ -45,7 +45,15 @@ _fault_hits: Counter = Counter()
 
 
 class CheckpointError(ValueError):
-    """A checkpoint file is missing, truncated, corrupt or of an unknown format."""
+    """A checkpoint file is missing, truncated, corrupt or of an unknown format.
+
+    Examples:
+        >>> try:
+        ...     load_checkpoint("/nonexistent/checkpoint.pt")
+        ... except CheckpointError as err:
+        ...     print(err)
+        checkpoint '/nonexistent/checkpoint.pt' does not exist
+    """
 
 
 def fault_point(label: str) -> None:

@@ -9,8 +9,10 @@ the filter had at the slice start.
 """
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from functools import partial
 from pathlib import Path
 from typing import NamedTuple
@@ -226,8 +228,21 @@ def _skipped(key: NestedKey) -> bool:
 
 
 # --------------------------------------------------------------------------- replay buffer
+@contextmanager
+def _quiet_storage_init() -> Iterator[None]:
+    """Silence torchrl's INFO line "Initialized Lazy...Storage with ... shape" (printed at the
+    first write of every storage: noise in every training run's output)."""
+    logger = logging.getLogger("torchrl")
+    level = logger.level
+    logger.setLevel(max(level, logging.WARNING))
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
+
+
 class SliceBatch(NamedTuple):
-    """Windows of stored trials (see :meth:`TrialReplayBuffer.sample_slices`).
+    """Windows of stored trials (made, with an example, by :meth:`TrialReplayBuffer.sample_slices`).
 
     Attributes:
         sequences: ``[b, L]`` the stored keys on the window, plus ``trial_step`` (int64).
@@ -361,7 +376,8 @@ class TrialReplayBuffer:
         """
         self._validate(sequences)
         # Clone so later in-place edits of the caller's (e.g. collector's) tensors don't reach us.
-        index = self.buffer.extend(sequences.detach().clone().cpu())
+        with _quiet_storage_init():
+            index = self.buffer.extend(sequences.detach().clone().cpu())
         self._lengths = torch.cat([self._lengths, sequences.get(self.mask_key).sum(-1).cpu().long()])
         self._step_index = None
         return index
@@ -496,7 +512,8 @@ class TrialReplayBuffer:
             batch_size=None, generator=self.generator,
         )
         index.set_rng(self.generator)
-        index.extend(TensorDict({"trial": trial, "step": step}, batch_size=[trial.numel()]))
+        with _quiet_storage_init():
+            index.extend(TensorDict({"trial": trial, "step": step}, batch_size=[trial.numel()]))
         self._step_index = (key, index)
         return index
 
@@ -512,6 +529,18 @@ class TrialReplayBuffer:
             initial_prior=s.initial_prior)``; for autoregressive models (railway) sample with
             ``min_start=1`` and also pass ``prev_observation=s.prev_observation,
             prev_action=s.prev_action`` (``DBMM.filter`` takes one ``is_first`` per batch).
+
+        Examples:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> rb = TrialReplayBuffer(capacity=4, seed=0)
+            >>> _ = rb.extend(TensorDict({"observation": torch.randint(3, (4, 10)),
+            ...                           "action": torch.zeros(4, 10, dtype=torch.int64),
+            ...                           "mask": torch.ones(4, 10, dtype=torch.bool),
+            ...                           "prior_belief": torch.full((4, 10, 5), 0.2)}, batch_size=[4, 10]))
+            >>> s = rb.sample_slices(batch_size=3, slice_len=6)
+            >>> s.sequences.batch_size, s.initial_prior.shape, s.is_first.shape
+            (torch.Size([3, 6]), torch.Size([3, 5]), torch.Size([3]))
         """
         _positive_int("batch_size", batch_size)
         _positive_int("slice_len", slice_len)

@@ -170,6 +170,14 @@ class TrainingParts:
         model: the env's known model (for the exact log-likelihood and the simulator metric).
         horizon: steps per trial T.
         loss_module, optimizer, scheduler: the ELBO loss, its Adam optimiser and lr schedule.
+
+    Examples:
+        >>> from hydra import compose, initialize_config_dir
+        >>> with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
+        ...     cfg = compose("config", overrides=["loop.trials=2", "loop.batch_size=2"])
+        >>> parts = build_parts(cfg)
+        >>> parts.horizon, type(parts.dbmm).__name__
+        (100, 'DBMM')
     """
 
     dbmm: Any
@@ -216,7 +224,15 @@ def collect(cfg: DictConfig, env, policy, dbmm, loop: int, horizon: int) -> Tens
     a loop's data depend only on the seed, the loop index and the DBMM's parameters.
     ``collector=single`` runs ``env``/``policy`` (see :class:`TrainingParts`);
     ``collector=multi`` starts ``collector.workers`` processes that build their own env and a
-    copy of ``dbmm``, and stops them when the trials are in (example: :func:`build_parts`).
+    copy of ``dbmm``, and stops them when the trials are in.
+
+    Examples:
+        >>> from hydra import compose, initialize_config_dir
+        >>> with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
+        ...     cfg = compose("config", overrides=["loop.trials=2", "env.horizon=3", "loop.batch_size=2"])
+        >>> parts = build_parts(cfg)
+        >>> collect(cfg, parts.env, parts.policy, parts.dbmm, loop=0, horizon=3)["next", "posterior_belief"].shape
+        torch.Size([2, 3, 5])
     """
     from dbmm_rl.data import make_collector
 
@@ -470,7 +486,13 @@ def _to_jsonable(obj: Any) -> Any:
 # ----------------------------------------------------------------------------- interruption
 class TrainingInterrupted(KeyboardInterrupt):
     """SIGINT/SIGTERM stopped :func:`run` between two loops; the outputs of the loops done are
-    written. ``str(err)`` is the one line saying how to resume; ``err.loops_done`` counts them."""
+    written. ``str(err)`` is the one line saying how to resume; ``err.loops_done`` counts them.
+
+    Examples:
+        >>> err = TrainingInterrupted("SIGINT: stopped after 2 of 20 loops", loops_done=2, signal_name="SIGINT")
+        >>> isinstance(err, KeyboardInterrupt), err.loops_done
+        (True, 2)
+    """
 
     def __init__(self, message: str, loops_done: int, signal_name: str):
         super().__init__(message)
@@ -562,6 +584,17 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
             holds no replay buffer (``checkpoint.buffer=false``).
         CheckpointError: ``resume=true`` and the checkpoint is truncated or corrupt.
         TrainingInterrupted: SIGINT or SIGTERM.
+
+    Examples:
+        >>> import tempfile
+        >>> from hydra import compose, initialize_config_dir
+        >>> with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
+        ...     cfg = compose("config", overrides=["loop.evaluations=1", "loop.trials=4", "env.horizon=5",
+        ...                                        "loop.batch_size=2", "loop.updates=2", "loop.progress=false",
+        ...                                        "loop.figures=false"])
+        >>> rows = run(cfg, tempfile.mkdtemp())
+        >>> len(rows), rows[0]["update_steps"]
+        (1, 2)
     """
     C.validate_config(cfg)
     keep_buffer = _checkpoint_buffer(cfg)

@@ -507,7 +507,7 @@ class TrialReplayBuffer:
             storage=LazyTensorStorage(max(1, trial.numel())),
             # Uniform trial, then uniform start in [min_start, length - slice_len]. init_key=None:
             # its ``is_init`` would flag every window start; ``is_first`` (t = 0) is what matters.
-            sampler=SliceSampler(slice_len=slice_len, traj_key="trial", strict_length=True,
+            sampler=SliceSampler(slice_len=slice_len, traj_key="trial", strict_length=True, cache_values=True,
                                  init_key=None, truncated_key=None),
             batch_size=None, generator=self.generator,
         )

@@ -17,4 +17,4 @@ storage: memory       # memory | memmap (on-disk buffer under <run dir>/buffer)
 # The learned-simulator check (gen_tv / gen_w1): trials generated from the DBMM per loop.
 simulator_trials: ${loop.trials}
 progress: true        # tqdm bars
-figures: true         # PNG figures at the end of the run
+figures: true         # PNG figures, redrawn after every loop

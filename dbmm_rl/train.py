@@ -10,12 +10,17 @@ Per evaluation loop ``i = 0 .. loop.evaluations-1``:
    log-likelihood, and the learned model as a simulator against the env);
 3. add the trials to the replay buffer (all data so far, or the newest loop only);
 4. update the DBMM (Adam, element-wise gradient clipping, lr decay, KL annealing);
-5. write an atomic checkpoint, then ``metrics.csv``.
+5. write ``metrics.csv``, then an atomic checkpoint, then the figures.
+
+The pieces are public: :func:`build_parts` (DBMM, filtered env, policy, loss, optimiser),
+:func:`collect` (step 1) and :func:`update` (step 4). SIGINT/SIGTERM stop the run between two
+loops with the outputs of the loops done written (:class:`TrainingInterrupted`).
 
 Every random stream of loop ``i`` (env, policy, reference filters, minibatch sampling, Monte-Carlo
 draws, simulator) is seeded from ``(seed, i, stream)``, and the checkpoint holds the model,
-optimiser, lr schedule, replay buffer, RNG states and the rows so far: a run killed at any
-point and resumed with ``resume=true`` reproduces the uninterrupted run's ``metrics.csv``.
+optimiser, lr schedule, replay buffer (unless ``checkpoint.buffer=false``), RNG states and the
+rows so far: a run killed at any point and resumed with ``resume=true`` reproduces the
+uninterrupted run's ``metrics.csv``.
 
 Entry points: ``dbmm-train`` / ``python -m dbmm_rl.train`` (Hydra CLI, e.g.
 ``dbmm-train env=continuous seed=1 loop.evaluations=5 hydra.run.dir=runs/c1``), or

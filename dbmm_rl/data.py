@@ -9,8 +9,10 @@ the filter had at the slice start.
 """
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from functools import partial
 from pathlib import Path
 from typing import NamedTuple
@@ -21,7 +23,7 @@ from tensordict.utils import NestedKey
 from torch import Tensor
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.data.replay_buffers import RoundRobinWriter, SamplerWithoutReplacement
+from torchrl.data.replay_buffers import RoundRobinWriter, SamplerWithoutReplacement, SliceSampler
 from torchrl.envs import EnvBase
 
 __all__ = [
@@ -57,9 +59,11 @@ def make_collector(
         env: the (transformed, batched) env, or a picklable zero-argument factory (a top-level
             function or ``functools.partial``: ``"multi"`` workers are spawned). ``"multi"``
             needs a factory.
-        policy: behaviour policy (a ``TensorDictModule`` writing ``action``). For ``"multi"``
-            it is copied into every worker: a seeded generator inside it would repeat the same
-            action stream in every worker, so prefer ``policy_factory``.
+        policy: behaviour policy (a ``TensorDictModule`` writing ``action``), or ``None`` (with
+            no ``policy_factory``) for torchrl's random policy: uniform over the action spec,
+            drawn from torch's global generator (seed it with ``torch.manual_seed``). For
+            ``"multi"`` it is copied into every worker: a seeded generator inside it would
+            repeat the same action stream in every worker, so prefer ``policy_factory``.
         frames_per_batch: steps per batch over all envs (and workers): ``n_envs · horizon``
             (per worker) so that every batch row is one whole trial.
         total_frames: steps to collect in total (a multiple of ``frames_per_batch``).
@@ -77,6 +81,14 @@ def make_collector(
     the previous batch (the auto-reset after a trial's last step happens before the trainer's
     update). The BeliefFilter in a ``"multi"`` worker filters with a pickled copy of the DBMM
     made when the workers start: build a new collector after each training update.
+
+    Examples:
+        >>> from envs.bridge import BridgeMaintenanceEnv, BridgeParams
+        >>> env = BridgeMaintenanceEnv(BridgeParams(horizon=5), batch_size=3)
+        >>> collector = make_collector(env, None, frames_per_batch=15, total_frames=15, seed=0)
+        >>> batch = next(iter(collector)); collector.shutdown()
+        >>> batch.batch_size  # 3 whole trials of 5 steps, random actions
+        torch.Size([3, 5])
     """
     if kind not in _COLLECTOR_KINDS:
         raise ValueError(f"kind={kind!r}: expected one of {_COLLECTOR_KINDS}")
@@ -86,8 +98,8 @@ def make_collector(
         raise ValueError(
             f"total_frames={total_frames} must be a multiple of frames_per_batch={frames_per_batch}"
         )
-    if (policy is None) == (policy_factory is None):
-        raise ValueError("give exactly one of policy and policy_factory")
+    if policy is not None and policy_factory is not None:
+        raise ValueError("give at most one of policy and policy_factory")
     base_seed = 0 if seed is None else int(seed)
     if kind == "single":
         if not isinstance(env, EnvBase):
@@ -96,7 +108,7 @@ def make_collector(
         if seed is not None:
             # Before the Collector exists: it resets the env on construction.
             env.set_seed(base_seed)
-        if policy is None:
+        if policy_factory is not None:
             policy = policy_factory(base_seed)
         return Collector(
             env, policy, frames_per_batch=frames_per_batch, total_frames=total_frames,
@@ -163,6 +175,13 @@ def trajectories_to_sequences(td: TensorDictBase, mask_key: NestedKey = "mask") 
 
     Raises ``ValueError`` if ``td`` is not ``[B, T]`` with ``"next"``, or if a row does not
     start at a trial start (``step_count`` ≠ 0 at t = 0) or contains a trial boundary.
+
+    Examples:
+        >>> from envs.bridge import BridgeMaintenanceEnv, BridgeParams
+        >>> env = BridgeMaintenanceEnv(BridgeParams(horizon=4), batch_size=2)
+        >>> sequences = trajectories_to_sequences(env.rollout(4, break_when_any_done=False))
+        >>> sequences.batch_size, sequences["mask"].all().item()
+        (torch.Size([2, 5]), True)
     """
     if td.batch_dims != 2:
         raise ValueError(f"trajectories_to_sequences: expected a [B, T] rollout, got batch {tuple(td.batch_size)}")
@@ -209,8 +228,21 @@ def _skipped(key: NestedKey) -> bool:
 
 
 # --------------------------------------------------------------------------- replay buffer
+@contextmanager
+def _quiet_storage_init() -> Iterator[None]:
+    """Silence torchrl's INFO line "Initialized Lazy...Storage with ... shape" (printed at the
+    first write of every storage: noise in every training run's output)."""
+    logger = logging.getLogger("torchrl")
+    level = logger.level
+    logger.setLevel(max(level, logging.WARNING))
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
+
+
 class SliceBatch(NamedTuple):
-    """Windows of stored trials (see :meth:`TrialReplayBuffer.sample_slices`).
+    """Windows of stored trials (made, with an example, by :meth:`TrialReplayBuffer.sample_slices`).
 
     Attributes:
         sequences: ``[b, L]`` the stored keys on the window, plus ``trial_step`` (int64).
@@ -220,6 +252,8 @@ class SliceBatch(NamedTuple):
             windows starting at a trial start).
         is_first: ``[b]`` bool, the window starts at a trial start.
         trial: ``[b]`` int64 storage index of each window's trial.
+        prev_observed: ``[b]`` bool, ``prev_observation`` was observed (``None`` when the
+            trials carry no ``observed`` key; False at a trial start).
     """
 
     sequences: TensorDict
@@ -228,6 +262,7 @@ class SliceBatch(NamedTuple):
     prev_action: Tensor
     is_first: Tensor
     trial: Tensor
+    prev_observed: Tensor | None = None
 
 
 def _right_pad(mask: Tensor, like: Tensor) -> Tensor:
@@ -238,7 +273,9 @@ class TrialReplayBuffer:
     """A ``TensorDictReplayBuffer`` of whole trials: one element is one sequence ``[L]``.
 
     Sequences are ``[B, L]`` tensordicts as made by :func:`trajectories_to_sequences`
-    (``observation``, ``action``, ``mask``, beliefs and ground truth for t = 0..L-1).
+    (``observation``, ``action``, ``mask``, beliefs and ground truth for t = 0..L-1, and
+    optionally ``observed``: bool ``[B, L]``, False where the observation is missing and its
+    value a placeholder, e.g. NaN).
 
     Args:
         capacity: most trials held; exceeding it raises (no trial is dropped silently).
@@ -247,18 +284,35 @@ class TrialReplayBuffer:
         buffer_mode: ``"all"`` keeps every trial collected so far (bridge); ``"latest"`` keeps
             only the newest loop's trials (continuous): :meth:`new_loop` empties the buffer.
         seed: seed of the sampling generator.
-        observation_key, action_key, mask_key, prior_key: keys of the stored sequences.
+        observation_key, action_key, mask_key, prior_key, observed_key: keys of the stored
+            sequences.
 
     The torchrl ``TensorDictReplayBuffer`` (one element = one trial ``[L]``) is ``self.buffer``.
+    Whole trials are drawn by its ``SamplerWithoutReplacement``; windows by a torchrl
+    ``SliceSampler`` over an index of the stored steps. Both draw from the buffer's own
+    ``torch.Generator`` (``self.generator``); the generator and the sampler's position are in
+    :meth:`state_dict`, so a restored buffer draws the same minibatches as the original.
 
-    Sampling uses the buffer's own ``torch.Generator`` (in :meth:`state_dict`), so a resumed
-    run draws the same minibatches as an uninterrupted one.
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> rb = TrialReplayBuffer(capacity=10, seed=0)
+        >>> trials = TensorDict({"observation": torch.randint(3, (6, 4)),
+        ...                      "action": torch.zeros(6, 4, dtype=torch.int64),
+        ...                      "mask": torch.ones(6, 4, dtype=torch.bool)}, batch_size=[6, 4])
+        >>> rb.extend(trials).tolist()
+        [0, 1, 2, 3, 4, 5]
+        >>> [batch.batch_size[0] for batch in rb.epoch(4)]  # every trial once, shuffled
+        [4, 2]
+        >>> rb.sample(3).batch_size
+        torch.Size([3, 4])
     """
 
     def __init__(self, capacity: int, storage: str = "memory", scratch_dir: str | Path | None = None,
                  buffer_mode: str = "all", seed: int = 0,
                  observation_key: NestedKey = "observation", action_key: NestedKey = "action",
-                 mask_key: NestedKey = "mask", prior_key: NestedKey = "prior_belief"):
+                 mask_key: NestedKey = "mask", prior_key: NestedKey = "prior_belief",
+                 observed_key: NestedKey = "observed"):
         _positive_int("capacity", capacity)
         if storage not in _STORAGES:
             raise ValueError(f"storage={storage!r}: expected one of {_STORAGES}")
@@ -274,23 +328,38 @@ class TrialReplayBuffer:
         self.storage_kind = storage
         self.buffer_mode = buffer_mode
         self.observation_key, self.action_key = observation_key, action_key
-        self.mask_key, self.prior_key = mask_key, prior_key
+        self.mask_key, self.prior_key, self.observed_key = mask_key, prior_key, observed_key
         self.generator = torch.Generator().manual_seed(int(seed))
+        # drop_last=False: an epoch ends with the remainder batch; ``sample`` skips remainders itself.
         self.buffer = TensorDictReplayBuffer(
-            storage=backend, writer=RoundRobinWriter(), sampler=SamplerWithoutReplacement(),
-            batch_size=None,
+            storage=backend, writer=RoundRobinWriter(), sampler=SamplerWithoutReplacement(drop_last=False),
+            batch_size=None, generator=self.generator,
         )
+        self.buffer.set_rng(self.generator)
         self._schema: dict | None = None
+        self._lengths = torch.zeros(0, dtype=torch.long)  # [N] unmasked prefix length of each trial
+        self._step_index: tuple[tuple[int, int], TensorDictReplayBuffer] | None = None
         self.loops_added = 0
 
     def __len__(self) -> int:
         return len(self.buffer)
+
+    def seed(self, seed: int) -> None:
+        """Reseed the sampling generator and start a fresh permutation of the trials.
+
+        (Reseeding ``self.generator`` alone would leave the sampler's current permutation,
+        drawn with the old seed, in use.)
+        """
+        self.generator.manual_seed(int(seed))
+        self.buffer.sampler._empty()
 
     # ----------------------------------------------------------------- writing
     def new_loop(self) -> None:
         """Mark the start of an evaluation loop's data; in ``"latest"`` mode drop older trials."""
         if self.buffer_mode == "latest" and len(self):
             self.buffer.empty()
+            self._lengths = self._lengths[:0]
+            self._step_index = None
         self.loops_added += 1
 
     def extend_rollout(self, rollout: TensorDictBase) -> Tensor:
@@ -301,12 +370,17 @@ class TrialReplayBuffer:
         """Add ``[B, L]`` sequences; returns their ``[B]`` storage indices.
 
         Everything is validated before anything is written, so a ``ValueError`` (wrong batch
-        dims, a key/shape/dtype differing from what the buffer holds, NaN/inf observations or
-        actions, a non-bool mask, full buffer) leaves the buffer unchanged.
+        dims, a key/shape/dtype differing from what the buffer holds, NaN/inf observations at
+        observed steps or actions, a non-bool mask or ``observed``, full buffer) leaves the
+        buffer unchanged.
         """
         self._validate(sequences)
         # Clone so later in-place edits of the caller's (e.g. collector's) tensors don't reach us.
-        return self.buffer.extend(sequences.detach().clone().cpu())
+        with _quiet_storage_init():
+            index = self.buffer.extend(sequences.detach().clone().cpu())
+        self._lengths = torch.cat([self._lengths, sequences.get(self.mask_key).sum(-1).cpu().long()])
+        self._step_index = None
+        return index
 
     def _validate(self, seq: TensorDictBase) -> None:
         if not isinstance(seq, TensorDictBase):
@@ -319,19 +393,24 @@ class TrialReplayBuffer:
             if seq.get(key, None) is None:
                 raise ValueError(f"extend: key {key!r} is missing")
         mask = seq.get(self.mask_key)
-        if mask.dtype != torch.bool or mask.shape != seq.batch_size:
-            raise ValueError(
-                f"extend: key {self.mask_key!r} must be bool {tuple(seq.batch_size)}, got "
-                f"{mask.dtype} {tuple(mask.shape)}"
-            )
+        observed = seq.get(self.observed_key, None)
+        for key, flag in ((self.mask_key, mask), (self.observed_key, observed)):
+            if flag is not None and (flag.dtype != torch.bool or flag.shape != seq.batch_size):
+                raise ValueError(
+                    f"extend: key {key!r} must be bool {tuple(seq.batch_size)}, got "
+                    f"{flag.dtype} {tuple(flag.shape)}"
+                )
         for key in (self.observation_key, self.action_key):
             value = seq.get(key)
             if value.is_floating_point():
-                # Padding (mask False) may hold anything; real steps must be finite.
-                valid = value[mask]
+                # Padding (mask False) and missing observations (observed False) may hold anything;
+                # every other step must be finite.
+                read = mask & observed if key == self.observation_key and observed is not None else mask
+                valid = value[read]
                 if not torch.isfinite(valid).all():
                     bad = "NaN" if torch.isnan(valid).any() else "inf"
-                    raise ValueError(f"extend: key {key!r} contains {bad} values at unmasked steps")
+                    where = "observed, unmasked" if read is not mask else "unmasked"
+                    raise ValueError(f"extend: key {key!r} contains {bad} values at {where} steps")
         schema = {
             key: (tuple(value.shape[1:]), value.dtype)
             for key, value in seq.items(True, True)
@@ -365,35 +444,84 @@ class TrialReplayBuffer:
         """Every stored trial ``[N, L]``, in storage order."""
         return self.get(torch.arange(len(self)))
 
+    def _draw(self, batch_size: int) -> TensorDict:
+        """The sampler's next ``[≤ batch_size, L]`` trials of its current permutation."""
+        data = self.buffer.sample(batch_size).exclude("index")
+        # A memmap storage hands out views of its files: copy, as ``get`` does.
+        return data.clone() if self.storage_kind == "memmap" else data
+
+    def _remaining(self) -> int | None:
+        """Trials left in the sampler's current permutation (``None``: no permutation of the
+        current contents yet; the sampler draws one at its next call)."""
+        sampler = self.buffer.sampler
+        order = sampler._sample_list
+        if order is None or sampler.len_storage != len(self):
+            return None
+        return int(order.numel())
+
     def epoch(self, batch_size: int, drop_last: bool = False) -> Iterator[TensorDict]:
         """Minibatches ``[batch_size, L]`` of whole sequences: each trial exactly once, shuffled.
 
         The permutation is drawn from the buffer's generator, so successive epochs differ and
-        a restored buffer continues the same sequence of permutations.
+        a restored buffer continues the same sequence of permutations. With ``drop_last`` the
+        last, smaller minibatch is drawn but not yielded.
         """
         _positive_int("batch_size", batch_size)
         n = len(self)
         if n == 0:
             raise ValueError("epoch: the replay buffer is empty")
-        order = torch.randperm(n, generator=self.generator)
+        remaining = self._remaining()
+        if remaining is not None and remaining != n:
+            # A pass left half-way (an interrupted epoch, or ``sample``): start a new one.
+            self.buffer.sampler._empty()
         for start in range(0, n, batch_size):
-            index = order[start:start + batch_size]
-            if drop_last and index.numel() < batch_size:
+            batch = self._draw(batch_size)
+            if drop_last and batch.batch_size[0] < batch_size:
                 return
-            yield self.get(index)
+            yield batch
 
     def sample(self, batch_size: int) -> TensorDict:
-        """``[batch_size, L]`` distinct trials drawn uniformly (with replacement across calls)."""
+        """``[batch_size, L]`` distinct trials: the next minibatch of a shuffled pass over the
+        buffer (each trial at most once per pass; a new pass starts when fewer than
+        ``batch_size`` trials are left in the current one)."""
         _positive_int("batch_size", batch_size)
         n = len(self)
         if batch_size > n:
             raise ValueError(f"sample: batch_size={batch_size} exceeds the {n} stored trials")
-        return self.get(torch.randperm(n, generator=self.generator)[:batch_size])
+        remaining = self._remaining()
+        if remaining is not None and remaining < batch_size:
+            self.buffer.sampler._empty()
+        return self._draw(batch_size)
+
+    def _steps(self, slice_len: int, min_start: int) -> TensorDictReplayBuffer:
+        """A replay buffer over the stored steps ``t >= min_start`` (keys ``trial``, ``step``),
+        sampled by a ``SliceSampler``; rebuilt when the buffer's contents change."""
+        key = (slice_len, min_start)
+        if self._step_index is not None and self._step_index[0] == key:
+            return self._step_index[1]
+        counts = (self._lengths - min_start).clamp_min(0)
+        trial = torch.repeat_interleave(torch.arange(len(counts)), counts)
+        offsets = torch.cumsum(counts, 0) - counts
+        step = min_start + torch.arange(trial.numel()) - offsets[trial]
+        index = TensorDictReplayBuffer(
+            storage=LazyTensorStorage(max(1, trial.numel())),
+            # Uniform trial, then uniform start in [min_start, length - slice_len]. init_key=None:
+            # its ``is_init`` would flag every window start; ``is_first`` (t = 0) is what matters.
+            sampler=SliceSampler(slice_len=slice_len, traj_key="trial", strict_length=True, cache_values=True,
+                                 init_key=None, truncated_key=None),
+            batch_size=None, generator=self.generator,
+        )
+        index.set_rng(self.generator)
+        with _quiet_storage_init():
+            index.extend(TensorDict({"trial": trial, "step": step}, batch_size=[trial.numel()]))
+        self._step_index = (key, index)
+        return index
 
     def sample_slices(self, batch_size: int, slice_len: int, min_start: int = 0) -> SliceBatch:
         """``[batch_size, slice_len]`` windows of random trials, with their starting belief.
 
-        Each window starts uniformly in ``[min_start, n_valid - slice_len]`` of its trial.
+        A torchrl ``SliceSampler`` picks each window's trial uniformly and its start uniformly
+        in ``[min_start, n_valid - slice_len]`` of that trial.
 
         Returns:
             a :class:`SliceBatch`. Continue the online filter exactly with
@@ -401,6 +529,18 @@ class TrialReplayBuffer:
             initial_prior=s.initial_prior)``; for autoregressive models (railway) sample with
             ``min_start=1`` and also pass ``prev_observation=s.prev_observation,
             prev_action=s.prev_action`` (``DBMM.filter`` takes one ``is_first`` per batch).
+
+        Examples:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> rb = TrialReplayBuffer(capacity=4, seed=0)
+            >>> _ = rb.extend(TensorDict({"observation": torch.randint(3, (4, 10)),
+            ...                           "action": torch.zeros(4, 10, dtype=torch.int64),
+            ...                           "mask": torch.ones(4, 10, dtype=torch.bool),
+            ...                           "prior_belief": torch.full((4, 10, 5), 0.2)}, batch_size=[4, 10]))
+            >>> s = rb.sample_slices(batch_size=3, slice_len=6)
+            >>> s.sequences.batch_size, s.initial_prior.shape, s.is_first.shape
+            (torch.Size([3, 6]), torch.Size([3, 5]), torch.Size([3]))
         """
         _positive_int("batch_size", batch_size)
         _positive_int("slice_len", slice_len)
@@ -409,47 +549,52 @@ class TrialReplayBuffer:
         n = len(self)
         if n == 0:
             raise ValueError("sample_slices: the replay buffer is empty")
-        trials = torch.randint(n, (batch_size,), generator=self.generator)
-        data = self.get(trials)
-        if data.get(self.prior_key, None) is None:
+        if self._schema is not None and self.prior_key not in self._schema:
             raise ValueError(f"sample_slices: the stored trials have no {self.prior_key!r} (run the BeliefFilter)")
-        length = data.get(self.mask_key).sum(-1)  # [b]; whole trials: unmasked prefix
-        if (length - min_start < slice_len).any():
+        shortest = int(self._lengths.min())
+        if shortest - min_start < slice_len:
             raise ValueError(
                 f"sample_slices: slice_len={slice_len} (+ min_start={min_start}) exceeds the shortest "
-                f"sampled trial ({int(length.min())} steps)"
+                f"stored trial ({shortest} steps)"
             )
-        u = torch.rand(batch_size, generator=self.generator)
-        start = min_start + (u * (length - min_start - slice_len + 1)).long()
-        steps = start.unsqueeze(-1) + torch.arange(slice_len)  # [b, slice_len]
+        picked = self._steps(slice_len, min_start).sample(batch_size * slice_len)
+        trials = picked["trial"].reshape(batch_size, slice_len)[:, 0]
+        steps = picked["step"].reshape(batch_size, slice_len)
+        start = steps[:, 0]
+        data = self.get(trials)
         rows = torch.arange(batch_size)
         slices = data[rows.unsqueeze(-1), steps]
         slices.set("trial_step", steps)
         before = (start - 1).clamp_min(0)
-        prev_observation = data.get(self.observation_key)[rows, before]
-        prev_action = data.get(self.action_key)[rows, before]
         first = start == 0
         # No o_{-1}/a_{-1} exists at a trial start: zeros, flagged by is_first.
+        prev_observation = data.get(self.observation_key)[rows, before]
+        prev_action = data.get(self.action_key)[rows, before]
         prev_observation = torch.where(_right_pad(first, prev_observation), torch.zeros_like(prev_observation),
                                        prev_observation)
         prev_action = torch.where(_right_pad(first, prev_action), torch.zeros_like(prev_action), prev_action)
+        observed = data.get(self.observed_key, None)
+        prev_observed = None if observed is None else observed[rows, before] & ~first
         return SliceBatch(slices, data.get(self.prior_key)[rows, start], prev_observation, prev_action, first,
-                          trials)
+                          trials, prev_observed)
 
     # -------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:
-        """Trials (as plain tensors, loadable with ``torch.load(weights_only=True)``), RNG and mode."""
+        """Trials (as plain tensors, loadable with ``torch.load(weights_only=True)``), RNG,
+        the sampler's permutation and the mode."""
         data = self.all() if len(self) else None
         return {
             "trials": None if data is None else data.to_dict(),
             "n_trials": len(self),
             "generator": self.generator.get_state(),
+            "sampler": dict(self.buffer.sampler.state_dict()),
             "buffer_mode": self.buffer_mode,
             "loops_added": self.loops_added,
         }
 
     def load_state_dict(self, state: dict) -> None:
-        """Replace the contents with a :meth:`state_dict`'s: same trials in the same order."""
+        """Replace the contents with a :meth:`state_dict`'s: same trials in the same order, same
+        next minibatches."""
         for key in ("trials", "n_trials", "generator", "buffer_mode"):
             if key not in state:
                 raise ValueError(f"load_state_dict: key {key!r} missing from the replay-buffer state")
@@ -467,14 +612,24 @@ class TrialReplayBuffer:
                 )
         self.buffer.empty()
         self._schema = None
+        self._lengths = self._lengths[:0]
+        self._step_index = None
         if trials is not None:
             self.extend(trials)
         self.generator.set_state(state["generator"])
+        if state.get("sampler") is not None:
+            self.buffer.sampler.load_state_dict(state["sampler"])
         self.loops_added = int(state.get("loops_added", 0))
 
 
 def make_replay_buffer(capacity: int, storage: str = "memory", scratch_dir: str | Path | None = None,
                        buffer_mode: str = "all", seed: int = 0, **keys) -> TrialReplayBuffer:
-    """A :class:`TrialReplayBuffer` of whole trials (see its arguments)."""
+    """A :class:`TrialReplayBuffer` of whole trials (see its arguments).
+
+    Examples:
+        >>> rb = make_replay_buffer(100, buffer_mode="latest", seed=1)
+        >>> len(rb), rb.buffer_mode
+        (0, 'latest')
+    """
     return TrialReplayBuffer(capacity, storage=storage, scratch_dir=scratch_dir,
                              buffer_mode=buffer_mode, seed=seed, **keys)

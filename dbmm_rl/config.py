@@ -200,6 +200,13 @@ class CollectorConfig:
 
 
 @dataclass
+class CheckpointConfig:
+    """``checkpoint``: what ``checkpoint.pt`` holds (``buffer=false``: no replay buffer, no exact resume)."""
+
+    buffer: bool = _field()
+
+
+@dataclass
 class PolicyConfig:
     """``env.policy``: the behaviour policy (:data:`dbmm_rl.policies.POLICIES`) and its arguments."""
 
@@ -242,6 +249,7 @@ class TrainConfig:
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     collector: CollectorConfig = field(default_factory=CollectorConfig)
     env: EnvConfig = field(default_factory=EnvConfig)
+    checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
     seed: int = _field(low=0)
     resume: bool = _field()
     device: str = _field()

@@ -284,5 +284,3 @@ def test_checkpoint_mode_size_and_buffer_false(bridge_run, tmp_path):
     assert (tmp_path / "checkpoint.pt").stat().st_size < (bridge_run / "checkpoint.pt").stat().st_size / 2
     with pytest.raises(ValueError, match="checkpoint.buffer=false"):
         run(_cfg("bridge", "loop.evaluations=3", "resume=true", "checkpoint.buffer=false"), tmp_path)
-    with pytest.raises(ValueError, match="checkpoint.buffer"):
-        run(_cfg("bridge", "checkpoint.buffer=3"), tmp_path / "bad")

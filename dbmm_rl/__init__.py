@@ -50,6 +50,9 @@ _EXPORTS = {
     "save_checkpoint": "dbmm_rl.checkpoint",
     "load_checkpoint": "dbmm_rl.checkpoint",
     "CheckpointError": "dbmm_rl.checkpoint",
+    # offline records: load, fit, filter
+    "load_model": "dbmm_rl.io",
+    "save_model": "dbmm_rl.io",
     # evaluation metrics
     **{name: "dbmm_rl.metrics" for name in (
         "paper_ce", "proper_ce", "kl_categorical", "align_states", "permute_belief",

@@ -22,7 +22,7 @@ __all__ = [
     "build_env",
     "build_policy",
     "build_reference_filters",
-    "build_dbmm",
+    "build_dbmm_from_config",
     "build_loss",
     "build_optimizer",
     "build_lr_scheduler",
@@ -254,11 +254,22 @@ def dbmm_kwargs(cfg: DictConfig, env) -> dict[str, Any]:
     return kwargs
 
 
-def build_dbmm(cfg: DictConfig, env):
-    """The DBMM for ``env`` (its spaces) with the architecture of ``cfg.model``."""
-    from dbmm_rl.dbmm import build_dbmm as _build
+def build_dbmm_from_config(cfg: DictConfig, env):
+    """The DBMM for ``env`` (its spaces) with the architecture of ``cfg.model``.
 
-    return _build(**dbmm_kwargs(cfg, env))
+    (Distinct from :func:`dbmm_rl.build_dbmm`, which takes the architecture's keyword arguments.)
+    """
+    from dbmm_rl.dbmm import build_dbmm
+
+    kwargs = dbmm_kwargs(cfg, env)
+    dbmm = build_dbmm(**kwargs)
+    if getattr(dbmm, "build_kwargs", None) is None:
+        dbmm.build_kwargs = kwargs
+    return dbmm
+
+
+# Deprecated name (it clashed with dbmm_rl.build_dbmm); kept for existing callers.
+build_dbmm = build_dbmm_from_config
 
 
 def build_loss(cfg: DictConfig, dbmm):

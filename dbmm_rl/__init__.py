@@ -53,6 +53,10 @@ _EXPORTS = {
     # offline records: load, fit, filter
     "load_model": "dbmm_rl.io",
     "save_model": "dbmm_rl.io",
+    "Records": "dbmm_rl.records",
+    "load_records": "dbmm_rl.records",
+    "records_from_dataframe": "dbmm_rl.records",
+    "filter_records": "dbmm_rl.records",
     # evaluation metrics
     **{name: "dbmm_rl.metrics" for name in (
         "paper_ce", "proper_ce", "kl_categorical", "align_states", "permute_belief",

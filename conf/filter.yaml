@@ -1,0 +1,20 @@
+# dbmm-filter: beliefs of a fitted DBMM on records (dbmm_rl/filter_app.py).
+#   dbmm-filter run=runs/fit1 data=new_records.csv out=beliefs.csv
+defaults:
+  - filter_schema
+  - _self_
+
+run: ???               # dbmm-fit run dir / model.pt, or dbmm-train run dir / checkpoint.pt
+data: ???              # CSV or Parquet records file
+out: beliefs.csv       # CSV or Parquet (by suffix)
+batch_size: 4096       # trials per filter call
+mc_samples: 256        # Gaussian beliefs: draws for the predictive log-likelihood
+seed: 0
+threads: 1
+
+hydra:
+  run:
+    dir: outputs/filter/${now:%Y-%m-%d_%H-%M-%S}
+  output_subdir: null
+  job:
+    chdir: false

@@ -1,0 +1,83 @@
+"""``dbmm-filter``: beliefs of a trained DBMM on records (config ``conf/filter.yaml``).
+
+``dbmm-filter run=DIR data=PATH out=beliefs.csv`` writes one row per (trial, t):
+``trial, t, b_0..b_{K-1}`` (categorical beliefs; Gaussian: ``mean_i, std_i``) — the filtered
+belief after o_t, the prior where o_t is missing — and ``predictive_loglik``
+``log p(o_t | o_<t, a_<t)`` (empty where o_t is missing). The Python API is
+:func:`dbmm_rl.records.filter_records` (on :class:`~dbmm_rl.records.Records` or a DataFrame).
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import hydra
+import torch
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING, DictConfig
+
+__all__ = ["FilterConfig", "main", "run_filter"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class FilterConfig:
+    run: str = MISSING
+    data: str = MISSING
+    out: str = "beliefs.csv"
+    batch_size: int = 4096
+    mc_samples: int = 256
+    seed: int = 0
+    threads: int | None = 1
+
+
+ConfigStore.instance().store(name="filter_schema", node=FilterConfig)
+
+
+def run_filter(run: str, data: str, out: str, *, batch_size: int = 4096, mc_samples: int = 256, seed: int = 0):
+    """Load the model at ``run``, filter the records ``data``, write ``out`` atomically; returns the DataFrame."""
+    from dbmm_rl.io import load_model
+    from dbmm_rl.records import dbmm_spaces_of, filter_records, load_records, write_table
+
+    if batch_size < 1:
+        raise ValueError(f"config key 'batch_size' = {batch_size!r}: expected an int >= 1")
+    t0 = time.perf_counter()
+    dbmm = load_model(run)
+    spaces = dbmm_spaces_of(dbmm)
+    kw = {}
+    if spaces["n_actions"] is not None:
+        kw.update(actions="discrete", n_actions=spaces["n_actions"])
+    else:
+        kw.update(actions="continuous")
+    if spaces["n_observations"] is not None:
+        kw.update(observations="discrete", n_observations=spaces["n_observations"])
+    else:
+        kw.update(observations="continuous")
+    records = load_records(data, **kw)
+    t1 = time.perf_counter()
+    df = filter_records(dbmm, records, batch_size=batch_size, n_samples=mc_samples, seed=seed)
+    t2 = time.perf_counter()
+    write_table(df, out)
+    t3 = time.perf_counter()
+    log.info("%d trials, %d rows: load %.2f s, filter %.2f s, write %.2f s -> %s", len(records), len(df),
+             t1 - t0, t2 - t1, t3 - t2, out)
+    return df
+
+
+CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+
+
+@hydra.main(config_path=CONF_DIR, config_name="filter", version_base=None)
+def main(cfg: DictConfig) -> None:
+    """Hydra entry point (``dbmm-filter``, ``python -m dbmm_rl.filter_app``)."""
+    if cfg.threads is not None:
+        torch.set_num_threads(int(cfg.threads))
+    run_filter(cfg.run, cfg.data, cfg.out, batch_size=int(cfg.batch_size), mc_samples=int(cfg.mc_samples),
+               seed=int(cfg.seed))
+
+
+if __name__ == "__main__":
+    main()

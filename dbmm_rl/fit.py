@@ -534,6 +534,8 @@ def _fit(cfg, run_dir: Path, ks, rank, world, load_records, save_model) -> dict[
                 rows.append({"n_states": k, "restart": r, "epoch": trainer.epoch, "train_elbo": tr, "val_elbo": va,
                              "steps": trainer.steps, "seconds": time.perf_counter() - t0})
                 bar.set_postfix(val=f"{va:.4f}", best=f"{trainer.best:.4f}")
+                if rank == 0 and trainer.epoch % 10 == 0:
+                    _write_metrics(run_dir / "metrics.csv", rows)
                 stale = 0 if trainer.best > before else stale + 1
                 if stale >= int(cfg.optim.patience):
                     return

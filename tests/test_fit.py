@@ -1,0 +1,192 @@
+"""dbmm-fit end to end on small synthetic records: it learns, its outputs are consistent with an
+independent recomputation, seeded runs reproduce; dbmm-filter against the exact Bayes filter."""
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from dbmm_rl.bayes import forward_loglik
+from dbmm_rl.dbmm import build_dbmm
+from dbmm_rl.fit import elbo_sums, fit, learned_model
+from dbmm_rl.io import load_model
+from dbmm_rl.records import filter_records, load_records, records_from_dataframe
+
+CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+
+
+class TinyHMM:
+    """2 states, 2 actions, 3 observations; action 1 resets to state 0."""
+    transition = torch.tensor([[[0.9, 0.1], [0.0, 1.0]], [[1.0, 0.0], [1.0, 0.0]]])
+    observation_matrix = torch.tensor([[0.8, 0.15, 0.05], [0.05, 0.15, 0.8]])
+    initial_belief = torch.tensor([0.9, 0.1])
+    n_states, n_actions, n_observations = 2, 2, 3
+
+    def obs_loglik(self, observation, prev_observation=None, prev_action=None, is_first=None):
+        return torch.log(self.observation_matrix).T[observation]
+
+
+def _simulate(n=80, length=30, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    m = TinyHMM()
+    s = torch.multinomial(m.initial_belief, n, replacement=True, generator=g)
+    obs, act = [], []
+    for t in range(length):
+        obs.append(torch.multinomial(m.observation_matrix[s], 1, generator=g)[:, 0])
+        a = (torch.rand(n, generator=g) < 0.15).long()
+        act.append(a)
+        s = torch.multinomial(m.transition[a, s], 1, generator=g)[:, 0]
+    return torch.stack(obs, 1), torch.stack(act, 1)
+
+
+def _csv(path, obs, act, missing=None):
+    n, length = obs.shape
+    rows = []
+    for b in range(n):
+        for t in range(length):
+            o = "" if missing is not None and missing[b, t] else int(obs[b, t])
+            a = "" if t == length - 1 else int(act[b, t])
+            rows.append(f"tr{b},{t},{a},{o}")
+    path.write_text("trial,t,action,observation\n" + "\n".join(rows) + "\n")
+    return path
+
+
+def _cfg(data, *extra):
+    with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
+        return compose("fit", overrides=[f"data={data}", "model.n_states=2", "model.hidden=8", "restarts=3",
+                                         "+model.extra.residual=false", "screen_epochs=4", "optim.max_epochs=40",
+                                         "optim.batch_size=16", "optim.lr=0.05", "optim.patience=5", "progress=false", "figures=false",
+                                         *extra])
+
+
+@pytest.fixture(scope="module")
+def fitted(tmp_path_factory):
+    d = tmp_path_factory.mktemp("fit")
+    obs, act = _simulate()
+    data = _csv(d / "records.csv", obs, act)
+    summary = fit(_cfg(data, "figures=true"), d / "run")
+    return d, data, summary, obs, act
+
+
+def test_fit_learns(fitted):
+    d, data, summary, obs, act = fitted
+    records = load_records(data)
+    val = records.subset([records.trials.index(t) for t in summary["validation_trials"]])
+    exact = forward_loglik(TinyHMM(), val.data["observation"], val.data["action"]).mean().item()
+    # The initial model is far from the data; the fit ends close to the true model's likelihood.
+    assert summary["val_elbo"] > summary["initial_val_elbo"] + 0.15
+    assert abs(summary["val_elbo"] - exact) < 0.03 * abs(exact)
+
+
+def test_outputs_consistent(fitted):
+    d, data, summary, obs, act = fitted
+    run = d / "run"
+    for name in ("metrics.csv", "summary.json", "model.pt", "learned_model.json", "figures/elbo.png",
+                 "figures/learned_model.png"):
+        assert (run / name).is_file(), name
+    rows = list(csv.DictReader(open(run / "metrics.csv")))
+    assert set(rows[0]) == {"n_states", "restart", "epoch", "train_elbo", "val_elbo", "steps", "seconds"}
+    assert max(float(r["val_elbo"]) for r in rows) == pytest.approx(summary["val_elbo"])
+    # The saved model reproduces the reported validation ELBO when recomputed from scratch.
+    model = load_model(run)
+    records = load_records(data)
+    val = records.subset([records.trials.index(t) for t in summary["validation_trials"]])
+    total, count = elbo_sums(model, val.data)
+    assert total / count == pytest.approx(summary["val_elbo"], abs=1e-6)
+    learned = json.loads((run / "learned_model.json").read_text())
+    trans = np.asarray(learned["transition"])
+    assert trans.shape == (2, 2, 2) and np.allclose(trans.sum(-1), 1, atol=1e-5)
+    # State 0 is the most frequent initial state: the initial belief favours it.
+    assert learned["initial_belief"][0] >= learned["initial_belief"][1]
+    emis = np.asarray(learned["observation"]["probabilities"])
+    # learned emissions match the truth up to the state order (states are identifiable here)
+    truth = TinyHMM.observation_matrix.numpy()
+    assert min(np.abs(emis - truth).max(), np.abs(emis[::-1] - truth).max()) < 0.12
+
+
+def test_seeded_reproduces(fitted, tmp_path):
+    d, data, summary, obs, act = fitted
+    fit(_cfg(data), tmp_path / "again")
+    strip = lambda p: [r[:-1] for r in csv.reader(open(p))]  # noqa: E731 (drop the seconds column)
+    assert strip(tmp_path / "again" / "metrics.csv") == strip(d / "run" / "metrics.csv")
+
+
+def test_n_states_list(tmp_path):
+    obs, act = _simulate(n=40, length=20, seed=1)
+    data = _csv(tmp_path / "r.csv", obs, act)
+    summary = fit(_cfg(data, "model.n_states=[1,2]", "restarts=1", "optim.max_epochs=15"), tmp_path / "run")
+    ks = [p["n_states"] for p in summary["per_k"]]
+    assert ks == [1, 2]
+    best = max(summary["per_k"], key=lambda p: p["val_elbo"])
+    assert summary["n_states"] == best["n_states"] == 2  # one state cannot explain the switching
+    for p in summary["per_k"]:
+        assert p["val_elbo_bic"] < p["val_elbo"] and p["val_elbo_bic_structured"] <= p["val_elbo"]
+
+
+@pytest.mark.parametrize("override,pattern", [
+    ("model.n_states=0", "model.n_states"), ("model.n_states=many", "model.n_states"),
+    ("restarts=0", "restarts"), ("validation=1.5", "validation"), ("optim.batch_size=0", "optim.batch_size"),
+    ("actions=ordinal", "actions"),
+])
+def test_bad_config(tmp_path, override, pattern):
+    obs, act = _simulate(n=5, length=5)
+    data = _csv(tmp_path / "r.csv", obs, act)
+    with pytest.raises(ValueError, match=pattern):
+        fit(_cfg(data, override), tmp_path / "run")
+    assert not (tmp_path / "run").exists()
+
+
+def test_bad_records_reported_before_work(tmp_path):
+    p = tmp_path / "r.csv"
+    p.write_text("trial,t,action,observation\na,0,0,1\na,2,,1\n")
+    with pytest.raises(ValueError, match=r"line 3 \(trial 'a', t=2\), column 't'"):
+        fit(_cfg(p), tmp_path / "run")
+    assert not (tmp_path / "run").exists()
+
+
+def _true_dbmm():
+    m = build_dbmm(belief="categorical", n_states=2, n_actions=2, observation="categorical", n_observations=3,
+                   architecture="bayes_kappa", hidden=4)
+    m.load_discrete_model(TinyHMM())
+    return m
+
+
+def test_elbo_of_true_model_is_loglik():
+    obs, act = _simulate(n=10, length=15, seed=2)
+    from tensordict import TensorDict
+
+    td = TensorDict({"observation": obs, "action": act, "mask": torch.ones_like(obs, dtype=torch.bool),
+                     "observed": torch.ones_like(obs, dtype=torch.bool)}, [10, 15])
+    total, count = elbo_sums(_true_dbmm(), td)
+    exact = forward_loglik(TinyHMM(), obs, act)
+    assert count == 150
+    assert total == pytest.approx(exact.sum().item(), rel=1e-5)
+
+
+def test_filter_records_is_exact_bayes_filter():
+    obs, act = _simulate(n=6, length=12, seed=3)
+    rows = [{"trial": f"x{b}", "t": t, "action": (int(act[b, t]) if t < 11 else None), "observation": int(obs[b, t])}
+            for b in range(6) for t in range(12)]
+    df = pd.DataFrame(rows).sample(frac=1.0, random_state=0)
+    out = filter_records(_true_dbmm(), df)
+    assert list(out.columns) == ["trial", "t", "b_0", "b_1", "predictive_loglik"]
+    assert len(out) == 72
+    # exact Bayes filter by hand
+    m = TinyHMM()
+    ll = forward_loglik(m, obs, act)
+    for b in range(6):
+        belief = m.initial_belief.clone()
+        sub = out[out.trial == f"x{b}"].sort_values("t")
+        for t in range(12):
+            if t > 0:
+                belief = belief @ m.transition[act[b, t - 1]]
+            belief = belief * m.observation_matrix[:, obs[b, t]]
+            belief = belief / belief.sum()
+            row = sub.iloc[t]
+            assert row["b_0"] == pytest.approx(float(belief[0]), abs=1e-5)
+            assert row["predictive_loglik"] == pytest.approx(float(ll[b, t]), abs=1e-5)

@@ -263,6 +263,11 @@ class _Trainer:
         self.best_epoch = -1
         self.initial_val = _val_elbo(self.dbmm, val, cfg.mc_samples, seed)
 
+    @staticmethod
+    def _steps(batch: TensorDict) -> int:
+        keep = batch["mask"] & batch["observed"] if "observed" in batch.keys() else batch["mask"]
+        return int(keep.sum())
+
     def run_epoch(self) -> tuple[float, float]:
         """One pass over the training trials; returns (train ELBO per step, validation ELBO per step)."""
         rank, world = _rank_world()
@@ -274,9 +279,10 @@ class _Trainer:
         total, count = 0.0, 0
         for lo in range(0, n, bs):
             batch = self.train_data[order[lo:lo + bs]]
-            global_steps = float(batch["mask"].sum())
+            # DBMMLoss averages over the steps that carry an observation (neither padding nor missing)
+            global_steps = max(float(self._steps(batch)), 1.0)
             local = batch[rank::world]
-            local_steps = float(local["mask"].sum())
+            local_steps = float(self._steps(local))
             self.optimizer.zero_grad(set_to_none=True)
             if local.batch_size[0]:
                 out = self.loss(local)

@@ -190,3 +190,56 @@ def test_filter_records_is_exact_bayes_filter():
             row = sub.iloc[t]
             assert row["b_0"] == pytest.approx(float(belief[0]), abs=1e-5)
             assert row["predictive_loglik"] == pytest.approx(float(ll[b, t]), abs=1e-5)
+
+
+def _gapped_forward(m, obs, act, observed):
+    """Forward algorithm by hand, skipping the Bayes update where the observation is missing."""
+    n, length = obs.shape
+    out = torch.zeros(n, length, dtype=torch.float64)
+    beliefs = torch.zeros(n, length, 2, dtype=torch.float64)
+    for b in range(n):
+        belief = m.initial_belief.double()
+        for t in range(length):
+            if t > 0:
+                belief = belief @ m.transition[act[b, t - 1]].double()
+            if observed[b, t]:
+                joint = belief * m.observation_matrix[:, obs[b, t]].double()
+                out[b, t] = torch.log(joint.sum())
+                belief = joint / joint.sum()
+            beliefs[b, t] = belief
+    return out, beliefs
+
+
+def test_missing_observations_exact():
+    obs, act = _simulate(n=8, length=15, seed=4)
+    observed = torch.rand(8, 15, generator=torch.Generator().manual_seed(0)) > 0.3
+    from tensordict import TensorDict
+
+    td = TensorDict({"observation": obs, "action": act, "mask": torch.ones_like(observed),
+                     "observed": observed}, [8, 15])
+    exact, beliefs = _gapped_forward(TinyHMM(), obs, act, observed)
+    total, count = elbo_sums(_true_dbmm(), td)
+    assert count == int(observed.sum())
+    assert total == pytest.approx(exact.sum().item(), rel=1e-5)
+    rows = [{"trial": b, "t": t, "action": (int(act[b, t]) if t < 14 else None),
+             "observation": (int(obs[b, t]) if observed[b, t] else None)} for b in range(8) for t in range(15)]
+    out = filter_records(_true_dbmm(), pd.DataFrame(rows))
+    got = torch.tensor(out[["b_0", "b_1"]].to_numpy()).reshape(8, 15, 2)
+    torch.testing.assert_close(got, beliefs, atol=1e-5, rtol=0, check_dtype=False)
+    ll = torch.tensor(out["predictive_loglik"].to_numpy()).reshape(8, 15)
+    assert torch.isnan(ll[~observed]).all()
+    torch.testing.assert_close(ll[observed], exact[observed], atol=1e-5, rtol=0, check_dtype=False)
+
+
+def test_fit_with_gaps_learns(tmp_path):
+    obs, act = _simulate(seed=5)
+    missing = torch.rand(obs.shape, generator=torch.Generator().manual_seed(1)) < 0.15
+    data = _csv(tmp_path / "r.csv", obs, act, missing=missing)
+    summary = fit(_cfg(data), tmp_path / "run")
+    records = load_records(data)
+    assert summary["n_observed_steps"] == int((~missing).sum())
+    val = records.subset([records.trials.index(t) for t in summary["validation_trials"]])
+    exact, _ = _gapped_forward(TinyHMM(), val.data["observation"], val.data["action"], val.data["observed"])
+    exact = exact.sum().item() / int(val.data["observed"].sum())
+    assert summary["val_elbo"] > summary["initial_val_elbo"] + 0.15
+    assert abs(summary["val_elbo"] - exact) < 0.03 * abs(exact)

@@ -7,7 +7,7 @@ defaults:
 run: ???               # dbmm-fit run dir / model.pt, or dbmm-train run dir / checkpoint.pt
 data: ???              # CSV or Parquet records file
 out: beliefs.csv       # CSV or Parquet (by suffix)
-batch_size: 4096       # trials per filter call
+batch_size: 512        # trials per filter call (larger batches fall out of cache: slower)
 mc_samples: 256        # Gaussian beliefs: draws for the predictive log-likelihood
 seed: 0
 threads: 1

@@ -22,6 +22,9 @@ model:
   n_states: 5          # an int, a list [2,3,4], or auto (= auto_states)
   auto_states: [2, 3, 4, 5, 6]
   architecture: bayes_kappa   # mlp | gated | bayes | bayes_kappa (dbmm_rl.build_dbmm)
+  # Residual networks of the structured nets: null = off for categorical, non-autoregressive
+  # models (a pure hidden Markov model; docs/records.md, "Measured"), on otherwise.
+  residual: null
   hidden: 100
   depth: 1
   belief: null         # null: categorical for discrete observations, gaussian otherwise

@@ -57,6 +57,7 @@ class FitModelConfig:
     n_states: Any = 5                 # int, list of ints, or "auto"
     auto_states: list = field(default_factory=lambda: [2, 3, 4, 5, 6])
     architecture: str = "bayes_kappa"
+    residual: bool | None = None      # null: false for the Bayes-structured architectures
     hidden: int = 100
     depth: int = 1
     belief: str | None = None         # null: categorical for discrete observations, else gaussian
@@ -182,6 +183,16 @@ def build_kwargs_for(cfg: Any, records, n_states: int) -> dict[str, Any]:
                               "autoregressive_obs": bool(m.autoregressive_obs)}
     if m.obs_upper_bound is not None:
         kwargs["obs_upper_bound"] = float(m.obs_upper_bound)
+    residual = m.get("residual", None)
+    if residual is None:
+        # Residual networks off by default for the structured nets: measured on bridge records,
+        # they fit the training trials and end further from the true likelihood (docs/records.md).
+        residual = m.architecture not in ("bayes", "bayes_kappa") or belief != "categorical"
+        residual = residual or bool(m.autoregressive_obs)
+    if not residual:
+        kwargs["residual"] = False
+        if m.get("residual", None) is None:
+            kwargs["hidden"] = 1  # the frozen residual outputs 0 whatever its width: skip the work
     kwargs.update(records.dbmm_spaces())
     if observation != "categorical":
         kwargs.pop("n_observations", None)

@@ -243,3 +243,24 @@ def test_fit_with_gaps_learns(tmp_path):
     exact = exact.sum().item() / int(val.data["observed"].sum())
     assert summary["val_elbo"] > summary["initial_val_elbo"] + 0.15
     assert abs(summary["val_elbo"] - exact) < 0.03 * abs(exact)
+
+
+def test_default_architecture_kwargs(tmp_path):
+    from dbmm_rl.fit import build_kwargs_for
+
+    obs, act = _simulate(n=3, length=4)
+    rec = load_records(_csv(tmp_path / "r.csv", obs, act))
+    with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
+        cfg = compose("fit", overrides=[f"data={tmp_path / 'r.csv'}"])
+        kw = build_kwargs_for(cfg, rec, 3)
+        assert kw["residual"] is False and kw["hidden"] == 1 and kw["architecture"] == "bayes_kappa"
+        assert (kw["n_actions"], kw["n_observations"], kw["belief"], kw["observation"]) == (2, 3, "categorical",
+                                                                                            "categorical")
+        cfg = compose("fit", overrides=[f"data={tmp_path / 'r.csv'}", "model.residual=true"])
+        assert "residual" not in build_kwargs_for(cfg, rec, 3)
+    cont = records_from_dataframe(pd.DataFrame({"trial": [0, 0], "t": [0, 1], "action": [0.5, None],
+                                                "observation": [0.1, 0.2]}))
+    with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
+        cfg = compose("fit", overrides=["data=x", "model.architecture=mlp"])
+        kw = build_kwargs_for(cfg, cont, 1)
+    assert kw["belief"] == "gaussian" and kw["action_dim"] == 1 and kw["obs_dim"] == 1 and "residual" not in kw

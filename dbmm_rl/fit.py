@@ -470,7 +470,8 @@ def _figures(run_dir: Path, rows: list[dict], learned: dict, per_k: list[dict]) 
             im = axes[a].imshow(mats[a], vmin=0, vmax=1, cmap="viridis")
             axes[a].set_title(f"T, action {a}", fontsize=9)
             axes[a].set_xlabel("next state")
-            axes[a].set_ylabel("state")
+            if a == 0:
+                axes[a].set_ylabel("state")
         if extra:
             table = np.asarray(learned["observation"]["probabilities"])
             axes[-1].imshow(table, vmin=0, vmax=1, cmap="magma")

@@ -35,7 +35,7 @@ model:
 
 optim:
   lr: 1.0e-2
-  batch_size: 100      # trials per gradient step (global, over all torchrun processes)
+  batch_size: 50       # trials per gradient step (global, over all torchrun processes)
   max_epochs: 300
   patience: 15         # early stopping: epochs without a better validation ELBO
   min_delta: 1.0e-5

@@ -70,7 +70,7 @@ class FitModelConfig:
 @dataclass
 class FitOptimConfig:
     lr: float = 1.0e-2
-    batch_size: int = 100
+    batch_size: int = 50
     max_epochs: int = 300
     patience: int = 15
     min_delta: float = 1.0e-5

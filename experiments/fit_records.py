@@ -51,6 +51,34 @@ def true_loglik_per_step(model, records) -> float | None:
     return float(total.sum() / (mask & observed).sum())
 
 
+@torch.no_grad()
+def pf_loglik_per_step(model, records, particles: int = 10000, seed: int = 0) -> float:
+    """Continuous-state model: log p(o_observed) / #observed by a bootstrap particle filter
+    (``particles`` per trial, multinomial resampling every step; unbiased in p, so its log is
+    slightly low — at 10^4 particles by less than the reported digits)."""
+    import math
+
+    g = torch.Generator().manual_seed(seed)
+    data = records.data
+    obs, act, mask, observed = data["observation"], data["action"], data["mask"], data["observed"]
+    b, length = mask.shape
+    state = model.sample_initial_state((b, particles), g)  # [B, P, 1]
+    total = torch.zeros(b, dtype=torch.float64)
+    for t in range(length):
+        if t > 0:
+            state = model.sample_transition(state, act[:, t - 1].unsqueeze(1), g)
+        use = mask[:, t] & observed[:, t]
+        o = torch.nan_to_num(obs[:, t], nan=0.0).unsqueeze(1)  # [B, 1, 1]
+        logw = model.obs_loglik(o, state)[..., 0]  # [B, P]
+        ev = torch.logsumexp(logw, 1) - math.log(particles)
+        total += torch.where(use, ev, torch.zeros_like(ev)).double()
+        w = torch.softmax(logw, 1)
+        idx = torch.multinomial(w, particles, replacement=True, generator=g)
+        resampled = torch.gather(state, 1, idx.unsqueeze(-1))
+        state = torch.where(use.view(b, 1, 1), resampled, state)
+    return float(total.sum() / (mask & observed).sum())
+
+
 def main(argv: list[str]) -> dict:
     from hydra import compose, initialize_config_dir
 
@@ -84,7 +112,7 @@ def main(argv: list[str]) -> dict:
     val = records.subset([records.trials.index(t) for t in
                           [type(records.trials[0])(v) for v in summary["validation_trials"]]])
     env = make_env(name, 1, 0)
-    exact = true_loglik_per_step(env.model, val) if env.is_discrete else None
+    exact = true_loglik_per_step(env.model, val) if env.is_discrete else pf_loglik_per_step(env.model, val)
     result = {"env": name, "trials": trials, "steps": steps, "missing": missing, "seed": seed,
               "overrides": overrides, "n_states": summary["n_states"], "val_elbo": summary["val_elbo"],
               "initial_val_elbo": summary["initial_val_elbo"], "true_loglik": exact,

@@ -216,6 +216,17 @@ def elbo_sums(dbmm, data: TensorDict, mc_samples: int = 16, generator: torch.Gen
 
     Categorical beliefs: the enumerated bound (exact); Gaussian beliefs: ``mc_samples``
     reparameterised draws of E_b[log κ] and the closed-form KL.
+
+    >>> from tensordict import TensorDict
+    >>> from dbmm_rl.dbmm import build_dbmm
+    >>> m = build_dbmm(belief="categorical", n_states=2, n_actions=2, observation="categorical",
+    ...                n_observations=3, architecture="bayes_kappa", hidden=4)
+    >>> ones = torch.ones(1, 3, dtype=torch.bool)
+    >>> td = TensorDict({"observation": torch.tensor([[0, 2, 1]]), "action": torch.tensor([[1, 0, 0]]),
+    ...                  "mask": ones, "observed": torch.tensor([[True, False, True]])}, [1, 3])
+    >>> total, count = elbo_sums(m, td)
+    >>> count, total < 0
+    (2, True)
     """
     from dbmm_rl.loss import elbo_terms
 
@@ -367,6 +378,13 @@ def learned_model(dbmm, order: list[int] | None = None, n_draws: int = 2000) -> 
     masses (including any residual network), ``bayes_matrices`` (the structured networks' own
     stochastic matrices), ``observation`` (categorical κ: p(o | s); otherwise mean and std of
     ``n_draws`` draws at a trial's first step) and ``initial_belief``.
+
+    >>> from dbmm_rl.dbmm import build_dbmm
+    >>> m = build_dbmm(belief="categorical", n_states=3, n_actions=2, observation="categorical",
+    ...                n_observations=4, architecture="bayes_kappa", hidden=4)
+    >>> d = learned_model(m, order=[2, 0, 1])
+    >>> len(d["transition"]), len(d["transition"][0]), len(d["observation"]["probabilities"][0])
+    (2, 3, 4)
     """
     kw = dict(getattr(dbmm, "build_kwargs", {}) or {})
     out: dict[str, Any] = {"build_kwargs": kw}
@@ -496,7 +514,12 @@ def _init_distributed() -> bool:
 def fit(cfg: DictConfig | FitConfig, run_dir: str | os.PathLike) -> dict[str, Any]:
     """Fit ``cfg`` (``conf/fit.yaml``) and write the outputs into ``run_dir`` (rank 0).
 
-    Returns the summary (also ``summary.json``).
+    Returns the summary (also ``summary.json``). From Python::
+
+        from hydra import compose, initialize_config_dir
+        with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
+            cfg = compose("fit", overrides=["data=records.csv", "model.n_states=auto"])
+        summary = fit(cfg, "runs/fit1")
 
     Raises:
         ValueError: a bad config key, bad records (naming file, row and column).

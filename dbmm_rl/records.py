@@ -552,8 +552,9 @@ def filter_records(dbmm, records: "Records | Any", *, batch_size: int = 512, n_s
         n_samples: Monte-Carlo draws for a Gaussian belief's predictive log-likelihood.
 
     Returns:
-        a DataFrame ``trial, t, b_0..b_{K-1}`` (categorical beliefs) or ``mean_i, std_i``
-        (Gaussian), and ``predictive_loglik`` (NaN where the observation is missing).
+        a DataFrame ``trial, t, b_0..b_{K-1}`` (categorical beliefs, in the order of
+        ``dbmm.meta["state_order"]`` when the model has one, as ``dbmm-fit`` models do) or
+        ``mean_i, std_i`` (Gaussian), and ``predictive_loglik`` (NaN where the observation is missing).
 
     >>> import pandas as pd
     >>> from dbmm_rl.dbmm import build_dbmm
@@ -592,6 +593,14 @@ def filter_records(dbmm, records: "Records | Any", *, batch_size: int = 512, n_s
     cols: dict[str, Any] = {"trial": np.asarray(records.trials, dtype=object)[b], "t": t}
     flat = belief.numpy()[b, t]
     if dbmm.categorical:
+        # dbmm-fit saves the state order of learned_model.json (state 0 = most frequent initial
+        # state); b_k follows it so the two files speak of the same states.
+        order = (getattr(dbmm, "meta", None) or {}).get("state_order")
+        if order is not None:
+            if sorted(order) != list(range(flat.shape[-1])):
+                raise ValueError(f"model meta 'state_order' = {order!r} is not a permutation of "
+                                 f"0..{flat.shape[-1] - 1}")
+            flat = flat[:, list(order)]
         for k in range(flat.shape[-1]):
             cols[f"b_{k}"] = flat[:, k]
     else:

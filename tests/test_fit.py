@@ -264,3 +264,17 @@ def test_default_architecture_kwargs(tmp_path):
         cfg = compose("fit", overrides=["data=x", "model.architecture=mlp"])
         kw = build_kwargs_for(cfg, cont, 1)
     assert kw["belief"] == "gaussian" and kw["action_dim"] == 1 and kw["obs_dim"] == 1 and "residual" not in kw
+
+
+def test_filter_uses_saved_state_order():
+    obs, act = _simulate(n=3, length=6, seed=6)
+    rows = [{"trial": b, "t": t, "action": (int(act[b, t]) if t < 5 else None), "observation": int(obs[b, t])}
+            for b in range(3) for t in range(6)]
+    m = _true_dbmm()
+    plain = filter_records(m, pd.DataFrame(rows))
+    m.meta = {"state_order": [1, 0]}
+    swapped = filter_records(m, pd.DataFrame(rows))
+    assert np.allclose(swapped["b_0"], plain["b_1"]) and np.allclose(swapped["b_1"], plain["b_0"])
+    m.meta = {"state_order": [0, 0]}
+    with pytest.raises(ValueError, match="state_order"):
+        filter_records(m, pd.DataFrame(rows))

@@ -61,7 +61,7 @@ __all__ = [
     "build_policy",
     "build_reference_filters",
     "dbmm_kwargs",
-    "build_dbmm",
+    "build_dbmm_from_config",
     "build_loss",
     "build_optimizer",
     "build_lr_scheduler",
@@ -635,19 +635,21 @@ def dbmm_kwargs(cfg: DictConfig, env) -> dict[str, Any]:
     return kwargs
 
 
-def build_dbmm(cfg: DictConfig, env):
-    """The DBMM for ``env`` (its spaces) with the architecture of ``cfg.model``.
+def build_dbmm_from_config(cfg: DictConfig, env):
+    """The DBMM for ``env`` (its spaces) with the architecture of ``cfg.model``, on ``cfg.device``.
+
+    (Distinct from :func:`dbmm_rl.build_dbmm`, which takes the architecture's keyword arguments.)
 
     >>> from hydra import compose, initialize_config_module
     >>> with initialize_config_module("dbmm_rl.conf", version_base=None):
     ...     cfg = compose("config", overrides=["model.hidden=8"])
-    >>> dbmm = build_dbmm(cfg, build_env(cfg, batch_size=1, seed=0))
+    >>> dbmm = build_dbmm_from_config(cfg, build_env(cfg, batch_size=1, seed=0))
     >>> loss = build_loss(cfg, dbmm)
     >>> optimizer = build_optimizer(cfg, loss.parameters())
     >>> type(dbmm.family).__name__, loss.estimator, optimizer.param_groups[0]["lr"]
     ('CategoricalBelief', 'enumerate', 0.01)
     """
-    return _resolve(MODELS[cfg.model.name])(**dbmm_kwargs(cfg, env))
+    return _resolve(MODELS[cfg.model.name])(**dbmm_kwargs(cfg, env)).to(cfg.device)
 
 
 def build_loss(cfg: DictConfig, dbmm):

@@ -138,7 +138,7 @@ def _make_filtered_env(cfg_container: dict, model_state: dict | None, n_trials: 
     # the ExactBayesFilter, so it is computed once.
     env = C.build_env(cfg, batch_size=n_trials, seed=0, ground_truth=True)
     if dbmm is None:
-        dbmm = C.build_dbmm(cfg, env)
+        dbmm = C.build_dbmm_from_config(cfg, env)
         dbmm.load_state_dict(model_state)
     transforms = [BeliefFilter(dbmm), *C.build_reference_filters(cfg, env, seed=0)]
     return TransformedEnv(env, Compose(*transforms))
@@ -205,7 +205,7 @@ def build_parts(cfg: DictConfig) -> TrainingParts:
     C.validate_config(cfg)
     container = OmegaConf.to_container(cfg, resolve=True)
     probe_env = C.build_env(cfg, batch_size=1, seed=0)
-    dbmm = C.build_dbmm(cfg, probe_env)
+    dbmm = C.build_dbmm_from_config(cfg, probe_env)
     n_trials = int(cfg.loop.trials)
     env = _make_filtered_env(container, None, n_trials, dbmm=dbmm) if cfg.collector.name == "single" else None
     policy = C.build_policy(cfg, env.base_env, seed=0) if env is not None else None

@@ -93,7 +93,7 @@ def filter_ratio(cfg, bench: BenchConfig) -> dict[str, Any]:
 
     set_threads(cfg)
     base = C.build_env(cfg, batch_size=bench.filter_batch, seed=0)
-    dbmm = C.build_dbmm(cfg, base).eval()
+    dbmm = C.build_dbmm_from_config(cfg, base).eval()
     belief, exact = BeliefFilter(dbmm), ExactBayesFilter(base.model)
     env = TransformedEnv(base, Compose(belief, exact))
     policy = C.build_policy(cfg, base, seed=0)

@@ -3,8 +3,8 @@ defaults:
   - solve_schema
   # the benchmark (conf/env/): bridge; railway's continuous autoregressive observations are
   # not supported by the solver (docs/decisions.md)
-  - env: bridge
   - model: bayes     # unused here; present because an env file may override it (railway)
+  - env: bridge
   - _self_
 
 gamma: 0.95

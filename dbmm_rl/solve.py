@@ -28,8 +28,11 @@ class SolveConfig:
 
     # the benchmark group conf/env/<name>.yaml (shared with dbmm-train); only env.name is read
     env: Any = None
-    loop: Any = None   # set by the env group for dbmm-train; unused here
-    model: Any = None  # likewise
+    # set by the env group for dbmm-train (an env file may retune them); unused here
+    model: Any = None
+    loss: Any = None
+    optim: Any = None
+    loop: Any = None
     gamma: float = 0.95
     pbvi: PBVIConfig = dataclasses.field(default_factory=PBVIConfig)
     seed: int = 0

@@ -78,7 +78,10 @@ def main(cfg: DictConfig) -> None:
     """Hydra entry point (``dbmm-solve``, ``python -m dbmm_rl.solve``)."""
     from hydra.core.hydra_config import HydraConfig
 
-    summary = solve(cfg, HydraConfig.get().runtime.output_dir)
+    try:
+        summary = solve(cfg, HydraConfig.get().runtime.output_dir)
+    except ValueError as err:
+        raise SystemExit(f"dbmm-solve: {err}") from None
     print(json.dumps({k: summary[k] for k in ("lower", "upper", "gamma", "belief", "relative_gap")}))
 
 

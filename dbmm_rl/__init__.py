@@ -50,6 +50,13 @@ _EXPORTS = {
     "save_checkpoint": "dbmm_rl.checkpoint",
     "load_checkpoint": "dbmm_rl.checkpoint",
     "CheckpointError": "dbmm_rl.checkpoint",
+    # offline records: load, fit, filter
+    "load_model": "dbmm_rl.io",
+    "save_model": "dbmm_rl.io",
+    "Records": "dbmm_rl.records",
+    "load_records": "dbmm_rl.records",
+    "records_from_dataframe": "dbmm_rl.records",
+    "filter_records": "dbmm_rl.records",
     # evaluation metrics
     **{name: "dbmm_rl.metrics" for name in (
         "paper_ce", "proper_ce", "kl_categorical", "align_states", "permute_belief",

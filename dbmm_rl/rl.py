@@ -276,7 +276,8 @@ def evaluate_policy(policy, env, gamma: float) -> dict[str, float]:
     """Mean discounted return ``Σ_{t<T} γ^t r_t`` of ``policy`` over ``env``'s batch of trials.
 
     ``env`` is reset (seed it first for common random numbers); the policy acts deterministically
-    (greedy / mode). Returns ``{"mean", "ci95", "std", "n"}``.
+    (greedy / mode). Returns ``{"mean", "ci95", "std", "n", "returns"}`` (``returns``: the
+    per-trial discounted returns ``[N]``, for paired comparisons under common random numbers).
 
     >>> import torch
     >>> from dbmm_rl.solver import AlphaVectorPolicy
@@ -296,7 +297,8 @@ def evaluate_policy(policy, env, gamma: float) -> dict[str, float]:
     returns = (reward * discount).sum(-1)
     n = returns.numel()
     std = float(returns.std()) if n > 1 else 0.0
-    return {"mean": float(returns.mean()), "ci95": 1.96 * std / math.sqrt(n), "std": std, "n": n}
+    return {"mean": float(returns.mean()), "ci95": 1.96 * std / math.sqrt(n), "std": std, "n": n,
+            "returns": returns}
 
 
 def make_eval_env(cfg, dbmm=None, primers=()):
@@ -425,7 +427,7 @@ def train(cfg, run_dir: str | os.PathLike) -> dict:
         nonlocal best
         eval_env.set_seed(cfg.eval_seed)
         stats = evaluate_policy(policy.actor, eval_env, cfg.gamma)
-        row = {"iteration": iteration, "env_steps": env_steps, "seconds": time.perf_counter() - start,
+        row = {"iteration": iteration, "env_steps": env_steps, "seconds": round(time.perf_counter() - start, 3),
                "eval_return": stats["mean"], "eval_ci95": stats["ci95"], "loss": loss}
         rows.append(row)
         _write_metrics(run_dir / "metrics.csv", rows)

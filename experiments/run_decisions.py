@@ -48,7 +48,7 @@ def best_heuristics(env_name: str, tune_trials: int, tune_seed: int, gamma: floa
     found = {}
     best = None
     for action in range(1, n_actions):
-        for period in range(1, min(horizon, 30) + 1):
+        for period in range(1, min(horizon, 20) + 1):
             stats = evaluate(PeriodicPolicy(period, action), env_name, "exact", tune_trials, tune_seed, gamma)
             if best is None or stats["mean"] > best[0]:
                 best = (stats["mean"], period, action)
@@ -69,7 +69,7 @@ def main(argv=None) -> None:
     parser.add_argument("--env", default="bridge", choices=("bridge", "railway"))
     parser.add_argument("--trials", type=int, default=2000)
     parser.add_argument("--seed", type=int, default=2026, help="env seed of the common trials")
-    parser.add_argument("--tune-trials", type=int, default=500)
+    parser.add_argument("--tune-trials", type=int, default=300)
     parser.add_argument("--tune-seed", type=int, default=7)
     parser.add_argument("--gamma", type=float, default=0.95)
     parser.add_argument("--solution", default=None, help="dbmm-solve run dir (bridge; solved here if absent)")

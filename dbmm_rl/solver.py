@@ -136,8 +136,8 @@ def pomdp_arrays(env) -> POMDPArrays:
 
     >>> from envs import BridgeMaintenanceEnv
     >>> arrays = pomdp_arrays(BridgeMaintenanceEnv(seed=0))
-    >>> arrays.reward[0, 0], arrays.reward[3, 4]
-    (-4.0, -4004.0)
+    >>> arrays.reward[0].tolist()
+    [-4.0, -4.0, -4.0, -304.0, -2004.0]
     """
     model = getattr(env, "model", None)
     n_obs = getattr(model, "n_observations", None)

@@ -15,8 +15,8 @@ rewards from a cost table over learned states) and evaluated in the true env.
 
 Every evaluation runs ``eval_trials`` fresh trials of the env's horizon with the same env seed
 (common random numbers) and records the mean discounted return ``Σ_{t<T} γ^t r_t`` and its 95 %
-interval. A run dir gets ``metrics.csv``, ``learning_curve.png``, ``policy.pt`` and
-``summary.json``.
+interval. A run dir gets ``metrics.csv``, ``learning_curve.png``, ``policy.pt`` (the last
+evaluated policy), ``policy_best.pt`` (the best evaluated one) and ``summary.json``.
 """
 from __future__ import annotations
 
@@ -431,9 +431,13 @@ def train(cfg, run_dir: str | os.PathLike) -> dict:
                "eval_return": stats["mean"], "eval_ci95": stats["ci95"], "loss": loss}
         rows.append(row)
         _write_metrics(run_dir / "metrics.csv", rows)
+        # policy.pt: the last evaluated policy; policy_best.pt: the best on the evaluation trials
+        # (model selection with true-env interaction: fair for sim=true, not for sim=learned,
+        # whose result is the last policy)
+        _save_policy(run_dir / "policy.pt", cfg, policy, row)
         if stats["mean"] > best:
             best = stats["mean"]
-            _save_policy(run_dir / "policy.pt", cfg, policy, row)
+            _save_policy(run_dir / "policy_best.pt", cfg, policy, row)
         bar.set_postfix(ret=f"{stats['mean']:.1f}")
 
     record(0, float("nan"))
@@ -482,7 +486,7 @@ def _save_policy(path: Path, cfg, policy: Policy, row: dict) -> None:
 
 
 def load_policy(path: str | os.PathLike, env=None):
-    """``(actor, config)`` from a ``dbmm-rl`` run dir or its ``policy.pt``.
+    """``(policy, config)`` from a ``dbmm-rl`` run dir (its ``policy.pt``) or a policy file.
 
     ``env`` (a :func:`make_env` env for the policy's input) gives the specs; by default one is
     built from the saved config (bridge/railway, one trial).

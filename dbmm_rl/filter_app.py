@@ -67,7 +67,7 @@ def run_filter(run: str, data: str, out: str, *, batch_size: int = 512, mc_sampl
     return df
 
 
-from dbmm_rl.config import CONF_DIR, CONF_PATH  # noqa: E402  (conf/ ships as dbmm_rl.conf)
+from dbmm_rl.config import CONF_DIR, CONF_PATH  # noqa: E402,F401  (conf/ ships as dbmm_rl.conf)
 
 
 @hydra.main(config_path=CONF_PATH, config_name="filter", version_base=None)

@@ -636,7 +636,7 @@ def _fit(cfg, run_dir: Path, ks, rank, world, load_records, save_model) -> dict[
     return summary
 
 
-from dbmm_rl.config import CONF_DIR, CONF_PATH  # noqa: E402  (conf/ ships as dbmm_rl.conf)
+from dbmm_rl.config import CONF_DIR, CONF_PATH  # noqa: E402,F401  (conf/ ships as dbmm_rl.conf)
 
 
 @hydra.main(config_path=CONF_PATH, config_name="fit", version_base=None)

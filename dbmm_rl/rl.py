@@ -528,10 +528,10 @@ def _plot(rows: list[dict], path: Path, title: str) -> None:
     plt.close(fig)
 
 
-CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+from dbmm_rl.config import CONF_DIR, CONF_PATH  # noqa: E402,F401  (conf/ ships as dbmm_rl.conf)
 
 
-@hydra.main(config_path=CONF_DIR, config_name="rl", version_base=None)
+@hydra.main(config_path=CONF_PATH, config_name="rl", version_base=None)
 def main(cfg: DictConfig) -> None:
     """Hydra entry point (``dbmm-rl``, ``python -m dbmm_rl.rl``)."""
     from hydra.core.hydra_config import HydraConfig

@@ -70,10 +70,10 @@ def solve(cfg: DictConfig, run_dir: str | Path) -> dict:
     return json.loads((Path(run_dir) / "solution.json").read_text())
 
 
-CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+from dbmm_rl.config import CONF_DIR, CONF_PATH  # noqa: E402,F401  (conf/ ships as dbmm_rl.conf)
 
 
-@hydra.main(config_path=CONF_DIR, config_name="solve", version_base=None)
+@hydra.main(config_path=CONF_PATH, config_name="solve", version_base=None)
 def main(cfg: DictConfig) -> None:
     """Hydra entry point (``dbmm-solve``, ``python -m dbmm_rl.solve``)."""
     from hydra.core.hydra_config import HydraConfig

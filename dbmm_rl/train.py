@@ -59,7 +59,7 @@ TIMING_COLUMNS = ("collect_seconds", "eval_seconds", "train_seconds")
 # Config keys that may change on resume (they do not change what is computed).
 _RESUME_FREE_KEYS = ("resume", "loop.evaluations", "loop.progress", "loop.figures", "logger", "threads")
 _NOT_BUFFERED = ("bayes_belief", "enkf_belief", "pf_belief", "done", "terminated", "truncated", "step_count")
-_STREAMS = {"env": 1, "policy": 2, "reference": 3, "sample": 4, "torch": 5, "simulator": 6, "floor": 7, "eval": 8}
+_STREAMS = {"env": 1, "policy": 2, "reference": 3, "sample": 4, "torch": 5, "simulator": 6, "floor": 7, "eval": 8, "search": 9}
 
 
 def _derive_seed(seed: int, loop: int, stream: str) -> int:
@@ -472,6 +472,14 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
         # (and every checkpoint, which holds it) a quarter smaller.
         buffer.extend(sequences.exclude(*_NOT_BUFFERED))
         dbmm.train()
+        search = cfg.loop.get("init_search")
+        if search is not None and loop in search.loops:  # global search of the likelihood basin
+            from dbmm_rl.global_init import init_search
+
+            found = init_search(dbmm, loss_module, buffer.all(), search, _derive_seed(cfg.seed, loop, "search"))
+            if found["loaded"]:
+                optimizer.state.clear()  # Adam's moments belong to the basin just left
+            log.info("loop %d: basin search %s", loop, found)
         torch.manual_seed(_derive_seed(cfg.seed, loop, "torch"))
         buffer.generator.manual_seed(_derive_seed(cfg.seed, loop, "sample"))
         global_step, train_loss, steps = _update(cfg, loss_module, optimizer, scheduler, buffer, global_step, loop)

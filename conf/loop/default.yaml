@@ -18,3 +18,17 @@ storage: memory       # memory | memmap (on-disk buffer under <run dir>/buffer)
 simulator_trials: ${loop.trials}
 progress: true        # tqdm bars
 figures: true         # PNG figures at the end of the run
+# Global search of the likelihood basin (dbmm_rl/global_init.py): at the start of the update of
+# the loops listed, batched Baum–Welch restarts on the replay buffer; the restart with the best
+# held-out log-likelihood replaces the DBMM's matrices if it beats the DBMM's held-out ELBO by
+# min_gain (nats per step). [] = off. Needs a Bayes-structured DBMM with a categorical κ.
+# Why and measurements: docs/EXPERIMENTS.md, "Global search of the likelihood basin".
+init_search:
+  loops: []
+  restarts: 16          # starts around an ordered deterioration model (+ the DBMM's own)
+  iterations: 50        # EM iterations per search
+  max_trials: 2000      # EM runs on at most this many buffer trials (a seeded subsample)
+  holdout: 0.2          # fraction of the buffer held out to select the winner
+  concentration: 5.0    # Dirichlet weight of the ordered base model in every start
+  noise: 0.5            # Dirichlet pseudo-count on every entry of a start
+  min_gain: 0.0

@@ -1,0 +1,394 @@
+"""Global search for the discrete DBMM's likelihood basin: batched Baum–Welch restarts.
+
+The ELBO of a Bayes-structured categorical DBMM is, at ``g_ψ = 0`` and ``r = 0``, the exact
+log-likelihood of an input-output HMM (per-action stochastic matrices ``T[a]``, an emission
+table ``κ[s, o]``, an initial belief). That likelihood has wrong local maxima only a few tenths
+of a percent below the right one, which gradient steps from a random start do not leave. This
+module fits the IO-HMM by expectation–maximisation (Baum–Welch) from many starts at once — the
+``R`` restarts are a leading tensor dimension, one forward–backward pass serves all of them —,
+keeps the start with the best held-out log-likelihood, and plugs it into the DBMM
+(:func:`load_hmm`). :func:`init_search` is the trainer's hook: it runs in a loop's update, before
+the gradient steps, and replaces the DBMM's matrices only when the winning fit is more likely on
+held-out trials than the DBMM's own ELBO.
+
+Shapes: ``R`` restarts, ``N`` trials, ``L`` steps, ``K`` states, ``A`` actions, ``M`` observation
+symbols; ``observation [N, L]`` and ``action [N, L]`` int64 (``action[:, t]`` follows
+``observation[:, t]``, the last is unused), ``mask [N, L]`` bool (False on padding at the end).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+__all__ = ["HMMParams", "random_hmm", "structured_hmm", "hmm_loglik", "hmm_filter", "baum_welch", "load_hmm", "dbmm_hmm", "init_search"]
+
+
+@dataclass
+class HMMParams:
+    """An IO-HMM per restart: ``initial [R, K]``, ``transition [R, A, K, K]``
+    (``transition[r, a, s, s'] = p(s' | s, a)``), ``emission [R, K, M]``.
+
+    >>> p = random_hmm(2, 3, 2, 4, torch.Generator().manual_seed(0))
+    >>> tuple(p.transition.shape), bool(torch.allclose(p.emission.sum(-1), torch.ones(2, 3)))
+    ((2, 2, 3, 3), True)
+    """
+
+    initial: Tensor
+    transition: Tensor
+    emission: Tensor
+
+    @property
+    def restarts(self) -> int:
+        return self.initial.shape[0]
+
+    def select(self, index: Tensor | int) -> "HMMParams":
+        """The restarts ``index`` (an int keeps a restart dimension of 1)."""
+        if isinstance(index, int):
+            index = torch.tensor([index])
+        return HMMParams(self.initial[index], self.transition[index], self.emission[index])
+
+    @staticmethod
+    def cat(params: list["HMMParams"]) -> "HMMParams":
+        return HMMParams(torch.cat([p.initial for p in params]), torch.cat([p.transition for p in params]),
+                         torch.cat([p.emission for p in params]))
+
+
+def random_hmm(restarts: int, n_states: int, n_actions: int, n_obs: int, generator: torch.Generator,
+               concentration: float = 1.0, dtype: torch.dtype = torch.float64) -> HMMParams:
+    """``restarts`` IO-HMMs with every row drawn from a symmetric Dirichlet(``concentration``)."""
+    def rows(*shape: int) -> Tensor:
+        x = _gamma(torch.full(shape, float(concentration), dtype=dtype), generator)
+        return x / x.sum(-1, keepdim=True)
+
+    return HMMParams(rows(restarts, n_states), rows(restarts, n_actions, n_states, n_states),
+                     rows(restarts, n_states, n_obs))
+
+
+def structured_hmm(restarts: int, n_states: int, n_actions: int, n_obs: int, generator: torch.Generator,
+                   concentration: float = 5.0, noise: float = 0.5, dtype: torch.dtype = torch.float64) -> HMMParams:
+    """Random starts around an ordered deterioration model: every row ~ Dirichlet(``concentration``
+    · base + ``noise``), the base being ``matrix_init="deteriorating"`` matrices for every action,
+    an ordinal emission table (state k emits mostly level ``k (M − 1) / (K − 1)``) and state 0 at
+    the start. ``noise`` > 0 keeps every entry positive, so EM can still move mass anywhere.
+
+    >>> p = structured_hmm(3, 4, 2, 3, torch.Generator().manual_seed(0))
+    >>> bool(torch.allclose(p.transition.sum(-1), torch.ones(3, 2, 4, dtype=torch.float64)))
+    True
+    """
+    from dbmm_rl.transition import initial_matrix_logits
+
+    trans = torch.softmax(initial_matrix_logits(n_actions, n_states, "deteriorating").to(dtype), -1)
+    centre = torch.arange(n_states, dtype=dtype) * (n_obs - 1) / max(n_states - 1, 1)
+    emit = torch.softmax(-2.0 * (torch.arange(n_obs, dtype=dtype) - centre.unsqueeze(-1)) ** 2, -1)
+    init = torch.full((n_states,), 1e-3, dtype=dtype)
+    init[0] = 1.0
+    init = init / init.sum()
+
+    def draw(base: Tensor) -> Tensor:
+        alpha = (concentration * base + noise).expand(restarts, *base.shape)
+        x = _gamma(alpha, generator)
+        return x / x.sum(-1, keepdim=True)
+
+    return HMMParams(draw(init), draw(trans), draw(emit))
+
+
+def _gamma(alpha: Tensor, generator: torch.Generator) -> Tensor:
+    """Gamma(alpha, 1) draws from ``generator`` (Marsaglia–Tsang, with the alpha < 1 boost)."""
+    boost = alpha < 1
+    a = torch.where(boost, alpha + 1, alpha)
+    d = a - 1.0 / 3
+    c = 1.0 / torch.sqrt(9 * d)
+    out = torch.zeros_like(a)
+    todo = torch.ones_like(a, dtype=torch.bool)
+    while todo.any():
+        z = torch.randn(a.shape, generator=generator, dtype=a.dtype)
+        u = torch.rand(a.shape, generator=generator, dtype=a.dtype)
+        v = (1 + c * z) ** 3
+        ok = (v > 0) & (torch.log(u.clamp_min(1e-300)) < 0.5 * z * z + d - d * v + d * torch.log(v.clamp_min(1e-300)))
+        take = ok & todo
+        out = torch.where(take, d * v, out)
+        todo = todo & ~ok
+    u = torch.rand(a.shape, generator=generator, dtype=a.dtype)
+    return torch.where(boost, out * u.clamp_min(1e-300) ** (1 / alpha), out)
+
+
+def _check_data(observation: Tensor, action: Tensor, mask: Tensor | None) -> Tensor:
+    if observation.dim() != 2 or observation.shape != action.shape:
+        raise ValueError(f"observation/action: expected equal shapes [N, L], got {tuple(observation.shape)} "
+                         f"and {tuple(action.shape)}")
+    if mask is None:
+        return torch.ones(observation.shape, dtype=torch.bool)
+    if mask.shape != observation.shape:
+        raise ValueError(f"mask: expected shape {tuple(observation.shape)}, got {tuple(mask.shape)}")
+    return mask.bool()
+
+
+def _forward_backward(params: HMMParams, observation: Tensor, action: Tensor, mask: Tensor,
+                      need_counts: bool = True, return_filter: bool = False):
+    """Scaled forward–backward for all restarts at once.
+
+    Returns ``(loglik [R, N], counts)`` with ``counts = (initial [R, K], transition [R, A, K, K],
+    emission [R, K, M])`` expected sufficient statistics (None if ``need_counts`` is False).
+    """
+    r, k = params.initial.shape
+    n, length = observation.shape
+    a_count, m_count = params.transition.shape[1], params.emission.shape[2]
+    dtype = params.initial.dtype
+    maskf = mask.to(dtype)
+    emission_t = params.emission.transpose(1, 2)  # [R, M, K]
+    one = torch.ones((), dtype=dtype)
+
+    def lik(t: int) -> Tensor:  # p(o_t | s) [R, N, K]; 1 on padding (no evidence there)
+        return torch.where(mask[:, t].view(1, n, 1), emission_t[:, observation[:, t]], one)
+
+    # All actions' matrices side by side: [R, K, A*K]; a step multiplies once, then gathers.
+    stacked = params.transition.permute(0, 2, 1, 3).reshape(r, k, a_count * k)
+    gather_index = (action.unsqueeze(-1) * k + torch.arange(k)).unsqueeze(0).expand(r, n, length, k)
+    alpha = torch.empty(r, n, length, k, dtype=dtype)
+    log_c = torch.empty(r, n, length, dtype=dtype)
+    a = params.initial.unsqueeze(1) * lik(0)
+    for t in range(length):
+        if t > 0:
+            a = torch.gather(torch.bmm(alpha[:, :, t - 1], stacked), 2, gather_index[:, :, t - 1]) * lik(t)
+        c = a.sum(-1, keepdim=True).clamp_min(1e-300)
+        a = a / c
+        alpha[:, :, t] = a
+        log_c[:, :, t] = torch.log(c.squeeze(-1))
+    loglik = log_c.sum(-1)
+    if return_filter:
+        return loglik, alpha
+    if not need_counts:
+        return loglik, None
+    transposed = params.transition.transpose(2, 3).permute(0, 2, 1, 3).reshape(r, k, a_count * k)
+    obs_onehot = torch.nn.functional.one_hot(observation, m_count).to(dtype) * maskf.unsqueeze(-1)
+    beta = torch.ones(r, n, k, dtype=dtype)
+    xi_outer = torch.zeros(r, a_count, k, k, dtype=dtype)
+    em_counts = torch.zeros(r, k, m_count, dtype=dtype)
+    for t in range(length - 1, -1, -1):
+        gamma = alpha[:, :, t] * beta  # ∝ p(s_t | all), already normalised by construction
+        em_counts += torch.bmm(gamma.transpose(1, 2), obs_onehot[:, t].expand(r, n, m_count))
+        if t == 0:
+            init_counts = gamma.sum(1)
+            break
+        # w_t(j) = p(o_t | j) β_t(j) / c_t: ξ_{t-1}(i, j) = α_{t-1}(i) T[a](i, j) w_t(j)
+        w_full = lik(t) * beta / torch.exp(log_c[:, :, t]).unsqueeze(-1)
+        w = w_full * maskf[:, t].view(1, n, 1)
+        # α_{t-1} placed in its action's block [R, N, A·K], then one bmm sums over the trials
+        placed = torch.zeros(r, n, a_count * k, dtype=dtype).scatter_(2, gather_index[:, :, t - 1], alpha[:, :, t - 1])
+        xi_outer += torch.bmm(placed.transpose(1, 2), w).view(r, a_count, k, k)
+        # β_{t-1}(i) = Σ_j T[a](i, j) w_t(j) (padding: w = 1/c·β with lik 1, T rows sum to 1)
+        beta = torch.gather(torch.bmm(w_full, transposed), 2, gather_index[:, :, t - 1])
+    return loglik, (init_counts, xi_outer * params.transition, em_counts)
+
+
+def hmm_loglik(params: HMMParams, observation: Tensor, action: Tensor, mask: Tensor | None = None) -> Tensor:
+    """Log-likelihood ``log p(o_0..o_{L-1} | a)`` of every trial under every restart: ``[R, N]``.
+
+    >>> p = random_hmm(1, 2, 1, 2, torch.Generator().manual_seed(0))
+    >>> obs, act = torch.tensor([[0, 1]]), torch.zeros(1, 2, dtype=torch.long)
+    >>> brute = sum(p.initial[0, i] * p.emission[0, i, 0] * p.transition[0, 0, i, j] * p.emission[0, j, 1]
+    ...             for i in range(2) for j in range(2))
+    >>> bool(torch.isclose(hmm_loglik(p, obs, act)[0, 0], brute.log()))
+    True
+    """
+    mask = _check_data(observation, action, mask)
+    return _forward_backward(params, observation, action, mask, need_counts=False)[0]
+
+
+def hmm_filter(params: HMMParams, observation: Tensor, action: Tensor, mask: Tensor | None = None) -> Tensor:
+    """Filtering beliefs ``p(s_t | o_0..o_t, a_<t)`` of every restart: ``[R, N, L, K]``."""
+    mask = _check_data(observation, action, mask)
+    return _forward_backward(params, observation, action, mask, return_filter=True)[1]
+
+
+def baum_welch(params: HMMParams, observation: Tensor, action: Tensor, mask: Tensor | None = None, *,
+               iterations: int = 100, pseudo_count: float = 1e-3, tol: float = 0.0) -> tuple[HMMParams, Tensor]:
+    """EM for every restart at once.
+
+    Args:
+        params: the starts (``R`` restarts).
+        iterations: EM iterations (all restarts run the same number).
+        pseudo_count: Dirichlet pseudo-count added to every expected count (keeps rows positive).
+        tol: stop early once no restart's mean per-trial log-likelihood rose by more than ``tol``.
+
+    Returns:
+        ``(fitted params, history [iterations + 1, R])``: the mean per-trial log-likelihood of the
+        data before every iteration and after the last (non-decreasing up to the pseudo-count's
+        effect: EM climbs the likelihood).
+
+    >>> g = torch.Generator().manual_seed(0)
+    >>> obs = torch.randint(0, 3, (20, 10), generator=g); act = torch.randint(0, 2, (20, 10), generator=g)
+    >>> _, hist = baum_welch(random_hmm(4, 2, 2, 3, g), obs, act, iterations=5, pseudo_count=0.0)
+    >>> bool((hist[1:] >= hist[:-1] - 1e-9).all())
+    True
+    """
+    mask = _check_data(observation, action, mask)
+    if iterations < 0:
+        raise ValueError(f"iterations: expected >= 0, got {iterations}")
+    history = []
+    for _ in range(iterations):
+        loglik, (c_init, c_trans, c_emit) = _forward_backward(params, observation, action, mask)
+        history.append(loglik.mean(1))
+        c_init, c_trans, c_emit = c_init + pseudo_count, c_trans + pseudo_count, c_emit + pseudo_count
+        params = HMMParams(c_init / c_init.sum(-1, keepdim=True), c_trans / c_trans.sum(-1, keepdim=True),
+                           c_emit / c_emit.sum(-1, keepdim=True))
+        if tol > 0 and len(history) > 1 and (history[-1] - history[-2]).max() <= tol:
+            break
+    history.append(hmm_loglik(params, observation, action, mask).mean(1))
+    return params, torch.stack(history)
+
+
+# ----------------------------------------------------------------------------- the DBMM side
+def _categorical_kappa(dbmm) -> bool:
+    kappa = dbmm.observation.module
+    return (dbmm.categorical and kappa.kind == "categorical" and not kappa.autoregressive
+            and hasattr(dbmm.transition.module, "set_matrices"))
+
+
+def dbmm_hmm(dbmm) -> HMMParams:
+    """The IO-HMM inside a Bayes-structured categorical DBMM (its matrices, κ's table, b̃_0),
+    ignoring the residual r and the correction g_ψ: a restart of dimension 1, float64."""
+    if not _categorical_kappa(dbmm):
+        raise ValueError("dbmm: needs a Bayes-structured DBMM with a non-autoregressive categorical κ")
+    with torch.no_grad():
+        kappa = dbmm.observation.module
+        m = kappa.n_params
+        table = kappa.enumerated_loglik(torch.arange(m)).T.exp()  # [K, M]
+        return HMMParams(dbmm.initial_prior(()).double().unsqueeze(0),
+                         dbmm.transition.module.matrices().double().unsqueeze(0),
+                         table.double().unsqueeze(0))
+
+
+@torch.no_grad()
+def load_hmm(dbmm, params: HMMParams, floor: float = 1e-12) -> None:
+    """Make the Bayes-structured categorical DBMM the exact Bayes filter of ``params`` (one
+    restart): ``T_ω``'s matrices (residual zeroed), κ's table, b̃_0, and ``Q_ψ``'s correction
+    ``g_ψ`` = 0 (``bayes_kappa``) or ``g_ψ(b̃, o) = log κ(o | ·)`` (``bayes``, whose ``Q_ψ`` does
+    not read κ: the first ``M`` hidden units become the one-hot of ``o``).
+
+    >>> from dbmm_rl.dbmm import build_dbmm
+    >>> d = build_dbmm(belief="categorical", n_states=2, n_actions=1, observation="categorical",
+    ...                n_observations=2, architecture="bayes")
+    >>> p = random_hmm(1, 2, 1, 2, torch.Generator().manual_seed(0)); load_hmm(d, p)
+    >>> bool(torch.allclose(dbmm_hmm(d).transition.float(), p.transition.float(), atol=1e-6))
+    True
+    """
+    if params.restarts != 1:
+        raise ValueError(f"params: expected one restart, got {params.restarts}")
+    if not _categorical_kappa(dbmm):
+        raise ValueError("dbmm: needs a Bayes-structured DBMM with a non-autoregressive categorical κ")
+    dtype = dbmm.initial_prior_raw.dtype
+    clamp = lambda x: x.clamp_min(floor) / x.clamp_min(floor).sum(-1, keepdim=True)  # noqa: E731
+    transition, emission, initial = (clamp(params.transition[0]).to(dtype), clamp(params.emission[0]).to(dtype),
+                                     clamp(params.initial[0]).to(dtype))
+    dbmm.transition.module.set_matrices(transition)
+    log_table = torch.log(emission)  # [K, M]
+    dbmm.observation.module.set_table(log_table)
+    dbmm.initial_prior_raw.copy_(torch.log(initial))
+    q = dbmm.inference.module
+    trunk = q.trunk
+    trunk.w_out.zero_()
+    trunk.b_out.zero_()
+    if not q.uses_obs_loglik:
+        k, m = log_table.shape
+        if q.autoregressive or len(trunk.hidden_w) or trunk.w_out.shape[0] < m:
+            raise ValueError("load_hmm: the 'bayes' Q_ψ needs depth 1, hidden >= n_observations and no "
+                             "autoregressive input")
+        # hidden unit j < M: relu(W_obs[o, j]) = [o == j]; g_ψ reads log κ(o | ·) off them.
+        trunk.w_belief[:, :m] = 0.0
+        trunk.b_in[:m] = 0.0
+        q.w_obs[:, :m] = torch.eye(m, dtype=dtype)
+        trunk.w_out[:m] = log_table.T
+
+
+# ----------------------------------------------------------------------------- trainer hook
+SEARCH_KEYS = {"loops": list, "restarts": int, "iterations": int, "max_trials": int, "holdout": float,
+               "concentration": float, "noise": float, "min_gain": float}
+
+
+def _check_search_config(cfg) -> dict:
+    """The ``loop.init_search`` block as a dict, validated (ValueError naming the key)."""
+    block = dict(cfg)
+    unknown = sorted(set(block) - set(SEARCH_KEYS))
+    if unknown:
+        raise ValueError(f"config key 'loop.init_search.{unknown[0]}' is unknown; expected keys {sorted(SEARCH_KEYS)}")
+    missing = sorted(set(SEARCH_KEYS) - set(block))
+    if missing:
+        raise ValueError(f"config key 'loop.init_search.{missing[0]}' is missing")
+    loops = list(block["loops"])
+    if not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in loops):
+        raise ValueError(f"config key 'loop.init_search.loops' = {loops!r}: expected a list of loop indices >= 0")
+    block["loops"] = loops
+    for key in ("restarts", "iterations", "max_trials"):
+        value = block[key]
+        if not isinstance(value, int) or isinstance(value, bool) or value < (0 if key == "iterations" else 1):
+            raise ValueError(f"config key 'loop.init_search.{key}' = {value!r}: expected a positive integer")
+    if not 0.0 < float(block["holdout"]) < 1.0:
+        raise ValueError(f"config key 'loop.init_search.holdout' = {block['holdout']!r}: expected a fraction in (0, 1)")
+    for key in ("concentration", "noise"):
+        if float(block[key]) < 0 or (key == "noise" and float(block[key]) == 0):
+            raise ValueError(f"config key 'loop.init_search.{key}' = {block[key]!r}: expected > 0")
+    return block
+
+
+def init_search(dbmm, loss_module, sequences, cfg, seed: int) -> dict:
+    """One global search of the likelihood basin on the replay buffer's trials (the trainer's hook).
+
+    The trials are split at random (``holdout`` fraction held out); Baum–Welch runs on at most
+    ``max_trials`` of the rest from ``restarts`` starts around an ordered deterioration model
+    (:func:`structured_hmm`) plus the DBMM's own IO-HMM (:func:`dbmm_hmm`), all in one batch.
+    The restart with the best held-out log-likelihood per step replaces the DBMM's matrices,
+    κ's table and b̃_0 (:func:`load_hmm`) if it beats the DBMM's own held-out ELBO per step by
+    more than ``min_gain``; otherwise the DBMM is left untouched.
+
+    Args:
+        dbmm: a Bayes-structured categorical DBMM with a non-autoregressive categorical κ.
+        loss_module: its :class:`~dbmm_rl.loss.DBMMLoss` (scores the DBMM on the held-out trials).
+        sequences: ``[N, L]`` trials with ``observation``, ``action`` and ``mask``.
+        cfg: the ``loop.init_search`` block (see ``conf/loop/default.yaml``).
+        seed: seeds the split, the subsample and the starts.
+
+    Returns:
+        ``{"loaded": bool, "dbmm_elbo": float, "best_loglik": float, "seconds": float}``, both
+        figures per step on the held-out trials.
+    """
+    import time
+
+    block = _check_search_config(cfg)
+    if not _categorical_kappa(dbmm):
+        raise ValueError("loop.init_search: needs architecture 'bayes' or 'bayes_kappa' with a "
+                         "non-autoregressive categorical observation model (set loop.init_search.loops: [])")
+    start_time = time.perf_counter()
+    g = torch.Generator().manual_seed(int(seed))
+    n = sequences.batch_size[0]
+    order = torch.randperm(n, generator=g)
+    n_hold = max(1, int(round(block["holdout"] * n)))
+    hold, fit = order[:n_hold], order[n_hold:][: block["max_trials"]]
+    obs, act = sequences["observation"], sequences["action"]
+    mask = sequences["mask"] if "mask" in sequences.keys() else torch.ones(obs.shape, dtype=torch.bool)
+    k, a_count, m = dbmm.family.n_states, dbmm.transition.module.n_actions, dbmm.observation.module.n_params
+    dtype = torch.float32
+    own = dbmm_hmm(dbmm)
+    own = HMMParams(own.initial.to(dtype), own.transition.to(dtype), own.emission.to(dtype))
+    starts = HMMParams.cat([own, structured_hmm(block["restarts"], k, a_count, m, g, float(block["concentration"]),
+                                                float(block["noise"]), dtype=dtype)])
+    fitted, _ = baum_welch(starts, obs[fit], act[fit], mask[fit], iterations=block["iterations"])
+    held_steps = mask[hold].sum().clamp_min(1).item()
+    held_ll = hmm_loglik(fitted, obs[hold], act[hold], mask[hold]).sum(1) / held_steps  # [R+1]
+    best = int(held_ll.argmax())
+    was_training = dbmm.training
+    dbmm.eval()
+    with torch.no_grad():
+        kl_weight = loss_module.kl_weight
+        loss_module.kl_weight = 1.0
+        held = sequences[hold]
+        dbmm_elbo = loss_module(held.select(*[key for key in ("observation", "action", "mask") if key in held.keys()]))["elbo"].item()
+        loss_module.kl_weight = kl_weight
+    dbmm.train(was_training)
+    loaded = held_ll[best].item() > dbmm_elbo + float(block["min_gain"])
+    if loaded:
+        load_hmm(dbmm, fitted.select(best))
+    return {"loaded": loaded, "dbmm_elbo": dbmm_elbo, "best_loglik": held_ll[best].item(),
+            "best_restart": best, "seconds": time.perf_counter() - start_time}

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-__all__ = ["HMMParams", "random_hmm", "structured_hmm", "hmm_loglik", "hmm_filter", "baum_welch", "load_hmm", "dbmm_hmm", "init_search"]
+__all__ = ["HMMParams", "random_hmm", "structured_hmm", "hmm_loglik", "hmm_filter", "baum_welch", "load_hmm", "dbmm_hmm", "check_search", "init_search"]
 
 
 @dataclass
@@ -333,26 +333,40 @@ def _check_search_config(cfg) -> dict:
     return block
 
 
-def init_search(dbmm, loss_module, sequences, cfg, seed: int) -> dict:
-    """One global search of the likelihood basin on the replay buffer's trials (the trainer's hook).
+def check_search(cfg, dbmm) -> None:
+    """Raise ValueError (naming the key) if the ``loop.init_search`` block ``cfg`` is malformed or
+    lists loops for a DBMM the search cannot fit (the trainer calls this before any work)."""
+    block = _check_search_config(cfg)
+    if block["loops"] and not _categorical_kappa(dbmm):
+        raise ValueError(f"config key 'loop.init_search.loops' = {block['loops']!r}: the basin search needs "
+                         "model.architecture 'bayes' or 'bayes_kappa' with a non-autoregressive categorical "
+                         "observation model; set loop.init_search.loops=[] for this model")
 
-    The trials are split at random (``holdout`` fraction held out); Baum–Welch runs on at most
-    ``max_trials`` of the rest from ``restarts`` starts around an ordered deterioration model
-    (:func:`structured_hmm`) plus the DBMM's own IO-HMM (:func:`dbmm_hmm`), all in one batch.
-    The restart with the best held-out log-likelihood per step replaces the DBMM's matrices,
-    κ's table and b̃_0 (:func:`load_hmm`) if it beats the DBMM's own held-out ELBO per step by
-    more than ``min_gain``; otherwise the DBMM is left untouched.
+
+def init_search(dbmm, loss_module, sequences, cfg, seed: int,
+                population: HMMParams | None = None) -> tuple[dict, HMMParams]:
+    """One step of the global search of the likelihood basin on the replay buffer (the trainer's hook).
+
+    A population of ``restarts`` IO-HMMs lives across the loops of a run: it starts around an
+    ordered deterioration model (:func:`structured_hmm`); every search adds the DBMM's own IO-HMM
+    (:func:`dbmm_hmm`), runs ``iterations`` Baum–Welch iterations on all of them at once (on at
+    most ``max_trials`` trials of the fitting part of the buffer), scores them on the held-out
+    part (every ``round(1 / holdout)``-th trial in storage order, never fitted) and keeps the best
+    ``restarts``. The winner replaces the DBMM's matrices, κ's table and b̃_0 (:func:`load_hmm`)
+    if its held-out log-likelihood per step beats the DBMM's held-out ELBO per step by more than
+    ``min_gain``; otherwise the DBMM is left untouched.
 
     Args:
         dbmm: a Bayes-structured categorical DBMM with a non-autoregressive categorical κ.
         loss_module: its :class:`~dbmm_rl.loss.DBMMLoss` (scores the DBMM on the held-out trials).
-        sequences: ``[N, L]`` trials with ``observation``, ``action`` and ``mask``.
+        sequences: ``[N, L]`` trials with ``observation``, ``action`` and ``mask``, in storage order.
         cfg: the ``loop.init_search`` block (see ``conf/loop/default.yaml``).
-        seed: seeds the split, the subsample and the starts.
+        seed: seeds the subsample and the first population.
+        population: the population returned by the previous search (None: a new one).
 
     Returns:
-        ``{"loaded": bool, "dbmm_elbo": float, "best_loglik": float, "seconds": float}``, both
-        figures per step on the held-out trials.
+        ``(info, population)``; ``info = {"loaded", "dbmm_elbo", "best_loglik", "best_restart",
+        "seconds"}`` with both figures per step on the held-out trials (restart 0 is the DBMM's own).
     """
     import time
 
@@ -363,32 +377,39 @@ def init_search(dbmm, loss_module, sequences, cfg, seed: int) -> dict:
     start_time = time.perf_counter()
     g = torch.Generator().manual_seed(int(seed))
     n = sequences.batch_size[0]
-    order = torch.randperm(n, generator=g)
-    n_hold = max(1, int(round(block["holdout"] * n)))
-    hold, fit = order[:n_hold], order[n_hold:][: block["max_trials"]]
+    every = max(2, int(round(1.0 / float(block["holdout"]))))
+    index = torch.arange(n)
+    hold = index[index % every == 0]
+    rest = index[index % every != 0]
+    fit = rest[torch.randperm(rest.numel(), generator=g)[: block["max_trials"]]] if rest.numel() else hold
     obs, act = sequences["observation"], sequences["action"]
     mask = sequences["mask"] if "mask" in sequences.keys() else torch.ones(obs.shape, dtype=torch.bool)
     k, a_count, m = dbmm.family.n_states, dbmm.transition.module.n_actions, dbmm.observation.module.n_params
     dtype = torch.float32
+    if population is None:
+        population = structured_hmm(block["restarts"], k, a_count, m, g, float(block["concentration"]),
+                                    float(block["noise"]), dtype=dtype)
     own = dbmm_hmm(dbmm)
-    own = HMMParams(own.initial.to(dtype), own.transition.to(dtype), own.emission.to(dtype))
-    starts = HMMParams.cat([own, structured_hmm(block["restarts"], k, a_count, m, g, float(block["concentration"]),
-                                                float(block["noise"]), dtype=dtype)])
+    starts = HMMParams.cat([HMMParams(own.initial.to(dtype), own.transition.to(dtype), own.emission.to(dtype)),
+                            population])
     fitted, _ = baum_welch(starts, obs[fit], act[fit], mask[fit], iterations=block["iterations"])
     held_steps = mask[hold].sum().clamp_min(1).item()
-    held_ll = hmm_loglik(fitted, obs[hold], act[hold], mask[hold]).sum(1) / held_steps  # [R+1]
-    best = int(held_ll.argmax())
+    held_ll = hmm_loglik(fitted, obs[hold], act[hold], mask[hold]).sum(1) / held_steps  # [R + 1]
+    ranking = torch.argsort(held_ll, descending=True)
+    best = int(ranking[0])
     was_training = dbmm.training
     dbmm.eval()
     with torch.no_grad():
         kl_weight = loss_module.kl_weight
         loss_module.kl_weight = 1.0
         held = sequences[hold]
-        dbmm_elbo = loss_module(held.select(*[key for key in ("observation", "action", "mask") if key in held.keys()]))["elbo"].item()
+        keys = [key for key in ("observation", "action", "mask") if key in held.keys()]
+        dbmm_elbo = loss_module(held.select(*keys))["elbo"].item()
         loss_module.kl_weight = kl_weight
     dbmm.train(was_training)
     loaded = held_ll[best].item() > dbmm_elbo + float(block["min_gain"])
     if loaded:
         load_hmm(dbmm, fitted.select(best))
-    return {"loaded": loaded, "dbmm_elbo": dbmm_elbo, "best_loglik": held_ll[best].item(),
-            "best_restart": best, "seconds": time.perf_counter() - start_time}
+    info = {"loaded": loaded, "dbmm_elbo": dbmm_elbo, "best_loglik": held_ll[best].item(), "best_restart": best,
+            "seconds": time.perf_counter() - start_time}
+    return info, fitted.select(ranking[: block["restarts"]])

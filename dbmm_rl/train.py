@@ -72,7 +72,7 @@ def metric_columns(env_name: str, n_states: int | None = None) -> list[str]:
     """Columns of ``metrics.csv`` for an env kind, in file order."""
     cols = ["loop", "elbo", "nll", "kl"]
     if env_name in C.DISCRETE_ENVS:
-        cols += ["loglik_exact", "ce_dbmm", "ce_exact", "paper_ce_dbmm", "paper_ce_exact", "kl_exact_dbmm"]
+        cols += ["loglik_exact", "elbo_gap_pct", "ce_dbmm", "ce_exact", "paper_ce_dbmm", "paper_ce_exact", "kl_exact_dbmm"]
         cols += [f"mca_dbmm_{k}" for k in range(n_states)] + [f"mca_exact_{k}" for k in range(n_states)]
         cols += ["accuracy_dbmm", "accuracy_exact"]
     else:
@@ -209,6 +209,8 @@ def _evaluate(cfg: DictConfig, rollout: TensorDictBase, sequences: TensorDictBas
             raise ValueError(f"model.n_latent = {learned.shape[-1]} must equal the env's {n_states} states "
                              "for the aligned discrete metrics")
         row["loglik_exact"] = forward_loglik(model, sequences["observation"], sequences["action"]).mean().item()
+        # how far the ELBO per step sits below the true model's log-likelihood, in % (ELBO ≤ log-lik)
+        row["elbo_gap_pct"] = 100.0 * (row["loglik_exact"] - row["elbo"]) / abs(row["loglik_exact"])
         perm = M.align_states(state, learned.argmax(-1), n_states)
         aligned = M.permute_belief(learned, perm)
         row["ce_dbmm"] = M.proper_ce(aligned, state).item()
@@ -408,6 +410,10 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
     tenv = _make_filtered_env(container, None, n_trials, dbmm=dbmm) if cfg.collector.name == "single" else None
     policy = C.build_policy(cfg, tenv.base_env, seed=0) if tenv is not None else None
     model = probe_env.model
+    if cfg.loop.get("init_search") is not None:
+        from dbmm_rl.global_init import check_search
+
+        check_search(cfg.loop.init_search, dbmm)
     loss_module = C.build_loss(cfg, dbmm)
     optimizer = C.build_optimizer(cfg, [p for p in loss_module.parameters() if p.requires_grad])
     scheduler = C.build_lr_scheduler(cfg, optimizer)
@@ -425,6 +431,7 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
     rows: list[dict[str, float]] = []
     diagnostics: dict[str, Any] = {}
     first_loop, global_step = 0, 0
+    population = None  # the basin search's IO-HMM population (loop.init_search)
     generators = {"policy": policy.generator} if policy is not None else {}
     if tenv is not None and isinstance(getattr(tenv.base_env, "_generator", None), torch.Generator):
         generators["env"] = tenv.base_env._generator
@@ -449,6 +456,10 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
         rows = list(state["rows"])
         diagnostics = state.get("diagnostics", {})
         first_loop, global_step = int(state["loop"]), int(state["global_step"])
+        if state.get("search") is not None:
+            from dbmm_rl.global_init import HMMParams
+
+            population = HMMParams(**state["search"])
         log.info("resumed %s at loop %d (%d trials in the buffer)", ckpt_path, first_loop, len(buffer))
     elif cfg.resume:
         log.info("resume=true but no checkpoint in %s: starting a new run", run_dir)
@@ -476,7 +487,8 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
         if search is not None and loop in search.loops:  # global search of the likelihood basin
             from dbmm_rl.global_init import init_search
 
-            found = init_search(dbmm, loss_module, buffer.all(), search, _derive_seed(cfg.seed, loop, "search"))
+            found, population = init_search(dbmm, loss_module, buffer.all(), search,
+                                            _derive_seed(cfg.seed, loop, "search"), population)
             if found["loaded"]:
                 optimizer.state.clear()  # Adam's moments belong to the basin just left
             log.info("loop %d: basin search %s", loop, found)
@@ -493,6 +505,7 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
             "model": dbmm.state_dict(), "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
             "buffer": buffer.state_dict(), "rows": rows, "diagnostics": diagnostics,
             "rng": capture_rng_state(generators),
+            "search": None if population is None else vars(population),
         })
         _write_metrics(run_dir / METRICS, rows, columns)
         for key, value in row.items():
@@ -505,6 +518,7 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
     if not (run_dir / METRICS).exists() and rows:
         _write_metrics(run_dir / METRICS, rows, columns)
     summary = {"final": rows[-1] if rows else None, "loops": len(rows),
+               "elbo_gap_pct": rows[-1].get("elbo_gap_pct") if rows else None,
                "wall_seconds_this_process": time.perf_counter() - start,
                # CPU time: with threads=1 it is what the wall time would be on an idle machine.
                "cpu_seconds_this_process": time.process_time() - cpu_start,

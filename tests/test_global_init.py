@@ -159,15 +159,18 @@ def test_init_search_replaces_a_random_dbmm_by_a_more_likely_fit():
     obs, act, _ = _sample(p, 200, 40, seed=10)
     seq = TensorDict({"observation": obs, "action": act, "mask": torch.ones_like(obs, dtype=torch.bool)},
                      batch_size=[200])
+    held = seq[torch.arange(0, 200, 4)].select("observation", "action", "mask")
     dbmm = _bridge_dbmm("bayes")
     loss = DBMMLoss(dbmm, estimator="enumerate")
-    found = init_search(dbmm, loss, seq, _search_cfg(), seed=0)
+    found, population = init_search(dbmm, loss, seq, _search_cfg(), seed=0)
+    assert population.restarts == 4
     assert found["loaded"] and found["best_loglik"] > found["dbmm_elbo"] + 0.05
-    after = loss(seq[:50].select("observation", "action", "mask"))["elbo"].item()
+    after = loss(held)["elbo"].item()
+    assert after == pytest.approx(found["best_loglik"], abs=1e-4)  # the DBMM is now the fit's exact filter
     assert after > found["dbmm_elbo"] + 0.05
     # already at the fit: a second search finds nothing better by min_gain and leaves it alone
     before = {k: v.clone() for k, v in dbmm.state_dict().items()}
-    again = init_search(dbmm, loss, seq, _search_cfg(min_gain=0.01), seed=0)
+    again, _ = init_search(dbmm, loss, seq, _search_cfg(min_gain=0.01), seed=0, population=population)
     assert not again["loaded"]
     assert all(torch.equal(before[k], v) for k, v in dbmm.state_dict().items())
 
@@ -193,3 +196,14 @@ def test_structured_starts_are_stochastic_and_seeded():
     upper = torch.triu(a.transition[:, 0], 1).sum()
     lower = torch.tril(a.transition[:, 0], -1).sum()
     assert upper > 1.5 * lower
+
+
+def test_check_search_rejects_a_model_the_search_cannot_fit():
+    from dbmm_rl.global_init import check_search
+
+    gated = build_dbmm(belief="categorical", n_states=5, n_actions=4, observation="categorical", n_observations=3,
+                       architecture="gated", hidden=8)
+    with pytest.raises(ValueError, match="loop.init_search.loops"):
+        check_search(_search_cfg(), gated)
+    check_search(_search_cfg(loops=[]), gated)  # off: any model
+    check_search(_search_cfg(), _bridge_dbmm("bayes_kappa"))

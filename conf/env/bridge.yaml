@@ -21,3 +21,13 @@ env:
 # The authors' discrete regime: train on all data collected so far.
 loop:
   buffer: all
+  # Global search of the likelihood basin (conf/loop/default.yaml): random starts of the DBMM
+  # end in wrong basins of the likelihood only 0.1-0.5 % less likely (proper CE 2-4x exact);
+  # batched Baum-Welch restarts on the buffer find the right one. Why: docs/EXPERIMENTS.md,
+  # "Global search of the likelihood basin".
+  init_search:
+    loops: [0, 1, 2, 3, 5, 8, 12, 16]
+# The search hands the gradient steps a maximum-likelihood start: KL annealing (a down-weighted
+# KL in the first update) would pull it away from the ELBO's optimum.
+loss:
+  kl_anneal_steps: 0

@@ -26,8 +26,8 @@ figures: true         # PNG figures at the end of the run
 init_search:
   loops: []
   restarts: 16          # starts around an ordered deterioration model (+ the DBMM's own)
-  iterations: 50        # EM iterations per search
-  max_trials: 2000      # EM runs on at most this many buffer trials (a seeded subsample)
+  iterations: 25        # EM iterations per search (the population carries over between searches)
+  max_trials: 1500      # EM runs on at most this many buffer trials (a seeded subsample)
   holdout: 0.2          # fraction of the buffer held out to select the winner
   concentration: 5.0    # Dirichlet weight of the ordered base model in every start
   noise: 0.5            # Dirichlet pseudo-count on every entry of a start

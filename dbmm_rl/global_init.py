@@ -304,8 +304,8 @@ def load_hmm(dbmm, params: HMMParams, floor: float = 1e-12) -> None:
 
 
 # ----------------------------------------------------------------------------- trainer hook
-SEARCH_KEYS = {"loops": list, "restarts": int, "iterations": int, "max_trials": int, "holdout": float,
-               "concentration": float, "noise": float, "min_gain": float}
+SEARCH_KEYS = {"loops": list, "restarts": int, "keep": int, "iterations": int, "max_trials": int,
+               "holdout": float, "concentration": float, "noise": float, "significance": float}
 
 
 def _check_search_config(cfg) -> dict:
@@ -321,7 +321,7 @@ def _check_search_config(cfg) -> dict:
     if not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in loops):
         raise ValueError(f"config key 'loop.init_search.loops' = {loops!r}: expected a list of loop indices >= 0")
     block["loops"] = loops
-    for key in ("restarts", "iterations", "max_trials"):
+    for key in ("restarts", "keep", "iterations", "max_trials"):
         value = block[key]
         if not isinstance(value, int) or isinstance(value, bool) or value < (0 if key == "iterations" else 1):
             raise ValueError(f"config key 'loop.init_search.{key}' = {value!r}: expected a positive integer")
@@ -330,6 +330,8 @@ def _check_search_config(cfg) -> dict:
     for key in ("concentration", "noise"):
         if float(block[key]) < 0 or (key == "noise" and float(block[key]) == 0):
             raise ValueError(f"config key 'loop.init_search.{key}' = {block[key]!r}: expected > 0")
+    if float(block["significance"]) < 0:
+        raise ValueError(f"config key 'loop.init_search.significance' = {block['significance']!r}: expected >= 0")
     return block
 
 
@@ -352,9 +354,11 @@ def init_search(dbmm, loss_module, sequences, cfg, seed: int,
     (:func:`dbmm_hmm`), runs ``iterations`` Baum–Welch iterations on all of them at once (on at
     most ``max_trials`` trials of the fitting part of the buffer), scores them on the held-out
     part (every ``round(1 / holdout)``-th trial in storage order, never fitted) and keeps the best
-    ``restarts``. The winner replaces the DBMM's matrices, κ's table and b̃_0 (:func:`load_hmm`)
-    if its held-out log-likelihood per step beats the DBMM's held-out ELBO per step by more than
-    ``min_gain``; otherwise the DBMM is left untouched.
+    ``keep``. The winner replaces the DBMM's matrices, κ's table and b̃_0 (:func:`load_hmm`) only
+    if its held-out log-likelihood beats the DBMM's held-out ELBO *significantly*: the mean
+    per-trial difference must exceed ``significance`` standard errors of that paired difference
+    (basins a few hundredths of a percent apart are not told apart by a few hundred trials, and
+    switching on noise throws away a good basin). Otherwise the DBMM is left untouched.
 
     Args:
         dbmm: a Bayes-structured categorical DBMM with a non-autoregressive categorical κ.
@@ -365,8 +369,9 @@ def init_search(dbmm, loss_module, sequences, cfg, seed: int,
         population: the population returned by the previous search (None: a new one).
 
     Returns:
-        ``(info, population)``; ``info = {"loaded", "dbmm_elbo", "best_loglik", "best_restart",
-        "seconds"}`` with both figures per step on the held-out trials (restart 0 is the DBMM's own).
+        ``(info, population)``; ``info = {"loaded", "dbmm_elbo", "best_loglik", "z", "best_restart",
+        "seconds"}``: both figures per step on the held-out trials, ``z`` the paired difference in
+        standard errors, restart 0 the DBMM's own IO-HMM.
     """
     import time
 
@@ -394,22 +399,30 @@ def init_search(dbmm, loss_module, sequences, cfg, seed: int,
                             population])
     fitted, _ = baum_welch(starts, obs[fit], act[fit], mask[fit], iterations=block["iterations"])
     held_steps = mask[hold].sum().clamp_min(1).item()
-    held_ll = hmm_loglik(fitted, obs[hold], act[hold], mask[hold]).sum(1) / held_steps  # [R + 1]
+    held_trial = hmm_loglik(fitted, obs[hold], act[hold], mask[hold]).double()  # [R + 1, N_hold]
+    held_ll = held_trial.sum(1) / held_steps
     ranking = torch.argsort(held_ll, descending=True)
     best = int(ranking[0])
-    was_training = dbmm.training
-    dbmm.eval()
-    with torch.no_grad():
-        kl_weight = loss_module.kl_weight
-        loss_module.kl_weight = 1.0
-        held = sequences[hold]
-        keys = [key for key in ("observation", "action", "mask") if key in held.keys()]
-        dbmm_elbo = loss_module(held.select(*keys))["elbo"].item()
-        loss_module.kl_weight = kl_weight
-    dbmm.train(was_training)
-    loaded = held_ll[best].item() > dbmm_elbo + float(block["min_gain"])
+    dbmm_trial = _dbmm_elbo_per_trial(dbmm, loss_module, obs[hold], act[hold], mask[hold])
+    diff = held_trial[best] - dbmm_trial
+    se = diff.std() / max(diff.numel(), 1) ** 0.5 if diff.numel() > 1 else torch.tensor(0.0, dtype=diff.dtype)
+    z = (diff.mean() / se.clamp_min(1e-12)).item()
+    loaded = diff.mean().item() > 0 and z > float(block["significance"])
     if loaded:
         load_hmm(dbmm, fitted.select(best))
-    info = {"loaded": loaded, "dbmm_elbo": dbmm_elbo, "best_loglik": held_ll[best].item(), "best_restart": best,
-            "seconds": time.perf_counter() - start_time}
-    return info, fitted.select(ranking[: block["restarts"]])
+    info = {"loaded": loaded, "dbmm_elbo": dbmm_trial.sum().item() / held_steps, "best_loglik": held_ll[best].item(),
+            "z": z, "best_restart": best, "seconds": time.perf_counter() - start_time}
+    return info, fitted.select(ranking[: block["keep"]])
+
+
+@torch.no_grad()
+def _dbmm_elbo_per_trial(dbmm, loss_module, observation: Tensor, action: Tensor, mask: Tensor) -> Tensor:
+    """The DBMM's enumerated ELBO of every trial (summed over its steps) ``[N]``, float64."""
+    from dbmm_rl.loss import elbo_terms
+
+    was_training = dbmm.training
+    dbmm.eval()
+    filtered = dbmm.filter(observation, action, mask=mask)
+    exp_ll, kl = elbo_terms(filtered, getattr(loss_module, "prior", "filtering"))
+    dbmm.train(was_training)
+    return ((exp_ll - kl).double() * mask.double()).sum(1)

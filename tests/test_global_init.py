@@ -143,8 +143,8 @@ def test_load_hmm_makes_the_dbmm_the_exact_filter(architecture):
 
 
 def _search_cfg(**over):
-    cfg = dict(loops=[0], restarts=4, iterations=10, max_trials=200, holdout=0.25, concentration=5.0,
-               noise=0.5, min_gain=0.0)
+    cfg = dict(loops=[0], restarts=4, keep=3, iterations=10, max_trials=200, holdout=0.25, concentration=5.0,
+               noise=0.5, significance=2.0)
     cfg.update(over)
     return OmegaConf.create(cfg)
 
@@ -163,19 +163,20 @@ def test_init_search_replaces_a_random_dbmm_by_a_more_likely_fit():
     dbmm = _bridge_dbmm("bayes")
     loss = DBMMLoss(dbmm, estimator="enumerate")
     found, population = init_search(dbmm, loss, seq, _search_cfg(), seed=0)
-    assert population.restarts == 4
+    assert population.restarts == 3 and found["z"] > 2.0
     assert found["loaded"] and found["best_loglik"] > found["dbmm_elbo"] + 0.05
     after = loss(held)["elbo"].item()
     assert after == pytest.approx(found["best_loglik"], abs=1e-4)  # the DBMM is now the fit's exact filter
     assert after > found["dbmm_elbo"] + 0.05
-    # already at the fit: a second search finds nothing better by min_gain and leaves it alone
+    # already at the fit: a second search finds nothing significantly better and leaves it alone
     before = {k: v.clone() for k, v in dbmm.state_dict().items()}
-    again, _ = init_search(dbmm, loss, seq, _search_cfg(min_gain=0.01), seed=0, population=population)
+    again, _ = init_search(dbmm, loss, seq, _search_cfg(significance=3.0), seed=0, population=population)
     assert not again["loaded"]
     assert all(torch.equal(before[k], v) for k, v in dbmm.state_dict().items())
 
 
 @pytest.mark.parametrize("key,value,match", [("restarts", 0, "restarts"), ("holdout", 1.5, "holdout"),
+                                             ("significance", -1.0, "significance"), ("keep", 0, "keep"),
                                              ("loops", [-1], "loops"), ("bogus", 1, "bogus")])
 def test_init_search_rejects_bad_config(key, value, match):
     from tensordict import TensorDict

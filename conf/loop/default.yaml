@@ -19,16 +19,18 @@ simulator_trials: ${loop.trials}
 progress: true        # tqdm bars
 figures: true         # PNG figures at the end of the run
 # Global search of the likelihood basin (dbmm_rl/global_init.py): at the start of the update of
-# the loops listed, batched Baum–Welch restarts on the replay buffer; the restart with the best
-# held-out log-likelihood replaces the DBMM's matrices if it beats the DBMM's held-out ELBO by
-# min_gain (nats per step). [] = off. Needs a Bayes-structured DBMM with a categorical κ.
+# the loops listed, a population of IO-HMMs (plus the DBMM's own) runs batched Baum–Welch on the
+# replay buffer; the restart with the best held-out log-likelihood replaces the DBMM's matrices
+# if it beats the DBMM's held-out ELBO by `significance` standard errors. [] = off. Needs a
+# Bayes-structured DBMM with a non-autoregressive categorical κ.
 # Why and measurements: docs/EXPERIMENTS.md, "Global search of the likelihood basin".
 init_search:
   loops: []
-  restarts: 16          # starts around an ordered deterioration model (+ the DBMM's own)
+  restarts: 16          # first population: starts around an ordered deterioration model
+  keep: 4               # population size after every search (the best by held-out log-lik)
   iterations: 25        # EM iterations per search (the population carries over between searches)
   max_trials: 1500      # EM runs on at most this many buffer trials (a seeded subsample)
-  holdout: 0.2          # fraction of the buffer held out to select the winner
+  holdout: 0.2          # every round(1/holdout)-th buffer trial is held out to select the winner
   concentration: 5.0    # Dirichlet weight of the ordered base model in every start
   noise: 0.5            # Dirichlet pseudo-count on every entry of a start
-  min_gain: 0.0
+  significance: 2.0     # paired held-out gain, in standard errors, needed to replace the DBMM

@@ -31,7 +31,7 @@ class HMMParams:
     (``transition[r, a, s, s'] = p(s' | s, a)``), ``emission [R, K, M]``.
 
     >>> p = random_hmm(2, 3, 2, 4, torch.Generator().manual_seed(0))
-    >>> tuple(p.transition.shape), bool(torch.allclose(p.emission.sum(-1), torch.ones(2, 3)))
+    >>> tuple(p.transition.shape), bool(torch.allclose(p.emission.sum(-1), torch.ones(2, 3, dtype=p.emission.dtype)))
     ((2, 2, 3, 3), True)
     """
 

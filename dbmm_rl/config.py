@@ -168,6 +168,21 @@ class OptimConfig:
 
 
 @dataclass
+class InitSearchConfig:
+    """``loop.init_search``: the global search of the likelihood basin (:mod:`dbmm_rl.global_init`)."""
+
+    loops: list[int] = field(default_factory=list)
+    restarts: int = _field(low=1)
+    keep: int = _field(low=1)
+    iterations: int = _field(low=1)
+    max_trials: int = _field(low=1)
+    holdout: float = _field(low=0.0, high=1.0, low_open=True, high_open=True)
+    concentration: float = _field(low=0.0)
+    noise: float = _field(low=0.0, low_open=True)
+    significance: float = _field(low=0.0)
+
+
+@dataclass
 class LoopConfig:
     """Group ``loop`` (``conf/loop/``): the evaluation loops of Algorithm 1 and the replay buffer."""
 
@@ -182,6 +197,7 @@ class LoopConfig:
     simulator_trials: int = _field(low=2)
     progress: bool = _field()
     figures: bool = _field()
+    init_search: InitSearchConfig = field(default_factory=InitSearchConfig)
 
 
 @dataclass
@@ -520,7 +536,7 @@ def _check_builds(cfg: Mapping) -> None:
             raise ConfigError(f"config key 'env.policy' = {dict(cfg['env']['policy'])!r} does not fit env "
                               f"{bench.name!r}: {err}") from None
         try:
-            dbmm = build_dbmm(probe, env)
+            dbmm = build_dbmm_from_config(probe, env)
         except ValueError as err:
             arch = cfg["model"]["architecture"]
             fits = []
@@ -528,7 +544,7 @@ def _check_builds(cfg: Mapping) -> None:
                 trial = OmegaConf.create({**cfg, "device": "cpu"})
                 trial.model.architecture = other
                 try:
-                    build_dbmm(trial, env)
+                    build_dbmm_from_config(trial, env)
                     fits.append(other)
                 except ValueError:
                     pass

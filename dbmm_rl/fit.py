@@ -41,7 +41,6 @@ import torch
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 from tensordict import TensorDict
-from torch import Tensor
 from tqdm.auto import tqdm
 
 __all__ = ["FitConfig", "fit", "main", "elbo_sums", "learned_model", "METRIC_COLUMNS"]

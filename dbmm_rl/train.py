@@ -77,7 +77,8 @@ _RESUME_FREE_KEYS = ("resume", "loop.evaluations", "loop.progress", "loop.figure
 # Ground truth (state, exact_belief) is for evaluation only: not stored, so not in checkpoints.
 _NOT_BUFFERED = ("bayes_belief", "enkf_belief", "pf_belief", "done", "terminated", "truncated", "step_count",
                  "state", "exact_belief")
-_STREAMS = {"env": 1, "policy": 2, "reference": 3, "sample": 4, "torch": 5, "simulator": 6, "floor": 7, "eval": 8}
+_STREAMS = {"env": 1, "policy": 2, "reference": 3, "sample": 4, "torch": 5, "simulator": 6, "floor": 7, "eval": 8,
+            "search": 9}
 
 
 def _derive_seed(seed: int, loop: int, stream: str) -> int:
@@ -293,6 +294,9 @@ def evaluate(cfg: DictConfig, rollout: TensorDictBase, sequences: TensorDictBase
     row.update(elbo=out["elbo"].item(), nll=out["nll"].item(), kl=out["kl"].item())
     beliefs, diagnostics = suite.score_beliefs(rollout, sequences, dbmm, model)
     row.update(beliefs)
+    if "loglik_exact" in row:
+        # how far the ELBO per step sits below the true model's log-likelihood, in % (ELBO ≤ log-lik)
+        row["elbo_gap_pct"] = 100.0 * (row["loglik_exact"] - row["elbo"]) / abs(row["loglik_exact"])
     # The learned model as a simulator: same actions as the evaluation trials.
     n_sim = int(cfg.loop.simulator_trials)
     action = sequences["action"][:n_sim]
@@ -575,6 +579,10 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
     dbmm, tenv, policy, model = parts.dbmm, parts.env, parts.policy, parts.model
     loss_module, optimizer, scheduler = parts.loss_module, parts.optimizer, parts.scheduler
     n_trials = int(cfg.loop.trials)
+    if cfg.loop.get("init_search") is not None:
+        from dbmm_rl.global_init import check_search
+
+        check_search(cfg.loop.init_search, dbmm)
     capacity = n_trials * (int(cfg.loop.evaluations) if cfg.loop.buffer == "all" else 1)
     from dbmm_rl.data import make_replay_buffer, trajectories_to_sequences
 
@@ -589,6 +597,7 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
     rows: list[dict[str, float]] = []
     diagnostics: dict[str, Any] = {}
     first_loop, global_step = 0, 0
+    population = None  # the basin search's IO-HMM population (loop.init_search)
     generators = {"policy": policy.generator} if policy is not None else {}
     if tenv is not None and isinstance(getattr(tenv.base_env, "_generator", None), torch.Generator):
         generators["env"] = tenv.base_env._generator
@@ -618,6 +627,10 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
         rows = list(state["rows"])
         diagnostics = state.get("diagnostics", {})
         first_loop, global_step = int(state["loop"]), int(state["global_step"])
+        if state.get("search") is not None:
+            from dbmm_rl.global_init import HMMParams
+
+            population = HMMParams(**state["search"])
         log.info("resumed %s at loop %d (%d trials in the buffer)", ckpt_path, first_loop, len(buffer))
     elif cfg.resume:
         log.info("resume=true but no checkpoint in %s: starting a new run", run_dir)
@@ -646,6 +659,15 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
                 # buffer (and every checkpoint, which holds it) a quarter smaller.
                 buffer.extend(sequences.exclude(*_NOT_BUFFERED))
                 dbmm.train()
+                search = cfg.loop.get("init_search")
+                if search is not None and loop in search.loops:  # global search of the likelihood basin
+                    from dbmm_rl.global_init import init_search
+
+                    found, population = init_search(dbmm, loss_module, buffer.all(), search,
+                                                    _derive_seed(cfg.seed, loop, "search"), population)
+                    if found["loaded"]:
+                        optimizer.state.clear()  # Adam's moments belong to the basin just left
+                    log.info("loop %d: basin search %s", loop, found)
                 torch.manual_seed(_derive_seed(cfg.seed, loop, "torch"))
                 buffer.seed(_derive_seed(cfg.seed, loop, "sample"))
                 fault_point("update")
@@ -665,6 +687,7 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
                         "model": dbmm.state_dict(), "optimizer": optimizer.state_dict(),
                         "scheduler": scheduler.state_dict(), "buffer": buffer.state_dict() if keep_buffer else None,
                         "rows": done, "diagnostics": loop_diagnostics, "rng": capture_rng_state(generators),
+                        "search": None if population is None else vars(population),
                     })
                     rows, diagnostics = done, loop_diagnostics
                 fault_point("after_checkpoint")
@@ -684,6 +707,7 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
             _write_metrics(run_dir / METRICS, rows, columns)
         summary = {"final": rows[-1] if rows else None, "loops": len(rows),
                    "loops_planned": int(cfg.loop.evaluations), "interrupted": interrupted,
+                   "elbo_gap_pct": rows[-1].get("elbo_gap_pct") if rows else None,
                    "wall_seconds_this_process": time.perf_counter() - start,
                    # CPU time: with threads=1 it is what the wall time would be on an idle machine.
                    "cpu_seconds_this_process": time.process_time() - cpu_start,

@@ -73,17 +73,28 @@ def test_float64_belief_filter_transform_creates_no_float32_tensor():
     from envs import BridgeMaintenanceEnv
     from torchrl.envs import TransformedEnv
     from dbmm_rl.filter import BeliefFilter
+
+    rec = _Recorder()
+
+    class Recorded(BeliefFilter):
+        # record only what the transform itself does (the env's own outputs are float32)
+        def _reset(self, tensordict, tensordict_reset):
+            with rec:
+                return super()._reset(tensordict, tensordict_reset)
+
+        def _step(self, tensordict, next_tensordict):
+            with rec:
+                return super()._step(tensordict, next_tensordict)
+
     env = BridgeMaintenanceEnv(batch_size=(2,), seed=0)
     model = build_dbmm(belief="categorical", n_states=env.n_states, n_actions=env.n_actions,
                        observation="categorical", n_observations=env.model.n_observations,
                        architecture="bayes_kappa", hidden=8).double()
-    tenv = TransformedEnv(env, BeliefFilter(model))
-    with _Recorder() as rec:
-        td = tenv.rollout(4)
+    td = TransformedEnv(env, Recorded(model)).rollout(4)
     assert td["next", "posterior_belief"].dtype == torch.float64
-    # the env's own float32 outputs (reward, exact belief) are not the filter's
-    mine = [r for r in rec.created if r[1] == torch.float32 and "softmax" in r[0]]
-    assert not mine, mine[:5]
+    assert rec.created
+    float32 = [r for r in rec.created if r[1] == torch.float32]
+    assert not float32, float32[:5]
 
 
 # railway is left out: the truncated Student-t CDF is evaluated by SciPy, on CPU

@@ -261,7 +261,7 @@ def build_dbmm(cfg: DictConfig, env):
     """The DBMM for ``env`` (its spaces) with the architecture of ``cfg.model``."""
     from dbmm_rl.dbmm import build_dbmm as _build
 
-    return _build(**dbmm_kwargs(cfg, env))
+    return _build(**dbmm_kwargs(cfg, env)).to(cfg.device)
 
 
 def build_loss(cfg: DictConfig, dbmm):

@@ -178,6 +178,3 @@ class GaussianBelief(BeliefFamily):
         super().validate(params, key)
         if (self.split(params)[1] < 0).any():
             raise ValueError(f"{key}: expected a non-negative scale in the second half of the last dimension")
-
-
-FAMILIES = {"categorical": CategoricalBelief, "gaussian": GaussianBelief}  # build_dbmm(belief=...) choices

@@ -168,6 +168,21 @@ class OptimConfig:
 
 
 @dataclass
+class InitSearchConfig:
+    """``loop.init_search``: the global search of the likelihood basin before the listed loops'
+    updates (batched Baum-Welch restarts on the replay buffer)."""
+
+    loops: list[int] = _field(low=0)
+    restarts: int = _field(low=1)
+    iterations: int = _field(low=1)
+    max_trials: int = _field(low=1)
+    holdout: float = _field(low=0.0, high=1.0, low_open=True, high_open=True)
+    concentration: float = _field(low=0.0)
+    noise: float = _field(low=0.0)
+    min_gain: float = _field()
+
+
+@dataclass
 class LoopConfig:
     """Group ``loop`` (``conf/loop/``): the evaluation loops of Algorithm 1 and the replay buffer."""
 
@@ -182,6 +197,7 @@ class LoopConfig:
     simulator_trials: int = _field(low=2)
     progress: bool = _field()
     figures: bool = _field()
+    init_search: InitSearchConfig | None = _field(None)
 
 
 @dataclass
@@ -225,6 +241,13 @@ class EnvConfig:
 
 
 @dataclass
+class CheckpointConfig:
+    """``checkpoint``: what ``checkpoint.pt`` holds."""
+
+    buffer: bool = _field()  # the replay buffer too (exact resume)
+
+
+@dataclass
 class TrainConfig:
     """The ``dbmm-train`` config (``conf/config.yaml``): the groups plus the run-wide keys.
 
@@ -246,6 +269,7 @@ class TrainConfig:
     resume: bool = _field()
     device: str = _field()
     threads: int | None = _field(low=1)
+    checkpoint: CheckpointConfig | None = _field(None)
 
 
 def register_configs() -> None:
@@ -287,6 +311,9 @@ def _check_value(hint: Any, value: Any, key: str, meta: Mapping[str, Any]) -> No
             return
     if hint is Any:
         return
+    if dataclasses.is_dataclass(hint):
+        _check_schema(hint, value, key)
+        return
     or_null = " or null" if nullable else ""
     if hint is bool:
         if not isinstance(value, bool):
@@ -305,11 +332,16 @@ def _check_value(hint: Any, value: Any, key: str, meta: Mapping[str, Any]) -> No
     if origin is list:
         length, low, high = meta.get("length"), meta.get("low"), meta.get("high")
         ok = isinstance(value, (list, tuple)) and (length is None or len(value) == length)
-        ok = ok and all(_in_range(v, meta) for v in value)
+        integers = args == (int,)
+        ok = ok and all(_in_range(v, meta) and (not integers or isinstance(v, int)) for v in value)
         if not ok:
             count = _WORDS.get(length, str(length)) if length else "a list of"
-            bounds = f" in [{low:g}, {high:g}{')' if meta.get('high_open') else ']'}" if low is not None else ""
-            raise ConfigError(f"config key {key!r} = {value!r} must be {count} numbers{bounds}")
+            kind = "ints" if integers else "numbers"
+            if low is not None and high is not None:
+                bounds = f" in [{low:g}, {high:g}{')' if meta.get('high_open') else ']'}"
+            else:
+                bounds = f" >= {low:g}" if low is not None else ""
+            raise ConfigError(f"config key {key!r} = {value!r} must be {count} {kind}{bounds}")
         return
     integer = hint is int
     ok_type = isinstance(value, int) if integer else isinstance(value, (int, float))
@@ -350,10 +382,7 @@ def _check_schema(schema: type, node: Any, path: str = "") -> None:
             if has_default and f.default != MISSING and not dataclasses.is_dataclass(hints[f.name]):
                 continue
             raise ConfigError(f"config key {key!r} is missing")
-        if dataclasses.is_dataclass(hints[f.name]):
-            _check_schema(hints[f.name], node[f.name], key)
-        else:
-            _check_value(hints[f.name], node[f.name], key, f.metadata)
+        _check_value(hints[f.name], node[f.name], key, f.metadata)
 
 
 def validate_config(cfg: DictConfig | Mapping) -> None:
@@ -464,8 +493,9 @@ def _check_dbmm_keys(cfg: Mapping) -> None:
     from_env = ("n_states", "n_actions", "action_dim", "n_observations", "obs_dim")
     from_model = tuple(k for k in cfg["model"] if k not in ("name", "n_latent"))
     allowed = [k for k in inspect.signature(_build).parameters if k not in from_env + from_model]
-    choices = {"belief": tuple(beliefs.FAMILIES), "observation": observation.OBS_FAMILIES,
-               "obs_mean": observation.OBS_MEANS}
+    choices = {"observation": observation.OBS_FAMILIES, "obs_mean": observation.OBS_MEANS}
+    if hasattr(beliefs, "BELIEF_FAMILIES"):  # the belief-family registry; build_dbmm checks otherwise
+        choices["belief"] = tuple(beliefs.BELIEF_FAMILIES)
     for key, value in cfg["env"]["dbmm"].items():
         if key not in allowed:
             where = "set by the model group" if key in from_model else "not a build_dbmm argument"

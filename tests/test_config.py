@@ -270,3 +270,24 @@ def test_cli_help_lists_groups_overrides_and_outputs(tmp_path):
     for text in ("loop.evaluations=20", "seed=0", "metrics.csv", "checkpoint.pt", "outputs/<env>/<date>_<time>/"):
         assert text in out
     assert "powered by Hydra" not in out
+
+
+def test_optional_sections_are_typed_when_present():
+    search = {"loops": [0, 1], "restarts": 16, "iterations": 25, "max_trials": 1500, "holdout": 0.2,
+              "concentration": 5.0, "noise": 0.5, "min_gain": 0.0}
+    base = _compose()
+    assert base.loop.init_search is None and base.checkpoint is None
+    cfg = OmegaConf.merge(base, {"loop": {"init_search": search}, "checkpoint": {"buffer": False}})
+    C.validate_config(cfg)
+    with pytest.raises(Exception, match="restartz"):
+        OmegaConf.merge(base, {"loop": {"init_search": {**search, "restartz": 1}}})
+    for path, value, message in [(("loop", "init_search", "loops"), [0, 1.5], r"must be a list of ints >= 0"),
+                                 (("loop", "init_search", "holdout"), 1.0, r"must be < 1.0"),
+                                 (("checkpoint", "buffer"), "no", r"'checkpoint.buffer' = 'no' must be true or false")]:
+        container = OmegaConf.to_container(cfg, resolve=True)
+        node = container
+        for key in path[:-1]:
+            node = node[key]
+        node[path[-1]] = value
+        with pytest.raises(C.ConfigError, match=message):
+            C.validate_config(container)

@@ -118,12 +118,14 @@ class Benchmark:
         """Discrete states and actions (categorical beliefs, action indices)."""
         return issubclass(self.model_kind, DiscretePOMDP)
 
-    def make_env(self, batch_size: int, *, seed: int, device: Any = "cpu", horizon: int | None = None):
-        """The env with ``batch_size`` parallel trials; ``horizon`` replaces the benchmark's own."""
+    def make_env(self, batch_size: int, *, seed: int, device: Any = "cpu", horizon: int | None = None,
+                 ground_truth: bool = False):
+        """The env with ``batch_size`` parallel trials; ``horizon`` replaces the benchmark's own;
+        ``ground_truth=True`` makes it emit ``state`` (and ``exact_belief``) for evaluation."""
         kwargs = {}
         if horizon is not None:
             kwargs["params"] = dataclasses.replace(self.params_class(), horizon=int(horizon))
-        return self.env_class(batch_size=(batch_size,), device=device, seed=seed, **kwargs)
+        return self.env_class(batch_size=(batch_size,), device=device, seed=seed, ground_truth=ground_truth, **kwargs)
 
 
 BENCHMARKS: dict[str, Benchmark] = {}

@@ -493,9 +493,8 @@ def _check_dbmm_keys(cfg: Mapping) -> None:
     from_env = ("n_states", "n_actions", "action_dim", "n_observations", "obs_dim")
     from_model = tuple(k for k in cfg["model"] if k not in ("name", "n_latent"))
     allowed = [k for k in inspect.signature(_build).parameters if k not in from_env + from_model]
-    choices = {"observation": observation.OBS_FAMILIES, "obs_mean": observation.OBS_MEANS}
-    if hasattr(beliefs, "BELIEF_FAMILIES"):  # the belief-family registry; build_dbmm checks otherwise
-        choices["belief"] = tuple(beliefs.BELIEF_FAMILIES)
+    choices = {"belief": tuple(beliefs.BELIEF_FAMILIES), "observation": observation.OBS_FAMILIES,
+               "obs_mean": observation.OBS_MEANS}
     for key, value in cfg["env"]["dbmm"].items():
         if key not in allowed:
             where = "set by the model group" if key in from_model else "not a build_dbmm argument"
@@ -574,10 +573,11 @@ def _check_builds(cfg: Mapping) -> None:
 
 
 # ---------------------------------------------------------------------------------- builders
-def build_env(cfg: DictConfig, batch_size: int, seed: int):
+def build_env(cfg: DictConfig, batch_size: int, seed: int, ground_truth: bool = False):
     """The benchmark env of ``cfg.env.name`` with ``batch_size`` parallel trials.
 
-    ``cfg.env.horizon`` (if not null) replaces the benchmark's own horizon (short test runs).
+    ``cfg.env.horizon`` (if not null) replaces the benchmark's own horizon (short test runs);
+    ``ground_truth=True`` makes the env emit ``state`` (and ``exact_belief``) for evaluation.
 
     >>> from hydra import compose, initialize_config_module
     >>> with initialize_config_module("dbmm_rl.conf", version_base=None):
@@ -588,7 +588,8 @@ def build_env(cfg: DictConfig, batch_size: int, seed: int):
     """
     from dbmm_rl.benchmarks import get
 
-    return get(cfg.env.name).make_env(batch_size, seed=seed, device=cfg.device, horizon=cfg.env.get("horizon"))
+    return get(cfg.env.name).make_env(batch_size, seed=seed, device=cfg.device, horizon=cfg.env.get("horizon"),
+                                    ground_truth=ground_truth)
 
 
 def build_policy(cfg: DictConfig, env, seed: int):
@@ -645,6 +646,9 @@ def dbmm_kwargs(cfg: DictConfig, env) -> dict[str, Any]:
     else:
         kwargs["n_states"] = 1 if n_latent is None else n_latent
         kwargs["action_dim"] = env.action_spec.shape[-1]
+        space = getattr(env.action_spec, "space", None)
+        if getattr(space, "low", None) is not None:  # bounded actions: the DBMM refuses others
+            kwargs["action_bounds"] = [float(space.low.min()), float(space.high.max())]
     if kwargs["observation"] == "categorical":
         kwargs["n_observations"] = env.model.n_observations
     else:

@@ -23,15 +23,11 @@ quantities (softmax of the Bayes matrices). The loop itself runs on raw tensors;
 is built once at the end.
 
 Speed: for the Bayes-structured networks (``architecture="bayes"``/``"bayes_kappa"``, depth 1)
-``filter`` runs through :class:`_FusedBayesFilterNumpy` (or :class:`_FusedBayesFilter`, its
-torch twin: ``DBMM.fused = "torch"``), the same recursion with a hand-written backward through
-time; ``DBMM.fused = False`` switches back to the generic autograd loop; the tests check all
-three agree. Measured (bridge batch 50 × T 100 × hidden 100, forward + backward of the loop, CPU
-ms on a shared 2-core machine): generic autograd loop ≈ 45, torch fused ≈ 29, NumPy fused ≈ 23. Every tensor in the loop is tiny, so run training with ``torch.set_num_threads(1)``:
-with 2 threads each op pays an OpenMP barrier, which costs milliseconds per op when the cores are
-shared (measured: a 4 × 10 filter call took 300 ms with 2 threads on a loaded machine, 2 ms with 1).
-Measured grad step (bridge, batch 50 × T 100 × hidden 100, enumerated ELBO, Adam, 1 thread;
-``experiments/bench_grad_step.py``): see the report / BENCHMARKS.md.
+``filter`` runs through :mod:`dbmm_rl.recursion`, the same recursion with a hand-written backward
+through time (NumPy on CPU, torch elsewhere; ``DBMM.fused = "torch"`` forces torch); ``DBMM.fused
+= False`` switches back to the generic autograd loop, the reference; the tests check they agree.
+Run training with ``torch.set_num_threads(1)``: every tensor in the loop is tiny (why:
+docs/EXPERIMENTS.md, "Filter loop speed").
 
 Public API::
 
@@ -44,15 +40,14 @@ Public API::
 """
 from __future__ import annotations
 
-import numpy as np
 import torch
-import torch.nn.functional as F
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 
-from dbmm_rl.beliefs import BeliefFamily, CategoricalBelief, GaussianBelief
+from dbmm_rl.beliefs import BeliefFamily, belief_family, has_values
 from dbmm_rl.inference import InferenceConfig, make_inference
+from dbmm_rl.recursion import backend_for, fused_bayes_filter
 from dbmm_rl.observation import OBS_FAMILIES, ObservationConfig, make_observation
 from dbmm_rl.transition import TransitionConfig, make_transition
 
@@ -62,248 +57,22 @@ __all__ = ["DBMM", "build_dbmm", "ARCHITECTURES"]
 ARCHITECTURES = {"mlp": ("mlp", "mlp"), "gated": ("gated", "mlp"), "bayes": ("bayes", "bayes"), "bayes_kappa": ("bayes", "bayes_kappa")}
 
 
-def _weight_gradients(prior: Tensor, post: Tensor, h_q: Tensor, gy: Tensor, ghq: Tensor, h_t: Tensor,
-                      gz: Tensor | None, ght: Tensor, gbm: Tensor, w1t: Tensor, w2t: Tensor,
-                      m_stacked: Tensor) -> tuple[Tensor, ...]:
-    """Parameter gradients of the fused filter from its per-step gradients (both backends).
-
-    ``prior``/``post`` ``[L, B, K]``; ``h_q``/``ghq`` ``[L, B, Hq]`` and ``gy`` ``[L, B, K]`` of Q_ψ;
-    ``h_t``/``ght`` ``[L-1, B, Ht]``, ``gz`` ``[L-1, B, K]`` (None when L = 1) and ``gbm`` of T_ω.
-    Returns ``(g_m, g_w1t, g_w2t, g_b2t, g_w1q, g_w2q, g_b2q)``.
-    """
-    k = prior.shape[-1]
-    g_w2q = h_q.reshape(-1, h_q.shape[-1]).t() @ gy.reshape(-1, k)
-    g_w1q = prior.reshape(-1, k).t() @ ghq.reshape(-1, ghq.shape[-1])
-    g_b2q = gy.sum((0, 1))
-    if gz is None:
-        return (torch.zeros_like(m_stacked), torch.zeros_like(w1t), torch.zeros_like(w2t), w2t.new_zeros(k),
-                g_w1q, g_w2q, g_b2q)
-    prev_post = post[:-1].reshape(-1, k)
-    g_w2t = h_t.reshape(-1, h_t.shape[-1]).t() @ gz.reshape(-1, k)
-    g_w1t = prev_post.t() @ ght.reshape(-1, ght.shape[-1])
-    g_b2t = gz.sum((0, 1))
-    g_m = prev_post.t() @ gbm.reshape(-1, m_stacked.shape[1])
-    return g_m, g_w1t, g_w2t, g_b2t, g_w1q, g_w2q, g_b2q
-
-
-class _FusedBayesFilter(torch.autograd.Function):
-    """The filter loop of a Bayes-structured DBMM (``BayesTransition`` + ``BayesInference``,
-    depth 1) with a hand-written backward through time.
-
-    Forward, per step (time-major, ``[B, ·]``)::
-
-        b      = exp(log_post[t-1])
-        pred   = gather(b @ M, idx[t-1])                      # Markov-chain prediction
-        hT     = relu(encT[t-1] + b @ W1T);  z = log(pred) + hT @ W2T + b2T
-        log_prior[t] = log_softmax(z)                           # (log_prior[0] = input)
-        p      = exp(log_prior[t])
-        hQ     = relu(encQ[t] + p @ W1Q);    y = log_prior[t] + hQ @ W2Q + b2Q (+ ll[t])
-        log_post[t] = log_softmax(y)
-
-    The backward runs the same recursion in reverse; weight gradients are accumulated once, as
-    one matmul over all stacked steps, after the loop. Autograd would record ~35 nodes per step;
-    avoiding that bookkeeping is what makes the gradient step fast (bench_grad_step.py).
-    Checked against the generic loop by ``torch.autograd.gradcheck`` in tests/test_dbmm.py.
-    """
-
-    @staticmethod
-    def forward(ctx, log_prior0, m_stacked, index, enc_t, w1t, w2t, b2t, enc_q, w1q, w2q, b2q, ll):
-        length, batch = enc_q.shape[:2]
-        lp = log_prior0
-        # Hidden activations are written in place into preallocated [L, B, H] buffers (out=):
-        # stacking per-step tensors afterwards costs a copy as large as the buffers.
-        h_q = enc_q.new_empty(enc_q.shape)
-        h_t = enc_t.new_empty(enc_t.shape)
-        # κ's log-likelihood enters each step as a per-step output bias of g_ψ: added once here.
-        bias_q = b2q.expand(length, batch, -1) if ll is None else ll + b2q
-        log_priors, priors, log_posts, posts, preds = [], [], [], [], []
-        for t in range(length):
-            if t > 0:
-                b = posts[-1]
-                pred = torch.gather(b @ m_stacked, 1, index[t - 1])
-                h = torch.addmm(enc_t[t - 1], b, w1t, out=h_t[t - 1]).relu_()
-                z = torch.addmm(b2t, h, w2t).add_(torch.log(pred))
-                lp = torch.log_softmax(z, -1)
-                preds.append(pred)
-            p = lp.exp()
-            h = torch.addmm(enc_q[t], p, w1q, out=h_q[t]).relu_()
-            y = torch.addmm(bias_q[t], h, w2q).add_(lp)
-            lq = torch.log_softmax(y, -1)
-            log_priors.append(lp)
-            priors.append(p)
-            log_posts.append(lq)
-            posts.append(lq.exp())
-        log_prior, log_post = torch.stack(log_priors), torch.stack(log_posts)
-        prior, post = torch.stack(priors), torch.stack(posts)
-        pred = torch.stack(preds) if length > 1 else log_prior.new_zeros((0,))
-        ctx.save_for_backward(m_stacked, index, w1t, w2t, w1q, w2q, prior, post, h_q, h_t, pred, log_prior, log_post)
-        ctx.has_ll = ll is not None
-        return log_prior, log_post
-
-    @staticmethod
-    def backward(ctx, g_prior, g_post):
-        m_stacked, index, w1t, w2t, w1q, w2q, prior, post, h_q, h_t, pred, log_prior, log_post = ctx.saved_tensors
-        length, batch, k = prior.shape
-        if g_prior is None:
-            g_prior = torch.zeros_like(prior)
-        if g_post is None:
-            g_post = torch.zeros_like(post)
-        w2q_t, w1q_t = w2q.t().contiguous(), w1q.t().contiguous()
-        w2t_t, w1t_t, m_t = w2t.t().contiguous(), w1t.t().contiguous(), m_stacked.t().contiguous()
-        threshold_backward = torch.ops.aten.threshold_backward.grad_input
-        lsm_backward = torch._log_softmax_backward_data  # g − softmax · Σ g, one kernel
-        ghq = torch.empty_like(h_q)
-        ght = torch.empty_like(h_t)
-        gbm = prior.new_zeros(max(length - 1, 0), batch, m_stacked.shape[1])
-        gys, gzs = [], []
-        carry = None
-        g_lp0 = None
-        for t in range(length - 1, -1, -1):
-            gq = g_post[t] if carry is None else g_post[t] + carry
-            gy = lsm_backward(gq, log_post[t], -1, gq.dtype)
-            g_hq = threshold_backward(gy @ w2q_t, h_q[t], 0, grad_input=ghq[t])
-            glp = torch.addcmul(g_prior[t] + gy, g_hq @ w1q_t, prior[t])
-            gys.append(gy)
-            if t == 0:
-                g_lp0 = glp
-                break
-            gz = lsm_backward(glp, log_prior[t], -1, glp.dtype)
-            g_ht = threshold_backward(gz @ w2t_t, h_t[t - 1], 0, grad_input=ght[t - 1])
-            g_bm = gbm[t - 1].scatter_(1, index[t - 1], gz / pred[t - 1])
-            gb = torch.addmm(g_ht @ w1t_t, g_bm, m_t)
-            carry = gb * post[t - 1]
-            gzs.append(gz)
-        gy = torch.stack(gys[::-1])  # [L, B, K]
-        gz = torch.stack(gzs[::-1]) if length > 1 else None
-        g_m, g_w1t, g_w2t, g_b2t, g_w1q, g_w2q, g_b2q = _weight_gradients(
-            prior, post, h_q, gy, ghq, h_t, gz, ght, gbm, w1t, w2t, m_stacked)
-        return (g_lp0, g_m, None, ght, g_w1t, g_w2t, g_b2t, ghq, g_w1q, g_w2q, g_b2q, gy if ctx.has_ll else None)
-
-
-def _np(x: Tensor) -> np.ndarray:
-    """A NumPy view of a CPU tensor's data (no copy when already contiguous)."""
-    return x.detach().contiguous().numpy()
-
-
-def _np_log_softmax(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(log_softmax(z), softmax(z))`` over the last axis, in place on ``z``."""
-    z -= z.max(-1, keepdims=True)
-    e = np.exp(z)
-    s = e.sum(-1, keepdims=True)
-    z -= np.log(s)
-    e /= s
-    return z, e
-
-
-class _FusedBayesFilterNumpy(torch.autograd.Function):
-    """:class:`_FusedBayesFilter` with the time loop in NumPy (same inputs, outputs, gradients).
-
-    Every per-step array is ``[B, ≤ 100]``: NumPy's per-call overhead (~0.5 µs) is a fraction of
-    torch's dispatcher (~2–5 µs), and the loop is nothing but small calls.
-    """
-
-    @staticmethod
-    def forward(ctx, log_prior0, m_stacked, index, enc_t, w1t, w2t, b2t, enc_q, w1q, w2q, b2q, ll):
-        length, batch, hq = enc_q.shape
-        k = log_prior0.shape[1]
-        bias = (ll + b2q) if ll is not None else b2q.expand(length, batch, k)
-        m, i_, et, eq = _np(m_stacked), _np(index), _np(enc_t), _np(enc_q)
-        w1t_, w2t_, b2t_, w1q_, w2q_ = _np(w1t), _np(w2t), _np(b2t), _np(w1q), _np(w2q)
-        bias = _np(bias)
-        dtype = eq.dtype
-        log_prior = np.empty((length, batch, k), dtype)
-        log_post = np.empty((length, batch, k), dtype)
-        prior = np.empty((length, batch, k), dtype)
-        post = np.empty((length, batch, k), dtype)
-        h_q = np.empty((length, batch, hq), dtype)
-        h_t = np.empty(et.shape, dtype)
-        pred = np.empty((max(length - 1, 0), batch, k), dtype)
-        log_prior[0] = _np(log_prior0)
-        np.exp(log_prior[0], out=prior[0])
-        for t in range(length):
-            if t > 0:
-                b = post[t - 1]
-                pr = np.take_along_axis(b @ m, i_[t - 1], 1)
-                pred[t - 1] = pr
-                h = np.matmul(b, w1t_, out=h_t[t - 1])
-                h += et[t - 1]
-                np.maximum(h, 0, out=h)
-                z = h @ w2t_
-                z += b2t_
-                with np.errstate(divide="ignore"):  # log 0 = −inf: an impossible transition
-                    z += np.log(pr)
-                lp, p = _np_log_softmax(z)
-                log_prior[t] = lp
-                prior[t] = p
-            h = np.matmul(prior[t], w1q_, out=h_q[t])
-            h += eq[t]
-            np.maximum(h, 0, out=h)
-            y = h @ w2q_
-            y += bias[t]
-            y += log_prior[t]
-            lq, q = _np_log_softmax(y)
-            log_post[t] = lq
-            post[t] = q
-        tensors = [torch.from_numpy(a) for a in (prior, post, h_q, h_t, pred)]
-        ctx.save_for_backward(m_stacked, index, w1t, w2t, w1q, w2q, *tensors)
-        ctx.has_ll = ll is not None
-        return torch.from_numpy(log_prior), torch.from_numpy(log_post)
-
-    @staticmethod
-    def backward(ctx, g_prior, g_post):
-        m_stacked, index, w1t, w2t, w1q, w2q, prior_t, post_t, h_q_t, h_t_t, pred_t = ctx.saved_tensors
-        prior, post, h_q, h_t, pred = (x.numpy() for x in (prior_t, post_t, h_q_t, h_t_t, pred_t))
-        length, batch, k = prior.shape
-        gp = np.zeros_like(prior) if g_prior is None else _np(g_prior)
-        gq_all = np.zeros_like(post) if g_post is None else _np(g_post)
-        w2q_t, w1q_t = np.ascontiguousarray(_np(w2q).T), np.ascontiguousarray(_np(w1q).T)
-        w2t_t, w1t_t = np.ascontiguousarray(_np(w2t).T), np.ascontiguousarray(_np(w1t).T)
-        m_t = np.ascontiguousarray(_np(m_stacked).T)
-        idx = _np(index)
-        gy_all = np.empty_like(post)
-        ghq = np.empty_like(h_q)
-        gz_all = np.empty((max(length - 1, 0), batch, k), prior.dtype)
-        ght = np.empty_like(h_t)
-        gbm = np.zeros((max(length - 1, 0), batch, m_stacked.shape[1]), prior.dtype)
-        carry = None
-        g_lp0 = None
-        for t in range(length - 1, -1, -1):
-            gq = gq_all[t] if carry is None else gq_all[t] + carry
-            gy = gy_all[t]
-            np.subtract(gq, post[t] * gq.sum(-1, keepdims=True), out=gy)
-            g_h = np.matmul(gy, w2q_t, out=ghq[t])
-            g_h *= h_q[t] > 0
-            glp = gp[t] + gy
-            glp += (g_h @ w1q_t) * prior[t]
-            if t == 0:
-                g_lp0 = glp
-                break
-            gz = gz_all[t - 1]
-            np.subtract(glp, prior[t] * glp.sum(-1, keepdims=True), out=gz)
-            g_h = np.matmul(gz, w2t_t, out=ght[t - 1])
-            g_h *= h_t[t - 1] > 0
-            np.put_along_axis(gbm[t - 1], idx[t - 1], gz / pred[t - 1], 1)
-            gb = g_h @ w1t_t
-            gb += gbm[t - 1] @ m_t
-            gb *= post[t - 1]
-            carry = gb
-        gy, ghq_, ght_ = torch.from_numpy(gy_all), torch.from_numpy(ghq), torch.from_numpy(ght)
-        gz = torch.from_numpy(gz_all) if length > 1 else None
-        g_m, g_w1t, g_w2t, g_b2t, g_w1q, g_w2q, g_b2q = _weight_gradients(
-            prior_t, post_t, h_q_t, gy, ghq_, h_t_t, gz, ght_, torch.from_numpy(gbm), w1t, w2t, m_stacked)
-        return (torch.from_numpy(g_lp0), g_m, None, ght_, g_w1t, g_w2t, g_b2t, ghq_, g_w1q, g_w2q, g_b2q,
-                gy if ctx.has_ll else None)
-
-
 class DBMM(nn.Module):
     """A DBMM: ``family``, ``transition`` (T_ω), ``inference`` (Q_ψ), ``observation`` (κ) and b̃_0.
 
     Args:
-        family: the belief family (:class:`CategoricalBelief` or :class:`GaussianBelief`).
+        family: the belief family (a :class:`~dbmm_rl.beliefs.BeliefFamily`).
         transition, inference, observation: ``TensorDictModule`` s from
             :func:`~dbmm_rl.transition.make_transition`, :func:`~dbmm_rl.inference.make_inference`,
             :func:`~dbmm_rl.observation.make_observation`.
         learn_initial_prior: whether b̃_0 is a parameter (True) or fixed at its initial value.
+
+    >>> model = build_dbmm(belief="gaussian", n_states=1, action_dim=1, observation="gaussian",
+    ...                    architecture="mlp", hidden=8)
+    >>> prior, posterior = model.initial_posterior(torch.zeros(2, 1))
+    >>> prior, posterior = model.step(posterior, torch.full((2, 1), 0.5), torch.ones(2, 1))
+    >>> posterior.shape, model.dtype
+    (torch.Size([2, 2]), torch.float32)
     """
 
     def __init__(self, family: BeliefFamily, transition: TensorDictModule, inference: TensorDictModule,
@@ -313,12 +82,13 @@ class DBMM(nn.Module):
         self.transition = transition
         self.inference = inference
         self.observation = observation
-        if isinstance(family, CategoricalBelief):
-            init = torch.zeros(family.n_states)  # logits: uniform b̃_0
-        else:
-            init = torch.cat([torch.zeros(family.dim), torch.full((family.dim,), 0.5413)])  # softplus → 1
+        #: the :func:`build_dbmm` keyword arguments that rebuild this architecture (JSON-serialisable;
+        #: None for a DBMM assembled by hand)
+        self.build_kwargs: dict | None = None
+        init = family.initial_raw()
         #: fused Bayes-structured filter loop when the networks allow it (same values):
-        #: "numpy" (default, fastest measured), "torch", or False (the generic autograd loop)
+        #: "numpy" (default: NumPy on CPU, torch on other devices), "torch", or False (the generic
+        #: autograd loop)
         self.fused: str | bool = "numpy"
         if learn_initial_prior:
             self.initial_prior_raw = nn.Parameter(init)
@@ -327,12 +97,24 @@ class DBMM(nn.Module):
 
     # -------------------------------------------------------------------------- helpers
     @property
+    def device(self) -> torch.device:
+        """The device of the model's parameters (every tensor the model creates goes there)."""
+        return self.initial_prior_raw.device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """The floating dtype of the model's parameters."""
+        return self.initial_prior_raw.dtype
+
+    @property
     def autoregressive(self) -> bool:
         return bool(self.observation.module.autoregressive or self.inference.module.autoregressive)
 
     @property
     def categorical(self) -> bool:
-        return isinstance(self.family, CategoricalBelief)
+        """Whether the belief is enumerable (categorical): the filter then returns log-beliefs and
+        κ's log-likelihood of every state."""
+        return self.family.enumerable
 
     @property
     def _t(self):
@@ -350,11 +132,7 @@ class DBMM(nn.Module):
     def set_initial_prior(self, belief: Tensor) -> None:
         """Set b̃_0 to ``belief`` ``[P]`` (probabilities or ``cat(loc, scale)``)."""
         self.family.validate(belief, "initial_prior")
-        if self.categorical:
-            self.initial_prior_raw.copy_(torch.log(belief))
-        else:
-            d = self.family.dim
-            self.initial_prior_raw.copy_(torch.cat([belief[:d], torch.log(torch.expm1(belief[d:]))]))
+        self.initial_prior_raw.copy_(self.family.to_raw(belief))
 
     @torch.no_grad()
     def load_discrete_model(self, model) -> None:
@@ -373,44 +151,44 @@ class DBMM(nn.Module):
         self.initial_prior_raw.copy_(torch.log(model.initial_belief))
 
     def _initial(self, batch_shape) -> tuple[Tensor, Tensor | None]:
-        raw = self.initial_prior_raw
-        if self.categorical:
-            log_p = torch.log_softmax(raw, -1)
-            return log_p.exp().expand(*batch_shape, -1), log_p.expand(*batch_shape, -1)
-        d = self.family.dim
-        params = torch.cat([raw[:d], F.softplus(raw[d:])])
-        return params.expand(*batch_shape, -1), None
+        params, log_params = self.family.from_raw(self.initial_prior_raw)
+        return (params.expand(*batch_shape, -1),
+                None if log_params is None else log_params.expand(*batch_shape, -1))
 
     def initial_prior(self, batch_shape=()) -> Tensor:
         """b̃_0 ``[*batch_shape, P]``."""
         return self._initial(tuple(batch_shape))[0]
 
     def _log(self, belief: Tensor) -> Tensor | None:
-        return torch.log(belief) if self.categorical else None
+        return self.family.log_params(belief)
+
+    def _check_dtype(self, x: Tensor, key: str) -> None:
+        if isinstance(x, Tensor) and x.is_floating_point() and x.dtype != self.dtype:
+            raise ValueError(f"{key}: expected dtype {self.dtype} (the model's), got {x.dtype}; convert the "
+                             f"data or the model (model.to({x.dtype}))")
 
     def _validate_action(self, action: Tensor, batch_shape, key="action") -> None:
         net_input = self._t.action_input
         net_input.validate(action, key)
+        self._check_dtype(action, key)
         expected = tuple(batch_shape) + (() if hasattr(net_input, "n") else (net_input.dim,))
         if tuple(action.shape) != expected:
             raise ValueError(f"{key}: expected shape {expected}, got {tuple(action.shape)}")
 
     def _validate_observation(self, observation: Tensor, batch_shape, key="observation") -> None:
         self._kappa.validate_observation(observation, key)
-        expected = tuple(batch_shape) + (() if self._kappa.kind == "categorical" else (self._kappa.obs_dim,))
+        self._check_dtype(observation, key)
+        expected = tuple(batch_shape) + self._kappa.family.event_shape
         if tuple(observation.shape) != expected:
             raise ValueError(f"{key}: expected shape {expected}, got {tuple(observation.shape)}")
 
     def _zero_observation(self, batch_shape) -> Tensor:
-        if self._kappa.kind == "categorical":
-            return torch.zeros(batch_shape, dtype=torch.int64)
-        fill = 0.0 if self._kappa.kind == "gaussian" else float(self._kappa.high)
-        return torch.full((*batch_shape, self._kappa.obs_dim), fill)
+        return self._kappa.placeholder(tuple(batch_shape), self.dtype, self.device)
 
     def _zero_action(self, batch_shape) -> Tensor:
         if hasattr(self._t.action_input, "n"):
-            return torch.zeros(batch_shape, dtype=torch.int64)
-        return torch.zeros(*batch_shape, self._t.action_input.dim)
+            return torch.zeros(batch_shape, dtype=torch.int64, device=self.device)
+        return torch.zeros(*batch_shape, self._t.action_input.dim, dtype=self.dtype, device=self.device)
 
     def _obs_loglik(self, observation, prev_observation, prev_action, is_first) -> Tensor | None:
         """κ's ``log p(o | s)`` for every state ``[..., K]`` (categorical beliefs) or None."""
@@ -426,13 +204,13 @@ class DBMM(nn.Module):
             observation: o_0, int64 ``[*batch]`` or float ``[*batch, obs_dim]``.
         """
         kappa = self._kappa
-        batch_shape = observation.shape if kappa.kind == "categorical" else observation.shape[:-1]
+        batch_shape = observation.shape[:observation.dim() - len(kappa.family.event_shape)]
         self._validate_observation(observation, batch_shape)
         if initial_prior is None:
             prior, log_prior = self._initial(batch_shape)
         else:
             prior, log_prior = initial_prior, self._log(initial_prior)
-        first = torch.ones(batch_shape, dtype=torch.bool)
+        first = torch.ones(batch_shape, dtype=torch.bool, device=self.device)
         prev_obs, prev_act = self._zero_observation(batch_shape), self._zero_action(batch_shape)
         obs_ll = self._obs_loglik(observation, prev_obs, prev_act, first)
         posterior, _ = self._q_step(prior, log_prior, observation, prev_obs, first, obs_ll)
@@ -452,7 +230,8 @@ class DBMM(nn.Module):
             posterior_belief: b_{t-1} ``[*batch, P]``.
             action: a_{t-1}, int64 ``[*batch]`` or float ``[*batch, 1]``.
             observation: o_t.
-            prev_observation: o_{t-1} (autoregressive models only).
+            prev_observation: o_{t-1} (autoregressive models only); a NaN row means o_{t-1} is
+                missing and the step uses the "no previous observation" branch (as at t = 0).
 
         Returns:
             ``(prior [*batch, P], posterior [*batch, P])``.
@@ -461,10 +240,15 @@ class DBMM(nn.Module):
         self.family.validate(posterior_belief, "posterior_belief")
         self._validate_action(action, batch_shape)
         self._validate_observation(observation, batch_shape)
-        first = torch.zeros(batch_shape, dtype=torch.bool)
+        first = torch.zeros(batch_shape, dtype=torch.bool, device=self.device)
         if self.autoregressive:
             if prev_observation is None:
                 raise ValueError("prev_observation: required by an autoregressive DBMM")
+            if prev_observation.is_floating_point() and has_values(prev_observation):
+                # a missing o_{t-1} (NaN row): the step has no previous observation, as at t = 0
+                first = torch.isnan(prev_observation).any(-1)
+                if first.any():
+                    prev_observation = self._fill_padding(prev_observation, ~first)
             self._validate_observation(prev_observation, batch_shape, "prev_observation")
         prior, log_prior = self._t.log_forward(posterior_belief, self._log(posterior_belief), action)
         obs_ll = self._obs_loglik(observation, prev_observation, action, first)
@@ -474,8 +258,13 @@ class DBMM(nn.Module):
     # ---------------------------------------------------------------------- sequences
     def filter(self, observation: Tensor, action: Tensor, mask: Tensor | None = None,
                initial_prior: Tensor | None = None, *, open_loop: bool = False,
-               prev_observation: Tensor | None = None, prev_action: Tensor | None = None) -> TensorDict:
+               prev_observation: Tensor | None = None, prev_action: Tensor | None = None,
+               observed: Tensor | None = None) -> TensorDict:
         """Filter a batch of sequences: one loop over time, vectorised over the batch.
+
+        The outputs carry an autograd graph when the parameters require gradients (training);
+        for evaluation or serving call it under ``torch.no_grad()`` / ``torch.inference_mode()``
+        (the ``BeliefFilter`` transform always does).
 
         Args:
             observation: o_0..o_{L-1}, int64 ``[B, L]`` or float ``[B, L, obs_dim]``.
@@ -485,13 +274,27 @@ class DBMM(nn.Module):
             open_loop: also propagate the paper's open-loop chain ``b̃_ω,t = T_ω(b̃_ω,t-1, a_{t-1})``
                 (no observations) into ``open_loop_prior``.
             prev_observation, prev_action: ``[B, ...]`` o_{-1}, a_{-1} for autoregressive models on
-                slices that start mid-trial; without them t = 0 is a trial's first step.
+                slices that start mid-trial; without them t = 0 is a trial's first step. A NaN row
+                of a float ``prev_observation`` means o_{-1} is missing.
+            observed: bool ``[B, L]``, False where o_t is missing: there the posterior is the prior
+                (no Bayes update) and the observation value is a placeholder that no network reads.
+                For autoregressive models the step after a missing observation has no o_{t-1}: it
+                is treated like a trial's first step (``is_first`` True), i.e. κ and Q_ψ use their
+                "no previous observation" branch rather than a guessed value.
 
         Returns:
             ``TensorDict[B, L]`` with ``prior_belief``, ``posterior_belief`` ``[B, L, P]``; for
             categorical beliefs also ``log_prior_belief``, ``log_posterior_belief`` and
             ``obs_loglik`` ``[B, L, K]`` (κ for every state); ``open_loop_prior`` (and its log) if
-            requested; ``is_first`` ``[B, L]``.
+            requested; ``is_first`` ``[B, L]`` (True where o_{t-1} is not available: a trial's
+            first step or the step after a missing observation); ``observed`` ``[B, L]``.
+
+        >>> model = build_dbmm(belief="categorical", n_states=3, n_actions=2, observation="categorical",
+        ...                    n_observations=2, architecture="bayes_kappa", hidden=4)
+        >>> obs, act = torch.tensor([[0, 1, 1]]), torch.tensor([[1, 0, 0]])
+        >>> td = model.filter(obs, act, observed=torch.tensor([[True, False, True]]))
+        >>> td.batch_size, torch.equal(td["posterior_belief"][0, 1], td["prior_belief"][0, 1])
+        (torch.Size([1, 3]), True)
         """
         if observation.dim() < 2:
             raise ValueError(f"observation: expected [B, L, ...], got shape {tuple(observation.shape)}")
@@ -501,17 +304,30 @@ class DBMM(nn.Module):
                 raise ValueError(f"mask: expected a bool tensor of shape {(batch, length)}, got "
                                  f"{getattr(mask, 'dtype', type(mask))} {tuple(getattr(mask, 'shape', ()))}")
             observation = self._fill_padding(observation, mask)
+        if observed is not None:
+            if not isinstance(observed, Tensor) or observed.dtype != torch.bool or tuple(observed.shape) != (batch, length):
+                raise ValueError(f"observed: expected a bool tensor of shape {(batch, length)}, got "
+                                 f"{getattr(observed, 'dtype', type(observed))} {tuple(getattr(observed, 'shape', ()))}")
+            observation = self._fill_padding(observation, observed)
         self._validate_observation(observation, (batch, length))
         self._validate_action(action, (batch, length))
         t_net, q_net = self._t, self._q
 
-        is_first = torch.zeros(batch, length, dtype=torch.bool)
+        is_first = torch.zeros(batch, length, dtype=torch.bool, device=self.device)
         if prev_observation is None:
             is_first[:, 0] = True
             prev_observation = self._zero_observation((batch,))
             prev_action = self._zero_action((batch,))
         elif prev_action is None:
             raise ValueError("prev_action: required together with prev_observation")
+        elif prev_observation.is_floating_point() and has_values(prev_observation):
+            prev_missing = torch.isnan(prev_observation).any(-1)
+            if prev_missing.any():
+                is_first[:, 0] = prev_missing
+                prev_observation = self._fill_padding(prev_observation.unsqueeze(1), ~prev_missing.unsqueeze(1))[:, 0]
+        if observed is not None:
+            # no o_{t-1} after a gap: the step uses the networks' "first step" branch
+            is_first[:, 1:] |= ~observed[:, :-1]
         prev_obs_seq = torch.cat([prev_observation.unsqueeze(1), observation[:, :-1]], dim=1)
         prev_act_seq = torch.cat([prev_action.unsqueeze(1), action[:, :-1]], dim=1)
         obs_ll = self._obs_loglik(observation, prev_obs_seq, prev_act_seq, is_first)
@@ -523,7 +339,8 @@ class DBMM(nn.Module):
             prior, log_prior = initial_prior, self._log(initial_prior)
 
         if self.fused and not open_loop and self._fusable():
-            return self._filter_fused(log_prior, action, observation, prev_obs_seq, is_first, obs_ll)
+            return self._filter_fused(log_prior, action, observation, prev_obs_seq, is_first, obs_ll, observed)
+        seen = None if observed is None else observed.unbind(1)
 
         # Time-independent parts, once per call; per-step slices are views (unbind).
         t_const, q_const = t_net.prepare(), q_net.prepare()
@@ -538,6 +355,10 @@ class DBMM(nn.Module):
                 if open_loop:
                     ol, log_ol = t_net.step(ol, log_ol, t_enc[t - 1], t_const)
             post, log_post = q_net.step(prior, log_prior, q_enc[t], q_const)
+            if seen is not None:
+                keep = seen[t].unsqueeze(-1)
+                post = torch.where(keep, post, prior)
+                log_post = None if log_post is None else torch.where(keep, log_post, log_prior)
             priors.append(prior)
             posts.append(post)
             log_priors.append(log_prior)
@@ -547,7 +368,7 @@ class DBMM(nn.Module):
                 log_ols.append(log_ol)
 
         out = {"prior_belief": torch.stack(priors, 1), "posterior_belief": torch.stack(posts, 1),
-               "is_first": is_first}
+               "is_first": is_first, "observed": self._observed(observed, batch, length)}
         if self.categorical:
             out.update(log_prior_belief=torch.stack(log_priors, 1), log_posterior_belief=torch.stack(log_posts, 1),
                        obs_loglik=obs_ll)
@@ -564,7 +385,13 @@ class DBMM(nn.Module):
         return (isinstance(t, BayesTransition) and t.use_residual and len(t.residual.hidden_w) == 0
                 and isinstance(q, BayesInference) and len(q.trunk.hidden_w) == 0)
 
-    def _filter_fused(self, log_prior0, action, observation, prev_obs_seq, is_first, obs_ll) -> TensorDict:
+    def _observed(self, observed: Tensor | None, batch: int, length: int) -> Tensor:
+        if observed is None:
+            return torch.ones(batch, length, dtype=torch.bool, device=self.device)
+        return observed
+
+    def _filter_fused(self, log_prior0, action, observation, prev_obs_seq, is_first, obs_ll,
+                      observed=None) -> TensorDict:
         """:meth:`filter` through :class:`_FusedBayesFilter` (same values, hand-written backward)."""
         t_net, q_net = self._t, self._q
         batch, length = observation.shape[:2]
@@ -573,26 +400,26 @@ class DBMM(nn.Module):
         if length > 1:
             index, enc_t = t_net.encode(action[:, :-1].t())
         else:
-            index = torch.zeros(0, batch, self.family.n_states, dtype=torch.int64)
-            enc_t = torch.zeros(0, batch, t_net.residual.w_belief.shape[1])
+            index = torch.zeros(0, batch, self.family.n_states, dtype=torch.int64, device=self.device)
+            enc_t = torch.zeros(0, batch, t_net.residual.w_belief.shape[1], dtype=self.dtype, device=self.device)
         ll = obs_ll.transpose(0, 1).contiguous() if q_net.uses_obs_loglik else None
         enc_q = q_net.encode(observation.transpose(0, 1), prev_obs_seq.transpose(0, 1), is_first.t(), ll)[0]
         res, trunk = t_net.residual, q_net.trunk
-        if self.fused not in ("numpy", "torch", True):
-            raise ValueError(f"fused: expected 'numpy', 'torch' or False, got {self.fused!r}")
-        fn = _FusedBayesFilterNumpy if self.fused == "numpy" else _FusedBayesFilter
-        log_prior, log_post = fn.apply(
+        log_prior, log_post = fused_bayes_filter(
             log_prior0.contiguous(), m_stacked, index, enc_t, res.w_belief, res.w_out, res.b_out,
-            enc_q, trunk.w_belief, trunk.w_out, trunk.b_out, ll)
+            enc_q, trunk.w_belief, trunk.w_out, trunk.b_out, ll, observed=observed,
+            backend=backend_for(self.fused, self.device))
         log_prior, log_post = log_prior.transpose(0, 1), log_post.transpose(0, 1)
         return TensorDict({"prior_belief": log_prior.exp(), "posterior_belief": log_post.exp(),
                            "log_prior_belief": log_prior, "log_posterior_belief": log_post,
-                           "obs_loglik": obs_ll, "is_first": is_first}, batch_size=[batch, length])
+                           "obs_loglik": obs_ll, "is_first": is_first,
+                           "observed": self._observed(observed, batch, length)}, batch_size=[batch, length])
 
     def _fill_padding(self, observation: Tensor, mask: Tensor) -> Tensor:
-        """Padded observations may be anything: replace them by a valid value, never read them."""
+        """Padded or missing observations (``mask`` False) may be anything (NaN): replace them by a
+        valid value so that no network reads the placeholder."""
         fill = self._zero_observation(())
-        m = mask if observation.dim() == 2 else mask.unsqueeze(-1)
+        m = mask if observation.dim() == mask.dim() else mask.unsqueeze(-1)
         return torch.where(m, observation, fill.to(observation.dtype))
 
     @torch.no_grad()
@@ -622,9 +449,9 @@ class DBMM(nn.Module):
         prev_obs, prev_act = self._zero_observation((batch,)), self._zero_action((batch,))
         states, observations, beliefs = [], [], []
         for t in range(length):
-            first = torch.full((batch,), t == 0, dtype=torch.bool)
+            first = torch.full((batch,), t == 0, dtype=torch.bool, device=self.device)
             if t > 0:
-                source = fam.point_mass(states[-1]) if mode == "state" else belief
+                source = fam.point_mass(states[-1], self.dtype) if mode == "state" else belief
                 belief = self._t.log_forward(source, None, action[:, t - 1])[0]
                 prev_act = action[:, t - 1]
             state = fam.sample(belief, generator)
@@ -643,11 +470,14 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
                obs_upper_bound: float | None = None, autoregressive_obs: bool = False,
                transition_architecture: str | None = None, inference_architecture: str | None = None,
                matrix_init: str = "sticky", obs_init: str = "random", residual: bool = True,
-               min_scale: float = 1e-3, learn_initial_prior: bool = True, obs_mean: str = "free") -> DBMM:
+               min_scale: float = 1e-3, learn_initial_prior: bool = True, obs_mean: str = "free",
+               n_components: int | None = None, action_bounds: tuple[float, float] | list | None = None) -> DBMM:
     """Build a :class:`DBMM`.
 
     Args:
-        belief: ``"categorical"`` (``n_states`` = K latent states) or ``"gaussian"`` (``n_states`` = D).
+        belief: a name in :data:`~dbmm_rl.beliefs.BELIEF_FAMILIES`: ``"categorical"`` (``n_states`` =
+            K latent states), ``"gaussian"`` (``n_states`` = D) or ``"mixture"`` (a mixture of
+            ``n_components`` diagonal Gaussians over ``R^n_states``).
         n_actions / action_dim: discrete action count, or continuous action dimension (exactly one).
         observation: κ's family, one of ``categorical``, ``gaussian``, ``truncated_normal``,
             ``truncated_student_t``; ``n_observations`` for categorical, ``obs_dim`` otherwise,
@@ -668,24 +498,39 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
         obs_mean: Gaussian κ with a Gaussian belief: ``"free"`` (MLP location), ``"identity"``
             (location = state, learned std) or ``"identity_residual"`` (state + zero-initialised
             MLP residual); see :mod:`dbmm_rl.observation`.
+        n_components: the mixture belief's number of components (default 2; other families take none).
+        action_bounds: ``(low, high)`` of continuous actions (the env's action space); actions
+            outside it are refused with a ``ValueError``. None: no range check.
+
+    >>> model = build_dbmm(belief="categorical", n_states=5, n_actions=4, observation="categorical",
+    ...                    n_observations=3, architecture="bayes_kappa")
+    >>> model.build_kwargs["architecture"], model.family
+    ('bayes_kappa', CategoricalBelief(n_states=5))
     """
+    build_kwargs = {k: v for k, v in locals().items()}
     presets = ARCHITECTURES
     if architecture not in presets:
         raise ValueError(f"architecture: expected one of {sorted(presets)}, got {architecture!r}")
     t_arch, q_arch = presets[architecture]
     t_arch = transition_architecture or t_arch
     q_arch = inference_architecture or q_arch
-    if belief == "categorical":
-        family: BeliefFamily = CategoricalBelief(n_states)
-    elif belief == "gaussian":
-        family = GaussianBelief(n_states)
-    else:
-        raise ValueError(f"belief: expected 'categorical' or 'gaussian', got {belief!r}")
+    family_cls = belief_family(belief)
+    options = {} if n_components is None else {"n_components": n_components}
+    try:
+        family: BeliefFamily = family_cls(n_states, **options)
+    except TypeError:
+        raise ValueError(f"n_components: the {belief!r} belief takes no n_components, got {n_components!r}") from None
     if observation not in OBS_FAMILIES:
         raise ValueError(f"observation: expected one of {OBS_FAMILIES}, got {observation!r}")
     if (n_actions is None) == (action_dim is None):
         raise ValueError(f"n_actions/action_dim: give exactly one, got {n_actions!r}/{action_dim!r}")
-    transition = make_transition(family, n_actions=n_actions, action_dim=action_dim,
+    if action_bounds is not None:
+        if action_dim is None or len(action_bounds) != 2 or not float(action_bounds[0]) <= float(action_bounds[1]):
+            raise ValueError(f"action_bounds: expected (low, high) with low <= high for continuous actions, "
+                             f"got {action_bounds!r}")
+        action_bounds = (float(action_bounds[0]), float(action_bounds[1]))
+        build_kwargs["action_bounds"] = list(action_bounds)
+    transition = make_transition(family, n_actions=n_actions, action_dim=action_dim, action_bounds=action_bounds,
                                  config=TransitionConfig(t_arch, hidden, depth, min_scale, matrix_init))
     inference = make_inference(family, n_observations=n_observations if observation == "categorical" else None,
                                obs_dim=obs_dim, autoregressive=autoregressive_obs,
@@ -707,4 +552,6 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
         kappa.module.init_ordinal()
     elif obs_init != "random":
         raise ValueError(f"obs_init: expected 'random' or 'ordinal', got {obs_init!r}")
-    return DBMM(family, transition, inference, kappa, learn_initial_prior=learn_initial_prior)
+    model = DBMM(family, transition, inference, kappa, learn_initial_prior=learn_initial_prior)
+    model.build_kwargs = build_kwargs
+    return model

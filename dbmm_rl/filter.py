@@ -33,7 +33,11 @@ _MISSING_MODES = ("error", "skip")
 
 @dataclass
 class BeliefFilterKeys:
-    """Keys the filter reads and writes (all configurable)."""
+    """Keys the filter reads and writes (all configurable).
+
+    >>> BeliefFilterKeys(observation="obs").posterior_belief
+    'posterior_belief'
+    """
 
     observation: NestedKey = "observation"
     action: NestedKey = "action"
@@ -54,13 +58,24 @@ class BeliefFilter(Transform):
             ``dbmm.autoregressive`` if the module has it, else False.
         missing: ``"error"`` (default): a NaN observation raises ``ValueError``. ``"skip"``:
             a NaN observation counts as missing data and the posterior equals the prior for
-            that row (no update). Infinite observations always raise. ``"skip"`` is refused
-            for autoregressive models, whose next likelihood would need the missing value.
+            that row (no update). Infinite observations always raise. For autoregressive
+            models the step after a gap has no o_{t-1} and uses the model's "no previous
+            observation" branch, as :meth:`DBMM.filter <dbmm_rl.dbmm.DBMM.filter>` does.
 
     Shapes (env batch ``[*B]``): ``observation [*B, *obs]``, ``action [*B, *act]``, beliefs
     ``[*B, param_dim]``. Batched envs, ``SerialEnv``/``ParallelEnv`` (with the filter outside)
     and partial resets (``"_reset"`` masks: only reset rows get a new initial belief) are
     supported. No gradients flow: the filter runs under ``torch.no_grad()``.
+
+    >>> from torchrl.envs import TransformedEnv
+    >>> from envs import BridgeMaintenanceEnv
+    >>> from dbmm_rl.dbmm import build_dbmm
+    >>> env = BridgeMaintenanceEnv(batch_size=(2,), seed=0)
+    >>> dbmm = build_dbmm(belief="categorical", n_states=5, n_actions=4, observation="categorical",
+    ...                   n_observations=3, architecture="bayes_kappa", hidden=8)
+    >>> td = TransformedEnv(env, BeliefFilter(dbmm)).rollout(3)
+    >>> td["next", "posterior_belief"].shape
+    torch.Size([2, 3, 5])
     """
 
     def __init__(
@@ -78,11 +93,6 @@ class BeliefFilter(Transform):
             raise ValueError(f"missing={missing!r}: expected one of {_MISSING_MODES}")
         if autoregressive is None:
             autoregressive = bool(getattr(dbmm, "autoregressive", False))
-        if missing == "skip" and autoregressive:
-            raise ValueError(
-                "missing='skip' is not supported for autoregressive observation models: the "
-                "likelihood of the step after a gap needs the missing o_{t-1}"
-            )
         self.keys = BeliefFilterKeys(observation_key, action_key, prior_key, posterior_key)
         super().__init__(in_keys=[observation_key, action_key], out_keys=[prior_key, posterior_key])
         # A registered submodule is still the caller's object (no copy): ``.to()`` and
@@ -92,6 +102,32 @@ class BeliefFilter(Transform):
         self.missing = missing
 
     # ------------------------------------------------------------------ specs
+    def set_container(self, container) -> None:
+        super().set_container(container)
+        self.check_specs()
+
+    def check_specs(self) -> None:
+        """Raise ``ValueError`` if the DBMM does not fit the parent env's observation/action specs.
+
+        Checked when the transform is appended to an env (``set_container``): the observation's
+        dtype and, for categorical observations, the number of classes (for continuous ones the
+        dimension), and the same for actions. The message names the DBMM's expectation and the
+        env's spec. A module without a DBMM's ``observation``/``transition`` networks is not checked.
+        """
+        parent = self.parent
+        kappa = getattr(getattr(self.dbmm, "observation", None), "module", None)
+        trans = getattr(getattr(self.dbmm, "transition", None), "module", None)
+        if parent is None or kappa is None or trans is None:
+            return
+        for key, net_input, which in ((self.keys.observation, kappa.obs_input, "full_observation_spec"),
+                                      (self.keys.action, trans.action_input, "full_action_spec")):
+            try:
+                spec = getattr(parent, which)[key]
+            except KeyError:
+                raise ValueError(f"BeliefFilter: the env has no {key!r} in its {which.replace('full_', '')}; "
+                                 f"the DBMM reads {key!r}") from None
+            _check_input_against_spec(key, net_input, spec, getattr(self.dbmm, "dtype", None))
+
     @property
     def param_dim(self) -> int:
         return int(self.dbmm.family.param_dim)
@@ -354,3 +390,20 @@ def _check_tensor(key, value: Tensor, spec, batch_shape: torch.Size, rows: Tenso
             f"BeliefFilter: {key!r} has values outside its spec {item_spec} "
             f"(min {flat.min().item()}, max {flat.max().item()})"
         )
+
+
+def _check_input_against_spec(key, net_input, spec, model_dtype) -> None:
+    """The DBMM's expectation for ``key`` (a Discrete/ContinuousInput) against the env's spec."""
+    n = getattr(net_input, "n", None)
+    if n is not None:
+        expected = f"int64 indices in [0, {n})"
+        spec_n = getattr(getattr(spec, "space", None), "n", None)
+        if spec.dtype != torch.int64 or spec_n is None or (spec_n != -1 and spec_n != n):
+            raise ValueError(f"BeliefFilter: the DBMM expects {key!r} as {expected}, but the env's spec is "
+                             f"{type(spec).__name__}(dtype={spec.dtype}, n={spec_n}, shape={tuple(spec.shape)})")
+        return
+    expected = f"{model_dtype} vectors of dimension {net_input.dim}"
+    if not spec.dtype.is_floating_point or (model_dtype is not None and spec.dtype != model_dtype) \
+            or tuple(spec.shape[-1:]) != (net_input.dim,):
+        raise ValueError(f"BeliefFilter: the DBMM expects {key!r} as {expected}, but the env's spec is "
+                         f"{type(spec).__name__}(dtype={spec.dtype}, shape={tuple(spec.shape)})")

@@ -20,49 +20,12 @@ KL prior (``prior``):
 
 - ``"filtering"``: ``p_t = T_ω(b_{t-1}, a_{t-1})``, the filter's own prior: the bound's optimum
   over posteriors is the Bayes posterior and its value ``log Σ_s p_t(s) κ(o_t | s)``, the one-step
-  predictive log-likelihood (REFERENCE.md, "Which prior in the KL term").
+  predictive log-likelihood (docs/training.md).
 - ``"open_loop"``: the paper's chain ``b̃_ω,t = T_ω(b̃_ω,t-1, a_{t-1})`` propagated without
   observations (as eq. vlb_bdmm is printed).
 
-Default choice: filtering prior, enumerated estimator, measured with
-``experiments/compare_priors.py`` (bridge, 500 training trials × 100 steps, ε = 0.2 policy; held-out
-500 trials on which the exact model scores log-likelihood −0.410 per step, proper CE 0.326,
-paper-CE 1.0635). Adam 3e-3, batch 50, 90 s per variant on a 2-core machine shared with other jobs
-(100–260 steps only, so these are early-training numbers)::
-
-    prior      arch         ELBO    CE     paper-CE  argmax = exact
-    filtering  mlp         −0.481   0.93   1.110     0.831
-    open_loop  mlp         −0.871   1.33   1.542     0.876
-    filtering  gated       −0.495   0.74   1.108     0.836
-    open_loop  gated       −0.879   1.44   1.572     0.868
-    filtering  bayes       −0.474   1.33   1.116     0.822
-    open_loop  bayes       −0.699   1.09   1.205     0.783
-    filtering  bayes_kappa −0.424   0.76   1.084     0.881
-    open_loop  bayes_kappa −0.664   1.08   1.174     0.799
-
-(ELBO: the enumerated bound with the filtering prior, comparable across variants.) The
-open-loop prior is worse for every architecture, as the derivation in REFERENCE.md predicts: its
-optimal posterior ignores past observations. Longer runs of ``bayes_kappa`` (filtering prior):
-batch 50, lr 3e-3, ~950 steps: ELBO −0.4133, paper-CE 1.079, CE 0.95; batch 250, lr 1e-2,
-1500 steps: ELBO −0.4118 (0.4 % from exact). Started *at* the true model the held-out ELBO drifts
-from −0.4100 to −0.4117 in 600 steps (the residual networks fit the 500 training trials), so the
-remaining gap is as much finite data as local optimum. Proper CE stays 2–3× exact: the learned
-hidden states are a different, almost equally likely HMM (label mixing: two learned states both
-emitting mostly o = 0, say). Also measured (batch 250, lr 1e-2, 150–300 s): ``bayes`` −0.4128 /
-paper-CE 1.0725 / CE 0.83 after 270 steps; ``matrix_init="deteriorating"`` + ``obs_init="ordinal"``
-−0.4123 / 1.126 / 0.73 (better CE, worse paper-CE); ``residual=False`` slower (−0.4138 after 355
-steps); KL annealing 0 → 1 over 300 steps hurts with the filtering prior (−0.473, CE 2.34 at
-272 steps: with a small KL weight the posterior collapses onto the likeliest state). The paper's
-gated networks do not survive lr 1e-2 (stuck at −0.880); they need the smaller lr 3e-3.
-
-Railway (``compare_priors.py --env railway``: 500 + 500 trials × 50 steps, uniform policy,
-truncated Student-t autoregressive κ, Adam 3e-3, batch 50, 200 s; exact: log-likelihood 1.2636
-per step, proper CE 0.294, per-class accuracy [0.940, 0.870, 0.747, 0.892]): filtering prior with
-``bayes_kappa``, 1627 steps: ELBO 1.2526, CE 0.305 (1.04× exact), per-class accuracy
-[0.946, 0.848, 0.746, 0.917], KL(exact ‖ DBMM) 0.011; the paper's ``gated``, 1083 steps: ELBO 1.102,
-CE 1.058 (3.6×), per-class accuracy [0.968, 0.374, 0.029, 0.000]; ``bayes`` (g_ψ must learn log κ
-itself) collapses (3326 steps: ELBO 1.095, CE 15.3, accuracy [1.0, 0.02, 0.00, 0.04]); the open-loop
-prior with ``bayes_kappa``: ELBO 1.138, CE 2.03.
+Default: filtering prior, enumerated estimator (why: docs/training.md for the derivation,
+docs/EXPERIMENTS.md "Prior in the KL term" for the measurements).
 
 Outputs (``TensorDict`` with batch size ``[]``): ``loss_nll`` and ``loss_kl`` (``kl_weight`` ×
 KL; the trainer sums ``loss_*``), and detached ``elbo``, ``nll``, ``kl``: per step, the mean over
@@ -79,7 +42,7 @@ from torch import Tensor
 from torchrl.envs.utils import ExplorationType
 from torchrl.objectives import LossModule
 
-from dbmm_rl.beliefs import CategoricalBelief, GaussianBelief
+from dbmm_rl.beliefs import CategoricalBelief, has_values
 from dbmm_rl.dbmm import DBMM
 
 __all__ = ["DBMMLoss", "elbo_terms", "ESTIMATORS", "PRIORS"]
@@ -95,10 +58,22 @@ def _expected_loglik(belief: Tensor, obs_loglik: Tensor) -> Tensor:
 
 
 def elbo_terms(filtered: TensorDictBase, prior: str = "filtering") -> tuple[Tensor, Tensor]:
-    """Enumerated ``(expected log-likelihood, KL)`` ``[B, L]`` from a categorical ``DBMM.filter`` output."""
+    """Enumerated ``(expected log-likelihood, KL)`` ``[B, L]`` from a categorical ``DBMM.filter`` output.
+
+    >>> from dbmm_rl.dbmm import build_dbmm
+    >>> model = build_dbmm(belief="categorical", n_states=2, n_actions=1, observation="categorical",
+    ...                    n_observations=2, architecture="bayes_kappa", hidden=4)
+    >>> exp_ll, kl = elbo_terms(model.filter(torch.tensor([[0, 1]]), torch.tensor([[0, 0]])))
+    >>> exp_ll.shape, bool((kl >= 0).all())
+    (torch.Size([1, 2]), True)
+    """
     key = "log_prior_belief" if prior == "filtering" else "log_open_loop_prior"
     log_post = filtered["log_posterior_belief"]
     exp_ll = _expected_loglik(filtered["posterior_belief"], filtered["obs_loglik"])
+    observed = filtered.get("observed", None)
+    if observed is not None:
+        # a missing observation has no likelihood term (and KL(prior ‖ prior) = 0)
+        exp_ll = torch.where(observed, exp_ll, torch.zeros_like(exp_ll))
     kl = CategoricalBelief.kl_log(log_post, filtered[key])
     return exp_ll, kl
 
@@ -120,7 +95,18 @@ class DBMMLoss(LossModule):
     Input keys (``set_keys``): ``observation`` ``[B, L, ...]``, ``action`` ``[B, L, ...]``, ``mask``
     ``[B, L]`` (optional, False on padding), ``initial_prior`` ``[B, P]`` (optional, for slices that
     start mid-trial), ``prev_observation`` / ``prev_action`` ``[B, ...]`` (optional: o_{-1}, a_{-1}
-    of such slices for autoregressive models; their presence means t = 0 is not a trial's first step).
+    of such slices for autoregressive models; their presence means t = 0 is not a trial's first step),
+    ``observed`` ``[B, L]`` (optional bool, False where the observation is missing: no likelihood
+    term there, and the per-step means run over observed, unpadded steps only).
+
+    >>> from dbmm_rl.dbmm import build_dbmm
+    >>> model = build_dbmm(belief="categorical", n_states=3, n_actions=2, observation="categorical",
+    ...                    n_observations=2, architecture="bayes_kappa", hidden=4)
+    >>> loss = DBMMLoss(model)
+    >>> td = TensorDict({"observation": torch.tensor([[0, 1, 1]]), "action": torch.tensor([[1, 0, 0]])}, [1, 3])
+    >>> out = loss(td)
+    >>> sorted(out.keys()) == sorted(loss.out_keys), bool(out["elbo"] < 0)
+    (True, True)
     """
 
     @dataclass
@@ -131,6 +117,7 @@ class DBMMLoss(LossModule):
         initial_prior: NestedKey = "initial_prior"
         prev_observation: NestedKey = "prev_observation"
         prev_action: NestedKey = "prev_action"
+        observed: NestedKey = "observed"
 
     default_keys = _AcceptedKeys
     # The MC estimator must really sample (LossModule.forward otherwise runs deterministically).
@@ -140,7 +127,7 @@ class DBMMLoss(LossModule):
                  kl_weight: float = 1.0, n_samples: int = 1, score_cost: str = "sequence",
                  analytic_kl: bool | None = None, generator: torch.Generator | None = None):
         super().__init__()
-        categorical = isinstance(dbmm.family, CategoricalBelief)
+        categorical = dbmm.family.enumerable
         estimator = estimator or ("enumerate" if categorical else "mc")
         if estimator not in ESTIMATORS:
             raise ValueError(f"estimator: expected 'enumerate' or 'mc', got {estimator!r}")
@@ -158,8 +145,25 @@ class DBMMLoss(LossModule):
         self.kl_weight = float(kl_weight)
         self.n_samples = n_samples
         self.score_cost = score_cost
-        self.analytic_kl = (not categorical) if analytic_kl is None else analytic_kl
+        self.analytic_kl = (not categorical and dbmm.family.has_analytic_kl) if analytic_kl is None else analytic_kl
         self.generator = generator
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        """The keys :meth:`forward` reads (``observation``, ``action`` required; the rest optional)."""
+        keys = self.tensor_keys
+        return [keys.observation, keys.action, keys.mask, keys.observed, keys.initial_prior,
+                keys.prev_observation, keys.prev_action]
+
+    @property
+    def out_keys(self) -> list[str]:
+        """The keys of the returned ``TensorDict`` (the ``loss_*`` entries are summed by the trainer)."""
+        return ["loss_nll", "loss_kl", "elbo", "nll", "kl"]
+
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}(family={self.dbmm.family}, estimator={self.estimator!r}, "
+                f"prior={self.prior!r}, kl_weight={self.kl_weight}, n_samples={self.n_samples}, "
+                f"analytic_kl={self.analytic_kl}, in_keys={self.in_keys}, out_keys={self.out_keys})")
 
     def _get(self, tensordict: TensorDictBase, name: str, required: bool = True):
         key = getattr(self.tensor_keys, name)
@@ -175,20 +179,28 @@ class DBMMLoss(LossModule):
         initial_prior = self._get(tensordict, "initial_prior", required=False)
         prev_observation = self._get(tensordict, "prev_observation", required=False)
         prev_action = self._get(tensordict, "prev_action", required=False)
+        observed = self._get(tensordict, "observed", required=False)
         filtered = self.dbmm.filter(observation, action, mask=mask, initial_prior=initial_prior,
                                     open_loop=self.prior == "open_loop", prev_observation=prev_observation,
-                                    prev_action=prev_action)
-        weights = (torch.ones(filtered.batch_size, dtype=filtered["prior_belief"].dtype) if mask is None
-                   else mask.to(filtered["prior_belief"].dtype))
+                                    prev_action=prev_action, observed=observed)
+        # the mean runs over the steps that carry an observation: neither padding nor missing
+        keep = filtered["observed"] if mask is None else filtered["observed"] & mask
+        weights = keep.to(filtered["prior_belief"].dtype)
+        if has_values(keep) and not keep.any():
+            what = "mask" if mask is not None and not mask.any() else "observed"
+            key = getattr(self.tensor_keys, what)
+            raise ValueError(f"{key!r}: no step to score (all False); expected at least one unpadded, "
+                             f"observed step in the batch")
         n_steps = weights.sum().clamp_min(1.0)
         if self.estimator == "enumerate":
             exp_ll, kl = elbo_terms(filtered, self.prior)
             nll_value, kl_value = -exp_ll, kl
             loss_nll_steps, loss_kl_steps = nll_value, kl_value
-        elif isinstance(self.dbmm.family, CategoricalBelief):
+        elif self.dbmm.family.enumerable:
             nll_value, kl_value, loss_nll_steps, loss_kl_steps = self._mc_categorical(filtered, weights)
         else:
-            nll_value, kl_value, loss_nll_steps, loss_kl_steps = self._mc_gaussian(filtered, observation)
+            observation = self.dbmm._fill_padding(observation, keep)
+            nll_value, kl_value, loss_nll_steps, loss_kl_steps = self._mc_continuous(filtered, observation)
 
         def mean(x: Tensor) -> Tensor:
             return (x * weights).sum() / n_steps
@@ -208,6 +220,7 @@ class DBMMLoss(LossModule):
         samples = torch.multinomial(flat, self.n_samples, replacement=True, generator=self.generator)
         samples = samples.reshape(*post.shape[:-1], self.n_samples)  # [B, L, N]
         log_k = obs_ll.gather(-1, samples)
+        log_k = torch.where(filtered["observed"].unsqueeze(-1), log_k, torch.zeros_like(log_k))
         log_q = log_post.gather(-1, samples)
         if self.analytic_kl:
             kl_sample = CategoricalBelief.kl_log(log_post, log_p).unsqueeze(-1).expand_as(log_q)
@@ -223,16 +236,20 @@ class DBMMLoss(LossModule):
         surrogate_kl = kl_sample if self.analytic_kl else kl_sample + log_q * cost_kl
         return (-log_k.mean(-1)).detach(), kl_sample.mean(-1).detach(), surrogate_nll.mean(-1), surrogate_kl.mean(-1)
 
-    def _mc_gaussian(self, filtered: TensorDictBase, observation: Tensor):
-        fam: GaussianBelief = self.dbmm.family
+    def _mc_continuous(self, filtered: TensorDictBase, observation: Tensor):
+        """Reparameterised estimator: the family's draws ``s`` (and, for a mixture, component
+        weights summed exactly); ``E_q[log κ(o | s)]`` is evaluated on the samples."""
+        fam = self.dbmm.family
         post = filtered["posterior_belief"]
         prior = filtered["prior_belief" if self.prior == "filtering" else "open_loop_prior"]
-        expanded = post.unsqueeze(0).expand(self.n_samples, *post.shape)
-        states = fam.rsample(expanded, self.generator)  # [N, B, L, D]
-        obs = observation.unsqueeze(0).expand(self.n_samples, *observation.shape)
-        log_k = self.dbmm._kappa.loglik(obs, states).mean(0)
+        states, weights = fam.mc_states(post, self.n_samples, self.generator)  # [N, B, L, C, D], [B, L, C]
+        obs = observation.unsqueeze(-2).unsqueeze(0).expand(self.n_samples, *observation.shape[:-1], 1,
+                                                              observation.shape[-1])
+        log_k = (self.dbmm._kappa.loglik(obs, states).mean(0) * weights).sum(-1)
+        log_k = torch.where(filtered["observed"], log_k, torch.zeros_like(log_k))
         if self.analytic_kl:
             kl = fam.kl(post, prior)
         else:
-            kl = (fam.log_prob(expanded, states) - fam.log_prob(prior.unsqueeze(0).expand_as(expanded), states)).mean(0)
+            q, p = post.unsqueeze(-2), prior.unsqueeze(-2)
+            kl = ((fam.log_prob(q, states) - fam.log_prob(p, states)).mean(0) * weights).sum(-1)
         return (-log_k).detach(), kl.detach(), -log_k, kl

@@ -46,7 +46,7 @@ def exact_bridge_dbmm(model: BridgeModel | None = None, hidden: int = 8):
 
 
 def bridge_env(n: int = 4, horizon: int = 8, seed: int = 0) -> BridgeMaintenanceEnv:
-    return BridgeMaintenanceEnv(BridgeParams(horizon=horizon), batch_size=n, seed=seed)
+    return BridgeMaintenanceEnv(BridgeParams(horizon=horizon), batch_size=n, seed=seed, ground_truth=True)
 
 
 def test_exact_dbmm_reproduces_exact_belief_over_rollout_with_resets():
@@ -179,7 +179,7 @@ def test_observation_spec_extended():
 @pytest.mark.parametrize("batched_cls", [SerialEnv, ParallelEnv])
 def test_serial_and_parallel_env(batched_cls):
     # Picklable, and importing only envs.bridge in ParallelEnv's spawned workers.
-    factory = partial(BridgeMaintenanceEnv, BridgeParams(horizon=4), batch_size=2)
+    factory = partial(BridgeMaintenanceEnv, BridgeParams(horizon=4), batch_size=2, ground_truth=True)
     # fork: no re-import of torch in the workers (spawn pickling is covered by the MultiSyncCollector test)
     base = batched_cls(2, factory, **({"mp_start_method": "fork"} if batched_cls is ParallelEnv else {}))
     dbmm = exact_bridge_dbmm()
@@ -348,10 +348,9 @@ def test_non_finite_belief_from_the_model_raises():
         tenv.reset()
 
 
-def test_skip_refused_for_autoregressive_models():
+def test_skip_accepted_for_autoregressive_models_and_bad_mode_refused():
     dbmm = exact_bridge_dbmm()
-    with pytest.raises(ValueError, match="autoregressive"):
-        BeliefFilter(dbmm, missing="skip", autoregressive=True)
+    assert BeliefFilter(dbmm, missing="skip", autoregressive=True).missing == "skip"
     with pytest.raises(ValueError, match="missing"):
         BeliefFilter(dbmm, missing="ignore")
 
@@ -384,3 +383,51 @@ def test_autoregressive_model_gets_previous_observation():
         _, wrong = dbmm.step(td["posterior_belief"][:, 2], td["action"][:, 2], td["next", "observation"][:, 2],
                              prev_observation=torch.zeros_like(td["observation"][:, 2]))
     assert (wrong - td["next", "posterior_belief"][:, 2]).abs().max() > 1e-4
+
+
+def test_autoregressive_skip_online_equals_filter_with_gaps():
+    # railway: κ reads o_{t-1}; a NaN observation is missing, the next step has no o_{t-1}
+    from envs import RailwayMaintenanceEnv
+    env = RailwayMaintenanceEnv(batch_size=(3,), seed=1)
+    torch.manual_seed(0)
+    dbmm = build_dbmm(belief="categorical", n_states=4, n_actions=3, observation="truncated_student_t",
+                      obs_upper_bound=0.0, autoregressive_obs=True, architecture="bayes_kappa", hidden=8)
+    tenv = TransformedEnv(env, Compose(CorruptObservation(row=1, at=3, value=float("nan")),
+                                       BeliefFilter(dbmm, missing="skip")))
+    td = tenv.rollout(6, UniformRandomPolicy(tenv.action_spec, seed=0))
+    obs = torch.cat([td["observation"], td["next", "observation"][:, -1:]], 1)
+    act = torch.cat([td["action"], td["action"][:, -1:]], 1)
+    observed = ~torch.isnan(obs).any(-1)
+    assert not observed[1, 3] and observed.sum() == observed.numel() - 1
+    with torch.no_grad():
+        full = dbmm.filter(obs, act, observed=observed)
+    torch.testing.assert_close(full["posterior_belief"][:, 1:], td["next", "posterior_belief"], atol=1e-5, rtol=1e-5)
+    assert torch.equal(td["next", "posterior_belief"][1, 2], td["next", "prior_belief"][1, 2])
+
+
+@pytest.mark.parametrize("case", ["bridge_on_continuous", "actions_3_on_4", "observations_5_on_3", "float64"])
+def test_dbmm_checked_against_env_specs_when_appended(case):
+    if case == "bridge_on_continuous":
+        env, dbmm, match = continuous_env(), exact_bridge_dbmm(), "'observation'.*int64.*float32"
+    else:
+        env = bridge_env(n=2)
+        kw = dict(belief="categorical", n_states=4, n_actions=4, observation="categorical", n_observations=3,
+                  architecture="gated", hidden=8)
+        if case == "actions_3_on_4":
+            kw["n_actions"], match = 3, r"'action'.*\[0, 3\).*n=4"
+        elif case == "observations_5_on_3":
+            kw["n_observations"], match = 5, r"'observation'.*\[0, 5\).*n=3"
+        else:
+            env, match = continuous_env(), "'observation'.*float64.*float32"
+            kw = dict(belief="gaussian", n_states=1, action_dim=1, observation="gaussian", architecture="mlp", hidden=8)
+        dbmm = build_dbmm(**kw)
+        if case == "float64":
+            dbmm = dbmm.double()
+    with pytest.raises(ValueError, match=match):
+        TransformedEnv(env, BeliefFilter(dbmm))
+
+
+def test_matching_dbmm_accepted_and_outputs_carry_no_gradient():
+    tenv = TransformedEnv(continuous_env(n=2), BeliefFilter(continuous_dbmm()))
+    td = tenv.rollout(3, UniformRandomPolicy(tenv.action_spec, seed=0))
+    assert not td["next", "posterior_belief"].requires_grad

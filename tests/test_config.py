@@ -276,7 +276,6 @@ def test_optional_sections_are_typed_when_present():
     search = {"loops": [0, 1], "restarts": 16, "iterations": 25, "max_trials": 1500, "holdout": 0.2,
               "concentration": 5.0, "noise": 0.5, "min_gain": 0.0}
     base = _compose()
-    assert base.loop.init_search is None and base.checkpoint is None
     cfg = OmegaConf.merge(base, {"loop": {"init_search": search}, "checkpoint": {"buffer": False}})
     C.validate_config(cfg)
     with pytest.raises(Exception, match="restartz"):

@@ -203,7 +203,7 @@ def test_discrete_suite_scores_a_relabelled_exact_belief_as_exact():
 
     from dbmm_rl.reference_filters import ExactBayesFilter
 
-    env = BridgeMaintenanceEnv(batch_size=(40,), seed=0)
+    env = BridgeMaintenanceEnv(batch_size=(40,), seed=0, ground_truth=True)
     rollout, sequences = _rollout(env, [ExactBayesFilter(env.model)])
     exact = rollout["next", "bayes_belief"]
     # the "learned" belief is the exact one with its states relabelled: alignment must undo it
@@ -231,7 +231,7 @@ def test_gaussian_suite_scores_the_particle_filter_belief_as_the_particle_filter
     from dbmm_rl.beliefs import GaussianBelief
     from dbmm_rl.reference_filters import EnsembleKalmanFilter, ParticleFilter
 
-    env = ContinuousMaintenanceEnv(batch_size=(30,), seed=0)
+    env = ContinuousMaintenanceEnv(batch_size=(30,), seed=0, ground_truth=True)
     filters = [EnsembleKalmanFilter(env.model, seed=0, members=50), ParticleFilter(env.model, seed=1, particles=200)]
     rollout, sequences = _rollout(env, filters)
     pf = rollout["next", "pf_belief"]

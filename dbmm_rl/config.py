@@ -581,7 +581,7 @@ def build_env(cfg: DictConfig, batch_size: int, seed: int, ground_truth: bool = 
 
     >>> from hydra import compose, initialize_config_module
     >>> with initialize_config_module("dbmm_rl.conf", version_base=None):
-    ...     cfg = compose("config", overrides=["env=railway", "env.horizon=5"])
+    ...     cfg = compose("config", overrides=["env.horizon=5"])
     >>> env = build_env(cfg, batch_size=2, seed=0)
     >>> env.batch_size, env.horizon
     (torch.Size([2]), 5)
@@ -621,9 +621,9 @@ def build_reference_filters(cfg: DictConfig, env, seed: int) -> list:
 
     >>> from hydra import compose, initialize_config_module
     >>> with initialize_config_module("dbmm_rl.conf", version_base=None):
-    ...     cfg = compose("config", overrides=["env=continuous", "env.reference_filters.pf.particles=100"])
+    ...     cfg = compose("config")
     >>> [type(f).__name__ for f in build_reference_filters(cfg, build_env(cfg, 2, seed=0), seed=0)]
-    ['EnsembleKalmanFilter', 'ParticleFilter']
+    ['ExactBayesFilter']
     """
     from dbmm_rl.benchmarks import get
 

@@ -169,9 +169,10 @@ class OptimConfig:
 
 @dataclass
 class InitSearchConfig:
-    """``loop.init_search``: the global search of the likelihood basin (:mod:`dbmm_rl.global_init`)."""
+    """``loop.init_search``: the global search of the likelihood basin before the listed loops'
+    updates (batched Baum-Welch restarts on the replay buffer, :mod:`dbmm_rl.global_init`)."""
 
-    loops: list[int] = field(default_factory=list)
+    loops: list[int] = _field(low=0)
     restarts: int = _field(low=1)
     keep: int = _field(low=1)
     iterations: int = _field(low=1)
@@ -197,7 +198,7 @@ class LoopConfig:
     simulator_trials: int = _field(low=2)
     progress: bool = _field()
     figures: bool = _field()
-    init_search: InitSearchConfig = field(default_factory=InitSearchConfig)
+    init_search: InitSearchConfig | None = _field(None)
 
 
 @dataclass
@@ -248,6 +249,13 @@ class EnvConfig:
 
 
 @dataclass
+class CheckpointConfig:
+    """``checkpoint``: what ``checkpoint.pt`` holds."""
+
+    buffer: bool = _field()  # the replay buffer too (exact resume)
+
+
+@dataclass
 class TrainConfig:
     """The ``dbmm-train`` config (``conf/config.yaml``): the groups plus the run-wide keys.
 
@@ -270,6 +278,7 @@ class TrainConfig:
     resume: bool = _field()
     device: str = _field()
     threads: int | None = _field(low=1)
+    checkpoint: CheckpointConfig | None = _field(None)
 
 
 def register_configs() -> None:
@@ -311,6 +320,9 @@ def _check_value(hint: Any, value: Any, key: str, meta: Mapping[str, Any]) -> No
             return
     if hint is Any:
         return
+    if dataclasses.is_dataclass(hint):
+        _check_schema(hint, value, key)
+        return
     or_null = " or null" if nullable else ""
     if hint is bool:
         if not isinstance(value, bool):
@@ -329,11 +341,16 @@ def _check_value(hint: Any, value: Any, key: str, meta: Mapping[str, Any]) -> No
     if origin is list:
         length, low, high = meta.get("length"), meta.get("low"), meta.get("high")
         ok = isinstance(value, (list, tuple)) and (length is None or len(value) == length)
-        ok = ok and all(_in_range(v, meta) for v in value)
+        integers = args == (int,)
+        ok = ok and all(_in_range(v, meta) and (not integers or isinstance(v, int)) for v in value)
         if not ok:
             count = _WORDS.get(length, str(length)) if length else "a list of"
-            bounds = f" in [{low:g}, {high:g}{')' if meta.get('high_open') else ']'}" if low is not None else ""
-            raise ConfigError(f"config key {key!r} = {value!r} must be {count} numbers{bounds}")
+            kind = "ints" if integers else "numbers"
+            if low is not None and high is not None:
+                bounds = f" in [{low:g}, {high:g}{')' if meta.get('high_open') else ']'}"
+            else:
+                bounds = f" >= {low:g}" if low is not None else ""
+            raise ConfigError(f"config key {key!r} = {value!r} must be {count} {kind}{bounds}")
         return
     integer = hint is int
     ok_type = isinstance(value, int) if integer else isinstance(value, (int, float))
@@ -374,10 +391,7 @@ def _check_schema(schema: type, node: Any, path: str = "") -> None:
             if has_default and f.default != MISSING and not dataclasses.is_dataclass(hints[f.name]):
                 continue
             raise ConfigError(f"config key {key!r} is missing")
-        if dataclasses.is_dataclass(hints[f.name]):
-            _check_schema(hints[f.name], node[f.name], key)
-        else:
-            _check_value(hints[f.name], node[f.name], key, f.metadata)
+        _check_value(hints[f.name], node[f.name], key, f.metadata)
 
 
 def validate_config(cfg: DictConfig | Mapping) -> None:
@@ -576,7 +590,7 @@ def build_env(cfg: DictConfig, batch_size: int, seed: int, ground_truth: bool = 
 
     >>> from hydra import compose, initialize_config_module
     >>> with initialize_config_module("dbmm_rl.conf", version_base=None):
-    ...     cfg = compose("config", overrides=["env=railway", "env.horizon=5"])
+    ...     cfg = compose("config", overrides=["env.horizon=5"])
     >>> env = build_env(cfg, batch_size=2, seed=0)
     >>> env.batch_size, env.horizon
     (torch.Size([2]), 5)
@@ -616,9 +630,9 @@ def build_reference_filters(cfg: DictConfig, env, seed: int) -> list:
 
     >>> from hydra import compose, initialize_config_module
     >>> with initialize_config_module("dbmm_rl.conf", version_base=None):
-    ...     cfg = compose("config", overrides=["env=continuous", "env.reference_filters.pf.particles=100"])
+    ...     cfg = compose("config")
     >>> [type(f).__name__ for f in build_reference_filters(cfg, build_env(cfg, 2, seed=0), seed=0)]
-    ['EnsembleKalmanFilter', 'ParticleFilter']
+    ['ExactBayesFilter']
     """
     from dbmm_rl.benchmarks import get
 

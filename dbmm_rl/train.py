@@ -504,8 +504,9 @@ class TrainingInterrupted(KeyboardInterrupt):
         self.loops_done, self.signal_name = loops_done, signal_name
 
 
-class _Interrupted(Exception):
-    """Raised by the signal handler inside a loop: that loop's work is dropped."""
+class _Interrupted(BaseException):
+    """Raised by the signal handler inside a loop: that loop's work is dropped. A
+    ``BaseException``, like ``KeyboardInterrupt``, so that no ``except Exception`` swallows it."""
 
 
 class _SignalGuard:

@@ -481,16 +481,15 @@ class TrialReplayBuffer:
             yield batch
 
     def sample(self, batch_size: int) -> TensorDict:
-        """``[batch_size, L]`` distinct trials: the next minibatch of a shuffled pass over the
-        buffer (each trial at most once per pass; a new pass starts when fewer than
-        ``batch_size`` trials are left in the current one)."""
+        """``[batch_size, L]`` distinct trials drawn uniformly, independently of earlier calls
+        (the first ``batch_size`` of a fresh shuffled pass: the draws the trainer's seeded runs
+        were measured with; a pass carried across calls trained railway worse, see
+        docs/EXPERIMENTS.md)."""
         _positive_int("batch_size", batch_size)
         n = len(self)
         if batch_size > n:
             raise ValueError(f"sample: batch_size={batch_size} exceeds the {n} stored trials")
-        remaining = self._remaining()
-        if remaining is not None and remaining < batch_size:
-            self.buffer.sampler._empty()
+        self.buffer.sampler._empty()
         return self._draw(batch_size)
 
     def _steps(self, slice_len: int, min_start: int) -> TensorDictReplayBuffer:

@@ -153,6 +153,8 @@ def aligned_reward_table(dbmm, env, true_reward: Tensor, trials: int = 500, seed
     from dbmm_rl.filter import BeliefFilter
     from dbmm_rl.policies import EpsilonDoNothingPolicy
 
+    if "state" not in getattr(env, "ground_truth_keys", ()):
+        raise ValueError("env: aligning the reward table needs the true states: build the env with ground_truth=True")
     env.set_seed(seed)
     tenv = TransformedEnv(env, BeliefFilter(dbmm))
     policy = EpsilonDoNothingPolicy(env.action_spec, epsilon=epsilon, seed=seed)
@@ -176,7 +178,7 @@ def reward_table_for(dbmm, env_name: str, table, trials: int, seed: int) -> Tens
         return torch.as_tensor([list(row) for row in table], dtype=torch.float32)
     from dbmm_rl.rl import base_env
 
-    env = base_env(env_name, trials, seed)
+    env = base_env(env_name, trials, seed, ground_truth=True)
     states = torch.arange(env.n_states).repeat(env.n_actions)
     actions = torch.arange(env.n_actions).repeat_interleave(env.n_states)
     true_reward = env._reward(states, actions).reshape(env.n_actions, env.n_states)

@@ -451,7 +451,7 @@ class DiscreteBeliefMetrics(MetricSuite):
     def belief_columns(self, n_states: int | None) -> list[str]:
         if n_states is None:
             raise ValueError("n_states: the discrete metric columns need the env's state count")
-        cols = ["loglik_exact", "elbo_gap_pct", "ce_dbmm", "ce_exact", "paper_ce_dbmm", "paper_ce_exact", "kl_exact_dbmm"]
+        cols = ["loglik_exact", "ce_dbmm", "ce_exact", "paper_ce_dbmm", "paper_ce_exact", "kl_exact_dbmm"]
         cols += [f"mca_dbmm_{k}" for k in range(n_states)] + [f"mca_exact_{k}" for k in range(n_states)]
         return cols + ["accuracy_dbmm", "accuracy_exact"]
 

@@ -147,17 +147,14 @@ def validate(cfg) -> None:
 
 
 # ------------------------------------------------------------------------------ envs
-def base_env(name: str, batch_size: int, seed: int):
-    """The true benchmark env."""
-    if name == "bridge":
-        from envs import BridgeMaintenanceEnv
+def base_env(name: str, batch_size: int, seed: int, ground_truth: bool = False):
+    """The true benchmark env (a discrete-state benchmark of :mod:`dbmm_rl.benchmarks`)."""
+    from dbmm_rl.benchmarks import BENCHMARKS
 
-        return BridgeMaintenanceEnv(batch_size=(batch_size,), seed=seed)
-    if name == "railway":
-        from envs import RailwayMaintenanceEnv
-
-        return RailwayMaintenanceEnv(batch_size=(batch_size,), seed=seed)
-    raise ValueError(f"env.name: expected 'bridge' or 'railway', got {name!r}")
+    discrete = sorted(n for n, b in BENCHMARKS.items() if b.metrics.kind == "discrete")
+    if name not in discrete:
+        raise ValueError(f"env.name: expected one of {discrete} (discrete-state benchmarks), got {name!r}")
+    return BENCHMARKS[name].make_env(batch_size, seed=seed, ground_truth=ground_truth)
 
 
 def belief_key(belief: str) -> str:

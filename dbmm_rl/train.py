@@ -97,7 +97,10 @@ def metric_columns(env_name: str, n_states: int | None = None) -> list[str]:
     """
     from dbmm_rl.benchmarks import get as get_benchmark  # imports the envs: not needed for --help
 
-    return ["loop", "elbo", "nll", "kl", *get_benchmark(env_name).metrics.columns(n_states),
+    suite = list(get_benchmark(env_name).metrics.columns(n_states))
+    if "loglik_exact" in suite:  # the ELBO's gap to the true model's log-likelihood, in % (evaluate)
+        suite.insert(suite.index("loglik_exact") + 1, "elbo_gap_pct")
+    return ["loop", "elbo", "nll", "kl", *suite,
             "buffer_trials", "update_steps", "train_loss", "lr", "kl_weight", *TIMING_COLUMNS]
 
 

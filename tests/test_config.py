@@ -274,7 +274,7 @@ def test_cli_help_lists_groups_overrides_and_outputs(tmp_path):
 
 def test_optional_sections_are_typed_when_present():
     search = {"loops": [0, 1], "restarts": 16, "iterations": 25, "max_trials": 1500, "holdout": 0.2,
-              "concentration": 5.0, "noise": 0.5, "min_gain": 0.0}
+              "concentration": 5.0, "noise": 0.5, "keep": 4, "significance": 2.0}
     base = _compose()
     cfg = OmegaConf.merge(base, {"loop": {"init_search": search}, "checkpoint": {"buffer": False}})
     C.validate_config(cfg)

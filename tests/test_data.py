@@ -326,12 +326,11 @@ def test_epoch_and_sample_follow_a_seeded_permutation_without_replacement():
         expected = torch.randperm(13, generator=g)
         got = torch.cat([b["trial_id"][:, 0] for b in rb.epoch(5)])
         assert torch.equal(got, expected)
-    # sample(): full batches of a shuffled pass; a remainder (13 = 3 * 4 + 1) starts a new pass.
+    # sample(): every call is the head of a fresh permutation (independent uniform subsets).
     rb.seed(5)
     g.manual_seed(5)
-    first, second = torch.randperm(13, generator=g), torch.randperm(13, generator=g)
-    draws = [rb.sample(4)["trial_id"][:, 0] for _ in range(4)]
-    assert torch.equal(torch.cat(draws[:3]), first[:12]) and torch.equal(draws[3], second[:4])
+    for _ in range(4):
+        assert torch.equal(rb.sample(4)["trial_id"][:, 0], torch.randperm(13, generator=g)[:4])
     assert "index" not in rb.sample(4).keys()
 
 

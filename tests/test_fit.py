@@ -2,25 +2,26 @@
 independent recomputation, seeded runs reproduce; dbmm-filter against the exact Bayes filter."""
 import csv
 import json
-import math
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 import torch
+
+from envs.models import DiscretePOMDP
 from hydra import compose, initialize_config_dir
 
 from dbmm_rl.bayes import forward_loglik
 from dbmm_rl.dbmm import build_dbmm
-from dbmm_rl.fit import elbo_sums, fit, learned_model
+from dbmm_rl.fit import elbo_sums, fit
 from dbmm_rl.io import load_model
 from dbmm_rl.records import filter_records, load_records, records_from_dataframe
 
 CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
 
 
-class TinyHMM:
+class TinyHMM(DiscretePOMDP):
     """2 states, 2 actions, 3 observations; action 1 resets to state 0."""
     transition = torch.tensor([[[0.9, 0.1], [0.0, 1.0]], [[1.0, 0.0], [1.0, 0.0]]])
     observation_matrix = torch.tensor([[0.8, 0.15, 0.05], [0.05, 0.15, 0.8]])
@@ -29,6 +30,9 @@ class TinyHMM:
 
     def obs_loglik(self, observation, prev_observation=None, prev_action=None, is_first=None):
         return torch.log(self.observation_matrix).T[observation]
+
+    def sample_observation(self, state, prev_observation, prev_action, is_first, generator=None):
+        return torch.multinomial(self.observation_matrix[state], 1, generator=generator)[:, 0]
 
 
 def _simulate(n=80, length=30, seed=0):

@@ -57,7 +57,7 @@ def test_simulator_reproduces_the_true_env():
 
 
 def test_alignment_recovers_a_relabelled_reward_table():
-    env = BridgeMaintenanceEnv(batch_size=(600,), seed=0)
+    env = BridgeMaintenanceEnv(batch_size=(600,), seed=0, ground_truth=True)
     table = _reward_table(env)
     perm = torch.tensor([3, 0, 4, 1, 2])
     fitted = aligned_reward_table(_true_dbmm(_Permuted(env.model, perm)), env, table, trials=600, seed=0)

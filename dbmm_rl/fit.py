@@ -191,8 +191,6 @@ def build_kwargs_for(cfg: Any, records, n_states: int) -> dict[str, Any]:
         residual = residual or bool(m.autoregressive_obs)
     if not residual:
         kwargs["residual"] = False
-        if m.get("residual", None) is None:
-            kwargs["hidden"] = 1  # the frozen residual outputs 0 whatever its width: skip the work
     kwargs.update(records.dbmm_spaces())
     if observation != "categorical":
         kwargs.pop("n_observations", None)

@@ -253,7 +253,8 @@ def test_default_architecture_kwargs(tmp_path):
     with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
         cfg = compose("fit", overrides=[f"data={tmp_path / 'r.csv'}"])
         kw = build_kwargs_for(cfg, rec, 3)
-        assert kw["residual"] is False and kw["hidden"] == 1 and kw["architecture"] == "bayes_kappa"
+        # hidden stays: κ's own network has that width too
+        assert kw["residual"] is False and kw["hidden"] == 100 and kw["architecture"] == "bayes_kappa"
         assert (kw["n_actions"], kw["n_observations"], kw["belief"], kw["observation"]) == (2, 3, "categorical",
                                                                                             "categorical")
         cfg = compose("fit", overrides=[f"data={tmp_path / 'r.csv'}", "model.residual=true"])

@@ -8,7 +8,7 @@ run: ???               # dbmm-fit run dir / model.pt, or dbmm-train run dir / ch
 data: ???              # CSV or Parquet records file
 out: beliefs.csv       # CSV or Parquet (by suffix)
 batch_size: 512        # trials per filter call (larger batches fall out of cache: slower)
-mc_samples: 256        # Gaussian beliefs: draws for the predictive log-likelihood
+mc_samples: 64         # Gaussian beliefs: draws for the predictive log-likelihood
 seed: 0
 threads: 1
 

@@ -29,7 +29,7 @@ class FilterConfig:
     data: str = MISSING
     out: str = "beliefs.csv"
     batch_size: int = 512
-    mc_samples: int = 256
+    mc_samples: int = 64
     seed: int = 0
     threads: int | None = 1
 
@@ -37,7 +37,7 @@ class FilterConfig:
 ConfigStore.instance().store(name="filter_schema", node=FilterConfig)
 
 
-def run_filter(run: str, data: str, out: str, *, batch_size: int = 512, mc_samples: int = 256, seed: int = 0):
+def run_filter(run: str, data: str, out: str, *, batch_size: int = 512, mc_samples: int = 64, seed: int = 0):
     """Load the model at ``run``, filter the records ``data``, write ``out`` atomically; returns the DataFrame."""
     from dbmm_rl.io import load_model
     from dbmm_rl.records import dbmm_spaces_of, filter_records, load_records, write_table

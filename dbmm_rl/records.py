@@ -527,18 +527,20 @@ def _filter_batch(dbmm, data: TensorDict, n_samples: int, generator: torch.Gener
         loglik = torch.logsumexp(out["log_prior_belief"] + out["obs_loglik"], -1)
     else:
         # log ∫ N(s; prior) κ(o | s) ds by Monte Carlo with common seeded draws.
+        # Draws in chunks of 4: κ's network on [draws, B, L, hidden] at once would need GBs.
         fam = dbmm.family
-        expanded = prior.unsqueeze(0).expand(n_samples, *prior.shape)
-        states = fam.rsample(expanded, generator)
-        obs_e = obs.unsqueeze(0).expand(n_samples, *obs.shape)
-        ll = dbmm._kappa.loglik(obs_e, states)
-        loglik = torch.logsumexp(ll, 0) - math.log(n_samples)
+        parts = []
+        for lo in range(0, n_samples, 4):
+            n = min(4, n_samples - lo)
+            states = fam.rsample(prior.unsqueeze(0).expand(n, *prior.shape), generator)
+            parts.append(torch.logsumexp(dbmm._kappa.loglik(obs.unsqueeze(0).expand(n, *obs.shape), states), 0))
+        loglik = torch.logsumexp(torch.stack(parts), 0) - math.log(n_samples)
     loglik = torch.where(observed & mask, loglik, torch.full_like(loglik, float("nan")))
     return belief, loglik
 
 
 @torch.no_grad()
-def filter_records(dbmm, records: "Records | Any", *, batch_size: int = 512, n_samples: int = 256,
+def filter_records(dbmm, records: "Records | Any", *, batch_size: int = 512, n_samples: int = 64,
                    seed: int = 0, **load_kwargs):
     """Filter records with a trained DBMM: one row per (trial, t).
 

@@ -279,3 +279,33 @@ def test_filter_uses_saved_state_order():
     m.meta = {"state_order": [0, 0]}
     with pytest.raises(ValueError, match="state_order"):
         filter_records(m, pd.DataFrame(rows))
+
+
+def test_gaussian_filter_records_against_quadrature():
+    torch.manual_seed(0)
+    m = build_dbmm(belief="gaussian", n_states=1, action_dim=1, observation="gaussian", obs_dim=1,
+                   architecture="mlp", hidden=8, obs_mean="identity")
+    rows = [{"trial": "c", "t": t, "action": (0.3 if t < 3 else None), "observation": o}
+            for t, o in enumerate([0.2, None, -0.1, 0.4])]
+    out = filter_records(m, pd.DataFrame(rows), n_samples=4000)
+    assert list(out.columns) == ["trial", "t", "mean_0", "std_0", "predictive_loglik"]
+    assert math.isnan(out["predictive_loglik"][1])
+    # The belief at the missing step is the prior: compare with DBMM.filter's prior there.
+    obs = torch.tensor([[[0.2], [0.0], [-0.1], [0.4]]])
+    act = torch.full((1, 4, 1), 0.3)
+    observed = torch.tensor([[True, False, True, True]])
+    with torch.no_grad():
+        f = m.filter(obs, act, observed=observed)
+    prior = f["prior_belief"][0]
+    assert out["mean_0"][1] == pytest.approx(float(prior[1, 0]), abs=1e-6)
+    assert out["std_0"][1] == pytest.approx(float(prior[1, 1]), abs=1e-6)
+    # predictive log-likelihood: log ∫ N(s; prior) κ(o | s) ds by quadrature on a fine grid
+    for t in (0, 2, 3):
+        mu, sd = float(prior[t, 0]), float(prior[t, 1])
+        grid = torch.linspace(mu - 8 * sd, mu + 8 * sd, 4001).unsqueeze(-1)
+        with torch.no_grad():
+            ll = m._kappa.loglik(obs[0, t].expand(4001, 1), grid)
+        log_prior = -0.5 * ((grid[:, 0] - mu) / sd) ** 2 - math.log(sd * math.sqrt(2 * math.pi))
+        dx = float(grid[1, 0] - grid[0, 0])
+        exact = torch.logsumexp(ll + log_prior, 0).item() + math.log(dx)
+        assert out["predictive_loglik"][t] == pytest.approx(exact, abs=0.02)

@@ -8,17 +8,33 @@ network features, compare two beliefs (KL), sample latent states from it and sco
 - :class:`GaussianBelief` ``(dim=D)``: diagonal Gaussian, parameters ``cat(loc, scale)``
   ``[..., 2D]``. Latent states are float ``[..., D]``.
 
-A mixture or a flow can be added by subclassing :class:`BeliefFamily`.
+A family owns everything that depends on the parameterisation: the networks' output head
+(:meth:`BeliefFamily.head`), the initial prior's raw parameter (:meth:`~BeliefFamily.initial_raw`,
+:meth:`~BeliefFamily.from_raw`, :meth:`~BeliefFamily.to_raw`), KL, sampling (and the
+Monte-Carlo draws of the ELBO, :meth:`~BeliefFamily.mc_states`), and whether the belief can be
+enumerated (``enumerable``: the ELBO and κ's likelihood are then computed for every state).
+A new family is one subclass plus one entry in :data:`BELIEF_FAMILIES`
+(e.g. :class:`~dbmm_rl.belief_mixture.MixtureGaussianBelief`).
+
+>>> fam = GaussianBelief(1)
+>>> params, _ = fam.head(torch.zeros(2, fam.raw_dim), min_scale=1e-3)
+>>> params.shape, fam.kl(params, params)
+(torch.Size([2, 2]), tensor([0., 0.]))
 """
 from __future__ import annotations
 
 import abc
+import importlib
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["BeliefFamily", "CategoricalBelief", "GaussianBelief"]
+__all__ = ["BELIEF_FAMILIES", "belief_family", "BeliefFamily", "CategoricalBelief", "GaussianBelief", "has_values"]
+
+#: softplus⁻¹(1): the raw scale of a unit standard deviation
+_RAW_UNIT_SCALE = 0.5413
 
 
 def has_values(x: Tensor) -> bool:
@@ -31,7 +47,11 @@ def has_values(x: Tensor) -> bool:
 
 
 class BeliefFamily(abc.ABC):
-    """The parameterisation of a belief distribution over the latent state."""
+    """The parameterisation of a belief distribution over the latent state.
+
+    >>> issubclass(CategoricalBelief, BeliefFamily), CategoricalBelief.enumerable
+    (True, True)
+    """
 
     #: size of the last dimension of a belief tensor
     param_dim: int
@@ -39,6 +59,54 @@ class BeliefFamily(abc.ABC):
     has_rsample: bool
     #: shape of one latent state (``()`` for an index, ``(D,)`` for a vector)
     state_shape: tuple[int, ...]
+    #: whether the belief is over finitely many states that the ELBO can enumerate
+    enumerable: bool = False
+    #: whether :meth:`kl` is exact (False: a bound; the loss then estimates KL by Monte Carlo)
+    has_analytic_kl: bool = True
+    #: the gated transition's Gaussian branch: a separate scale from the proposal (the DMM's)
+    gated_scale_branch: bool = False
+
+    @property
+    def raw_dim(self) -> int:
+        """Width of the unconstrained network output that :meth:`head` maps to a belief."""
+        return self.param_dim
+
+    @property
+    def state_input(self) -> tuple[int | None, int | None]:
+        """``(n_states, None)`` for index states, ``(None, dim)`` for vector states (κ's input)."""
+        return (None, self.state_shape[0])
+
+    @abc.abstractmethod
+    def head(self, raw: Tensor, min_scale: float) -> tuple[Tensor, Tensor | None]:
+        """Network output ``[..., raw_dim]`` → ``(belief [..., param_dim], log-probabilities or None)``."""
+
+    def log_params(self, params: Tensor) -> Tensor | None:
+        """The log-probabilities the networks carry next to an enumerable belief (else None)."""
+        return None
+
+    @abc.abstractmethod
+    def initial_raw(self) -> Tensor:
+        """The raw parameter ``[raw_dim]`` of the default initial prior b̃_0."""
+
+    @abc.abstractmethod
+    def from_raw(self, raw: Tensor) -> tuple[Tensor, Tensor | None]:
+        """Raw initial-prior parameter → ``(belief, log-probabilities or None)``."""
+
+    @abc.abstractmethod
+    def to_raw(self, params: Tensor) -> Tensor:
+        """Inverse of :meth:`from_raw` (for setting b̃_0 to a given belief)."""
+
+    def mc_states(self, params: Tensor, n: int, generator: torch.Generator | None = None
+                  ) -> tuple[Tensor, Tensor]:
+        """Draws for the Monte-Carlo ELBO: ``(states [n, ..., C, *state_shape], weights [..., C])``.
+
+        ``E_b[f(s)] ≈ Σ_c weights_c · mean_n f(states[n, ..., c])``. A single reparameterised
+        family has C = 1 and weight 1; a mixture enumerates its components (C of them) and
+        reparameterises within each, so no score-function gradient is needed.
+        """
+        expanded = params.unsqueeze(0).expand(n, *params.shape)
+        states = self.rsample(expanded, generator).unsqueeze(-1 - len(self.state_shape))
+        return states, torch.ones_like(params[..., :1])
 
     def features(self, params: Tensor) -> Tensor:
         """Network input for a belief ``[..., param_dim]`` (probabilities or ``(loc, scale)``)."""
@@ -84,10 +152,17 @@ class BeliefFamily(abc.ABC):
 
 
 class CategoricalBelief(BeliefFamily):
-    """Belief over ``n_states`` discrete states, parameterised by its probabilities ``[..., K]``."""
+    """Belief over ``n_states`` discrete states, parameterised by its probabilities ``[..., K]``.
+
+    >>> fam = CategoricalBelief(3)
+    >>> b = torch.tensor([0.2, 0.3, 0.5])
+    >>> round(float(fam.kl(b, fam.uniform(()))), 4), fam.point_mass(torch.tensor(2)).tolist()
+    (0.069, [0.0, 0.0, 1.0])
+    """
 
     has_rsample = False
     state_shape = ()
+    enumerable = True
 
     def __init__(self, n_states: int):
         if n_states < 1:
@@ -97,6 +172,27 @@ class CategoricalBelief(BeliefFamily):
 
     def __repr__(self) -> str:
         return f"CategoricalBelief(n_states={self.n_states})"
+
+    @property
+    def state_input(self) -> tuple[int | None, int | None]:
+        return (self.n_states, None)
+
+    def head(self, raw: Tensor, min_scale: float) -> tuple[Tensor, Tensor]:
+        log_p = torch.log_softmax(raw, dim=-1)
+        return log_p.exp(), log_p
+
+    def log_params(self, params: Tensor) -> Tensor:
+        return torch.log(params)
+
+    def initial_raw(self) -> Tensor:
+        return torch.zeros(self.n_states)  # logits: uniform b̃_0
+
+    def from_raw(self, raw: Tensor) -> tuple[Tensor, Tensor]:
+        log_p = torch.log_softmax(raw, -1)
+        return log_p.exp(), log_p
+
+    def to_raw(self, params: Tensor) -> Tensor:
+        return torch.log(params)
 
     @staticmethod
     def kl_log(log_q: Tensor, log_p: Tensor) -> Tensor:
@@ -135,9 +231,16 @@ class CategoricalBelief(BeliefFamily):
 
 
 class GaussianBelief(BeliefFamily):
-    """Diagonal Gaussian belief over ``R^dim``; parameters ``cat(loc, scale)`` ``[..., 2·dim]``."""
+    """Diagonal Gaussian belief over ``R^dim``; parameters ``cat(loc, scale)`` ``[..., 2·dim]``.
+
+    >>> fam = GaussianBelief(1)
+    >>> b = torch.tensor([0.5, 2.0])                 # loc, scale
+    >>> fam.split(b), round(float(fam.log_prob(b, torch.tensor([0.5]))), 4)
+    ((tensor([0.5000]), tensor([2.])), -1.6121)
+    """
 
     has_rsample = True
+    gated_scale_branch = True
 
     def __init__(self, dim: int):
         if dim < 1:
@@ -148,6 +251,26 @@ class GaussianBelief(BeliefFamily):
 
     def __repr__(self) -> str:
         return f"GaussianBelief(dim={self.dim})"
+
+    @property
+    def n_states(self) -> int:
+        return self.dim
+
+    def head(self, raw: Tensor, min_scale: float) -> tuple[Tensor, None]:
+        d = self.dim
+        loc, raw_scale = raw[..., :d], raw[..., d:]
+        return torch.cat([loc, F.softplus(raw_scale) + min_scale], dim=-1), None
+
+    def initial_raw(self) -> Tensor:
+        return torch.cat([torch.zeros(self.dim), torch.full((self.dim,), _RAW_UNIT_SCALE)])  # N(0, 1)
+
+    def from_raw(self, raw: Tensor) -> tuple[Tensor, None]:
+        d = self.dim
+        return torch.cat([raw[:d], F.softplus(raw[d:])]), None
+
+    def to_raw(self, params: Tensor) -> Tensor:
+        d = self.dim
+        return torch.cat([params[:d], torch.log(torch.expm1(params[d:]))])
 
     def split(self, params: Tensor) -> tuple[Tensor, Tensor]:
         """``(loc, scale)``, each ``[..., D]``."""
@@ -190,3 +313,24 @@ class GaussianBelief(BeliefFamily):
         super().validate(params, key)
         if has_values(params) and (self.split(params)[1] < 0).any():
             raise ValueError(f"{key}: expected a non-negative scale in the second half of the last dimension")
+
+
+#: belief families by name (``build_dbmm(belief=...)``): ``"module:Class"``, imported on first use
+#: so that a family's module may import this one; constructor ``(n_states, **options)``
+BELIEF_FAMILIES: dict[str, str] = {
+    "categorical": "dbmm_rl.beliefs:CategoricalBelief",
+    "gaussian": "dbmm_rl.beliefs:GaussianBelief",
+    "mixture": "dbmm_rl.belief_mixture:MixtureGaussianBelief",
+}
+
+
+def belief_family(name: str) -> type[BeliefFamily]:
+    """The class registered under ``name`` in :data:`BELIEF_FAMILIES`.
+
+    >>> belief_family("gaussian")(2)
+    GaussianBelief(dim=2)
+    """
+    if name not in BELIEF_FAMILIES:
+        raise ValueError(f"belief: expected one of {sorted(BELIEF_FAMILIES)}, got {name!r}")
+    module, cls = BELIEF_FAMILIES[name].split(":")
+    return getattr(importlib.import_module(module), cls)

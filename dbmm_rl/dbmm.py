@@ -23,15 +23,11 @@ quantities (softmax of the Bayes matrices). The loop itself runs on raw tensors;
 is built once at the end.
 
 Speed: for the Bayes-structured networks (``architecture="bayes"``/``"bayes_kappa"``, depth 1)
-``filter`` runs through :class:`_FusedBayesFilterNumpy` (or :class:`_FusedBayesFilter`, its
-torch twin: ``DBMM.fused = "torch"``), the same recursion with a hand-written backward through
-time; ``DBMM.fused = False`` switches back to the generic autograd loop; the tests check all
-three agree. Measured (bridge batch 50 × T 100 × hidden 100, forward + backward of the loop, CPU
-ms on a shared 2-core machine): generic autograd loop ≈ 45, torch fused ≈ 29, NumPy fused ≈ 23. Every tensor in the loop is tiny, so run training with ``torch.set_num_threads(1)``:
-with 2 threads each op pays an OpenMP barrier, which costs milliseconds per op when the cores are
-shared (measured: a 4 × 10 filter call took 300 ms with 2 threads on a loaded machine, 2 ms with 1).
-Measured grad step (bridge, batch 50 × T 100 × hidden 100, enumerated ELBO, Adam, 1 thread;
-``experiments/bench_grad_step.py``): see the report / BENCHMARKS.md.
+``filter`` runs through :mod:`dbmm_rl.recursion`, the same recursion with a hand-written backward
+through time (NumPy on CPU, torch elsewhere; ``DBMM.fused = "torch"`` forces torch); ``DBMM.fused
+= False`` switches back to the generic autograd loop, the reference; the tests check they agree.
+Run training with ``torch.set_num_threads(1)``: every tensor in the loop is tiny (why:
+docs/EXPERIMENTS.md, "Filter loop speed").
 
 Public API::
 
@@ -45,29 +41,38 @@ Public API::
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 
-from dbmm_rl.beliefs import BeliefFamily, CategoricalBelief, GaussianBelief, has_values
+from dbmm_rl.beliefs import BeliefFamily, belief_family, has_values
 from dbmm_rl.inference import InferenceConfig, make_inference
 from dbmm_rl.recursion import backend_for, fused_bayes_filter
 from dbmm_rl.observation import OBS_FAMILIES, ObservationConfig, make_observation
 from dbmm_rl.transition import TransitionConfig, make_transition
 
-__all__ = ["DBMM", "build_dbmm"]
+__all__ = ["DBMM", "build_dbmm", "ARCHITECTURES"]
+
+# build_dbmm presets: architecture -> (transition architecture, inference architecture).
+ARCHITECTURES = {"mlp": ("mlp", "mlp"), "gated": ("gated", "mlp"), "bayes": ("bayes", "bayes"), "bayes_kappa": ("bayes", "bayes_kappa")}
 
 
 class DBMM(nn.Module):
     """A DBMM: ``family``, ``transition`` (T_ω), ``inference`` (Q_ψ), ``observation`` (κ) and b̃_0.
 
     Args:
-        family: the belief family (:class:`CategoricalBelief` or :class:`GaussianBelief`).
+        family: the belief family (a :class:`~dbmm_rl.beliefs.BeliefFamily`).
         transition, inference, observation: ``TensorDictModule`` s from
             :func:`~dbmm_rl.transition.make_transition`, :func:`~dbmm_rl.inference.make_inference`,
             :func:`~dbmm_rl.observation.make_observation`.
         learn_initial_prior: whether b̃_0 is a parameter (True) or fixed at its initial value.
+
+    >>> model = build_dbmm(belief="gaussian", n_states=1, action_dim=1, observation="gaussian",
+    ...                    architecture="mlp", hidden=8)
+    >>> prior, posterior = model.initial_posterior(torch.zeros(2, 1))
+    >>> prior, posterior = model.step(posterior, torch.full((2, 1), 0.5), torch.ones(2, 1))
+    >>> posterior.shape, model.dtype
+    (torch.Size([2, 2]), torch.float32)
     """
 
     def __init__(self, family: BeliefFamily, transition: TensorDictModule, inference: TensorDictModule,
@@ -80,12 +85,10 @@ class DBMM(nn.Module):
         #: the :func:`build_dbmm` keyword arguments that rebuild this architecture (JSON-serialisable;
         #: None for a DBMM assembled by hand)
         self.build_kwargs: dict | None = None
-        if isinstance(family, CategoricalBelief):
-            init = torch.zeros(family.n_states)  # logits: uniform b̃_0
-        else:
-            init = torch.cat([torch.zeros(family.dim), torch.full((family.dim,), 0.5413)])  # softplus → 1
+        init = family.initial_raw()
         #: fused Bayes-structured filter loop when the networks allow it (same values):
-        #: "numpy" (default, fastest measured), "torch", or False (the generic autograd loop)
+        #: "numpy" (default: NumPy on CPU, torch on other devices), "torch", or False (the generic
+        #: autograd loop)
         self.fused: str | bool = "numpy"
         if learn_initial_prior:
             self.initial_prior_raw = nn.Parameter(init)
@@ -109,7 +112,9 @@ class DBMM(nn.Module):
 
     @property
     def categorical(self) -> bool:
-        return isinstance(self.family, CategoricalBelief)
+        """Whether the belief is enumerable (categorical): the filter then returns log-beliefs and
+        κ's log-likelihood of every state."""
+        return self.family.enumerable
 
     @property
     def _t(self):
@@ -127,11 +132,7 @@ class DBMM(nn.Module):
     def set_initial_prior(self, belief: Tensor) -> None:
         """Set b̃_0 to ``belief`` ``[P]`` (probabilities or ``cat(loc, scale)``)."""
         self.family.validate(belief, "initial_prior")
-        if self.categorical:
-            self.initial_prior_raw.copy_(torch.log(belief))
-        else:
-            d = self.family.dim
-            self.initial_prior_raw.copy_(torch.cat([belief[:d], torch.log(torch.expm1(belief[d:]))]))
+        self.initial_prior_raw.copy_(self.family.to_raw(belief))
 
     @torch.no_grad()
     def load_discrete_model(self, model) -> None:
@@ -150,40 +151,39 @@ class DBMM(nn.Module):
         self.initial_prior_raw.copy_(torch.log(model.initial_belief))
 
     def _initial(self, batch_shape) -> tuple[Tensor, Tensor | None]:
-        raw = self.initial_prior_raw
-        if self.categorical:
-            log_p = torch.log_softmax(raw, -1)
-            return log_p.exp().expand(*batch_shape, -1), log_p.expand(*batch_shape, -1)
-        d = self.family.dim
-        params = torch.cat([raw[:d], F.softplus(raw[d:])])
-        return params.expand(*batch_shape, -1), None
+        params, log_params = self.family.from_raw(self.initial_prior_raw)
+        return (params.expand(*batch_shape, -1),
+                None if log_params is None else log_params.expand(*batch_shape, -1))
 
     def initial_prior(self, batch_shape=()) -> Tensor:
         """b̃_0 ``[*batch_shape, P]``."""
         return self._initial(tuple(batch_shape))[0]
 
     def _log(self, belief: Tensor) -> Tensor | None:
-        return torch.log(belief) if self.categorical else None
+        return self.family.log_params(belief)
+
+    def _check_dtype(self, x: Tensor, key: str) -> None:
+        if isinstance(x, Tensor) and x.is_floating_point() and x.dtype != self.dtype:
+            raise ValueError(f"{key}: expected dtype {self.dtype} (the model's), got {x.dtype}; convert the "
+                             f"data or the model (model.to({x.dtype}))")
 
     def _validate_action(self, action: Tensor, batch_shape, key="action") -> None:
         net_input = self._t.action_input
         net_input.validate(action, key)
+        self._check_dtype(action, key)
         expected = tuple(batch_shape) + (() if hasattr(net_input, "n") else (net_input.dim,))
         if tuple(action.shape) != expected:
             raise ValueError(f"{key}: expected shape {expected}, got {tuple(action.shape)}")
 
     def _validate_observation(self, observation: Tensor, batch_shape, key="observation") -> None:
         self._kappa.validate_observation(observation, key)
-        expected = tuple(batch_shape) + (() if self._kappa.kind == "categorical" else (self._kappa.obs_dim,))
+        self._check_dtype(observation, key)
+        expected = tuple(batch_shape) + self._kappa.family.event_shape
         if tuple(observation.shape) != expected:
             raise ValueError(f"{key}: expected shape {expected}, got {tuple(observation.shape)}")
 
     def _zero_observation(self, batch_shape) -> Tensor:
-        if self._kappa.kind == "categorical":
-            return torch.zeros(batch_shape, dtype=torch.int64, device=self.device)
-        if self._kappa.kind == "gaussian":
-            return torch.zeros((*batch_shape, self._kappa.obs_dim), dtype=self.dtype, device=self.device)
-        return self._kappa.high.to(self.dtype).expand(*batch_shape, self._kappa.obs_dim).clone()
+        return self._kappa.placeholder(tuple(batch_shape), self.dtype, self.device)
 
     def _zero_action(self, batch_shape) -> Tensor:
         if hasattr(self._t.action_input, "n"):
@@ -204,7 +204,7 @@ class DBMM(nn.Module):
             observation: o_0, int64 ``[*batch]`` or float ``[*batch, obs_dim]``.
         """
         kappa = self._kappa
-        batch_shape = observation.shape if kappa.kind == "categorical" else observation.shape[:-1]
+        batch_shape = observation.shape[:observation.dim() - len(kappa.family.event_shape)]
         self._validate_observation(observation, batch_shape)
         if initial_prior is None:
             prior, log_prior = self._initial(batch_shape)
@@ -261,6 +261,10 @@ class DBMM(nn.Module):
                prev_observation: Tensor | None = None, prev_action: Tensor | None = None,
                observed: Tensor | None = None) -> TensorDict:
         """Filter a batch of sequences: one loop over time, vectorised over the batch.
+
+        The outputs carry an autograd graph when the parameters require gradients (training);
+        for evaluation or serving call it under ``torch.no_grad()`` / ``torch.inference_mode()``
+        (the ``BeliefFilter`` transform always does).
 
         Args:
             observation: o_0..o_{L-1}, int64 ``[B, L]`` or float ``[B, L, obs_dim]``.
@@ -466,11 +470,14 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
                obs_upper_bound: float | None = None, autoregressive_obs: bool = False,
                transition_architecture: str | None = None, inference_architecture: str | None = None,
                matrix_init: str = "sticky", obs_init: str = "random", residual: bool = True,
-               min_scale: float = 1e-3, learn_initial_prior: bool = True, obs_mean: str = "free") -> DBMM:
+               min_scale: float = 1e-3, learn_initial_prior: bool = True, obs_mean: str = "free",
+               n_components: int | None = None, action_bounds: tuple[float, float] | list | None = None) -> DBMM:
     """Build a :class:`DBMM`.
 
     Args:
-        belief: ``"categorical"`` (``n_states`` = K latent states) or ``"gaussian"`` (``n_states`` = D).
+        belief: a name in :data:`~dbmm_rl.beliefs.BELIEF_FAMILIES`: ``"categorical"`` (``n_states`` =
+            K latent states), ``"gaussian"`` (``n_states`` = D) or ``"mixture"`` (a mixture of
+            ``n_components`` diagonal Gaussians over ``R^n_states``).
         n_actions / action_dim: discrete action count, or continuous action dimension (exactly one).
         observation: κ's family, one of ``categorical``, ``gaussian``, ``truncated_normal``,
             ``truncated_student_t``; ``n_observations`` for categorical, ``obs_dim`` otherwise,
@@ -491,26 +498,39 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
         obs_mean: Gaussian κ with a Gaussian belief: ``"free"`` (MLP location), ``"identity"``
             (location = state, learned std) or ``"identity_residual"`` (state + zero-initialised
             MLP residual); see :mod:`dbmm_rl.observation`.
+        n_components: the mixture belief's number of components (default 2; other families take none).
+        action_bounds: ``(low, high)`` of continuous actions (the env's action space); actions
+            outside it are refused with a ``ValueError``. None: no range check.
+
+    >>> model = build_dbmm(belief="categorical", n_states=5, n_actions=4, observation="categorical",
+    ...                    n_observations=3, architecture="bayes_kappa")
+    >>> model.build_kwargs["architecture"], model.family
+    ('bayes_kappa', CategoricalBelief(n_states=5))
     """
     build_kwargs = {k: v for k, v in locals().items()}
-    presets = {"mlp": ("mlp", "mlp"), "gated": ("gated", "mlp"), "bayes": ("bayes", "bayes"),
-               "bayes_kappa": ("bayes", "bayes_kappa")}
+    presets = ARCHITECTURES
     if architecture not in presets:
         raise ValueError(f"architecture: expected one of {sorted(presets)}, got {architecture!r}")
     t_arch, q_arch = presets[architecture]
     t_arch = transition_architecture or t_arch
     q_arch = inference_architecture or q_arch
-    if belief == "categorical":
-        family: BeliefFamily = CategoricalBelief(n_states)
-    elif belief == "gaussian":
-        family = GaussianBelief(n_states)
-    else:
-        raise ValueError(f"belief: expected 'categorical' or 'gaussian', got {belief!r}")
+    family_cls = belief_family(belief)
+    options = {} if n_components is None else {"n_components": n_components}
+    try:
+        family: BeliefFamily = family_cls(n_states, **options)
+    except TypeError:
+        raise ValueError(f"n_components: the {belief!r} belief takes no n_components, got {n_components!r}") from None
     if observation not in OBS_FAMILIES:
         raise ValueError(f"observation: expected one of {OBS_FAMILIES}, got {observation!r}")
     if (n_actions is None) == (action_dim is None):
         raise ValueError(f"n_actions/action_dim: give exactly one, got {n_actions!r}/{action_dim!r}")
-    transition = make_transition(family, n_actions=n_actions, action_dim=action_dim,
+    if action_bounds is not None:
+        if action_dim is None or len(action_bounds) != 2 or not float(action_bounds[0]) <= float(action_bounds[1]):
+            raise ValueError(f"action_bounds: expected (low, high) with low <= high for continuous actions, "
+                             f"got {action_bounds!r}")
+        action_bounds = (float(action_bounds[0]), float(action_bounds[1]))
+        build_kwargs["action_bounds"] = list(action_bounds)
+    transition = make_transition(family, n_actions=n_actions, action_dim=action_dim, action_bounds=action_bounds,
                                  config=TransitionConfig(t_arch, hidden, depth, min_scale, matrix_init))
     inference = make_inference(family, n_observations=n_observations if observation == "categorical" else None,
                                obs_dim=obs_dim, autoregressive=autoregressive_obs,

@@ -11,7 +11,6 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 import hydra
 import torch
@@ -67,10 +66,10 @@ def run_filter(run: str, data: str, out: str, *, batch_size: int = 512, mc_sampl
     return df
 
 
-CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+from dbmm_rl.config import CONF_DIR, CONF_PATH  # noqa: E402,F401  (conf/ ships as dbmm_rl.conf)
 
 
-@hydra.main(config_path=CONF_DIR, config_name="filter", version_base=None)
+@hydra.main(config_path=CONF_PATH, config_name="filter", version_base=None)
 def main(cfg: DictConfig) -> None:
     """Hydra entry point (``dbmm-filter``, ``python -m dbmm_rl.filter_app``)."""
     if cfg.threads is not None:

@@ -41,7 +41,6 @@ import torch
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 from tensordict import TensorDict
-from torch import Tensor
 from tqdm.auto import tqdm
 
 __all__ = ["FitConfig", "fit", "main", "elbo_sums", "learned_model", "METRIC_COLUMNS"]
@@ -634,10 +633,10 @@ def _fit(cfg, run_dir: Path, ks, rank, world, load_records, save_model) -> dict[
     return summary
 
 
-CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+from dbmm_rl.config import CONF_DIR, CONF_PATH  # noqa: E402,F401  (conf/ ships as dbmm_rl.conf)
 
 
-@hydra.main(config_path=CONF_DIR, config_name="fit", version_base=None)
+@hydra.main(config_path=CONF_PATH, config_name="fit", version_base=None)
 def main(cfg: DictConfig) -> None:
     """Hydra entry point (``dbmm-fit``, ``python -m dbmm_rl.fit``)."""
     from hydra.core.hydra_config import HydraConfig

@@ -10,15 +10,20 @@ Per evaluation loop ``i = 0 .. loop.evaluations-1``:
    log-likelihood, and the learned model as a simulator against the env);
 3. add the trials to the replay buffer (all data so far, or the newest loop only);
 4. update the DBMM (Adam, element-wise gradient clipping, lr decay, KL annealing);
-5. write an atomic checkpoint, then ``metrics.csv``.
+5. write ``metrics.csv``, then an atomic checkpoint, then the figures.
+
+The pieces are public: :func:`build_parts` (DBMM, filtered env, policy, loss, optimiser),
+:func:`collect` (step 1) and :func:`update` (step 4). SIGINT/SIGTERM stop the run between two
+loops with the outputs of the loops done written (:class:`TrainingInterrupted`).
 
 Every random stream of loop ``i`` (env, policy, reference filters, minibatch sampling, Monte-Carlo
 draws, simulator) is seeded from ``(seed, i, stream)``, and the checkpoint holds the model,
-optimiser, lr schedule, replay buffer, RNG states and the rows so far: a run killed at any
-point and resumed with ``resume=true`` reproduces the uninterrupted run's ``metrics.csv``.
+optimiser, lr schedule, replay buffer (unless ``checkpoint.buffer=false``), RNG states and the
+rows so far: a run killed at any point and resumed with ``resume=true`` reproduces the
+uninterrupted run's ``metrics.csv``.
 
 Entry points: ``dbmm-train`` / ``python -m dbmm_rl.train`` (Hydra CLI, e.g.
-``dbmm-train env=continuous seed=1 loop.evaluations=5 hydra.run.dir=runs/c1``), or
+``dbmm-train env=<benchmark> seed=1 loop.evaluations=5 hydra.run.dir=runs/r1``), or
 :func:`run` with a composed config and a run directory.
 """
 from __future__ import annotations
@@ -28,8 +33,11 @@ import json
 import logging
 import math
 import os
+import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -43,10 +51,17 @@ from torch import Tensor
 from tqdm.auto import tqdm
 
 from dbmm_rl import config as C
-from dbmm_rl import metrics as M
-from dbmm_rl.checkpoint import CheckpointError, capture_rng_state, load_checkpoint, restore_rng_state, save_checkpoint
+from dbmm_rl.checkpoint import (
+    CheckpointError,
+    capture_rng_state,
+    fault_point,
+    load_checkpoint,
+    restore_rng_state,
+    save_checkpoint,
+)
 
-__all__ = ["main", "run", "metric_columns", "TIMING_COLUMNS", "simulate_observations"]
+__all__ = ["main", "run", "build_parts", "TrainingParts", "collect", "update", "evaluate", "metric_columns", "TIMING_COLUMNS",
+           "simulate_observations", "TrainingInterrupted"]
 
 log = logging.getLogger(__name__)
 
@@ -57,9 +72,13 @@ FIGURES = "figures"
 # Columns that measure time: the only ones allowed to differ between two runs with one seed.
 TIMING_COLUMNS = ("collect_seconds", "eval_seconds", "train_seconds")
 # Config keys that may change on resume (they do not change what is computed).
-_RESUME_FREE_KEYS = ("resume", "loop.evaluations", "loop.progress", "loop.figures", "logger", "threads")
-_NOT_BUFFERED = ("bayes_belief", "enkf_belief", "pf_belief", "done", "terminated", "truncated", "step_count")
-_STREAMS = {"env": 1, "policy": 2, "reference": 3, "sample": 4, "torch": 5, "simulator": 6, "floor": 7, "eval": 8}
+_RESUME_FREE_KEYS = ("resume", "loop.evaluations", "loop.progress", "loop.figures", "logger", "threads",
+                     "checkpoint.buffer")
+# Ground truth (state, exact_belief) is for evaluation only: not stored, so not in checkpoints.
+_NOT_BUFFERED = ("bayes_belief", "enkf_belief", "pf_belief", "done", "terminated", "truncated", "step_count",
+                 "state", "exact_belief")
+_STREAMS = {"env": 1, "policy": 2, "reference": 3, "sample": 4, "torch": 5, "simulator": 6, "floor": 7, "eval": 8,
+            "search": 9}
 
 
 def _derive_seed(seed: int, loop: int, stream: str) -> int:
@@ -69,20 +88,17 @@ def _derive_seed(seed: int, loop: int, stream: str) -> int:
 
 
 def metric_columns(env_name: str, n_states: int | None = None) -> list[str]:
-    """Columns of ``metrics.csv`` for an env kind, in file order."""
-    cols = ["loop", "elbo", "nll", "kl"]
-    if env_name in C.DISCRETE_ENVS:
-        cols += ["loglik_exact", "ce_dbmm", "ce_exact", "paper_ce_dbmm", "paper_ce_exact", "kl_exact_dbmm"]
-        cols += [f"mca_dbmm_{k}" for k in range(n_states)] + [f"mca_exact_{k}" for k in range(n_states)]
-        cols += ["accuracy_dbmm", "accuracy_exact"]
-    else:
-        cols += ["mse_obs", "mse_dbmm", "mse_enkf", "mse_pf", "kl_dbmm", "kl_enkf", "pit_ks_dbmm", "pit_ks_enkf"]
-    if env_name == "bridge":
-        cols += ["gen_tv", "gen_tv_floor"]
-    else:
-        cols += ["gen_w1", "gen_w1_floor"]
-    cols += ["buffer_trials", "update_steps", "train_loss", "lr", "kl_weight", *TIMING_COLUMNS]
-    return cols
+    """Columns of ``metrics.csv`` for a benchmark, in file order: the ELBO, the benchmark's metric
+    suite (:mod:`dbmm_rl.benchmarks`), then the loop's bookkeeping and timing columns.
+
+    >>> from dbmm_rl.benchmarks import BENCHMARKS
+    >>> {tuple(metric_columns(name, n_states=4)[:4]) for name in BENCHMARKS}
+    {('loop', 'elbo', 'nll', 'kl')}
+    """
+    from dbmm_rl.benchmarks import get as get_benchmark  # imports the envs: not needed for --help
+
+    return ["loop", "elbo", "nll", "kl", *get_benchmark(env_name).metrics.columns(n_states),
+            "buffer_trials", "update_steps", "train_loss", "lr", "kl_weight", *TIMING_COLUMNS]
 
 
 # ----------------------------------------------------------------------------- simulation
@@ -94,29 +110,17 @@ def simulate_observations(model, action: Tensor, generator: torch.Generator) -> 
         action: ``[N, L]`` int64 or ``[N, L, 1]`` float; ``action[:, t]`` follows o_t (the last unused).
 
     Returns:
-        ``[N, L, *obs_shape]`` observations (the noise-floor sample of the simulator metric).
-    """
-    from envs.models import DiscretePOMDP
+        ``[N, L, *obs_shape]`` observations (the noise-floor sample of the simulator metric):
+        those of :func:`envs.inference.sample_trajectory`.
 
-    n, length = action.shape[:2]
-    discrete = isinstance(model, DiscretePOMDP)
-    state = model.sample_initial_state((n,), generator)
-    if discrete:
-        first = torch.ones(n, dtype=torch.bool)
-        obs = model.sample_observation(state, None, None, first, generator)
-    else:
-        obs = model.sample_observation(state, generator)
-    out = [obs]
-    not_first = torch.zeros(n, dtype=torch.bool)
-    for t in range(1, length):
-        a = action[:, t - 1]
-        state = model.sample_transition(state, a, generator)
-        if discrete:
-            obs = model.sample_observation(state, obs, a, not_first, generator)
-        else:
-            obs = model.sample_observation(state, generator)
-        out.append(obs)
-    return torch.stack(out, 1)
+    >>> from envs.bridge import BridgeModel
+    >>> action = torch.zeros(4, 10, dtype=torch.int64)
+    >>> simulate_observations(BridgeModel(), action, torch.Generator().manual_seed(0)).shape
+    torch.Size([4, 10])
+    """
+    from envs.inference import sample_trajectory
+
+    return sample_trajectory(model, action, generator)["observation"]
 
 
 # ----------------------------------------------------------------------------- collection
@@ -131,9 +135,11 @@ def _make_filtered_env(cfg_container: dict, model_state: dict | None, n_trials: 
     from dbmm_rl.filter import BeliefFilter
 
     cfg = OmegaConf.create(cfg_container)
-    env = C.build_env(cfg, batch_size=n_trials, seed=0)
+    # Ground truth (state, exact belief) for the evaluation; the env's exact belief is reused by
+    # the ExactBayesFilter, so it is computed once.
+    env = C.build_env(cfg, batch_size=n_trials, seed=0, ground_truth=True)
     if dbmm is None:
-        dbmm = C.build_dbmm(cfg, env)
+        dbmm = C.build_dbmm_from_config(cfg, env)
         dbmm.load_state_dict(model_state)
     transforms = [BeliefFilter(dbmm), *C.build_reference_filters(cfg, env, seed=0)]
     return TransformedEnv(env, Compose(*transforms))
@@ -151,17 +157,92 @@ def _seed_transforms(tenv, seed: int) -> None:
             transform.set_seed(seed + i)
 
 
-def _collect(cfg: DictConfig, tenv, policy, dbmm, loop: int, horizon: int) -> TensorDictBase:
-    """One loop's trials ``[loop.trials, T]`` with the current DBMM filtering online."""
+@dataclass
+class TrainingParts:
+    """The objects one training run works with, built from its config by :func:`build_parts`.
+
+    Attributes:
+        dbmm: the DBMM being trained.
+        env: ``TransformedEnv(env, Compose(BeliefFilter(dbmm), *reference filters))`` with
+            ``loop.trials`` batched envs (``None`` for ``collector=multi``: the workers build
+            their own).
+        policy: the behaviour policy on ``env`` (``None`` for ``collector=multi``).
+        model: the env's known model (for the exact log-likelihood and the simulator metric).
+        horizon: steps per trial T.
+        loss_module, optimizer, scheduler: the ELBO loss, its Adam optimiser and lr schedule.
+
+    Examples:
+        >>> from hydra import compose, initialize_config_dir
+        >>> with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
+        ...     cfg = compose("config", overrides=["loop.trials=2", "loop.batch_size=2"])
+        >>> parts = build_parts(cfg)
+        >>> parts.horizon, type(parts.dbmm).__name__
+        (100, 'DBMM')
+    """
+
+    dbmm: Any
+    env: Any
+    policy: Any
+    model: Any
+    horizon: int
+    loss_module: Any
+    optimizer: torch.optim.Optimizer
+    scheduler: Any
+
+
+def build_parts(cfg: DictConfig) -> TrainingParts:
+    """The DBMM, filtered env, policy, loss, optimiser and lr schedule of ``cfg`` (validated).
+
+    Examples:
+        >>> from hydra import compose, initialize_config_dir
+        >>> with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
+        ...     cfg = compose("config", overrides=["loop.trials=4", "env.horizon=5",
+        ...                                        "loop.batch_size=2", "loop.updates=3"])
+        >>> parts = build_parts(cfg)
+        >>> rollout = collect(cfg, parts.env, parts.policy, parts.dbmm, loop=0, horizon=parts.horizon)
+        >>> rollout.batch_size
+        torch.Size([4, 5])
+    """
+    C.validate_config(cfg)
+    container = OmegaConf.to_container(cfg, resolve=True)
+    probe_env = C.build_env(cfg, batch_size=1, seed=0)
+    dbmm = C.build_dbmm_from_config(cfg, probe_env)
+    n_trials = int(cfg.loop.trials)
+    env = _make_filtered_env(container, None, n_trials, dbmm=dbmm) if cfg.collector.name == "single" else None
+    policy = C.build_policy(cfg, env.base_env, seed=0) if env is not None else None
+    loss_module = C.build_loss(cfg, dbmm)
+    optimizer = C.build_optimizer(cfg, [p for p in loss_module.parameters() if p.requires_grad])
+    scheduler = C.build_lr_scheduler(cfg, optimizer)
+    return TrainingParts(dbmm=dbmm, env=env, policy=policy, model=probe_env.model, horizon=probe_env.horizon,
+                         loss_module=loss_module, optimizer=optimizer, scheduler=scheduler)
+
+
+def collect(cfg: DictConfig, env, policy, dbmm, loop: int, horizon: int) -> TensorDictBase:
+    """One loop's trials ``[loop.trials, T]`` with the current DBMM filtering online.
+
+    Every random stream (env, policy, reference filters) is seeded from ``(cfg.seed, loop)``, so
+    a loop's data depend only on the seed, the loop index and the DBMM's parameters.
+    ``collector=single`` runs ``env``/``policy`` (see :class:`TrainingParts`);
+    ``collector=multi`` starts ``collector.workers`` processes that build their own env and a
+    copy of ``dbmm``, and stops them when the trials are in.
+
+    Examples:
+        >>> from hydra import compose, initialize_config_dir
+        >>> with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
+        ...     cfg = compose("config", overrides=["loop.trials=2", "env.horizon=3", "loop.batch_size=2"])
+        >>> parts = build_parts(cfg)
+        >>> collect(cfg, parts.env, parts.policy, parts.dbmm, loop=0, horizon=3)["next", "posterior_belief"].shape
+        torch.Size([2, 3, 5])
+    """
     from dbmm_rl.data import make_collector
 
     n = int(cfg.loop.trials)
     env_seed = _derive_seed(cfg.seed, loop, "env")
     policy_seed = _derive_seed(cfg.seed, loop, "policy")
     if cfg.collector.name == "single":
-        _seed_transforms(tenv, _derive_seed(cfg.seed, loop, "reference"))
+        _seed_transforms(env, _derive_seed(cfg.seed, loop, "reference"))
         policy.generator.manual_seed(policy_seed)
-        collector = make_collector(tenv, policy, frames_per_batch=n * horizon, total_frames=n * horizon,
+        collector = make_collector(env, policy, frames_per_batch=n * horizon, total_frames=n * horizon,
                                    kind="single", seed=env_seed, horizon=horizon)
     else:
         container = OmegaConf.to_container(cfg, resolve=True)
@@ -182,86 +263,48 @@ def _collect(cfg: DictConfig, tenv, policy, dbmm, loop: int, horizon: int) -> Te
 
 # ----------------------------------------------------------------------------- evaluation
 @torch.no_grad()
-def _evaluate(cfg: DictConfig, rollout: TensorDictBase, sequences: TensorDictBase, dbmm, loss_module,
-              model, loop: int) -> tuple[dict[str, float], dict[str, Any]]:
+def evaluate(cfg: DictConfig, rollout: TensorDictBase, sequences: TensorDictBase, dbmm, loss_module,
+             model, loop: int) -> tuple[dict[str, float], dict[str, Any]]:
     """Metrics of one loop on its freshly collected trials, and the diagnostics for figures.
 
-    Beliefs are scored over b_1..b_T (``("next", ...)``); the ELBO and the exact log-likelihood
-    over the whole sequences o_0..o_T, both per step.
-    """
-    from dbmm_rl.bayes import forward_loglik
+    The ELBO (``kl_weight`` 1, Monte-Carlo draws seeded from ``(seed, loop)``) over the whole
+    sequences o_0..o_T per step; then the benchmark's metric suite: belief quality over
+    b_1..b_T (``("next", ...)``) and the DBMM as a simulator driven by the trials' actions,
+    against a fresh sample of the true env (the noise floor).
 
+    Args:
+        rollout: ``[N, T]`` collected trials with the online DBMM and reference beliefs.
+        sequences: the same trials as ``[N, T + 1]`` sequences (``trajectories_to_sequences``).
+        dbmm, loss_module: the model being trained and its :class:`~dbmm_rl.loss.DBMMLoss`.
+        model: the env's model description (``env.model``).
+
+    Returns:
+        ``(row, diagnostics)``: the loop's metric columns (all but the trainer's bookkeeping) and
+        the last loop's figure data.
+    """
+    from dbmm_rl.benchmarks import get as get_benchmark
+
+    suite = get_benchmark(cfg.env.name).metrics
     row: dict[str, float] = {}
-    diagnostics: dict[str, Any] = {}
     kl_weight = loss_module.kl_weight
     loss_module.kl_weight = 1.0
     torch.manual_seed(_derive_seed(cfg.seed, loop, "eval"))  # Monte-Carlo ELBO draws
     out = loss_module(sequences)
     loss_module.kl_weight = kl_weight
     row.update(elbo=out["elbo"].item(), nll=out["nll"].item(), kl=out["kl"].item())
-    nxt = rollout["next"]
-    if cfg.env.name in C.DISCRETE_ENVS:
-        n_states = model.n_states
-        state = nxt["state"]
-        exact = nxt["bayes_belief"]
-        learned = nxt["posterior_belief"]
-        if learned.shape[-1] != n_states:
-            raise ValueError(f"model.n_latent = {learned.shape[-1]} must equal the env's {n_states} states "
-                             "for the aligned discrete metrics")
-        row["loglik_exact"] = forward_loglik(model, sequences["observation"], sequences["action"]).mean().item()
-        perm = M.align_states(state, learned.argmax(-1), n_states)
-        aligned = M.permute_belief(learned, perm)
-        row["ce_dbmm"] = M.proper_ce(aligned, state).item()
-        row["ce_exact"] = M.proper_ce(exact, state).item()
-        row["paper_ce_dbmm"] = M.paper_ce(aligned, state).item()
-        row["paper_ce_exact"] = M.paper_ce(exact, state).item()
-        row["kl_exact_dbmm"] = M.kl_categorical(exact, aligned).item()
-        pred_dbmm, pred_exact = aligned.argmax(-1), exact.argmax(-1)
-        mca_dbmm = M.multiclass_accuracy(state, pred_dbmm, n_states)
-        mca_exact = M.multiclass_accuracy(state, pred_exact, n_states)
-        for k in range(n_states):
-            row[f"mca_dbmm_{k}"] = mca_dbmm[k].item()
-            row[f"mca_exact_{k}"] = mca_exact[k].item()
-        row["accuracy_dbmm"] = (pred_dbmm == state).double().mean().item()
-        row["accuracy_exact"] = (pred_exact == state).double().mean().item()
-        diagnostics["confusion"] = {"exact": M.confusion_matrix(state, pred_exact, n_states).tolist(),
-                                    "DBMM (aligned)": M.confusion_matrix(state, pred_dbmm, n_states).tolist()}
-        conf_d, freq_d, _ = M.reliability_bins(aligned, state)
-        conf_e, freq_e, _ = M.reliability_bins(exact, state)
-        diagnostics["bin_confidence"] = {"DBMM": conf_d.tolist(), "exact": conf_e.tolist()}
-        diagnostics["bin_frequency"] = {"DBMM": freq_d.tolist(), "exact": freq_e.tolist()}
-        diagnostics["permutation"] = perm.tolist()
-    else:
-        state = nxt["state"]
-        obs = nxt["observation"]
-        loc, scale = dbmm.family.split(nxt["posterior_belief"])
-        enkf, pf = nxt["enkf_belief"], nxt["pf_belief"]
-        row["mse_obs"] = M.mse(obs, state).item()
-        row["mse_dbmm"] = M.mse(loc, state).item()
-        row["mse_enkf"] = M.mse(enkf[..., :1], state).item()
-        row["mse_pf"] = M.mse(pf[..., :1], state).item()
-        pf_std = pf[..., 1:].clamp_min(1e-6)
-        row["kl_dbmm"] = M.kl_gaussian(pf[..., :1], pf_std, loc, scale).mean().item()
-        row["kl_enkf"] = M.kl_gaussian(pf[..., :1], pf_std, enkf[..., :1], enkf[..., 1:].clamp_min(1e-6)).mean().item()
-        pit_dbmm = M.gaussian_pit(state, loc, scale)
-        pit_enkf = M.gaussian_pit(state, enkf[..., :1], enkf[..., 1:].clamp_min(1e-6))
-        row["pit_ks_dbmm"] = M.pit_ks(pit_dbmm).item()
-        row["pit_ks_enkf"] = M.pit_ks(pit_enkf).item()
-        diagnostics["pit"] = {"DBMM": pit_dbmm.flatten().float(), "EnKF": pit_enkf.flatten().float()}
+    beliefs, diagnostics = suite.score_beliefs(rollout, sequences, dbmm, model)
+    row.update(beliefs)
+    if "loglik_exact" in row:
+        # how far the ELBO per step sits below the true model's log-likelihood, in % (ELBO ≤ log-lik)
+        row["elbo_gap_pct"] = 100.0 * (row["loglik_exact"] - row["elbo"]) / abs(row["loglik_exact"])
     # The learned model as a simulator: same actions as the evaluation trials.
     n_sim = int(cfg.loop.simulator_trials)
     action = sequences["action"][:n_sim]
     env_obs = sequences["observation"][:n_sim]
     generated = dbmm.generate(action, torch.Generator().manual_seed(_derive_seed(cfg.seed, loop, "simulator")))
-    floor_obs = simulate_observations(model, action, torch.Generator().manual_seed(_derive_seed(cfg.seed, loop, "floor")))
-    gen_obs = generated["observation"]
-    if cfg.env.name == "bridge":
-        n_obs = model.n_observations
-        row["gen_tv"] = M.gen_tv(gen_obs, env_obs, n_obs).item()
-        row["gen_tv_floor"] = M.gen_tv(floor_obs, env_obs, n_obs).item()
-    else:
-        row["gen_w1"] = M.gen_w1(gen_obs, env_obs).item()
-        row["gen_w1_floor"] = M.gen_w1(floor_obs, env_obs).item()
+    floor_obs = simulate_observations(model, action,
+                                      torch.Generator().manual_seed(_derive_seed(cfg.seed, loop, "floor")))
+    row.update(suite.simulator(generated["observation"], floor_obs, env_obs, model))
     return row, diagnostics
 
 
@@ -276,12 +319,36 @@ def _slice_batch(buffer, dbmm, batch_size: int, slice_len: int) -> TensorDictBas
     first = sliced.is_first.unsqueeze(-1)
     initial = torch.where(first, dbmm.initial_prior((batch_size,)), sliced.initial_prior)
     # Batch [b]: the loss reads [b, L] sequences and the [b, P] starting belief side by side.
-    return TensorDict({"observation": seq["observation"], "action": seq["action"], "mask": seq["mask"],
-                       "initial_prior": initial}, batch_size=[batch_size])
+    batch = {"observation": seq["observation"], "action": seq["action"], "mask": seq["mask"],
+             "initial_prior": initial}
+    if "observed" in seq.keys():
+        batch["observed"] = seq["observed"]
+    return TensorDict(batch, batch_size=[batch_size])
 
 
-def _update(cfg: DictConfig, loss_module, optimizer, scheduler, buffer, global_step: int, loop: int) -> tuple[int, float, int]:
-    """Gradient steps of one loop; returns (global step, mean training loss, steps taken)."""
+def update(cfg: DictConfig, loss_module, optimizer, scheduler, buffer, global_step: int, loop: int) -> tuple[int, float, int]:
+    """One loop's gradient steps on minibatches of ``buffer``; returns (global step, mean training
+    loss, steps taken).
+
+    ``loop.epochs`` set: that many passes over the buffer; else ``loop.updates`` steps on whole
+    trials (``loop.slice_len`` null) or on windows. The KL weight follows its annealing schedule
+    by ``global_step``; gradients are clipped element-wise at ``optim.clip_value``.
+
+    Examples:
+        >>> from hydra import compose, initialize_config_dir
+        >>> from dbmm_rl.data import make_replay_buffer, trajectories_to_sequences
+        >>> with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
+        ...     cfg = compose("config", overrides=["loop.trials=4", "env.horizon=5",
+        ...                                        "loop.batch_size=2", "loop.updates=3"])
+        >>> parts = build_parts(cfg)
+        >>> buffer = make_replay_buffer(4)
+        >>> _ = buffer.extend(trajectories_to_sequences(
+        ...     collect(cfg, parts.env, parts.policy, parts.dbmm, loop=0, horizon=parts.horizon)))
+        >>> step, loss, steps = update(cfg, parts.loss_module, parts.optimizer, parts.scheduler, buffer,
+        ...                            global_step=0, loop=0)
+        >>> step, steps
+        (3, 3)
+    """
     batch_size = int(cfg.loop.batch_size)
     if cfg.loop.epochs is not None:
         per_epoch = math.ceil(len(buffer) / batch_size)
@@ -378,16 +445,123 @@ def _to_jsonable(obj: Any) -> Any:
     return obj
 
 
+# ----------------------------------------------------------------------------- interruption
+class TrainingInterrupted(KeyboardInterrupt):
+    """SIGINT/SIGTERM stopped :func:`run` between two loops; the outputs of the loops done are
+    written. ``str(err)`` is the one line saying how to resume; ``err.loops_done`` counts them.
+
+    Examples:
+        >>> err = TrainingInterrupted("SIGINT: stopped after 2 of 20 loops", loops_done=2, signal_name="SIGINT")
+        >>> isinstance(err, KeyboardInterrupt), err.loops_done
+        (True, 2)
+    """
+
+    def __init__(self, message: str, loops_done: int, signal_name: str):
+        super().__init__(message)
+        self.loops_done, self.signal_name = loops_done, signal_name
+
+
+class _Interrupted(BaseException):
+    """Raised by the signal handler inside a loop: that loop's work is dropped. A
+    ``BaseException``, like ``KeyboardInterrupt``, so that no ``except Exception`` swallows it."""
+
+
+class _SignalGuard:
+    """SIGINT/SIGTERM → :class:`_Interrupted`, except inside :meth:`deferred` blocks (the
+    metrics/checkpoint writes), which finish first."""
+
+    def __init__(self):
+        self.received: int | None = None
+        self._deferring = False
+
+    def _handle(self, signum, frame):
+        if self.received is None:
+            self.received = signum
+        if not self._deferring:
+            raise _Interrupted()
+
+    @contextmanager
+    def installed(self) -> Iterator[None]:
+        import signal
+        import threading
+
+        if threading.current_thread() is not threading.main_thread():  # handlers need the main thread
+            yield
+            return
+        previous = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            yield
+        finally:
+            for s, handler in previous.items():
+                signal.signal(s, handler)
+
+    @contextmanager
+    def deferred(self) -> Iterator[None]:
+        self._deferring = True
+        try:
+            yield
+        finally:
+            self._deferring = False
+        if self.received is not None:
+            raise _Interrupted()
+
+    def hold(self) -> None:
+        """Defer every later signal (while the final outputs are written)."""
+        self._deferring = True
+
+
 # ----------------------------------------------------------------------------- the loop
+def _write_figures(rows: list[dict], diagnostics: Mapping, cfg: DictConfig, run_dir: Path) -> None:
+    from dbmm_rl.benchmarks import get as get_benchmark
+    from dbmm_rl.plots import plot_run
+
+    plot_run(rows, diagnostics, run_dir / FIGURES, discrete=get_benchmark(cfg.env.name).metrics.kind == "discrete",
+             title=f"{cfg.env.name}, seed {cfg.seed}")
+
+
+def _resume_command(run_dir: Path) -> str:
+    return f"dbmm-train <the same overrides> resume=true hydra.run.dir={run_dir}"
+
+
+def _checkpoint_buffer(cfg: DictConfig) -> bool:
+    section = cfg.get("checkpoint", None)
+    value = True if section is None else section.get("buffer", True)
+    if not isinstance(value, bool):
+        raise ValueError(f"checkpoint.buffer={value!r}: expected true (exact resume) or false (smaller "
+                         "checkpoints without the replay buffer)")
+    return value
+
+
 def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
     """Run (or resume) the training loop of ``cfg`` in ``run_dir``; returns the metrics rows.
 
+    After every loop ``metrics.csv`` and then ``checkpoint.pt`` are written atomically (a kill
+    leaves ``metrics.csv`` at most one loop ahead of the checkpoint, never behind), then the
+    figures. SIGINT/SIGTERM inside a loop drops that loop's work; during the writes it waits
+    for them to finish. Either way ``metrics.csv``, ``summary.json`` and the figures of the
+    loops done are written and :class:`TrainingInterrupted` is raised (``dbmm-train`` prints
+    its message, how to resume, and exits with status 130).
+
     Raises:
         ValueError: a bad config (before any work), ``resume=false`` with a checkpoint already
-            in ``run_dir``, or ``resume=true`` with a different config.
+            in ``run_dir``, ``resume=true`` with a different config or with a checkpoint that
+            holds no replay buffer (``checkpoint.buffer=false``).
         CheckpointError: ``resume=true`` and the checkpoint is truncated or corrupt.
+        TrainingInterrupted: SIGINT or SIGTERM.
+
+    Examples:
+        >>> import tempfile
+        >>> from hydra import compose, initialize_config_dir
+        >>> with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
+        ...     cfg = compose("config", overrides=["loop.evaluations=1", "loop.trials=4", "env.horizon=5",
+        ...                                        "loop.batch_size=2", "loop.updates=2", "loop.progress=false",
+        ...                                        "loop.figures=false"])
+        >>> rows = run(cfg, tempfile.mkdtemp())
+        >>> len(rows), rows[0]["update_steps"]
+        (1, 2)
     """
     C.validate_config(cfg)
+    keep_buffer = _checkpoint_buffer(cfg)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     ckpt_path = run_dir / CHECKPOINT
@@ -402,17 +576,16 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
         torch.set_num_threads(int(cfg.threads))
     torch.manual_seed(_derive_seed(cfg.seed, 0, "torch"))  # network initialisation
 
+    parts = build_parts(cfg)
+    dbmm, tenv, policy, model = parts.dbmm, parts.env, parts.policy, parts.model
+    loss_module, optimizer, scheduler = parts.loss_module, parts.optimizer, parts.scheduler
     n_trials = int(cfg.loop.trials)
-    probe_env = C.build_env(cfg, batch_size=1, seed=0)
-    dbmm = C.build_dbmm(cfg, probe_env)
-    tenv = _make_filtered_env(container, None, n_trials, dbmm=dbmm) if cfg.collector.name == "single" else None
-    policy = C.build_policy(cfg, tenv.base_env, seed=0) if tenv is not None else None
-    model = probe_env.model
-    loss_module = C.build_loss(cfg, dbmm)
-    optimizer = C.build_optimizer(cfg, [p for p in loss_module.parameters() if p.requires_grad])
-    scheduler = C.build_lr_scheduler(cfg, optimizer)
+    if cfg.loop.get("init_search") is not None:
+        from dbmm_rl.global_init import check_search
+
+        check_search(cfg.loop.init_search, dbmm)
     capacity = n_trials * (int(cfg.loop.evaluations) if cfg.loop.buffer == "all" else 1)
-    from dbmm_rl.data import make_replay_buffer
+    from dbmm_rl.data import make_replay_buffer, trajectories_to_sequences
 
     if cfg.loop.storage == "memmap":
         # The checkpoint holds the trials; stale memmap files of a killed run must not be reused.
@@ -425,6 +598,7 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
     rows: list[dict[str, float]] = []
     diagnostics: dict[str, Any] = {}
     first_loop, global_step = 0, 0
+    population = None  # the basin search's IO-HMM population (loop.init_search)
     generators = {"policy": policy.generator} if policy is not None else {}
     if tenv is not None and isinstance(getattr(tenv.base_env, "_generator", None), torch.Generator):
         generators["env"] = tenv.base_env._generator
@@ -438,92 +612,143 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
         if len(state["rows"]) != state["loop"]:
             raise CheckpointError(f"checkpoint {str(ckpt_path)!r}: {len(state['rows'])} metrics rows for "
                                   f"{state['loop']} finished loops")
+        if state["buffer"] is None and state["loop"] < int(cfg.loop.evaluations):
+            raise ValueError(f"resume=true: {str(ckpt_path)!r} was written with checkpoint.buffer=false and holds "
+                             "no replay buffer, so the run cannot continue as it would have; start a new "
+                             "hydra.run.dir (the model weights in the checkpoint can still be loaded)")
         dbmm.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
-        if capacity < int(state["buffer"]["n_trials"]):
-            raise ValueError(f"resume=true: loop.evaluations = {cfg.loop.evaluations} leaves a buffer of "
-                             f"{capacity} trials, the checkpoint holds {state['buffer']['n_trials']}")
-        buffer.load_state_dict(state["buffer"])
+        if state["buffer"] is not None:
+            if capacity < int(state["buffer"]["n_trials"]):
+                raise ValueError(f"resume=true: loop.evaluations = {cfg.loop.evaluations} leaves a buffer of "
+                                 f"{capacity} trials, the checkpoint holds {state['buffer']['n_trials']}")
+            buffer.load_state_dict(state["buffer"])
         restore_rng_state(state["rng"], generators)
         rows = list(state["rows"])
         diagnostics = state.get("diagnostics", {})
         first_loop, global_step = int(state["loop"]), int(state["global_step"])
+        if state.get("search") is not None:
+            from dbmm_rl.global_init import HMMParams
+
+            population = HMMParams(**state["search"])
         log.info("resumed %s at loop %d (%d trials in the buffer)", ckpt_path, first_loop, len(buffer))
     elif cfg.resume:
         log.info("resume=true but no checkpoint in %s: starting a new run", run_dir)
 
+    from dbmm_rl.benchmarks import get as get_benchmark
+
     columns = metric_columns(cfg.env.name, getattr(model, "n_states", None))
+    benchmark = get_benchmark(cfg.env.name)
     logger = _make_logger(cfg, run_dir)
-    loops = tqdm(range(first_loop, int(cfg.loop.evaluations)), desc="loops", initial=first_loop,
-                 total=int(cfg.loop.evaluations), disable=not cfg.loop.progress)
-    for loop in loops:
-        t0 = time.perf_counter()
-        dbmm.eval()
-        rollout = _collect(cfg, tenv, policy, dbmm, loop, probe_env.horizon)
-        t1 = time.perf_counter()
-        from dbmm_rl.data import trajectories_to_sequences
+    guard = _SignalGuard()
+    interrupted: str | None = None
+    with guard.installed():
+        try:
+            loops = tqdm(range(first_loop, int(cfg.loop.evaluations)), desc="loops", initial=first_loop,
+                         total=int(cfg.loop.evaluations), disable=not cfg.loop.progress)
+            for loop in loops:
+                t0 = time.perf_counter()
+                dbmm.eval()
+                rollout = collect(cfg, tenv, policy, dbmm, loop, parts.horizon)
+                t1 = time.perf_counter()
+                sequences = trajectories_to_sequences(rollout)
+                row, loop_diagnostics = evaluate(cfg, rollout, sequences, dbmm, loss_module, model, loop)
+                t2 = time.perf_counter()
+                buffer.new_loop()
+                # Reference beliefs and done flags are evaluation-only; leaving them out keeps the
+                # buffer (and every checkpoint, which holds it) a quarter smaller.
+                buffer.extend(sequences.exclude(*_NOT_BUFFERED))
+                dbmm.train()
+                search = cfg.loop.get("init_search")
+                if search is not None and loop in search.loops:  # global search of the likelihood basin
+                    from dbmm_rl.global_init import init_search
 
-        sequences = trajectories_to_sequences(rollout)
-        row, diagnostics = _evaluate(cfg, rollout, sequences, dbmm, loss_module, model, loop)
-        t2 = time.perf_counter()
-        buffer.new_loop()
-        # Reference beliefs and done flags are evaluation-only; leaving them out keeps the buffer
-        # (and every checkpoint, which holds it) a quarter smaller.
-        buffer.extend(sequences.exclude(*_NOT_BUFFERED))
-        dbmm.train()
-        torch.manual_seed(_derive_seed(cfg.seed, loop, "torch"))
-        buffer.generator.manual_seed(_derive_seed(cfg.seed, loop, "sample"))
-        global_step, train_loss, steps = _update(cfg, loss_module, optimizer, scheduler, buffer, global_step, loop)
-        t3 = time.perf_counter()
-        row.update(loop=loop, buffer_trials=len(buffer), update_steps=steps, train_loss=train_loss,
-                   lr=optimizer.param_groups[0]["lr"], kl_weight=float(loss_module.kl_weight),
-                   collect_seconds=t1 - t0, eval_seconds=t2 - t1, train_seconds=t3 - t2)
-        rows.append({c: row[c] for c in columns})
-        save_checkpoint(ckpt_path, {
-            "format": 1, "config": container, "loop": loop + 1, "global_step": global_step,
-            "model": dbmm.state_dict(), "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-            "buffer": buffer.state_dict(), "rows": rows, "diagnostics": diagnostics,
-            "rng": capture_rng_state(generators),
-        })
-        _write_metrics(run_dir / METRICS, rows, columns)
-        for key, value in row.items():
-            logger.log_scalar(key, float(value), step=loop)
-        headline = ("paper_ce_dbmm", "paper_ce_exact", "ce_dbmm", "ce_exact") if cfg.env.name in C.DISCRETE_ENVS \
-            else ("mse_dbmm", "mse_pf", "mse_obs")
-        loops.set_postfix({k: f"{row[k]:.4f}" for k in ("elbo", *headline)})
-        log.info("loop %d: %s", loop, ", ".join(f"{k}={row[k]:.4f}" for k in ("elbo", *headline)))
+                    found, population = init_search(dbmm, loss_module, buffer.all(), search,
+                                                    _derive_seed(cfg.seed, loop, "search"), population)
+                    if found["loaded"]:
+                        optimizer.state.clear()  # Adam's moments belong to the basin just left
+                    log.info("loop %d: basin search %s", loop, found)
+                torch.manual_seed(_derive_seed(cfg.seed, loop, "torch"))
+                buffer.seed(_derive_seed(cfg.seed, loop, "sample"))
+                fault_point("update")
+                global_step, train_loss, steps = update(cfg, loss_module, optimizer, scheduler, buffer,
+                                                        global_step, loop)
+                t3 = time.perf_counter()
+                row.update(loop=loop, buffer_trials=len(buffer), update_steps=steps, train_loss=train_loss,
+                           lr=optimizer.param_groups[0]["lr"], kl_weight=float(loss_module.kl_weight),
+                           collect_seconds=t1 - t0, eval_seconds=t2 - t1, train_seconds=t3 - t2)
+                done = [*rows, {c: row[c] for c in columns}]
+                with guard.deferred():
+                    # metrics.csv first: after a kill in between it is one loop ahead of the checkpoint
+                    # (the resumed run rewrites that row identically), never behind.
+                    _write_metrics(run_dir / METRICS, done, columns)
+                    save_checkpoint(ckpt_path, {
+                        "format": 1, "config": container, "loop": loop + 1, "global_step": global_step,
+                        "model": dbmm.state_dict(), "optimizer": optimizer.state_dict(),
+                        "scheduler": scheduler.state_dict(), "buffer": buffer.state_dict() if keep_buffer else None,
+                        "rows": done, "diagnostics": loop_diagnostics, "rng": capture_rng_state(generators),
+                        "search": None if population is None else vars(population),
+                    })
+                    rows, diagnostics = done, loop_diagnostics
+                fault_point("after_checkpoint")
+                for key, value in row.items():
+                    logger.log_scalar(key, float(value), step=loop)
+                if cfg.loop.figures:
+                    _write_figures(rows, diagnostics, cfg, run_dir)
+                headline = benchmark.metrics.headline
+                loops.set_postfix({k: f"{row[k]:.4f}" for k in ("elbo", *headline)})
+                log.info("loop %d: %s", loop, ", ".join(f"{k}={row[k]:.4f}" for k in ("elbo", *headline)))
+        except _Interrupted:
+            import signal
 
-    if not (run_dir / METRICS).exists() and rows:
-        _write_metrics(run_dir / METRICS, rows, columns)
-    summary = {"final": rows[-1] if rows else None, "loops": len(rows),
-               "wall_seconds_this_process": time.perf_counter() - start,
-               # CPU time: with threads=1 it is what the wall time would be on an idle machine.
-               "cpu_seconds_this_process": time.process_time() - cpu_start,
-               "train_seconds_total": sum(r["train_seconds"] for r in rows),
-               "config": container}
-    tmp = run_dir / f".{SUMMARY}.tmp"
-    tmp.write_text(json.dumps(_to_jsonable(summary), indent=2))
-    os.replace(tmp, run_dir / SUMMARY)
-    if rows and cfg.loop.figures:
-        from dbmm_rl.plots import plot_run
-
-        plot_run(rows, diagnostics, run_dir / FIGURES, discrete=cfg.env.name in C.DISCRETE_ENVS)
+            interrupted = signal.Signals(guard.received).name
+        guard.hold()  # a second Ctrl-C must not cut the final outputs short
+        if rows:
+            _write_metrics(run_dir / METRICS, rows, columns)
+        summary = {"final": rows[-1] if rows else None, "loops": len(rows),
+                   "loops_planned": int(cfg.loop.evaluations), "interrupted": interrupted,
+                   "elbo_gap_pct": rows[-1].get("elbo_gap_pct") if rows else None,
+                   "wall_seconds_this_process": time.perf_counter() - start,
+                   # CPU time: with threads=1 it is what the wall time would be on an idle machine.
+                   "cpu_seconds_this_process": time.process_time() - cpu_start,
+                   "train_seconds_total": sum(r["train_seconds"] for r in rows),
+                   "config": container}
+        tmp = run_dir / f".{SUMMARY}.tmp"
+        tmp.write_text(json.dumps(_to_jsonable(summary), indent=2))
+        os.replace(tmp, run_dir / SUMMARY)
+        if rows and cfg.loop.figures and (interrupted or not (run_dir / FIGURES).exists()):
+            _write_figures(rows, diagnostics, cfg, run_dir)
+    if interrupted:
+        raise TrainingInterrupted(
+            f"{interrupted}: stopped after {len(rows)} of {cfg.loop.evaluations} loops (outputs written to "
+            f"{run_dir}); resume with: {_resume_command(run_dir)}", len(rows), interrupted)
     return rows
 
 
-# "../conf" resolved against this file rather than left relative: Hydra resolves a relative
-# path against the *calling* module, which for the `dbmm-train` console script is not a file path.
-CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+# conf/ ships inside the package (pyproject.toml maps it to dbmm_rl.conf): found the same way
+# from a checkout's editable install and from an installed wheel.
+CONF_DIR = C.CONF_DIR
 
 
-@hydra.main(config_path=CONF_DIR, config_name="config", version_base=None)
+@hydra.main(config_path=C.CONF_PATH, config_name="config", version_base=None)
 def main(cfg: DictConfig) -> None:
-    """Hydra entry point (``dbmm-train``, ``python -m dbmm_rl.train``)."""
+    """Hydra entry point (``dbmm-train``, ``python -m dbmm_rl.train``; ``--help`` lists the groups).
+
+    A config error is printed as one message, without a traceback, and exits with status 2.
+    """
     from hydra.core.hydra_config import HydraConfig
 
-    C.validate_config(cfg)
-    run(cfg, HydraConfig.get().runtime.output_dir)
+    try:
+        C.validate_config(cfg)
+    except C.ConfigError as err:
+        print(f"dbmm-train: config error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+    try:
+        run(cfg, HydraConfig.get().runtime.output_dir)
+    except TrainingInterrupted as stop:
+        print(stop, file=sys.stderr)
+        sys.exit(130)
 
 
 if __name__ == "__main__":

@@ -26,7 +26,7 @@ loop only does what depends on the previous belief:
 - ``forward(belief, action) -> prior`` = ``step(belief, log(belief), encode(action), prepare())``.
 
 Hot-loop note: weights are stored as ``[in, out]`` so that each layer is a single ``addmm``; the
-per-step cost is a handful of kernels (measured in ``experiments/bench_grad_step.py``).
+per-step cost is a handful of kernels (``experiments/bench_grad_step.py`` times it).
 """
 from __future__ import annotations
 
@@ -38,7 +38,7 @@ import torch.nn.functional as F
 from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 
-from dbmm_rl.beliefs import BeliefFamily, CategoricalBelief, GaussianBelief, has_values
+from dbmm_rl.beliefs import BeliefFamily, has_values
 
 __all__ = [
     "TransitionConfig",
@@ -53,7 +53,11 @@ __all__ = [
 
 @dataclass
 class TransitionConfig:
-    """Hyper-parameters of the belief transition network."""
+    """Hyper-parameters of the belief transition network.
+
+    >>> TransitionConfig("bayes", hidden=8).matrix_init
+    'sticky'
+    """
 
     architecture: str = "gated"  # "mlp" | "gated" | "bayes"
     hidden: int = 100
@@ -76,6 +80,9 @@ class DiscreteInput(nn.Module):
 
     Projected as ``one_hot(x) @ W``: the row lookup ``W[x]`` is the same forward, but its
     backward (an accumulating ``index_put``) costs ~5 ms per batch on CPU, the matmul ~0.1 ms.
+
+    >>> DiscreteInput(3, "action").project(torch.tensor([2]), torch.eye(3)).tolist()
+    [[0.0, 0.0, 1.0]]
     """
 
     def __init__(self, n: int, key: str):
@@ -109,13 +116,21 @@ class DiscreteInput(nn.Module):
 
 
 class ContinuousInput(nn.Module):
-    """A continuous input ``[..., dim]`` fed to a first layer."""
+    """A continuous input ``[..., dim]`` fed to a first layer; ``bounds = (low, high)`` (optional)
+    is the closed interval every value must lie in (e.g. the env's action space).
 
-    def __init__(self, dim: int, key: str):
+    >>> ContinuousInput(1, "action", bounds=(0.0, 1.0)).validate(torch.tensor([[2.0]]))
+    Traceback (most recent call last):
+    ...
+    ValueError: action: expected values in [0.0, 1.0], got range [2.0, 2.0]
+    """
+
+    def __init__(self, dim: int, key: str, bounds: tuple[float, float] | None = None):
         super().__init__()
         self.dim = dim
         self.key = key
         self.width = dim
+        self.bounds = None if bounds is None else (float(bounds[0]), float(bounds[1]))
 
     def validate(self, x: Tensor, key: str | None = None) -> None:
         key = key or self.key
@@ -124,8 +139,15 @@ class ContinuousInput(nn.Module):
                              f"{getattr(x, 'dtype', type(x))}")
         if x.shape[-1:] != (self.dim,):
             raise ValueError(f"{key}: expected last dimension {self.dim}, got shape {tuple(x.shape)}")
-        if has_values(x) and torch.isnan(x).any():
+        if not has_values(x):
+            return
+        if torch.isnan(x).any():
             raise ValueError(f"{key}: contains NaN")
+        if torch.isinf(x).any():
+            raise ValueError(f"{key}: contains inf; expected finite values")
+        if self.bounds is not None and x.numel() and (x.min() < self.bounds[0] or x.max() > self.bounds[1]):
+            raise ValueError(f"{key}: expected values in [{self.bounds[0]}, {self.bounds[1]}], got range "
+                             f"[{float(x.min())}, {float(x.max())}]")
 
     def project(self, x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
         out = x @ weight
@@ -135,10 +157,16 @@ class ContinuousInput(nn.Module):
         return x
 
 
-def make_input(n: int | None, dim: int | None, key: str) -> nn.Module:
+def make_input(n: int | None, dim: int | None, key: str, bounds: tuple[float, float] | None = None) -> nn.Module:
+    """A :class:`DiscreteInput` (``n`` categories) or a :class:`ContinuousInput` (``dim``).
+
+    >>> make_input(None, 1, "action", bounds=(0.0, 1.0)).validate(torch.tensor([[0.5]]))
+    >>> make_input(3, None, "observation").width
+    3
+    """
     if (n is None) == (dim is None):
         raise ValueError(f"{key}: give exactly one of a number of categories or a dimension")
-    return DiscreteInput(n, key) if n is not None else ContinuousInput(dim, key)
+    return DiscreteInput(n, key) if n is not None else ContinuousInput(dim, key, bounds)
 
 
 # ----------------------------------------------------------------------------------- helpers
@@ -149,15 +177,10 @@ class _Head(nn.Module):
         super().__init__()
         self.family = family
         self.min_scale = min_scale
-        self.out_dim = family.param_dim
+        self.out_dim = family.raw_dim
 
     def forward(self, raw: Tensor) -> tuple[Tensor, Tensor | None]:
-        if isinstance(self.family, CategoricalBelief):
-            log_p = torch.log_softmax(raw, dim=-1)
-            return log_p.exp(), log_p
-        d = self.family.dim
-        loc, raw_scale = raw[..., :d], raw[..., d:]
-        return torch.cat([loc, F.softplus(raw_scale) + self.min_scale], dim=-1), None
+        return self.family.head(raw, self.min_scale)
 
 
 class _Trunk(nn.Module):
@@ -199,7 +222,12 @@ def _flat(x: Tensor | None, lead: int) -> Tensor | None:
 
 
 def flat_step(step, const, belief: Tensor, log_belief: Tensor | None, encoded: tuple):
-    """Apply a ``[B, ·]`` step function to a belief with arbitrary leading batch dimensions."""
+    """Apply a ``[B, ·]`` step function to a belief with arbitrary leading batch dimensions.
+
+    >>> step = lambda b, log_b, enc, const: (b * 2, None)
+    >>> flat_step(step, (), torch.ones(2, 3, 4), None, ())[0].shape
+    torch.Size([2, 3, 4])
+    """
     lead = belief.shape[:-1]
     n = len(lead)
     out = step(_flat(belief, n), _flat(log_belief, n), tuple(_flat(e, n) for e in encoded), const)
@@ -226,19 +254,25 @@ class _TransitionBase(nn.Module):
     def log_forward(self, belief: Tensor, log_belief: Tensor | None, action: Tensor):
         """``(prior, log_prior)``; ``log_belief`` defaults to ``log(belief)`` for categorical beliefs."""
         self.action_input.validate(action)
-        if log_belief is None and isinstance(self.family, CategoricalBelief):
-            log_belief = torch.log(belief)
+        if log_belief is None:
+            log_belief = self.family.log_params(belief)
         return flat_step(self.step, self.prepare(), belief, log_belief, self.encode(action))
 
 
 class MLPTransition(_TransitionBase):
-    """``T_ω(b, a) = head(MLP([features(b), a]))``."""
+    """``T_ω(b, a) = head(MLP([features(b), a]))``.
+
+    >>> from dbmm_rl.beliefs import GaussianBelief
+    >>> t = make_transition(GaussianBelief(1), action_dim=1, config=TransitionConfig("mlp", hidden=4))
+    >>> t.module(torch.tensor([[0.0, 1.0]]), torch.tensor([[0.5]])).shape
+    torch.Size([1, 2])
+    """
 
     def __init__(self, family: BeliefFamily, action_input: nn.Module, config: TransitionConfig):
         super().__init__()
         self.family = family
         self.action_input = action_input
-        self.trunk = _Trunk(family.param_dim, action_input.width, config.hidden, config.depth, family.param_dim)
+        self.trunk = _Trunk(family.param_dim, action_input.width, config.hidden, config.depth, family.raw_dim)
         self.head = _Head(family, config.min_scale)
 
     def encode(self, action: Tensor) -> tuple:
@@ -255,6 +289,11 @@ class GatedTransition(_TransitionBase):
     linear ``l = W_l x``; output ``(1 − g)·l + g·p`` → head. For Gaussian beliefs the scale is
     ``softplus(W_s relu(p_scale)) + min_scale`` as in the DMM. The three first layers share one
     fused ``[P, 2H + O]`` matrix so a step costs one matmul for all of them.
+
+    >>> from dbmm_rl.beliefs import CategoricalBelief
+    >>> t = make_transition(CategoricalBelief(3), n_actions=2, config=TransitionConfig("gated", hidden=4))
+    >>> round(float(t.module(torch.full((1, 3), 1 / 3), torch.tensor([0])).detach().sum()), 5)
+    1.0
     """
 
     def __init__(self, family: BeliefFamily, action_input: nn.Module, config: TransitionConfig):
@@ -264,7 +303,8 @@ class GatedTransition(_TransitionBase):
         self.family = family
         self.action_input = action_input
         p, c, h = family.param_dim, action_input.width, config.hidden
-        out = family.param_dim if isinstance(family, CategoricalBelief) else family.dim
+        # with a separate scale branch the gate mixes the location only
+        out = family.raw_dim // 2 if family.gated_scale_branch else family.raw_dim
         self.hidden, self.out = h, out
         fan_in = p + c
         self.w_belief = nn.Parameter(_uniform_(torch.empty(p, 2 * h + out), fan_in))
@@ -274,7 +314,7 @@ class GatedTransition(_TransitionBase):
         self.b_gate = nn.Parameter(_uniform_(torch.empty(out), h))
         self.w_prop = nn.Parameter(_uniform_(torch.empty(h, out), h))
         self.b_prop = nn.Parameter(_uniform_(torch.empty(out), h))
-        if isinstance(family, GaussianBelief):
+        if family.gated_scale_branch:
             self.w_scale = nn.Parameter(_uniform_(torch.empty(out, out), out))
             self.b_scale = nn.Parameter(_uniform_(torch.empty(out), out))
         self.min_scale = config.min_scale
@@ -295,14 +335,19 @@ class GatedTransition(_TransitionBase):
         pre, linear = z.split([2 * self.hidden, self.out], dim=1)
         gate_raw, proposal = torch.addmm(b2, torch.relu(pre), w2).split([self.out, self.out], dim=1)
         mixed = torch.lerp(linear, proposal, torch.sigmoid(gate_raw))
-        if isinstance(self.family, CategoricalBelief):
+        if not self.family.gated_scale_branch:
             return self.head(mixed)
         scale = F.softplus(torch.addmm(self.b_scale, torch.relu(proposal), self.w_scale)) + self.min_scale
         return torch.cat([mixed, scale], dim=-1), None
 
 
 def initial_matrix_logits(n_actions: int, n_states: int, kind: str) -> Tensor:
-    """Logits ``[A, K, K]`` of the initial per-action stochastic matrices (see TransitionConfig)."""
+    """Logits ``[A, K, K]`` of the initial per-action stochastic matrices (see TransitionConfig).
+
+    >>> torch.softmax(initial_matrix_logits(1, 2, "sticky"), -1)[0]
+    tensor([[0.8000, 0.2000],
+            [0.2000, 0.8000]])
+    """
     k = n_states
     if kind == "uniform":
         m = torch.full((k, k), 1.0 / k)
@@ -329,11 +374,17 @@ class BayesTransition(_TransitionBase):
     ``M = softmax(W, -1)`` ``[A, K, K]`` are learned stochastic matrices (row = current state);
     the residual MLP ``r`` is zero-initialised, so at initialisation (and whenever ``r = 0``) this
     is the exact prediction step of a Markov chain. :meth:`set_matrices` plugs in known matrices.
+
+    >>> from dbmm_rl.beliefs import CategoricalBelief
+    >>> t = make_transition(CategoricalBelief(2), n_actions=1, config=TransitionConfig("bayes", hidden=4)).module
+    >>> t.set_matrices(torch.tensor([[[0.9, 0.1], [0.0, 1.0]]]))
+    >>> t(torch.tensor([[1.0, 0.0]]), torch.tensor([0])).detach()       # r = 0: one Markov-chain step
+    tensor([[0.9000, 0.1000]])
     """
 
     def __init__(self, family: BeliefFamily, action_input: nn.Module, config: TransitionConfig):
         super().__init__()
-        if not isinstance(family, CategoricalBelief) or not isinstance(action_input, DiscreteInput):
+        if not family.enumerable or not isinstance(action_input, DiscreteInput):
             raise ValueError("architecture: 'bayes' transition needs a categorical belief and discrete actions")
         self.family = family
         self.action_input = action_input
@@ -382,10 +433,18 @@ _ARCHITECTURES = {"mlp": MLPTransition, "gated": GatedTransition, "bayes": Bayes
 
 def make_transition(family: BeliefFamily, *, n_actions: int | None = None, action_dim: int | None = None,
                     config: TransitionConfig | None = None, belief_key="posterior_belief",
-                    action_key="action", out_key="prior_belief") -> TensorDictModule:
-    """Build the belief transition as a ``TensorDictModule`` ``(belief_key, action_key) → out_key``."""
+                    action_key="action", out_key="prior_belief",
+                    action_bounds: tuple[float, float] | None = None) -> TensorDictModule:
+    """Build the belief transition as a ``TensorDictModule`` ``(belief_key, action_key) → out_key``.
+
+    >>> from dbmm_rl.beliefs import CategoricalBelief
+    >>> t = make_transition(CategoricalBelief(3), n_actions=2, config=TransitionConfig("bayes", hidden=4))
+    >>> t.module(torch.tensor([[1.0, 0.0, 0.0]]), torch.tensor([1])).shape
+    torch.Size([1, 3])
+    """
     config = config or TransitionConfig()
     if config.architecture not in _ARCHITECTURES:
         raise ValueError(f"architecture: expected one of {sorted(_ARCHITECTURES)}, got {config.architecture!r}")
-    net = _ARCHITECTURES[config.architecture](family, make_input(n_actions, action_dim, str(action_key)), config)
+    action_input = make_input(n_actions, action_dim, str(action_key), action_bounds)
+    net = _ARCHITECTURES[config.architecture](family, action_input, config)
     return TensorDictModule(net, in_keys=[belief_key, action_key], out_keys=[out_key])

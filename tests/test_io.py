@@ -94,7 +94,7 @@ def test_train_checkpoint_without_env(tmp_path, env, monkeypatch):
 
 
 def test_config_builder_name():
-    assert C.build_dbmm is C.build_dbmm_from_config
+    assert not hasattr(C, "build_dbmm")  # the config builder has its own name: no clash
     import dbmm_rl
 
     assert dbmm_rl.build_dbmm is build_dbmm

@@ -3,21 +3,22 @@ defaults:
   # Gaussian beliefs: plain MLPs (CLI `model=...` still wins).
   - override /model: mlp
 
-# Benchmark 2 (paper 4.2, REFERENCE.md, the code's equations): S = A = O = R, a ∈ [0, 1], T=100.
+# Benchmark 2 (paper 4.2, docs/benchmarks.md: the code's equations): S = A = O = R, a ∈ [0, 1], T=100.
 env:
   name: continuous
   horizon: null      # null: the benchmark's own (bridge 100, continuous 100, railway 50)
   policy:
     name: uniform
   # Gold standard per loop: bootstrap particle filter with 10^4 particles per trial
-  # (REFERENCE.md: ample for the MSE over 500 trials); the paper's EnKF with 1000 members.
+  # (docs/benchmarks.md: ample for the MSE over 500 trials); the paper's EnKF with 1000 members.
   reference_filters:
     enkf:
       members: 1000
     pf:
       particles: 10000
   dbmm:
-    belief: gaussian
+    belief: gaussian   # gaussian | mixture (mixture of n_components Gaussians; needs an mlp inference net)
+    n_components: null # mixture only (null: 2)
     observation: gaussian
     autoregressive_obs: false
     # κ's location (dbmm_rl/observation.py): free | identity | identity_residual. The sensor
@@ -41,7 +42,7 @@ env:
 # The authors' continuous regime: newest loop's trials only, 10 epochs per update at batch 50
 # (100 steps per loop), lr decay 0.999 per step.
 loop:
-  buffer: newest
+  buffer: latest
   epochs: 10
   batch_size: 50
 optim:

@@ -2,14 +2,13 @@
 independent recomputation, seeded runs reproduce; dbmm-filter against the exact Bayes filter."""
 import csv
 import json
+import math
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 import torch
-
-from envs.models import DiscretePOMDP
 from hydra import compose, initialize_config_dir
 
 from dbmm_rl.bayes import forward_loglik
@@ -17,6 +16,7 @@ from dbmm_rl.dbmm import build_dbmm
 from dbmm_rl.fit import elbo_sums, fit
 from dbmm_rl.io import load_model
 from dbmm_rl.records import filter_records, load_records, records_from_dataframe
+from envs.models import DiscretePOMDP
 
 CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
 
@@ -26,13 +26,13 @@ class TinyHMM(DiscretePOMDP):
     transition = torch.tensor([[[0.9, 0.1], [0.0, 1.0]], [[1.0, 0.0], [1.0, 0.0]]])
     observation_matrix = torch.tensor([[0.8, 0.15, 0.05], [0.05, 0.15, 0.8]])
     initial_belief = torch.tensor([0.9, 0.1])
-    n_states, n_actions, n_observations = 2, 2, 3
+    n_observations = 3
 
     def obs_loglik(self, observation, prev_observation=None, prev_action=None, is_first=None):
         return torch.log(self.observation_matrix).T[observation]
 
-    def sample_observation(self, state, prev_observation, prev_action, is_first, generator=None):
-        return torch.multinomial(self.observation_matrix[state], 1, generator=generator)[:, 0]
+    def sample_observation(self, state, prev_observation=None, prev_action=None, is_first=None, generator=None):
+        return torch.multinomial(self.observation_matrix[state], 1, generator=generator)[..., 0]
 
 
 def _simulate(n=80, length=30, seed=0):
@@ -257,7 +257,8 @@ def test_default_architecture_kwargs(tmp_path):
     with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
         cfg = compose("fit", overrides=[f"data={tmp_path / 'r.csv'}"])
         kw = build_kwargs_for(cfg, rec, 3)
-        assert kw["residual"] is False and kw["hidden"] == 1 and kw["architecture"] == "bayes_kappa"
+        # hidden stays: κ's own network has that width too
+        assert kw["residual"] is False and kw["hidden"] == 100 and kw["architecture"] == "bayes_kappa"
         assert (kw["n_actions"], kw["n_observations"], kw["belief"], kw["observation"]) == (2, 3, "categorical",
                                                                                             "categorical")
         cfg = compose("fit", overrides=[f"data={tmp_path / 'r.csv'}", "model.residual=true"])
@@ -282,3 +283,33 @@ def test_filter_uses_saved_state_order():
     m.meta = {"state_order": [0, 0]}
     with pytest.raises(ValueError, match="state_order"):
         filter_records(m, pd.DataFrame(rows))
+
+
+def test_gaussian_filter_records_against_quadrature():
+    torch.manual_seed(0)
+    m = build_dbmm(belief="gaussian", n_states=1, action_dim=1, observation="gaussian", obs_dim=1,
+                   architecture="mlp", hidden=8, obs_mean="identity")
+    rows = [{"trial": "c", "t": t, "action": (0.3 if t < 3 else None), "observation": o}
+            for t, o in enumerate([0.2, None, -0.1, 0.4])]
+    out = filter_records(m, pd.DataFrame(rows), n_samples=4000)
+    assert list(out.columns) == ["trial", "t", "mean_0", "std_0", "predictive_loglik"]
+    assert math.isnan(out["predictive_loglik"][1])
+    # The belief at the missing step is the prior: compare with DBMM.filter's prior there.
+    obs = torch.tensor([[[0.2], [0.0], [-0.1], [0.4]]])
+    act = torch.full((1, 4, 1), 0.3)
+    observed = torch.tensor([[True, False, True, True]])
+    with torch.no_grad():
+        f = m.filter(obs, act, observed=observed)
+    prior = f["prior_belief"][0]
+    assert out["mean_0"][1] == pytest.approx(float(prior[1, 0]), abs=1e-6)
+    assert out["std_0"][1] == pytest.approx(float(prior[1, 1]), abs=1e-6)
+    # predictive log-likelihood: log ∫ N(s; prior) κ(o | s) ds by quadrature on a fine grid
+    for t in (0, 2, 3):
+        mu, sd = float(prior[t, 0]), float(prior[t, 1])
+        grid = torch.linspace(mu - 8 * sd, mu + 8 * sd, 4001).unsqueeze(-1)
+        with torch.no_grad():
+            ll = m._kappa.loglik(obs[0, t].expand(4001, 1), grid)
+        log_prior = -0.5 * ((grid[:, 0] - mu) / sd) ** 2 - math.log(sd * math.sqrt(2 * math.pi))
+        dx = float(grid[1, 0] - grid[0, 0])
+        exact = torch.logsumexp(ll + log_prior, 0).item() + math.log(dx)
+        assert out["predictive_loglik"][t] == pytest.approx(exact, abs=0.02)

@@ -385,6 +385,7 @@ def train(cfg, run_dir: str | os.PathLike) -> dict:
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     dbmm = load_frozen_dbmm(cfg.dbmm_path) if cfg.dbmm_path and cfg.belief == "dbmm" else None
+    table = None
     if cfg.sim == "learned":
         from dbmm_rl.learned_env import LearnedPOMDPEnv, reward_table_for
 
@@ -399,6 +400,11 @@ def train(cfg, run_dir: str | os.PathLike) -> dict:
     for primer in policy.primers:
         train_env.append_transform(primer)
     eval_env = make_eval_env(cfg, dbmm, policy.primers)
+    sim_eval_env = None
+    if cfg.sim == "learned":
+        # model selection inside the simulator only: the true env is for the final evaluation
+        sim_eval_env = make_env(LearnedPOMDPEnv(dbmm, table, horizon=train_base.horizon,
+                                                batch_size=(cfg.eval_trials,), seed=cfg.eval_seed), "dbmm", dbmm)
     horizon = env_horizon(train_env)
     frames = cfg.n_envs * horizon
     if cfg.rl.name == "ppo":
@@ -429,14 +435,18 @@ def train(cfg, run_dir: str | os.PathLike) -> dict:
         stats = evaluate_policy(policy.actor, eval_env, cfg.gamma)
         row = {"iteration": iteration, "env_steps": env_steps, "seconds": round(time.perf_counter() - start, 3),
                "eval_return": stats["mean"], "eval_ci95": stats["ci95"], "loss": loss}
+        score = stats["mean"]
+        if sim_eval_env is not None:
+            sim_eval_env.set_seed(cfg.eval_seed)
+            score = row["sim_return"] = evaluate_policy(policy.actor, sim_eval_env, cfg.gamma)["mean"]
         rows.append(row)
         _write_metrics(run_dir / "metrics.csv", rows)
-        # policy.pt: the last evaluated policy; policy_best.pt: the best on the evaluation trials
-        # (model selection with true-env interaction: fair for sim=true, not for sim=learned,
-        # whose result is the last policy)
+        # policy.pt: the last evaluated policy; policy_best.pt: the best by the selection score,
+        # the return on the evaluation trials of the training env (the true env, or the learned
+        # simulator for sim=learned, so that no true-env interaction enters the selection)
         _save_policy(run_dir / "policy.pt", cfg, policy, row)
-        if stats["mean"] > best:
-            best = stats["mean"]
+        if score > best:
+            best = score
             _save_policy(run_dir / "policy_best.pt", cfg, policy, row)
         bar.set_postfix(ret=f"{stats['mean']:.1f}")
 
@@ -459,7 +469,8 @@ def train(cfg, run_dir: str | os.PathLike) -> dict:
             break
     bar.close()
     collector.shutdown()
-    summary = {"best_eval_return": best, "final_eval_return": rows[-1]["eval_return"],
+    summary = {"best_score": best, "best_eval_return": max(r["eval_return"] for r in rows),
+               "final_eval_return": rows[-1]["eval_return"],
                "env_steps": env_steps, "seconds": time.perf_counter() - start,
                "config": OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else cfg}
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str))

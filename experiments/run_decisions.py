@@ -73,7 +73,8 @@ def main(argv=None) -> None:
     parser.add_argument("--tune-seed", type=int, default=7)
     parser.add_argument("--gamma", type=float, default=0.95)
     parser.add_argument("--solution", default=None, help="dbmm-solve run dir (bridge; solved here if absent)")
-    parser.add_argument("--policy", action="append", default=[], metavar="NAME=DIR", help="a dbmm-rl run dir")
+    parser.add_argument("--policy", action="append", default=[], metavar="NAME=PATH",
+                        help="a dbmm-rl run dir (its policy.pt: the last policy) or a policy file (e.g. policy_best.pt)")
     parser.add_argument("--reference", default=None, help="name of the row the others are compared to "
                         "(default: pbvi on the bridge, else the first --policy)")
     parser.add_argument("--out", default=None, help="output prefix (default docs/figures/decisions_<env>)")
@@ -105,7 +106,8 @@ def main(argv=None) -> None:
         pol, cfg = load_policy(path)
         dbmm = load_frozen_dbmm(cfg.dbmm_path) if cfg.belief == "dbmm" else None
         rows[name] = evaluate(pol.actor, belief=cfg.belief, dbmm=dbmm, primers=pol.primers, **common)
-        summary = json.loads((Path(path) / "summary.json").read_text()) if (Path(path) / "summary.json").exists() else {}
+        run_dir = Path(path) if Path(path).is_dir() else Path(path).parent
+        summary = json.loads((run_dir / "summary.json").read_text()) if (run_dir / "summary.json").exists() else {}
         rows[name]["note"] = (f"{cfg.rl.name}, input {cfg.belief}, sim {cfg.sim}, "
                               f"{summary.get('env_steps', '?')} env steps, {summary.get('seconds', 0):.0f} s")
 

@@ -16,7 +16,9 @@ rewards from a cost table over learned states) and evaluated in the true env.
 Every evaluation runs ``eval_trials`` fresh trials of the env's horizon with the same env seed
 (common random numbers) and records the mean discounted return ``Σ_{t<T} γ^t r_t`` and its 95 %
 interval. A run dir gets ``metrics.csv``, ``learning_curve.png``, ``policy.pt`` (the last
-evaluated policy), ``policy_best.pt`` (the best evaluated one) and ``summary.json``.
+evaluated policy), ``policy_best.pt`` (the best by the evaluation return in the training env: the true env's
+evaluation trials, or with ``sim=learned`` the same number of trials in the learned simulator,
+column ``sim_return``) and ``summary.json``.
 """
 from __future__ import annotations
 

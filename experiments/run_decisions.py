@@ -55,7 +55,7 @@ def best_heuristics(env_name: str, tune_trials: int, tune_seed: int, gamma: floa
     found["periodic"] = {"period": best[1], "action": best[2], "tune_mean": best[0]}
     best = None
     for action in range(1, n_actions):
-        for threshold in [0.005, 0.01, 0.02, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9]:
+        for threshold in [0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9]:
             stats = evaluate(ThresholdPolicy(threshold, action, failed_state=failed), env_name, "exact",
                              tune_trials, tune_seed, gamma)
             if best is None or stats["mean"] > best[0]:

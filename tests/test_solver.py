@@ -142,3 +142,23 @@ def test_bad_inputs():
         PBVIConfig(max_beliefs=0)
     with pytest.raises(ValueError, match="alphas"):
         AlphaVectorPolicy(torch.zeros(3, 2), torch.zeros(2, dtype=torch.long))
+
+
+def test_solve_app_writes_solution(tmp_path):
+    import json
+
+    from hydra import compose, initialize_config_dir
+
+    from dbmm_rl.solve import CONF_DIR, solve
+
+    with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
+        cfg = compose("solve", overrides=["env=bridge", "gamma=0.9", "pbvi.max_beliefs=30", "pbvi.expansions=3",
+                                          "pbvi.upper_sweeps=50"])
+        railway = compose("solve", overrides=["env=railway"])
+    summary = solve(cfg, tmp_path)
+    saved = json.loads((tmp_path / "solution.json").read_text())
+    assert saved["gamma"] == 0.9 and saved["belief"] == [1.0, 0.0, 0.0, 0.0, 0.0]
+    assert saved["lower"] <= saved["upper"] and summary["lower"] == saved["lower"]
+    assert load_solution(tmp_path).alphas.shape[1] == 5
+    with pytest.raises(ValueError, match="railway"):
+        solve(railway, tmp_path / "r")

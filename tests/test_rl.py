@@ -73,3 +73,14 @@ def test_bad_config():
         cfg = _cfg(belief="lstm")
         cfg.rl = OmegaConf.structured(DQNConfig)
         train(cfg, "/tmp/unused")
+
+
+def test_seeded_runs_reproduce_metrics(tmp_path):
+    import csv
+
+    def run(name):
+        train(_cfg(iterations=2, eval_every=1, eval_trials=20, n_envs=4), tmp_path / name)
+        with (tmp_path / name / "metrics.csv").open() as f:
+            return [{k: v for k, v in row.items() if k != "seconds"} for row in csv.DictReader(f)]
+
+    assert run("a") == run("b")

@@ -121,13 +121,20 @@ def _registry(module: str, name: str) -> Callable[[], tuple[str, ...]]:
 # ----------------------------------------------------------------------------------- schemas
 def _field(default: Any = MISSING, *, choices: Callable[[], Iterable[str]] | Iterable[str] | None = None,
            low: float | None = None, high: float | None = None, low_open: bool = False,
-           high_open: bool = False, length: int | None = None) -> Any:
-    """A schema field; ``MISSING`` (the default): the YAML group file must set it."""
+           high_open: bool = False, length: int | None = None, kind: type | None = None) -> Any:
+    """A schema field; ``MISSING`` (the default): the YAML group file must set it. ``kind``: the
+    type checked by :func:`validate_config` when it differs from the annotation."""
     meta = {"choices": choices, "low": low, "high": high, "low_open": low_open, "high_open": high_open,
-            "length": length}
+            "length": length, "kind": kind}
     if isinstance(default, list):
         return field(default_factory=lambda: list(default), metadata=meta)
     return field(default=default, metadata=meta)
+
+
+def _bool_field() -> Any:
+    """A true/false field. Typed ``Any`` for OmegaConf, which would turn ``3`` or ``"yes"`` into
+    true; :func:`validate_config` accepts only a real bool."""
+    return _field(kind=bool)
 
 
 @dataclass
@@ -140,7 +147,7 @@ class ModelConfig:
     depth: int = _field(low=1)
     matrix_init: str = _field()
     min_scale: float = _field(low=0.0, low_open=True)
-    learn_initial_prior: bool = _field()
+    learn_initial_prior: Any = _bool_field()
     n_latent: int | None = _field(low=1)
 
 
@@ -195,8 +202,8 @@ class LoopConfig:
     buffer: str = _field(choices=_registry("dbmm_rl.data", "_BUFFER_MODES"))
     storage: str = _field(choices=_registry("dbmm_rl.data", "_STORAGES"))
     simulator_trials: int = _field(low=2)
-    progress: bool = _field()
-    figures: bool = _field()
+    progress: Any = _bool_field()
+    figures: Any = _bool_field()
     init_search: InitSearchConfig | None = _field(None)
 
 
@@ -244,7 +251,7 @@ class EnvConfig:
 class CheckpointConfig:
     """``checkpoint``: what ``checkpoint.pt`` holds."""
 
-    buffer: bool = _field()  # the replay buffer too (exact resume)
+    buffer: Any = _bool_field()  # the replay buffer too (exact resume)
 
 
 @dataclass
@@ -266,7 +273,7 @@ class TrainConfig:
     collector: CollectorConfig = field(default_factory=CollectorConfig)
     env: EnvConfig = field(default_factory=EnvConfig)
     seed: int = _field(low=0)
-    resume: bool = _field()
+    resume: Any = _bool_field()
     device: str = _field()
     threads: int | None = _field(low=1)
     checkpoint: CheckpointConfig | None = _field(None)
@@ -302,6 +309,7 @@ def _allowed(choices: Any) -> tuple[str, ...]:
 
 def _check_value(hint: Any, value: Any, key: str, meta: Mapping[str, Any]) -> None:
     """One field: its type (strict: no string is taken for a number), choices and range."""
+    hint = meta.get("kind") or hint
     origin, args = typing.get_origin(hint), typing.get_args(hint)
     nullable = origin in (typing.Union, types.UnionType) and type(None) in args
     if nullable:

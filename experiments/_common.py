@@ -1,5 +1,5 @@
 """Shared driver of the benchmark scripts: compose the default config, run the trainer, and
-print our final numbers beside the paper's (REFERENCE.md "Published numbers to compare with")."""
+print our final numbers beside the paper's (docs/benchmarks.md, published numbers)."""
 from __future__ import annotations
 
 import argparse

@@ -3,7 +3,7 @@
     python experiments/run_bridge.py [--seed 0] [--run-dir runs/bridge-seed0] [hydra overrides]
 
 Runs ``dbmm-train env=bridge`` with the default config (20 loops × 500 trials, ε=0.2 policy)
-and prints the final loop's numbers beside the paper's (REFERENCE.md).
+and prints the final loop's numbers beside the paper's (docs/benchmarks.md).
 """
 from _common import parse, table, train
 

@@ -139,7 +139,7 @@ def test_bad_inputs_raise():
 
 
 def test_reference_figures_of_the_exact_bridge_belief():
-    """REFERENCE.md: under the ε=0.2 policy the exact belief over 500 trials × 100 steps scores
+    """docs/benchmarks.md: under the ε=0.2 policy the exact belief over 500 trials × 100 steps scores
     paper-CE 1.066, proper CE 0.331, MCA [0.963, 0.367, 0.435, 0.079, 0.990] (one sample of
     500 trials; tolerances cover the seed-to-seed spread, measured ≈ 0.003 / 0.005 / ≤ 0.07).
     Simulated straight from the model description (no env plumbing), beliefs b_1..b_100."""

@@ -46,7 +46,7 @@ loop:
   epochs: 10
   batch_size: 50
 optim:
-  # MEASURED-DEFAULTS (DBMM engineer): 1e-3 untested beyond a 2-loop smoke run; the paper: 1e-4.
+  # 1e-3 with decay 0.999 per step (the paper: 1e-4); runs in docs/EXPERIMENTS.md.
   lr: 1.0e-3
   lr_decay: 0.999
 # Gaussian beliefs: the reparameterised Monte Carlo ELBO (nothing to enumerate).

@@ -5,7 +5,6 @@ trials: 500
 # Gradient steps per loop. The authors ran 1000 epochs per update (≈ 10^4 steps at batch 50),
 # far outside the 10-minute budget of the default bridge run: a fixed step budget instead.
 # 100 steps × 20 loops at batch 250 (bayes nets: 67 ms CPU per step) ≈ 2.5 min of updates.
-# MEASURED-DEFAULTS (DBMM engineer): updates and batch_size from the bridge measurements.
 updates: 100
 epochs: null          # if set, overrides `updates` with epochs × ceil(buffer size / batch_size)
 batch_size: 250       # sequences per minibatch (the authors: 50)

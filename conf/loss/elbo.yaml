@@ -3,7 +3,7 @@ name: elbo
 # enumerate: exact expectation over categorical states + analytic KL (no score function);
 # mc: the paper's single-sample Monte Carlo estimator. Gaussian beliefs always use mc (reparam.).
 estimator: enumerate
-# filtering: KL to T_ω(b_{t-1}, a_{t-1}) (REFERENCE.md derivation: bound → marginal likelihood);
+# filtering: KL to T_ω(b_{t-1}, a_{t-1}) (docs/training.md: the bound then approaches the marginal likelihood);
 # open_loop: the paper's prior chain b̃_ω propagated without observations.
 prior: filtering
 # KL annealing: kl_weight rises linearly from kl_anneal_start to 1 over the first

@@ -1,4 +1,4 @@
-# Bayes-structured DBMM (issue 3 item 5): T_ω a learned stochastic matrix per action with a
+# Bayes-structured DBMM: T_ω a learned stochastic matrix per action with a
 # zero-initialised logit residual; Q_ψ = softmax(log prior + g_ψ(prior, o)), g_ψ zero-initialised.
 defaults:
   - dbmm

@@ -1,6 +1,5 @@
 # DBMM architecture (dbmm_rl/dbmm.py build_dbmm). Paper: one hidden layer of 100 ReLU units;
 # gated transition network (learned gate mixing a linear map and an MLP), MLP inference net.
-# MEASURED-DEFAULTS (DBMM engineer): architecture / matrix_init from the bridge measurements.
 name: dbmm
 architecture: gated   # mlp | gated (the authors') | bayes | bayes_kappa (Bayes-structured T_ω, Q_ψ)
 hidden: 100

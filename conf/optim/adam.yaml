@@ -1,7 +1,6 @@
 # Adam as the authors ran it: betas (0.9, 0.999), element-wise gradient clipping.
 # lr: the paper's 1e-4 with 1000 epochs per update does not fit the 10-minute budget; 1e-2 at
-# batch 250 (REFERENCE.md pilot; measured in the bridge default run, see conf/config.yaml).
-# MEASURED-DEFAULTS (DBMM engineer): revise from your measurements.
+# batch 250, measured in the bridge default run (docs/EXPERIMENTS.md, docs/training.md).
 name: adam
 lr: 1.0e-2
 betas: [0.9, 0.999]

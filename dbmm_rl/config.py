@@ -224,13 +224,6 @@ class CollectorConfig:
 
 
 @dataclass
-class CheckpointConfig:
-    """``checkpoint``: what ``checkpoint.pt`` holds (``buffer=false``: no replay buffer, no exact resume)."""
-
-    buffer: bool = _field()
-
-
-@dataclass
 class PolicyConfig:
     """``env.policy``: the behaviour policy (:data:`dbmm_rl.policies.POLICIES`) and its arguments."""
 

@@ -569,8 +569,10 @@ def _fit(cfg, run_dir: Path, ks, rank, world, load_records, save_model) -> dict[
             for _ in bar:
                 before = trainer.best
                 tr, va = trainer.run_epoch()
-                rows.append({"n_states": k, "restart": r, "epoch": trainer.epoch, "train_elbo": tr, "val_elbo": va,
-                             "steps": trainer.steps, "seconds": time.perf_counter() - t0})
+                # run() is called within the iteration that defines it: k and t0 are current
+                rows.append({"n_states": k, "restart": r, "epoch": trainer.epoch, "train_elbo": tr,  # noqa: B023
+                             "val_elbo": va, "steps": trainer.steps,
+                             "seconds": time.perf_counter() - t0})  # noqa: B023
                 bar.set_postfix(val=f"{va:.4f}", best=f"{trainer.best:.4f}")
                 if rank == 0 and trainer.epoch % 10 == 0:
                     _write_metrics(run_dir / "metrics.csv", rows)

@@ -43,14 +43,14 @@ class HMMParams:
     def restarts(self) -> int:
         return self.initial.shape[0]
 
-    def select(self, index: Tensor | int) -> "HMMParams":
+    def select(self, index: Tensor | int) -> HMMParams:
         """The restarts ``index`` (an int keeps a restart dimension of 1)."""
         if isinstance(index, int):
             index = torch.tensor([index])
         return HMMParams(self.initial[index], self.transition[index], self.emission[index])
 
     @staticmethod
-    def cat(params: list["HMMParams"]) -> "HMMParams":
+    def cat(params: list[HMMParams]) -> HMMParams:
         return HMMParams(torch.cat([p.initial for p in params]), torch.cat([p.transition for p in params]),
                          torch.cat([p.emission for p in params]))
 

@@ -167,7 +167,8 @@ def aligned_reward_table(dbmm, env, true_reward: Tensor, trials: int = 500, seed
     rows = []
     for a in range(target.shape[1]):
         low, high = float(true_reward[a].min()), float(true_reward[a].max())
-        fit = lsq_linear(belief.numpy(), target[:, a].numpy(), bounds=(low, high) if low < high else (-float("inf"), float("inf")))
+        bounds = (low, high) if low < high else (-float("inf"), float("inf"))
+        fit = lsq_linear(belief.numpy(), target[:, a].numpy(), bounds=bounds)
         rows.append(torch.from_numpy(fit.x))
     return torch.stack(rows).float()  # [A, K]
 

@@ -37,9 +37,10 @@ import logging
 import math
 import os
 import re
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 import torch
@@ -103,7 +104,7 @@ class Records:
             out["obs_dim"] = self.obs_dim
         return out
 
-    def subset(self, index: Tensor | Iterable[int]) -> "Records":
+    def subset(self, index: Tensor | Iterable[int]) -> Records:
         """The trials at ``index`` (a new :class:`Records`; padding trimmed to the longest)."""
         index = torch.as_tensor(list(index) if not isinstance(index, Tensor) else index, dtype=torch.long)
         lengths = self.lengths[index]
@@ -113,7 +114,7 @@ class Records:
                        self.discrete_observations, self.n_actions, self.n_observations, self.obs_dim,
                        dict(self.inferred), self.source)
 
-    def split(self, validation: float = 0.2, seed: int = 0) -> tuple["Records", "Records"]:
+    def split(self, validation: float = 0.2, seed: int = 0) -> tuple[Records, Records]:
         """Seeded split by trial into (training, validation); validation gets
         ``round(validation · B)`` trials (at least 1 of each when ``0 < validation < 1``)."""
         if not 0.0 <= validation < 1.0:
@@ -540,7 +541,7 @@ def _filter_batch(dbmm, data: TensorDict, n_samples: int, generator: torch.Gener
 
 
 @torch.no_grad()
-def filter_records(dbmm, records: "Records | Any", *, batch_size: int = 512, n_samples: int = 64,
+def filter_records(dbmm, records: Records | Any, *, batch_size: int = 512, n_samples: int = 64,
                    seed: int = 0, **load_kwargs):
     """Filter records with a trained DBMM: one row per (trial, t).
 
@@ -636,7 +637,8 @@ def check_compatible(dbmm, records: Records) -> None:
     spaces = dbmm_spaces_of(dbmm)
     if records.discrete_actions != (spaces["n_actions"] is not None):
         raise ValueError(f"records {records.source!r}: {'discrete' if records.discrete_actions else 'continuous'} "
-                         f"actions, the model expects {'discrete' if spaces['n_actions'] is not None else 'continuous'}")
+                         "actions, the model expects "
+                         f"{'discrete' if spaces['n_actions'] is not None else 'continuous'}")
     if records.discrete_actions and records.n_actions > spaces["n_actions"]:
         raise ValueError(f"records {records.source!r}: n_actions={records.n_actions}, the model has "
                          f"{spaces['n_actions']}")

@@ -137,7 +137,8 @@ def validate(cfg) -> None:
     if cfg.belief == "lstm" and cfg.rl.name != "ppo":
         raise ValueError("belief=lstm: supported with rl=ppo only (DQN here has no recurrent replay)")
     if (cfg.belief == "dbmm" or cfg.sim == "learned") and not cfg.dbmm_path:
-        raise ValueError(f"dbmm_path: required for belief={cfg.belief} sim={cfg.sim} (a dbmm-train or dbmm-fit run dir)")
+        raise ValueError(f"dbmm_path: required for belief={cfg.belief} sim={cfg.sim} "
+                         "(a dbmm-train or dbmm-fit run dir)")
     if cfg.sim == "learned" and cfg.belief != "dbmm":
         raise ValueError(f"sim=learned: the learned simulator has no true state/observation law, so "
                          f"belief must be 'dbmm', got {cfg.belief!r}")
@@ -218,7 +219,8 @@ def _feature_module(belief: str, env, hidden: int, prefix: str) -> tuple[TensorD
     obs_width = n_obs if n_obs is not None else env.observation_spec["observation"].shape[-1]
     embed = TensorDictModule(ObservationFeatures(n_obs), in_keys=["observation"], out_keys=[f"{prefix}obs_float"])
     if belief == "none":
-        return TensorDictSequential(embed, TensorDictModule(nn.Identity(), [f"{prefix}obs_float"], [out])), obs_width, None
+        identity = TensorDictModule(nn.Identity(), [f"{prefix}obs_float"], [out])
+        return TensorDictSequential(embed, identity), obs_width, None
     from torchrl.modules import LSTMModule
 
     lstm = LSTMModule(input_size=obs_width, hidden_size=hidden,
@@ -255,7 +257,8 @@ def build_policy(cfg, env) -> Policy:
             primers.append(clstm.make_tensordict_primer())
         critic = TensorDictSequential(cfeat, ValueOperator(_mlp(cwidth, 1, cfg.hidden), in_keys=["critic_features"]))
         return Policy(actor=actor, critic=critic, collect=actor, primers=primers)
-    qnet = TensorDictSequential(feat, TensorDictModule(_mlp(width, n_actions, cfg.hidden), [FEATURES], ["action_value"]))
+    qhead = TensorDictModule(_mlp(width, n_actions, cfg.hidden), [FEATURES], ["action_value"])
+    qnet = TensorDictSequential(feat, qhead)
     actor = QValueActor(qnet, in_keys=["action_value"], spec=env.action_spec_unbatched, action_space="categorical")
     total = cfg.iterations * cfg.n_envs * env_horizon(env)
     explore = EGreedyModule(env.action_spec_unbatched, eps_init=cfg.rl.eps_init, eps_end=cfg.rl.eps_end,

@@ -483,7 +483,8 @@ class AlphaVectorPolicy(TensorDictModuleBase):
         alphas = torch.as_tensor(alphas, dtype=torch.float64)
         actions = torch.as_tensor(actions, dtype=torch.int64)
         if alphas.ndim != 2 or actions.shape != alphas.shape[:1]:
-            raise ValueError(f"alphas [K, S] and actions [K] expected, got {tuple(alphas.shape)} and {tuple(actions.shape)}")
+            raise ValueError(f"alphas [K, S] and actions [K] expected, got {tuple(alphas.shape)} and "
+                             f"{tuple(actions.shape)}")
         self.register_buffer("alphas", alphas)
         self.register_buffer("actions", actions)
         self.in_keys = [belief_key]
@@ -492,7 +493,8 @@ class AlphaVectorPolicy(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         belief = tensordict.get(self.in_keys[0])
         if belief.shape[-1] != self.alphas.shape[1]:
-            raise ValueError(f"{self.in_keys[0]!r}: expected {self.alphas.shape[1]} states, got shape {tuple(belief.shape)}")
+            raise ValueError(f"{self.in_keys[0]!r}: expected {self.alphas.shape[1]} states, "
+                             f"got shape {tuple(belief.shape)}")
         best = (belief.to(torch.float64) @ self.alphas.T).argmax(-1)
         tensordict.set(self.out_keys[0], self.actions[best])
         return tensordict

@@ -11,12 +11,12 @@ from pathlib import Path
 
 import torch
 from omegaconf import OmegaConf
+from search_bridge import sample_bridge, true_params
 
 from dbmm_rl import config as C
 from dbmm_rl import metrics as M
 from dbmm_rl.checkpoint import load_checkpoint
 from dbmm_rl.global_init import HMMParams, baum_welch, dbmm_hmm, hmm_filter
-from search_bridge import sample_bridge, true_params
 
 
 def scores(belief, state):

@@ -80,11 +80,11 @@ def pf_loglik_per_step(model, records, particles: int = 10000, seed: int = 0) ->
 
 
 def main(argv: list[str]) -> dict:
+    from export_records import DEFAULTS, make_env, simulate, to_dataframe
     from hydra import compose, initialize_config_dir
 
     from dbmm_rl.fit import fit
     from dbmm_rl.records import load_records, write_table
-    from export_records import DEFAULTS, make_env, simulate, to_dataframe
 
     args = dict(a.split("=", 1) for a in argv)
     name = args.pop("env", "bridge")

@@ -40,7 +40,7 @@ def _simulate(n=80, length=30, seed=0):
     m = TinyHMM()
     s = torch.multinomial(m.initial_belief, n, replacement=True, generator=g)
     obs, act = [], []
-    for t in range(length):
+    for _ in range(length):
         obs.append(torch.multinomial(m.observation_matrix[s], 1, generator=g)[:, 0])
         a = (torch.rand(n, generator=g) < 0.15).long()
         act.append(a)

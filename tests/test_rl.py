@@ -2,7 +2,6 @@
 import json
 
 import pytest
-import torch
 from omegaconf import OmegaConf
 
 from dbmm_rl.rl import PPOConfig, DQNConfig, RLConfig, load_policy, train

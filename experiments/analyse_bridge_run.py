@@ -4,7 +4,8 @@
 
 Scores on fresh ε = 0.2 trials: the DBMM itself, the IO-HMM inside it (matrices, κ's table,
 b̃_0 without the residual r and the correction g_ψ, filtered exactly), that IO-HMM after
-Baum–Welch on the run's buffer, and the true model: proper CE (aligned), per-class accuracy.
+Baum–Welch on the run's buffer, the maximum-likelihood fit of the buffer started at the true
+matrices, and the true model: proper CE (aligned), per-class accuracy.
 """
 import argparse
 from pathlib import Path
@@ -52,7 +53,13 @@ def main():
                                  iterations=args.em_iterations)
         rows[f"its IO-HMM + {args.em_iterations} EM iterations on the buffer"] = scores(
             hmm_filter(polished, obs, act)[0].float(), st)
-        rows["true model (exact filter)"] = scores(hmm_filter(true_params(model), obs, act)[0].float(), st)
+        truth = true_params(model)
+        from_truth, _ = baum_welch(HMMParams(truth.initial.float(), truth.transition.float(), truth.emission.float()),
+                                   buf["observation"][:n], buf["action"][:n], buf["mask"][:n].bool(),
+                                   iterations=args.em_iterations)
+        rows[f"true model + {args.em_iterations} EM iterations on the buffer"] = scores(
+            hmm_filter(from_truth, obs, act)[0].float(), st)
+        rows["true model (exact filter)"] = scores(hmm_filter(truth, obs, act)[0].float(), st)
     ce_exact = rows["true model (exact filter)"][0]
     for name, (ce, mca) in rows.items():
         print(f"| {name} | {ce:.4f} ({ce / ce_exact:.3f}x) | {', '.join(f'{x:.3f}' for x in mca)} |")

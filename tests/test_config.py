@@ -89,7 +89,8 @@ def test_multi_collector_checks():
 
 
 def test_kl_annealing_schedule():
-    cfg = _compose("loop.updates=10", "loss.kl_anneal_start=0.2")
+    # env=continuous: the bridge default turns annealing off (its basin search starts from a fit)
+    cfg = _compose("env=continuous", "loop.updates=10", "loss.kl_anneal_start=0.2")
     assert cfg.loss.kl_anneal_steps == 10
     assert [C.kl_weight_at(cfg, s) for s in (0, 5, 10, 50)] == pytest.approx([0.2, 0.6, 1.0, 1.0])
     assert C.kl_weight_at(_compose("loss.kl_anneal_steps=0"), 0) == 1.0

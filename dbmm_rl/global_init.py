@@ -22,7 +22,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-__all__ = ["HMMParams", "random_hmm", "structured_hmm", "hmm_loglik", "hmm_filter", "baum_welch", "load_hmm", "dbmm_hmm", "check_search", "init_search"]
+__all__ = ["HMMParams", "random_hmm", "structured_hmm", "hmm_loglik", "hmm_filter", "baum_welch", "load_hmm",
+           "dbmm_hmm", "check_search", "init_search"]
 
 
 @dataclass

@@ -34,7 +34,7 @@ def _sample(p: HMMParams, n: int, length: int, seed: int):
     a_count = p.transition.shape[1]
     state = torch.multinomial(p.initial[0].float(), n, replacement=True, generator=g)
     obs, acts, states = [], [], []
-    for t in range(length):
+    for _ in range(length):
         obs.append(torch.multinomial(p.emission[0, state].float(), 1, generator=g).squeeze(-1))
         states.append(state)
         a = torch.randint(0, a_count, (n,), generator=g)

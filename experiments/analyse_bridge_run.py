@@ -1,6 +1,6 @@
 """Where a finished bridge run's beliefs lose against the exact filter, on fresh trials.
 
-    python experiments/analyse_bridge_run.py /work/runs/q_bridge_0 [--trials 2000]
+    python experiments/analyse_bridge_run.py runs/q_bridge_0 [--trials 2000]
 
 Scores on fresh ε = 0.2 trials: the DBMM itself, the IO-HMM inside it (matrices, κ's table,
 b̃_0 without the residual r and the correction g_ψ, filtered exactly), that IO-HMM after

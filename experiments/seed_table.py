@@ -1,6 +1,6 @@
 """Per-seed table of the belief-quality targets from finished ``dbmm-train`` run directories.
 
-    python experiments/seed_table.py /work/runs/q_bridge_{0,1,2,3,4}
+    python experiments/seed_table.py runs/q_bridge_{0,1,2,3,4}
     python experiments/seed_table.py --loop -1 runs/railway_*      # default: the last loop
 
 Prints one markdown row per run: proper-CE ratio, paper-CE ratio, ELBO gap to the true

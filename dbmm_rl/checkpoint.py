@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 __all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "capture_rng_state", "restore_rng_state",
-           "fault_point", "FAULT_ENV"]
+           "fault_point", "FAULT_ENV", "atomic_write_bytes", "atomic_write_text"]
 
 _MAGIC = b"DBMMCKPT\x01"
 _HEADER = struct.Struct(f"<{len(_MAGIC)}s32sQ")  # magic, sha256, payload length
@@ -93,21 +93,36 @@ def save_checkpoint(path: str | os.PathLike, state: Mapping[str, Any]) -> None:
         >>> load_checkpoint(path)["loop"]
         3
     """
-    path = Path(path)
     buffer = io.BytesIO()
     torch.save(dict(state), buffer)
     payload = buffer.getvalue()
     header = _HEADER.pack(_MAGIC, hashlib.sha256(payload).digest(), len(payload))
+    atomic_write_bytes(path, header + payload, fault="checkpoint_write")
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, fault: str | None = None) -> None:
+    """Write ``data`` to ``path`` atomically: temporary file in the same directory, fsync,
+    the mode of any other output (umask), ``os.replace``, fsync of the directory.
+
+    ``fault`` names the :func:`fault_point` hit just before the rename (kill-and-resume tests).
+
+    >>> import tempfile
+    >>> path = Path(tempfile.mkdtemp()) / "out.txt"
+    >>> atomic_write_bytes(path, b"done")
+    >>> path.read_bytes()
+    b'done'
+    """
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as handle:
-            handle.write(header)
-            handle.write(payload)
+            handle.write(data)
             handle.flush()
             os.fsync(handle.fileno())
         os.chmod(tmp_name, _file_mode())
-        fault_point("checkpoint_write")
+        if fault is not None:
+            fault_point(fault)
         os.replace(tmp_name, path)
     except BaseException:
         if os.path.exists(tmp_name):
@@ -119,6 +134,11 @@ def save_checkpoint(path: str | os.PathLike, state: Mapping[str, Any]) -> None:
         os.fsync(dir_fd)
     finally:
         os.close(dir_fd)
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """:func:`atomic_write_bytes` of ``text`` encoded as UTF-8."""
+    atomic_write_bytes(path, text.encode("utf-8"))
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:

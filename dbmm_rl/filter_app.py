@@ -17,6 +17,8 @@ import torch
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig
 
+from dbmm_rl.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
+
 __all__ = ["FilterConfig", "main", "run_filter"]
 
 log = logging.getLogger(__name__)
@@ -64,9 +66,6 @@ def run_filter(run: str, data: str, out: str, *, batch_size: int = 512, mc_sampl
     log.info("%d trials, %d rows: load %.2f s, filter %.2f s, write %.2f s -> %s", len(records), len(df),
              t1 - t0, t2 - t1, t3 - t2, out)
     return df
-
-
-from dbmm_rl.config import CONF_DIR, CONF_PATH  # noqa: E402,F401  (conf/ ships as dbmm_rl.conf)
 
 
 @hydra.main(config_path=CONF_PATH, config_name="filter", version_base=None)

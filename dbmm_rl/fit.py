@@ -43,6 +43,9 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 from tensordict import TensorDict
 from tqdm.auto import tqdm
 
+from dbmm_rl.checkpoint import atomic_write_text
+from dbmm_rl.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
+
 __all__ = ["FitConfig", "fit", "main", "elbo_sums", "learned_model", "METRIC_COLUMNS"]
 
 log = logging.getLogger(__name__)
@@ -421,12 +424,7 @@ def learned_model(dbmm, order: list[int] | None = None, n_draws: int = 2000) -> 
 
 # ----------------------------------------------------------------------------- outputs
 def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w") as handle:
-        handle.write(text)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
+    atomic_write_text(path, text)
 
 
 def _write_metrics(path: Path, rows: list[dict]) -> None:
@@ -633,9 +631,6 @@ def _fit(cfg, run_dir: Path, ks, rank, world, load_records, save_model) -> dict[
             _figures(run_dir, rows, learned, per_k)
         log.info("best: K=%d, validation ELBO per step %.5f; wrote %s", k_best, best.best, run_dir)
     return summary
-
-
-from dbmm_rl.config import CONF_DIR, CONF_PATH  # noqa: E402,F401  (conf/ ships as dbmm_rl.conf)
 
 
 @hydra.main(config_path=CONF_PATH, config_name="fit", version_base=None)

@@ -18,12 +18,13 @@ from __future__ import annotations
 
 import io
 import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import torch
+
+from dbmm_rl.checkpoint import atomic_write_bytes
 
 __all__ = ["MODEL_FORMAT", "MODEL_VERSION", "save_model", "load_model", "model_build_kwargs"]
 
@@ -49,18 +50,7 @@ def model_build_kwargs(dbmm) -> dict[str, Any]:
 def _atomic_torch_save(obj: Any, path: Path) -> None:
     buffer = io.BytesIO()
     torch.save(obj, buffer)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(buffer.getvalue())
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write_bytes(path, buffer.getvalue())
 
 
 def save_model(dbmm, path: str | os.PathLike, meta: Mapping[str, Any] | None = None) -> Path:

@@ -39,6 +39,8 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 
+from dbmm_rl.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
+
 __all__ = ["RLConfig", "PPOConfig", "DQNConfig", "make_env", "build_policy", "evaluate_policy", "train", "load_policy",
            "BELIEF_INPUTS"]
 
@@ -539,9 +541,6 @@ def _plot(rows: list[dict], path: Path, title: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
-
-
-from dbmm_rl.config import CONF_DIR, CONF_PATH  # noqa: E402,F401  (conf/ ships as dbmm_rl.conf)
 
 
 @hydra.main(config_path=CONF_PATH, config_name="rl", version_base=None)

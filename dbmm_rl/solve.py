@@ -17,6 +17,7 @@ import hydra
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
+from dbmm_rl.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
 from dbmm_rl.solver import PBVIConfig, pomdp_arrays, save_solution, solve_pomdp
 
 SOLVABLE_ENVS = ("bridge",)
@@ -68,9 +69,6 @@ def solve(cfg: DictConfig, run_dir: str | Path) -> dict:
     seconds = time.perf_counter() - start
     save_solution(solution, run_dir, meta={"env": name, "seconds": seconds})
     return json.loads((Path(run_dir) / "solution.json").read_text())
-
-
-from dbmm_rl.config import CONF_DIR, CONF_PATH  # noqa: E402,F401  (conf/ ships as dbmm_rl.conf)
 
 
 @hydra.main(config_path=CONF_PATH, config_name="solve", version_base=None)

@@ -36,6 +36,8 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
+from dbmm_rl.checkpoint import atomic_write_text
+
 __all__ = [
     "POMDPArrays",
     "PBVIConfig",
@@ -514,9 +516,7 @@ def save_solution(solution: Solution, run_dir: str | os.PathLike, meta: dict | N
                "relative_gap": (solution.upper - solution.lower) / max(abs(solution.lower), 1e-12),
                "n_alphas": int(len(solution.alphas)), "n_points": int(len(solution.points)),
                **(meta or {})}
-    tmp = run_dir / f".{SOLUTION_JSON}.tmp"
-    tmp.write_text(json.dumps(summary, indent=2))
-    os.replace(tmp, run_dir / SOLUTION_JSON)
+    atomic_write_text(run_dir / SOLUTION_JSON, json.dumps(summary, indent=2))
     payload = {"format": "dbmm-rl/alpha-policy", "version": 1,
                "alphas": torch.from_numpy(solution.alphas), "actions": torch.from_numpy(solution.actions).long(),
                "fib": torch.from_numpy(solution.fib), "gamma": solution.gamma,

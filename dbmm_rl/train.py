@@ -53,6 +53,7 @@ from tqdm.auto import tqdm
 from dbmm_rl import config as C
 from dbmm_rl.checkpoint import (
     CheckpointError,
+    atomic_write_text,
     capture_rng_state,
     fault_point,
     load_checkpoint,
@@ -410,12 +411,7 @@ def _write_metrics(path: Path, rows: list[dict], columns: list[str]) -> None:
 
 
 def _make_logger(cfg: DictConfig, run_dir: Path):
-    from torchrl.record.loggers import CSVLogger, TensorboardLogger
-
-    log_dir = str(run_dir / "logs")
-    if cfg.logger.name == "csv":
-        return CSVLogger(exp_name="dbmm", log_dir=log_dir)
-    return TensorboardLogger(exp_name="dbmm", log_dir=log_dir)
+    return C.build_logger(cfg, run_dir / "logs")
 
 
 def _check_resume_config(saved: Mapping, current: Mapping, path: Path) -> None:
@@ -717,9 +713,7 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
                    "cpu_seconds_this_process": time.process_time() - cpu_start,
                    "train_seconds_total": sum(r["train_seconds"] for r in rows),
                    "config": container}
-        tmp = run_dir / f".{SUMMARY}.tmp"
-        tmp.write_text(json.dumps(_to_jsonable(summary), indent=2))
-        os.replace(tmp, run_dir / SUMMARY)
+        atomic_write_text(run_dir / SUMMARY, json.dumps(_to_jsonable(summary), indent=2))
         if rows and cfg.loop.figures and (interrupted or not (run_dir / FIGURES).exists()):
             _write_figures(rows, diagnostics, cfg, run_dir)
     if interrupted:

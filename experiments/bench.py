@@ -8,10 +8,12 @@ Every figure runs the project's own code paths with the trainer's defaults (comp
 
 * ``grad_step_ms``, ``scaling``: one ELBO gradient step, batch 50, T 100, hidden 100, and
   against T / batch / hidden (``bench_grad_step.py``);
-* ``collect_s``, ``epoch_s``, ``filter_ratio``, ``time_to_quality_s``, ``time_to_ce2_s``:
+* ``collect_s``, ``epoch_s``, ``filter_ratio``, ``time_to_quality_s``, ``time_to_ce10_s``,
+  ``time_to_ce2_s``:
   500 bridge trials through the trainer's ``collect``; one epoch of its ``update``;
   ``BeliefFilter`` / ``ExactBayesFilter`` step at batch 4096; the default trainer in a subprocess
-  until ``paper_ce_dbmm`` is within 1 % of exact (proper CE within 2 %) (``bench_trainer.py``);
+  until ``paper_ce_dbmm`` is within 1 % of exact, the proper CE within 10 % and within 2 % (report
+  only) (``bench_trainer.py``);
 * ``env_steps_per_s``: bridge env rollout at batch 4096 (``bench_env.py``);
 * ``compile_s``: 0 (nothing is compiled; the first-step overhead is ``warmup_s``);
 * full mode also: every architecture, thread counts, and ``collector=single`` against
@@ -66,6 +68,7 @@ TARGETS: dict[str, Target] = {
     "env_steps_per_s": Target(1e6, higher_is_better=True, unit="steps/s"),
     "filter_ratio": Target(3.0, unit="×"),
     "time_to_quality_s": Target(120.0, unit="s"),
+    "time_to_ce10_s": Target(300.0, unit="s"),
 }
 
 
@@ -146,7 +149,8 @@ def run(bench: BenchConfig, log: Callable[[str], None] = lambda s: print(s, file
                   compile_s=0.0,  # nothing in the training path is torch.compile'd
                   collect_s=details["collect"]["collect_s"], epoch_s=details["epoch"]["epoch_s"],
                   env_steps_per_s=details["env"]["env_steps_per_s"], filter_ratio=details["filter"]["filter_ratio"],
-                  time_to_quality_s=ttq.get("time_to_quality_s"), time_to_ce2_s=ttq.get("time_to_ce2_s"))
+                  time_to_quality_s=ttq.get("time_to_quality_s"), time_to_ce10_s=ttq.get("time_to_ce10_s"),
+                  time_to_ce2_s=ttq.get("time_to_ce2_s"))
     result["details"] = details
     result["targets"] = evaluate_targets(result)
     result["machine"] = machine_info()

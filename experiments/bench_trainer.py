@@ -151,7 +151,8 @@ def architectures(bench: BenchConfig) -> dict[str, dict[str, float]]:
     return out
 
 
-def quality_times(rows: list[dict[str, float]], paper_tol: float = 0.01, ce_tol: float = 0.02) -> dict[str, Any]:
+def quality_times(rows: list[dict[str, float]], paper_tol: float = 0.01, ce_tol: float = 0.02,
+                  ce10_tol: float = 0.10) -> dict[str, Any]:
     """Seconds of trainer work until the bridge quality criteria first hold, from ``metrics.csv`` rows.
 
     Row ``i`` evaluates the DBMM trained in loops ``0..i-1``; the time to reach it is every earlier
@@ -159,20 +160,23 @@ def quality_times(rows: list[dict[str, float]], paper_tol: float = 0.01, ce_tol:
     checkpoint writes excluded: they are reported by the caller).
 
     Returns ``time_to_quality_s`` (``|paper_ce_dbmm / paper_ce_exact - 1| <= paper_tol``),
-    ``time_to_ce2_s`` (``|ce_dbmm / ce_exact - 1| <= ce_tol``), the loops where they first held
-    (``None`` if never) and the gradient steps taken before.
+    ``time_to_ce10_s`` (``|ce_dbmm / ce_exact - 1| <= ce10_tol``), ``time_to_ce2_s``
+    (``|ce_dbmm / ce_exact - 1| <= ce_tol``), the loops where they first held (``None`` if never)
+    and the gradient steps taken before.
     """
-    out: dict[str, Any] = {"time_to_quality_s": None, "quality_loop": None, "quality_update_steps": None,
-                           "time_to_ce2_s": None, "ce2_loop": None, "ce2_update_steps": None}
+    names = {"quality": "time_to_quality_s", "ce10": "time_to_ce10_s", "ce2": "time_to_ce2_s"}
+    out: dict[str, Any] = {}
+    for name, key in names.items():
+        out.update({key: None, f"{name}_loop": None, f"{name}_update_steps": None})
     elapsed, steps = 0.0, 0
     for i, row in enumerate(rows):
         reached = elapsed + float(row["collect_seconds"]) + float(row["eval_seconds"])
+        ce_ratio = float(row["ce_dbmm"]) / float(row["ce_exact"])
         checks = {"quality": abs(float(row["paper_ce_dbmm"]) / float(row["paper_ce_exact"]) - 1) <= paper_tol,
-                  "ce2": abs(float(row["ce_dbmm"]) / float(row["ce_exact"]) - 1) <= ce_tol}
+                  "ce10": abs(ce_ratio - 1) <= ce10_tol, "ce2": abs(ce_ratio - 1) <= ce_tol}
         for name, ok in checks.items():
-            key = "time_to_quality_s" if name == "quality" else "time_to_ce2_s"
-            if ok and out[key] is None:
-                out[key], out[f"{name}_loop"], out[f"{name}_update_steps"] = reached, i, steps
+            if ok and out[names[name]] is None:
+                out[names[name]], out[f"{name}_loop"], out[f"{name}_update_steps"] = reached, i, steps
         elapsed = reached + float(row["train_seconds"])
         steps += int(float(row["update_steps"]))
     return out
@@ -186,7 +190,8 @@ def _read_rows(path: Path) -> list[dict[str, str]]:
 
 
 def time_to_quality(bench: BenchConfig, run_dir: Path | None = None) -> dict[str, Any]:
-    """Run the default bridge trainer (``python -m dbmm_rl.train``) until both criteria hold,
+    """Run the default bridge trainer (``python -m dbmm_rl.train``) until every criterion of
+    :func:`quality_times` holds,
     the run ends, or ``bench.ttq_timeout`` seconds pass; times from its ``metrics.csv``."""
     tmp = None
     if run_dir is None:
@@ -209,8 +214,8 @@ def time_to_quality(bench: BenchConfig, run_dir: Path | None = None) -> dict[str
             if rows and first_row_at is None:
                 first_row_at = time.perf_counter() - start
             found = quality_times(rows)
-            if found["time_to_quality_s"] is not None and found["time_to_ce2_s"] is not None:
-                stopped = "both criteria met"
+            if all(found[k] is not None for k in ("time_to_quality_s", "time_to_ce10_s", "time_to_ce2_s")):
+                stopped = "every criterion met"
                 break
             if time.perf_counter() - start > bench.ttq_timeout:
                 stopped = f"timeout {bench.ttq_timeout:.0f} s"
@@ -233,8 +238,8 @@ def time_to_quality(bench: BenchConfig, run_dir: Path | None = None) -> dict[str
     found = quality_times(rows)
     last = rows[-1] if rows else {}
     result = {**found, "cpu_share": share,
-              "time_to_quality_s_cpu": None if found["time_to_quality_s"] is None
-              else found["time_to_quality_s"] * min(share, 1.0),
+              **{f"{key}_cpu": None if found[key] is None else found[key] * min(share, 1.0)
+                 for key in ("time_to_quality_s", "time_to_ce10_s", "time_to_ce2_s")},
               "stopped": stopped, "loops_run": len(rows), "wall_s": wall,
               # start-up (imports, building env, DBMM, buffer) before loop 0's collection: the first
               # row's appearance (1 s polling) minus that loop's own seconds

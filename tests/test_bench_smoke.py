@@ -33,7 +33,7 @@ def _row(paper_dbmm, paper_exact, ce_dbmm, ce_exact, collect=1.0, evaluate=0.5, 
 
 def test_quality_times_counts_work_before_the_evaluation_that_meets_the_criterion():
     rows = [_row(1.50, 1.06, 2.0, 0.33, collect=1, evaluate=0.5, train=10),
-            _row(1.08, 1.06, 0.40, 0.33, collect=2, evaluate=0.5, train=20),   # 1.9 % off: not yet
+            _row(1.08, 1.06, 0.36, 0.33, collect=2, evaluate=0.5, train=20),   # 1.9 % off: not yet; CE 9 %
             _row(1.07, 1.06, 0.336, 0.33, collect=3, evaluate=1.0, train=30),  # 0.94 %, CE 1.8 %
             _row(1.20, 1.06, 0.50, 0.33)]                                       # later regressions ignored
     out = bench_trainer.quality_times(rows)
@@ -41,6 +41,9 @@ def test_quality_times_counts_work_before_the_evaluation_that_meets_the_criterio
     assert out["time_to_quality_s"] == pytest.approx(34.0 + 4.0)
     assert out["quality_loop"] == 2 and out["quality_update_steps"] == 200
     assert out["time_to_ce2_s"] == pytest.approx(38.0) and out["ce2_loop"] == 2
+    # proper CE within 10 % already at loop 1: loop 0 complete, then loop 1's collection and evaluation
+    assert out["time_to_ce10_s"] == pytest.approx(11.5 + 2.5) and out["ce10_loop"] == 1
+    assert out["ce10_update_steps"] == 100
 
 
 def test_quality_times_first_row_and_never():
@@ -48,6 +51,7 @@ def test_quality_times_first_row_and_never():
     out = bench_trainer.quality_times(rows)
     assert out["time_to_quality_s"] == pytest.approx(3.0) and out["quality_update_steps"] == 0
     assert out["time_to_ce2_s"] is None and out["ce2_loop"] is None
+    assert out["time_to_ce10_s"] is None and out["ce10_loop"] is None  # CE 3x exact
     assert bench_trainer.quality_times([])["time_to_quality_s"] is None
 
 
@@ -87,7 +91,7 @@ def tiny_result(tmp_path_factory):
 # The JSON keys of `bench.py --quick` (top level and per part), as the benchmark has always written them.
 QUICK_KEYS = {"bench_config", "bench_wall_s", "collect_s", "compile_s", "details", "env_steps_per_s", "epoch_s",
               "filter_ratio", "grad_step_ms", "loadavg_end", "loadavg_start", "machine", "mode", "scaling", "targets",
-              "time_to_ce2_s", "time_to_quality_s", "trainer_defaults"}
+              "time_to_ce10_s", "time_to_ce2_s", "time_to_quality_s", "trainer_defaults"}
 QUICK_DETAIL_KEYS = {
     "grad_step": {"T", "architecture", "batch", "cpu_share", "estimator", "grad_step_ms", "grad_step_ms_cpu",
                   "hidden", "prior", "warmup_s"},
@@ -107,7 +111,7 @@ def test_run_tiny_has_every_key(tiny_result):
     assert {k: set(v) for k, v in r["details"].items()} == QUICK_DETAIL_KEYS
     assert set(r["bench_config"]) == {f.name for f in bench_common.BenchConfig.__dataclass_fields__.values()}
     for key in ("grad_step_ms", "epoch_s", "compile_s", "collect_s", "env_steps_per_s", "filter_ratio",
-                "time_to_quality_s", "time_to_ce2_s", "scaling", "targets", "machine", "loadavg_start"):
+                "time_to_quality_s", "time_to_ce10_s", "time_to_ce2_s", "scaling", "targets", "machine", "loadavg_start"):
         assert key in r, key
     assert r["time_to_quality_s"] is None  # quick mode skips the trainer run
     assert set(r["scaling"]) == {"T", "batch", "hidden"}

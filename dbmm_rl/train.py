@@ -695,9 +695,9 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
                     logger.log_scalar(key, float(value), step=loop)
                 if cfg.loop.figures:
                     _write_figures(rows, diagnostics, cfg, run_dir)
-                headline = benchmark.metrics.headline
-                loops.set_postfix({k: f"{row[k]:.4f}" for k in ("elbo", *headline)})
-                log.info("loop %d: %s", loop, ", ".join(f"{k}={row[k]:.4f}" for k in ("elbo", *headline)))
+                shown = _headline(row, benchmark.metrics.headline)
+                loops.set_postfix(shown)
+                log.info("loop %d: %s", loop, ", ".join(f"{k}={v}" for k, v in shown.items()))
         except _Interrupted:
             import signal
 
@@ -714,6 +714,10 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
                    "train_seconds_total": sum(r["train_seconds"] for r in rows),
                    "config": container}
         atomic_write_text(run_dir / SUMMARY, json.dumps(_to_jsonable(summary), indent=2))
+        if rows:
+            shown = _headline(rows[-1], benchmark.metrics.headline)
+            log.info("summary after %d loops (%s): %s", len(rows), run_dir / SUMMARY,
+                     ", ".join(f"{k}={v}" for k, v in shown.items()))
         if rows and cfg.loop.figures and (interrupted or not (run_dir / FIGURES).exists()):
             _write_figures(rows, diagnostics, cfg, run_dir)
     if interrupted:
@@ -721,6 +725,21 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
             f"{interrupted}: stopped after {len(rows)} of {cfg.loop.evaluations} loops (outputs written to "
             f"{run_dir}); resume with: {_resume_command(run_dir)}", len(rows), interrupted)
     return rows
+
+
+def _headline(row: dict, headline: tuple[str, ...]) -> dict[str, str]:
+    """The figures of a loop shown in the progress bar and the log line: the ELBO, its gap to the
+    true log-likelihood in percent (benchmarks with a known model; three decimals tell 0.05 %
+    from 0.2 %), the benchmark's headline metrics.
+
+    >>> _headline({"elbo": -0.41234, "elbo_gap_pct": 0.0612, "ce_dbmm": 0.3412}, ("ce_dbmm",))
+    {'elbo': '-0.4123', 'elbo_gap_pct': '0.061%', 'ce_dbmm': '0.3412'}
+    """
+    shown = {"elbo": f"{row['elbo']:.4f}"}
+    if "elbo_gap_pct" in row:
+        shown["elbo_gap_pct"] = f"{row['elbo_gap_pct']:.3f}%"
+    shown.update({k: f"{row[k]:.4f}" for k in headline})
+    return shown
 
 
 # conf/ ships inside the package (pyproject.toml maps it to dbmm_rl.conf): found the same way

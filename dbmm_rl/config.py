@@ -191,6 +191,16 @@ class InitSearchConfig:
 
 
 @dataclass
+class PopulationConfig:
+    """``loop.population``: DBMM restarts trained side by side and selected by held-out ELBO
+    (:mod:`dbmm_rl.population`); ``size: 1`` is off."""
+
+    size: int = _field(low=1)
+    select_at: list[int] = _field(low=0)
+    keep: list[int] = _field(low=1)
+
+
+@dataclass
 class LoopConfig:
     """Group ``loop`` (``conf/loop/``): the evaluation loops of Algorithm 1 and the replay buffer."""
 
@@ -206,6 +216,7 @@ class LoopConfig:
     progress: Any = _bool_field()
     figures: Any = _bool_field()
     init_search: InitSearchConfig | None = _field(None)
+    population: PopulationConfig | None = _field(None)
 
 
 @dataclass
@@ -467,6 +478,7 @@ def _check_fields(cfg: Mapping) -> None:
         if loop["epochs"] is not None:
             raise ConfigError("config key 'loop.slice_len' needs loop.epochs = null (slices are sampled, "
                               "not enumerated per epoch)")
+    _check_population(loop)
     collector = cfg["collector"]
     if collector["name"] == "multi":
         workers = collector["workers"]
@@ -493,6 +505,30 @@ def _check_fields(cfg: Mapping) -> None:
         except (TypeError, ValueError) as err:
             raise ConfigError(f"config key 'env.reference_filters.{name}' = {dict(options)!r}: {err}") from None
     _check_dbmm_keys(cfg)
+
+
+def _check_population(loop: Mapping) -> None:
+    """``loop.population``: selections at increasing loops, survivors that never grow back."""
+    block = loop.get("population")
+    if block is None or block["size"] == 1:
+        return
+    select_at, keep = list(block["select_at"]), list(block["keep"])
+    if len(keep) != len(select_at):
+        raise ConfigError(f"config key 'loop.population.keep' = {keep!r} must have one entry per "
+                          f"loop.population.select_at loop ({len(select_at)})")
+    if any(b <= a for a, b in zip(select_at, select_at[1:])):
+        raise ConfigError(f"config key 'loop.population.select_at' = {select_at!r} must be strictly increasing")
+    alive = block["size"]
+    for k in keep:
+        if k > alive:
+            raise ConfigError(f"config key 'loop.population.keep' = {keep!r} must be non-increasing and <= "
+                              f"loop.population.size = {block['size']}")
+        alive = k
+    search = loop.get("init_search")
+    if search is not None and search["loops"]:
+        raise ConfigError(f"config key 'loop.population.size' = {block['size']!r} must be 1 while "
+                          f"loop.init_search.loops = {list(search['loops'])!r} is set (the basin search "
+                          "refits only the trainer's own DBMM); set one of them off")
 
 
 def _check_dbmm_keys(cfg: Mapping) -> None:

@@ -88,9 +88,10 @@ def _derive_seed(seed: int, loop: int, stream: str) -> int:
     return int(state) % (2**62)
 
 
-def metric_columns(env_name: str, n_states: int | None = None) -> list[str]:
+def metric_columns(env_name: str, n_states: int | None = None, population: bool = False) -> list[str]:
     """Columns of ``metrics.csv`` for a benchmark, in file order: the ELBO, the benchmark's metric
-    suite (:mod:`dbmm_rl.benchmarks`), then the loop's bookkeeping and timing columns.
+    suite (:mod:`dbmm_rl.benchmarks`), then the loop's bookkeeping (with ``population``: the
+    population's, :data:`dbmm_rl.population.POPULATION_COLUMNS`) and timing columns.
 
     >>> from dbmm_rl.benchmarks import BENCHMARKS
     >>> {tuple(metric_columns(name, n_states=4)[:4]) for name in BENCHMARKS}
@@ -101,8 +102,10 @@ def metric_columns(env_name: str, n_states: int | None = None) -> list[str]:
     suite = list(get_benchmark(env_name).metrics.columns(n_states))
     if "loglik_exact" in suite:  # the ELBO's gap to the true model's log-likelihood, in % (evaluate)
         suite.insert(suite.index("loglik_exact") + 1, "elbo_gap_pct")
-    return ["loop", "elbo", "nll", "kl", *suite,
-            "buffer_trials", "update_steps", "train_loss", "lr", "kl_weight", *TIMING_COLUMNS]
+    from dbmm_rl.population import POPULATION_COLUMNS
+
+    return ["loop", "elbo", "nll", "kl", *suite, "buffer_trials", "update_steps", "train_loss", "lr", "kl_weight",
+            *(POPULATION_COLUMNS if population else ()), *TIMING_COLUMNS]
 
 
 # ----------------------------------------------------------------------------- simulation
@@ -426,6 +429,9 @@ def _check_resume_config(saved: Mapping, current: Mapping, path: Path) -> None:
         return out
 
     a, b = flat(saved), flat(current)
+    # a checkpoint written before loop.population existed ran without one (size 1)
+    if not any(k.startswith("loop.population.") for k in a) and b.get("loop.population.size", 1) == 1:
+        b = {k: v for k, v in b.items() if not k.startswith("loop.population.")}
     free = lambda key: any(key == f or key.startswith(f + ".") for f in _RESUME_FREE_KEYS)  # noqa: E731
     diff = sorted(k for k in set(a) | set(b) if not free(k) and a.get(k) != b.get(k))
     if diff:
@@ -522,6 +528,26 @@ def _resume_command(run_dir: Path) -> str:
     return f"dbmm-train <the same overrides> resume=true hydra.run.dir={run_dir}"
 
 
+def _population_size(cfg: DictConfig) -> int:
+    block = cfg.loop.get("population")
+    return 1 if block is None else int(block.size)
+
+
+def _population_step(cfg: DictConfig, restarts, sequences: TensorDictBase, loop: int) -> dict[str, float]:
+    """Score the live members on this loop's trials (held out: not trained on yet), move the best
+    into slot 0, drop the losers at a ``select_at`` loop; the row's population columns."""
+    evaluated = restarts.members[0].ident
+    if restarts.size == 1:
+        return {"population_size": 1, "population_member": evaluated,
+                "population_elbo_best": math.nan, "population_elbo_worst": math.nan}
+    # the evaluation's seed: slot 0's score is the row's own elbo
+    info = restarts.select(restarts.score(sequences, _derive_seed(cfg.seed, loop, "eval")), loop)
+    log.info("loop %d: population held-out ELBO %s; member %d kept in slot 0 (%d alive)", loop,
+             ", ".join(f"{k}: {v:.5f}" for k, v in info["scores"].items()), info["ident"], restarts.size)
+    return {"population_size": info["size"], "population_member": evaluated,
+            "population_elbo_best": info["elbo_best"], "population_elbo_worst": info["elbo_worst"]}
+
+
 def _checkpoint_buffer(cfg: DictConfig) -> bool:
     section = cfg.get("checkpoint", None)
     value = True if section is None else section.get("buffer", True)
@@ -598,6 +624,11 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
     diagnostics: dict[str, Any] = {}
     first_loop, global_step = 0, 0
     population = None  # the basin search's IO-HMM population (loop.init_search)
+    restarts = None  # the DBMM population (loop.population), slot 0 = dbmm
+    if _population_size(cfg) > 1:
+        from dbmm_rl.population import Population
+
+        restarts = Population.build(cfg, parts)
     generators = {"policy": policy.generator} if policy is not None else {}
     if tenv is not None and isinstance(getattr(tenv.base_env, "_generator", None), torch.Generator):
         generators["env"] = tenv.base_env._generator
@@ -631,13 +662,17 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
             from dbmm_rl.global_init import HMMParams
 
             population = HMMParams(**state["search"])
+        if restarts is not None:
+            if state.get("population") is None:
+                raise CheckpointError(f"checkpoint {str(ckpt_path)!r} has no 'population' entry")
+            restarts.load_state_dict(state["population"])
         log.info("resumed %s at loop %d (%d trials in the buffer)", ckpt_path, first_loop, len(buffer))
     elif cfg.resume:
         log.info("resume=true but no checkpoint in %s: starting a new run", run_dir)
 
     from dbmm_rl.benchmarks import get as get_benchmark
 
-    columns = metric_columns(cfg.env.name, getattr(model, "n_states", None))
+    columns = metric_columns(cfg.env.name, getattr(model, "n_states", None), population=restarts is not None)
     benchmark = get_benchmark(cfg.env.name)
     logger = _make_logger(cfg, run_dir)
     guard = _SignalGuard()
@@ -658,6 +693,9 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
                 # Reference beliefs and done flags are evaluation-only; leaving them out keeps the
                 # buffer (and every checkpoint, which holds it) a quarter smaller.
                 buffer.extend(sequences.exclude(*_NOT_BUFFERED))
+                chosen = {}
+                if restarts is not None:
+                    chosen = _population_step(cfg, restarts, sequences, loop)
                 dbmm.train()
                 search = cfg.loop.get("init_search")
                 if search is not None and loop in search.loops:  # global search of the likelihood basin
@@ -671,12 +709,19 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
                 torch.manual_seed(_derive_seed(cfg.seed, loop, "torch"))
                 buffer.seed(_derive_seed(cfg.seed, loop, "sample"))
                 fault_point("update")
+                step_before = global_step
                 global_step, train_loss, steps = update(cfg, loss_module, optimizer, scheduler, buffer,
                                                         global_step, loop)
+                for member in ([] if restarts is None else restarts.members[1:]):
+                    # the same minibatches and Monte-Carlo draws as slot 0: members differ by initialisation only
+                    member.dbmm.train()
+                    torch.manual_seed(_derive_seed(cfg.seed, loop, "torch"))
+                    buffer.seed(_derive_seed(cfg.seed, loop, "sample"))
+                    update(cfg, member.loss_module, member.optimizer, member.scheduler, buffer, step_before, loop)
                 t3 = time.perf_counter()
                 row.update(loop=loop, buffer_trials=len(buffer), update_steps=steps, train_loss=train_loss,
                            lr=optimizer.param_groups[0]["lr"], kl_weight=float(loss_module.kl_weight),
-                           collect_seconds=t1 - t0, eval_seconds=t2 - t1, train_seconds=t3 - t2)
+                           collect_seconds=t1 - t0, eval_seconds=t2 - t1, train_seconds=t3 - t2, **chosen)
                 done = [*rows, {c: row[c] for c in columns}]
                 with guard.deferred():
                     # metrics.csv first: after a kill in between it is one loop ahead of the checkpoint
@@ -688,6 +733,7 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
                         "scheduler": scheduler.state_dict(), "buffer": buffer.state_dict() if keep_buffer else None,
                         "rows": done, "diagnostics": loop_diagnostics, "rng": capture_rng_state(generators),
                         "search": None if population is None else vars(population),
+                        "population": None if restarts is None else restarts.state_dict(),
                     })
                     rows, diagnostics = done, loop_diagnostics
                 fault_point("after_checkpoint")

@@ -33,3 +33,12 @@ init_search:
   concentration: 5.0    # Dirichlet weight of the ordered base model in every start
   noise: 0.5            # Dirichlet pseudo-count on every entry of a start
   significance: 2.0     # paired held-out gain, in standard errors, needed to replace the DBMM
+# A population of DBMM restarts (dbmm_rl/population.py): `size` DBMMs from different
+# initialisation seeds train side by side on the same minibatches; while more than one is alive,
+# every loop scores them by the ELBO on the trials just collected (not yet trained on) and the
+# best becomes the DBMM that collects and is evaluated; at the loops in `select_at` only the best
+# `keep[i]` survive. size 1 = off. Cannot be combined with init_search.
+population:
+  size: 1
+  select_at: []
+  keep: []

@@ -1,0 +1,204 @@
+"""A population of DBMM restarts selected by held-out ELBO (the trainer's ``loop.population``).
+
+The ELBO of a DBMM has wrong local optima (a state the belief never separates, two true states
+merged) that are only a few tenths of a percent to two percent less likely than the right one,
+and gradient steps from a random start do not leave them; which optimum a run reaches depends
+on the networks' initialisation. A population trains ``size`` DBMMs side by side, each from its
+own initialisation seed with its own optimiser and lr schedule, on the same minibatches (the
+initialisation is then the only difference between members, so their scores compare
+initialisations, not data orders). In every loop while more than one member is alive, all
+members are scored by the ELBO per step on the trials just collected — held out: no member has
+been trained on them yet — and the best member is moved into slot 0, the DBMM the trainer
+collects and evaluates with. At the loops of ``select_at`` only the best ``keep[i]`` members
+survive; after the last selection with ``keep = 1`` the run is a single DBMM again.
+
+Slot 0 is the trainer's own DBMM, loss, optimiser and schedule (the objects that the filtered
+env and the checkpoint's ``model`` entry refer to): a selection moves *states* between slots,
+never objects. ``size: 1`` is no population at all (the trainer's code path without it).
+
+Shapes: ``sequences`` are ``[N, L]`` trials with ``observation``, ``action`` and ``mask`` (the
+trainer's ``[N, T + 1]`` sequences of one loop).
+"""
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+__all__ = ["Member", "Population", "member_seed", "heldout_elbo", "POPULATION_COLUMNS"]
+
+# metrics.csv columns written when loop.population.size > 1 (see docs/training.md).
+POPULATION_COLUMNS = ("population_size", "population_member", "population_elbo_best", "population_elbo_worst")
+
+
+def member_seed(seed: int, member: int) -> int:
+    """The torch seed that initialises member ``member`` (>= 1) of run ``seed``'s population.
+
+    Member 0 is the trainer's own DBMM, initialised as without a population.
+
+    >>> member_seed(0, 1) != member_seed(0, 2) != member_seed(1, 1)
+    True
+    """
+    if member < 1:
+        raise ValueError(f"member: expected >= 1 (member 0 is the trainer's own DBMM), got {member}")
+    state = np.random.SeedSequence([int(seed), 0, 10, int(member)]).generate_state(1, np.uint64)[0]
+    return int(state) % (2**62)
+
+
+@dataclass
+class Member:
+    """One DBMM of the population with its loss module, optimiser and lr schedule; ``ident`` is
+    its index at creation (member 0: the trainer's initialisation)."""
+
+    ident: int
+    dbmm: Any
+    loss_module: Any
+    optimizer: torch.optim.Optimizer
+    scheduler: Any
+
+    def state_dict(self) -> dict[str, Any]:
+        """Deep copies: a state moved to another slot must not share tensors with this one."""
+        return copy.deepcopy({"ident": self.ident, "model": self.dbmm.state_dict(),
+                              "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict()})
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        state = copy.deepcopy(state)
+        self.ident = int(state["ident"])
+        self.dbmm.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+
+
+@torch.no_grad()
+def heldout_elbo(loss_module, sequences, seed: int) -> float:
+    """ELBO per step (``kl_weight`` 1, Monte-Carlo draws seeded with ``seed``) of ``sequences``
+    under ``loss_module``'s DBMM, in eval mode — the figure of the trainer's ``elbo`` column.
+
+    >>> from dbmm_rl.dbmm import build_dbmm
+    >>> from dbmm_rl.loss import DBMMLoss
+    >>> from tensordict import TensorDict
+    >>> d = build_dbmm(belief="categorical", n_states=2, n_actions=1, observation="categorical",
+    ...                n_observations=3, architecture="bayes", hidden=4)
+    >>> seq = TensorDict({"observation": torch.zeros(3, 4, dtype=torch.long),
+    ...                   "action": torch.zeros(3, 4, dtype=torch.long)}, batch_size=[3, 4])
+    >>> heldout_elbo(DBMMLoss(d), seq, seed=0) < 0
+    True
+    """
+    dbmm = loss_module.dbmm
+    was_training, kl_weight = dbmm.training, loss_module.kl_weight
+    dbmm.eval()
+    loss_module.kl_weight = 1.0
+    try:
+        torch.manual_seed(int(seed))
+        return loss_module(sequences)["elbo"].item()
+    finally:
+        loss_module.kl_weight = kl_weight
+        dbmm.train(was_training)
+
+
+class Population:
+    """``members[0]`` is the trainer's DBMM; ``members[1:]`` the other live restarts.
+
+    Args:
+        members: the live members, slot 0 first.
+        select_at: loops whose scoring also drops members: after ``select_at[i]`` the best
+            ``keep[i]`` survive.
+        keep: survivors of each selection (non-increasing).
+
+    Examples:
+        >>> from hydra import compose, initialize_config_dir
+        >>> from dbmm_rl.train import CONF_DIR, build_parts
+        >>> with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
+        ...     cfg = compose("config", overrides=["env=railway", "loop.trials=2", "loop.batch_size=2",
+        ...                                        "loop.population.size=3",
+        ...                                        "loop.population.select_at=[1]", "loop.population.keep=[1]"])
+        >>> parts = build_parts(cfg)
+        >>> population = Population.build(cfg, parts)
+        >>> population.size, [m.ident for m in population.members]
+        (3, [0, 1, 2])
+    """
+
+    def __init__(self, members: list[Member], select_at: list[int], keep: list[int]):
+        if len(select_at) != len(keep):
+            raise ValueError(f"select_at / keep: expected equal lengths, got {len(select_at)} and {len(keep)}")
+        self.members = members
+        self.select_at = [int(i) for i in select_at]
+        self.keep = [int(k) for k in keep]
+
+    @property
+    def size(self) -> int:
+        return len(self.members)
+
+    @classmethod
+    def build(cls, cfg, parts) -> Population:
+        """The population of ``cfg.loop.population`` around the trainer's ``parts`` (slot 0).
+
+        Members 1.. are built with their own initialisation seeds (:func:`member_seed`) inside a
+        forked torch RNG, so building them leaves every other random stream of the run as it was.
+        """
+        from dbmm_rl import config as C
+
+        block = cfg.loop.population
+        members = [Member(0, parts.dbmm, parts.loss_module, parts.optimizer, parts.scheduler)]
+        with torch.random.fork_rng(devices=[]):
+            probe_env = C.build_env(cfg, batch_size=1, seed=0)
+            for ident in range(1, int(block.size)):
+                torch.manual_seed(member_seed(int(cfg.seed), ident))
+                dbmm = C.build_dbmm_from_config(cfg, probe_env)
+                loss_module = C.build_loss(cfg, dbmm)
+                optimizer = C.build_optimizer(cfg, [p for p in loss_module.parameters() if p.requires_grad])
+                members.append(Member(ident, dbmm, loss_module, optimizer, C.build_lr_scheduler(cfg, optimizer)))
+        return cls(members, list(block.select_at), list(block.keep))
+
+    # ------------------------------------------------------------------ checkpoint
+    def state_dict(self) -> dict[str, Any]:
+        """Slot 0's identity and the other members' full states (slot 0's weights, optimiser and
+        schedule are the checkpoint's own ``model`` / ``optimizer`` / ``scheduler`` entries)."""
+        return {"ident": self.members[0].ident, "members": [m.state_dict() for m in self.members[1:]]}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore a checkpoint's population: members that a selection dropped are dropped here."""
+        others = state["members"]
+        if len(others) > self.size - 1:
+            raise ValueError(f"population state: {len(others) + 1} members, this population has {self.size}")
+        self.members = self.members[: len(others) + 1]
+        self.members[0].ident = int(state["ident"])
+        for member, member_state in zip(self.members[1:], others):
+            member.load_state_dict(member_state)
+
+    # ------------------------------------------------------------------ selection
+    def score(self, sequences, seed: int) -> Tensor:
+        """Held-out ELBO per step of every live member on ``sequences``: ``[size]`` float64."""
+        return torch.tensor([heldout_elbo(m.loss_module, sequences, seed) for m in self.members],
+                            dtype=torch.float64)
+
+    def select(self, scores: Tensor, loop: int) -> dict[str, Any]:
+        """Move the best-scoring member into slot 0 and, at a ``select_at`` loop, keep the best
+        ``keep[i]``. Returns what the metrics row records: the best and worst score, the live
+        members before the selection, and the identity of the member now in slot 0.
+
+        Ties go to the lower slot (slot 0 first), so equal members never swap.
+        """
+        scores = torch.as_tensor(scores, dtype=torch.float64)
+        if scores.shape != (self.size,):
+            raise ValueError(f"scores: expected shape ({self.size},), got {tuple(scores.shape)}")
+        if not torch.isfinite(scores).all():
+            raise FloatingPointError(f"loop {loop}: a population member's held-out ELBO is not finite: "
+                                     f"{scores.tolist()}")
+        # stable sort of -score: the best first, ties in slot order
+        order = sorted(range(self.size), key=lambda i: (-float(scores[i]), i))
+        info = {"size": self.size, "elbo_best": float(scores[order[0]]), "elbo_worst": float(scores[order[-1]]),
+                "scores": {self.members[i].ident: float(scores[i]) for i in range(self.size)}}
+        states = [self.members[i].state_dict() for i in order]
+        survivors = self.size
+        if loop in self.select_at:
+            survivors = min(self.size, self.keep[self.select_at.index(loop)])
+        for member, state in zip(self.members[:survivors], states[:survivors]):
+            member.load_state_dict(state)
+        self.members = self.members[:survivors]
+        info["ident"] = self.members[0].ident
+        return info

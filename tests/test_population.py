@@ -1,0 +1,206 @@
+"""The DBMM population (``loop.population``): selection by held-out ELBO against the true model's
+log-likelihood, the trainer's slot 0 untouched by the other members, exact resume, config checks."""
+import csv
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from tensordict import TensorDict
+
+from dbmm_rl.bayes import forward_loglik
+from dbmm_rl.checkpoint import FAULT_ENV, load_checkpoint
+from dbmm_rl.config import ConfigError, validate_config
+from dbmm_rl.dbmm import build_dbmm
+from dbmm_rl.global_init import HMMParams, load_hmm
+from dbmm_rl.loss import DBMMLoss
+from dbmm_rl.population import POPULATION_COLUMNS, Member, Population, heldout_elbo
+from dbmm_rl.train import TIMING_COLUMNS, run
+
+ROOT = Path(__file__).parents[1]
+CONF_DIR = str((ROOT / "conf").resolve())
+SHORT = ["env=railway", "env.horizon=20", "loop.trials=16", "loop.updates=3", "loop.batch_size=8",
+         "loop.progress=false", "loop.figures=false", "loop.simulator_trials=16", "loop.evaluations=3"]
+POP = ["loop.population.size=3", "loop.population.select_at=[1]", "loop.population.keep=[1]"]
+
+
+def _cfg(*extra):
+    with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
+        return compose("config", overrides=SHORT + list(extra))
+
+
+def _read(path):
+    with open(path) as handle:
+        rows = list(csv.reader(handle))
+    return rows[0], rows[1:]
+
+
+def _columns(header, rows, drop=()):
+    keep = [i for i, c in enumerate(header) if c not in TIMING_COLUMNS and c not in drop]
+    return [[r[i] for i in keep] for r in rows]
+
+
+# ----------------------------------------------------------------------------- selection
+def _bridge_member(ident, lr=1e-2):
+    dbmm = build_dbmm(belief="categorical", n_states=5, n_actions=4, observation="categorical", n_observations=3,
+                      architecture="bayes_kappa", hidden=16)
+    loss = DBMMLoss(dbmm, estimator="enumerate")
+    optimizer = torch.optim.Adam(dbmm.parameters(), lr=lr)
+    return Member(ident, dbmm, loss, optimizer, torch.optim.lr_scheduler.ExponentialLR(optimizer, 0.999))
+
+
+@pytest.fixture(scope="module")
+def bridge_data():
+    from envs.bridge import BridgeModel
+    from envs.inference import sample_trajectory
+
+    model = BridgeModel()
+    g = torch.Generator().manual_seed(3)
+    action = torch.randint(0, 4, (300, 40), generator=g)
+    traj = sample_trajectory(model, action, g)
+    seq = TensorDict({"observation": traj["observation"], "action": traj["action"],
+                      "mask": torch.ones(300, 40, dtype=torch.bool)}, batch_size=[300, 40])
+    return model, seq
+
+
+def _true_hmm(model, scale_transition=None):
+    transition = model.transition.double()
+    if scale_transition is not None:  # a wrong but plausible model: transitions mixed with uniform
+        transition = (1 - scale_transition) * transition + scale_transition / transition.shape[-1]
+    return HMMParams(model.initial_belief.double()[None], transition[None], model.observation_matrix.double()[None])
+
+
+def test_selection_keeps_the_true_model_and_moves_its_whole_state(bridge_data):
+    model, seq = bridge_data
+    torch.manual_seed(0)
+    members = [_bridge_member(i, lr=1e-3 * (i + 1)) for i in range(4)]
+    load_hmm(members[2].dbmm, _true_hmm(model))
+    load_hmm(members[1].dbmm, _true_hmm(model, scale_transition=0.3))  # close, but not the truth
+    truth = {k: v.clone() for k, v in members[2].dbmm.state_dict().items()}
+    population = Population(members, select_at=[5, 7], keep=[2, 1])
+    scores = population.score(seq, seed=0)
+    # the true model's ELBO is the exact log-likelihood per step (forward algorithm, independent code)
+    exact = forward_loglik(model, seq["observation"], seq["action"]).mean().item()  # per step
+    assert scores[2].item() == pytest.approx(exact, abs=1e-4)
+    assert scores[2] > scores[1] > scores[[0, 3]].max()
+    # not a selection loop: every member stays, the best is moved into slot 0, the others follow by score
+    info = population.select(scores, loop=4)
+    by_score = sorted(range(4), key=lambda i: -scores[i].item())
+    assert [m.ident for m in population.members] == by_score
+    assert info["ident"] == 2 and info["elbo_best"] == scores[2].item() and info["elbo_worst"] == scores.min().item()
+    assert all(torch.equal(truth[k], v) for k, v in members[0].dbmm.state_dict().items())
+    assert members[0].optimizer.param_groups[0]["lr"] == pytest.approx(3e-3)  # the optimiser moved with it
+    assert heldout_elbo(members[0].loss_module, seq, seed=0) == pytest.approx(exact, abs=1e-4)
+    # a selection loop: the best two survive, then the best one
+    population.select(population.score(seq, seed=0), loop=5)
+    assert [m.ident for m in population.members] == [2, 1]
+    population.select(population.score(seq, seed=0), loop=7)
+    assert population.size == 1 and population.members[0].ident == 2
+    assert all(torch.equal(truth[k], v) for k, v in population.members[0].dbmm.state_dict().items())
+
+
+def test_select_refuses_bad_scores():
+    population = Population([_bridge_member(0), _bridge_member(1)], select_at=[], keep=[])
+    with pytest.raises(ValueError, match="scores"):
+        population.select(torch.zeros(3), loop=0)
+    with pytest.raises(FloatingPointError, match="not finite"):
+        population.select(torch.tensor([0.0, float("nan")]), loop=0)
+
+
+# ----------------------------------------------------------------------------- in the trainer
+def _fixed_scores(winner):
+    def score(self, sequences, seed):
+        return torch.tensor([1.0 if m.ident == winner else 0.0 for m in self.members], dtype=torch.float64)
+    return score
+
+
+def test_extra_members_leave_slot_0_as_without_a_population(tmp_path, monkeypatch):
+    """A population whose member 0 always wins writes the run without a population, row for row;
+    when member 1 wins at loop 0 the rows after it differ (the selection is wired in)."""
+    run(_cfg(), tmp_path / "off")
+    header_off, off = _read(tmp_path / "off" / "metrics.csv")
+    assert not set(POPULATION_COLUMNS) & set(header_off)
+    monkeypatch.setattr(Population, "score", _fixed_scores(0))
+    run(_cfg(*POP), tmp_path / "zero")
+    header, zero = _read(tmp_path / "zero" / "metrics.csv")
+    assert header[-len(TIMING_COLUMNS) - len(POPULATION_COLUMNS):-len(TIMING_COLUMNS)] == list(POPULATION_COLUMNS)
+    assert _columns(header, zero, POPULATION_COLUMNS) == _columns(header_off, off)
+    col = {c: [r[i] for r in zero] for i, c in enumerate(header)}
+    assert col["population_size"] == ["3", "3", "1"] and col["population_member"] == ["0", "0", "0"]
+    monkeypatch.setattr(Population, "score", _fixed_scores(1))
+    run(_cfg(*POP), tmp_path / "one")
+    _, one = _read(tmp_path / "one" / "metrics.csv")
+    # loop 0 is evaluated before its selection; its update (train_loss) is already member 1's
+    one_rows = _columns(header, one, (*POPULATION_COLUMNS, "train_loss"))
+    off_rows = _columns(header_off, off, ("train_loss",))
+    assert one_rows[0] == off_rows[0] and one_rows[1] != off_rows[1]
+    assert [r[header.index("population_member")] for r in one] == ["0", "1", "1"]
+    assert load_checkpoint(tmp_path / "one" / "checkpoint.pt")["population"] == {"ident": 1, "members": []}
+
+
+def test_population_run_scores_slot_0_as_the_row_and_reproduces(tmp_path):
+    run(_cfg(*POP), tmp_path / "a")
+    run(_cfg(*POP), tmp_path / "b")
+    header, a = _read(tmp_path / "a" / "metrics.csv")
+    _, b = _read(tmp_path / "b" / "metrics.csv")
+    assert _columns(header, a) == _columns(header, b)
+    col = {c: [float(r[i]) for r in a] for i, c in enumerate(header)}
+    for loop in (0, 1):  # slot 0's held-out score is the row's elbo: it lies between best and worst
+        assert col["population_elbo_worst"][loop] <= col["elbo"][loop] <= col["population_elbo_best"][loop]
+
+
+def _start(fault, run_dir, *extra):
+    overrides = [*SHORT, *POP, f"hydra.run.dir={run_dir}", *extra]
+    environ = {**os.environ, FAULT_ENV: fault}
+    return subprocess.run([sys.executable, "-m", "dbmm_rl.train", *overrides], cwd=ROOT, env=environ,
+                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, timeout=300)
+
+
+@pytest.mark.parametrize("fault, loops_in_checkpoint", [
+    ("after_checkpoint:1:KILL", 1),  # after loop 0: three members alive, all in the checkpoint
+    ("update:2:KILL", 1),            # inside loop 1, after its selection moved states between slots
+])
+def test_sigkill_then_resume_with_a_population_matches_uninterrupted(fault, loops_in_checkpoint, tmp_path):
+    run(_cfg(*POP), tmp_path / "reference")
+    proc = _start(fault, tmp_path / "killed")
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
+    state = load_checkpoint(tmp_path / "killed" / "checkpoint.pt")
+    assert state["loop"] == loops_in_checkpoint and len(state["population"]["members"]) == 2
+    run(_cfg(*POP, "resume=true"), tmp_path / "killed")
+    header, expected = _read(tmp_path / "reference" / "metrics.csv")
+    _, resumed = _read(tmp_path / "killed" / "metrics.csv")
+    assert _columns(header, resumed) == _columns(header, expected)
+    a = load_checkpoint(tmp_path / "reference" / "checkpoint.pt")
+    b = load_checkpoint(tmp_path / "killed" / "checkpoint.pt")
+    assert a["population"]["ident"] == b["population"]["ident"]
+    assert all(torch.equal(v, b["model"][k]) for k, v in a["model"].items())
+
+
+# ----------------------------------------------------------------------------- config
+@pytest.mark.parametrize("overrides, match", [
+    (["loop.population.size=0"], "loop.population.size"),
+    (["loop.population.size=3", "loop.population.select_at=[1, 2]", "loop.population.keep=[1]"],
+     "loop.population.keep"),
+    (["loop.population.size=3", "loop.population.select_at=[2, 1]", "loop.population.keep=[2, 1]"],
+     "loop.population.select_at"),
+    (["loop.population.size=3", "loop.population.select_at=[1, 2]", "loop.population.keep=[1, 2]"],
+     "loop.population.keep"),
+    (["loop.population.size=3", "loop.population.select_at=[1]", "loop.population.keep=[4]"],
+     "loop.population.keep"),
+    (["loop.population.size=3", "loop.population.select_at=[-1]", "loop.population.keep=[1]"],
+     "loop.population.select_at"),
+])
+def test_bad_population_config_names_the_key(overrides, match):
+    with pytest.raises(ConfigError, match=match):
+        validate_config(_cfg(*overrides))
+
+
+def test_population_and_basin_search_are_not_combined():
+    with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
+        cfg = compose("config", overrides=["loop.population.size=2"])  # bridge: basin search on
+    with pytest.raises(ConfigError, match="loop.population.size.*loop.init_search.loops"):
+        validate_config(cfg)

@@ -7,7 +7,7 @@ Prints one markdown row per run: proper-CE ratio, paper-CE ratio, ELBO gap to th
 log-likelihood (%), per-class accuracy ratio DBMM / exact for the classes whose exact accuracy
 is >= 0.3, the trainer seconds until the paper-CE ratio is within 1 % and until the proper-CE
 ratio is <= 1.10 (``time_to_quality_s`` / ``time_to_ce10_s``, wall time of the loaded machine),
-and the wall time from ``summary.json``; for the continuous env the MSE ratio to the
+and the wall (and CPU) time from ``summary.json``; for the continuous env the MSE ratio to the
 particle filter, ``kl_dbmm`` and ``pit_ks_dbmm``. Every run given is printed (no selection).
 """
 import argparse
@@ -48,6 +48,9 @@ def main() -> None:
         row, summary, rows = read(run, args.loop)
         wall = summary.get("wall_seconds_this_process")
         wall_s = f"{wall:.0f} s" if wall else "?"
+        cpu = summary.get("cpu_seconds_this_process")
+        if cpu:  # with one torch thread: the wall time of an idle machine
+            wall_s += f" (CPU {cpu:.0f} s)"
         loop = int(row["loop"])
         if "ce_dbmm" in row:
             k = sum(1 for c in row if c.startswith("mca_exact_"))

@@ -121,7 +121,7 @@ def _fixed_scores(winner):
 def test_extra_members_leave_slot_0_as_without_a_population(tmp_path, monkeypatch):
     """A population whose member 0 always wins writes the run without a population, row for row;
     when member 1 wins at loop 0 the rows after it differ (the selection is wired in)."""
-    run(_cfg(), tmp_path / "off")
+    run(_cfg("loop.population.size=1"), tmp_path / "off")
     header_off, off = _read(tmp_path / "off" / "metrics.csv")
     assert not set(POPULATION_COLUMNS) & set(header_off)
     monkeypatch.setattr(Population, "score", _fixed_scores(0))

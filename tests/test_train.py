@@ -72,7 +72,7 @@ def test_end_to_end_writes_metrics(env, reference_run):
 def _check_outputs(cfg, run_dir):
     header, rows = _read(run_dir / "metrics.csv")
     n_states = {"bridge": 5, "railway": 4}.get(cfg.env.name)
-    assert header == metric_columns(cfg.env.name, n_states)
+    assert header == metric_columns(cfg.env.name, n_states, population=cfg.loop.population.size > 1)
     assert len(rows) == cfg.loop.evaluations
     for r in rows:
         for name, value in zip(header, r):
@@ -80,6 +80,8 @@ def _check_outputs(cfg, run_dir):
             if name.startswith("mca_"):
                 # a class that never occurs in 16 short trials has no accuracy (NaN), otherwise in [0, 1]
                 assert math.isnan(value) or 0.0 <= value <= 1.0, (name, value)
+            elif name.startswith("population_elbo_"):  # NaN once one member is left
+                assert math.isnan(value) or value < 10.0, (name, value)
             else:
                 assert math.isfinite(value), (name, value)
     col = {name: [float(r[i]) for r in rows] for i, name in enumerate(header)}

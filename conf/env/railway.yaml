@@ -25,14 +25,14 @@ loop:
   buffer: all
   batch_size: 50
   updates: 200
-  # Six DBMM restarts selected by the ELBO on each loop's fresh (held-out) trials: the best two
-  # survive loop 2, the best one loop 4. One initialisation in two or three misses the worst
-  # state for the whole run; the held-out ELBO tells those apart from loop 1-2 on
+  # Six DBMM restarts selected by the ELBO on each loop's fresh (held-out) trials: the best
+  # three survive loop 2, the best one loop 4. Some initialisations miss a state for the whole
+  # run; the held-out ELBO separates them clearly from loop 4 on
   # (docs/EXPERIMENTS.md, "Railway: a population of restarts selected by held-out ELBO").
   population:
     size: 6
     select_at: [2, 4]
-    keep: [2, 1]
+    keep: [3, 1]
 # Measured (seed 0, 10 loops, dbmm-train env=railway loop.evaluations=10 …): with Adam 3e-3,
 # batch 50, 200 steps per loop and no KL annealing, loop 8 reached proper CE 0.299 vs exact
 # 0.290 (1.03x) and per-class accuracy [0.933, 0.883, 0.727, 0.890] vs exact ≈ [0.94, 0.87,

@@ -524,6 +524,9 @@ def _check_population(loop: Mapping) -> None:
             raise ConfigError(f"config key 'loop.population.keep' = {keep!r} must be non-increasing and <= "
                               f"loop.population.size = {block['size']}")
         alive = k
+    if loop["slice_len"] is not None:
+        raise ConfigError(f"config key 'loop.population.size' = {block['size']!r} needs loop.slice_len = null "
+                          "(a window starts from the belief that slot 0's filter stored, not the member's own)")
     search = loop.get("init_search")
     if search is not None and search["loops"]:
         raise ConfigError(f"config key 'loop.population.size' = {block['size']!r} must be 1 while "

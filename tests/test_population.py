@@ -199,8 +199,12 @@ def test_bad_population_config_names_the_key(overrides, match):
         validate_config(_cfg(*overrides))
 
 
-def test_population_and_basin_search_are_not_combined():
+def test_population_and_basin_search_or_windows_are_not_combined():
     with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
         cfg = compose("config", overrides=["loop.population.size=2"])  # bridge: basin search on
+        windows = compose("config", overrides=["loop.population.size=2", "loop.init_search.loops=[]",
+                                               "loop.slice_len=10"])
     with pytest.raises(ConfigError, match="loop.population.size.*loop.init_search.loops"):
         validate_config(cfg)
+    with pytest.raises(ConfigError, match="loop.population.size.*loop.slice_len"):
+        validate_config(windows)

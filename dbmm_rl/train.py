@@ -9,7 +9,10 @@ Per evaluation loop ``i = 0 .. loop.evaluations-1``:
    and the reference filters, the DBMM's ELBO per step against the true model's predictive
    log-likelihood, and the learned model as a simulator against the env);
 3. add the trials to the replay buffer (all data so far, or the newest loop only);
-4. update the DBMM (Adam, element-wise gradient clipping, lr decay, KL annealing);
+4. update the DBMM (Adam, element-wise gradient clipping, lr decay, KL annealing); with
+   ``loop.population`` first score every member on the loop's trials (held out: not trained
+   on yet), move the best into the trainer's slot, drop losers at a selection loop, then update
+   every live member (:mod:`dbmm_rl.population`);
 5. write ``metrics.csv``, then an atomic checkpoint, then the figures.
 
 The pieces are public: :func:`build_parts` (DBMM, filtered env, policy, loss, optimiser),
@@ -18,8 +21,8 @@ loops with the outputs of the loops done written (:class:`TrainingInterrupted`).
 
 Every random stream of loop ``i`` (env, policy, reference filters, minibatch sampling, Monte-Carlo
 draws, simulator) is seeded from ``(seed, i, stream)``, and the checkpoint holds the model,
-optimiser, lr schedule, replay buffer (unless ``checkpoint.buffer=false``), RNG states and the
-rows so far: a run killed at any point and resumed with ``resume=true`` reproduces the
+optimiser, lr schedule, population members, replay buffer (unless ``checkpoint.buffer=false``),
+RNG states and the rows so far: a run killed at any point and resumed with ``resume=true`` reproduces the
 uninterrupted run's ``metrics.csv``.
 
 Entry points: ``dbmm-train`` / ``python -m dbmm_rl.train`` (Hydra CLI, e.g.

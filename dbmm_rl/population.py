@@ -45,6 +45,7 @@ def member_seed(seed: int, member: int) -> int:
     """
     if member < 1:
         raise ValueError(f"member: expected >= 1 (member 0 is the trainer's own DBMM), got {member}")
+    # stream 10 of the trainer's (seed, loop, stream) seeds, with the member as a fourth word
     state = np.random.SeedSequence([int(seed), 0, 10, int(member)]).generate_state(1, np.uint64)[0]
     return int(state) % (2**62)
 

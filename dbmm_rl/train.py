@@ -82,7 +82,7 @@ _RESUME_FREE_KEYS = ("resume", "loop.evaluations", "loop.progress", "loop.figure
 _NOT_BUFFERED = ("bayes_belief", "enkf_belief", "pf_belief", "done", "terminated", "truncated", "step_count",
                  "state", "exact_belief")
 _STREAMS = {"env": 1, "policy": 2, "reference": 3, "sample": 4, "torch": 5, "simulator": 6, "floor": 7, "eval": 8,
-            "search": 9}
+            "search": 9, "population": 10}  # 10: population.member_seed (members' initialisation)
 
 
 def _derive_seed(seed: int, loop: int, stream: str) -> int:

@@ -188,6 +188,14 @@ class InitSearchConfig:
     concentration: float = _field(low=0.0)
     noise: float = _field(low=0.0, low_open=True)
     significance: float = _field(low=0.0)
+    split_merge_loops: list[int] = _field(low=0)
+    split_merge_top: int = _field(low=1)
+    split_merge_screen: int = _field(low=1)
+    split_merge_trials: int = _field(low=1)
+    split_merge_perturb: float = _field(low=0.0, low_open=True)
+    split_merge_draws: int = _field(low=1)
+    polish_loops: list[int] = _field(low=0)
+    polish_iterations: int = _field(low=1)
 
 
 @dataclass

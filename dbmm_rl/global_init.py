@@ -22,8 +22,10 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-__all__ = ["HMMParams", "random_hmm", "structured_hmm", "hmm_loglik", "hmm_filter", "baum_welch", "load_hmm",
-           "dbmm_hmm", "check_search", "init_search"]
+__all__ = ["HMMParams", "random_hmm", "structured_hmm", "hmm_loglik", "hmm_filter", "baum_welch", "merge_states",
+           "split_state", "split_merge_moves", "split_merge_candidates", "split_merge_search",
+           "state_occupancy", "load_hmm", "dbmm_hmm",
+           "check_search", "init_search", "polish"]
 
 
 @dataclass
@@ -241,6 +243,156 @@ def baum_welch(params: HMMParams, observation: Tensor, action: Tensor, mask: Ten
     return params, torch.stack(history)
 
 
+def merge_states(params: HMMParams, i: int, j: int, weights: Tensor | None = None) -> HMMParams:
+    """Merge state ``j`` into state ``i`` of every restart: ``K`` → ``K − 1`` states (``j`` removed,
+    the states after it move down by one).
+
+    The merged state receives the summed incoming mass (``T[a][:, i] + T[a][:, j]``, ``π_i + π_j``)
+    and leaves and emits by the ``weights``-weighted mean of the two rows (``weights [R, K]``,
+    e.g. expected state visits; None: equal). If the two states emit alike and leave alike (every
+    action), they are indistinguishable and the merged model has the same likelihood.
+
+    >>> p = random_hmm(1, 3, 2, 2, torch.Generator().manual_seed(0))
+    >>> m = merge_states(p, 0, 2)
+    >>> tuple(m.transition.shape), bool(torch.allclose(m.transition.sum(-1), torch.ones(1, 2, 2).double()))
+    ((1, 2, 2, 2), True)
+    """
+    k = params.initial.shape[1]
+    if i == j or not (0 <= i < k and 0 <= j < k):
+        raise ValueError(f"merge_states: expected two different states in [0, {k}), got i = {i}, j = {j}")
+    dtype = params.initial.dtype
+    w = torch.ones(params.restarts, k, dtype=dtype) if weights is None else weights.to(dtype)
+    wi, wj = w[:, i].clamp_min(1e-12), w[:, j].clamp_min(1e-12)
+    fi, fj = wi / (wi + wj), wj / (wi + wj)
+    initial, transition, emission = params.initial.clone(), params.transition.clone(), params.emission.clone()
+    emission[:, i] = fi.unsqueeze(-1) * emission[:, i] + fj.unsqueeze(-1) * emission[:, j]
+    transition[:, :, i] = fi.view(-1, 1, 1) * transition[:, :, i] + fj.view(-1, 1, 1) * transition[:, :, j]
+    transition[:, :, :, i] = transition[:, :, :, i] + transition[:, :, :, j]
+    initial[:, i] = initial[:, i] + initial[:, j]
+    keep = torch.tensor([s for s in range(k) if s != j])
+    return HMMParams(initial[:, keep], transition[:, :, keep][:, :, :, keep], emission[:, keep])
+
+
+def split_state(params: HMMParams, k: int, generator: torch.Generator, perturb: float = 0.5) -> HMMParams:
+    """Split state ``k`` of every restart in two: ``K`` → ``K + 1`` states (the new one last).
+
+    Both halves get half of ``k``'s incoming mass and initial probability; their outgoing rows
+    (every action) and emission rows are ``k``'s, multiplied entrywise by ``exp(± perturb · z)``
+    (``z`` standard normal, opposite signs for the two halves) and renormalised, so EM can pull
+    them apart. ``perturb = 0`` duplicates ``k``: the same likelihood.
+
+    >>> p = random_hmm(1, 2, 2, 2, torch.Generator().manual_seed(0))
+    >>> s = split_state(p, 1, torch.Generator().manual_seed(1), perturb=0.0)
+    >>> obs, act = torch.tensor([[0, 1, 1]]), torch.tensor([[1, 0, 0]])
+    >>> s.initial.shape[1], bool(torch.allclose(hmm_loglik(s, obs, act), hmm_loglik(p, obs, act)))
+    (3, True)
+    """
+    n_states = params.initial.shape[1]
+    if not 0 <= k < n_states:
+        raise ValueError(f"split_state: expected a state in [0, {n_states}), got k = {k}")
+    if perturb < 0:
+        raise ValueError(f"split_state: perturb = {perturb!r}, expected >= 0")
+    r, a_count = params.transition.shape[:2]
+    dtype = params.initial.dtype
+    new = n_states
+    initial = torch.cat([params.initial, params.initial[:, k:k + 1]], 1)
+    initial[:, [k, new]] = 0.5 * params.initial[:, [k]]
+    transition = torch.cat([params.transition, params.transition[:, :, :, k:k + 1]], 3)  # [R, A, K, K + 1]
+    transition[:, :, :, [k, new]] = 0.5 * params.transition[:, :, :, [k]]
+    transition = torch.cat([transition, transition[:, :, k:k + 1]], 2)  # [R, A, K + 1, K + 1]
+    emission = torch.cat([params.emission, params.emission[:, k:k + 1]], 1)
+    z_t = torch.randn(r, a_count, n_states + 1, generator=generator, dtype=dtype)
+    z_e = torch.randn(r, emission.shape[2], generator=generator, dtype=dtype)
+    row_t, row_e = transition[:, :, k].clone(), emission[:, k].clone()
+    for slot, sign in ((k, 1.0), (new, -1.0)):
+        t = row_t * torch.exp(sign * perturb * z_t)
+        e = row_e * torch.exp(sign * perturb * z_e)
+        transition[:, :, slot] = t / t.sum(-1, keepdim=True)
+        emission[:, slot] = e / e.sum(-1, keepdim=True)
+    return HMMParams(initial, transition, emission)
+
+
+def split_merge_moves(n_states: int) -> list[tuple[int, int, int]]:
+    """Every split–merge move ``(i, j, k)`` of ``n_states`` states: merge ``j`` into ``i``
+    (``i < j``), split ``k`` (neither ``i`` nor ``j``) in two.
+
+    >>> len(split_merge_moves(5)), split_merge_moves(3)
+    (30, [(0, 1, 2), (0, 2, 1), (1, 2, 0)])
+    """
+    return [(i, j, k) for i in range(n_states) for j in range(i + 1, n_states) for k in range(n_states)
+            if k not in (i, j)]
+
+
+def split_merge_candidates(base: HMMParams, generator: torch.Generator, perturb: float = 0.5,
+                           occupancy: Tensor | None = None, moves: list[tuple[int, int, int]] | None = None,
+                           draws: int = 1) -> tuple[HMMParams, list]:
+    """Split–merge candidates (Ueda et al. 2000) of one IO-HMM, as restarts: ``(params [C], moves)``.
+
+    Each candidate merges a pair of states of ``base`` (:func:`merge_states`, weighted by
+    ``occupancy [K]``, the expected state visits; None: equal) and splits a third
+    (:func:`split_state`) into the freed slot: a basin where two true states share one learned
+    state while another true state is covered twice becomes one EM run away from a basin
+    that covers them all. ``moves`` defaults to all of :func:`split_merge_moves`; every move is
+    drawn ``draws`` times (independent perturbations of the split: how fast EM separates the two
+    halves depends on the direction it was pushed in), so ``C = draws · len(moves)``, the returned
+    list naming the move of every candidate.
+
+    >>> base = random_hmm(1, 4, 2, 3, torch.Generator().manual_seed(0))
+    >>> cand, moves = split_merge_candidates(base, torch.Generator().manual_seed(1))
+    >>> cand.restarts == len(moves) == 12, bool(torch.allclose(cand.emission.sum(-1), torch.ones(12, 4).double()))
+    (True, True)
+    """
+    if base.restarts != 1:
+        raise ValueError(f"base: expected one restart, got {base.restarts}")
+    n_states = base.initial.shape[1]
+    moves = split_merge_moves(n_states) if moves is None else list(moves)
+    if not moves:
+        raise ValueError(f"split_merge_candidates: no moves for {n_states} states (needs at least 3)")
+    if draws < 1:
+        raise ValueError(f"split_merge_candidates: draws = {draws!r}, expected >= 1")
+    weights = None if occupancy is None else occupancy.reshape(1, n_states)
+    out = []
+    for i, j, k in moves:
+        if len({i, j, k}) != 3 or not all(0 <= x < n_states for x in (i, j, k)):
+            raise ValueError(f"split_merge_candidates: move {(i, j, k)} needs three different states in "
+                             f"[0, {n_states})")
+        merged = merge_states(base, i, j, weights)
+        # after the merge, the states above j have moved down by one
+        out.extend(split_state(merged, k - (k > j), generator, perturb) for _ in range(draws))
+    return HMMParams.cat(out), [move for move in moves for _ in range(draws)]
+
+
+def split_merge_search(base: HMMParams, observation: Tensor, action: Tensor, mask: Tensor | None,
+                       generator: torch.Generator, *, perturb: float = 0.5, screen_iterations: int = 5,
+                       top: int = 4, draws: int = 1) -> tuple[HMMParams, list[tuple[int, int, int]]]:
+    """Screen every split–merge candidate of ``base`` (one restart) by a short EM run.
+
+    All candidates (:func:`split_merge_candidates`, ``draws`` per move, merged rows weighted by
+    ``base``'s expected state visits on these trials) run ``screen_iterations`` Baum–Welch iterations as the restarts
+    of one batched call; the ``top`` with the highest training log-likelihood are returned, best
+    first, with their moves (they are to be fitted further and ranked on held-out trials).
+
+    >>> g = torch.Generator().manual_seed(0)
+    >>> obs = torch.randint(0, 3, (30, 12), generator=g); act = torch.randint(0, 2, (30, 12), generator=g)
+    >>> best, moves = split_merge_search(random_hmm(1, 3, 2, 3, g), obs, act, None, g, top=2)
+    >>> best.restarts, len(moves)
+    (2, 2)
+    """
+    mask = _check_data(observation, action, mask)
+    occupancy = state_occupancy(base, observation, action, mask)[0]
+    candidates, moves = split_merge_candidates(base, generator, perturb, occupancy, draws=draws)
+    fitted, history = baum_welch(candidates, observation, action, mask, iterations=screen_iterations)
+    order = torch.argsort(history[-1], descending=True)[:top]
+    return fitted.select(order), [moves[i] for i in order.tolist()]
+
+
+def state_occupancy(params: HMMParams, observation: Tensor, action: Tensor, mask: Tensor | None = None) -> Tensor:
+    """Expected number of visits of every state under every restart's posterior: ``[R, K]``."""
+    mask = _check_data(observation, action, mask)
+    _, (_, _, em_counts) = _forward_backward(params, observation, action, mask)
+    return em_counts.sum(-1)
+
+
 # ----------------------------------------------------------------------------- the DBMM side
 def _categorical_kappa(dbmm) -> bool:
     kappa = dbmm.observation.module
@@ -306,7 +458,10 @@ def load_hmm(dbmm, params: HMMParams, floor: float = 1e-12) -> None:
 
 # ----------------------------------------------------------------------------- trainer hook
 SEARCH_KEYS = {"loops": list, "restarts": int, "keep": int, "iterations": int, "max_trials": int,
-               "holdout": float, "concentration": float, "noise": float, "significance": float}
+               "holdout": float, "concentration": float, "noise": float, "significance": float,
+               "split_merge_loops": list, "split_merge_top": int, "split_merge_screen": int,
+               "split_merge_trials": int, "split_merge_perturb": float, "split_merge_draws": int,
+               "polish_loops": list, "polish_iterations": int}
 
 
 def _check_search_config(cfg) -> dict:
@@ -318,11 +473,17 @@ def _check_search_config(cfg) -> dict:
     missing = sorted(set(SEARCH_KEYS) - set(block))
     if missing:
         raise ValueError(f"config key 'loop.init_search.{missing[0]}' is missing")
-    loops = list(block["loops"])
-    if not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in loops):
-        raise ValueError(f"config key 'loop.init_search.loops' = {loops!r}: expected a list of loop indices >= 0")
-    block["loops"] = loops
-    for key in ("restarts", "keep", "iterations", "max_trials"):
+    for key in ("loops", "split_merge_loops", "polish_loops"):
+        loops = list(block[key])
+        if not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in loops):
+            raise ValueError(f"config key 'loop.init_search.{key}' = {loops!r}: expected a list of loop indices >= 0")
+        block[key] = loops
+    stray = sorted(set(block["split_merge_loops"]) - set(block["loops"]))
+    if stray:
+        raise ValueError(f"config key 'loop.init_search.split_merge_loops' = {block['split_merge_loops']!r}: loop "
+                         f"{stray[0]} is not a search loop (loop.init_search.loops = {block['loops']!r})")
+    for key in ("restarts", "keep", "iterations", "max_trials", "split_merge_top", "split_merge_screen",
+                "split_merge_trials", "split_merge_draws", "polish_iterations"):
         value = block[key]
         if not isinstance(value, int) or isinstance(value, bool) or value < (0 if key == "iterations" else 1):
             raise ValueError(f"config key 'loop.init_search.{key}' = {value!r}: expected a positive integer")
@@ -331,6 +492,9 @@ def _check_search_config(cfg) -> dict:
     for key in ("concentration", "noise"):
         if float(block[key]) < 0 or (key == "noise" and float(block[key]) == 0):
             raise ValueError(f"config key 'loop.init_search.{key}' = {block[key]!r}: expected > 0")
+    if not float(block["split_merge_perturb"]) > 0:
+        raise ValueError(f"config key 'loop.init_search.split_merge_perturb' = {block['split_merge_perturb']!r}: "
+                         "expected > 0")
     if float(block["significance"]) < 0:
         raise ValueError(f"config key 'loop.init_search.significance' = {block['significance']!r}: expected >= 0")
     return block
@@ -340,14 +504,15 @@ def check_search(cfg, dbmm) -> None:
     """Raise ValueError (naming the key) if the ``loop.init_search`` block ``cfg`` is malformed or
     lists loops for a DBMM the search cannot fit (the trainer calls this before any work)."""
     block = _check_search_config(cfg)
-    if block["loops"] and not _categorical_kappa(dbmm):
-        raise ValueError(f"config key 'loop.init_search.loops' = {block['loops']!r}: the basin search needs "
-                         "model.architecture 'bayes' or 'bayes_kappa' with a non-autoregressive categorical "
-                         "observation model; set loop.init_search.loops=[] for this model")
+    for key in ("loops", "polish_loops"):
+        if block[key] and not _categorical_kappa(dbmm):
+            raise ValueError(f"config key 'loop.init_search.{key}' = {block[key]!r}: the basin search needs "
+                             "model.architecture 'bayes' or 'bayes_kappa' with a non-autoregressive categorical "
+                             f"observation model; set loop.init_search.{key}=[] for this model")
 
 
-def init_search(dbmm, loss_module, sequences, cfg, seed: int,
-                population: HMMParams | None = None) -> tuple[dict, HMMParams]:
+def init_search(dbmm, loss_module, sequences, cfg, seed: int, population: HMMParams | None = None,
+                loop: int | None = None) -> tuple[dict, HMMParams]:
     """One step of the global search of the likelihood basin on the replay buffer (the trainer's hook).
 
     A population of ``restarts`` IO-HMMs lives across the loops of a run: it starts around an
@@ -361,6 +526,14 @@ def init_search(dbmm, loss_module, sequences, cfg, seed: int,
     (basins a few hundredths of a percent apart are not told apart by a few hundred trials, and
     switching on noise throws away a good basin). Otherwise the DBMM is left untouched.
 
+    In the loops listed in ``split_merge_loops`` the starts are diversified by split–merge moves
+    of the DBMM's own IO-HMM (:func:`split_merge_search`: every merge of two states with a split
+    of a third, ``split_merge_draws`` perturbations each, screened by ``split_merge_screen`` EM
+    iterations on ``split_merge_trials`` of the fitting trials); the best ``split_merge_top`` join
+    the batched fit and the ranking. A basin that merges two true states and duplicates another
+    is a fixed point of EM, which no restart near it leaves; the moves step over the barrier. The population keeps the best of all, so a
+    candidate not yet significantly better goes on climbing in later searches.
+
     Args:
         dbmm: a Bayes-structured categorical DBMM with a non-autoregressive categorical κ.
         loss_module: its :class:`~dbmm_rl.loss.DBMMLoss` (scores the DBMM on the held-out trials).
@@ -368,11 +541,13 @@ def init_search(dbmm, loss_module, sequences, cfg, seed: int,
         cfg: the ``loop.init_search`` block (see ``conf/loop/default.yaml``).
         seed: seeds the subsample and the first population.
         population: the population returned by the previous search (None: a new one).
+        loop: the trainer's loop index (split–merge moves run if it is in ``split_merge_loops``).
 
     Returns:
         ``(info, population)``; ``info = {"loaded", "dbmm_elbo", "best_loglik", "z", "best_restart",
-        "seconds"}``: both figures per step on the held-out trials, ``z`` the paired difference in
-        standard errors, restart 0 the DBMM's own IO-HMM.
+        "best_move", "seconds"}``: both figures per step on the held-out trials, ``z`` the paired
+        difference in standard errors, restart 0 the DBMM's own IO-HMM, ``best_move`` the split–merge
+        move ``(i, j, k)`` the winner came from (None if it did not come from one).
     """
     import time
 
@@ -382,22 +557,23 @@ def init_search(dbmm, loss_module, sequences, cfg, seed: int,
                          "non-autoregressive categorical observation model (set loop.init_search.loops: [])")
     start_time = time.perf_counter()
     g = torch.Generator().manual_seed(int(seed))
-    n = sequences.batch_size[0]
-    every = max(2, int(round(1.0 / float(block["holdout"]))))
-    index = torch.arange(n)
-    hold = index[index % every == 0]
-    rest = index[index % every != 0]
-    fit = rest[torch.randperm(rest.numel(), generator=g)[: block["max_trials"]]] if rest.numel() else hold
-    obs, act = sequences["observation"], sequences["action"]
-    mask = sequences["mask"] if "mask" in sequences.keys() else torch.ones(obs.shape, dtype=torch.bool)
+    obs, act, mask, fit, hold = _split_buffer(sequences, block, g)
     k, a_count, m = dbmm.family.n_states, dbmm.transition.module.n_actions, dbmm.observation.module.n_params
     dtype = torch.float32
     if population is None:
         population = structured_hmm(block["restarts"], k, a_count, m, g, float(block["concentration"]),
                                     float(block["noise"]), dtype=dtype)
     own = dbmm_hmm(dbmm)
-    starts = HMMParams.cat([HMMParams(own.initial.to(dtype), own.transition.to(dtype), own.emission.to(dtype)),
-                            population])
+    own = HMMParams(own.initial.to(dtype), own.transition.to(dtype), own.emission.to(dtype))
+    starts, moves = [own, population], []
+    if loop is not None and loop in block["split_merge_loops"] and k >= 3:
+        screen = fit[: block["split_merge_trials"]]
+        candidates, moves = split_merge_search(own, obs[screen], act[screen], mask[screen], g,
+                                               perturb=float(block["split_merge_perturb"]),
+                                               screen_iterations=block["split_merge_screen"],
+                                               top=block["split_merge_top"], draws=block["split_merge_draws"])
+        starts.append(candidates)
+    starts = HMMParams.cat(starts)
     fitted, _ = baum_welch(starts, obs[fit], act[fit], mask[fit], iterations=block["iterations"])
     held_steps = mask[hold].sum().clamp_min(1).item()
     held_trial = hmm_loglik(fitted, obs[hold], act[hold], mask[hold]).double()  # [R + 1, N_hold]
@@ -412,8 +588,62 @@ def init_search(dbmm, loss_module, sequences, cfg, seed: int,
     if loaded:
         load_hmm(dbmm, fitted.select(best))
     info = {"loaded": loaded, "dbmm_elbo": dbmm_trial.sum().item() / held_steps, "best_loglik": held_ll[best].item(),
-            "z": z, "best_restart": best, "seconds": time.perf_counter() - start_time}
+            "z": z, "best_restart": best, "seconds": time.perf_counter() - start_time,
+            "best_move": moves[best - 1 - population.restarts] if best > population.restarts else None}
     return info, fitted.select(ranking[: block["keep"]])
+
+
+def _split_buffer(sequences, block: dict, generator: torch.Generator):
+    """``(observation, action, mask, fit, hold)``: the held-out trials are every
+    ``round(1 / holdout)``-th in storage order, ``fit`` a seeded subsample of ``max_trials`` of the rest."""
+    n = sequences.batch_size[0]
+    every = max(2, int(round(1.0 / float(block["holdout"]))))
+    index = torch.arange(n)
+    hold = index[index % every == 0]
+    rest = index[index % every != 0]
+    fit = rest[torch.randperm(rest.numel(), generator=generator)[: block["max_trials"]]] if rest.numel() else hold
+    obs, act = sequences["observation"], sequences["action"]
+    mask = sequences["mask"] if "mask" in sequences.keys() else torch.ones(obs.shape, dtype=torch.bool)
+    return obs, act, mask, fit, hold
+
+
+def polish(dbmm, loss_module, sequences, cfg) -> dict:
+    """Baum–Welch on the DBMM's own IO-HMM over the whole buffer; the fit replaces the DBMM if it
+    is more likely (the trainer's hook after the gradient steps of ``polish_loops``).
+
+    Adam at a constant step size leaves the Bayes-structured matrices jittering around the
+    maximum of the likelihood, the residual r and correction g_ψ making up part of the difference;
+    ``polish_iterations`` EM iterations from the DBMM's own IO-HMM (:func:`dbmm_hmm`) climb to the
+    maximum of its basin. Both are scored on every trial of the buffer (the DBMM was trained on
+    all of them, so the comparison favours it); the fit is loaded (:func:`load_hmm`) if its
+    log-likelihood per step exceeds the DBMM's ELBO.
+
+    Args:
+        dbmm, loss_module, sequences, cfg: as for :func:`init_search`.
+
+    Returns:
+        ``{"loaded", "dbmm_elbo", "polished_loglik", "seconds"}``, both figures per step.
+    """
+    import time
+
+    block = _check_search_config(cfg)
+    if not _categorical_kappa(dbmm):
+        raise ValueError("loop.init_search.polish_loops: needs architecture 'bayes' or 'bayes_kappa' with a "
+                         "non-autoregressive categorical observation model")
+    start_time = time.perf_counter()
+    obs, act = sequences["observation"], sequences["action"]
+    mask = sequences["mask"] if "mask" in sequences.keys() else torch.ones(obs.shape, dtype=torch.bool)
+    own = dbmm_hmm(dbmm)
+    own = HMMParams(own.initial.float(), own.transition.float(), own.emission.float())
+    fitted, history = baum_welch(own, obs, act, mask, iterations=block["polish_iterations"])
+    steps = mask.sum().clamp_min(1).item()
+    polished = history[-1, 0].item() * obs.shape[0] / steps
+    elbo = _dbmm_elbo_per_trial(dbmm, loss_module, obs, act, mask).sum().item() / steps
+    loaded = polished > elbo
+    if loaded:
+        load_hmm(dbmm, fitted)
+    return {"loaded": loaded, "dbmm_elbo": elbo, "polished_loglik": polished,
+            "seconds": time.perf_counter() - start_time}
 
 
 @torch.no_grad()

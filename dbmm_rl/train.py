@@ -664,7 +664,7 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
                     from dbmm_rl.global_init import init_search
 
                     found, population = init_search(dbmm, loss_module, buffer.all(), search,
-                                                    _derive_seed(cfg.seed, loop, "search"), population)
+                                                    _derive_seed(cfg.seed, loop, "search"), population, loop)
                     if found["loaded"]:
                         optimizer.state.clear()  # Adam's moments belong to the basin just left
                     log.info("loop %d: basin search %s", loop, found)
@@ -673,6 +673,13 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
                 fault_point("update")
                 global_step, train_loss, steps = update(cfg, loss_module, optimizer, scheduler, buffer,
                                                         global_step, loop)
+                if search is not None and loop in search.polish_loops:  # EM to the top of the basin
+                    from dbmm_rl.global_init import polish
+
+                    polished = polish(dbmm, loss_module, buffer.all(), search)
+                    if polished["loaded"]:
+                        optimizer.state.clear()
+                    log.info("loop %d: EM polish %s", loop, polished)
                 t3 = time.perf_counter()
                 row.update(loop=loop, buffer_trials=len(buffer), update_steps=steps, train_loss=train_loss,
                            lr=optimizer.param_groups[0]["lr"], kl_weight=float(loss_module.kl_weight),

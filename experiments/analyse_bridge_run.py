@@ -37,7 +37,7 @@ def main():
     state = load_checkpoint(args.run / "checkpoint.pt")
     cfg = OmegaConf.create(state["config"])
     env = C.build_env(cfg, batch_size=1, seed=0)
-    dbmm = C.build_dbmm(cfg, env)
+    dbmm = C.build_dbmm_from_config(cfg, env)
     dbmm.load_state_dict(state["model"])
     dbmm.eval()
     model, obs, act, st = sample_bridge(args.trials, 123_456)

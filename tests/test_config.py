@@ -274,7 +274,9 @@ def test_cli_help_lists_groups_overrides_and_outputs(tmp_path):
 
 def test_optional_sections_are_typed_when_present():
     search = {"loops": [0, 1], "restarts": 16, "iterations": 25, "max_trials": 1500, "holdout": 0.2,
-              "concentration": 5.0, "noise": 0.5, "keep": 4, "significance": 2.0}
+              "concentration": 5.0, "noise": 0.5, "keep": 4, "significance": 2.0, "split_merge_loops": [1],
+              "split_merge_top": 4, "split_merge_screen": 10, "split_merge_trials": 1500, "split_merge_perturb": 0.5,
+              "split_merge_draws": 3, "polish_loops": [5], "polish_iterations": 25}
     base = _compose()
     cfg = OmegaConf.merge(base, {"loop": {"init_search": search}, "checkpoint": {"buffer": False}})
     C.validate_config(cfg)
@@ -282,6 +284,8 @@ def test_optional_sections_are_typed_when_present():
         OmegaConf.merge(base, {"loop": {"init_search": {**search, "restartz": 1}}})
     for path, value, message in [(("loop", "init_search", "loops"), [0, 1.5], r"must be a list of ints >= 0"),
                                  (("loop", "init_search", "holdout"), 1.0, r"must be < 1.0"),
+                                 (("loop", "init_search", "split_merge_perturb"), 0.0, r"split_merge_perturb.*> 0"),
+                                 (("loop", "init_search", "split_merge_top"), 0, r"split_merge_top.*>= 1"),
                                  (("checkpoint", "buffer"), "no", r"'checkpoint.buffer' = 'no' must be true or false")]:
         container = OmegaConf.to_container(cfg, resolve=True)
         node = container

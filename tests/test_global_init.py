@@ -10,7 +10,8 @@ from omegaconf import OmegaConf
 from dbmm_rl.bayes import forward_loglik
 from dbmm_rl.dbmm import build_dbmm
 from dbmm_rl.global_init import (HMMParams, baum_welch, dbmm_hmm, hmm_filter, hmm_loglik, init_search, load_hmm,
-                                 random_hmm, structured_hmm)
+                                 merge_states, random_hmm, split_merge_candidates, split_merge_search, split_state,
+                                 polish, structured_hmm)
 from dbmm_rl.loss import DBMMLoss
 from envs.models import DiscretePOMDP
 
@@ -144,7 +145,9 @@ def test_load_hmm_makes_the_dbmm_the_exact_filter(architecture):
 
 def _search_cfg(**over):
     cfg = dict(loops=[0], restarts=4, keep=3, iterations=10, max_trials=200, holdout=0.25, concentration=5.0,
-               noise=0.5, significance=2.0)
+               noise=0.5, significance=2.0, split_merge_loops=[], split_merge_top=4, split_merge_screen=5,
+               split_merge_trials=200, split_merge_perturb=0.5, split_merge_draws=1,
+               polish_loops=[], polish_iterations=10)
     cfg.update(over)
     return OmegaConf.create(cfg)
 
@@ -177,7 +180,10 @@ def test_init_search_replaces_a_random_dbmm_by_a_more_likely_fit():
 
 @pytest.mark.parametrize("key,value,match", [("restarts", 0, "restarts"), ("holdout", 1.5, "holdout"),
                                              ("significance", -1.0, "significance"), ("keep", 0, "keep"),
-                                             ("loops", [-1], "loops"), ("bogus", 1, "bogus")])
+                                             ("loops", [-1], "loops"), ("bogus", 1, "bogus"),
+                                             ("split_merge_loops", [1], "not a search loop"),
+                                             ("split_merge_perturb", 0.0, "split_merge_perturb"),
+                                             ("split_merge_screen", 0, "split_merge_screen")])
 def test_init_search_rejects_bad_config(key, value, match):
     from tensordict import TensorDict
 
@@ -208,3 +214,152 @@ def test_check_search_rejects_a_model_the_search_cannot_fit():
         check_search(_search_cfg(), gated)
     check_search(_search_cfg(loops=[]), gated)  # off: any model
     check_search(_search_cfg(), _bridge_dbmm("bayes_kappa"))
+
+
+# ----------------------------------------------------------------------------- split–merge moves
+def _lumpable_hmm() -> HMMParams:
+    """3 states, 2 actions, 3 symbols; states 1 and 2 emit alike and leave alike under every action."""
+    g = torch.Generator().manual_seed(11)
+    p = random_hmm(1, 3, 2, 3, g)
+    emission, transition = p.emission.clone(), p.transition.clone()
+    emission[0, 2] = emission[0, 1]
+    transition[0, :, 2] = transition[0, :, 1]
+    return HMMParams(p.initial, transition, emission)
+
+
+def test_merging_indistinguishable_states_keeps_the_likelihood():
+    p = _lumpable_hmm()
+    obs, act, _ = _sample(p, 30, 12, seed=12)
+    for weights in (None, torch.tensor([[1.0, 3.0, 0.5]], dtype=torch.float64)):
+        merged = merge_states(p, 1, 2, weights)
+        assert merged.initial.shape == (1, 2) and merged.transition.shape == (1, 2, 2, 2)
+        torch.testing.assert_close(hmm_loglik(merged, obs, act), hmm_loglik(p, obs, act))
+        assert _brute(merged, obs[0, :6].tolist(), act[0].tolist()) == pytest.approx(
+            _brute(p, obs[0, :6].tolist(), act[0].tolist()), abs=1e-12)
+    # states that do differ: the merge is a different model
+    distinct = random_hmm(1, 3, 2, 3, torch.Generator().manual_seed(13))
+    assert (hmm_loglik(merge_states(distinct, 1, 2), obs, act) - hmm_loglik(distinct, obs, act)).abs().max() > 1e-3
+
+
+def test_split_without_perturbation_keeps_the_likelihood_and_with_it_stays_stochastic():
+    p = random_hmm(1, 3, 2, 3, torch.Generator().manual_seed(14))
+    obs, act, _ = _sample(p, 30, 12, seed=15)
+    same = split_state(p, 1, torch.Generator().manual_seed(0), perturb=0.0)
+    assert same.initial.shape == (1, 4)
+    torch.testing.assert_close(hmm_loglik(same, obs, act), hmm_loglik(p, obs, act))
+    assert _brute(same, obs[0, :5].tolist(), act[0].tolist()) == pytest.approx(
+        _brute(p, obs[0, :5].tolist(), act[0].tolist()), abs=1e-12)
+    moved = split_state(p, 1, torch.Generator().manual_seed(0), perturb=0.5)
+    assert not torch.allclose(moved.emission[0, 1], moved.emission[0, 3])
+    assert not torch.allclose(moved.transition[0, :, 1], moved.transition[0, :, 3])
+    for rows in (moved.initial, moved.transition, moved.emission):
+        assert (rows >= 0).all()
+        torch.testing.assert_close(rows.sum(-1), torch.ones_like(rows.sum(-1)))
+    # from the other states: the incoming mass of state 1 is shared by the halves, the rest unchanged
+    rest = [0, 2]
+    torch.testing.assert_close(moved.transition[0, :, rest, 1] + moved.transition[0, :, rest, 3],
+                               p.transition[0, :, rest, 1])
+    torch.testing.assert_close(moved.transition[0, :, rest][:, :, rest], p.transition[0, :, rest][:, :, rest])
+
+
+def test_split_merge_candidates_are_every_move_and_stochastic():
+    base = random_hmm(1, 5, 4, 3, torch.Generator().manual_seed(16))
+    cand, moves = split_merge_candidates(base, torch.Generator().manual_seed(17), occupancy=torch.rand(5))
+    assert len(moves) == len(set(moves)) == 30 == cand.restarts
+    assert all(i < j and k not in (i, j) for i, j, k in moves)
+    assert cand.transition.shape == (30, 4, 5, 5) and cand.emission.shape == (30, 5, 3)
+    for rows in (cand.initial, cand.transition, cand.emission):
+        assert (rows >= 0).all()
+        torch.testing.assert_close(rows.sum(-1), torch.ones_like(rows.sum(-1)))
+    # candidate c = merge j into i, then split k (renumbered after the merge); without perturbation
+    occupancy = torch.rand(5, generator=torch.Generator().manual_seed(18))
+    plain, moves = split_merge_candidates(base, torch.Generator(), perturb=0.0, occupancy=occupancy, draws=2)
+    assert plain.restarts == 60 and moves[14] == moves[15]
+    i, j, k = moves[14]
+    by_hand = split_state(merge_states(base, i, j, occupancy[None]), k - (k > j), torch.Generator(), perturb=0.0)
+    for name in ("initial", "transition", "emission"):
+        torch.testing.assert_close(getattr(plain, name)[14:16], getattr(by_hand, name).expand_as(getattr(plain, name)[14:16]))
+    with pytest.raises(ValueError, match="three different states"):
+        split_merge_candidates(base, torch.Generator(), moves=[(0, 1, 1)])
+
+
+def _separated_hmm() -> HMMParams:
+    emission = torch.tensor([[0.85, 0.1, 0.05], [0.1, 0.8, 0.1], [0.05, 0.1, 0.85]], dtype=torch.float64)
+    transition = torch.tensor([[[0.8, 0.15, 0.05], [0.1, 0.8, 0.1], [0.05, 0.15, 0.8]],
+                               [[0.3, 0.4, 0.3], [0.5, 0.3, 0.2], [0.6, 0.2, 0.2]]], dtype=torch.float64)
+    return HMMParams(torch.tensor([[0.5, 0.3, 0.2]], dtype=torch.float64), transition[None], emission[None])
+
+
+def _stuck(truth: HMMParams) -> HMMParams:
+    """Truth with states 1 and 2 merged and state 0 duplicated: a fixed point of EM (the two
+    copies get identical posteriors, so identical updates) that models two of three states."""
+    return split_state(merge_states(truth, 1, 2), 0, torch.Generator().manual_seed(0), perturb=0.0)
+
+
+def test_split_merge_leaves_an_em_fixed_point_that_restarts_near_it_do_not():
+    truth = _separated_hmm()
+    obs, act, _ = _sample(truth, 300, 30, seed=18)
+    stuck, hist_stuck = baum_welch(_stuck(truth), obs, act, iterations=30)
+    torch.testing.assert_close(stuck.emission[0, 0], stuck.emission[0, 2])  # still two copies
+    right, hist_right = baum_welch(truth, obs, act, iterations=30)
+    assert hist_right[-1, 0] > hist_stuck[-1, 0] + 0.5  # nats per trial: the fixed point is far worse
+    cand, moves = split_merge_search(stuck, obs, act, None, torch.Generator().manual_seed(19), top=3,
+                                     screen_iterations=5)
+    assert moves[0] == (0, 2, 1)  # merge the two copies, split the merged state
+    fitted, hist = baum_welch(cand, obs, act, iterations=30)
+    assert hist[-1, 0] > hist_stuck[-1, 0] + 0.5
+    assert hist[-1, 0].item() == pytest.approx(hist_right[-1, 0].item(), abs=0.02)  # the truth's basin
+
+
+def _dbmm3():
+    torch.manual_seed(0)
+    return build_dbmm(belief="categorical", n_states=3, n_actions=2, observation="categorical", n_observations=3,
+                      architecture="bayes", hidden=16)
+
+
+def test_init_search_with_split_merge_leaves_the_fixed_point():
+    from tensordict import TensorDict
+
+    truth = _separated_hmm()
+    obs, act, _ = _sample(truth, 400, 30, seed=20)
+    seq = TensorDict({"observation": obs, "action": act, "mask": torch.ones_like(obs, dtype=torch.bool)},
+                     batch_size=[400])
+    stuck, _ = baum_welch(_stuck(truth), obs, act, iterations=20)
+    stuck = HMMParams(stuck.initial.float(), stuck.transition.float(), stuck.emission.float())
+    cfg = _search_cfg(restarts=2, keep=2, iterations=30, max_trials=400, split_merge_loops=[0], split_merge_top=3,
+                      split_merge_screen=5, split_merge_draws=3)
+    for loop, expect in ((1, False), (0, True)):  # loop 1 is not a split–merge loop
+        dbmm = _dbmm3()
+        load_hmm(dbmm, stuck)
+        loss = DBMMLoss(dbmm, estimator="enumerate")
+        found, population = init_search(dbmm, loss, seq, cfg, seed=0, population=HMMParams.cat([stuck, stuck]),
+                                        loop=loop)
+        assert found["loaded"] is expect, found
+        if expect:
+            assert found["best_move"] == (0, 2, 1) and found["z"] > 2.0
+            assert found["best_loglik"] > found["dbmm_elbo"] + 0.01  # nats per step
+            emission = dbmm_hmm(dbmm).emission[0]
+            assert emission.argmax(-1).unique().numel() == 3  # three distinct states again
+        else:
+            assert found["best_move"] is None
+
+
+def test_polish_climbs_to_the_top_of_the_basin_and_loads_the_exact_filter():
+    from tensordict import TensorDict
+
+    truth = _separated_hmm()
+    obs, act, _ = _sample(truth, 300, 30, seed=21)
+    seq = TensorDict({"observation": obs, "action": act}, batch_size=[300])
+    # near the truth but off: every row mixed 30 % with uniform
+    off = HMMParams(*(0.7 * x + 0.3 / x.shape[-1] for x in (truth.initial, truth.transition, truth.emission)))
+    dbmm = _dbmm3()
+    load_hmm(dbmm, off)
+    loss = DBMMLoss(dbmm, estimator="enumerate")
+    before = loss(seq)["elbo"].item()
+    info = polish(dbmm, loss, seq, _search_cfg(polish_iterations=20))
+    assert info["dbmm_elbo"] == pytest.approx(before, abs=1e-5)
+    assert info["loaded"] and info["polished_loglik"] > before + 0.01
+    after = loss(seq)["elbo"].item()
+    assert after == pytest.approx(info["polished_loglik"], abs=1e-4)  # the DBMM is the fit's exact filter
+    _, hist = baum_welch(off, obs, act, iterations=20)
+    assert info["polished_loglik"] * 30 == pytest.approx(hist[-1, 0].item(), abs=1e-3)  # EM on every trial

@@ -33,3 +33,14 @@ init_search:
   concentration: 5.0    # Dirichlet weight of the ordered base model in every start
   noise: 0.5            # Dirichlet pseudo-count on every entry of a start
   significance: 2.0     # paired held-out gain, in standard errors, needed to replace the DBMM
+  # Split-merge moves of the DBMM's own IO-HMM join the starts in these loops (a subset of `loops`).
+  split_merge_loops: []
+  split_merge_top: 4        # candidates kept after the screening, fitted with the population
+  split_merge_screen: 10    # EM iterations of the screening (all candidates, one batched call)
+  split_merge_trials: 1500  # screening trials (the first of the seeded fitting subsample)
+  split_merge_perturb: 0.5  # log-scale noise that pulls the two halves of a split apart
+  split_merge_draws: 3      # independent perturbations per move (EM escapes along some faster)
+  # After the gradient steps of these loops, EM on the DBMM's own IO-HMM over the whole buffer
+  # replaces the DBMM if more likely (any loops; not limited to `loops`).
+  polish_loops: []
+  polish_iterations: 25

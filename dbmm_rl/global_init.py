@@ -531,8 +531,9 @@ def init_search(dbmm, loss_module, sequences, cfg, seed: int, population: HMMPar
     of a third, ``split_merge_draws`` perturbations each, screened by ``split_merge_screen`` EM
     iterations on ``split_merge_trials`` of the fitting trials); the best ``split_merge_top`` join
     the batched fit and the ranking. A basin that merges two true states and duplicates another
-    is a fixed point of EM, which no restart near it leaves; the moves step over the barrier. The population keeps the best of all, so a
-    candidate not yet significantly better goes on climbing in later searches.
+    is a fixed point of EM, which no restart near it leaves; the moves step over the barrier. The
+    population keeps the best of all, so a candidate not yet significantly better goes on
+    climbing in later searches.
 
     Args:
         dbmm: a Bayes-structured categorical DBMM with a non-autoregressive categorical κ.

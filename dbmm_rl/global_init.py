@@ -461,7 +461,8 @@ SEARCH_KEYS = {"loops": list, "restarts": int, "keep": int, "iterations": int, "
                "holdout": float, "concentration": float, "noise": float, "significance": float,
                "split_merge_loops": list, "split_merge_top": int, "split_merge_screen": int,
                "split_merge_trials": int, "split_merge_perturb": float, "split_merge_draws": int,
-               "polish_loops": list, "polish_iterations": int}
+               "polish_loops": list, "polish_iterations": int, "reference": str}
+SEARCH_REFERENCES = ("own_fit", "dbmm_elbo")  # the yardsticks of a switch (see init_search)
 
 
 def _check_search_config(cfg) -> dict:
@@ -495,6 +496,9 @@ def _check_search_config(cfg) -> dict:
     if not float(block["split_merge_perturb"]) > 0:
         raise ValueError(f"config key 'loop.init_search.split_merge_perturb' = {block['split_merge_perturb']!r}: "
                          "expected > 0")
+    if block["reference"] not in SEARCH_REFERENCES:
+        raise ValueError(f"config key 'loop.init_search.reference' = {block['reference']!r}: expected one of "
+                         f"{list(SEARCH_REFERENCES)}")
     if float(block["significance"]) < 0:
         raise ValueError(f"config key 'loop.init_search.significance' = {block['significance']!r}: expected >= 0")
     return block
@@ -521,10 +525,14 @@ def init_search(dbmm, loss_module, sequences, cfg, seed: int, population: HMMPar
     most ``max_trials`` trials of the fitting part of the buffer), scores them on the held-out
     part (every ``round(1 / holdout)``-th trial in storage order, never fitted) and keeps the best
     ``keep``. The winner replaces the DBMM's matrices, κ's table and b̃_0 (:func:`load_hmm`) only
-    if its held-out log-likelihood beats the DBMM's held-out ELBO *significantly*: the mean
-    per-trial difference must exceed ``significance`` standard errors of that paired difference
-    (basins a few hundredths of a percent apart are not told apart by a few hundred trials, and
-    switching on noise throws away a good basin). Otherwise the DBMM is left untouched.
+    if its held-out log-likelihood beats a yardstick *significantly*: the mean per-trial
+    difference must exceed ``significance`` standard errors of that paired difference (basins a
+    few hundredths of a percent apart are not told apart by a few hundred trials, and switching
+    on noise throws away a good basin). Otherwise the DBMM is left untouched. The yardsticks: the
+    DBMM's held-out ELBO; and with ``reference = "own_fit"`` also, for a winner other than
+    restart 0, restart 0 itself — the DBMM's IO-HMM after the same EM on the same trials, the
+    DBMM's basin on equal footing (the ELBO has the edge of having been trained on every buffer
+    trial, the held-out ones included, so another basin rarely beats it significantly).
 
     In the loops listed in ``split_merge_loops`` the starts are diversified by split–merge moves
     of the DBMM's own IO-HMM (:func:`split_merge_search`: every merge of two states with a split
@@ -545,9 +553,10 @@ def init_search(dbmm, loss_module, sequences, cfg, seed: int, population: HMMPar
         loop: the trainer's loop index (split–merge moves run if it is in ``split_merge_loops``).
 
     Returns:
-        ``(info, population)``; ``info = {"loaded", "dbmm_elbo", "best_loglik", "z", "best_restart",
-        "best_move", "seconds"}``: both figures per step on the held-out trials, ``z`` the paired
-        difference in standard errors, restart 0 the DBMM's own IO-HMM, ``best_move`` the split–merge
+        ``(info, population)``; ``info = {"loaded", "dbmm_elbo", "best_loglik", "own_fit_loglik", "z",
+        "z_own", "best_restart", "best_move", "seconds"}``: the figures per step on the held-out
+        trials, ``z`` / ``z_own`` the paired difference of the winner to the DBMM's ELBO / to
+        restart 0 (the DBMM's own IO-HMM) in standard errors, ``best_move`` the split–merge
         move ``(i, j, k)`` the winner came from (None if it did not come from one).
     """
     import time
@@ -582,16 +591,28 @@ def init_search(dbmm, loss_module, sequences, cfg, seed: int, population: HMMPar
     ranking = torch.argsort(held_ll, descending=True)
     best = int(ranking[0])
     dbmm_trial = _dbmm_elbo_per_trial(dbmm, loss_module, obs[hold], act[hold], mask[hold])
-    diff = held_trial[best] - dbmm_trial
-    se = diff.std() / max(diff.numel(), 1) ** 0.5 if diff.numel() > 1 else torch.tensor(0.0, dtype=diff.dtype)
-    z = (diff.mean() / se.clamp_min(1e-12)).item()
-    loaded = diff.mean().item() > 0 and z > float(block["significance"])
+    # Two yardsticks. The DBMM's held-out ELBO (as the DBMM stands); and, for another basin,
+    # restart 0 — the DBMM's own IO-HMM after the same EM on the same trials, its basin on equal
+    # footing ("own_fit"): the DBMM's ELBO has the edge of having been trained on every buffer
+    # trial, the held-out ones included, and on more trials than the EM subsample.
+    sig = float(block["significance"])
+    z = _paired_z(held_trial[best] - dbmm_trial)
+    z_own = _paired_z(held_trial[best] - held_trial[0]) if best != 0 else 0.0
+    loaded = z > sig or (block["reference"] == "own_fit" and best != 0 and z_own > sig)
     if loaded:
         load_hmm(dbmm, fitted.select(best))
     info = {"loaded": loaded, "dbmm_elbo": dbmm_trial.sum().item() / held_steps, "best_loglik": held_ll[best].item(),
-            "z": z, "best_restart": best, "seconds": time.perf_counter() - start_time,
+            "own_fit_loglik": held_ll[0].item(), "z": z, "z_own": z_own,
+            "best_restart": best, "seconds": time.perf_counter() - start_time,
             "best_move": moves[best - 1 - population.restarts] if best > population.restarts else None}
     return info, fitted.select(ranking[: block["keep"]])
+
+
+def _paired_z(diff: Tensor) -> float:
+    """Mean of the per-trial differences ``diff [N]`` in standard errors (0 if undefined)."""
+    if diff.numel() < 2:
+        return 0.0
+    return (diff.mean() / (diff.std() / diff.numel() ** 0.5).clamp_min(1e-12)).item()
 
 
 def _split_buffer(sequences, block: dict, generator: torch.Generator):

@@ -147,7 +147,7 @@ def _search_cfg(**over):
     cfg = dict(loops=[0], restarts=4, keep=3, iterations=10, max_trials=200, holdout=0.25, concentration=5.0,
                noise=0.5, significance=2.0, split_merge_loops=[], split_merge_top=4, split_merge_screen=5,
                split_merge_trials=200, split_merge_perturb=0.5, split_merge_draws=1,
-               polish_loops=[], polish_iterations=10)
+               polish_loops=[], polish_iterations=10, reference="own_fit")
     cfg.update(over)
     return OmegaConf.create(cfg)
 
@@ -328,20 +328,20 @@ def test_init_search_with_split_merge_leaves_the_fixed_point():
     stuck = HMMParams(stuck.initial.float(), stuck.transition.float(), stuck.emission.float())
     cfg = _search_cfg(restarts=2, keep=2, iterations=30, max_trials=400, split_merge_loops=[0], split_merge_top=3,
                       split_merge_screen=5, split_merge_draws=3)
-    for loop, expect in ((1, False), (0, True)):  # loop 1 is not a split–merge loop
+    results = {}
+    for loop in (1, 0):  # loop 1 is not a split–merge loop
         dbmm = _dbmm3()
         load_hmm(dbmm, stuck)
         loss = DBMMLoss(dbmm, estimator="enumerate")
-        found, population = init_search(dbmm, loss, seq, cfg, seed=0, population=HMMParams.cat([stuck, stuck]),
-                                        loop=loop)
-        assert found["loaded"] is expect, found
-        if expect:
-            assert found["best_move"] == (0, 2, 1) and found["z"] > 2.0
-            assert found["best_loglik"] > found["dbmm_elbo"] + 0.01  # nats per step
-            emission = dbmm_hmm(dbmm).emission[0]
-            assert emission.argmax(-1).unique().numel() == 3  # three distinct states again
+        found, _ = init_search(dbmm, loss, seq, cfg, seed=0, population=HMMParams.cat([stuck, stuck]), loop=loop)
+        results[loop] = found
+        distinct = dbmm_hmm(dbmm).emission[0].argmax(-1).unique().numel()
+        if loop == 1:  # whatever it loaded: still the fixed point (two copies of one state)
+            assert found["best_move"] is None and distinct == 2
         else:
-            assert found["best_move"] is None
+            assert found["loaded"] and found["best_move"] == (0, 2, 1) and found["z_own"] > 2.0
+            assert distinct == 3  # three distinct states again
+    assert results[0]["best_loglik"] > results[1]["best_loglik"] + 0.01  # nats per step
 
 
 def test_polish_climbs_to_the_top_of_the_basin_and_loads_the_exact_filter():

@@ -33,6 +33,9 @@ init_search:
   concentration: 5.0    # Dirichlet weight of the ordered base model in every start
   noise: 0.5            # Dirichlet pseudo-count on every entry of a start
   significance: 2.0     # paired held-out gain, in standard errors, needed to replace the DBMM
+  # Yardstick of that gain: dbmm_elbo (the DBMM's held-out ELBO, trained on those trials) |
+  # own_fit (either that or, for another basin, the DBMM's own IO-HMM after the same EM).
+  reference: own_fit
   # Split-merge moves of the DBMM's own IO-HMM join the starts in these loops (a subset of `loops`).
   split_merge_loops: []
   split_merge_top: 4        # candidates kept after the screening, fitted with the population

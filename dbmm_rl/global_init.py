@@ -523,7 +523,8 @@ def init_search(dbmm, loss_module, sequences, cfg, seed: int, population: HMMPar
     ordered deterioration model (:func:`structured_hmm`); every search adds the DBMM's own IO-HMM
     (:func:`dbmm_hmm`), runs ``iterations`` Baum–Welch iterations on all of them at once (on at
     most ``max_trials`` trials of the fitting part of the buffer), scores them on the held-out
-    part (every ``round(1 / holdout)``-th trial in storage order, never fitted) and keeps the best
+    trials (every ``round(1 / holdout)``-th trial in storage order, and the fitting part's trials
+    beyond the ``max_trials`` subsample: every trial EM did not see) and keeps the best
     ``keep``. The winner replaces the DBMM's matrices, κ's table and b̃_0 (:func:`load_hmm`) only
     if its held-out log-likelihood beats a yardstick *significantly*: the mean per-trial
     difference must exceed ``significance`` standard errors of that paired difference (basins a
@@ -616,35 +617,45 @@ def _paired_z(diff: Tensor) -> float:
 
 
 def _split_buffer(sequences, block: dict, generator: torch.Generator):
-    """``(observation, action, mask, fit, hold)``: the held-out trials are every
-    ``round(1 / holdout)``-th in storage order, ``fit`` a seeded subsample of ``max_trials`` of the rest."""
+    """``(observation, action, mask, fit, hold)``: ``fit`` a seeded subsample of ``max_trials`` of
+    the trials that are not every ``round(1 / holdout)``-th in storage order, ``hold`` every trial
+    EM does not fit (those every ``round(1 / holdout)``-th and the rest of the subsample's pool:
+    scoring is cheap, and more held-out trials tell closer basins apart)."""
     n = sequences.batch_size[0]
     every = max(2, int(round(1.0 / float(block["holdout"]))))
     index = torch.arange(n)
     hold = index[index % every == 0]
     rest = index[index % every != 0]
-    fit = rest[torch.randperm(rest.numel(), generator=generator)[: block["max_trials"]]] if rest.numel() else hold
+    if rest.numel():
+        order = torch.randperm(rest.numel(), generator=generator)
+        fit = rest[order[: block["max_trials"]]]
+        hold = torch.sort(torch.cat([hold, rest[order[block["max_trials"]:]]])).values
+    else:
+        fit = hold
     obs, act = sequences["observation"], sequences["action"]
     mask = sequences["mask"] if "mask" in sequences.keys() else torch.ones(obs.shape, dtype=torch.bool)
     return obs, act, mask, fit, hold
 
 
 def polish(dbmm, loss_module, sequences, cfg) -> dict:
-    """Baum–Welch on the DBMM's own IO-HMM over the whole buffer; the fit replaces the DBMM if it
-    is more likely (the trainer's hook after the gradient steps of ``polish_loops``).
+    """Baum–Welch from the DBMM's own IO-HMM over the whole buffer, loaded into the DBMM (the
+    trainer's hook after the gradient steps of ``polish_loops``).
 
-    Adam at a constant step size leaves the Bayes-structured matrices jittering around the
-    maximum of the likelihood, the residual r and correction g_ψ making up part of the difference;
-    ``polish_iterations`` EM iterations from the DBMM's own IO-HMM (:func:`dbmm_hmm`) climb to the
-    maximum of its basin. Both are scored on every trial of the buffer (the DBMM was trained on
-    all of them, so the comparison favours it); the fit is loaded (:func:`load_hmm`) if its
-    log-likelihood per step exceeds the DBMM's ELBO.
+    Adam at a constant step size leaves the Bayes-structured matrices jittering around the top of
+    the likelihood, the residual r and the correction g_ψ making up part of the difference on the
+    training trials; ``polish_iterations`` EM iterations from the DBMM's own IO-HMM
+    (:func:`dbmm_hmm`) climb to the top of its basin, and the fit replaces the DBMM's matrices,
+    κ's table and b̃_0 (:func:`load_hmm`; r and g_ψ zeroed). The fit is loaded unconditionally:
+    on the training trials the DBMM's ELBO is usually the higher (its residual networks fit those
+    trials), on fresh trials the fit's log-likelihood (measured: docs/EXPERIMENTS.md, "Split–merge
+    moves in the basin search").
 
     Args:
         dbmm, loss_module, sequences, cfg: as for :func:`init_search`.
 
     Returns:
-        ``{"loaded", "dbmm_elbo", "polished_loglik", "seconds"}``, both figures per step.
+        ``{"dbmm_elbo", "own_loglik", "polished_loglik", "seconds"}``: per step on the buffer, the
+        DBMM's ELBO before, its own IO-HMM's log-likelihood before and after EM.
     """
     import time
 
@@ -658,14 +669,11 @@ def polish(dbmm, loss_module, sequences, cfg) -> dict:
     own = dbmm_hmm(dbmm)
     own = HMMParams(own.initial.float(), own.transition.float(), own.emission.float())
     fitted, history = baum_welch(own, obs, act, mask, iterations=block["polish_iterations"])
-    steps = mask.sum().clamp_min(1).item()
-    polished = history[-1, 0].item() * obs.shape[0] / steps
-    elbo = _dbmm_elbo_per_trial(dbmm, loss_module, obs, act, mask).sum().item() / steps
-    loaded = polished > elbo
-    if loaded:
-        load_hmm(dbmm, fitted)
-    return {"loaded": loaded, "dbmm_elbo": elbo, "polished_loglik": polished,
-            "seconds": time.perf_counter() - start_time}
+    per_step = obs.shape[0] / mask.sum().clamp_min(1).item()
+    elbo = _dbmm_elbo_per_trial(dbmm, loss_module, obs, act, mask).mean().item() * per_step
+    load_hmm(dbmm, fitted)
+    return {"dbmm_elbo": elbo, "own_loglik": history[0, 0].item() * per_step,
+            "polished_loglik": history[-1, 0].item() * per_step, "seconds": time.perf_counter() - start_time}
 
 
 @torch.no_grad()

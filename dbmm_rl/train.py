@@ -677,8 +677,7 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
                     from dbmm_rl.global_init import polish
 
                     polished = polish(dbmm, loss_module, buffer.all(), search)
-                    if polished["loaded"]:
-                        optimizer.state.clear()
+                    optimizer.state.clear()
                     log.info("loop %d: EM polish %s", loop, polished)
                 t3 = time.perf_counter()
                 row.update(loop=loop, buffer_trials=len(buffer), update_steps=steps, train_loss=train_loss,

@@ -358,7 +358,8 @@ def test_polish_climbs_to_the_top_of_the_basin_and_loads_the_exact_filter():
     before = loss(seq)["elbo"].item()
     info = polish(dbmm, loss, seq, _search_cfg(polish_iterations=20))
     assert info["dbmm_elbo"] == pytest.approx(before, abs=1e-5)
-    assert info["loaded"] and info["polished_loglik"] > before + 0.01
+    assert info["own_loglik"] == pytest.approx(before, abs=1e-4)  # r = g = 0: the DBMM is its own IO-HMM
+    assert info["polished_loglik"] > before + 0.01
     after = loss(seq)["elbo"].item()
     assert after == pytest.approx(info["polished_loglik"], abs=1e-4)  # the DBMM is the fit's exact filter
     _, hist = baum_welch(off, obs, act, iterations=20)

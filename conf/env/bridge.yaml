@@ -27,6 +27,16 @@ loop:
   # "Global search of the likelihood basin".
   init_search:
     loops: [0, 1, 2, 3, 5, 8, 12, 16]
+    # Split-merge moves of the DBMM's IO-HMM diversify the starts: the ordered starts can all fall
+    # into one wrong basin (a merged pair of true states, another duplicated). Why: docs/EXPERIMENTS.md,
+    # "Split-merge moves in the basin search".
+    split_merge_loops: [2, 5, 8, 12]
+    split_merge_draws: 2
+    split_merge_trials: 500
+    # Adam at lr 1e-2 jitters 0.02-0.06 % below the top of the likelihood; EM from the DBMM's own
+    # IO-HMM after every update removes that (same section).
+    polish_loops: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19]
+    polish_iterations: 10
 # The search hands the gradient steps a maximum-likelihood start: KL annealing (a down-weighted
 # KL in the first update) would pull it away from the ELBO's optimum.
 loss:

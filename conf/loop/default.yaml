@@ -29,7 +29,7 @@ init_search:
   keep: 4               # population size after every search (the best by held-out log-lik)
   iterations: 25        # EM iterations per search (the population carries over between searches)
   max_trials: 1500      # EM runs on at most this many buffer trials (a seeded subsample)
-  holdout: 0.2          # every round(1/holdout)-th buffer trial is held out to select the winner
+  holdout: 0.2          # every round(1/holdout)-th buffer trial (and every one EM does not fit) selects the winner
   concentration: 5.0    # Dirichlet weight of the ordered base model in every start
   noise: 0.5            # Dirichlet pseudo-count on every entry of a start
   significance: 2.0     # paired held-out gain, in standard errors, needed to replace the DBMM
@@ -43,7 +43,7 @@ init_search:
   split_merge_trials: 1500  # screening trials (the first of the seeded fitting subsample)
   split_merge_perturb: 0.5  # log-scale noise that pulls the two halves of a split apart
   split_merge_draws: 3      # independent perturbations per move (EM escapes along some faster)
-  # After the gradient steps of these loops, EM on the DBMM's own IO-HMM over the whole buffer
-  # replaces the DBMM if more likely (any loops; not limited to `loops`).
+  # After the gradient steps of these loops, the DBMM's own IO-HMM fitted by EM over the whole
+  # buffer replaces the DBMM's matrices (any loops, not limited to `loops`).
   polish_loops: []
   polish_iterations: 25

@@ -705,7 +705,7 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
                     from dbmm_rl.global_init import init_search
 
                     found, population = init_search(dbmm, loss_module, buffer.all(), search,
-                                                    _derive_seed(cfg.seed, loop, "search"), population)
+                                                    _derive_seed(cfg.seed, loop, "search"), population, loop)
                     if found["loaded"]:
                         optimizer.state.clear()  # Adam's moments belong to the basin just left
                     log.info("loop %d: basin search %s", loop, found)
@@ -721,6 +721,12 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
                     torch.manual_seed(_derive_seed(cfg.seed, loop, "torch"))
                     buffer.seed(_derive_seed(cfg.seed, loop, "sample"))
                     update(cfg, member.loss_module, member.optimizer, member.scheduler, buffer, step_before, loop)
+                if search is not None and loop in search.polish_loops:  # EM to the top of the basin
+                    from dbmm_rl.global_init import polish
+
+                    polished = polish(dbmm, loss_module, buffer.all(), search)
+                    optimizer.state.clear()
+                    log.info("loop %d: EM polish %s", loop, polished)
                 t3 = time.perf_counter()
                 row.update(loop=loop, buffer_trials=len(buffer), update_steps=steps, train_loss=train_loss,
                            lr=optimizer.param_groups[0]["lr"], kl_weight=float(loss_module.kl_weight),

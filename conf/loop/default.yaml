@@ -29,10 +29,24 @@ init_search:
   keep: 4               # population size after every search (the best by held-out log-lik)
   iterations: 25        # EM iterations per search (the population carries over between searches)
   max_trials: 1500      # EM runs on at most this many buffer trials (a seeded subsample)
-  holdout: 0.2          # every round(1/holdout)-th buffer trial is held out to select the winner
+  holdout: 0.2          # every round(1/holdout)-th buffer trial (and every one EM does not fit) selects the winner
   concentration: 5.0    # Dirichlet weight of the ordered base model in every start
   noise: 0.5            # Dirichlet pseudo-count on every entry of a start
   significance: 2.0     # paired held-out gain, in standard errors, needed to replace the DBMM
+  # Yardstick of that gain: dbmm_elbo (the DBMM's held-out ELBO, trained on those trials) |
+  # own_fit (either that or, for another basin, the DBMM's own IO-HMM after the same EM).
+  reference: own_fit
+  # Split-merge moves of the DBMM's own IO-HMM join the starts in these loops (a subset of `loops`).
+  split_merge_loops: []
+  split_merge_top: 4        # candidates kept after the screening, fitted with the population
+  split_merge_screen: 10    # EM iterations of the screening (all candidates, one batched call)
+  split_merge_trials: 1500  # screening trials (the first of the seeded fitting subsample)
+  split_merge_perturb: 0.5  # log-scale noise that pulls the two halves of a split apart
+  split_merge_draws: 3      # independent perturbations per move (EM escapes along some faster)
+  # After the gradient steps of these loops, the DBMM's own IO-HMM fitted by EM over the whole
+  # buffer replaces the DBMM's matrices (any loops, not limited to `loops`).
+  polish_loops: []
+  polish_iterations: 25
 # A population of DBMM restarts (dbmm_rl/population.py): `size` DBMMs from different
 # initialisation seeds train side by side on the same minibatches; while more than one is alive,
 # every loop scores them by the ELBO on the trials just collected (not yet trained on) and the

@@ -309,6 +309,30 @@ class GaussianBelief(BeliefFamily):
         state = state if dtype is None else state.to(dtype)
         return self.join(state, torch.zeros_like(state))
 
+    def quadrature(self, n_nodes: int, dtype=torch.float32, device=None) -> tuple[Tensor, Tensor]:
+        """Gauss–Hermite rule for expectations under ``N(0, I_D)``: ``(nodes [G, D], weights [G])``.
+
+        ``E[f(z)] ≈ Σ_g weights_g f(nodes_g)``, exact for polynomials of degree < 2·``n_nodes`` in
+        each coordinate; the product rule has ``G = n_nodes^D`` nodes. A belief ``(loc, scale)``
+        maps them to states ``loc + scale · nodes``.
+
+        >>> nodes, weights = GaussianBelief(1).quadrature(5)
+        >>> round(float((weights * nodes[:, 0] ** 4).sum()), 5)    # E[z^4] = 3
+        3.0
+        """
+        if n_nodes < 1 or n_nodes ** self.dim > 4096:
+            raise ValueError(f"n_nodes: expected >= 1 with n_nodes^dim <= 4096 (the product rule), got "
+                             f"{n_nodes} for dim {self.dim}")
+        from numpy.polynomial.hermite_e import hermegauss
+
+        z, w = hermegauss(n_nodes)
+        z1 = torch.as_tensor(z, dtype=torch.float64)
+        w1 = torch.as_tensor(w / w.sum(), dtype=torch.float64)
+        grids = torch.meshgrid(*([torch.arange(n_nodes)] * self.dim), indexing="ij")
+        index = torch.stack([g.reshape(-1) for g in grids], -1)  # [G, D]
+        return (z1[index].to(dtype=dtype, device=device),
+                w1[index].prod(-1).to(dtype=dtype, device=device))
+
     def validate(self, params: Tensor, key: str = "belief") -> None:
         super().validate(params, key)
         if has_values(params) and (self.split(params)[1] < 0).any():

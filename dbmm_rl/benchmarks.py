@@ -49,7 +49,7 @@ class ReferenceFilter:
 
     >>> pf = get("continuous").reference_filters["pf"]
     >>> pf.option_names()
-    ('particles', 'resample', 'ess_threshold', 'max_chunk_elements')
+    ('particles', 'resample', 'ess_threshold', 'max_chunk_elements', 'trials')
     >>> pf.check({"particles": 1})
     Traceback (most recent call last):
         ...

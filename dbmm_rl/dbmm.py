@@ -552,6 +552,8 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
         kappa.module.init_ordinal()
     elif obs_init != "random":
         raise ValueError(f"obs_init: expected 'random' or 'ordinal', got {obs_init!r}")
+    if hasattr(inference.module, "attach_observation"):  # 'moment' inference: the Bayes update with κ
+        inference.module.attach_observation(kappa.module)
     model = DBMM(family, transition, inference, kappa, learn_initial_prior=learn_initial_prior)
     model.build_kwargs = build_kwargs
     return model

@@ -16,6 +16,9 @@ Parameterisations, wrapped by :func:`make_inference` into a ``TensorDictModule``
   ``scale = s̃ √(1 − k) + min_scale``. It is exact for ``o ~ N(s, r²)`` when
   ``k = s̃² / (s̃² + r²)``; the network only has to learn the noise level r as a function of the
   belief (and o), not the whole update.
+- ``"moment"`` (Gaussian beliefs, κ with ``obs_mean="identity"``): no network; the Bayes update
+  with the learned κ itself, projected on the Gaussian family by moment matching
+  (:class:`MomentInference`): the Gaussian counterpart of ``bayes_kappa`` without correction.
 
 ``bayes_kappa`` is the recommended choice for categorical beliefs (measurements:
 docs/EXPERIMENTS.md, "Prior in the KL term").
@@ -36,7 +39,8 @@ from dbmm_rl.bayes import bayes_update
 from dbmm_rl.beliefs import BeliefFamily, GaussianBelief
 from dbmm_rl.transition import ContinuousInput, _Head, _Trunk, _uniform_, flat_step, make_input
 
-__all__ = ["InferenceConfig", "MLPInference", "BayesInference", "KalmanInference", "make_inference"]
+__all__ = ["InferenceConfig", "MLPInference", "BayesInference", "KalmanInference", "MomentInference",
+           "make_inference"]
 
 
 @dataclass
@@ -47,7 +51,7 @@ class InferenceConfig:
     100
     """
 
-    architecture: str = "mlp"  # "mlp" | "bayes" | "bayes_kappa" | "kalman" (Gaussian beliefs)
+    architecture: str = "mlp"  # "mlp" | "bayes" | "bayes_kappa" | "kalman" | "moment" (Gaussian beliefs)
     hidden: int = 100
     depth: int = 1
     min_scale: float = 1e-3
@@ -200,6 +204,108 @@ class KalmanInference(_InferenceBase):
         return self.family.join(loc + gain * (encoded[1] - loc), post_scale), None
 
 
+class MomentInference(nn.Module):
+    """Gaussian beliefs: the Bayes update with the learned κ, projected on the Gaussian family.
+
+    The posterior is the Gaussian with the mean and variance of ``prior(s) · κ(o_t | s)`` (the
+    update step of the Gaussian assumed-density filter): no network of its own, only κ, so the
+    update is right for whatever κ has learned. The moments are computed by self-normalised
+    importance quadrature: Gauss–Hermite nodes (``n_nodes`` per dimension) on the Kalman
+    posterior of κ's noise at the prior mean, ``N(m̃ + k (o − m̃), s̃² (1 − k))`` with
+    ``k = s̃² / (s̃² + r(m̃)²)``, which is already close to the target, each node weighted by
+    ``prior · κ / proposal``. κ must be a Gaussian observation centred on the state
+    (``obs_mean="identity"``); it is attached by :func:`~dbmm_rl.dbmm.build_dbmm`
+    (:meth:`attach_observation`) and not registered as a submodule (its parameters belong to κ).
+
+    >>> from dbmm_rl.beliefs import GaussianBelief
+    >>> from dbmm_rl.observation import ObservationConfig, make_observation
+    >>> fam = GaussianBelief(1)
+    >>> q = make_inference(fam, obs_dim=1, config=InferenceConfig("moment"))
+    >>> q.module.attach_observation(make_observation(fam, ObservationConfig("gaussian", obs_mean="identity")).module)
+    >>> post = q.module(torch.tensor([[0.0, 1.0]]), torch.tensor([[1.0]]))
+    >>> bool(0 < post[0, 0] < 1), bool(post[0, 1] < 1)            # between prior mean and o; narrower
+    (True, True)
+    """
+
+    uses_obs_loglik = False
+    #: Gauss–Hermite nodes per state dimension
+    n_nodes = 16
+
+    def __init__(self, family, obs_input, prev_input, config):
+        super().__init__()
+        if not isinstance(family, GaussianBelief):
+            raise ValueError("architecture: 'moment' inference needs a gaussian belief")
+        if prev_input is not None:
+            raise ValueError("architecture: 'moment' inference does not support autoregressive observations")
+        if not isinstance(obs_input, ContinuousInput) or obs_input.width != family.dim:
+            raise ValueError(f"architecture: 'moment' inference needs continuous observations of the belief's "
+                             f"dimension {family.dim}, got width {obs_input.width}")
+        self.family = family
+        self.obs_input = obs_input
+        self.prev_input = None
+        self.min_scale = config.min_scale
+        self._observation: list = []  # [κ]: a plain list, so that κ is not a submodule
+        family.quadrature(self.n_nodes)
+        self.register_buffer("_probe", torch.zeros(()), persistent=False)  # dtype/device of the nodes
+
+    @property
+    def autoregressive(self) -> bool:
+        return False
+
+    def attach_observation(self, observation) -> None:
+        """Use ``observation`` (an :class:`~dbmm_rl.observation.ObservationModel`) as κ."""
+        if getattr(observation, "obs_mean", None) != "identity" or observation.family.name != "gaussian":
+            raise ValueError("architecture: 'moment' inference needs a gaussian observation model with "
+                             "obs_mean='identity'")
+        self._observation[:] = [observation]
+
+    @property
+    def observation(self):
+        if not self._observation:
+            raise ValueError("architecture: 'moment' inference has no observation model attached "
+                             "(build the model with build_dbmm, or call attach_observation)")
+        return self._observation[0]
+
+    def prepare(self) -> tuple:
+        nodes, weights = self.family.quadrature(self.n_nodes, self._probe.dtype, self._probe.device)
+        return nodes, weights, torch.log(weights) + 0.5 * (nodes**2).sum(-1)
+
+    def encode(self, observation, prev_observation=None, is_first=None, obs_loglik=None) -> tuple:
+        return (observation,)
+
+    def step(self, prior, log_prior, encoded, const):
+        nodes = const[0]
+        (obs,) = encoded
+        kappa = self.observation
+        loc, scale = self.family.split(prior)
+        b, g, d = loc.shape[0], nodes.shape[0], self.family.dim
+        # proposal: the Kalman update with κ's noise at the prior mean
+        noise = kappa.noise_scale(loc)
+        var = scale**2
+        gain = var / (var + noise**2)
+        q_loc = loc + gain * (obs - loc)
+        q_scale = (var * (1 - gain)).sqrt().clamp_min(1e-12)
+        states = q_loc.unsqueeze(1) + q_scale.unsqueeze(1) * nodes  # [B, G, D]
+        r = kappa.noise_scale(states.reshape(b * g, d)).reshape(b, g, d)
+        z_prior = (states - loc.unsqueeze(1)) / scale.unsqueeze(1)
+        z_obs = (obs.unsqueeze(1) - states) / r
+        # log prior − log proposal (up to constants) + log κ(o | s), Gaussian κ centred on s
+        log_w = const[2] - 0.5 * (z_prior**2 + z_obs**2).sum(-1) - torch.log(r).sum(-1)
+        w = torch.softmax(log_w, 1).unsqueeze(-1)
+        post_loc = (w * states).sum(1)
+        post_var = (w * (states - post_loc.unsqueeze(1)) ** 2).sum(1)
+        return self.family.join(post_loc, (post_var + self.min_scale**2).sqrt()), None
+
+    def forward(self, prior: Tensor, observation: Tensor) -> Tensor:
+        """``prior [..., 2D]``, ``observation [..., D]`` → posterior ``[..., 2D]``."""
+        return self.log_forward(prior, None, observation)[0]
+
+    def log_forward(self, prior: Tensor, log_prior: Tensor | None, observation: Tensor, *extra: Tensor):
+        self.family.validate(prior, "prior_belief")
+        self.obs_input.validate(observation)
+        return flat_step(self.step, self.prepare(), prior, None, self.encode(observation))
+
+
 def make_inference(family: BeliefFamily, *, n_observations: int | None = None, obs_dim: int | None = None,
                    autoregressive: bool = False, config: InferenceConfig | None = None,
                    prior_key="prior_belief", observation_key="observation",
@@ -221,8 +327,11 @@ def make_inference(family: BeliefFamily, *, n_observations: int | None = None, o
         net = BayesInference(family, obs_input, prev_input, config, use_obs_loglik=config.architecture == "bayes_kappa")
     elif config.architecture == "kalman":
         net = KalmanInference(family, obs_input, prev_input, config)
+    elif config.architecture == "moment":
+        net = MomentInference(family, obs_input, prev_input, config)
     else:
-        raise ValueError(f"architecture: expected 'mlp', 'bayes', 'bayes_kappa' or 'kalman', got {config.architecture!r}")
+        raise ValueError(f"architecture: expected 'mlp', 'bayes', 'bayes_kappa', 'kalman' or 'moment', "
+                         f"got {config.architecture!r}")
     in_keys = [prior_key, observation_key]
     if autoregressive:
         in_keys += [prev_observation_key, is_first_key]

@@ -504,8 +504,14 @@ class GaussianBeliefMetrics(MetricSuite):
     """Gaussian beliefs on a scalar state against the truth, the EnKF (``enkf_belief``) and the
     particle filter (``pf_belief``, the gold standard), both ``(mean, std)``.
 
-    Columns: MSE of the raw observation, the DBMM mean, EnKF and PF means; KL(PF ‖ ·) of the
-    DBMM and the EnKF; Kolmogorov–Smirnov distance of their PIT values from uniform.
+    Columns: MSE of the raw observation, the DBMM mean, EnKF and PF means; ``mse_ratio_pf``, the
+    DBMM's MSE over the PF's on the same trials; KL(PF ‖ ·) of the DBMM and the EnKF;
+    Kolmogorov–Smirnov distance of their PIT values from uniform.
+
+    The reference filters may run on an evaluation subset of the trials (their ``trials``
+    option; the other trials' reference beliefs are NaN): every column that involves a reference
+    filter is computed on the trials that filter ran on (``kl_enkf`` on those of both), the
+    others (``mse_obs``, ``mse_dbmm``, ``pit_ks_dbmm``) on all trials.
 
     >>> GaussianBeliefMetrics(ObservationW1()).columns()[:2]
     ['mse_obs', 'mse_dbmm']
@@ -515,7 +521,17 @@ class GaussianBeliefMetrics(MetricSuite):
     headline = ("mse_dbmm", "mse_pf", "mse_obs")
 
     def belief_columns(self, n_states: int | None) -> list[str]:
-        return ["mse_obs", "mse_dbmm", "mse_enkf", "mse_pf", "kl_dbmm", "kl_enkf", "pit_ks_dbmm", "pit_ks_enkf"]
+        return ["mse_obs", "mse_dbmm", "mse_enkf", "mse_pf", "mse_ratio_pf", "kl_dbmm", "kl_enkf", "pit_ks_dbmm",
+                "pit_ks_enkf"]
+
+    @staticmethod
+    def _filtered_trials(belief: Tensor, key: str) -> Tensor:
+        """Trials ``[N]`` bool on which a reference filter ran (its beliefs are finite)."""
+        rows = torch.isfinite(belief).flatten(1).all(-1)
+        if not rows.any():
+            raise ValueError(f"{key}: no trial with a finite reference belief; expected the filter to run on "
+                             f"at least one trial (its 'trials' option)")
+        return rows
 
     def score_beliefs(self, rollout, sequences, dbmm, model) -> tuple[dict[str, float], dict]:
         row: dict[str, float] = {}
@@ -524,16 +540,20 @@ class GaussianBeliefMetrics(MetricSuite):
         obs = nxt["observation"]
         loc, scale = dbmm.family.split(nxt["posterior_belief"])
         enkf, pf = nxt["enkf_belief"], nxt["pf_belief"]
+        on_pf, on_enkf = self._filtered_trials(pf, "pf_belief"), self._filtered_trials(enkf, "enkf_belief")
+        on_both = on_pf & on_enkf
         row["mse_obs"] = mse(obs, state).item()
         row["mse_dbmm"] = mse(loc, state).item()
-        row["mse_enkf"] = mse(enkf[..., :1], state).item()
-        row["mse_pf"] = mse(pf[..., :1], state).item()
+        row["mse_enkf"] = mse(enkf[on_enkf][..., :1], state[on_enkf]).item()
+        row["mse_pf"] = mse(pf[on_pf][..., :1], state[on_pf]).item()
+        row["mse_ratio_pf"] = mse(loc[on_pf], state[on_pf]).item() / row["mse_pf"]
         pf_std = pf[..., 1:].clamp_min(1e-6)
         enkf_std = enkf[..., 1:].clamp_min(1e-6)
-        row["kl_dbmm"] = kl_gaussian(pf[..., :1], pf_std, loc, scale).mean().item()
-        row["kl_enkf"] = kl_gaussian(pf[..., :1], pf_std, enkf[..., :1], enkf_std).mean().item()
+        row["kl_dbmm"] = kl_gaussian(pf[on_pf][..., :1], pf_std[on_pf], loc[on_pf], scale[on_pf]).mean().item()
+        row["kl_enkf"] = kl_gaussian(pf[on_both][..., :1], pf_std[on_both], enkf[on_both][..., :1],
+                                     enkf_std[on_both]).mean().item()
         pit_dbmm = gaussian_pit(state, loc, scale)
-        pit_enkf = gaussian_pit(state, enkf[..., :1], enkf_std)
+        pit_enkf = gaussian_pit(state[on_enkf], enkf[on_enkf][..., :1], enkf_std[on_enkf])
         row["pit_ks_dbmm"] = pit_ks(pit_dbmm).item()
         row["pit_ks_enkf"] = pit_ks(pit_enkf).item()
         return row, {"pit": {"DBMM": pit_dbmm.flatten().float(), "EnKF": pit_enkf.flatten().float()}}

@@ -434,6 +434,14 @@ class ObservationModel(nn.Module):
         dist = self.distribution(raw, self._skip(None, prev_observation, prev_action, is_first))
         return self.family.enumerated_log_prob(dist, observation)
 
+    def noise_scale(self, state: Tensor) -> Tensor:
+        """The std ``[..., obs_dim]`` of a Gaussian κ centred on the state (``obs_mean="identity"``)
+        at states ``[..., D]``: ``o | s ~ N(s, diag(noise_scale(s)²))``."""
+        if self.obs_mean != "identity" or self.family.name != "gaussian":
+            raise ValueError(f"noise_scale: needs a gaussian observation model with obs_mean='identity', got "
+                             f"{self.kind!r} with obs_mean={self.obs_mean!r}")
+        return self.family._scale(self._raw(self.state_input.project(state, self.w_state), None))
+
     def loglik(self, observation: Tensor, state: Tensor, prev_observation: Tensor | None = None,
                prev_action: Tensor | None = None, is_first: Tensor | None = None) -> Tensor:
         """``log p(o | state)`` ``[...]``; ``state`` int64 ``[...]`` or float ``[..., D]``."""

@@ -222,6 +222,8 @@ class EnsembleKalmanFilterConfig:
         max_chunk_elements: env rows are processed in chunks of at most this many ensemble
             members in total (at least one row): bounds memory, and 2^16 keeps the chain of
             elementwise temporaries in cache (measured 1.3x faster than 2^21 at 500 × 1000).
+        trials: filter only the first ``trials`` env rows (an evaluation subset: the filter's
+            cost is proportional to its rows); the other rows' beliefs are NaN. ``None``: all rows.
 
     >>> EnsembleKalmanFilterConfig(members=50).members
     50
@@ -230,10 +232,12 @@ class EnsembleKalmanFilterConfig:
     members: int = 1000
     seed: int = 0
     max_chunk_elements: int = 2 ** 16
+    trials: int | None = None
 
     def __post_init__(self):
         if not isinstance(self.members, int) or self.members < 2:
             raise ValueError(f"EnsembleKalmanFilterConfig.members must be an int >= 2, got {self.members!r}.")
+        _check_trials(self.trials, "EnsembleKalmanFilterConfig")
         if not isinstance(self.max_chunk_elements, int) or self.max_chunk_elements < 1:
             raise ValueError(f"EnsembleKalmanFilterConfig.max_chunk_elements must be a positive int, "
                              f"got {self.max_chunk_elements!r}.")
@@ -254,6 +258,7 @@ class ParticleFilterConfig:
             total (at least one row), bounding memory (500 envs × 10⁵ particles would otherwise
             need GBs of temporaries); 2^16 keeps temporaries in cache (measured 1.5x faster than
             2^21 at 500 × 10⁴).
+        trials: filter only the first ``trials`` env rows (see :class:`EnsembleKalmanFilterConfig`).
 
     >>> ParticleFilterConfig(particles=1000, resample="always").ess_threshold
     0.5
@@ -264,10 +269,12 @@ class ParticleFilterConfig:
     ess_threshold: float = 0.5
     seed: int = 0
     max_chunk_elements: int = 2 ** 16
+    trials: int | None = None
 
     def __post_init__(self):
         if not isinstance(self.particles, int) or self.particles < 2:
             raise ValueError(f"ParticleFilterConfig.particles must be an int >= 2, got {self.particles!r}.")
+        _check_trials(self.trials, "ParticleFilterConfig")
         if self.resample not in ("always", "ess"):
             raise ValueError(f"ParticleFilterConfig.resample must be 'always' or 'ess', got {self.resample!r}.")
         if not 0.0 < float(self.ess_threshold) <= 1.0:
@@ -275,6 +282,11 @@ class ParticleFilterConfig:
         if not isinstance(self.max_chunk_elements, int) or self.max_chunk_elements < 1:
             raise ValueError(f"ParticleFilterConfig.max_chunk_elements must be a positive int, "
                              f"got {self.max_chunk_elements!r}.")
+
+
+def _check_trials(trials, who: str) -> None:
+    if trials is not None and (isinstance(trials, bool) or not isinstance(trials, int) or trials < 1):
+        raise ValueError(f"{who}.trials must be a positive int or None, got {trials!r}.")
 
 
 def _make_config(cls, config, overrides):
@@ -334,7 +346,7 @@ class _ScalarEnsembleFilter(Transform):
     _who = "ensemble filter"
 
     def __init__(self, model: ContinuousPOMDP, members: int, seed: int, max_chunk_elements: int,
-                 observation_key: NestedKey, action_key: NestedKey, out_key: NestedKey):
+                 observation_key: NestedKey, action_key: NestedKey, out_key: NestedKey, trials: int | None = None):
         if not isinstance(model, ContinuousPOMDP):
             raise ValueError(f"{self._who}: model must be a ContinuousPOMDP, got {type(model).__name__}.")
         super().__init__(in_keys=[observation_key, action_key], out_keys=[out_key])
@@ -344,6 +356,9 @@ class _ScalarEnsembleFilter(Transform):
         self.seed = seed
         self._chunk_rows = max(1, max_chunk_elements // members)
         self.generator = torch.Generator().manual_seed(seed)
+        #: rows filtered: the first ``trials`` of the batch (None: all)
+        self.trials = trials
+        self._n_envs = 0  # rows of the env batch the ensemble follows
         self.register_buffer("ensemble", torch.empty(0, members, 1), persistent=False)
         self.register_buffer("moments", torch.empty(0, 2), persistent=False)
 
@@ -375,15 +390,23 @@ class _ScalarEnsembleFilter(Transform):
             raise ValueError(f"{self._who}: {_key_name(key)} contains NaN or inf; expected finite values.")
         return value.reshape(n, 1, 1).to(self.ensemble.dtype)
 
+    def _active(self, n: int) -> int:
+        """Rows filtered in a batch of ``n``: the first ``trials`` (all when ``trials`` is None)."""
+        return n if self.trials is None else min(n, self.trials)
+
     def _chunks(self, mask: Tensor | None, n: int):
         if mask is None:
             for start in range(0, n, self._chunk_rows):
                 yield slice(start, min(n, start + self._chunk_rows))
         else:
-            yield from mask.nonzero().squeeze(-1).split(self._chunk_rows)
+            rows = mask.nonzero().squeeze(-1)
+            if rows.numel():
+                yield from rows.split(self._chunk_rows)
 
     def _output(self, batch_shape: torch.Size) -> Tensor:
-        return self.moments.to(torch.float32).reshape(*batch_shape, 2).clone()
+        out = torch.full((batch_shape.numel(), 2), float("nan"), dtype=torch.float32, device=self.moments.device)
+        out[: self.moments.shape[0]] = self.moments.to(torch.float32)
+        return out.reshape(*batch_shape, 2)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         batch_shape = tensordict_reset.batch_size
@@ -392,14 +415,16 @@ class _ScalarEnsembleFilter(Transform):
         # Validate before touching the buffers so that a rejected reset leaves no half state.
         observation = self._scalar(_get(tensordict_reset, self.observation_key, self._who),
                                    self.observation_key, batch_shape)
-        if self.ensemble.shape[0] != n:
+        active = self._active(n)
+        if self._n_envs != n:
             if mask is not None:
                 raise ValueError(f"{self._who}: partial reset (key '_reset') of a batch of {n} envs, but the "
-                                 f"ensemble holds {self.ensemble.shape[0]} rows; reset the whole batch first.")
-            self.ensemble = torch.empty(n, self.members, 1, device=self.ensemble.device)
-            self.moments = torch.zeros(n, 2, device=self.ensemble.device)
-            self._init_rows(n)
-        for idx in self._chunks(mask, n):
+                                 f"ensemble follows {self._n_envs} rows; reset the whole batch first.")
+            self.ensemble = torch.empty(active, self.members, 1, device=self.ensemble.device)
+            self.moments = torch.zeros(active, 2, device=self.ensemble.device)
+            self._init_rows(active)
+            self._n_envs = n
+        for idx in self._chunks(None if mask is None else mask[:active], active):
             rows = observation[idx].shape[0]
             states = self.model.sample_initial_state((rows, self.members), generator=self.generator)
             self._assimilate(idx, states.to(self.ensemble.dtype), observation[idx], first=True)
@@ -409,13 +434,13 @@ class _ScalarEnsembleFilter(Transform):
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         batch_shape = next_tensordict.batch_size
         n = batch_shape.numel()
-        if self.ensemble.shape[0] != n:
-            raise ValueError(f"{self._who}: step on a batch of {n} envs but the ensemble holds "
-                             f"{self.ensemble.shape[0]} rows; reset the env through this transform first.")
+        if self._n_envs != n:
+            raise ValueError(f"{self._who}: step on a batch of {n} envs but the ensemble follows "
+                             f"{self._n_envs} rows; reset the env through this transform first.")
         action = self._scalar(_get(tensordict, self.action_key, self._who), self.action_key, batch_shape)
         observation = self._scalar(_get(next_tensordict, self.observation_key, self._who),
                                    self.observation_key, batch_shape)
-        for idx in self._chunks(None, n):
+        for idx in self._chunks(None, self._active(n)):
             states = self.model.sample_transition(self.ensemble[idx], action[idx], generator=self.generator)
             self._assimilate(idx, states, observation[idx], first=False)
         next_tensordict.set(self.out_key, self._output(batch_shape))
@@ -462,7 +487,7 @@ class EnsembleKalmanFilter(_ScalarEnsembleFilter):
                  out_key: NestedKey = "enkf_belief", **overrides):
         self.config = _make_config(EnsembleKalmanFilterConfig, config, overrides)
         super().__init__(model, self.config.members, self.config.seed, self.config.max_chunk_elements,
-                         observation_key, action_key, out_key)
+                         observation_key, action_key, out_key, self.config.trials)
 
     def _assimilate(self, idx, states: Tensor, observation: Tensor, first: bool) -> None:
         predicted = self.model.sample_observation(states, generator=self.generator)  # [r, M, 1]
@@ -505,7 +530,7 @@ class ParticleFilter(_ScalarEnsembleFilter):
                  out_key: NestedKey = "pf_belief", **overrides):
         self.config = _make_config(ParticleFilterConfig, config, overrides)
         super().__init__(model, self.config.particles, self.config.seed, self.config.max_chunk_elements,
-                         observation_key, action_key, out_key)
+                         observation_key, action_key, out_key, self.config.trials)
         self.register_buffer("log_weights", torch.empty(0, self.config.particles), persistent=False)
 
     def _init_rows(self, rows: int) -> None:

@@ -1,6 +1,6 @@
 """Belief transition T_ω(b, a) → prior belief (paper eq. t_bdmm).
 
-Three parameterisations, all ``nn.Module`` s wrapped by :func:`make_transition` into a
+Four parameterisations, all ``nn.Module`` s wrapped by :func:`make_transition` into a
 ``TensorDictModule`` (default keys ``(posterior_belief, action) → prior_belief``):
 
 - ``"mlp"``: ``[features(b), a] → hidden → head``.
@@ -9,6 +9,9 @@ Three parameterisations, all ``nn.Module`` s wrapped by :func:`make_transition` 
 - ``"bayes"`` (categorical beliefs, discrete actions): a learned stochastic matrix per action,
   ``b̃ = softmax(log(b · softmax(W[a])) + r([b, a]))`` with the residual MLP ``r`` zero-initialised,
   so at initialisation T_ω is exactly a Markov-chain prediction step.
+- ``"moment"`` (Gaussian beliefs, continuous actions): a learned Gaussian *state* transition
+  ``s' | s, a``, pushed through the belief by moment matching (Gauss–Hermite quadrature): the
+  predict step of the Gaussian assumed-density filter (:class:`MomentTransition`).
 
 Heads: categorical beliefs get ``log_softmax`` (the networks carry log-probabilities next to the
 probabilities so that KL terms and the Bayes-structured networks stay in log-space); Gaussian beliefs
@@ -45,6 +48,7 @@ __all__ = [
     "MLPTransition",
     "GatedTransition",
     "BayesTransition",
+    "MomentTransition",
     "DiscreteInput",
     "ContinuousInput",
     "make_transition",
@@ -59,7 +63,7 @@ class TransitionConfig:
     'sticky'
     """
 
-    architecture: str = "gated"  # "mlp" | "gated" | "bayes"
+    architecture: str = "gated"  # "mlp" | "gated" | "bayes" | "moment" (Gaussian beliefs)
     hidden: int = 100
     depth: int = 1
     min_scale: float = 1e-3  # Gaussian beliefs: floor of the predicted std
@@ -428,7 +432,72 @@ class BayesTransition(_TransitionBase):
         return log_p.exp(), log_p
 
 
-_ARCHITECTURES = {"mlp": MLPTransition, "gated": GatedTransition, "bayes": BayesTransition}
+class MomentTransition(_TransitionBase):
+    """Gaussian beliefs: a learned Gaussian state transition, propagated by moment matching.
+
+    An MLP of the *state* and the action gives the state transition
+    ``s' | s, a ~ N(s + μ_ω(s, a), diag(σ_ω(s, a)²))`` (``σ_ω = softplus(·) + min_scale``); the
+    prior is the Gaussian with that law's mean and variance under the belief ``b = N(m, S)``:
+
+        m̃ = E_b[s + μ_ω(s, a)],   S̃ = E_b[σ_ω²] + Var_b[s + μ_ω(s, a)],
+
+    with the expectations over b by the Gauss–Hermite rule (:meth:`GaussianBelief.quadrature`,
+    :attr:`n_nodes` per dimension). It is the exact predict step of the Gaussian assumed-density
+    filter for a model whose transition is Gaussian given (s, a) — as the continuous benchmark's
+    is —, so T_ω only has to learn the state transition, not how beliefs move. A point-mass
+    belief (scale 0) gives the transition law of its state.
+
+    >>> from dbmm_rl.beliefs import GaussianBelief
+    >>> t = make_transition(GaussianBelief(1), action_dim=1, config=TransitionConfig("moment", hidden=4))
+    >>> t.module(torch.tensor([[0.0, 1.0]]), torch.tensor([[0.5]])).shape
+    torch.Size([1, 2])
+    """
+
+    #: Gauss–Hermite nodes per state dimension
+    n_nodes = 16
+
+    def __init__(self, family: BeliefFamily, action_input: nn.Module, config: TransitionConfig):
+        from dbmm_rl.beliefs import GaussianBelief
+
+        super().__init__()
+        if not isinstance(family, GaussianBelief):
+            raise ValueError("architecture: 'moment' transition needs a gaussian belief")
+        if not isinstance(action_input, ContinuousInput):
+            raise ValueError("architecture: 'moment' transition needs continuous actions")
+        self.family = family
+        self.action_input = action_input
+        self.min_scale = config.min_scale
+        d = family.dim
+        self.trunk = _Trunk(d, action_input.width, config.hidden, config.depth, 2 * d)
+        family.quadrature(self.n_nodes)  # refuses a dimension the product rule cannot handle
+
+    def prepare(self) -> tuple:
+        return self.family.quadrature(self.n_nodes, self.trunk.b_in.dtype, self.trunk.b_in.device)
+
+    def encode(self, action: Tensor) -> tuple:
+        return (self.action_input.project(action, self.trunk.w_context, self.trunk.b_in),)
+
+    def state_transition(self, state: Tensor, encoded: Tensor) -> tuple[Tensor, Tensor]:
+        """``(mean, std)`` ``[N, D]`` of ``s' | s`` for states ``[N, D]`` and encoded actions ``[N, H]``."""
+        d = self.family.dim
+        out = self.trunk.step(state, encoded)
+        return state + out[:, :d], F.softplus(out[:, d:]) + self.min_scale
+
+    def step(self, belief, log_belief, encoded, const):
+        nodes, weights = const
+        loc, scale = self.family.split(belief)
+        n, g, d = loc.shape[0], nodes.shape[0], self.family.dim
+        states = (loc.unsqueeze(1) + scale.unsqueeze(1) * nodes).reshape(n * g, d)
+        mean, std = self.state_transition(states, encoded[0].repeat_interleave(g, 0))
+        mean, std = mean.reshape(n, g, d), std.reshape(n, g, d)
+        w = weights.unsqueeze(-1)
+        prior_loc = (w * mean).sum(1)
+        prior_var = (w * (std**2 + (mean - prior_loc.unsqueeze(1)) ** 2)).sum(1)
+        return self.family.join(prior_loc, prior_var.sqrt()), None
+
+
+_ARCHITECTURES = {"mlp": MLPTransition, "gated": GatedTransition, "bayes": BayesTransition,
+                  "moment": MomentTransition}
 
 
 def make_transition(family: BeliefFamily, *, n_actions: int | None = None, action_dim: int | None = None,

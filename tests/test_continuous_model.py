@@ -109,3 +109,72 @@ def test_kalman_inference_validated():
     with pytest.raises(ValueError, match="kalman"):
         build_dbmm(belief="categorical", n_states=3, n_actions=2, observation="categorical", n_observations=3,
                    architecture="mlp", inference_architecture="kalman")
+
+
+# ------------------------------------------------------------- moment-matched (ADF) networks
+def _moment_dbmm(hidden=16):
+    return _build("identity", inference_architecture="moment", transition_architecture="moment", hidden=hidden)
+
+
+def _grid_moments(density: torch.Tensor, grid: torch.Tensor) -> tuple[float, float]:
+    w = density / density.sum()
+    mean = (w * grid).sum()
+    return float(mean), float(((w * (grid - mean) ** 2).sum()).sqrt())
+
+
+@pytest.mark.parametrize("prior, obs", [((0.7, 0.15), 0.9), ((0.0, 1.0), 1.1), ((1.0, 0.02), 0.6)])
+def test_moment_inference_is_the_projected_bayes_update_of_kappa(prior, obs):
+    # independent computation: the posterior prior(s)·κ(o | s) on a dense grid, with κ's own std
+    # network (random weights: the std depends on the state)
+    dbmm = _moment_dbmm().double()
+    kappa = dbmm._kappa
+    m, s = prior
+    grid = torch.linspace(m - 10 * s, m + 10 * s, 200_001, dtype=torch.float64).unsqueeze(-1)
+    with torch.no_grad():
+        r = kappa.noise_scale(grid)[:, 0]
+        assert float(r.max() / r.min()) > 1.01 or s < 0.05  # the std really varies over the prior
+        g = grid[:, 0]
+        density = torch.exp(-0.5 * ((g - m) / s) ** 2 - 0.5 * ((obs - g) / r) ** 2) / r
+        post = dbmm.inference.module(torch.tensor([[m, s]], dtype=torch.float64),
+                                     torch.tensor([[obs]], dtype=torch.float64))
+    mean, std = _grid_moments(density, g)
+    assert float(post[0, 0]) == pytest.approx(mean, abs=2e-3 * std)
+    min_scale = kappa.config.min_scale
+    assert float(post[0, 1]) == pytest.approx(math.sqrt(std**2 + min_scale**2), rel=2e-3)
+
+
+@pytest.mark.parametrize("belief, action", [((0.8, 0.2), 0.3), ((0.4, 0.05), 0.9)])
+def test_moment_transition_is_the_projected_predict_step(belief, action):
+    # independent computation: mean and variance of s' under ∫ N(s; m, S) N(s'; μ(s), σ(s)²) ds
+    # on a dense grid over s, with the network's own state transition μ, σ
+    dbmm = _moment_dbmm().double()
+    t = dbmm._t
+    m, s = belief
+    grid = torch.linspace(m - 9 * s, m + 9 * s, 20_001, dtype=torch.float64).unsqueeze(-1)
+    a = torch.full_like(grid, action)
+    with torch.no_grad():
+        mu, sigma = t.state_transition(grid, t.encode(a)[0])
+        prior = t(torch.tensor([[m, s]], dtype=torch.float64), torch.tensor([[action]], dtype=torch.float64))
+    w = torch.exp(-0.5 * ((grid[:, 0] - m) / s) ** 2)
+    w = w / w.sum()
+    mean = (w * mu[:, 0]).sum()
+    var = (w * (sigma[:, 0] ** 2 + (mu[:, 0] - mean) ** 2)).sum()
+    assert float(prior[0, 0]) == pytest.approx(float(mean), abs=2e-3 * s)
+    assert float(prior[0, 1]) == pytest.approx(float(var.sqrt()), rel=5e-3)
+    # a point mass gives the transition law of its state
+    with torch.no_grad():
+        point = t(torch.tensor([[m, 0.0]], dtype=torch.float64), torch.tensor([[action]], dtype=torch.float64))
+        mu0, sigma0 = t.state_transition(torch.tensor([[m]], dtype=torch.float64),
+                                         t.encode(torch.tensor([[action]], dtype=torch.float64))[0])
+    torch.testing.assert_close(point, torch.cat([mu0, sigma0], -1))
+
+
+def test_moment_networks_validated():
+    with pytest.raises(ValueError, match="'moment' inference needs a gaussian observation model with obs_mean"):
+        _build("free", inference_architecture="moment")
+    with pytest.raises(ValueError, match="'moment' transition needs a gaussian belief"):
+        build_dbmm(belief="categorical", n_states=3, n_actions=2, observation="categorical", n_observations=2,
+                   transition_architecture="moment")
+    with pytest.raises(ValueError, match="n_nodes"):
+        build_dbmm(belief="gaussian", n_states=4, action_dim=1, observation="gaussian", obs_dim=4, architecture="mlp",
+                   obs_mean="identity", inference_architecture="moment")

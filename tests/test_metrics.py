@@ -254,3 +254,35 @@ def test_simulator_metrics_compare_against_the_observed_sample():
                                                                             "gen_tv_floor": 0.0}
     real = torch.zeros(5, 4, 1)
     assert metrics.ObservationW1()(real + 2.0, real - 0.5, real, None) == {"gen_w1": 2.0, "gen_w1_floor": 0.5}
+
+
+def test_gaussian_suite_scores_reference_columns_on_the_filtered_trials_only():
+    import types
+
+    from envs import ContinuousMaintenanceEnv
+
+    from dbmm_rl.beliefs import GaussianBelief
+    from dbmm_rl.reference_filters import EnsembleKalmanFilter, ParticleFilter
+
+    env = ContinuousMaintenanceEnv(batch_size=(12,), seed=1, ground_truth=True)
+    filters = [EnsembleKalmanFilter(env.model, seed=0, members=50, trials=8),
+               ParticleFilter(env.model, seed=1, particles=200, trials=5)]
+    rollout, sequences = _rollout(env, filters)
+    nxt = rollout["next"]
+    # the DBMM belief: the observation with unit-ish std (any finite belief will do)
+    nxt["posterior_belief"] = torch.cat([nxt["observation"], torch.full_like(nxt["observation"], 0.1)], -1)
+    dbmm = types.SimpleNamespace(family=GaussianBelief(1))
+    row, _ = metrics.GaussianBeliefMetrics(metrics.ObservationW1()).score_beliefs(rollout, sequences, dbmm, env.model)
+    state, pf, enkf = nxt["state"], nxt["pf_belief"], nxt["enkf_belief"]
+    assert torch.isnan(pf[5:]).all() and torch.isfinite(pf[:5]).all() and torch.isfinite(enkf[:8]).all()
+    # independent computation: plain means over the filtered trials
+    sq = lambda a, b: float(((a.double() - b.double()) ** 2).mean())  # noqa: E731
+    assert row["mse_pf"] == pytest.approx(sq(pf[:5, :, :1], state[:5]), rel=1e-9)
+    assert row["mse_enkf"] == pytest.approx(sq(enkf[:8, :, :1], state[:8]), rel=1e-9)
+    assert row["mse_dbmm"] == pytest.approx(sq(nxt["observation"], state), rel=1e-9)
+    assert row["mse_ratio_pf"] == pytest.approx(sq(nxt["observation"][:5], state[:5]) / row["mse_pf"], rel=1e-9)
+    m, s = pf[:5, :, 0].double(), pf[:5, :, 1].double().clamp_min(1e-6)
+    kl = (torch.log(0.1 / s) + (s**2 + (m - nxt["observation"][:5, :, 0].double()) ** 2) / (2 * 0.01) - 0.5).mean()
+    assert row["kl_dbmm"] == pytest.approx(float(kl), rel=1e-5)
+    for value in row.values():
+        assert math.isfinite(value)

@@ -503,3 +503,24 @@ def test_systematic_resample_counts():
     for r in range(5):
         expected = np.searchsorted(cdf[r], (u[r] + np.arange(1000)) / 1000, side="right").clip(max=999)
         np.testing.assert_array_equal(idx[r], expected)
+
+
+@pytest.mark.parametrize("cls, size", [(ParticleFilter, {"particles": 300}), (EnsembleKalmanFilter, {"members": 100})])
+def test_ensemble_filter_on_an_evaluation_subset_equals_the_filter_of_those_trials(cls, size):
+    # trials=k on a batch of n: rows < k are bit-identical to the same filter run on those k trials
+    # alone (same seed, same draws); rows >= k are NaN.
+    base = ContinuousMaintenanceEnv(batch_size=(5,), seed=51, ground_truth=True)
+    td = base.rollout(6, _random_policy(base.action_spec, seed=52))
+    obs = torch.cat([td["observation"][:, :1], td["next", "observation"]], 1)
+    subset, alone = cls(base.model, seed=7, trials=2, **size), cls(base.model, seed=7, **size)
+    outs = []
+    for filt, rows in ((subset, 5), (alone, 2)):
+        beliefs = [filt._reset(TensorDict({}, [rows]), TensorDict({"observation": obs[:rows, 0]}, [rows]))[filt.out_key]]
+        for t in range(6):
+            root = TensorDict({"observation": obs[:rows, t], "action": td["action"][:rows, t]}, [rows])
+            beliefs.append(filt._step(root, TensorDict({"observation": obs[:rows, t + 1]}, [rows]))[filt.out_key])
+        outs.append(torch.stack(beliefs, 1))
+    torch.testing.assert_close(outs[0][:2], outs[1], atol=0, rtol=0)
+    assert torch.isnan(outs[0][2:]).all() and subset.ensemble.shape[0] == 2
+    with pytest.raises(ValueError, match="trials must be a positive int"):
+        cls(base.model, trials=0, **size)

@@ -10,12 +10,16 @@ env:
   policy:
     name: uniform
   # Gold standard per loop: bootstrap particle filter with 10^4 particles per trial
-  # (docs/benchmarks.md: ample for the MSE over 500 trials); the paper's EnKF with 1000 members.
+  # (docs/benchmarks.md); the paper's EnKF with 1000 members. Both run on an evaluation subset,
+  # the first 100 of the loop's trials (their cost is 3/4 of a run on all 500; the DBMM still
+  # filters and trains on all trials); the columns that compare with them use that subset.
   reference_filters:
     enkf:
       members: 1000
+      trials: 100
     pf:
       particles: 10000
+      trials: 100
   dbmm:
     belief: gaussian   # gaussian | mixture (mixture of n_components Gaussians; needs an mlp inference net)
     n_components: null # mixture only (null: 2)

@@ -223,6 +223,8 @@ def test_n_latent_must_match_discrete_metrics():
     (["+env.reference_filters.exact.observation_kee=x"],
      r"'env.reference_filters.exact'.*option 'observation_kee' is not allowed; allowed: observation_key"),
     (["env=continuous", "env.reference_filters.pf.particles=1"], r"'env.reference_filters.pf'.*particles must be"),
+    (["env=continuous", "env.reference_filters.enkf.trials=0"], r"'env.reference_filters.enkf'.*trials must be a "
+                                                                r"positive int or None, got 0"),
     (["+env.dbmm.hidden=3"], r"'env.dbmm.hidden' is not allowed \(set by the model group\)"),
     (["+env.dbmm.colour=red"], r"'env.dbmm.colour' is not allowed \(not a build_dbmm argument\)"),
     (["env.dbmm.observation=poisson"], r"'env.dbmm.observation' = 'poisson' is not allowed; allowed: categorical, "),

@@ -160,6 +160,7 @@ class LossConfig:
     prior: str = _field(choices=_registry("dbmm_rl.loss", "PRIORS"))
     kl_anneal_start: float = _field(low=0.0, high=1.0)
     kl_anneal_steps: int = _field(low=0)
+    n_samples: int = _field(low=1)  # Monte-Carlo draws per step ("mc" estimator)
 
 
 @dataclass
@@ -172,6 +173,7 @@ class OptimConfig:
     weight_decay: float = _field(low=0.0)
     clip_value: float | None = _field(low=0.0, low_open=True)
     lr_decay: float = _field(low=0.0, high=1.0, low_open=True)
+    initial_prior_lr: float | None = _field(low=0.0, low_open=True)  # b̃_0's own lr (null: lr)
 
 
 @dataclass
@@ -685,11 +687,23 @@ def build_dbmm_from_config(cfg: DictConfig, env):
 
 def build_loss(cfg: DictConfig, dbmm):
     """:class:`~dbmm_rl.loss.DBMMLoss` with the estimator and prior of ``cfg.loss``."""
-    return _resolve(LOSSES[cfg.loss.name])(dbmm, estimator=cfg.loss.estimator, prior=cfg.loss.prior)
+    return _resolve(LOSSES[cfg.loss.name])(dbmm, estimator=cfg.loss.estimator, prior=cfg.loss.prior,
+                                           n_samples=int(cfg.loss.n_samples))
 
 
-def build_optimizer(cfg: DictConfig, parameters) -> torch.optim.Optimizer:
-    """Adam with ``cfg.optim`` lr, betas and weight decay (clipping is done by the trainer)."""
+def build_optimizer(cfg: DictConfig, parameters, initial_prior=None) -> torch.optim.Optimizer:
+    """Adam with ``cfg.optim`` lr, betas and weight decay (clipping is done by the trainer).
+
+    With ``optim.initial_prior_lr`` set, the parameter ``initial_prior`` (the DBMM's b̃_0, one of
+    ``parameters``) is a second parameter group with that lr (the lr decay applies to both).
+    """
+    parameters = list(parameters)
+    if cfg.optim.get("initial_prior_lr", None) is not None:
+        if initial_prior is None or not any(p is initial_prior for p in parameters):
+            raise ConfigError("config key 'optim.initial_prior_lr' is set but the model's initial prior is not "
+                              "trained (learn_initial_prior=false?)")
+        parameters = [{"params": [p for p in parameters if p is not initial_prior]},
+                      {"params": [initial_prior], "lr": float(cfg.optim.initial_prior_lr)}]
     return _resolve(OPTIMIZERS[cfg.optim.name])(parameters, lr=float(cfg.optim.lr),
                                                 betas=tuple(float(b) for b in cfg.optim.betas),
                                                 weight_decay=float(cfg.optim.weight_decay))

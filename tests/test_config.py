@@ -292,3 +292,23 @@ def test_optional_sections_are_typed_when_present():
         node[path[-1]] = value
         with pytest.raises(C.ConfigError, match=message):
             C.validate_config(container)
+
+
+def test_initial_prior_lr_and_mc_samples_reach_the_optimiser_and_the_loss():
+    from dbmm_rl.train import build_parts
+
+    parts = build_parts(_compose("env=continuous", "loop.trials=2", "loop.batch_size=2", "optim.initial_prior_lr=0.05",
+                                 "loss.n_samples=4", "env.reference_filters.pf.particles=10",
+                                 "env.reference_filters.enkf.members=10"))
+    groups = parts.optimizer.param_groups
+    assert [g["lr"] for g in groups] == [1e-3, 0.05]
+    assert groups[1]["params"] == [parts.dbmm.initial_prior_raw]
+    assert sum(len(g["params"]) for g in groups) == sum(1 for p in parts.dbmm.parameters() if p.requires_grad)
+    assert parts.loss_module.n_samples == 4
+    parts.optimizer.step()
+    parts.scheduler.step()  # the lr decay applies to both groups
+    assert [g["lr"] for g in groups] == pytest.approx([1e-3 * 0.999, 0.05 * 0.999])
+    default = build_parts(_compose("loop.trials=2", "loop.batch_size=2")).optimizer.param_groups
+    assert len(default) == 1
+    with pytest.raises(C.ConfigError, match=r"'optim.initial_prior_lr' = 0.0"):
+        C.validate_config(_container("optim.initial_prior_lr=0.0"))

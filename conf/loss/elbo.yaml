@@ -10,3 +10,5 @@ prior: filtering
 # kl_anneal_steps gradient steps (the authors: 0 → 1 over the first update).
 kl_anneal_start: 0.0
 kl_anneal_steps: ${loop.updates}
+# Monte-Carlo draws per step of the "mc" estimator (reparameterised for Gaussian beliefs).
+n_samples: 1

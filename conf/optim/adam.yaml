@@ -7,3 +7,4 @@ betas: [0.9, 0.999]
 weight_decay: 0.0
 clip_value: 10.0      # element-wise gradient clipping (Pyro ClippedAdam style); null = off
 lr_decay: 1.0         # multiplicative lr decay per gradient step (continuous: 0.999)
+initial_prior_lr: null  # b̃_0's own lr (a second parameter group); null: optim.lr

@@ -54,7 +54,8 @@ from dbmm_rl.transition import TransitionConfig, make_transition
 __all__ = ["DBMM", "build_dbmm", "ARCHITECTURES"]
 
 # build_dbmm presets: architecture -> (transition architecture, inference architecture).
-ARCHITECTURES = {"mlp": ("mlp", "mlp"), "gated": ("gated", "mlp"), "bayes": ("bayes", "bayes"), "bayes_kappa": ("bayes", "bayes_kappa")}
+ARCHITECTURES = {"mlp": ("mlp", "mlp"), "gated": ("gated", "mlp"), "bayes": ("bayes", "bayes"), "bayes_kappa": ("bayes", "bayes_kappa"),
+                 "moment": ("moment", "moment")}
 
 
 class DBMM(nn.Module):
@@ -484,7 +485,9 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
             ``obs_upper_bound`` for the truncated families.
         architecture: ``"mlp"`` (plain MLPs), ``"gated"`` (the authors': gated T_ω, MLP Q_ψ),
             ``"bayes"`` (Bayes-structured T_ω and Q_ψ), ``"bayes_kappa"`` (Bayes-structured T_ω,
-            Q_ψ = softmax(log b̃ + log κ + g_ψ)). ``transition_architecture`` /
+            Q_ψ = softmax(log b̃ + log κ + g_ψ)), ``"moment"`` (Gaussian beliefs: T_ω a learned
+            Gaussian state transition and Q_ψ the Bayes update with κ, both moment-matched; κ with
+            ``obs_mean="identity"``). ``transition_architecture`` /
             ``inference_architecture`` override the two halves.
         hidden, depth: hidden units and hidden layers of every network (default 1 × 100, ReLU).
         autoregressive_obs: κ reads (s, a_{t-1}, o_{t-1}, is_first), Q_ψ reads o_{t-1} (railway).

@@ -106,6 +106,11 @@ def main() -> None:
     fam = dbmm.family
     loc, scale = fam.split(roll["next", "posterior_belief"].double())
     score("DBMM", loc, scale)
+    z = (state - loc) / scale
+    z_pf = (state - pf[..., :1]) / pf[..., 1:].clamp_min(1e-6)
+    print(f"standardised error z = (s - mean) / std: DBMM mean {float(z.mean()):.3f} std {float(z.std()):.3f}; "
+          f"PF mean {float(z_pf.mean()):.3f} std {float(z_pf.std()):.3f}; DBMM std / PF std "
+          f"{float((scale / pf[..., 1:].clamp_min(1e-6)).mean()):.3f}")
     err = ((loc - state) ** 2).mean((0, 2))
     err_pf = ((pf[..., :1] - state) ** 2).mean((0, 2))
     print("per-time mse_dbmm - mse_pf, t = 1..5:", [f"{v:.5f}" for v in (err - err_pf)[:5].tolist()],

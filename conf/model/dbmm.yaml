@@ -1,7 +1,7 @@
 # DBMM architecture (dbmm_rl/dbmm.py build_dbmm). Paper: one hidden layer of 100 ReLU units;
 # gated transition network (learned gate mixing a linear map and an MLP), MLP inference net.
 name: dbmm
-architecture: gated   # mlp | gated (the authors') | bayes | bayes_kappa (Bayes-structured T_ω, Q_ψ)
+architecture: gated   # mlp | gated (the authors') | bayes | bayes_kappa (Bayes-structured T_ω, Q_ψ) | moment (Gaussian)
 hidden: 100
 depth: 1
 matrix_init: sticky   # initial stochastic matrices of the Bayes-structured T_ω

@@ -1,5 +1,5 @@
-# The paper's plain networks (one hidden layer of 100 ReLU units each); the continuous default,
-# since the gated and Bayes-structured transitions need categorical beliefs / discrete actions.
+# The paper's plain networks (one hidden layer of 100 ReLU units each); for Gaussian beliefs
+# also the mixture family (the moment form needs a single Gaussian).
 defaults:
   - dbmm
   - _self_

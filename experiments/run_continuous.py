@@ -3,7 +3,8 @@
     python experiments/run_continuous.py [--seed 0] [--run-dir runs/continuous-seed0] [hydra overrides]
 
 Runs ``dbmm-train env=continuous`` with the default config (20 loops × 500 trials, uniform
-policy, newest-loop buffer, EnKF 1000 members and a 10⁴-particle filter as references).
+policy, newest-loop buffer, EnKF 1000 members and a 10⁴-particle filter as references on the
+first 100 trials of each loop).
 The paper reports curves, not numbers: its DBMM ends below the observation MSE and below the EnKF,
 with calibrated beliefs (PIT close to uniform).
 """
@@ -20,7 +21,7 @@ def main() -> None:
         ("MSE DBMM, last loop", last["mse_dbmm"], "below obs and EnKF"),
         ("MSE EnKF (1000, true model)", last["mse_enkf"], "green line"),
         ("MSE particle filter (gold)", last["mse_pf"], None),
-        ("MSE ratio DBMM / PF", last["mse_dbmm"] / last["mse_pf"], None),
+        ("MSE ratio DBMM / PF (same trials)", last.get("mse_ratio_pf", last["mse_dbmm"] / last["mse_pf"]), None),
         ("KL(PF ‖ DBMM)", last["kl_dbmm"], None),
         ("KL(PF ‖ EnKF)", last["kl_enkf"], None),
         ("PIT KS distance DBMM", last["pit_ks_dbmm"], "close to uniform"),

@@ -8,7 +8,8 @@ log-likelihood (%), per-class accuracy ratio DBMM / exact for the classes whose 
 is >= 0.3, the trainer seconds until the paper-CE ratio is within 1 % and until the proper-CE
 ratio is <= 1.10 (``time_to_quality_s`` / ``time_to_ce10_s``, wall time of the loaded machine),
 and the wall time from ``summary.json``; for the continuous env the MSE ratio to the
-particle filter, ``kl_dbmm`` and ``pit_ks_dbmm``. Every run given is printed (no selection).
+particle filter (``mse_ratio_pf``: on the trials the filter ran on), ``kl_dbmm``, ``pit_ks_dbmm``,
+and the wall and CPU time. Every run given is printed (no selection).
 """
 import argparse
 import csv
@@ -60,8 +61,11 @@ def main() -> None:
                   f"{', '.join(f'{r:.2f}' for r in ratios)} (min {min(ratios):.2f}) | "
                   f"{_fmt(t_paper)} | {_fmt(t_ce10)} | {wall_s} |")
         else:
-            print(f"| {run.name} | {loop} | {row['mse_dbmm'] / row['mse_pf']:.3f} | {row['kl_dbmm']:.3f} | "
-                  f"{row['pit_ks_dbmm']:.3f} | {wall_s} |")
+            # the paired ratio (same trials) when the reference filters ran on a subset
+            ratio = row.get("mse_ratio_pf", row["mse_dbmm"] / row["mse_pf"])
+            cpu = summary.get("cpu_seconds_this_process")
+            print(f"| {run.name} | {loop} | {ratio:.3f} | {row['kl_dbmm']:.3f} | "
+                  f"{row['pit_ks_dbmm']:.3f} | {wall_s} | {f'{cpu:.0f} s' if cpu else '?'} |")
 
 
 if __name__ == "__main__":

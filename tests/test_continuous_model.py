@@ -178,3 +178,40 @@ def test_moment_networks_validated():
     with pytest.raises(ValueError, match="n_nodes"):
         build_dbmm(belief="gaussian", n_states=4, action_dim=1, observation="gaussian", obs_dim=4, architecture="mlp",
                    obs_mean="identity", inference_architecture="moment")
+
+
+def test_moment_dbmm_learns_to_filter_the_continuous_benchmark():
+    # end to end on true-model data: 60 Adam steps take the moment-form DBMM from a
+    # random start to beliefs better than reading the sensor, with a better ELBO
+    from tensordict import TensorDict
+
+    from dbmm_rl.loss import DBMMLoss
+    from envs.continuous import ContinuousMaintenanceModel
+    from envs.inference import sample_trajectory
+
+    torch.manual_seed(0)
+    model = ContinuousMaintenanceModel()
+    g = torch.Generator().manual_seed(1)
+    actions = torch.rand(64, 25, 1, generator=g)
+    traj = sample_trajectory(model, actions, g)
+    dbmm = _moment_dbmm(hidden=16)
+    loss = DBMMLoss(dbmm)
+    data = TensorDict({"observation": traj["observation"], "action": actions}, [64, 25])
+    opt = torch.optim.Adam(dbmm.parameters(), lr=2e-2)
+
+    def score():
+        with torch.no_grad():
+            loc = dbmm.filter(traj["observation"], actions)["posterior_belief"][..., :1]
+            torch.manual_seed(2)
+            return float(((loc - traj["state"]) ** 2).mean()), float(loss(data)["elbo"])
+
+    mse0, elbo0 = score()
+    for _ in range(60):
+        out = loss(data)
+        opt.zero_grad()
+        (out["loss_nll"] + out["loss_kl"]).backward()
+        opt.step()
+    mse1, elbo1 = score()
+    mse_obs = float(((traj["observation"] - traj["state"]) ** 2).mean())
+    assert elbo1 > elbo0 + 1.0  # measured -1.08 -> 0.56
+    assert mse1 < 0.35 * mse_obs < mse0  # measured 0.038 -> 0.0033, sensor 0.0138

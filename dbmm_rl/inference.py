@@ -229,7 +229,7 @@ class MomentInference(nn.Module):
 
     uses_obs_loglik = False
     #: Gauss–Hermite nodes per state dimension
-    n_nodes = 16
+    n_nodes = 8
 
     def __init__(self, family, obs_input, prev_input, config):
         super().__init__()

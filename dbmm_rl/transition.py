@@ -454,7 +454,7 @@ class MomentTransition(_TransitionBase):
     """
 
     #: Gauss–Hermite nodes per state dimension
-    n_nodes = 16
+    n_nodes = 8
 
     def __init__(self, family: BeliefFamily, action_input: nn.Module, config: TransitionConfig):
         from dbmm_rl.beliefs import GaussianBelief

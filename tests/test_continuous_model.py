@@ -122,10 +122,15 @@ def _grid_moments(density: torch.Tensor, grid: torch.Tensor) -> tuple[float, flo
     return float(mean), float(((w * (grid - mean) ** 2).sum()).sqrt())
 
 
+@pytest.mark.parametrize("n_nodes, tolerance", [(32, 2e-3), (None, 2e-2)])  # None: the default rule
 @pytest.mark.parametrize("prior, obs", [((0.7, 0.15), 0.9), ((0.0, 1.0), 1.1), ((1.0, 0.02), 0.6)])
-def test_moment_inference_is_the_projected_bayes_update_of_kappa(prior, obs):
+def test_moment_inference_is_the_projected_bayes_update_of_kappa(prior, obs, n_nodes, tolerance, monkeypatch):
     # independent computation: the posterior prior(s)·κ(o | s) on a dense grid, with κ's own std
-    # network (random weights: the std depends on the state)
+    # network (random weights: the std depends on the state, with ReLU kinks inside a broad prior)
+    from dbmm_rl.inference import MomentInference
+
+    if n_nodes is not None:
+        monkeypatch.setattr(MomentInference, "n_nodes", n_nodes)
     dbmm = _moment_dbmm().double()
     kappa = dbmm._kappa
     m, s = prior
@@ -138,15 +143,20 @@ def test_moment_inference_is_the_projected_bayes_update_of_kappa(prior, obs):
         post = dbmm.inference.module(torch.tensor([[m, s]], dtype=torch.float64),
                                      torch.tensor([[obs]], dtype=torch.float64))
     mean, std = _grid_moments(density, g)
-    assert float(post[0, 0]) == pytest.approx(mean, abs=2e-3 * std)
+    assert float(post[0, 0]) == pytest.approx(mean, abs=tolerance * std)
     min_scale = kappa.config.min_scale
-    assert float(post[0, 1]) == pytest.approx(math.sqrt(std**2 + min_scale**2), rel=2e-3)
+    assert float(post[0, 1]) == pytest.approx(math.sqrt(std**2 + min_scale**2), rel=tolerance)
 
 
+@pytest.mark.parametrize("n_nodes, tolerance", [(32, 1.0), (None, 3.0)])  # None: the default rule
 @pytest.mark.parametrize("belief, action", [((0.8, 0.2), 0.3), ((0.4, 0.05), 0.9)])
-def test_moment_transition_is_the_projected_predict_step(belief, action):
+def test_moment_transition_is_the_projected_predict_step(belief, action, n_nodes, tolerance, monkeypatch):
     # independent computation: mean and variance of s' under ∫ N(s; m, S) N(s'; μ(s), σ(s)²) ds
     # on a dense grid over s, with the network's own state transition μ, σ
+    from dbmm_rl.transition import MomentTransition
+
+    if n_nodes is not None:
+        monkeypatch.setattr(MomentTransition, "n_nodes", n_nodes)
     dbmm = _moment_dbmm().double()
     t = dbmm._t
     m, s = belief
@@ -159,8 +169,8 @@ def test_moment_transition_is_the_projected_predict_step(belief, action):
     w = w / w.sum()
     mean = (w * mu[:, 0]).sum()
     var = (w * (sigma[:, 0] ** 2 + (mu[:, 0] - mean) ** 2)).sum()
-    assert float(prior[0, 0]) == pytest.approx(float(mean), abs=2e-3 * s)
-    assert float(prior[0, 1]) == pytest.approx(float(var.sqrt()), rel=5e-3)
+    assert float(prior[0, 0]) == pytest.approx(float(mean), abs=tolerance * 2e-3 * s)
+    assert float(prior[0, 1]) == pytest.approx(float(var.sqrt()), rel=tolerance * 5e-3)
     # a point mass gives the transition law of its state
     with torch.no_grad():
         point = t(torch.tensor([[m, 0.0]], dtype=torch.float64), torch.tensor([[action]], dtype=torch.float64))
@@ -176,7 +186,7 @@ def test_moment_networks_validated():
         build_dbmm(belief="categorical", n_states=3, n_actions=2, observation="categorical", n_observations=2,
                    transition_architecture="moment")
     with pytest.raises(ValueError, match="n_nodes"):
-        build_dbmm(belief="gaussian", n_states=4, action_dim=1, observation="gaussian", obs_dim=4, architecture="mlp",
+        build_dbmm(belief="gaussian", n_states=5, action_dim=1, observation="gaussian", obs_dim=5, architecture="mlp",
                    obs_mean="identity", inference_architecture="moment")
 
 

@@ -223,6 +223,8 @@ def test_n_latent_must_match_discrete_metrics():
     (["+env.reference_filters.exact.observation_kee=x"],
      r"'env.reference_filters.exact'.*option 'observation_kee' is not allowed; allowed: observation_key"),
     (["env=continuous", "env.reference_filters.pf.particles=1"], r"'env.reference_filters.pf'.*particles must be"),
+    (["env=continuous", "env.reference_filters.enkf.trials=0"], r"'env.reference_filters.enkf'.*trials must be a "
+                                                                r"positive int or None, got 0"),
     (["+env.dbmm.hidden=3"], r"'env.dbmm.hidden' is not allowed \(set by the model group\)"),
     (["+env.dbmm.colour=red"], r"'env.dbmm.colour' is not allowed \(not a build_dbmm argument\)"),
     (["env.dbmm.observation=poisson"], r"'env.dbmm.observation' = 'poisson' is not allowed; allowed: categorical, "),
@@ -296,3 +298,23 @@ def test_optional_sections_are_typed_when_present():
         node[path[-1]] = value
         with pytest.raises(C.ConfigError, match=message):
             C.validate_config(container)
+
+
+def test_initial_prior_lr_and_mc_samples_reach_the_optimiser_and_the_loss():
+    from dbmm_rl.train import build_parts
+
+    parts = build_parts(_compose("env=continuous", "loop.trials=2", "loop.batch_size=2", "optim.initial_prior_lr=0.05",
+                                 "loss.n_samples=4", "env.reference_filters.pf.particles=10",
+                                 "env.reference_filters.enkf.members=10"))
+    groups = parts.optimizer.param_groups
+    assert [g["lr"] for g in groups] == [1e-3, 0.05]
+    assert groups[1]["params"] == [parts.dbmm.initial_prior_raw]
+    assert sum(len(g["params"]) for g in groups) == sum(1 for p in parts.dbmm.parameters() if p.requires_grad)
+    assert parts.loss_module.n_samples == 4
+    parts.optimizer.step()
+    parts.scheduler.step()  # the lr decay applies to both groups
+    assert [g["lr"] for g in groups] == pytest.approx([1e-3 * 0.999, 0.05 * 0.999])
+    default = build_parts(_compose("loop.trials=2", "loop.batch_size=2")).optimizer.param_groups
+    assert len(default) == 1
+    with pytest.raises(C.ConfigError, match=r"'optim.initial_prior_lr' = 0.0"):
+        C.validate_config(_container("optim.initial_prior_lr=0.0"))

@@ -25,12 +25,13 @@ loop:
   buffer: all
   batch_size: 50
   updates: 200
-  # Six DBMM restarts selected by the ELBO on each loop's fresh (held-out) trials: the best
-  # three survive loop 2, the best one loop 4. Some initialisations miss a state for the whole
-  # run; the held-out ELBO separates them clearly from loop 4 on
-  # (docs/EXPERIMENTS.md, "Railway: a population of restarts selected by held-out ELBO").
+  # Twelve DBMM restarts selected by the ELBO on each loop's fresh (held-out) trials: the best
+  # three survive loop 2, the best one loop 4. Most initialisations miss a state for the whole
+  # run (all six of a smaller population on one seed); the held-out ELBO separates the basins
+  # clearly from loop 4 on (docs/EXPERIMENTS.md, "Railway: a population of restarts selected
+  # by held-out ELBO").
   population:
-    size: 6
+    size: 12
     select_at: [2, 4]
     keep: [3, 1]
 # Measured (seed 0, 10 loops, dbmm-train env=railway loop.evaluations=10 …): with Adam 3e-3,

@@ -387,7 +387,13 @@ def split_merge_search(base: HMMParams, observation: Tensor, action: Tensor, mas
 
 
 def state_occupancy(params: HMMParams, observation: Tensor, action: Tensor, mask: Tensor | None = None) -> Tensor:
-    """Expected number of visits of every state under every restart's posterior: ``[R, K]``."""
+    """Expected number of visits of every state under every restart's posterior: ``[R, K]``.
+
+    >>> p = random_hmm(2, 3, 2, 2, torch.Generator().manual_seed(0))
+    >>> obs, act = torch.tensor([[0, 1, 1], [1, 0, 0]]), torch.zeros(2, 3, dtype=torch.long)
+    >>> state_occupancy(p, obs, act).sum(-1)  # every restart: 2 trials x 3 steps
+    tensor([6., 6.], dtype=torch.float64)
+    """
     mask = _check_data(observation, action, mask)
     _, (_, _, em_counts) = _forward_backward(params, observation, action, mask)
     return em_counts.sum(-1)

@@ -224,6 +224,8 @@ class EnsembleKalmanFilterConfig:
             elementwise temporaries in cache (measured 1.3x faster than 2^21 at 500 × 1000).
         trials: filter only the first ``trials`` env rows (an evaluation subset: the filter's
             cost is proportional to its rows); the other rows' beliefs are NaN. ``None``: all rows.
+            The rows are those of the batch the transform follows (with ``collector=multi``
+            each worker's batch, so the subset has up to ``workers × trials`` trials).
 
     >>> EnsembleKalmanFilterConfig(members=50).members
     50

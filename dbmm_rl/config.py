@@ -65,6 +65,7 @@ __all__ = [
     "build_loss",
     "build_optimizer",
     "build_lr_scheduler",
+    "build_training",
     "build_logger",
     "kl_weight_at",
 ]
@@ -760,6 +761,25 @@ def build_optimizer(cfg: DictConfig, parameters, initial_prior=None) -> torch.op
 def build_lr_scheduler(cfg: DictConfig, optimizer: torch.optim.Optimizer):
     """Multiplicative lr decay ``cfg.optim.lr_decay`` per gradient step."""
     return torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=float(cfg.optim.lr_decay))
+
+
+def build_training(cfg: DictConfig, dbmm):
+    """``(loss_module, optimizer, scheduler)`` that train ``dbmm`` under ``cfg``: the trainer's own
+    DBMM and every member of a DBMM population are set up by this one function (b̃_0 gets its own
+    parameter group with ``optim.initial_prior_lr``, :func:`build_optimizer`).
+
+    >>> from hydra import compose, initialize_config_module
+    >>> with initialize_config_module("dbmm_rl.conf", version_base=None):
+    ...     cfg = compose("config", overrides=["model.hidden=8", "optim.initial_prior_lr=0.1"])
+    >>> dbmm = build_dbmm_from_config(cfg, build_env(cfg, batch_size=1, seed=0))
+    >>> loss, optimizer, scheduler = build_training(cfg, dbmm)
+    >>> [group["lr"] for group in optimizer.param_groups]
+    [0.01, 0.1]
+    """
+    loss_module = build_loss(cfg, dbmm)
+    optimizer = build_optimizer(cfg, [p for p in loss_module.parameters() if p.requires_grad],
+                                initial_prior=dbmm.initial_prior_raw)
+    return loss_module, optimizer, build_lr_scheduler(cfg, optimizer)
 
 
 def build_logger(cfg: DictConfig, log_dir: str):

@@ -150,9 +150,7 @@ class Population:
             for ident in range(1, int(block.size)):
                 torch.manual_seed(member_seed(int(cfg.seed), ident))
                 dbmm = C.build_dbmm_from_config(cfg, probe_env)
-                loss_module = C.build_loss(cfg, dbmm)
-                optimizer = C.build_optimizer(cfg, [p for p in loss_module.parameters() if p.requires_grad])
-                members.append(Member(ident, dbmm, loss_module, optimizer, C.build_lr_scheduler(cfg, optimizer)))
+                members.append(Member(ident, dbmm, *C.build_training(cfg, dbmm)))
         return cls(members, list(block.select_at), list(block.keep))
 
     # ------------------------------------------------------------------ checkpoint

@@ -220,10 +220,7 @@ def build_parts(cfg: DictConfig) -> TrainingParts:
     n_trials = int(cfg.loop.trials)
     env = _make_filtered_env(container, None, n_trials, dbmm=dbmm) if cfg.collector.name == "single" else None
     policy = C.build_policy(cfg, env.base_env, seed=0) if env is not None else None
-    loss_module = C.build_loss(cfg, dbmm)
-    optimizer = C.build_optimizer(cfg, [p for p in loss_module.parameters() if p.requires_grad],
-                                  initial_prior=dbmm.initial_prior_raw)
-    scheduler = C.build_lr_scheduler(cfg, optimizer)
+    loss_module, optimizer, scheduler = C.build_training(cfg, dbmm)
     return TrainingParts(dbmm=dbmm, env=env, policy=policy, model=probe_env.model, horizon=probe_env.horizon,
                          loss_module=loss_module, optimizer=optimizer, scheduler=scheduler)
 

@@ -142,6 +142,20 @@ def test_extra_members_leave_slot_0_as_without_a_population(tmp_path, monkeypatc
     assert load_checkpoint(tmp_path / "one" / "checkpoint.pt")["population"] == {"ident": 1, "members": []}
 
 
+def test_every_member_is_set_up_like_slot_0():
+    """Members 1.. get the trainer's loss and optimiser set-up: with ``optim.initial_prior_lr`` b̃_0
+    is its own parameter group in every member, so a member's optimiser state fits slot 0's."""
+    from dbmm_rl.train import build_parts
+
+    cfg = _cfg(*POP, "optim.initial_prior_lr=0.05")
+    population = Population.build(cfg, build_parts(cfg))
+    for member in population.members:
+        groups = member.optimizer.param_groups
+        assert [g["lr"] for g in groups] == [pytest.approx(3e-3), pytest.approx(0.05)]
+        assert groups[1]["params"] == [member.dbmm.initial_prior_raw]
+    population.members[0].load_state_dict(population.members[2].state_dict())
+
+
 def test_population_run_scores_slot_0_as_the_row_and_reproduces(tmp_path):
     run(_cfg(*POP), tmp_path / "a")
     run(_cfg(*POP), tmp_path / "b")

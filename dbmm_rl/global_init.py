@@ -52,6 +52,10 @@ class HMMParams:
             index = torch.tensor([index])
         return HMMParams(self.initial[index], self.transition[index], self.emission[index])
 
+    def to(self, dtype: torch.dtype) -> HMMParams:
+        """The same restarts with every table in ``dtype``."""
+        return HMMParams(self.initial.to(dtype), self.transition.to(dtype), self.emission.to(dtype))
+
     @staticmethod
     def cat(params: list[HMMParams]) -> HMMParams:
         return HMMParams(torch.cat([p.initial for p in params]), torch.cat([p.transition for p in params]),
@@ -580,8 +584,7 @@ def init_search(dbmm, loss_module, sequences, cfg, seed: int, population: HMMPar
     if population is None:
         population = structured_hmm(block["restarts"], k, a_count, m, g, float(block["concentration"]),
                                     float(block["noise"]), dtype=dtype)
-    own = dbmm_hmm(dbmm)
-    own = HMMParams(own.initial.to(dtype), own.transition.to(dtype), own.emission.to(dtype))
+    own = dbmm_hmm(dbmm).to(dtype)
     starts, moves = [own, population], []
     if loop is not None and loop in block["split_merge_loops"] and k >= 3:
         screen = fit[: block["split_merge_trials"]]
@@ -638,9 +641,14 @@ def _split_buffer(sequences, block: dict, generator: torch.Generator):
         hold = torch.sort(torch.cat([hold, rest[order[block["max_trials"]:]]])).values
     else:
         fit = hold
+    return (*_sequence_arrays(sequences), fit, hold)
+
+
+def _sequence_arrays(sequences) -> tuple[Tensor, Tensor, Tensor]:
+    """``(observation, action, mask)`` of ``[N, L]`` trials (mask all True if they have none)."""
     obs, act = sequences["observation"], sequences["action"]
     mask = sequences["mask"] if "mask" in sequences.keys() else torch.ones(obs.shape, dtype=torch.bool)
-    return obs, act, mask, fit, hold
+    return obs, act, mask
 
 
 def polish(dbmm, loss_module, sequences, cfg) -> dict:
@@ -670,10 +678,8 @@ def polish(dbmm, loss_module, sequences, cfg) -> dict:
         raise ValueError("loop.init_search.polish_loops: needs architecture 'bayes' or 'bayes_kappa' with a "
                          "non-autoregressive categorical observation model")
     start_time = time.perf_counter()
-    obs, act = sequences["observation"], sequences["action"]
-    mask = sequences["mask"] if "mask" in sequences.keys() else torch.ones(obs.shape, dtype=torch.bool)
-    own = dbmm_hmm(dbmm)
-    own = HMMParams(own.initial.float(), own.transition.float(), own.emission.float())
+    obs, act, mask = _sequence_arrays(sequences)
+    own = dbmm_hmm(dbmm).to(torch.float32)
     fitted, history = baum_welch(own, obs, act, mask, iterations=block["polish_iterations"])
     per_step = obs.shape[0] / mask.sum().clamp_min(1).item()
     elbo = _dbmm_elbo_per_trial(dbmm, loss_module, obs, act, mask).mean().item() * per_step

@@ -50,7 +50,7 @@ def main():
     print(f"{args.run.name}: the run's DBMM {gap():.4f} %")
     if not args.no_polish:
         own = dbmm_hmm(dbmm)
-        fitted, _ = baum_welch(HMMParams(own.initial.float(), own.transition.float(), own.emission.float()),
+        fitted, _ = baum_welch(own.to(torch.float32),
                                b_obs, b_act, b_mask, iterations=args.em_iterations)
         load_hmm(dbmm, fitted)
         print(f"after {args.em_iterations} EM iterations on the buffer, loaded: {gap():.4f} %")

@@ -48,13 +48,13 @@ def main():
         rows["its IO-HMM (r = g = 0)"] = scores(hmm_filter(own, obs, act)[0].float(), st)
         buf = state["buffer"]["trials"]
         n = int(state["buffer"]["n_trials"])
-        polished, _ = baum_welch(HMMParams(own.initial.float(), own.transition.float(), own.emission.float()),
+        polished, _ = baum_welch(own.to(torch.float32),
                                  buf["observation"][:n], buf["action"][:n], buf["mask"][:n].bool(),
                                  iterations=args.em_iterations)
         rows[f"its IO-HMM + {args.em_iterations} EM iterations on the buffer"] = scores(
             hmm_filter(polished, obs, act)[0].float(), st)
         truth = true_params(model)
-        from_truth, _ = baum_welch(HMMParams(truth.initial.float(), truth.transition.float(), truth.emission.float()),
+        from_truth, _ = baum_welch(truth.to(torch.float32),
                                    buf["observation"][:n], buf["action"][:n], buf["mask"][:n].bool(),
                                    iterations=args.em_iterations)
         rows[f"true model + {args.em_iterations} EM iterations on the buffer"] = scores(

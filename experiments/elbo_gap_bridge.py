@@ -49,10 +49,9 @@ def main():
         buf = state["buffer"]["trials"]
         n = int(state["buffer"]["n_trials"])
         b_obs, b_act, b_mask = buf["observation"][:n], buf["action"][:n], buf["mask"][:n].bool()
-        f32 = lambda p: HMMParams(p.initial.float(), p.transition.float(), p.emission.float())  # noqa: E731
-        fitted, _ = baum_welch(HMMParams.cat([f32(own), f32(truth)]), b_obs, b_act, b_mask,
+        fitted, _ = baum_welch(HMMParams.cat([own.to(torch.float32), truth.to(torch.float32)]), b_obs, b_act, b_mask,
                                iterations=args.em_iterations)
-        fitted = HMMParams(fitted.initial.double(), fitted.transition.double(), fitted.emission.double())
+        fitted = fitted.to(torch.float64)
         own_ll = hmm_loglik(own, obs, act).sum().item() / steps
         em_ll = hmm_loglik(fitted, obs, act).sum(1) / steps
         print(f"| {run.name} | {gap(elbo):.4f} % | {gap(own_ll):.4f} % | {gap(em_ll[0].item()):.4f} % | "

@@ -325,7 +325,7 @@ def test_init_search_with_split_merge_leaves_the_fixed_point():
     seq = TensorDict({"observation": obs, "action": act, "mask": torch.ones_like(obs, dtype=torch.bool)},
                      batch_size=[400])
     stuck, _ = baum_welch(_stuck(truth), obs, act, iterations=20)
-    stuck = HMMParams(stuck.initial.float(), stuck.transition.float(), stuck.emission.float())
+    stuck = stuck.to(torch.float32)
     cfg = _search_cfg(restarts=2, keep=2, iterations=30, max_trials=400, split_merge_loops=[0], split_merge_top=3,
                       split_merge_screen=5, split_merge_draws=3)
     results = {}

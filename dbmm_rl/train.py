@@ -529,6 +529,12 @@ def _resume_command(run_dir: Path) -> str:
     return f"dbmm-train <the same overrides> resume=true hydra.run.dir={run_dir}"
 
 
+def _seed_update(cfg: DictConfig, loop: int, buffer) -> None:
+    """Seed loop ``loop``'s update streams: Monte-Carlo draws (torch) and minibatch sampling."""
+    torch.manual_seed(_derive_seed(cfg.seed, loop, "torch"))
+    buffer.seed(_derive_seed(cfg.seed, loop, "sample"))
+
+
 def _population_size(cfg: DictConfig) -> int:
     block = cfg.loop.get("population")
     return 1 if block is None else int(block.size)
@@ -707,8 +713,7 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
                     if found["loaded"]:
                         optimizer.state.clear()  # Adam's moments belong to the basin just left
                     log.info("loop %d: basin search %s", loop, found)
-                torch.manual_seed(_derive_seed(cfg.seed, loop, "torch"))
-                buffer.seed(_derive_seed(cfg.seed, loop, "sample"))
+                _seed_update(cfg, loop, buffer)
                 fault_point("update")
                 step_before = global_step
                 global_step, train_loss, steps = update(cfg, loss_module, optimizer, scheduler, buffer,
@@ -716,8 +721,7 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
                 for member in ([] if restarts is None else restarts.members[1:]):
                     # the same minibatches and Monte-Carlo draws as slot 0: members differ by initialisation only
                     member.dbmm.train()
-                    torch.manual_seed(_derive_seed(cfg.seed, loop, "torch"))
-                    buffer.seed(_derive_seed(cfg.seed, loop, "sample"))
+                    _seed_update(cfg, loop, buffer)
                     update(cfg, member.loss_module, member.optimizer, member.scheduler, buffer, step_before, loop)
                 if search is not None and loop in search.polish_loops:  # EM to the top of the basin
                     from dbmm_rl.global_init import polish

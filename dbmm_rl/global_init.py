@@ -22,8 +22,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-__all__ = ["HMMParams", "random_hmm", "structured_hmm", "hmm_loglik", "hmm_filter", "baum_welch", "squarem",
-           "merge_states", "split_state", "split_merge_moves", "split_merge_candidates", "split_merge_search",
+__all__ = ["HMMParams", "random_hmm", "structured_hmm", "hmm_loglik", "hmm_filter", "baum_welch", "merge_states",
+           "split_state", "split_merge_moves", "split_merge_candidates", "split_merge_search",
            "state_occupancy", "load_hmm", "dbmm_hmm",
            "check_search", "init_search", "polish"]
 
@@ -210,6 +210,15 @@ def hmm_filter(params: HMMParams, observation: Tensor, action: Tensor, mask: Ten
     return _forward_backward(params, observation, action, mask, return_filter=True)[1]
 
 
+def _em_step(params: HMMParams, observation: Tensor, action: Tensor, mask: Tensor,
+             pseudo_count: float) -> tuple[HMMParams, Tensor]:
+    """One Baum–Welch iteration: ``(updated params, mean per-trial log-likelihood [R] of params)``."""
+    loglik, (c_init, c_trans, c_emit) = _forward_backward(params, observation, action, mask)
+    c_init, c_trans, c_emit = c_init + pseudo_count, c_trans + pseudo_count, c_emit + pseudo_count
+    return (HMMParams(c_init / c_init.sum(-1, keepdim=True), c_trans / c_trans.sum(-1, keepdim=True),
+                      c_emit / c_emit.sum(-1, keepdim=True)), loglik.mean(1))
+
+
 def baum_welch(params: HMMParams, observation: Tensor, action: Tensor, mask: Tensor | None = None, *,
                iterations: int = 100, pseudo_count: float = 1e-3, tol: float = 0.0) -> tuple[HMMParams, Tensor]:
     """EM for every restart at once.
@@ -236,85 +245,10 @@ def baum_welch(params: HMMParams, observation: Tensor, action: Tensor, mask: Ten
         raise ValueError(f"iterations: expected >= 0, got {iterations}")
     history = []
     for _ in range(iterations):
-        loglik, (c_init, c_trans, c_emit) = _forward_backward(params, observation, action, mask)
-        history.append(loglik.mean(1))
-        c_init, c_trans, c_emit = c_init + pseudo_count, c_trans + pseudo_count, c_emit + pseudo_count
-        params = HMMParams(c_init / c_init.sum(-1, keepdim=True), c_trans / c_trans.sum(-1, keepdim=True),
-                           c_emit / c_emit.sum(-1, keepdim=True))
+        params, loglik = _em_step(params, observation, action, mask, pseudo_count)
+        history.append(loglik)
         if tol > 0 and len(history) > 1 and (history[-1] - history[-2]).max() <= tol:
             break
-    history.append(hmm_loglik(params, observation, action, mask).mean(1))
-    return params, torch.stack(history)
-
-
-def _em_step(params: HMMParams, observation: Tensor, action: Tensor, mask: Tensor,
-             pseudo_count: float) -> tuple[HMMParams, Tensor]:
-    """One Baum–Welch iteration: ``(updated params, mean per-trial log-likelihood [R] of params)``."""
-    loglik, (c_init, c_trans, c_emit) = _forward_backward(params, observation, action, mask)
-    c_init, c_trans, c_emit = c_init + pseudo_count, c_trans + pseudo_count, c_emit + pseudo_count
-    return (HMMParams(c_init / c_init.sum(-1, keepdim=True), c_trans / c_trans.sum(-1, keepdim=True),
-                      c_emit / c_emit.sum(-1, keepdim=True)), loglik.mean(1))
-
-
-def _norm(parts: list[Tensor]) -> Tensor:
-    """Euclidean norm per restart of tables with a leading restart dimension: ``[R]``."""
-    return torch.sqrt(sum(x.flatten(1).pow(2).sum(1) for x in parts))
-
-
-def _per_restart(value: Tensor, like: Tensor) -> Tensor:
-    """A per-restart ``[R]`` value shaped to broadcast against ``like [R, ...]``."""
-    return value.view(-1, *([1] * (like.dim() - 1)))
-
-
-def squarem(params: HMMParams, observation: Tensor, action: Tensor, mask: Tensor | None = None, *,
-            iterations: int = 30, pseudo_count: float = 1e-3) -> tuple[HMMParams, Tensor]:
-    """Baum–Welch accelerated by squared extrapolation (SQUAREM, Varadhan & Roland 2008, scheme S3)
-    for every restart at once.
-
-    Plain EM crawls along the nearly flat ridges of the IO-HMM likelihood (two weakly separated
-    states trading observations): hundreds of iterations for a few nats. A SQUAREM cycle takes two
-    EM steps ``θ₀ → θ₁ → θ₂``, extrapolates along them, ``θ' = θ₀ − 2α r + α² v`` with
-    ``r = θ₁ − θ₀``, ``v = θ₂ − 2θ₁ + θ₀``, ``α = −‖r‖/‖v‖`` (at most −1; −1 gives θ₂), and takes
-    one EM step from ``θ'``. The extrapolation runs on the log-probabilities (rows renormalised), so
-    every table stays stochastic; a restart whose extrapolated point is less likely than ``θ₁``
-    falls back to ``θ₂``, so the likelihood never drops below plain EM's second step.
-
-    Args:
-        params, observation, action, mask, pseudo_count: as for :func:`baum_welch`.
-        iterations: forward–backward passes (E-steps), the cost unit of :func:`baum_welch`; a cycle
-            is three, so ``iterations // 3`` cycles run (at least one).
-
-    Returns:
-        ``(fitted params, history [cycles + 1, R])``: the mean per-trial log-likelihood at the start
-        of every cycle and after the last (non-decreasing up to the pseudo-count's effect).
-
-    >>> g = torch.Generator().manual_seed(0)
-    >>> obs = torch.randint(0, 3, (20, 10), generator=g); act = torch.randint(0, 2, (20, 10), generator=g)
-    >>> _, hist = squarem(random_hmm(4, 2, 2, 3, g), obs, act, iterations=15, pseudo_count=0.0)
-    >>> bool((hist[1:] >= hist[:-1] - 1e-9).all())
-    True
-    """
-    mask = _check_data(observation, action, mask)
-    if iterations < 1:
-        raise ValueError(f"iterations: expected >= 1, got {iterations}")
-    history = []
-    tiny = torch.finfo(params.initial.dtype).tiny
-    for _ in range(max(1, iterations // 3)):
-        theta1, ll0 = _em_step(params, observation, action, mask, pseudo_count)
-        theta2, ll1 = _em_step(theta1, observation, action, mask, pseudo_count)
-        history.append(ll0)
-        logs = [[t.clamp_min(tiny).log() for t in (p.initial, p.transition, p.emission)]
-                for p in (params, theta1, theta2)]
-        r = [b - a for a, b in zip(logs[0], logs[1])]
-        v = [c - 2 * b + a for a, b, c in zip(*logs)]
-        alpha = (-_norm(r) / _norm(v).clamp_min(tiny)).clamp(max=-1.0)  # [R]
-        extrapolated = [torch.softmax(x0 - 2 * _per_restart(alpha, x0) * dr + _per_restart(alpha, x0) ** 2 * dv, -1)
-                        for x0, dr, dv in zip(logs[0], r, v)]
-        jumped, ll_jump = _em_step(HMMParams(*extrapolated), observation, action, mask, pseudo_count)
-        ok = ll_jump >= ll1  # per restart: keep the jump only where it is at least as likely as θ₁
-        params = HMMParams(*(torch.where(_per_restart(ok, a), a, b) for a, b in
-                             zip((jumped.initial, jumped.transition, jumped.emission),
-                                 (theta2.initial, theta2.transition, theta2.emission))))
     history.append(hmm_loglik(params, observation, action, mask).mean(1))
     return params, torch.stack(history)
 

@@ -1,10 +1,10 @@
 """The likelihood ridge of the bridge: EM from a finished run's IO-HMM and from the true matrices.
 
-    python experiments/ridge_bridge.py runs/bridge_0 [--iterations 10,50,100,200,300] [--method em]
+    python experiments/ridge_bridge.py runs/bridge_0 [--iterations 10,50,100,200,300]
 
-Runs Baum–Welch (or SQUAREM, ``--method squarem``, the same number of forward–backward passes)
-on the run's whole replay buffer from two starts side by side — the IO-HMM inside the run's final
-DBMM and the true bridge matrices (the reference; the trainer never sees it) — and prints, after
+Runs Baum–Welch on the run's whole replay buffer from two starts side by side — the IO-HMM inside
+the run's final DBMM and the true bridge matrices (the reference; the trainer never sees it) —
+and prints, after
 each number of iterations, the log-likelihood per step on the buffer, the difference in nats over
 the whole buffer, and on 4000 fresh ε = 0.2 trials the proper CE and the per-class accuracy of each
 fit's filter (states aligned to the truth) relative to the exact filter's (classes whose exact
@@ -22,14 +22,13 @@ from split_merge_bridge import proper_ce
 
 from dbmm_rl import config as C
 from dbmm_rl.checkpoint import load_checkpoint
-from dbmm_rl.global_init import HMMParams, baum_welch, dbmm_hmm, hmm_loglik, squarem
+from dbmm_rl.global_init import HMMParams, baum_welch, dbmm_hmm, hmm_loglik
 
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("run", type=Path)
     ap.add_argument("--iterations", default="10,50,100,200,300", help="cumulative iteration counts to report at")
-    ap.add_argument("--method", choices=["em", "squarem"], default="em")
     ap.add_argument("--eval-trials", type=int, default=4000)
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -44,7 +43,6 @@ def main():
     model, obs_e, act_e, st_e = sample_bridge(args.eval_trials, 123_456)
     truth = true_params(model)
     exact_ce, exact_acc = proper_ce(truth, obs_e, act_e, st_e)[0]
-    fit = {"em": baum_welch, "squarem": squarem}[args.method]
     params = HMMParams.cat([dbmm_hmm(dbmm), truth])
     steps = mask.sum()
     print(f"{n} buffer trials; exact filter: proper CE {exact_ce:.4f}, per-class accuracy "
@@ -54,7 +52,7 @@ def main():
     for target in [0] + [int(x) for x in args.iterations.split(",")]:
         start = time.process_time()
         if target > done:
-            params, _ = fit(params, obs, act, mask, iterations=target - done)
+            params, _ = baum_welch(params, obs, act, mask, iterations=target - done)
             done = target
         ll = hmm_loglik(params, obs, act, mask).double().sum(1)
         scores = proper_ce(params, obs_e, act_e, st_e)

@@ -657,34 +657,28 @@ def _sequence_arrays(sequences) -> tuple[Tensor, Tensor, Tensor]:
     return obs, act, mask
 
 
-def polish(dbmm, loss_module, sequences, cfg, previous: HMMParams | None = None) -> dict:
-    """Baum–Welch over the whole buffer from the DBMM's own IO-HMM and from the previous loop's
-    fit, the more likely loaded into the DBMM (the trainer's hook after the gradient steps of
-    ``polish_loops``).
+def polish(dbmm, loss_module, sequences, cfg) -> dict:
+    """Baum–Welch from the DBMM's own IO-HMM over the whole buffer, loaded into the DBMM (the
+    trainer's hook after the gradient steps of ``polish_loops``).
 
     Adam at a constant step size leaves the Bayes-structured matrices jittering around the top of
     the likelihood, the residual r and the correction g_ψ making up part of the difference on the
     training trials; ``polish_iterations`` EM iterations from the DBMM's own IO-HMM
-    (:func:`dbmm_hmm`) climb back to the top of its basin. Near the top the likelihood has nearly
-    flat ridges (two weakly separated states trading observations: on the bridge a few nats over
-    10⁶ steps move a state's recall by a third), along which EM crawls and Adam's steps wander at
-    random; a polish that restarted from Adam's point every loop would stop wherever Adam left
-    it. ``previous`` — the IO-HMM the update started from, i.e. the last polish's fit — runs
-    beside it in the same batched EM (on the grown buffer), so EM's progress along the ridge
-    accumulates over the loops; the fit with the higher log-likelihood on the buffer (in-sample:
-    both are IO-HMMs of the same size fitted to the same trials) replaces the DBMM's matrices, κ's
-    table and b̃_0 (:func:`load_hmm`; r and g_ψ zeroed). Measurements: docs/EXPERIMENTS.md,
-    "Split–merge moves in the basin search" and "The likelihood ridge of the bridge".
+    (:func:`dbmm_hmm`) climb to the top of its basin, and the fit replaces the DBMM's matrices,
+    κ's table and b̃_0 (:func:`load_hmm`; r and g_ψ zeroed). The fit is loaded unconditionally:
+    on the training trials the DBMM's ELBO is usually the higher (its residual networks fit those
+    trials), on fresh trials the fit's log-likelihood (measured: docs/EXPERIMENTS.md, "Split–merge
+    moves in the basin search"). Near the top, EM crawls along nearly flat ridges of the
+    likelihood; how far it gets per loop is what ``polish_iterations`` buys (docs/EXPERIMENTS.md,
+    "The likelihood ridge of the bridge").
 
     Args:
         dbmm, loss_module, sequences, cfg: as for :func:`init_search` (``loss_module`` unused, kept
             for the hook's signature).
-        previous: a one-restart IO-HMM to continue from as well (None: the DBMM's own only).
 
     Returns:
-        ``{"own_loglik", "polished_loglik", "continued", "seconds"}``: per step on the buffer, the
-        DBMM's own IO-HMM's log-likelihood before EM and the loaded fit's after; ``continued``:
-        the fit continued from ``previous`` won.
+        ``{"own_loglik", "polished_loglik", "seconds"}``: per step on the buffer, the DBMM's own
+        IO-HMM's log-likelihood before and after EM.
     """
     import time
 
@@ -695,14 +689,12 @@ def polish(dbmm, loss_module, sequences, cfg, previous: HMMParams | None = None)
                          "non-autoregressive categorical observation model")
     start_time = time.perf_counter()
     obs, act, mask = _sequence_arrays(sequences)
-    starts = [dbmm_hmm(dbmm)] + ([] if previous is None else [previous])
-    fitted, history = baum_welch(HMMParams.cat(starts).to(torch.float32), obs, act, mask,
+    fitted, history = baum_welch(dbmm_hmm(dbmm).to(torch.float32), obs, act, mask,
                                  iterations=block["polish_iterations"])
-    best = int(history[-1].argmax())
     per_step = obs.shape[0] / mask.sum().clamp_min(1).item()
-    load_hmm(dbmm, fitted.select(best))
-    return {"own_loglik": history[0, 0].item() * per_step, "polished_loglik": history[-1, best].item() * per_step,
-            "continued": best == 1, "seconds": time.perf_counter() - start_time}
+    load_hmm(dbmm, fitted)
+    return {"own_loglik": history[0, 0].item() * per_step, "polished_loglik": history[-1, 0].item() * per_step,
+            "seconds": time.perf_counter() - start_time}
 
 
 @torch.no_grad()

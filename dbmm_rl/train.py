@@ -713,11 +713,6 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
                     if found["loaded"]:
                         optimizer.state.clear()  # Adam's moments belong to the basin just left
                     log.info("loop %d: basin search %s", loop, found)
-                polishing = search is not None and loop in search.polish_loops
-                if polishing:  # the update's start: the last polish's fit (or the basin search's)
-                    from dbmm_rl.global_init import dbmm_hmm
-
-                    update_start = dbmm_hmm(dbmm)
                 _seed_update(cfg, loop, buffer)
                 fault_point("update")
                 step_before = global_step
@@ -728,10 +723,10 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
                     member.dbmm.train()
                     _seed_update(cfg, loop, buffer)
                     update(cfg, member.loss_module, member.optimizer, member.scheduler, buffer, step_before, loop)
-                if polishing:  # EM to the top of the basin, continuing the last loop's EM as well
+                if search is not None and loop in search.polish_loops:  # EM to the top of the basin
                     from dbmm_rl.global_init import polish
 
-                    polished = polish(dbmm, loss_module, buffer.all(), search, previous=update_start)
+                    polished = polish(dbmm, loss_module, buffer.all(), search)
                     optimizer.state.clear()
                     log.info("loop %d: EM polish %s", loop, polished)
                 t3 = time.perf_counter()

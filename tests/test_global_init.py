@@ -357,67 +357,9 @@ def test_polish_climbs_to_the_top_of_the_basin_and_loads_the_exact_filter():
     loss = DBMMLoss(dbmm, estimator="enumerate")
     before = loss(seq)["elbo"].item()
     info = polish(dbmm, loss, seq, _search_cfg(polish_iterations=20))
-    assert not info["continued"]
     assert info["own_loglik"] == pytest.approx(before, abs=1e-4)  # r = g = 0: the DBMM is its own IO-HMM
     assert info["polished_loglik"] > before + 0.01
     after = loss(seq)["elbo"].item()
     assert after == pytest.approx(info["polished_loglik"], abs=1e-4)  # the DBMM is the fit's exact filter
     _, hist = baum_welch(off, obs, act, iterations=20)
     assert info["polished_loglik"] * 30 == pytest.approx(hist[-1, 0].item(), abs=1e-3)  # EM on every trial
-
-
-def test_polish_continues_the_previous_fit_when_it_is_the_more_likely():
-    """The update's start (the last polish's fit) runs beside the DBMM's own IO-HMM: whichever is
-    more likely after the same EM on the buffer is loaded, equal to EM run from it alone."""
-    from tensordict import TensorDict
-
-    truth = _separated_hmm()
-    obs, act, _ = _sample(truth, 300, 30, seed=21)
-    seq = TensorDict({"observation": obs, "action": act}, batch_size=[300])
-    off = HMMParams(*(0.7 * x + 0.3 / x.shape[-1] for x in (truth.initial, truth.transition, truth.emission)))
-    near, _ = baum_welch(truth, obs, act, iterations=30)  # the top of the basin: a previous loop's polish
-    for own, previous, continued in ((off, near, True), (near, off, False)):
-        dbmm = _dbmm3()
-        load_hmm(dbmm, own)
-        loss = DBMMLoss(dbmm, estimator="enumerate")
-        info = polish(dbmm, loss, seq, _search_cfg(polish_iterations=2), previous=previous)
-        assert info["continued"] is continued
-        winner = previous if continued else own
-        _, hist = baum_welch(winner, obs, act, iterations=2)
-        assert loss(seq)["elbo"].item() * 30 == pytest.approx(hist[-1, 0].item(), abs=1e-3)
-        _, loser = baum_welch(own if continued else previous, obs, act, iterations=2)
-        assert hist[-1, 0] > loser[-1, 0] + 0.05  # the choice matters: the other fit is clearly worse
-
-
-def test_trainer_continues_each_polish_from_the_last_one(tmp_path, monkeypatch):
-    """Wiring: every polish after the first gets, as ``previous``, exactly the fit the polish before
-    it loaded (the update's start), so EM's progress along a flat ridge is not lost to Adam."""
-    from pathlib import Path
-
-    from hydra import compose, initialize_config_dir
-
-    import dbmm_rl.global_init as G
-    from dbmm_rl.train import run
-
-    calls = []
-    real = G.polish
-
-    def recording(dbmm, loss_module, sequences, cfg, previous=None):
-        info = real(dbmm, loss_module, sequences, cfg, previous=previous)
-        calls.append((previous, dbmm_hmm(dbmm), info))
-        return info
-
-    monkeypatch.setattr(G, "polish", recording)
-    conf = str((Path(__file__).parents[1] / "conf").resolve())
-    with initialize_config_dir(config_dir=conf, version_base=None):
-        cfg = compose("config", overrides=[
-            "env=bridge", "env.horizon=30", "loop.evaluations=3", "loop.trials=16", "loop.updates=3",
-            "loop.batch_size=8", "loop.progress=false", "loop.figures=false", "loop.simulator_trials=16",
-            "loop.init_search.loops=[]", "loop.init_search.split_merge_loops=[]",
-            "loop.init_search.polish_loops=[0,1,2]", "loop.init_search.polish_iterations=3"])
-    run(cfg, tmp_path)
-    assert len(calls) == 3
-    for (_, loaded, _), (previous, _, _) in zip(calls, calls[1:]):
-        for a, b in zip((loaded.initial, loaded.transition, loaded.emission),
-                        (previous.initial, previous.transition, previous.emission)):
-            torch.testing.assert_close(b, a, atol=1e-6, rtol=0)

@@ -1,6 +1,5 @@
 """The DBMM population (``loop.population``): selection by held-out ELBO against the true model's
 log-likelihood, the trainer's slot 0 untouched by the other members, exact resume, config checks."""
-import csv
 import os
 import signal
 import subprocess
@@ -20,6 +19,7 @@ from dbmm_rl.global_init import HMMParams, load_hmm
 from dbmm_rl.loss import DBMMLoss
 from dbmm_rl.population import POPULATION_COLUMNS, Member, Population, heldout_elbo
 from dbmm_rl.train import TIMING_COLUMNS, run
+from _csvfile import read_csv
 
 ROOT = Path(__file__).parents[1]
 CONF_DIR = str((ROOT / "conf").resolve())
@@ -31,12 +31,6 @@ POP = ["loop.population.size=3", "loop.population.select_at=[1]", "loop.populati
 def _cfg(*extra):
     with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
         return compose("config", overrides=SHORT + list(extra))
-
-
-def _read(path):
-    with open(path) as handle:
-        rows = list(csv.reader(handle))
-    return rows[0], rows[1:]
 
 
 def _columns(header, rows, drop=()):
@@ -122,18 +116,18 @@ def test_extra_members_leave_slot_0_as_without_a_population(tmp_path, monkeypatc
     """A population whose member 0 always wins writes the run without a population, row for row;
     when member 1 wins at loop 0 the rows after it differ (the selection is wired in)."""
     run(_cfg("loop.population.size=1"), tmp_path / "off")
-    header_off, off = _read(tmp_path / "off" / "metrics.csv")
+    header_off, off = read_csv(tmp_path / "off" / "metrics.csv")
     assert not set(POPULATION_COLUMNS) & set(header_off)
     monkeypatch.setattr(Population, "score", _fixed_scores(0))
     run(_cfg(*POP), tmp_path / "zero")
-    header, zero = _read(tmp_path / "zero" / "metrics.csv")
+    header, zero = read_csv(tmp_path / "zero" / "metrics.csv")
     assert header[-len(TIMING_COLUMNS) - len(POPULATION_COLUMNS):-len(TIMING_COLUMNS)] == list(POPULATION_COLUMNS)
     assert _columns(header, zero, POPULATION_COLUMNS) == _columns(header_off, off)
     col = {c: [r[i] for r in zero] for i, c in enumerate(header)}
     assert col["population_size"] == ["3", "3", "1"] and col["population_member"] == ["0", "0", "0"]
     monkeypatch.setattr(Population, "score", _fixed_scores(1))
     run(_cfg(*POP), tmp_path / "one")
-    _, one = _read(tmp_path / "one" / "metrics.csv")
+    _, one = read_csv(tmp_path / "one" / "metrics.csv")
     # loop 0 is evaluated before its selection; its update (train_loss) is already member 1's
     one_rows = _columns(header, one, (*POPULATION_COLUMNS, "train_loss"))
     off_rows = _columns(header_off, off, ("train_loss",))
@@ -159,8 +153,8 @@ def test_every_member_is_set_up_like_slot_0():
 def test_population_run_scores_slot_0_as_the_row_and_reproduces(tmp_path):
     run(_cfg(*POP), tmp_path / "a")
     run(_cfg(*POP), tmp_path / "b")
-    header, a = _read(tmp_path / "a" / "metrics.csv")
-    _, b = _read(tmp_path / "b" / "metrics.csv")
+    header, a = read_csv(tmp_path / "a" / "metrics.csv")
+    _, b = read_csv(tmp_path / "b" / "metrics.csv")
     assert _columns(header, a) == _columns(header, b)
     col = {c: [float(r[i]) for r in a] for i, c in enumerate(header)}
     for loop in (0, 1):  # slot 0's held-out score is the row's elbo: it lies between best and worst
@@ -185,8 +179,8 @@ def test_sigkill_then_resume_with_a_population_matches_uninterrupted(fault, loop
     state = load_checkpoint(tmp_path / "killed" / "checkpoint.pt")
     assert state["loop"] == loops_in_checkpoint and len(state["population"]["members"]) == 2
     run(_cfg(*POP, "resume=true"), tmp_path / "killed")
-    header, expected = _read(tmp_path / "reference" / "metrics.csv")
-    _, resumed = _read(tmp_path / "killed" / "metrics.csv")
+    header, expected = read_csv(tmp_path / "reference" / "metrics.csv")
+    _, resumed = read_csv(tmp_path / "killed" / "metrics.csv")
     assert _columns(header, resumed) == _columns(header, expected)
     a = load_checkpoint(tmp_path / "reference" / "checkpoint.pt")
     b = load_checkpoint(tmp_path / "killed" / "checkpoint.pt")

@@ -1,6 +1,5 @@
 """The training loop end to end on short configs: outputs, semantics, reproducibility, resume."""
 import collections
-import csv
 import json
 import math
 import os
@@ -17,6 +16,7 @@ from hydra import compose, initialize_config_dir
 from dbmm_rl.checkpoint import FAULT_ENV, CheckpointError, load_checkpoint
 from dbmm_rl.data import make_replay_buffer, trajectories_to_sequences
 from dbmm_rl.train import TIMING_COLUMNS, TrainingInterrupted, build_parts, collect, metric_columns, run, update
+from _csvfile import read_csv
 
 ROOT = Path(__file__).parents[1]
 CONF_DIR = str((ROOT / "conf").resolve())
@@ -31,12 +31,6 @@ def _cfg(env="bridge", *extra):
         overrides += ["env.reference_filters.pf.particles=300", "env.reference_filters.enkf.members=100"]
     with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
         return compose("config", overrides=overrides + list(extra))
-
-
-def _read(path):
-    with open(path) as handle:
-        rows = list(csv.reader(handle))
-    return rows[0], rows[1:]
 
 
 def _without_timing(header, rows):
@@ -70,7 +64,7 @@ def test_end_to_end_writes_metrics(env, reference_run):
 
 
 def _check_outputs(cfg, run_dir):
-    header, rows = _read(run_dir / "metrics.csv")
+    header, rows = read_csv(run_dir / "metrics.csv")
     n_states = {"bridge": 5, "railway": 4}.get(cfg.env.name)
     assert header == metric_columns(cfg.env.name, n_states, population=cfg.loop.population.size > 1)
     assert len(rows) == cfg.loop.evaluations
@@ -124,9 +118,9 @@ def _check_outputs(cfg, run_dir):
 def test_same_seed_same_metrics_different_seed_differs(bridge_run, tmp_path):
     run(_cfg("bridge", "loop.evaluations=3", "loop.figures=false"), tmp_path / "again")
     run(_cfg("bridge", "loop.evaluations=3", "seed=1", "loop.figures=false"), tmp_path / "other")
-    header, first = _read(bridge_run / "metrics.csv")
-    _, again = _read(tmp_path / "again" / "metrics.csv")
-    _, other = _read(tmp_path / "other" / "metrics.csv")
+    header, first = read_csv(bridge_run / "metrics.csv")
+    _, again = read_csv(tmp_path / "again" / "metrics.csv")
+    _, other = read_csv(tmp_path / "other" / "metrics.csv")
     assert _without_timing(header, first) == _without_timing(header, again)
     assert _without_timing(header, first) != _without_timing(header, other)
     # the replay buffers hold the same trials too
@@ -149,8 +143,8 @@ _ENV_EXTRA = {"continuous": ["env.reference_filters.pf.particles=300", "env.refe
 
 def _assert_resume_reproduces(env, run_dir, reference, *extra):
     run(_cfg(env, "loop.evaluations=3", "resume=true", *extra), run_dir)
-    header, expected = _read(reference / "metrics.csv")
-    _, resumed = _read(run_dir / "metrics.csv")
+    header, expected = read_csv(reference / "metrics.csv")
+    _, resumed = read_csv(run_dir / "metrics.csv")
     assert _without_timing(header, resumed) == _without_timing(header, expected)
     # no lost or duplicated trials: the buffer equals the uninterrupted run's, trial by trial
     a = load_checkpoint(reference / "checkpoint.pt")
@@ -178,7 +172,7 @@ def test_sigkill_then_resume_matches_uninterrupted(env, fault, loops_in_checkpoi
     assert not (run_dir / "summary.json").exists()
     state_at_kill = load_checkpoint(run_dir / "checkpoint.pt")  # the checkpoint on disk is always complete
     assert state_at_kill["loop"] == loops_in_checkpoint
-    assert len(_read(run_dir / "metrics.csv")[1]) == rows_in_metrics  # never behind the checkpoint
+    assert len(read_csv(run_dir / "metrics.csv")[1]) == rows_in_metrics  # never behind the checkpoint
     stale = list(run_dir.glob(".checkpoint.pt.*.tmp"))
     assert len(stale) == (1 if fault.startswith("checkpoint_write") else 0)
     if env == "bridge":  # figures are written after every loop, not only at the end
@@ -197,7 +191,7 @@ def test_sigint_inside_the_checkpoint_write_finishes_it_and_exits_130(tmp_path):
     assert "Traceback" not in proc.stderr
     # the write in progress was completed: loop 1's checkpoint and metrics, no temporary file
     assert load_checkpoint(run_dir / "checkpoint.pt")["loop"] == 2
-    assert len(_read(run_dir / "metrics.csv")[1]) == 2
+    assert len(read_csv(run_dir / "metrics.csv")[1]) == 2
     assert not list(run_dir.glob(".checkpoint.pt.*.tmp"))
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["loops"] == 2 and summary["interrupted"] == "SIGINT"
@@ -213,7 +207,7 @@ def test_sigterm_during_an_update_drops_that_loop(tmp_path, monkeypatch):
         run(_cfg("bridge", "loop.figures=false"), tmp_path)
     assert err.value.loops_done == 1 and err.value.signal_name == "SIGTERM"
     assert load_checkpoint(tmp_path / "checkpoint.pt")["loop"] == 1
-    assert len(_read(tmp_path / "metrics.csv")[1]) == 1
+    assert len(read_csv(tmp_path / "metrics.csv")[1]) == 1
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["loops"] == 1 and summary["interrupted"] == "SIGTERM"
     assert signal.getsignal(signal.SIGTERM) is handler  # the caller's handler is restored
@@ -241,7 +235,7 @@ def test_bad_config_stops_before_work(tmp_path):
 
 def test_slice_training_mode(tmp_path):
     run(_cfg("bridge", "loop.slice_len=10", "loop.figures=false"), tmp_path)
-    header, rows = _read(tmp_path / "metrics.csv")
+    header, rows = read_csv(tmp_path / "metrics.csv")
     assert len(rows) == 2 and all(math.isfinite(float(v)) for v in rows[-1][:4])
     with pytest.raises(ValueError, match="loop.slice_len"):
         run(_cfg("railway", "loop.slice_len=10"), tmp_path / "railway")

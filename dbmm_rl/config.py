@@ -150,6 +150,7 @@ class ModelConfig:
     min_scale: float = _field(low=0.0, low_open=True)
     learn_initial_prior: Any = _bool_field()
     n_latent: int | None = _field(low=1)
+    init_scale: float | None = _field(None, low=0.0, low_open=True)  # initial noise std (moment, Gaussian κ)
 
 
 @dataclass
@@ -175,6 +176,8 @@ class OptimConfig:
     clip_value: float | None = _field(low=0.0, low_open=True)
     lr_decay: float = _field(low=0.0, high=1.0, low_open=True)
     initial_prior_lr: float | None = _field(low=0.0, low_open=True)  # b̃_0's own lr (null: lr)
+    # decay per step of the weight average that collects and evaluates (null: the trained weights)
+    ema_decay: float | None = _field(None, low=0.0, high=1.0, low_open=True, high_open=True)
 
 
 @dataclass
@@ -491,6 +494,7 @@ def _check_fields(cfg: Mapping) -> None:
             raise ConfigError("config key 'loop.slice_len' needs loop.epochs = null (slices are sampled, "
                               "not enumerated per epoch)")
     _check_population(loop)
+    _check_average(cfg)
     collector = cfg["collector"]
     if collector["name"] == "multi":
         workers = collector["workers"]
@@ -544,6 +548,24 @@ def _check_population(loop: Mapping) -> None:
         raise ConfigError(f"config key 'loop.population.size' = {block['size']!r} must be 1 while "
                           f"loop.init_search.loops = {list(search['loops'])!r} is set (the basin search "
                           "refits only the trainer's own DBMM); set one of them off")
+
+
+def _check_average(cfg: Mapping) -> None:
+    """``optim.ema_decay``: the weight average follows one DBMM's gradient steps only."""
+    decay = cfg["optim"].get("ema_decay")
+    if decay is None:
+        return
+    loop = cfg["loop"]
+    block = loop.get("population")
+    if block is not None and block["size"] > 1:
+        raise ConfigError(f"config key 'optim.ema_decay' = {decay!r} must be null while loop.population.size = "
+                          f"{block['size']!r} (the average follows the trainer's own DBMM, not the members "
+                          "that selection moves into its slot); set one of them off")
+    search = loop.get("init_search")
+    if search is not None and (search["loops"] or search["polish_loops"]):
+        raise ConfigError(f"config key 'optim.ema_decay' = {decay!r} must be null while loop.init_search.loops "
+                          f"= {list(search['loops'])!r} / polish_loops = {list(search['polish_loops'])!r} are "
+                          "set (they replace the DBMM's weights outside the gradient steps); set one of them off")
 
 
 def _check_dbmm_keys(cfg: Mapping) -> None:

@@ -164,7 +164,10 @@ def _load_checkpoint_file(path: Path):
         if key not in state:
             raise ValueError(f"{str(path)!r}: checkpoint has no {key!r} entry")
     dbmm = _build(_train_build_kwargs(state["config"]))
-    dbmm.load_state_dict(state["model"])
+    from dbmm_rl.averaging import averaged_state_dict
+
+    # optim.ema_decay: the averaged weights are the ones the run collected and was evaluated with
+    dbmm.load_state_dict(averaged_state_dict(state["model"], state.get("average")))
     dbmm.meta = {"source": "dbmm-train", "loop": state.get("loop"), "env": state["config"]["env"]["name"]}
     return dbmm
 

@@ -9,7 +9,9 @@ Per evaluation loop ``i = 0 .. loop.evaluations-1``:
    and the reference filters, the DBMM's ELBO per step against the true model's predictive
    log-likelihood, and the learned model as a simulator against the env);
 3. add the trials to the replay buffer (all data so far, or the newest loop only);
-4. update the DBMM (Adam, element-wise gradient clipping, lr decay, KL annealing); with
+4. update the DBMM (Adam, element-wise gradient clipping, lr decay, KL annealing; with
+   ``optim.ema_decay`` steps 1-2 use an exponential moving average of the weights,
+   :mod:`dbmm_rl.averaging`); with
    ``loop.population`` first score every member on the loop's trials (held out: not trained
    on yet), move the best into the trainer's slot, drop losers at a selection loop, then update
    every live member (:mod:`dbmm_rl.population`);
@@ -21,7 +23,8 @@ loops with the outputs of the loops done written (:class:`TrainingInterrupted`).
 
 Every random stream of loop ``i`` (env, policy, reference filters, minibatch sampling, Monte-Carlo
 draws, simulator) is seeded from ``(seed, i, stream)``, and the checkpoint holds the model,
-optimiser, lr schedule, population members, replay buffer (unless ``checkpoint.buffer=false``),
+optimiser, lr schedule, population members, weight average (``optim.ema_decay``), replay buffer
+(unless ``checkpoint.buffer=false``),
 RNG states and the rows so far: a run killed at any point and resumed with ``resume=true`` reproduces the
 uninterrupted run's ``metrics.csv``.
 
@@ -39,7 +42,7 @@ import os
 import sys
 import time
 from collections.abc import Iterator, Mapping
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -334,13 +337,16 @@ def _slice_batch(buffer, dbmm, batch_size: int, slice_len: int) -> TensorDictBas
     return TensorDict(batch, batch_size=[batch_size])
 
 
-def update(cfg: DictConfig, loss_module, optimizer, scheduler, buffer, global_step: int, loop: int) -> tuple[int, float, int]:
+def update(cfg: DictConfig, loss_module, optimizer, scheduler, buffer, global_step: int, loop: int,
+           average=None) -> tuple[int, float, int]:
     """One loop's gradient steps on minibatches of ``buffer``; returns (global step, mean training
     loss, steps taken).
 
     ``loop.epochs`` set: that many passes over the buffer; else ``loop.updates`` steps on whole
     trials (``loop.slice_len`` null) or on windows. The KL weight follows its annealing schedule
-    by ``global_step``; gradients are clipped element-wise at ``optim.clip_value``.
+    by ``global_step``; gradients are clipped element-wise at ``optim.clip_value``. ``average``
+    (a :class:`~dbmm_rl.averaging.WeightAverage` of ``loss_module.dbmm``) takes in the weights
+    after every step.
 
     Examples:
         >>> from hydra import compose, initialize_config_dir
@@ -386,6 +392,8 @@ def update(cfg: DictConfig, loss_module, optimizer, scheduler, buffer, global_st
             torch.nn.utils.clip_grad_value_(params, float(clip))
         optimizer.step()
         scheduler.step()
+        if average is not None:
+            average.update(loss_module.dbmm)
         global_step += 1
         total += loss.item()
         count += 1
@@ -611,6 +619,11 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
     parts = build_parts(cfg)
     dbmm, tenv, policy, model = parts.dbmm, parts.env, parts.policy, parts.model
     loss_module, optimizer, scheduler = parts.loss_module, parts.optimizer, parts.scheduler
+    average = None  # optim.ema_decay: the weight average that collects and evaluates
+    if cfg.optim.get("ema_decay") is not None:
+        from dbmm_rl.averaging import WeightAverage
+
+        average = WeightAverage(dbmm, float(cfg.optim.ema_decay))
     n_trials = int(cfg.loop.trials)
     if cfg.loop.get("init_search") is not None:
         from dbmm_rl.global_init import check_search
@@ -673,6 +686,10 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
             if state.get("population") is None:
                 raise CheckpointError(f"checkpoint {str(ckpt_path)!r} has no 'population' entry")
             restarts.load_state_dict(state["population"])
+        if average is not None:
+            if state.get("average") is None:
+                raise CheckpointError(f"checkpoint {str(ckpt_path)!r} has no 'average' entry")
+            average.load_state_dict(state["average"])
         log.info("resumed %s at loop %d (%d trials in the buffer)", ckpt_path, first_loop, len(buffer))
     elif cfg.resume:
         log.info("resume=true but no checkpoint in %s: starting a new run", run_dir)
@@ -691,10 +708,12 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
             for loop in loops:
                 t0 = time.perf_counter()
                 dbmm.eval()
-                rollout = collect(cfg, tenv, policy, dbmm, loop, parts.horizon)
-                t1 = time.perf_counter()
-                sequences = trajectories_to_sequences(rollout)
-                row, loop_diagnostics = evaluate(cfg, rollout, sequences, dbmm, loss_module, model, loop)
+                # with optim.ema_decay the averaged weights collect and are evaluated, the trained ones step
+                with nullcontext() if average is None else average.applied(dbmm):
+                    rollout = collect(cfg, tenv, policy, dbmm, loop, parts.horizon)
+                    t1 = time.perf_counter()
+                    sequences = trajectories_to_sequences(rollout)
+                    row, loop_diagnostics = evaluate(cfg, rollout, sequences, dbmm, loss_module, model, loop)
                 t2 = time.perf_counter()
                 buffer.new_loop()
                 # Reference beliefs and done flags are evaluation-only; leaving them out keeps the
@@ -717,7 +736,7 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
                 fault_point("update")
                 step_before = global_step
                 global_step, train_loss, steps = update(cfg, loss_module, optimizer, scheduler, buffer,
-                                                        global_step, loop)
+                                                        global_step, loop, average=average)
                 for member in ([] if restarts is None else restarts.members[1:]):
                     # the same minibatches and Monte-Carlo draws as slot 0: members differ by initialisation only
                     member.dbmm.train()
@@ -745,6 +764,7 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
                         "rows": done, "diagnostics": loop_diagnostics, "rng": capture_rng_state(generators),
                         "search": None if population is None else vars(population),
                         "population": None if restarts is None else restarts.state_dict(),
+                        "average": None if average is None else average.state_dict(),
                     })
                     rows, diagnostics = done, loop_diagnostics
                 fault_point("after_checkpoint")

@@ -1,0 +1,182 @@
+"""The weight average that collects and evaluates (optim.ema_decay) and the initial noise scale
+of the moment networks (model.init_scale)."""
+import math
+import signal
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from torch import nn
+
+from dbmm_rl import config as C
+from dbmm_rl.averaging import WeightAverage, averaged_state_dict
+from dbmm_rl.checkpoint import load_checkpoint
+from dbmm_rl.data import make_replay_buffer, trajectories_to_sequences
+from dbmm_rl.dbmm import build_dbmm
+from dbmm_rl.io import load_model
+from dbmm_rl.train import build_parts, collect, run, update
+
+ROOT = Path(__file__).parents[1]
+CONF_DIR = str((ROOT / "conf").resolve())
+SHORT = ["env=continuous", "env.horizon=12", "loop.evaluations=3", "loop.trials=16", "loop.updates=4",
+         "loop.epochs=null", "loop.batch_size=8", "loop.simulator_trials=16", "loop.progress=false", "loop.figures=false",
+         "env.reference_filters.pf.particles=300", "env.reference_filters.enkf.members=100",
+         "env.reference_filters.pf.trials=16", "env.reference_filters.enkf.trials=16"]
+
+
+def _cfg(*extra):
+    with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
+        return compose("config", overrides=[*SHORT, *extra])
+
+
+def _by_hand(trajectory, decay):
+    """Σ_k (1 − d) d^(n−k) θ_k / Σ_k (1 − d) d^(n−k): the weighted mean written out."""
+    n = len(trajectory)
+    weights = [(1 - decay) * decay ** (n - k) for k in range(1, n + 1)]
+    return sum(w * t for w, t in zip(weights, trajectory)) / sum(weights)
+
+
+def test_average_is_the_bias_corrected_weighted_mean_and_resumes_exactly():
+    torch.manual_seed(0)
+    net = nn.Sequential(nn.Linear(3, 4), nn.Linear(4, 2))
+    net[1].bias.requires_grad_(False)  # frozen: not averaged, left alone
+    avg = WeightAverage(net, decay=0.8)
+    assert avg.averaged() == {}
+    seen = []
+    for step in range(7):
+        with torch.no_grad():
+            for p in net.parameters():
+                p.add_(torch.randn_like(p))
+        seen.append({k: v.detach().clone() for k, v in net.named_parameters()})
+        avg.update(net)
+        if step == 3:  # a checkpoint here, continued by a second average
+            resumed = WeightAverage(net, decay=0.8)
+            resumed.load_state_dict(avg.state_dict())
+        elif step > 3:
+            resumed.update(net)
+    got = avg.averaged()
+    assert set(got) == {"0.weight", "0.bias", "1.weight"}
+    for name, value in got.items():
+        expected = _by_hand([s[name] for s in seen], 0.8)
+        torch.testing.assert_close(value, expected, rtol=1e-5, atol=1e-6)
+        assert torch.equal(resumed.averaged()[name], value)
+    # applied(): averaged inside, the trained weights back after (also after an exception)
+    trained = {k: v.detach().clone() for k, v in net.named_parameters()}
+    with pytest.raises(RuntimeError):
+        with avg.applied(net):
+            for name, p in net.named_parameters():
+                assert torch.equal(p, got.get(name, trained[name]))
+            raise RuntimeError("inside")
+    for name, p in net.named_parameters():
+        assert torch.equal(p, trained[name])
+    full = averaged_state_dict(net.state_dict(), avg.state_dict())
+    assert torch.equal(full["0.weight"], got["0.weight"]) and torch.equal(full["1.bias"], net[1].bias)
+
+
+def test_average_refuses_bad_decay_and_a_foreign_state():
+    net = nn.Linear(2, 2)
+    for decay in (0.0, 1.0, -0.5, 1.5):
+        with pytest.raises(ValueError, match=r"decay: expected a number in \(0, 1\)"):
+            WeightAverage(net, decay)
+    with pytest.raises(ValueError, match="decay 0.5"):
+        WeightAverage(net, 0.9).load_state_dict(WeightAverage(net, 0.5).state_dict())
+    with pytest.raises(ValueError, match="averages"):
+        WeightAverage(net, 0.9).load_state_dict(WeightAverage(nn.Linear(2, 2, bias=False), 0.9).state_dict())
+
+
+def test_update_feeds_the_average_after_every_gradient_step():
+    cfg = _cfg("optim.ema_decay=0.7")
+    torch.manual_seed(0)
+    parts = build_parts(cfg)
+    buffer = make_replay_buffer(16)
+    buffer.extend(trajectories_to_sequences(collect(cfg, parts.env, parts.policy, parts.dbmm, 0, parts.horizon)))
+    avg = WeightAverage(parts.dbmm, 0.7)
+    seen = []
+    parts.optimizer.register_step_post_hook(
+        lambda *_: seen.append({k: v.detach().clone() for k, v in parts.dbmm.named_parameters()}))
+    _, _, steps = update(cfg, parts.loss_module, parts.optimizer, parts.scheduler, buffer, 0, 0, average=avg)
+    assert steps == len(seen) == 4 and avg.steps == 4
+    for name, value in avg.averaged().items():
+        torch.testing.assert_close(value, _by_hand([s[name] for s in seen], 0.7), rtol=1e-5, atol=1e-7)
+    assert any(not torch.equal(seen[0][k], seen[-1][k]) for k in seen[0])  # the steps moved the weights
+
+
+def test_training_with_the_average_collects_with_it_saves_it_and_resumes(tmp_path):
+    plain, averaged = tmp_path / "plain", tmp_path / "ema"
+    run(_cfg(), plain)
+    run(_cfg("optim.ema_decay=0.5"), averaged)
+    a = (plain / "metrics.csv").read_text().splitlines()
+    b = (averaged / "metrics.csv").read_text().splitlines()
+    cut = lambda line: line.split(",")[:-3]  # noqa: E731  (timing columns last)
+    # loop 0 evaluates the initial weights either way; later loops the average of the steps
+    assert cut(a[1]) == cut(b[1]) and cut(a[2]) != cut(b[2])
+    state = load_checkpoint(averaged / "checkpoint.pt")
+    assert state["average"]["steps"] == state["global_step"] == 12
+    # the raw weights are the plain run's (the average does not touch the gradient steps) ...
+    raw = load_checkpoint(plain / "checkpoint.pt")["model"]
+    for name, value in raw.items():
+        assert torch.equal(value, state["model"][name]), name
+    # ... and load_model gives the averaged ones: the weights the run collected and evaluated with
+    model = load_model(averaged)
+    expected = averaged_state_dict(state["model"], state["average"])
+    changed = 0
+    for name, value in model.state_dict().items():
+        assert torch.equal(value, expected[name]), name
+        changed += not torch.equal(value, state["model"][name])
+    assert changed > 0
+    # kill -9 after loop 1's checkpoint, resume: the uninterrupted run's metrics.csv
+    from test_train import _start
+
+    killed = tmp_path / "killed"
+    proc = _start("continuous", "after_checkpoint:2:KILL", killed, *SHORT[1:], "optim.ema_decay=0.5")
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
+    assert load_checkpoint(killed / "checkpoint.pt")["loop"] == 2
+    run(_cfg("optim.ema_decay=0.5", "resume=true"), killed)
+    assert [cut(x) for x in (killed / "metrics.csv").read_text().splitlines()] == [cut(x) for x in b]
+    # a checkpoint without the average cannot continue an averaged run
+    with pytest.raises(ValueError, match="config differs"):
+        run(_cfg("resume=true"), killed)
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["optim.ema_decay=1.0"], r"'optim.ema_decay' = 1.0"),
+    (["optim.ema_decay=0"], r"'optim.ema_decay' = 0"),
+    (["optim.ema_decay=0.9", "loop.population.size=2", "loop.population.select_at=[1]",
+      "loop.population.keep=[1]"], r"'optim.ema_decay' = 0.9 must be null while loop.population.size = 2"),
+    (["model.init_scale=-0.1"], r"'model.init_scale' = -0.1"),
+    (["model=mlp", "model.init_scale=0.1"], r"init_scale: needs the 'moment' transition"),
+    (["model.init_scale=0.0005"], r"init_scale: expected a std > min_scale"),
+])
+def test_config_refuses_bad_average_and_init_scale(overrides, message):
+    with pytest.raises(C.ConfigError, match=message):
+        C.validate_config(_cfg(*overrides))
+
+
+def test_init_scale_starts_both_noise_stds_there_for_every_state_and_action():
+    kwargs = dict(belief="gaussian", n_states=1, action_dim=1, observation="gaussian", obs_dim=1,
+                  architecture="moment", obs_mean="identity", min_scale=1e-3)
+    torch.manual_seed(0)
+    model = build_dbmm(**kwargs, init_scale=0.08)
+    torch.manual_seed(0)
+    random_init = build_dbmm(**kwargs)
+    states = torch.linspace(-0.5, 1.5, 9).unsqueeze(-1)
+    kappa = model.observation.module
+    torch.testing.assert_close(kappa.noise_scale(states), torch.full((9, 1), 0.08))
+    t = model.transition.module
+    for a in (0.0, 0.4, 1.0):
+        (encoded,) = t.encode(torch.full((9, 1), a))
+        mean, std = t.state_transition(states, encoded)
+        torch.testing.assert_close(std, torch.full((9, 1), 0.08))
+        # the mean head is the random initialisation's (same seed): only the std heads changed
+        mean0, std0 = random_init.transition.module.state_transition(states, random_init.transition.module.encode(
+            torch.full((9, 1), a))[0])
+        torch.testing.assert_close(mean, mean0)
+        assert float(std0.detach().min()) > 0.3  # what the random initialisation starts at
+    # the std of a point-mass belief's prediction is the transition's (moment matching)
+    prior = t.step(model.family.join(states, torch.zeros_like(states)), None, t.encode(torch.zeros(9, 1)),
+                   t.prepare())[0]
+    torch.testing.assert_close(model.family.split(prior)[1], torch.full((9, 1), 0.08), rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="obs_mean='identity'"):
+        build_dbmm(**{**kwargs, "obs_mean": "free", "inference_architecture": "mlp"}, init_scale=0.1)
+    assert math.isclose(float(torch.nn.functional.softplus(kappa.out.bias)[0]) + 1e-3, 0.08, rel_tol=1e-6)

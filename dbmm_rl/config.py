@@ -150,7 +150,7 @@ class ModelConfig:
     min_scale: float = _field(low=0.0, low_open=True)
     learn_initial_prior: Any = _bool_field()
     n_latent: int | None = _field(low=1)
-    init_scale: float | None = _field(None, low=0.0, low_open=True)  # initial noise std (moment, Gaussian κ)
+    init_scale: float | None = _field(None, low=0.0, low_open=True)  # T_ω's initial noise std (moment)
 
 
 @dataclass

@@ -507,11 +507,12 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
         n_components: the mixture belief's number of components (default 2; other families take none).
         action_bounds: ``(low, high)`` of continuous actions (the env's action space); actions
             outside it are refused with a ``ValueError``. None: no range check.
-        init_scale: the initial std of T_ω's state-transition noise and of κ's noise, the same
-            for every state and action (``"moment"`` transition, Gaussian κ with
-            ``obs_mean="identity"``): both std heads start with zero weights and the bias
-            ``softplus⁻¹(init_scale − min_scale)``. None: the heads' random initialisation
-            (std ≈ 0.7, far above the noise levels of a sensor).
+        init_scale: the initial std of T_ω's state-transition noise ``σ_ω(s, a)``, the same for
+            every state and action (``"moment"`` transition): its std head starts with zero
+            weights and the bias ``softplus⁻¹(init_scale − min_scale)``. None: the head's random
+            initialisation (std ≈ 0.7). κ's std keeps its random initialisation: started small
+            it makes the belief follow the observations, a wrong optimum of the ELBO
+            (docs/EXPERIMENTS.md).
 
     >>> model = build_dbmm(belief="categorical", n_states=5, n_actions=4, observation="categorical",
     ...                    n_observations=3, architecture="bayes_kappa")
@@ -564,7 +565,7 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
     elif obs_init != "random":
         raise ValueError(f"obs_init: expected 'random' or 'ordinal', got {obs_init!r}")
     if init_scale is not None:
-        _init_noise_scale(transition.module, kappa.module, float(init_scale), min_scale)
+        _init_noise_scale(transition.module, float(init_scale), min_scale)
     if hasattr(inference.module, "attach_observation"):  # 'moment' inference: the Bayes update with κ
         inference.module.attach_observation(kappa.module)
     model = DBMM(family, transition, inference, kappa, learn_initial_prior=learn_initial_prior)
@@ -573,21 +574,16 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
 
 
 @torch.no_grad()
-def _init_noise_scale(transition, kappa, init_scale: float, min_scale: float) -> None:
-    """Start T_ω's and κ's noise std at ``init_scale`` everywhere (``build_dbmm(init_scale=...)``)."""
+def _init_noise_scale(transition, init_scale: float, min_scale: float) -> None:
+    """Start T_ω's state-transition std at ``init_scale`` everywhere (``build_dbmm(init_scale=...)``)."""
     from dbmm_rl.transition import MomentTransition
 
     if not isinstance(transition, MomentTransition):
         raise ValueError(f"init_scale: needs the 'moment' transition (a learned Gaussian state transition), got "
                          f"{type(transition).__name__}")
-    if kappa.kind != "gaussian" or kappa.obs_mean != "identity":
-        raise ValueError(f"init_scale: needs a gaussian observation model with obs_mean='identity', got "
-                         f"{kappa.kind!r} with obs_mean={kappa.obs_mean!r}")
     if not init_scale > min_scale:
         raise ValueError(f"init_scale: expected a std > min_scale = {min_scale!r}, got {init_scale!r}")
     raw = math.log(math.expm1(init_scale - min_scale))  # softplus(raw) + min_scale = init_scale
     d = transition.family.dim
     transition.trunk.w_out[:, d:].zero_()
     transition.trunk.b_out[d:].fill_(raw)
-    kappa.out.weight.zero_()  # obs_mean="identity": κ's only outputs are its std's
-    kappa.out.bias.fill_(raw)

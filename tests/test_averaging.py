@@ -153,7 +153,7 @@ def test_config_refuses_bad_average_and_init_scale(overrides, message):
         C.validate_config(_cfg(*overrides))
 
 
-def test_init_scale_starts_both_noise_stds_there_for_every_state_and_action():
+def test_init_scale_starts_the_transition_std_there_for_every_state_and_action():
     kwargs = dict(belief="gaussian", n_states=1, action_dim=1, observation="gaussian", obs_dim=1,
                   architecture="moment", obs_mean="identity", min_scale=1e-3)
     torch.manual_seed(0)
@@ -161,8 +161,9 @@ def test_init_scale_starts_both_noise_stds_there_for_every_state_and_action():
     torch.manual_seed(0)
     random_init = build_dbmm(**kwargs)
     states = torch.linspace(-0.5, 1.5, 9).unsqueeze(-1)
-    kappa = model.observation.module
-    torch.testing.assert_close(kappa.noise_scale(states), torch.full((9, 1), 0.08))
+    # κ keeps its random initialisation (started small, the belief follows the observations)
+    torch.testing.assert_close(model.observation.module.noise_scale(states),
+                               random_init.observation.module.noise_scale(states))
     t = model.transition.module
     for a in (0.0, 0.4, 1.0):
         (encoded,) = t.encode(torch.full((9, 1), a))
@@ -177,6 +178,6 @@ def test_init_scale_starts_both_noise_stds_there_for_every_state_and_action():
     prior = t.step(model.family.join(states, torch.zeros_like(states)), None, t.encode(torch.zeros(9, 1)),
                    t.prepare())[0]
     torch.testing.assert_close(model.family.split(prior)[1], torch.full((9, 1), 0.08), rtol=1e-5, atol=1e-6)
-    with pytest.raises(ValueError, match="obs_mean='identity'"):
-        build_dbmm(**{**kwargs, "obs_mean": "free", "inference_architecture": "mlp"}, init_scale=0.1)
-    assert math.isclose(float(torch.nn.functional.softplus(kappa.out.bias)[0]) + 1e-3, 0.08, rel_tol=1e-6)
+    with pytest.raises(ValueError, match=r"needs the 'moment' transition .*, got MLPTransition"):
+        build_dbmm(**{**kwargs, "transition_architecture": "mlp"}, init_scale=0.1)
+    assert math.isclose(float(torch.nn.functional.softplus(t.trunk.b_out.detach()[1])) + 1e-3, 0.08, rel_tol=1e-6)

@@ -8,4 +8,4 @@ matrix_init: sticky   # initial stochastic matrices of the Bayes-structured T_ω
 min_scale: 1.0e-3     # floor of Gaussian scales
 learn_initial_prior: true
 n_latent: null        # latent states K (categorical) / dim D (Gaussian); null: env's state count / 1
-init_scale: null      # initial noise std of T_ω and κ (moment transition, Gaussian κ); null: random init
+init_scale: null      # initial std of T_ω's state-transition noise (moment transition); null: random init

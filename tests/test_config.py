@@ -24,12 +24,13 @@ def test_defaults_validate(env):
 
 def test_env_files_retune_groups_and_cli_wins():
     cont = _compose("env=continuous")
-    assert cont.loop.buffer == "latest" and cont.optim.lr_decay == 0.999 and cont.loss.estimator == "mc"
+    assert cont.loop.buffer == "latest" and cont.optim.lr_decay == 1.0 and cont.loss.estimator == "mc"
+    assert cont.optim.ema_decay == 0.99 and _compose().optim.ema_decay is None
     assert cont.env.reference_filters.enkf.members == 1000 and cont.env.reference_filters.pf.particles == 10000
     bridge = _compose()
     assert bridge.loop.buffer == "all" and bridge.env.policy.name == "epsilon_do_nothing"
     assert bridge.env.policy.epsilon == 0.2
-    assert _compose("env=continuous", "optim.lr_decay=1.0").optim.lr_decay == 1.0
+    assert _compose("env=continuous", "optim.lr_decay=0.999").optim.lr_decay == 0.999
 
 
 @pytest.mark.parametrize("key, value, message", [

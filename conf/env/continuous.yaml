@@ -32,15 +32,19 @@ env:
     obs_mean: identity
 
 # The authors' continuous regime: newest loop's trials only, 10 epochs per update at batch 50
-# (100 steps per loop), lr decay 0.999 per step.
+# (100 steps per loop).
 loop:
   buffer: latest
   epochs: 10
   batch_size: 50
 optim:
-  # 1e-3 with decay 0.999 per step (the paper: 1e-4); runs in docs/EXPERIMENTS.md.
+  # 1e-3 held for all 2000 steps (the paper: 1e-4 decaying 0.999 per step), collecting and
+  # evaluating with the average of the weights over the last ≈ 100 steps (dbmm_rl/averaging.py):
+  # the noise scales need the steps, the average removes the last steps' parameter noise. Runs
+  # in docs/EXPERIMENTS.md, "Continuous benchmark: lr schedule and weight averaging".
   lr: 1.0e-3
-  lr_decay: 0.999
+  lr_decay: 1.0
+  ema_decay: 0.99
 # Gaussian beliefs: the reparameterised Monte Carlo ELBO (nothing to enumerate).
 loss:
   estimator: mc

@@ -305,7 +305,7 @@ def test_initial_prior_lr_and_mc_samples_reach_the_optimiser_and_the_loss():
     from dbmm_rl.train import build_parts
 
     parts = build_parts(_compose("env=continuous", "loop.trials=2", "loop.batch_size=2", "optim.initial_prior_lr=0.05",
-                                 "loss.n_samples=4", "env.reference_filters.pf.particles=10",
+                                 "loss.n_samples=4", "optim.lr_decay=0.999", "env.reference_filters.pf.particles=10",
                                  "env.reference_filters.enkf.members=10"))
     groups = parts.optimizer.param_groups
     assert [g["lr"] for g in groups] == [1e-3, 0.05]

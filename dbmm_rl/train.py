@@ -9,13 +9,14 @@ Per evaluation loop ``i = 0 .. loop.evaluations-1``:
    and the reference filters, the DBMM's ELBO per step against the true model's predictive
    log-likelihood, and the learned model as a simulator against the env);
 3. add the trials to the replay buffer (all data so far, or the newest loop only);
-4. update the DBMM (Adam, element-wise gradient clipping, lr decay, KL annealing; with
-   ``optim.ema_decay`` steps 1-2 use an exponential moving average of the weights,
-   :mod:`dbmm_rl.averaging`); with
+4. update the DBMM (Adam, element-wise gradient clipping, lr decay, KL annealing); with
    ``loop.population`` first score every member on the loop's trials (held out: not trained
    on yet), move the best into the trainer's slot, drop losers at a selection loop, then update
    every live member (:mod:`dbmm_rl.population`);
 5. write ``metrics.csv``, then an atomic checkpoint, then the figures.
+
+With ``optim.ema_decay`` steps 1–2 use an exponential moving average of the weights over the
+gradient steps (:mod:`dbmm_rl.averaging`) and step 4 moves the trained weights.
 
 The pieces are public: :func:`build_parts` (DBMM, filtered env, policy, loss, optimiser),
 :func:`collect` (step 1) and :func:`update` (step 4). SIGINT/SIGTERM stop the run between two

@@ -11,12 +11,9 @@ import argparse
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
-from search_bridge import sample_bridge, true_params
+from search_bridge import load_run, sample_bridge, true_params
 
-from dbmm_rl import config as C
 from dbmm_rl import metrics as M
-from dbmm_rl.checkpoint import load_checkpoint
 from dbmm_rl.global_init import HMMParams, baum_welch, dbmm_hmm, hmm_filter
 
 
@@ -34,11 +31,7 @@ def main():
     ap.add_argument("--em-iterations", type=int, default=50)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    state = load_checkpoint(args.run / "checkpoint.pt")
-    cfg = OmegaConf.create(state["config"])
-    env = C.build_env(cfg, batch_size=1, seed=0)
-    dbmm = C.build_dbmm_from_config(cfg, env)
-    dbmm.load_state_dict(state["model"])
+    dbmm, buf_obs, buf_act, buf_mask = load_run(args.run)
     dbmm.eval()
     model, obs, act, st = sample_bridge(args.trials, 123_456)
     rows = {}
@@ -46,17 +39,11 @@ def main():
         rows["DBMM"] = scores(dbmm.filter(obs, act)["posterior_belief"], st)
         own = dbmm_hmm(dbmm)
         rows["its IO-HMM (r = g = 0)"] = scores(hmm_filter(own, obs, act)[0].float(), st)
-        buf = state["buffer"]["trials"]
-        n = int(state["buffer"]["n_trials"])
-        polished, _ = baum_welch(own.to(torch.float32),
-                                 buf["observation"][:n], buf["action"][:n], buf["mask"][:n].bool(),
-                                 iterations=args.em_iterations)
+        polished, _ = baum_welch(own.to(torch.float32), buf_obs, buf_act, buf_mask, iterations=args.em_iterations)
         rows[f"its IO-HMM + {args.em_iterations} EM iterations on the buffer"] = scores(
             hmm_filter(polished, obs, act)[0].float(), st)
         truth = true_params(model)
-        from_truth, _ = baum_welch(truth.to(torch.float32),
-                                   buf["observation"][:n], buf["action"][:n], buf["mask"][:n].bool(),
-                                   iterations=args.em_iterations)
+        from_truth, _ = baum_welch(truth.to(torch.float32), buf_obs, buf_act, buf_mask, iterations=args.em_iterations)
         rows[f"true model + {args.em_iterations} EM iterations on the buffer"] = scores(
             hmm_filter(from_truth, obs, act)[0].float(), st)
         rows["true model (exact filter)"] = scores(hmm_filter(truth, obs, act)[0].float(), st)

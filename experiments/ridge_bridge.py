@@ -16,12 +16,9 @@ import time
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
-from search_bridge import sample_bridge, true_params
+from search_bridge import load_run, sample_bridge, true_params
 from split_merge_bridge import proper_ce
 
-from dbmm_rl import config as C
-from dbmm_rl.checkpoint import load_checkpoint
 from dbmm_rl.global_init import HMMParams, baum_welch, dbmm_hmm, hmm_loglik
 
 
@@ -32,14 +29,8 @@ def main():
     ap.add_argument("--eval-trials", type=int, default=4000)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    state = load_checkpoint(args.run / "checkpoint.pt")
-    cfg = OmegaConf.create(state["config"])
-    env = C.build_env(cfg, batch_size=1, seed=0)
-    dbmm = C.build_dbmm_from_config(cfg, env)
-    dbmm.load_state_dict(state["model"])
-    buf = state["buffer"]["trials"]
-    n = int(state["buffer"]["n_trials"])
-    obs, act, mask = buf["observation"][:n], buf["action"][:n], buf["mask"][:n].bool()
+    dbmm, obs, act, mask = load_run(args.run)
+    n = obs.shape[0]
     model, obs_e, act_e, st_e = sample_bridge(args.eval_trials, 123_456)
     truth = true_params(model)
     exact_ce, exact_acc = proper_ce(truth, obs_e, act_e, st_e)[0]

@@ -36,6 +36,24 @@ def sample_bridge(n, seed, epsilon=0.2):
     return model, torch.stack(obs, 1), torch.stack(acts, 1), torch.stack(states, 1)
 
 
+def load_run(run):
+    """A finished bridge run's final DBMM and replay buffer: ``(dbmm, observation, action, mask)``
+    (``run`` a run directory holding ``checkpoint.pt``; the buffer's ``[N, L]`` trials)."""
+    from pathlib import Path
+
+    from omegaconf import OmegaConf
+
+    from dbmm_rl import config as C
+    from dbmm_rl.checkpoint import load_checkpoint
+
+    state = load_checkpoint(Path(run) / "checkpoint.pt")
+    cfg = OmegaConf.create(state["config"])
+    dbmm = C.build_dbmm_from_config(cfg, C.build_env(cfg, batch_size=1, seed=0))
+    dbmm.load_state_dict(state["model"])
+    buf, n = state["buffer"]["trials"], int(state["buffer"]["n_trials"])
+    return dbmm, buf["observation"][:n], buf["action"][:n], buf["mask"][:n].bool()
+
+
 def true_params(model):
     return HMMParams(model.initial_belief.double()[None], model.transition.double()[None],
                      model.observation_matrix.double()[None])

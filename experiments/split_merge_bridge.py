@@ -15,12 +15,9 @@ import time
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
-from search_bridge import sample_bridge, true_params
+from search_bridge import load_run, sample_bridge, true_params
 
-from dbmm_rl import config as C
 from dbmm_rl import metrics as M
-from dbmm_rl.checkpoint import load_checkpoint
 from dbmm_rl.global_init import (
     HMMParams,
     baum_welch,
@@ -66,14 +63,8 @@ def main():
     args = ap.parse_args()
     torch.set_num_threads(1)
     dtype = getattr(torch, args.dtype)
-    state = load_checkpoint(args.run / "checkpoint.pt")
-    cfg = OmegaConf.create(state["config"])
-    env = C.build_env(cfg, batch_size=1, seed=0)
-    dbmm = C.build_dbmm_from_config(cfg, env)
-    dbmm.load_state_dict(state["model"])
-    buf = state["buffer"]["trials"]
-    n = int(state["buffer"]["n_trials"])
-    obs, act, mask = buf["observation"][:n], buf["action"][:n], buf["mask"][:n].bool()
+    dbmm, obs, act, mask = load_run(args.run)
+    n = obs.shape[0]
     index = torch.arange(n)
     hold, rest = index[index % 5 == 0], index[index % 5 != 0]
     g = torch.Generator().manual_seed(args.seed)

@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 __all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "capture_rng_state", "restore_rng_state",
-           "fault_point", "FAULT_ENV", "atomic_write_bytes", "atomic_write_text"]
+           "fault_point", "FAULT_ENV", "atomic_write_bytes", "atomic_write_text", "atomic_torch_save"]
 
 _MAGIC = b"DBMMCKPT\x01"
 _HEADER = struct.Struct(f"<{len(_MAGIC)}s32sQ")  # magic, sha256, payload length
@@ -139,6 +139,21 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, fault: str | Non
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     """:func:`atomic_write_bytes` of ``text`` encoded as UTF-8."""
     atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_torch_save(path: str | os.PathLike, obj) -> None:
+    """``torch.save(obj)`` to ``path`` through :func:`atomic_write_bytes` (a reader sees the old
+    file or the new one, never half of one).
+
+    >>> import tempfile
+    >>> path = Path(tempfile.mkdtemp()) / "x.pt"
+    >>> atomic_torch_save(path, {"a": torch.ones(2)})
+    >>> torch.load(path)["a"].tolist()
+    [1.0, 1.0]
+    """
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    atomic_write_bytes(path, buffer.getvalue())
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:

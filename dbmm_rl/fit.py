@@ -447,11 +447,10 @@ def _figures(run_dir: Path, rows: list[dict], learned: dict, per_k: list[dict]) 
     fig_dir = run_dir / "figures"
     fig_dir.mkdir(exist_ok=True)
 
+    from dbmm_rl.plots import save_figure
+
     def save(fig, name):
-        tmp = fig_dir / f".{name}.tmp.png"
-        fig.savefig(tmp, dpi=110, bbox_inches="tight")
-        plt.close(fig)
-        os.replace(tmp, fig_dir / name)
+        save_figure(fig, fig_dir / name, tight=True)
 
     fig, ax = plt.subplots(figsize=(6.5, 4))
     for (k, r) in sorted({(row["n_states"], row["restart"]) for row in rows}):

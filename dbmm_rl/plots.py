@@ -19,7 +19,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
-__all__ = ["plot_ce", "plot_elbo", "plot_mse", "plot_kl", "plot_reliability", "plot_pit_reliability",
+__all__ = ["save_figure", "plot_ce", "plot_elbo", "plot_mse", "plot_kl", "plot_reliability", "plot_pit_reliability",
            "plot_confusion", "plot_run"]
 
 
@@ -37,18 +37,30 @@ def _title(fig, title: str | None, what: str) -> None:
     fig.suptitle(f"{title}: {what}" if title else what, fontsize=10)
 
 
-def _save(fig, path: Path) -> Path:
+def save_figure(fig, path: str | os.PathLike, *, tight: bool = False) -> Path:
+    """Write ``fig`` to ``path`` atomically (the format from the suffix, 110 dpi) and close it;
+    ``tight``: crop to the drawn area (``bbox_inches="tight"``) instead of ``tight_layout``.
+
+    >>> import tempfile
+    >>> fig, ax = plt.subplots(); _ = ax.plot([0, 1])
+    >>> save_figure(fig, Path(tempfile.mkdtemp()) / "line.png").read_bytes()[:4]
+    b'\x89PNG'
+    """
+    import io
+
+    from dbmm_rl.checkpoint import atomic_write_bytes
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    buffer = io.BytesIO()
     try:
-        fig.savefig(tmp, dpi=110)
-        os.replace(tmp, path)
+        if tight:
+            fig.savefig(buffer, format=path.suffix.lstrip(".") or "png", dpi=110, bbox_inches="tight")
+        else:
+            fig.tight_layout()
+            fig.savefig(buffer, format=path.suffix.lstrip(".") or "png", dpi=110)
     finally:
         plt.close(fig)
-        if tmp.exists():
-            tmp.unlink()
+    atomic_write_bytes(path, buffer.getvalue())
     return path
 
 
@@ -74,7 +86,7 @@ def plot_ce(rows: Sequence[Mapping], path: Path, title: str | None = None) -> Pa
         ax.set_title(sub, fontsize=9)
         ax.legend()
     _title(fig, title, "belief cross-entropy to the true state per step (lower is better)")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_elbo(rows: Sequence[Mapping], path: Path, title: str | None = None) -> Path:
@@ -95,7 +107,7 @@ def plot_elbo(rows: Sequence[Mapping], path: Path, title: str | None = None) -> 
     ax.set_ylabel("nats per observation (higher is better)")
     ax.legend()
     _title(fig, title, "ELBO on each loop's new trials")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_mse(rows: Sequence[Mapping], path: Path, title: str | None = None) -> Path:
@@ -121,7 +133,7 @@ def plot_mse(rows: Sequence[Mapping], path: Path, title: str | None = None) -> P
     ax.set_ylabel("MSE to the true state (log scale)")
     ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8, borderaxespad=0)
     _title(fig, title, "state estimate error per loop (lower is better)")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_kl(rows: Sequence[Mapping], path: Path, title: str | None = None) -> Path:
@@ -142,7 +154,7 @@ def plot_kl(rows: Sequence[Mapping], path: Path, title: str | None = None) -> Pa
     ax.set_ylabel("KL(particle filter ‖ belief), nats (log scale)")
     ax.legend()
     _title(fig, title, "distance to the particle filter's belief (lower is better)")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_reliability(bin_confidence: Mapping[str, np.ndarray], bin_frequency: Mapping[str, np.ndarray],
@@ -167,7 +179,7 @@ def plot_reliability(bin_confidence: Mapping[str, np.ndarray], bin_frequency: Ma
     ax.set_ylabel("frequency the state was the true one")
     ax.legend()
     _title(fig, title, "reliability of the beliefs (last loop)")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_pit_reliability(pit: Mapping[str, np.ndarray], path: Path, title: str | None = None) -> Path:
@@ -189,7 +201,7 @@ def plot_pit_reliability(pit: Mapping[str, np.ndarray], path: Path, title: str |
     ax.set_ylabel("fraction of steps with a smaller PIT value")
     ax.legend()
     _title(fig, title, "calibration of the beliefs (last loop)")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_confusion(matrices: Mapping[str, np.ndarray], path: Path, title: str | None = None) -> Path:
@@ -216,7 +228,7 @@ def plot_confusion(matrices: Mapping[str, np.ndarray], path: Path, title: str | 
         ax.set_xlabel("predicted state (argmax of the belief)")
         ax.set_ylabel("true state")
     _title(fig, title, "confusion matrices, row-normalised (last loop)")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_run(rows: Sequence[Mapping], diagnostics: Mapping, figure_dir: Path, discrete: bool,

@@ -477,27 +477,32 @@ def train(cfg, run_dir: str | os.PathLike) -> dict:
                "final_eval_return": rows[-1]["eval_return"],
                "env_steps": env_steps, "seconds": time.perf_counter() - start,
                "config": OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else cfg}
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+    from dbmm_rl.checkpoint import atomic_write_text
+
+    atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2, default=str))
     _plot(rows, run_dir / "learning_curve.png", f"{cfg.rl.name} on {cfg.belief} ({cfg.env.name}, sim={cfg.sim})")
     return summary
 
 
 def _write_metrics(path: Path, rows: list[dict]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    with tmp.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    os.replace(tmp, path)
+    import io
+
+    from dbmm_rl.checkpoint import atomic_write_text
+
+    text = io.StringIO(newline="")
+    writer = csv.DictWriter(text, fieldnames=list(rows[0]))
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write_text(path, text.getvalue())
 
 
 def _save_policy(path: Path, cfg, policy: Policy, row: dict) -> None:
     container = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
     payload = {"format": "dbmm-rl/policy", "version": 1, "config": container,
                "actor": policy.actor.state_dict(), "eval": row}
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    from dbmm_rl.checkpoint import atomic_torch_save
+
+    atomic_torch_save(path, payload)
 
 
 def load_policy(path: str | os.PathLike, env=None):

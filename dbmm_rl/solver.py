@@ -36,7 +36,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-from dbmm_rl.checkpoint import atomic_write_text
+from dbmm_rl.checkpoint import atomic_torch_save, atomic_write_text
 
 __all__ = [
     "POMDPArrays",
@@ -521,9 +521,7 @@ def save_solution(solution: Solution, run_dir: str | os.PathLike, meta: dict | N
                "alphas": torch.from_numpy(solution.alphas), "actions": torch.from_numpy(solution.actions).long(),
                "fib": torch.from_numpy(solution.fib), "gamma": solution.gamma,
                "belief": torch.from_numpy(solution.belief), "lower": solution.lower, "upper": solution.upper}
-    tmp = run_dir / f".{POLICY_FILE}.tmp"
-    torch.save(payload, tmp)
-    os.replace(tmp, run_dir / POLICY_FILE)
+    atomic_torch_save(run_dir / POLICY_FILE, payload)
 
 
 def load_solution(path: str | os.PathLike, belief_key: NestedKey = "bayes_belief") -> AlphaVectorPolicy:

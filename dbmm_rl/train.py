@@ -412,15 +412,14 @@ def _format(value: Any) -> str:
 
 def _write_metrics(path: Path, rows: list[dict], columns: list[str]) -> None:
     """``metrics.csv`` from all rows so far, atomically (rewritten whole every loop)."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w", newline="") as handle:
-        writer = csv.writer(handle)
-        writer.writerow(columns)
-        for row in rows:
-            writer.writerow([_format(row[c]) for c in columns])
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
+    import io
+
+    text = io.StringIO(newline="")
+    writer = csv.writer(text)
+    writer.writerow(columns)
+    for row in rows:
+        writer.writerow([_format(row[c]) for c in columns])
+    atomic_write_text(path, text.getvalue())
 
 
 def _make_logger(cfg: DictConfig, run_dir: Path):

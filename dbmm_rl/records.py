@@ -430,7 +430,7 @@ def records_from_dataframe(df, *, source: str = "<DataFrame>", actions: str = "a
 
 
 # ---------------------------------------------------------------------------------- writing
-def _write_csv(df, path: Path) -> None:
+def _csv_bytes(df) -> bytes:
     """CSV with empty cells for NaN/NA: Arrow's writer (about 10x faster than ``DataFrame.to_csv``
     on a million rows), pandas' for columns Arrow cannot type (e.g. mixed-type ids)."""
     import pyarrow as pa
@@ -438,29 +438,29 @@ def _write_csv(df, path: Path) -> None:
 
     try:
         table = pa.Table.from_pandas(df, preserve_index=False)  # NaN -> null -> empty cell
+        out = pa.BufferOutputStream()
         # Unquoted cells; Arrow refuses a value that would need quotes (then pandas quotes it).
-        pacsv.write_csv(table, path, pacsv.WriteOptions(quoting_style="none"))
+        pacsv.write_csv(table, out, pacsv.WriteOptions(quoting_style="none"))
+        return out.getvalue().to_pybytes()
     except (pa.ArrowInvalid, pa.ArrowTypeError):
-        df.to_csv(path, index=False, na_rep="")
+        return df.to_csv(index=False, na_rep="").encode("utf-8")
 
 
 def write_table(df, path: str | os.PathLike) -> Path:
-    """Write a DataFrame as CSV or Parquet (by suffix) atomically: temporary file + ``os.replace``."""
+    """Write a DataFrame as CSV or Parquet (by suffix) atomically
+    (:func:`dbmm_rl.checkpoint.atomic_write_bytes`: a reader sees the old file or the new one)."""
+    import io
+
+    from dbmm_rl.checkpoint import atomic_write_bytes
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        if path.suffix.lower() in (".parquet", ".pq"):
-            df.to_parquet(tmp, index=False)
-        else:
-            _write_csv(df, tmp)
-        with open(tmp, "rb+") as handle:
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if tmp.exists():
-            tmp.unlink()
-        raise
+    if path.suffix.lower() in (".parquet", ".pq"):
+        buffer = io.BytesIO()
+        df.to_parquet(buffer, index=False)
+        data = buffer.getvalue()
+    else:
+        data = _csv_bytes(df)
+    atomic_write_bytes(path, data)
     return path
 
 

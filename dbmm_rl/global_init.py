@@ -210,15 +210,6 @@ def hmm_filter(params: HMMParams, observation: Tensor, action: Tensor, mask: Ten
     return _forward_backward(params, observation, action, mask, return_filter=True)[1]
 
 
-def _em_step(params: HMMParams, observation: Tensor, action: Tensor, mask: Tensor,
-             pseudo_count: float) -> tuple[HMMParams, Tensor]:
-    """One Baum–Welch iteration: ``(updated params, mean per-trial log-likelihood [R] of params)``."""
-    loglik, (c_init, c_trans, c_emit) = _forward_backward(params, observation, action, mask)
-    c_init, c_trans, c_emit = c_init + pseudo_count, c_trans + pseudo_count, c_emit + pseudo_count
-    return (HMMParams(c_init / c_init.sum(-1, keepdim=True), c_trans / c_trans.sum(-1, keepdim=True),
-                      c_emit / c_emit.sum(-1, keepdim=True)), loglik.mean(1))
-
-
 def baum_welch(params: HMMParams, observation: Tensor, action: Tensor, mask: Tensor | None = None, *,
                iterations: int = 100, pseudo_count: float = 1e-3, tol: float = 0.0) -> tuple[HMMParams, Tensor]:
     """EM for every restart at once.
@@ -245,8 +236,11 @@ def baum_welch(params: HMMParams, observation: Tensor, action: Tensor, mask: Ten
         raise ValueError(f"iterations: expected >= 0, got {iterations}")
     history = []
     for _ in range(iterations):
-        params, loglik = _em_step(params, observation, action, mask, pseudo_count)
-        history.append(loglik)
+        loglik, (c_init, c_trans, c_emit) = _forward_backward(params, observation, action, mask)
+        history.append(loglik.mean(1))
+        c_init, c_trans, c_emit = c_init + pseudo_count, c_trans + pseudo_count, c_emit + pseudo_count
+        params = HMMParams(c_init / c_init.sum(-1, keepdim=True), c_trans / c_trans.sum(-1, keepdim=True),
+                           c_emit / c_emit.sum(-1, keepdim=True))
         if tol > 0 and len(history) > 1 and (history[-1] - history[-2]).max() <= tol:
             break
     history.append(hmm_loglik(params, observation, action, mask).mean(1))
@@ -657,7 +651,7 @@ def _sequence_arrays(sequences) -> tuple[Tensor, Tensor, Tensor]:
     return obs, act, mask
 
 
-def polish(dbmm, loss_module, sequences, cfg) -> dict:
+def polish(dbmm, sequences, cfg) -> dict:
     """Baum–Welch from the DBMM's own IO-HMM over the whole buffer, loaded into the DBMM (the
     trainer's hook after the gradient steps of ``polish_loops``).
 
@@ -673,8 +667,7 @@ def polish(dbmm, loss_module, sequences, cfg) -> dict:
     "The likelihood ridge of the bridge").
 
     Args:
-        dbmm, loss_module, sequences, cfg: as for :func:`init_search` (``loss_module`` unused, kept
-            for the hook's signature).
+        dbmm, sequences, cfg: as for :func:`init_search`.
 
     Returns:
         ``{"own_loglik", "polished_loglik", "seconds"}``: per step on the buffer, the DBMM's own
@@ -682,7 +675,6 @@ def polish(dbmm, loss_module, sequences, cfg) -> dict:
     """
     import time
 
-    del loss_module
     block = _check_search_config(cfg)
     if not _categorical_kappa(dbmm):
         raise ValueError("loop.init_search.polish_loops: needs architecture 'bayes' or 'bayes_kappa' with a "

@@ -745,7 +745,7 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
                 if search is not None and loop in search.polish_loops:  # EM to the top of the basin
                     from dbmm_rl.global_init import polish
 
-                    polished = polish(dbmm, loss_module, buffer.all(), search)
+                    polished = polish(dbmm, buffer.all(), search)
                     optimizer.state.clear()
                     log.info("loop %d: EM polish %s", loop, polished)
                 t3 = time.perf_counter()

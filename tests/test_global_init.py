@@ -356,7 +356,7 @@ def test_polish_climbs_to_the_top_of_the_basin_and_loads_the_exact_filter():
     load_hmm(dbmm, off)
     loss = DBMMLoss(dbmm, estimator="enumerate")
     before = loss(seq)["elbo"].item()
-    info = polish(dbmm, loss, seq, _search_cfg(polish_iterations=20))
+    info = polish(dbmm, seq, _search_cfg(polish_iterations=20))
     assert info["own_loglik"] == pytest.approx(before, abs=1e-4)  # r = g = 0: the DBMM is its own IO-HMM
     assert info["polished_loglik"] > before + 0.01
     after = loss(seq)["elbo"].item()

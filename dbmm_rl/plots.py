@@ -53,11 +53,10 @@ def save_figure(fig, path: str | os.PathLike, *, tight: bool = False) -> Path:
     path = Path(path)
     buffer = io.BytesIO()
     try:
-        if tight:
-            fig.savefig(buffer, format=path.suffix.lstrip(".") or "png", dpi=110, bbox_inches="tight")
-        else:
+        if not tight:
             fig.tight_layout()
-            fig.savefig(buffer, format=path.suffix.lstrip(".") or "png", dpi=110)
+        fig.savefig(buffer, format=path.suffix.lstrip(".") or "png", dpi=110,
+                    bbox_inches="tight" if tight else None)
     finally:
         plt.close(fig)
     atomic_write_bytes(path, buffer.getvalue())

@@ -13,11 +13,9 @@ import argparse
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
-from search_bridge import sample_bridge, true_params
+from search_bridge import load_run, sample_bridge, true_params
 
 from dbmm_rl import config as C
-from dbmm_rl.checkpoint import load_checkpoint
 from dbmm_rl.global_init import HMMParams, _dbmm_elbo_per_trial, baum_welch, dbmm_hmm, hmm_loglik, load_hmm
 
 
@@ -37,15 +35,9 @@ def main():
     mask = torch.ones(obs.shape, dtype=torch.bool)
     steps = mask.sum().item()
     true_ll = hmm_loglik(true_params(model), obs, act).sum().item() / steps
-    state = load_checkpoint(args.run / "checkpoint.pt")
-    cfg = OmegaConf.create(state["config"])
-    env = C.build_env(cfg, batch_size=1, seed=0)
-    dbmm = C.build_dbmm_from_config(cfg, env)
-    dbmm.load_state_dict(state["model"])
+    cfg, dbmm, b_obs, b_act, b_mask = load_run(args.run)
     loss = C.build_loss(cfg, dbmm)
-    buf = state["buffer"]["trials"]
-    n = int(state["buffer"]["n_trials"])
-    b_obs, b_act, b_mask = buf["observation"][:n], buf["action"][:n], buf["mask"][:n].bool()
+    n = b_obs.shape[0]
     gap = lambda: 100 * (true_ll - _dbmm_elbo_per_trial(dbmm, loss, obs, act, mask).sum().item() / steps) / abs(true_ll)  # noqa: E731
     print(f"{args.run.name}: the run's DBMM {gap():.4f} %")
     if not args.no_polish:

@@ -31,7 +31,7 @@ def main():
     ap.add_argument("--em-iterations", type=int, default=50)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    dbmm, buf_obs, buf_act, buf_mask = load_run(args.run)
+    _, dbmm, buf_obs, buf_act, buf_mask = load_run(args.run)
     dbmm.eval()
     model, obs, act, st = sample_bridge(args.trials, 123_456)
     rows = {}

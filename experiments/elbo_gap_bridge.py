@@ -13,11 +13,9 @@ import argparse
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
-from search_bridge import sample_bridge, true_params
+from search_bridge import load_run, sample_bridge, true_params
 
 from dbmm_rl import config as C
-from dbmm_rl.checkpoint import load_checkpoint
 from dbmm_rl.global_init import HMMParams, _dbmm_elbo_per_trial, baum_welch, dbmm_hmm, hmm_loglik
 
 
@@ -38,17 +36,10 @@ def main():
     print("| run | DBMM ELBO | its IO-HMM | its IO-HMM + EM | true matrices + EM |")
     gap = lambda x: 100 * (true_ll - x) / abs(true_ll)  # noqa: E731
     for run in args.runs:
-        state = load_checkpoint(run / "checkpoint.pt")
-        cfg = OmegaConf.create(state["config"])
-        env = C.build_env(cfg, batch_size=1, seed=0)
-        dbmm = C.build_dbmm_from_config(cfg, env)
-        dbmm.load_state_dict(state["model"])
+        cfg, dbmm, b_obs, b_act, b_mask = load_run(run)
         loss = C.build_loss(cfg, dbmm)
         elbo = _dbmm_elbo_per_trial(dbmm, loss, obs, act, mask).sum().item() / steps
         own = dbmm_hmm(dbmm)
-        buf = state["buffer"]["trials"]
-        n = int(state["buffer"]["n_trials"])
-        b_obs, b_act, b_mask = buf["observation"][:n], buf["action"][:n], buf["mask"][:n].bool()
         fitted, _ = baum_welch(HMMParams.cat([own.to(torch.float32), truth.to(torch.float32)]), b_obs, b_act, b_mask,
                                iterations=args.em_iterations)
         fitted = fitted.to(torch.float64)

@@ -29,7 +29,7 @@ def main():
     ap.add_argument("--eval-trials", type=int, default=4000)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    dbmm, obs, act, mask = load_run(args.run)
+    _, dbmm, obs, act, mask = load_run(args.run)
     n = obs.shape[0]
     model, obs_e, act_e, st_e = sample_bridge(args.eval_trials, 123_456)
     truth = true_params(model)

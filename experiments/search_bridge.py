@@ -37,8 +37,9 @@ def sample_bridge(n, seed, epsilon=0.2):
 
 
 def load_run(run):
-    """A finished bridge run's final DBMM and replay buffer: ``(dbmm, observation, action, mask)``
-    (``run`` a run directory holding ``checkpoint.pt``; the buffer's ``[N, L]`` trials)."""
+    """A finished bridge run's config, final DBMM and replay buffer: ``(cfg, dbmm, observation,
+    action, mask)`` (``run`` a run directory holding ``checkpoint.pt``; the buffer's ``[N, L]``
+    trials)."""
     from pathlib import Path
 
     from omegaconf import OmegaConf
@@ -51,7 +52,7 @@ def load_run(run):
     dbmm = C.build_dbmm_from_config(cfg, C.build_env(cfg, batch_size=1, seed=0))
     dbmm.load_state_dict(state["model"])
     buf, n = state["buffer"]["trials"], int(state["buffer"]["n_trials"])
-    return dbmm, buf["observation"][:n], buf["action"][:n], buf["mask"][:n].bool()
+    return cfg, dbmm, buf["observation"][:n], buf["action"][:n], buf["mask"][:n].bool()
 
 
 def true_params(model):

@@ -63,7 +63,7 @@ def main():
     args = ap.parse_args()
     torch.set_num_threads(1)
     dtype = getattr(torch, args.dtype)
-    dbmm, obs, act, mask = load_run(args.run)
+    _, dbmm, obs, act, mask = load_run(args.run)
     n = obs.shape[0]
     index = torch.arange(n)
     hold, rest = index[index % 5 == 0], index[index % 5 != 0]

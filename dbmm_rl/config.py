@@ -202,6 +202,7 @@ class InitSearchConfig:
     split_merge_draws: int = _field(low=1)
     polish_loops: list[int] = _field(low=0)
     polish_iterations: int = _field(low=1)
+    polish_method: str = _field(choices=_registry("dbmm_rl.global_init", "POLISH_METHODS"))
     reference: str = _field(choices=_registry("dbmm_rl.global_init", "SEARCH_REFERENCES"))
 
 

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-__all__ = ["HMMParams", "random_hmm", "structured_hmm", "hmm_loglik", "hmm_filter", "baum_welch", "merge_states",
+__all__ = ["HMMParams", "random_hmm", "structured_hmm", "hmm_loglik", "hmm_filter", "baum_welch", "lbfgs_fit", "merge_states",
            "split_state", "split_merge_moves", "split_merge_candidates", "split_merge_search",
            "state_occupancy", "load_hmm", "dbmm_hmm",
            "check_search", "init_search", "polish"]
@@ -245,6 +245,121 @@ def baum_welch(params: HMMParams, observation: Tensor, action: Tensor, mask: Ten
             break
     history.append(hmm_loglik(params, observation, action, mask).mean(1))
     return params, torch.stack(history)
+
+
+class _BudgetSpent(Exception):
+    """Raised inside :func:`lbfgs_fit`'s objective once its forward–backward passes are spent."""
+
+
+def _sum_zero_basis(k: int, dtype: torch.dtype) -> Tensor:
+    """An orthonormal basis ``[k, k − 1]`` of the vectors whose entries sum to zero (the logits of a
+    probability row modulo its gauge: adding a constant to every logit changes nothing)."""
+    q, _ = torch.linalg.qr(torch.eye(k, dtype=dtype) - 1.0 / k)
+    return q[:, : k - 1]
+
+
+def lbfgs_fit(params: HMMParams, observation: Tensor, action: Tensor, mask: Tensor | None = None, *,
+              evaluations: int = 40, pseudo_count: float = 1e-3, memory: int = 20) -> tuple[HMMParams, Tensor]:
+    """Maximise the same objective as :func:`baum_welch` (log-likelihood plus ``pseudo_count`` ·
+    Σ log p, the Dirichlet prior of its M-step) by L-BFGS in EM's metric, every restart in turn.
+
+    Near the top of the IO-HMM likelihood EM crawls along nearly flat, curved ridges: its step is
+    the gradient preconditioned by the complete-data information, and the fraction of information
+    the hidden states take away is close to 1 along the ridge. This optimiser keeps EM's
+    preconditioner and adds curvature: every probability row is parametrised by its logits
+    around the start, ``x = log p₀ + S z``, with ``S = (n (diag p₀ − p₀ p₀ᵀ))^(−1/2)`` on the
+    sum-zero subspace (``n`` the row's expected count at the start), so that in ``z`` the
+    complete-data Hessian is the identity, and L-BFGS (``scipy.optimize``, strong-Wolfe line
+    search, ``memory`` correction pairs) runs on ``z``. One evaluation is one forward–backward pass
+    (the log-likelihood and, by Fisher's identity, its gradient ``c − (Σ c) p`` from the expected
+    counts ``c``), the cost of one EM iteration.
+
+    Args:
+        params: the starts (``R`` restarts; each is optimised on its own).
+        evaluations: forward–backward passes per restart (the first scores the start).
+        pseudo_count: as for :func:`baum_welch`.
+        memory: L-BFGS correction pairs.
+
+    Returns:
+        ``(fitted params, history [2, R])``: the mean per-trial log-likelihood before and after
+        (never lower than before: the start is returned if no point was better).
+
+    >>> g = torch.Generator().manual_seed(0)
+    >>> obs = torch.randint(0, 3, (30, 12), generator=g); act = torch.randint(0, 2, (30, 12), generator=g)
+    >>> start = random_hmm(2, 3, 2, 3, g)
+    >>> fit, hist = lbfgs_fit(start, obs, act, evaluations=15)
+    >>> bool((hist[1] > hist[0]).all()), bool(torch.allclose(fit.transition.sum(-1), torch.ones(2, 2, 3, dtype=fit.transition.dtype)))
+    (True, True)
+    """
+    import numpy as np
+    from scipy.optimize import minimize
+
+    mask = _check_data(observation, action, mask)
+    if evaluations < 1:
+        raise ValueError(f"evaluations: expected >= 1, got {evaluations}")
+    dtype = torch.float64
+    fitted, history = [], []
+    for index in range(params.restarts):
+        start = params.select(index).to(dtype)
+        k, a_count, m_count = start.transition.shape[-1], start.transition.shape[1], start.emission.shape[-1]
+
+        def rows(p: HMMParams) -> list[Tensor]:  # the probability rows of each table: [rows, width]
+            return [p.initial.reshape(1, k), p.transition.reshape(a_count * k, k), p.emission.reshape(k, m_count)]
+
+        def tables(r: list[Tensor]) -> HMMParams:
+            return HMMParams(r[0].reshape(1, k), r[1].reshape(1, a_count, k, k), r[2].reshape(1, k, m_count))
+
+        start_rows = [r.clamp_min(1e-300) for r in rows(start)]
+        start_rows = [r / r.sum(-1, keepdim=True) for r in start_rows]
+        _, counts = _forward_backward(tables(start_rows), observation, action, mask)
+        scales = []  # S per table: [rows, width, width − 1]
+        for c, p in zip(rows(tables([counts[0], counts[1], counts[2]])), start_rows):
+            basis = _sum_zero_basis(p.shape[-1], dtype)
+            n = (c + pseudo_count).sum(-1)[:, None, None]
+            info = n * (torch.diag_embed(p) - p[:, :, None] * p[:, None, :])
+            lam, vec = torch.linalg.eigh(basis.T @ info @ basis)
+            scales.append(basis @ vec / lam.clamp_min(1e-12).sqrt()[:, None, :])
+        logits0 = [p.log() for p in start_rows]
+        sizes = [s.shape[0] * s.shape[2] for s in scales]
+
+        def unpack(z: np.ndarray) -> list[Tensor]:
+            z_t, out, offset = torch.from_numpy(z), [], 0
+            for x0, s, size in zip(logits0, scales, sizes):
+                block = z_t[offset: offset + size].reshape(s.shape[0], s.shape[2], 1)
+                out.append(torch.softmax(x0 + (s @ block)[..., 0], -1))
+                offset += size
+            return out
+
+        best = {"f": None, "rows": start_rows}
+
+        passes = [0]
+
+        def objective(z: np.ndarray) -> tuple[float, np.ndarray]:
+            if passes[0] >= evaluations:  # scipy checks its own budget only between line searches
+                raise _BudgetSpent
+            passes[0] += 1
+            ps = unpack(z)
+            ll, counts = _forward_backward(tables(ps), observation, action, mask)
+            value = ll.sum().item() + pseudo_count * sum(p.log().sum().item() for p in ps)
+            grads = []
+            for c, p, s in zip(rows(tables([counts[0], counts[1], counts[2]])), ps, scales):
+                gx = c + pseudo_count - (c + pseudo_count).sum(-1, keepdim=True) * p
+                grads.append((s.transpose(1, 2) @ gx[..., None]).reshape(-1))
+            if best["f"] is None or value > best["f"]:
+                best.update(f=value, rows=ps, ll=ll.mean().item())
+            return -value, -torch.cat(grads).numpy()
+
+        try:
+            minimize(objective, np.zeros(sum(sizes)), jac=True, method="L-BFGS-B",
+                     options={"maxfun": evaluations + 1, "maxiter": evaluations, "maxcor": memory,
+                              "ftol": 0.0, "gtol": 0.0})
+        except _BudgetSpent:
+            pass
+        first = hmm_loglik(tables(start_rows), observation, action, mask).mean().item()
+        fitted.append(tables(best["rows"]))
+        history.append([first, max(first, best.get("ll", first))])
+    out = HMMParams.cat(fitted)
+    return out.to(params.initial.dtype), torch.tensor(history, dtype=torch.float64).T
 
 
 def merge_states(params: HMMParams, i: int, j: int, weights: Tensor | None = None) -> HMMParams:
@@ -471,8 +586,9 @@ SEARCH_KEYS = {"loops": list, "restarts": int, "keep": int, "iterations": int, "
                "holdout": float, "concentration": float, "noise": float, "significance": float,
                "split_merge_loops": list, "split_merge_top": int, "split_merge_screen": int,
                "split_merge_trials": int, "split_merge_perturb": float, "split_merge_draws": int,
-               "polish_loops": list, "polish_iterations": int, "reference": str}
+               "polish_loops": list, "polish_iterations": int, "polish_method": str, "reference": str}
 SEARCH_REFERENCES = ("own_fit", "dbmm_elbo")  # the yardsticks of a switch (see init_search)
+POLISH_METHODS = ("em", "lbfgs")  # the polish's optimiser: baum_welch | lbfgs_fit
 
 
 def _check_search_config(cfg) -> dict:
@@ -506,6 +622,9 @@ def _check_search_config(cfg) -> dict:
     if not float(block["split_merge_perturb"]) > 0:
         raise ValueError(f"config key 'loop.init_search.split_merge_perturb' = {block['split_merge_perturb']!r}: "
                          "expected > 0")
+    if block["polish_method"] not in POLISH_METHODS:
+        raise ValueError(f"config key 'loop.init_search.polish_method' = {block['polish_method']!r}: expected one of "
+                         f"{list(POLISH_METHODS)}")
     if block["reference"] not in SEARCH_REFERENCES:
         raise ValueError(f"config key 'loop.init_search.reference' = {block['reference']!r}: expected one of "
                          f"{list(SEARCH_REFERENCES)}")
@@ -681,8 +800,11 @@ def polish(dbmm, sequences, cfg) -> dict:
                          "non-autoregressive categorical observation model")
     start_time = time.perf_counter()
     obs, act, mask = _sequence_arrays(sequences)
-    fitted, history = baum_welch(dbmm_hmm(dbmm).to(torch.float32), obs, act, mask,
-                                 iterations=block["polish_iterations"])
+    if block["polish_method"] == "lbfgs":
+        fitted, history = lbfgs_fit(dbmm_hmm(dbmm), obs, act, mask, evaluations=block["polish_iterations"])
+    else:
+        fitted, history = baum_welch(dbmm_hmm(dbmm).to(torch.float32), obs, act, mask,
+                                     iterations=block["polish_iterations"])
     per_step = obs.shape[0] / mask.sum().clamp_min(1).item()
     load_hmm(dbmm, fitted)
     return {"own_loglik": history[0, 0].item() * per_step, "polished_loglik": history[-1, 0].item() * per_step,

@@ -9,7 +9,8 @@ from omegaconf import OmegaConf
 
 from dbmm_rl.bayes import forward_loglik
 from dbmm_rl.dbmm import build_dbmm
-from dbmm_rl.global_init import (HMMParams, baum_welch, dbmm_hmm, hmm_filter, hmm_loglik, init_search, load_hmm,
+from dbmm_rl.global_init import (HMMParams, baum_welch, dbmm_hmm, hmm_filter, hmm_loglik, init_search, lbfgs_fit,
+                                 load_hmm,
                                  merge_states, random_hmm, split_merge_candidates, split_merge_search, split_state,
                                  polish, structured_hmm)
 from dbmm_rl.loss import DBMMLoss
@@ -147,7 +148,7 @@ def _search_cfg(**over):
     cfg = dict(loops=[0], restarts=4, keep=3, iterations=10, max_trials=200, holdout=0.25, concentration=5.0,
                noise=0.5, significance=2.0, split_merge_loops=[], split_merge_top=4, split_merge_screen=5,
                split_merge_trials=200, split_merge_perturb=0.5, split_merge_draws=1,
-               polish_loops=[], polish_iterations=10, reference="own_fit")
+               polish_loops=[], polish_iterations=10, polish_method="em", reference="own_fit")
     cfg.update(over)
     return OmegaConf.create(cfg)
 
@@ -183,7 +184,8 @@ def test_init_search_replaces_a_random_dbmm_by_a_more_likely_fit():
                                              ("loops", [-1], "loops"), ("bogus", 1, "bogus"),
                                              ("split_merge_loops", [1], "not a search loop"),
                                              ("split_merge_perturb", 0.0, "split_merge_perturb"),
-                                             ("split_merge_screen", 0, "split_merge_screen")])
+                                             ("split_merge_screen", 0, "split_merge_screen"),
+                                             ("polish_method", "newton", "polish_method")])
 def test_init_search_rejects_bad_config(key, value, match):
     from tensordict import TensorDict
 
@@ -363,3 +365,73 @@ def test_polish_climbs_to_the_top_of_the_basin_and_loads_the_exact_filter():
     assert after == pytest.approx(info["polished_loglik"], abs=1e-4)  # the DBMM is the fit's exact filter
     _, hist = baum_welch(off, obs, act, iterations=20)
     assert info["polished_loglik"] * 30 == pytest.approx(hist[-1, 0].item(), abs=1e-3)  # EM on every trial
+
+
+def _weak_hmm() -> HMMParams:
+    """Three states, two of them nearly alike in what they emit: EM is slow along their boundary."""
+    initial = torch.tensor([[0.6, 0.3, 0.1]], dtype=torch.float64)
+    transition = torch.tensor([[[[0.8, 0.15, 0.05], [0.05, 0.8, 0.15], [0.1, 0.1, 0.8]],
+                                [[0.9, 0.05, 0.05], [0.6, 0.3, 0.1], [0.5, 0.1, 0.4]]]], dtype=torch.float64)
+    emission = torch.tensor([[[0.7, 0.2, 0.1], [0.3, 0.5, 0.2], [0.25, 0.45, 0.3]]], dtype=torch.float64)
+    return HMMParams(initial, transition, emission)
+
+
+def _objective(p: HMMParams, obs, act, pseudo_count=1e-3) -> float:
+    """What both optimisers maximise: the total log-likelihood plus the pseudo-count prior."""
+    prior = sum((pseudo_count * x.log()).sum().item() for x in (p.initial, p.transition, p.emission))
+    return hmm_loglik(p, obs, act).sum().item() + prior
+
+
+def test_lbfgs_fit_climbs_as_far_in_60_passes_as_em_in_400_and_stops_at_an_em_fixed_point():
+    truth = _weak_hmm()
+    obs, act, _ = _sample(truth, 200, 25, seed=3)
+    start = random_hmm(1, 3, 2, 3, torch.Generator().manual_seed(4))
+    start, _ = baum_welch(start, obs, act, iterations=30)  # on the ridge, as the polish finds it
+    em_60, _ = baum_welch(start, obs, act, iterations=60)
+    em_400, _ = baum_welch(em_60, obs, act, iterations=340)
+    fit, hist = lbfgs_fit(start, obs, act, evaluations=60)
+    f_em_60, f_em_400, f_fit = (_objective(p, obs, act) for p in (em_60, em_400, fit))
+    # measured: EM 60 / 400 iterations −4780.26 / −4776.84, L-BFGS 60 passes −4776.60
+    assert f_fit > f_em_400 + 0.1 and f_fit > f_em_60 + 3.0
+    # the history reports the data log-likelihood before and after, per trial
+    assert hist[0, 0].item() == pytest.approx(hmm_loglik(start, obs, act).mean().item(), abs=1e-9)
+    assert hist[1, 0].item() == pytest.approx(hmm_loglik(fit, obs, act).mean().item(), abs=1e-9)
+    # 120 passes end at a fixed point of EM's map (same objective): one more EM iteration moves a
+    # probability by < 1e-4 (at the start: 7e-3)
+    fit, _ = lbfgs_fit(start, obs, act, evaluations=120)
+    again, _ = baum_welch(fit, obs, act, iterations=1)
+    for name in ("initial", "transition", "emission"):
+        assert (getattr(again, name) - getattr(fit, name)).abs().max() < 1e-4, name
+
+
+def test_lbfgs_fit_never_returns_a_worse_point_and_fits_restarts_independently():
+    truth = _weak_hmm()
+    obs, act, _ = _sample(truth, 60, 15, seed=5)
+    starts = random_hmm(3, 3, 2, 3, torch.Generator().manual_seed(6))
+    fit, hist = lbfgs_fit(starts, obs, act, evaluations=12)
+    assert fit.restarts == 3 and bool((hist[1] >= hist[0]).all())
+    for r in range(3):  # restart r alone gives the same fit
+        alone, _ = lbfgs_fit(starts.select(r), obs, act, evaluations=12)
+        torch.testing.assert_close(alone.transition[0], fit.transition[r])
+    one, hist_one = lbfgs_fit(starts.select(0), obs, act, evaluations=1)  # one pass: only the start is scored
+    torch.testing.assert_close(one.emission, starts.select(0).emission)
+    assert hist_one[1, 0] == hist_one[0, 0]
+    with pytest.raises(ValueError, match="evaluations"):
+        lbfgs_fit(starts, obs, act, evaluations=0)
+
+
+def test_polish_by_lbfgs_loads_its_fit():
+    from tensordict import TensorDict
+
+    truth = _separated_hmm()
+    obs, act, _ = _sample(truth, 300, 30, seed=21)
+    seq = TensorDict({"observation": obs, "action": act}, batch_size=[300])
+    off = HMMParams(*(0.7 * x + 0.3 / x.shape[-1] for x in (truth.initial, truth.transition, truth.emission)))
+    dbmm = _dbmm3()
+    load_hmm(dbmm, off)
+    loss = DBMMLoss(dbmm, estimator="enumerate")
+    info = polish(dbmm, seq, _search_cfg(polish_iterations=20, polish_method="lbfgs"))
+    expected, hist = lbfgs_fit(off, obs, act, evaluations=20)
+    assert info["polished_loglik"] * 30 == pytest.approx(hist[-1, 0].item(), abs=1e-3)
+    assert loss(seq)["elbo"].item() == pytest.approx(info["polished_loglik"], abs=1e-4)  # its exact filter
+    torch.testing.assert_close(dbmm_hmm(dbmm).emission.double(), expected.emission, atol=1e-4, rtol=0)

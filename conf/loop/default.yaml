@@ -47,6 +47,10 @@ init_search:
   # buffer replaces the DBMM's matrices (any loops, not limited to `loops`).
   polish_loops: []
   polish_iterations: 25
+  # em: Baum-Welch iterations; lbfgs: L-BFGS in EM's metric (global_init.lbfgs_fit), as many
+  # forward-backward passes. Both climb the same objective; lbfgs moves along the likelihood's
+  # flat ridges many times faster.
+  polish_method: em
 # A population of DBMM restarts (dbmm_rl/population.py): `size` DBMMs from different
 # initialisation seeds train side by side on the same minibatches; while more than one is alive,
 # every loop scores them by the ELBO on the trials just collected (not yet trained on) and the

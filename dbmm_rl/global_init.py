@@ -17,13 +17,14 @@ symbols; ``observation [N, L]`` and ``action [N, L]`` int64 (``action[:, t]`` fo
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
-__all__ = ["HMMParams", "random_hmm", "structured_hmm", "hmm_loglik", "hmm_filter", "baum_welch", "lbfgs_fit", "merge_states",
-           "split_state", "split_merge_moves", "split_merge_candidates", "split_merge_search",
+__all__ = ["HMMParams", "random_hmm", "structured_hmm", "hmm_loglik", "hmm_filter", "baum_welch", "lbfgs_fit",
+           "merge_states", "split_state", "split_merge_moves", "split_merge_candidates", "split_merge_search",
            "state_occupancy", "load_hmm", "dbmm_hmm",
            "check_search", "init_search", "polish"]
 
@@ -288,78 +289,79 @@ def lbfgs_fit(params: HMMParams, observation: Tensor, action: Tensor, mask: Tens
     >>> obs = torch.randint(0, 3, (30, 12), generator=g); act = torch.randint(0, 2, (30, 12), generator=g)
     >>> start = random_hmm(2, 3, 2, 3, g)
     >>> fit, hist = lbfgs_fit(start, obs, act, evaluations=15)
-    >>> bool((hist[1] > hist[0]).all()), bool(torch.allclose(fit.transition.sum(-1), torch.ones(2, 2, 3, dtype=fit.transition.dtype)))
-    (True, True)
+    >>> bool((hist[1] > hist[0]).all())
+    True
+    >>> bool(torch.allclose(fit.transition.sum(-1), torch.ones(2, 2, 3, dtype=fit.transition.dtype)))
+    True
     """
-    import numpy as np
-    from scipy.optimize import minimize
-
     mask = _check_data(observation, action, mask)
     if evaluations < 1:
         raise ValueError(f"evaluations: expected >= 1, got {evaluations}")
-    dtype = torch.float64
-    fitted, history = [], []
-    for index in range(params.restarts):
-        start = params.select(index).to(dtype)
-        k, a_count, m_count = start.transition.shape[-1], start.transition.shape[1], start.emission.shape[-1]
+    fits = [_lbfgs_one(params.select(r).to(torch.float64), observation, action, mask, evaluations, pseudo_count,
+                       memory) for r in range(params.restarts)]
+    out = HMMParams.cat([fit for fit, _ in fits])
+    return out.to(params.initial.dtype), torch.tensor([h for _, h in fits], dtype=torch.float64).T
 
-        def rows(p: HMMParams) -> list[Tensor]:  # the probability rows of each table: [rows, width]
-            return [p.initial.reshape(1, k), p.transition.reshape(a_count * k, k), p.emission.reshape(k, m_count)]
 
-        def tables(r: list[Tensor]) -> HMMParams:
-            return HMMParams(r[0].reshape(1, k), r[1].reshape(1, a_count, k, k), r[2].reshape(1, k, m_count))
+def _lbfgs_one(start: HMMParams, observation: Tensor, action: Tensor, mask: Tensor, evaluations: int,
+               pseudo_count: float, memory: int) -> tuple[HMMParams, list[float]]:
+    """:func:`lbfgs_fit` of one restart (float64): ``(fit, [mean log-lik per trial before, after])``."""
+    import numpy as np
+    from scipy.optimize import minimize
 
-        start_rows = [r.clamp_min(1e-300) for r in rows(start)]
-        start_rows = [r / r.sum(-1, keepdim=True) for r in start_rows]
-        _, counts = _forward_backward(tables(start_rows), observation, action, mask)
-        scales = []  # S per table: [rows, width, width − 1]
-        for c, p in zip(rows(tables([counts[0], counts[1], counts[2]])), start_rows):
-            basis = _sum_zero_basis(p.shape[-1], dtype)
-            n = (c + pseudo_count).sum(-1)[:, None, None]
-            info = n * (torch.diag_embed(p) - p[:, :, None] * p[:, None, :])
-            lam, vec = torch.linalg.eigh(basis.T @ info @ basis)
-            scales.append(basis @ vec / lam.clamp_min(1e-12).sqrt()[:, None, :])
-        logits0 = [p.log() for p in start_rows]
-        sizes = [s.shape[0] * s.shape[2] for s in scales]
+    k, a_count, m_count = start.transition.shape[-1], start.transition.shape[1], start.emission.shape[-1]
 
-        def unpack(z: np.ndarray) -> list[Tensor]:
-            z_t, out, offset = torch.from_numpy(z), [], 0
-            for x0, s, size in zip(logits0, scales, sizes):
-                block = z_t[offset: offset + size].reshape(s.shape[0], s.shape[2], 1)
-                out.append(torch.softmax(x0 + (s @ block)[..., 0], -1))
-                offset += size
-            return out
+    def rows(p: HMMParams) -> list[Tensor]:  # the probability rows of each table: [rows, width]
+        return [p.initial.reshape(1, k), p.transition.reshape(a_count * k, k), p.emission.reshape(k, m_count)]
 
-        best = {"f": None, "rows": start_rows}
+    def tables(r: list[Tensor]) -> HMMParams:
+        return HMMParams(r[0].reshape(1, k), r[1].reshape(1, a_count, k, k), r[2].reshape(1, k, m_count))
 
-        passes = [0]
+    start_rows = [r.clamp_min(1e-300) for r in rows(start)]
+    start_rows = [r / r.sum(-1, keepdim=True) for r in start_rows]
+    first, counts = _forward_backward(tables(start_rows), observation, action, mask)
+    scales = []  # S per table: [rows, width, width − 1]
+    for c, p in zip(rows(HMMParams(*counts)), start_rows):
+        basis = _sum_zero_basis(p.shape[-1], torch.float64)
+        n = (c + pseudo_count).sum(-1)[:, None, None]
+        info = n * (torch.diag_embed(p) - p[:, :, None] * p[:, None, :])
+        lam, vec = torch.linalg.eigh(basis.T @ info @ basis)
+        scales.append(basis @ vec / lam.clamp_min(1e-12).sqrt()[:, None, :])
+    logits0 = [p.log() for p in start_rows]
+    sizes = [s.shape[0] * s.shape[2] for s in scales]
 
-        def objective(z: np.ndarray) -> tuple[float, np.ndarray]:
-            if passes[0] >= evaluations:  # scipy checks its own budget only between line searches
-                raise _BudgetSpent
-            passes[0] += 1
-            ps = unpack(z)
-            ll, counts = _forward_backward(tables(ps), observation, action, mask)
-            value = ll.sum().item() + pseudo_count * sum(p.log().sum().item() for p in ps)
-            grads = []
-            for c, p, s in zip(rows(tables([counts[0], counts[1], counts[2]])), ps, scales):
-                gx = c + pseudo_count - (c + pseudo_count).sum(-1, keepdim=True) * p
-                grads.append((s.transpose(1, 2) @ gx[..., None]).reshape(-1))
-            if best["f"] is None or value > best["f"]:
-                best.update(f=value, rows=ps, ll=ll.mean().item())
-            return -value, -torch.cat(grads).numpy()
+    def unpack(z: np.ndarray) -> list[Tensor]:
+        z_t, out, offset = torch.from_numpy(z), [], 0
+        for x0, s, size in zip(logits0, scales, sizes):
+            block = z_t[offset: offset + size].reshape(s.shape[0], s.shape[2], 1)
+            out.append(torch.softmax(x0 + (s @ block)[..., 0], -1))
+            offset += size
+        return out
 
-        try:
-            minimize(objective, np.zeros(sum(sizes)), jac=True, method="L-BFGS-B",
-                     options={"maxfun": evaluations + 1, "maxiter": evaluations, "maxcor": memory,
-                              "ftol": 0.0, "gtol": 0.0})
-        except _BudgetSpent:
-            pass
-        first = hmm_loglik(tables(start_rows), observation, action, mask).mean().item()
-        fitted.append(tables(best["rows"]))
-        history.append([first, max(first, best.get("ll", first))])
-    out = HMMParams.cat(fitted)
-    return out.to(params.initial.dtype), torch.tensor(history, dtype=torch.float64).T
+    state = {"passes": 0, "value": -math.inf, "rows": start_rows, "ll": first.mean().item()}
+
+    def objective(z: np.ndarray) -> tuple[float, np.ndarray]:
+        if state["passes"] >= evaluations:  # scipy checks its own budget only between line searches
+            raise _BudgetSpent
+        state["passes"] += 1
+        ps = unpack(z)
+        ll, counts = _forward_backward(tables(ps), observation, action, mask)
+        value = ll.sum().item() + pseudo_count * sum(p.log().sum().item() for p in ps)
+        grads = []
+        for c, p, s in zip(rows(HMMParams(*counts)), ps, scales):
+            gx = c + pseudo_count - (c + pseudo_count).sum(-1, keepdim=True) * p
+            grads.append((s.transpose(1, 2) @ gx[..., None]).reshape(-1))
+        if value > state["value"]:
+            state.update(value=value, rows=ps, ll=ll.mean().item())
+        return -value, -torch.cat(grads).numpy()
+
+    try:
+        minimize(objective, np.zeros(sum(sizes)), jac=True, method="L-BFGS-B",
+                 options={"maxfun": evaluations + 1, "maxiter": evaluations, "maxcor": memory,
+                          "ftol": 0.0, "gtol": 0.0})
+    except _BudgetSpent:
+        pass
+    return tables(state["rows"]), [first.mean().item(), state["ll"]]
 
 
 def merge_states(params: HMMParams, i: int, j: int, weights: Tensor | None = None) -> HMMParams:

@@ -17,7 +17,6 @@ symbols; ``observation [N, L]`` and ``action [N, L]`` int64 (``action[:, t]`` fo
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
@@ -267,17 +266,19 @@ def lbfgs_fit(params: HMMParams, observation: Tensor, action: Tensor, mask: Tens
     Near the top of the IO-HMM likelihood EM crawls along nearly flat, curved ridges: its step is
     the gradient preconditioned by the complete-data information, and the fraction of information
     the hidden states take away is close to 1 along the ridge. This optimiser keeps EM's
-    preconditioner and adds curvature: every probability row is parametrised by its logits
-    around the start, ``x = log p₀ + S z``, with ``S = (n (diag p₀ − p₀ p₀ᵀ))^(−1/2)`` on the
-    sum-zero subspace (``n`` the row's expected count at the start), so that in ``z`` the
-    complete-data Hessian is the identity, and L-BFGS (``scipy.optimize``, strong-Wolfe line
-    search, ``memory`` correction pairs) runs on ``z``. One evaluation is one forward–backward pass
-    (the log-likelihood and, by Fisher's identity, its gradient ``c − (Σ c) p`` from the expected
-    counts ``c``), the cost of one EM iteration.
+    preconditioner and adds curvature. The first pass scores the start, the second the point one
+    EM step from it (EM lifts probabilities at a floor, which a quadratic model in the logits
+    cannot); from there every probability row is parametrised by its logits, ``x = log p₀ + S z``,
+    with ``S = (n (diag p₀ − p₀ p₀ᵀ))^(−1/2)`` on the sum-zero subspace (``p₀`` that point, ``n``
+    the row's expected count there), so that in ``z`` the complete-data Hessian is the identity,
+    and L-BFGS (``scipy.optimize``, strong-Wolfe line search, ``memory`` correction pairs) runs on
+    ``z``. Every pass is one forward–backward pass (the log-likelihood and, by Fisher's identity,
+    its gradient ``c − (Σ c) p`` from the expected counts ``c``), the cost of one EM iteration.
 
     Args:
         params: the starts (``R`` restarts; each is optimised on its own).
-        evaluations: forward–backward passes per restart (the first scores the start).
+        evaluations: forward–backward passes per restart (1: the start is only scored; 2: one EM
+            step).
         pseudo_count: as for :func:`baum_welch`.
         memory: L-BFGS correction pairs.
 
@@ -317,17 +318,32 @@ def _lbfgs_one(start: HMMParams, observation: Tensor, action: Tensor, mask: Tens
     def tables(r: list[Tensor]) -> HMMParams:
         return HMMParams(r[0].reshape(1, k), r[1].reshape(1, a_count, k, k), r[2].reshape(1, k, m_count))
 
+    def value_of(ll: Tensor, ps: list[Tensor]) -> float:  # the objective: log-likelihood + prior
+        return ll.sum().item() + pseudo_count * sum(p.log().sum().item() for p in ps)
+
     start_rows = [r.clamp_min(1e-300) for r in rows(start)]
     start_rows = [r / r.sum(-1, keepdim=True) for r in start_rows]
     first, counts = _forward_backward(tables(start_rows), observation, action, mask)
+    state = {"passes": 1, "value": value_of(first, start_rows), "rows": start_rows, "ll": first.mean().item()}
+    if evaluations == 1:
+        return tables(start_rows), [first.mean().item(), first.mean().item()]
+    # Pass 2 at one EM step from the start: EM lifts entries a gradient step cannot (a probability at
+    # the 1e-12 floor that the prior pulls up to ~1e-7 is a move of 11 in its logit), and the metric
+    # of the L-BFGS is taken there.
+    em_rows = [(c + pseudo_count) / (c + pseudo_count).sum(-1, keepdim=True) for c in rows(HMMParams(*counts))]
+    ll_em, counts = _forward_backward(tables(em_rows), observation, action, mask)
+    state["passes"] = 2
+    if value_of(ll_em, em_rows) > state["value"]:
+        state.update(value=value_of(ll_em, em_rows), rows=em_rows, ll=ll_em.mean().item())
     scales = []  # S per table: [rows, width, width − 1]
-    for c, p in zip(rows(HMMParams(*counts)), start_rows):
+    for c, p in zip(rows(HMMParams(*counts)), em_rows):
         basis = _sum_zero_basis(p.shape[-1], torch.float64)
         n = (c + pseudo_count).sum(-1)[:, None, None]
         info = n * (torch.diag_embed(p) - p[:, :, None] * p[:, None, :])
         lam, vec = torch.linalg.eigh(basis.T @ info @ basis)
-        scales.append(basis @ vec / lam.clamp_min(1e-12).sqrt()[:, None, :])
-    logits0 = [p.log() for p in start_rows]
+        lam = torch.maximum(lam, 1e-10 * lam.amax(-1, keepdim=True)).clamp_min(1e-300)
+        scales.append(basis @ vec / lam.sqrt()[:, None, :])
+    logits0 = [p.log() for p in em_rows]
     sizes = [s.shape[0] * s.shape[2] for s in scales]
 
     def unpack(z: np.ndarray) -> list[Tensor]:
@@ -338,29 +354,35 @@ def _lbfgs_one(start: HMMParams, observation: Tensor, action: Tensor, mask: Tens
             offset += size
         return out
 
-    state = {"passes": 0, "value": -math.inf, "rows": start_rows, "ll": first.mean().item()}
+    def gradient(counts, ps: list[Tensor]) -> np.ndarray:  # of the objective in z (Fisher's identity)
+        grads = []
+        for c, p, s in zip(rows(HMMParams(*counts)), ps, scales):
+            gx = c + pseudo_count - (c + pseudo_count).sum(-1, keepdim=True) * p
+            grads.append((s.transpose(1, 2) @ gx[..., None]).reshape(-1))
+        return torch.cat(grads).numpy()
+
+    cached = (-value_of(ll_em, em_rows), -gradient(counts, em_rows))  # z = 0 is the EM point: no new pass
 
     def objective(z: np.ndarray) -> tuple[float, np.ndarray]:
+        if not z.any():
+            return cached
         if state["passes"] >= evaluations:  # scipy checks its own budget only between line searches
             raise _BudgetSpent
         state["passes"] += 1
         ps = unpack(z)
         ll, counts = _forward_backward(tables(ps), observation, action, mask)
-        value = ll.sum().item() + pseudo_count * sum(p.log().sum().item() for p in ps)
-        grads = []
-        for c, p, s in zip(rows(HMMParams(*counts)), ps, scales):
-            gx = c + pseudo_count - (c + pseudo_count).sum(-1, keepdim=True) * p
-            grads.append((s.transpose(1, 2) @ gx[..., None]).reshape(-1))
+        value = value_of(ll, ps)
         if value > state["value"]:
             state.update(value=value, rows=ps, ll=ll.mean().item())
-        return -value, -torch.cat(grads).numpy()
+        return -value, -gradient(counts, ps)
 
-    try:
-        minimize(objective, np.zeros(sum(sizes)), jac=True, method="L-BFGS-B",
-                 options={"maxfun": evaluations + 1, "maxiter": evaluations, "maxcor": memory,
-                          "ftol": 0.0, "gtol": 0.0})
-    except _BudgetSpent:
-        pass
+    if evaluations > 2:
+        try:
+            minimize(objective, np.zeros(sum(sizes)), jac=True, method="L-BFGS-B",
+                     options={"maxfun": evaluations + 1, "maxiter": evaluations, "maxcor": memory,
+                              "ftol": 0.0, "gtol": 0.0})
+        except _BudgetSpent:
+            pass
     return tables(state["rows"]), [first.mean().item(), state["ll"]]
 
 

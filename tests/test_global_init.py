@@ -420,6 +420,22 @@ def test_lbfgs_fit_never_returns_a_worse_point_and_fits_restarts_independently()
         lbfgs_fit(starts, obs, act, evaluations=0)
 
 
+def test_lbfgs_fit_climbs_from_probabilities_at_the_floor_as_a_dbmm_leaves_them():
+    truth = _weak_hmm()
+    obs, act, _ = _sample(truth, 200, 25, seed=3)
+    start, _ = baum_welch(random_hmm(1, 3, 2, 3, torch.Generator().manual_seed(4)), obs, act, iterations=30)
+    # gradient steps leave entries at load_hmm's 1e-12 floor: the three smallest transition entries
+    transition = start.transition.clone().reshape(-1)
+    transition[transition.argsort()[:3]] = 1e-12
+    transition = transition.reshape(start.transition.shape)
+    start = HMMParams(start.initial, transition / transition.sum(-1, keepdim=True), start.emission)
+    em, _ = baum_welch(start, obs, act, iterations=10)
+    fit, _ = lbfgs_fit(start, obs, act, evaluations=10)
+    # measured: start −4794.6, EM 10 iterations −4786.8, L-BFGS 10 passes −4786.6
+    f_start = _objective(start, obs, act)
+    assert _objective(fit, obs, act) - f_start > 0.8 * (_objective(em, obs, act) - f_start) > 5.0
+
+
 def test_polish_by_lbfgs_loads_its_fit():
     from tensordict import TensorDict
 

@@ -202,7 +202,8 @@ class InitSearchConfig:
     split_merge_draws: int = _field(low=1)
     polish_loops: list[int] = _field(low=0)
     polish_iterations: int = _field(low=1)
-    polish_method: str = _field(choices=_registry("dbmm_rl.global_init", "POLISH_METHODS"))
+    polish_lbfgs_loops: list[int] = _field(low=0)
+    polish_lbfgs_passes: int = _field(low=1)
     reference: str = _field(choices=_registry("dbmm_rl.global_init", "SEARCH_REFERENCES"))
 
 

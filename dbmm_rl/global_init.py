@@ -610,9 +610,9 @@ SEARCH_KEYS = {"loops": list, "restarts": int, "keep": int, "iterations": int, "
                "holdout": float, "concentration": float, "noise": float, "significance": float,
                "split_merge_loops": list, "split_merge_top": int, "split_merge_screen": int,
                "split_merge_trials": int, "split_merge_perturb": float, "split_merge_draws": int,
-               "polish_loops": list, "polish_iterations": int, "polish_method": str, "reference": str}
+               "polish_loops": list, "polish_iterations": int, "polish_lbfgs_loops": list,
+               "polish_lbfgs_passes": int, "reference": str}
 SEARCH_REFERENCES = ("own_fit", "dbmm_elbo")  # the yardsticks of a switch (see init_search)
-POLISH_METHODS = ("em", "lbfgs")  # the polish's optimiser: baum_welch | lbfgs_fit
 
 
 def _check_search_config(cfg) -> dict:
@@ -624,17 +624,21 @@ def _check_search_config(cfg) -> dict:
     missing = sorted(set(SEARCH_KEYS) - set(block))
     if missing:
         raise ValueError(f"config key 'loop.init_search.{missing[0]}' is missing")
-    for key in ("loops", "split_merge_loops", "polish_loops"):
+    for key in ("loops", "split_merge_loops", "polish_loops", "polish_lbfgs_loops"):
         loops = list(block[key])
         if not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in loops):
             raise ValueError(f"config key 'loop.init_search.{key}' = {loops!r}: expected a list of loop indices >= 0")
         block[key] = loops
+    stray = sorted(set(block["polish_lbfgs_loops"]) - set(block["polish_loops"]))
+    if stray:
+        raise ValueError(f"config key 'loop.init_search.polish_lbfgs_loops' = {block['polish_lbfgs_loops']!r}: loop "
+                         f"{stray[0]} is not a polish loop (loop.init_search.polish_loops = {block['polish_loops']!r})")
     stray = sorted(set(block["split_merge_loops"]) - set(block["loops"]))
     if stray:
         raise ValueError(f"config key 'loop.init_search.split_merge_loops' = {block['split_merge_loops']!r}: loop "
                          f"{stray[0]} is not a search loop (loop.init_search.loops = {block['loops']!r})")
     for key in ("restarts", "keep", "iterations", "max_trials", "split_merge_top", "split_merge_screen",
-                "split_merge_trials", "split_merge_draws", "polish_iterations"):
+                "split_merge_trials", "split_merge_draws", "polish_iterations", "polish_lbfgs_passes"):
         value = block[key]
         if not isinstance(value, int) or isinstance(value, bool) or value < (0 if key == "iterations" else 1):
             raise ValueError(f"config key 'loop.init_search.{key}' = {value!r}: expected a positive integer")
@@ -646,9 +650,6 @@ def _check_search_config(cfg) -> dict:
     if not float(block["split_merge_perturb"]) > 0:
         raise ValueError(f"config key 'loop.init_search.split_merge_perturb' = {block['split_merge_perturb']!r}: "
                          "expected > 0")
-    if block["polish_method"] not in POLISH_METHODS:
-        raise ValueError(f"config key 'loop.init_search.polish_method' = {block['polish_method']!r}: expected one of "
-                         f"{list(POLISH_METHODS)}")
     if block["reference"] not in SEARCH_REFERENCES:
         raise ValueError(f"config key 'loop.init_search.reference' = {block['reference']!r}: expected one of "
                          f"{list(SEARCH_REFERENCES)}")
@@ -794,27 +795,29 @@ def _sequence_arrays(sequences) -> tuple[Tensor, Tensor, Tensor]:
     return obs, act, mask
 
 
-def polish(dbmm, sequences, cfg) -> dict:
-    """Baum–Welch from the DBMM's own IO-HMM over the whole buffer, loaded into the DBMM (the
-    trainer's hook after the gradient steps of ``polish_loops``).
+def polish(dbmm, sequences, cfg, loop: int | None = None) -> dict:
+    """The DBMM's own IO-HMM fitted over the whole buffer, loaded into the DBMM (the trainer's hook
+    after the gradient steps of ``polish_loops``).
 
     Adam at a constant step size leaves the Bayes-structured matrices jittering around the top of
     the likelihood, the residual r and the correction g_ψ making up part of the difference on the
-    training trials; ``polish_iterations`` EM iterations from the DBMM's own IO-HMM
-    (:func:`dbmm_hmm`) climb to the top of its basin, and the fit replaces the DBMM's matrices,
-    κ's table and b̃_0 (:func:`load_hmm`; r and g_ψ zeroed). The fit is loaded unconditionally:
-    on the training trials the DBMM's ELBO is usually the higher (its residual networks fit those
-    trials), on fresh trials the fit's log-likelihood (measured: docs/EXPERIMENTS.md, "Split–merge
-    moves in the basin search"). Near the top, EM crawls along nearly flat ridges of the
-    likelihood; how far it gets per loop is what ``polish_iterations`` buys (docs/EXPERIMENTS.md,
-    "The likelihood ridge of the bridge").
+    training trials; a fit from the DBMM's own IO-HMM (:func:`dbmm_hmm`) climbs towards the top of
+    its basin — ``polish_iterations`` Baum–Welch iterations, or in the loops of
+    ``polish_lbfgs_loops`` :func:`lbfgs_fit` with ``polish_lbfgs_passes`` passes — and replaces the DBMM's
+    matrices, κ's table and b̃_0 (:func:`load_hmm`; r and g_ψ zeroed). The fit is loaded
+    unconditionally: on the training trials the DBMM's ELBO is usually the higher (its residual
+    networks fit those trials), on fresh trials the fit's log-likelihood (measured:
+    docs/EXPERIMENTS.md, "Split–merge moves in the basin search"). Near the top, EM crawls along
+    nearly flat ridges of the likelihood, which L-BFGS in EM's metric follows many times faster
+    (docs/EXPERIMENTS.md, "The likelihood ridge of the bridge" and "The polish by L-BFGS").
 
     Args:
         dbmm, sequences, cfg: as for :func:`init_search`.
+        loop: the trainer's loop (selects L-BFGS in ``polish_lbfgs_loops``; None: EM).
 
     Returns:
         ``{"own_loglik", "polished_loglik", "seconds"}``: per step on the buffer, the DBMM's own
-        IO-HMM's log-likelihood before and after EM.
+        IO-HMM's log-likelihood before and after the fit.
     """
     import time
 
@@ -824,8 +827,8 @@ def polish(dbmm, sequences, cfg) -> dict:
                          "non-autoregressive categorical observation model")
     start_time = time.perf_counter()
     obs, act, mask = _sequence_arrays(sequences)
-    if block["polish_method"] == "lbfgs":
-        fitted, history = lbfgs_fit(dbmm_hmm(dbmm), obs, act, mask, evaluations=block["polish_iterations"])
+    if loop is not None and loop in block["polish_lbfgs_loops"]:
+        fitted, history = lbfgs_fit(dbmm_hmm(dbmm), obs, act, mask, evaluations=block["polish_lbfgs_passes"])
     else:
         fitted, history = baum_welch(dbmm_hmm(dbmm).to(torch.float32), obs, act, mask,
                                      iterations=block["polish_iterations"])

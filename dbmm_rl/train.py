@@ -745,9 +745,9 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
                 if search is not None and loop in search.polish_loops:  # EM to the top of the basin
                     from dbmm_rl.global_init import polish
 
-                    polished = polish(dbmm, buffer.all(), search)
+                    polished = polish(dbmm, buffer.all(), search, loop)
                     optimizer.state.clear()
-                    log.info("loop %d: EM polish %s", loop, polished)
+                    log.info("loop %d: polish %s", loop, polished)
                 t3 = time.perf_counter()
                 row.update(loop=loop, buffer_trials=len(buffer), update_steps=steps, train_loss=train_loss,
                            lr=optimizer.param_groups[0]["lr"], kl_weight=float(loss_module.kl_weight),

@@ -148,7 +148,8 @@ def _search_cfg(**over):
     cfg = dict(loops=[0], restarts=4, keep=3, iterations=10, max_trials=200, holdout=0.25, concentration=5.0,
                noise=0.5, significance=2.0, split_merge_loops=[], split_merge_top=4, split_merge_screen=5,
                split_merge_trials=200, split_merge_perturb=0.5, split_merge_draws=1,
-               polish_loops=[], polish_iterations=10, polish_method="em", reference="own_fit")
+               polish_loops=[], polish_iterations=10, polish_lbfgs_loops=[], polish_lbfgs_passes=20,
+               reference="own_fit")
     cfg.update(over)
     return OmegaConf.create(cfg)
 
@@ -185,7 +186,8 @@ def test_init_search_replaces_a_random_dbmm_by_a_more_likely_fit():
                                              ("split_merge_loops", [1], "not a search loop"),
                                              ("split_merge_perturb", 0.0, "split_merge_perturb"),
                                              ("split_merge_screen", 0, "split_merge_screen"),
-                                             ("polish_method", "newton", "polish_method")])
+                                             ("polish_lbfgs_loops", [3], "not a polish loop"),
+                                             ("polish_lbfgs_passes", 0, "polish_lbfgs_passes")])
 def test_init_search_rejects_bad_config(key, value, match):
     from tensordict import TensorDict
 
@@ -446,8 +448,13 @@ def test_polish_by_lbfgs_loads_its_fit():
     dbmm = _dbmm3()
     load_hmm(dbmm, off)
     loss = DBMMLoss(dbmm, estimator="enumerate")
-    info = polish(dbmm, seq, _search_cfg(polish_iterations=20, polish_method="lbfgs"))
+    cfg = _search_cfg(polish_loops=[0, 1], polish_lbfgs_loops=[1], polish_lbfgs_passes=20)
+    info = polish(dbmm, seq, cfg, loop=1)
     expected, hist = lbfgs_fit(off, obs, act, evaluations=20)
     assert info["polished_loglik"] * 30 == pytest.approx(hist[-1, 0].item(), abs=1e-3)
     assert loss(seq)["elbo"].item() == pytest.approx(info["polished_loglik"], abs=1e-4)  # its exact filter
     torch.testing.assert_close(dbmm_hmm(dbmm).emission.double(), expected.emission, atol=1e-4, rtol=0)
+    load_hmm(dbmm, off)  # loop 0 is a polish loop but not an L-BFGS one: EM's polish_iterations
+    info = polish(dbmm, seq, cfg, loop=0)
+    _, hist = baum_welch(off, obs, act, iterations=10)
+    assert info["polished_loglik"] * 30 == pytest.approx(hist[-1, 0].item(), abs=1e-3)

@@ -551,16 +551,12 @@ def _check_population(loop: Mapping) -> None:
 
 
 def _check_average(cfg: Mapping) -> None:
-    """``optim.ema_decay``: the weight average follows one DBMM's gradient steps only."""
+    """``optim.ema_decay``: the weight average follows the gradient steps only (with
+    ``loop.population`` every member has its own, moved with the member)."""
     decay = cfg["optim"].get("ema_decay")
     if decay is None:
         return
     loop = cfg["loop"]
-    block = loop.get("population")
-    if block is not None and block["size"] > 1:
-        raise ConfigError(f"config key 'optim.ema_decay' = {decay!r} must be null while loop.population.size = "
-                          f"{block['size']!r} (the average follows the trainer's own DBMM, not the members "
-                          "that selection moves into its slot); set one of them off")
     search = loop.get("init_search")
     if search is not None and (search["loops"] or search["polish_loops"]):
         raise ConfigError(f"config key 'optim.ema_decay' = {decay!r} must be null while loop.init_search.loops "

@@ -16,6 +16,12 @@ Slot 0 is the trainer's own DBMM, loss, optimiser and schedule (the objects that
 env and the checkpoint's ``model`` entry refer to): a selection moves *states* between slots,
 never objects. ``size: 1`` is no population at all (the trainer's code path without it).
 
+With ``optim.ema_decay`` every member has its own weight average
+(:class:`~dbmm_rl.averaging.WeightAverage`), fed by that member's gradient steps and moved
+between slots with the member's weights; members are scored with their averaged weights, the
+weights slot 0 collects and is evaluated with. Slot 0's average is the trainer's own (the
+checkpoint's ``average`` entry).
+
 Shapes: ``sequences`` are ``[N, L]`` trials with ``observation``, ``action`` and ``mask`` (the
 trainer's ``[N, T + 1]`` sequences of one loop).
 """
@@ -53,25 +59,42 @@ def member_seed(seed: int, member: int) -> int:
 @dataclass
 class Member:
     """One DBMM of the population with its loss module, optimiser and lr schedule; ``ident`` is
-    its index at creation (member 0: the trainer's initialisation)."""
+    its index at creation (member 0: the trainer's initialisation). ``average``: the member's
+    :class:`~dbmm_rl.averaging.WeightAverage` (``optim.ema_decay``), or ``None``."""
 
     ident: int
     dbmm: Any
     loss_module: Any
     optimizer: torch.optim.Optimizer
     scheduler: Any
+    average: Any = None
 
     def state_dict(self) -> dict[str, Any]:
         """Deep copies: a state moved to another slot must not share tensors with this one."""
         return copy.deepcopy({"ident": self.ident, "model": self.dbmm.state_dict(),
-                              "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict()})
+                              "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+                              "average": None if self.average is None else self.average.state_dict()})
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         state = copy.deepcopy(state)
+        average = state.get("average")
+        if (average is None) != (self.average is None):
+            raise ValueError(f"population member: the state {'has no' if average is None else 'has a'} weight "
+                             f"average, this member {'has one' if average is None else 'has none'}")
         self.ident = int(state["ident"])
         self.dbmm.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
+        if average is not None:
+            self.average.load_state_dict(average)
+
+    def score(self, sequences, seed: int) -> float:
+        """:func:`heldout_elbo` of ``sequences`` with the weights this member collects with (the
+        averaged ones with a weight average; the trained ones are back afterwards)."""
+        if self.average is None:
+            return heldout_elbo(self.loss_module, sequences, seed)
+        with self.average.applied(self.dbmm):
+            return heldout_elbo(self.loss_module, sequences, seed)
 
 
 @torch.no_grad()
@@ -135,28 +158,33 @@ class Population:
         return len(self.members)
 
     @classmethod
-    def build(cls, cfg, parts) -> Population:
+    def build(cls, cfg, parts, average=None) -> Population:
         """The population of ``cfg.loop.population`` around the trainer's ``parts`` (slot 0).
 
         Members 1.. are built with their own initialisation seeds (:func:`member_seed`) inside a
         forked torch RNG, so building them leaves every other random stream of the run as it was.
+        ``average``: the trainer's :class:`~dbmm_rl.averaging.WeightAverage` of ``parts.dbmm``
+        (``optim.ema_decay``; slot 0's), and every other member gets its own with the same decay.
         """
         from dbmm_rl import config as C
+        from dbmm_rl.averaging import WeightAverage
 
         block = cfg.loop.population
-        members = [Member(0, parts.dbmm, parts.loss_module, parts.optimizer, parts.scheduler)]
+        members = [Member(0, parts.dbmm, parts.loss_module, parts.optimizer, parts.scheduler, average)]
         with torch.random.fork_rng(devices=[]):
             probe_env = C.build_env(cfg, batch_size=1, seed=0)
             for ident in range(1, int(block.size)):
                 torch.manual_seed(member_seed(int(cfg.seed), ident))
                 dbmm = C.build_dbmm_from_config(cfg, probe_env)
-                members.append(Member(ident, dbmm, *C.build_training(cfg, dbmm)))
+                member_average = None if average is None else WeightAverage(dbmm, average.decay)
+                members.append(Member(ident, dbmm, *C.build_training(cfg, dbmm), member_average))
         return cls(members, list(block.select_at), list(block.keep))
 
     # ------------------------------------------------------------------ checkpoint
     def state_dict(self) -> dict[str, Any]:
-        """Slot 0's identity and the other members' full states (slot 0's weights, optimiser and
-        schedule are the checkpoint's own ``model`` / ``optimizer`` / ``scheduler`` entries)."""
+        """Slot 0's identity and the other members' full states (slot 0's weights, optimiser,
+        schedule and weight average are the checkpoint's own ``model`` / ``optimizer`` /
+        ``scheduler`` / ``average`` entries)."""
         return {"ident": self.members[0].ident, "members": [m.state_dict() for m in self.members[1:]]}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -171,13 +199,13 @@ class Population:
 
     # ------------------------------------------------------------------ selection
     def score(self, sequences, seed: int) -> Tensor:
-        """Held-out ELBO per step of every live member on ``sequences``: ``[size]`` float64."""
-        return torch.tensor([heldout_elbo(m.loss_module, sequences, seed) for m in self.members],
-                            dtype=torch.float64)
+        """Held-out ELBO per step of every live member on ``sequences`` (:meth:`Member.score`:
+        with a member's averaged weights if it has a weight average): ``[size]`` float64."""
+        return torch.tensor([m.score(sequences, seed) for m in self.members], dtype=torch.float64)
 
     def select(self, scores: Tensor, loop: int) -> dict[str, Any]:
-        """Move the best-scoring member into slot 0 and, at a ``select_at`` loop, keep the best
-        ``keep[i]``. Returns what the metrics row records: the best and worst score, the live
+        """Move the best-scoring member (weights, optimiser, schedule and weight average) into
+        slot 0 and, at a ``select_at`` loop, keep the best ``keep[i]``. Returns what the metrics row records: the best and worst score, the live
         members before the selection, and the identity of the member now in slot 0.
 
         Ties go to the lower slot (slot 0 first), so equal members never swap.

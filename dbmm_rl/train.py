@@ -555,7 +555,8 @@ def _population_step(cfg: DictConfig, restarts, sequences: TensorDictBase, loop:
     if restarts.size == 1:
         return {"population_size": 1, "population_member": evaluated,
                 "population_elbo_best": math.nan, "population_elbo_worst": math.nan}
-    # the evaluation's seed: slot 0's score is the row's own elbo
+    # the evaluation's seed: slot 0's score is the row's own elbo (with optim.ema_decay every member
+    # is scored with its averaged weights, as slot 0's row is evaluated)
     info = restarts.select(restarts.score(sequences, _derive_seed(cfg.seed, loop, "eval")), loop)
     log.info("loop %d: population held-out ELBO %s; member %d kept in slot 0 (%d alive)", loop,
              ", ".join(f"{k}: {v:.5f}" for k, v in info["scores"].items()), info["ident"], restarts.size)
@@ -648,7 +649,7 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
     if _population_size(cfg) > 1:
         from dbmm_rl.population import Population
 
-        restarts = Population.build(cfg, parts)
+        restarts = Population.build(cfg, parts, average)  # with optim.ema_decay: an average per member
     generators = {"policy": policy.generator} if policy is not None else {}
     if tenv is not None and isinstance(getattr(tenv.base_env, "_generator", None), torch.Generator):
         generators["env"] = tenv.base_env._generator
@@ -741,7 +742,8 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
                     # the same minibatches and Monte-Carlo draws as slot 0: members differ by initialisation only
                     member.dbmm.train()
                     _seed_update(cfg, loop, buffer)
-                    update(cfg, member.loss_module, member.optimizer, member.scheduler, buffer, step_before, loop)
+                    update(cfg, member.loss_module, member.optimizer, member.scheduler, buffer, step_before, loop,
+                           average=member.average)
                 if search is not None and loop in search.polish_loops:  # EM to the top of the basin
                     from dbmm_rl.global_init import polish
 

@@ -16,7 +16,8 @@ Per evaluation loop ``i = 0 .. loop.evaluations-1``:
 5. write ``metrics.csv``, then an atomic checkpoint, then the figures.
 
 With ``optim.ema_decay`` steps 1–2 use an exponential moving average of the weights over the
-gradient steps (:mod:`dbmm_rl.averaging`) and step 4 moves the trained weights.
+gradient steps (:mod:`dbmm_rl.averaging`) and step 4 moves the trained weights; in a population
+every member has its own average and is scored with it.
 
 The pieces are public: :func:`build_parts` (DBMM, filtered env, policy, loss, optimiser),
 :func:`collect` (step 1) and :func:`update` (step 4). SIGINT/SIGTERM stop the run between two

@@ -1,7 +1,12 @@
-"""The weight average that collects and evaluates (optim.ema_decay) and the initial noise scale
-of the moment networks (model.init_scale)."""
+"""The weight average that collects and evaluates (optim.ema_decay), alone and in a DBMM
+population (loop.population: an average per member), and the initial noise scale of the moment
+networks (model.init_scale)."""
+import copy
 import math
+import os
 import signal
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -11,11 +16,13 @@ from torch import nn
 
 from dbmm_rl import config as C
 from dbmm_rl.averaging import WeightAverage, averaged_state_dict
-from dbmm_rl.checkpoint import load_checkpoint
+from dbmm_rl.checkpoint import FAULT_ENV, load_checkpoint
 from dbmm_rl.data import make_replay_buffer, trajectories_to_sequences
 from dbmm_rl.dbmm import build_dbmm
 from dbmm_rl.io import load_model
-from dbmm_rl.train import build_parts, collect, run, update
+from dbmm_rl.population import POPULATION_COLUMNS, Population, heldout_elbo
+from dbmm_rl.train import TIMING_COLUMNS, build_parts, collect, run, update
+from _csvfile import read_csv
 
 ROOT = Path(__file__).parents[1]
 CONF_DIR = str((ROOT / "conf").resolve())
@@ -142,8 +149,6 @@ def test_training_with_the_average_collects_with_it_saves_it_and_resumes(tmp_pat
 @pytest.mark.parametrize("overrides, message", [
     (["optim.ema_decay=1.0"], r"'optim.ema_decay' = 1.0"),
     (["optim.ema_decay=0"], r"'optim.ema_decay' = 0"),
-    (["optim.ema_decay=0.9", "loop.population.size=2", "loop.population.select_at=[1]",
-      "loop.population.keep=[1]"], r"'optim.ema_decay' = 0.9 must be null while loop.population.size = 2"),
     (["model.init_scale=-0.1"], r"'model.init_scale' = -0.1"),
     (["model=mlp", "model.init_scale=0.1"], r"init_scale: needs the 'moment' transition"),
     (["model.init_scale=0.0005"], r"init_scale: expected a std > min_scale"),
@@ -151,6 +156,150 @@ def test_training_with_the_average_collects_with_it_saves_it_and_resumes(tmp_pat
 def test_config_refuses_bad_average_and_init_scale(overrides, message):
     with pytest.raises(C.ConfigError, match=message):
         C.validate_config(_cfg(*overrides))
+
+
+def test_average_with_a_basin_search_is_refused_and_with_a_population_allowed():
+    with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
+        bridge = compose("config", overrides=["env=bridge", "optim.ema_decay=0.9"])  # basin search on
+    with pytest.raises(C.ConfigError, match=r"'optim.ema_decay' = 0.9 must be null while loop.init_search.loops"):
+        C.validate_config(bridge)
+    C.validate_config(_cfg("optim.ema_decay=0.9", *POP_EMA[1:]))
+
+
+# ----------------------------------------------------------------------------- in a population
+POP_EMA = ["optim.ema_decay=0.6", "loop.population.size=3", "loop.population.select_at=[]",
+           "loop.population.keep=[]"]
+
+
+def _snapshot(module):
+    return {k: v.detach().clone() for k, v in module.named_parameters()}
+
+
+def test_every_member_averages_its_own_steps_is_scored_with_them_and_the_average_moves_with_it():
+    cfg = _cfg(*POP_EMA)
+    torch.manual_seed(0)
+    parts = build_parts(cfg)
+    average = WeightAverage(parts.dbmm, 0.6)  # the trainer's: slot 0's
+    population = Population.build(cfg, parts, average)
+    members = list(population.members)  # the slots' objects (a selection moves states, not objects)
+    assert members[0].average is average
+    assert len({id(m.average) for m in members}) == 3 and all(m.average.decay == 0.6 for m in members)
+    sequences = trajectories_to_sequences(collect(cfg, parts.env, parts.policy, parts.dbmm, 0, parts.horizon))
+    buffer = make_replay_buffer(16)
+    buffer.extend(sequences)
+    seen = {m.ident: [] for m in members}  # every member's weights after each of its steps, by identity
+    for m in members:  # m.ident is read at each step: after a selection the slot's new member
+        m.optimizer.register_step_post_hook(lambda *_, m=m: seen[m.ident].append(_snapshot(m.dbmm)))
+
+    def train_all(loop):
+        for m in members:
+            buffer.seed(loop)
+            update(cfg, m.loss_module, m.optimizer, m.scheduler, buffer, 0, loop, average=m.average)
+
+    def check_averages():
+        for m in members:
+            got = m.average.averaged()
+            assert m.average.steps == len(seen[m.ident])
+            for name, value in got.items():
+                torch.testing.assert_close(value, _by_hand([s[name] for s in seen[m.ident]], 0.6),
+                                           rtol=1e-5, atol=1e-7)
+
+    train_all(0)
+    check_averages()
+    name = next(iter(average.averaged()))
+    assert not torch.allclose(members[0].average.averaged()[name], members[1].average.averaged()[name])
+    # scored with the averaged weights: a copy of the member that holds them, scored without an average
+    scores = population.score(sequences, seed=7)
+    for m, score in zip(members, scores.tolist()):
+        trained = _snapshot(m.dbmm)
+        twin = copy.deepcopy(m.loss_module)
+        twin.dbmm.load_state_dict(averaged_state_dict(m.dbmm.state_dict(), m.average.state_dict()))
+        assert score == pytest.approx(heldout_elbo(twin, sequences, seed=7), abs=1e-7)
+        raw = heldout_elbo(m.loss_module, sequences, seed=7)
+        assert abs(raw - score) > 1e-4  # the trained weights would score otherwise
+        assert all(torch.equal(v, trained[k]) for k, v in m.dbmm.named_parameters())  # and are back
+    # member 2 wins, member 1 second: the averages move with the weights; slot 0's is the trainer's object
+    population.select(torch.tensor([0.0, 1.0, 2.0]), loop=0)
+    assert [m.ident for m in population.members] == [2, 1, 0] and population.members[0].average is average
+    check_averages()
+    for name, value in average.averaged().items():
+        torch.testing.assert_close(value, _by_hand([s[name] for s in seen[2]], 0.6), rtol=1e-5, atol=1e-7)
+    # ... and go on averaging each member's own steps in its new slot
+    train_all(1)
+    assert average.steps == len(seen[2]) == 8
+    check_averages()
+
+
+def _fixed_scores(winner):
+    def score(self, sequences, seed):
+        return torch.tensor([1.0 if m.ident == winner else 0.0 for m in self.members], dtype=torch.float64)
+    return score
+
+
+def test_population_with_the_average_in_the_trainer(tmp_path, monkeypatch):
+    """Member 0 always best: the rows of the run without a population. Member 1 best from loop 0 on:
+    member 0 trains in slot 1 with its own average — the weights and the average of the run without
+    a population — while slot 0 holds member 1's."""
+    single = tmp_path / "single"
+    run(_cfg("optim.ema_decay=0.6"), single)
+    monkeypatch.setattr(Population, "score", _fixed_scores(0))
+    run(_cfg(*POP_EMA), tmp_path / "zero")
+    def rows(path, drop=()):
+        header, body = read_csv(path / "metrics.csv")
+        keep = [i for i, c in enumerate(header) if c not in TIMING_COLUMNS and c not in POPULATION_COLUMNS
+                and c not in drop]
+        return [[r[i] for i in keep] for r in body], {c: [r[i] for r in body] for i, c in enumerate(header)}
+
+    assert rows(tmp_path / "zero")[0] == rows(single)[0]
+    monkeypatch.setattr(Population, "score", _fixed_scores(1))
+    run(_cfg(*POP_EMA), tmp_path / "one")
+    one, col = rows(tmp_path / "one", ("train_loss",))
+    assert col["population_member"] == ["0", "1", "1"]
+    assert one[0] == rows(single, ("train_loss",))[0][0] and one[1] != rows(single, ("train_loss",))[0][1]
+    state, alone = load_checkpoint(tmp_path / "one" / "checkpoint.pt"), load_checkpoint(single / "checkpoint.pt")
+    assert state["population"]["ident"] == 1 and [m["ident"] for m in state["population"]["members"]] == [0, 2]
+    member0 = state["population"]["members"][0]
+    assert member0["average"]["steps"] == alone["average"]["steps"] == state["average"]["steps"] == 12
+    for name, value in alone["average"]["sum"].items():
+        assert torch.equal(member0["average"]["sum"][name], value), name
+        assert not torch.equal(state["average"]["sum"][name], value), name
+    assert all(torch.equal(member0["model"][k], v) for k, v in alone["model"].items())
+    # load_model: slot 0's averaged weights (member 1's), the weights the last row describes
+    expected = averaged_state_dict(state["model"], state["average"])
+    assert all(torch.equal(v, expected[k]) for k, v in load_model(tmp_path / "one").state_dict().items())
+
+
+def _start_population(fault, run_dir, *extra):
+    overrides = [*SHORT, *POP_EMA, f"hydra.run.dir={run_dir}", *extra]
+    environ = {**os.environ, FAULT_ENV: fault}
+    return subprocess.run([sys.executable, "-m", "dbmm_rl.train", *overrides], cwd=ROOT, env=environ,
+                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, timeout=300)
+
+
+@pytest.mark.parametrize("fault, loops_in_checkpoint", [
+    ("after_checkpoint:2:KILL", 2),  # after loop 1: three members with their averages in the checkpoint
+    ("update:2:KILL", 1),            # inside loop 1, after its scoring moved states between slots
+])
+def test_sigkill_then_resume_with_a_population_and_the_average_matches_uninterrupted(fault, loops_in_checkpoint,
+                                                                                      tmp_path):
+    cut = lambda line: line.split(",")[:-3]  # noqa: E731  (timing columns last)
+    run(_cfg(*POP_EMA), tmp_path / "reference")
+    expected = (tmp_path / "reference" / "metrics.csv").read_text().splitlines()
+    header = expected[0].split(",")
+    members = [line.split(",")[header.index("population_member")] for line in expected[1:]]
+    assert members[1:] != ["0", "0"]  # the scoring moved another member into slot 0 (with its average)
+    proc = _start_population(fault, tmp_path / "killed")
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
+    state = load_checkpoint(tmp_path / "killed" / "checkpoint.pt")
+    assert state["loop"] == loops_in_checkpoint
+    assert all(m["average"]["steps"] == state["average"]["steps"] > 0 for m in state["population"]["members"])
+    run(_cfg(*POP_EMA, "resume=true"), tmp_path / "killed")
+    resumed = (tmp_path / "killed" / "metrics.csv").read_text().splitlines()
+    assert [cut(x) for x in resumed] == [cut(x) for x in expected]
+    a = load_checkpoint(tmp_path / "reference" / "checkpoint.pt")
+    b = load_checkpoint(tmp_path / "killed" / "checkpoint.pt")
+    for m, n in zip([a, *a["population"]["members"]], [b, *b["population"]["members"]]):
+        assert all(torch.equal(v, n["average"]["sum"][k]) for k, v in m["average"]["sum"].items())
 
 
 def test_init_scale_starts_the_transition_std_there_for_every_state_and_action():

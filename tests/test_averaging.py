@@ -29,7 +29,8 @@ CONF_DIR = str((ROOT / "conf").resolve())
 SHORT = ["env=continuous", "env.horizon=12", "loop.evaluations=3", "loop.trials=16", "loop.updates=4",
          "loop.epochs=null", "loop.batch_size=8", "loop.simulator_trials=16", "loop.progress=false", "loop.figures=false",
          "env.reference_filters.pf.particles=300", "env.reference_filters.enkf.members=100",
-         "env.reference_filters.pf.trials=16", "env.reference_filters.enkf.trials=16"]
+         "env.reference_filters.pf.trials=16", "env.reference_filters.enkf.trials=16",
+         "loop.population.size=1", "loop.population.select_at=[]", "loop.population.keep=[]"]
 
 
 def _cfg(*extra):

@@ -26,6 +26,8 @@ def test_env_files_retune_groups_and_cli_wins():
     cont = _compose("env=continuous")
     assert cont.loop.buffer == "latest" and cont.optim.lr_decay == 1.0 and cont.loss.estimator == "mc"
     assert cont.optim.ema_decay == 0.99 and _compose().optim.ema_decay is None
+    assert (cont.loop.population.size, list(cont.loop.population.select_at), list(cont.loop.population.keep)) == \
+        (2, [3], [1]) and _compose().loop.population.size == 1
     assert cont.env.reference_filters.enkf.members == 1000 and cont.env.reference_filters.pf.particles == 10000
     bridge = _compose()
     assert bridge.loop.buffer == "all" and bridge.env.policy.name == "epsilon_do_nothing"

@@ -37,6 +37,15 @@ loop:
   buffer: latest
   epochs: 10
   batch_size: 50
+  # Two DBMM restarts scored by the ELBO on each loop's fresh (held-out) trials; the better one
+  # survives loop 3. Some initialisations end in a wrong optimum in which the belief follows the
+  # observations (mse_dbmm ≈ mse_obs); its held-out ELBO is ≈ 0.015 per step below the right
+  # one's from loop 3 on. Each member has its own weight average (optim.ema_decay). Runs in
+  # docs/EXPERIMENTS.md, "Continuous benchmark: a population of two restarts".
+  population:
+    size: 2
+    select_at: [3]
+    keep: [1]
 optim:
   # 1e-3 held for all 2000 steps (the paper: 1e-4 decaying 0.999 per step), collecting and
   # evaluating with the average of the weights over the last ≈ 100 steps (dbmm_rl/averaging.py):

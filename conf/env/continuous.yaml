@@ -41,7 +41,8 @@ loop:
   # survives loop 3. Some initialisations end in a wrong optimum in which the belief follows the
   # observations (mse_dbmm ≈ mse_obs); its held-out ELBO is ≈ 0.015 per step below the right
   # one's from loop 3 on. Each member has its own weight average (optim.ema_decay). Runs in
-  # docs/EXPERIMENTS.md, "Continuous benchmark: a population of two restarts".
+  # docs/EXPERIMENTS.md, "Continuous benchmark: lr schedule and weight averaging",
+  # subsection "A population of two restarts".
   population:
     size: 2
     select_at: [3]

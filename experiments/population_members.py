@@ -17,6 +17,7 @@ def main() -> None:
     import torch
     from omegaconf import OmegaConf
 
+    from dbmm_rl.averaging import WeightAverage, averaged_state_dict
     from dbmm_rl.checkpoint import load_checkpoint
     from dbmm_rl.data import trajectories_to_sequences
     from dbmm_rl.population import Population
@@ -30,13 +31,17 @@ def main() -> None:
     state = load_checkpoint(args.run / "checkpoint.pt")
     cfg = OmegaConf.create(state["config"])
     parts = build_parts(cfg)
-    members = [{"ident": (state.get("population") or {}).get("ident", 0), "model": state["model"]}]
+    # with optim.ema_decay every member collects and is scored with its averaged weights
+    average = None if cfg.optim.get("ema_decay") is None else WeightAverage(parts.dbmm, float(cfg.optim.ema_decay))
+    members = [{"ident": (state.get("population") or {}).get("ident", 0),
+                "model": averaged_state_dict(state["model"], state.get("average"))}]
     if state.get("population") is not None:
-        restarts = Population.build(cfg, parts)
+        restarts = Population.build(cfg, parts, average)
         restarts.load_state_dict(state["population"])
-        members += [{"ident": m.ident, "model": m.dbmm.state_dict()} for m in restarts.members[1:]]
+        members += [{"ident": m.ident, "model": averaged_state_dict(
+            m.dbmm.state_dict(), None if m.average is None else m.average.state_dict())} for m in restarts.members[1:]]
     own = {k: v.clone() for k, v in parts.dbmm.state_dict().items()}
-    parts.dbmm.load_state_dict(state["model"])
+    parts.dbmm.load_state_dict(members[0]["model"])
     parts.dbmm.eval()
     rollout = collect(cfg, parts.env, parts.policy, parts.dbmm, args.loop, parts.horizon)
     sequences = trajectories_to_sequences(rollout)

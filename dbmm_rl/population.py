@@ -205,8 +205,9 @@ class Population:
 
     def select(self, scores: Tensor, loop: int) -> dict[str, Any]:
         """Move the best-scoring member (weights, optimiser, schedule and weight average) into
-        slot 0 and, at a ``select_at`` loop, keep the best ``keep[i]``. Returns what the metrics row records: the best and worst score, the live
-        members before the selection, and the identity of the member now in slot 0.
+        slot 0 and, at a ``select_at`` loop, keep the best ``keep[i]``. Returns what the metrics
+        row records: the best and worst score, the live members before the selection, and the
+        identity of the member now in slot 0.
 
         Ties go to the lower slot (slot 0 first), so equal members never swap.
         """

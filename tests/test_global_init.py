@@ -348,17 +348,22 @@ def test_init_search_with_split_merge_leaves_the_fixed_point():
     assert results[0]["best_loglik"] > results[1]["best_loglik"] + 0.01  # nats per step
 
 
-def test_polish_climbs_to_the_top_of_the_basin_and_loads_the_exact_filter():
+def _polish_case():
+    """300 trials of the separated HMM and a DBMM holding an IO-HMM near the truth but off (every
+    row mixed 30 % with uniform): ``(obs, act, seq, off, dbmm, loss)``."""
     from tensordict import TensorDict
 
     truth = _separated_hmm()
     obs, act, _ = _sample(truth, 300, 30, seed=21)
     seq = TensorDict({"observation": obs, "action": act}, batch_size=[300])
-    # near the truth but off: every row mixed 30 % with uniform
     off = HMMParams(*(0.7 * x + 0.3 / x.shape[-1] for x in (truth.initial, truth.transition, truth.emission)))
     dbmm = _dbmm3()
     load_hmm(dbmm, off)
-    loss = DBMMLoss(dbmm, estimator="enumerate")
+    return obs, act, seq, off, dbmm, DBMMLoss(dbmm, estimator="enumerate")
+
+
+def test_polish_climbs_to_the_top_of_the_basin_and_loads_the_exact_filter():
+    obs, act, seq, off, dbmm, loss = _polish_case()
     before = loss(seq)["elbo"].item()
     info = polish(dbmm, seq, _search_cfg(polish_iterations=20))
     assert info["own_loglik"] == pytest.approx(before, abs=1e-4)  # r = g = 0: the DBMM is its own IO-HMM
@@ -439,15 +444,7 @@ def test_lbfgs_fit_climbs_from_probabilities_at_the_floor_as_a_dbmm_leaves_them(
 
 
 def test_polish_by_lbfgs_loads_its_fit():
-    from tensordict import TensorDict
-
-    truth = _separated_hmm()
-    obs, act, _ = _sample(truth, 300, 30, seed=21)
-    seq = TensorDict({"observation": obs, "action": act}, batch_size=[300])
-    off = HMMParams(*(0.7 * x + 0.3 / x.shape[-1] for x in (truth.initial, truth.transition, truth.emission)))
-    dbmm = _dbmm3()
-    load_hmm(dbmm, off)
-    loss = DBMMLoss(dbmm, estimator="enumerate")
+    obs, act, seq, off, dbmm, loss = _polish_case()
     cfg = _search_cfg(polish_loops=[0, 1], polish_lbfgs_loops=[1], polish_lbfgs_passes=20)
     info = polish(dbmm, seq, cfg, loop=1)
     expected, hist = lbfgs_fit(off, obs, act, evaluations=20)

@@ -629,14 +629,12 @@ def _check_search_config(cfg) -> dict:
         if not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in loops):
             raise ValueError(f"config key 'loop.init_search.{key}' = {loops!r}: expected a list of loop indices >= 0")
         block[key] = loops
-    stray = sorted(set(block["polish_lbfgs_loops"]) - set(block["polish_loops"]))
-    if stray:
-        raise ValueError(f"config key 'loop.init_search.polish_lbfgs_loops' = {block['polish_lbfgs_loops']!r}: loop "
-                         f"{stray[0]} is not a polish loop (loop.init_search.polish_loops = {block['polish_loops']!r})")
-    stray = sorted(set(block["split_merge_loops"]) - set(block["loops"]))
-    if stray:
-        raise ValueError(f"config key 'loop.init_search.split_merge_loops' = {block['split_merge_loops']!r}: loop "
-                         f"{stray[0]} is not a search loop (loop.init_search.loops = {block['loops']!r})")
+    subsets = (("polish_lbfgs_loops", "polish_loops", "polish"), ("split_merge_loops", "loops", "search"))
+    for subset, whole, kind in subsets:
+        stray = sorted(set(block[subset]) - set(block[whole]))
+        if stray:
+            raise ValueError(f"config key 'loop.init_search.{subset}' = {block[subset]!r}: loop {stray[0]} is not a "
+                             f"{kind} loop (loop.init_search.{whole} = {block[whole]!r})")
     for key in ("restarts", "keep", "iterations", "max_trials", "split_merge_top", "split_merge_screen",
                 "split_merge_trials", "split_merge_draws", "polish_iterations", "polish_lbfgs_passes"):
         value = block[key]

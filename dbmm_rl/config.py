@@ -200,9 +200,9 @@ class InitSearchConfig:
     split_merge_trials: int = _field(low=1)
     split_merge_perturb: float = _field(low=0.0, low_open=True)
     split_merge_draws: int = _field(low=1)
-    polish_loops: list[int] = _field(low=0)
+    polish_from: int | None = _field(low=0)
     polish_iterations: int = _field(low=1)
-    polish_lbfgs_loops: list[int] = _field(low=0)
+    polish_lbfgs_from: int | None = _field(low=0)
     polish_lbfgs_passes: int = _field(low=1)
     reference: str = _field(choices=_registry("dbmm_rl.global_init", "SEARCH_REFERENCES"))
 
@@ -560,10 +560,11 @@ def _check_average(cfg: Mapping) -> None:
         return
     loop = cfg["loop"]
     search = loop.get("init_search")
-    if search is not None and (search["loops"] or search["polish_loops"]):
+    if search is not None and (search["loops"] or search["polish_from"] is not None):
         raise ConfigError(f"config key 'optim.ema_decay' = {decay!r} must be null while loop.init_search.loops "
-                          f"= {list(search['loops'])!r} / polish_loops = {list(search['polish_loops'])!r} are "
-                          "set (they replace the DBMM's weights outside the gradient steps); set one of them off")
+                          f"= {list(search['loops'])!r} / polish_from = {search['polish_from']!r} are "
+                          "set (they replace the DBMM's weights outside the gradient steps); set them off "
+                          "([] / null) or ema_decay null")
 
 
 def _check_dbmm_keys(cfg: Mapping) -> None:

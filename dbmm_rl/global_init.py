@@ -610,7 +610,7 @@ SEARCH_KEYS = {"loops": list, "restarts": int, "keep": int, "iterations": int, "
                "holdout": float, "concentration": float, "noise": float, "significance": float,
                "split_merge_loops": list, "split_merge_top": int, "split_merge_screen": int,
                "split_merge_trials": int, "split_merge_perturb": float, "split_merge_draws": int,
-               "polish_loops": list, "polish_iterations": int, "polish_lbfgs_loops": list,
+               "polish_from": int, "polish_iterations": int, "polish_lbfgs_from": int,
                "polish_lbfgs_passes": int, "reference": str}
 SEARCH_REFERENCES = ("own_fit", "dbmm_elbo")  # the yardsticks of a switch (see init_search)
 
@@ -624,17 +624,23 @@ def _check_search_config(cfg) -> dict:
     missing = sorted(set(SEARCH_KEYS) - set(block))
     if missing:
         raise ValueError(f"config key 'loop.init_search.{missing[0]}' is missing")
-    for key in ("loops", "split_merge_loops", "polish_loops", "polish_lbfgs_loops"):
+    for key in ("loops", "split_merge_loops"):
         loops = list(block[key])
         if not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in loops):
             raise ValueError(f"config key 'loop.init_search.{key}' = {loops!r}: expected a list of loop indices >= 0")
         block[key] = loops
-    subsets = (("polish_lbfgs_loops", "polish_loops", "polish"), ("split_merge_loops", "loops", "search"))
-    for subset, whole, kind in subsets:
-        stray = sorted(set(block[subset]) - set(block[whole]))
-        if stray:
-            raise ValueError(f"config key 'loop.init_search.{subset}' = {block[subset]!r}: loop {stray[0]} is not a "
-                             f"{kind} loop (loop.init_search.{whole} = {block[whole]!r})")
+    stray = sorted(set(block["split_merge_loops"]) - set(block["loops"]))
+    if stray:
+        raise ValueError(f"config key 'loop.init_search.split_merge_loops' = {block['split_merge_loops']!r}: loop "
+                         f"{stray[0]} is not a search loop (loop.init_search.loops = {block['loops']!r})")
+    for key in ("polish_from", "polish_lbfgs_from"):
+        value = block[key]
+        if value is not None and (not isinstance(value, int) or isinstance(value, bool) or value < 0):
+            raise ValueError(f"config key 'loop.init_search.{key}' = {value!r}: expected a loop index >= 0 or null")
+    first, lbfgs = block["polish_from"], block["polish_lbfgs_from"]
+    if lbfgs is not None and (first is None or lbfgs < first):
+        raise ValueError(f"config key 'loop.init_search.polish_lbfgs_from' = {lbfgs!r}: the L-BFGS polish starts "
+                         f"in a polish loop, expected >= loop.init_search.polish_from = {first!r} (null: no polish)")
     for key in ("restarts", "keep", "iterations", "max_trials", "split_merge_top", "split_merge_screen",
                 "split_merge_trials", "split_merge_draws", "polish_iterations", "polish_lbfgs_passes"):
         value = block[key]
@@ -660,11 +666,21 @@ def check_search(cfg, dbmm) -> None:
     """Raise ValueError (naming the key) if the ``loop.init_search`` block ``cfg`` is malformed or
     lists loops for a DBMM the search cannot fit (the trainer calls this before any work)."""
     block = _check_search_config(cfg)
-    for key in ("loops", "polish_loops"):
-        if block[key] and not _categorical_kappa(dbmm):
+    for key, off in (("loops", "[]"), ("polish_from", "null")):
+        if block[key] not in ([], None) and not _categorical_kappa(dbmm):
             raise ValueError(f"config key 'loop.init_search.{key}' = {block[key]!r}: the basin search needs "
                              "model.architecture 'bayes' or 'bayes_kappa' with a non-autoregressive categorical "
-                             f"observation model; set loop.init_search.{key}=[] for this model")
+                             f"observation model; set loop.init_search.{key}={off} for this model")
+
+
+def polish_method(cfg, loop: int) -> str | None:
+    """How :func:`polish` fits after the gradient steps of ``loop``: ``"lbfgs"`` from loop
+    ``polish_lbfgs_from`` on, ``"em"`` from loop ``polish_from`` on, ``None`` before (or with
+    ``polish_from`` null)."""
+    first, lbfgs = cfg["polish_from"], cfg["polish_lbfgs_from"]
+    if lbfgs is not None and loop >= lbfgs:
+        return "lbfgs"
+    return "em" if first is not None and loop >= first else None
 
 
 def init_search(dbmm, loss_module, sequences, cfg, seed: int, population: HMMParams | None = None,
@@ -795,13 +811,13 @@ def _sequence_arrays(sequences) -> tuple[Tensor, Tensor, Tensor]:
 
 def polish(dbmm, sequences, cfg, loop: int | None = None) -> dict:
     """The DBMM's own IO-HMM fitted over the whole buffer, loaded into the DBMM (the trainer's hook
-    after the gradient steps of ``polish_loops``).
+    after the gradient steps of every loop from ``polish_from`` on).
 
     Adam at a constant step size leaves the Bayes-structured matrices jittering around the top of
     the likelihood, the residual r and the correction g_ψ making up part of the difference on the
     training trials; a fit from the DBMM's own IO-HMM (:func:`dbmm_hmm`) climbs towards the top of
-    its basin — ``polish_iterations`` Baum–Welch iterations, or in the loops of
-    ``polish_lbfgs_loops`` :func:`lbfgs_fit` with ``polish_lbfgs_passes`` passes — and replaces the DBMM's
+    its basin — ``polish_iterations`` Baum–Welch iterations, or from loop ``polish_lbfgs_from`` on
+    :func:`lbfgs_fit` with ``polish_lbfgs_passes`` passes — and replaces the DBMM's
     matrices, κ's table and b̃_0 (:func:`load_hmm`; r and g_ψ zeroed). The fit is loaded
     unconditionally: on the training trials the DBMM's ELBO is usually the higher (its residual
     networks fit those trials), on fresh trials the fit's log-likelihood (measured:
@@ -811,29 +827,30 @@ def polish(dbmm, sequences, cfg, loop: int | None = None) -> dict:
 
     Args:
         dbmm, sequences, cfg: as for :func:`init_search`.
-        loop: the trainer's loop (selects L-BFGS in ``polish_lbfgs_loops``; None: EM).
+        loop: the trainer's loop (L-BFGS from ``polish_lbfgs_from`` on, :func:`polish_method`; None: EM).
 
     Returns:
-        ``{"own_loglik", "polished_loglik", "seconds"}``: per step on the buffer, the DBMM's own
-        IO-HMM's log-likelihood before and after the fit.
+        ``{"method", "own_loglik", "polished_loglik", "seconds"}``: ``"em"`` or ``"lbfgs"``; per
+        step on the buffer, the DBMM's own IO-HMM's log-likelihood before and after the fit.
     """
     import time
 
     block = _check_search_config(cfg)
     if not _categorical_kappa(dbmm):
-        raise ValueError("loop.init_search.polish_loops: needs architecture 'bayes' or 'bayes_kappa' with a "
+        raise ValueError("loop.init_search.polish_from: needs architecture 'bayes' or 'bayes_kappa' with a "
                          "non-autoregressive categorical observation model")
     start_time = time.perf_counter()
     obs, act, mask = _sequence_arrays(sequences)
-    if loop is not None and loop in block["polish_lbfgs_loops"]:
+    method = "lbfgs" if loop is not None and polish_method(block, loop) == "lbfgs" else "em"
+    if method == "lbfgs":
         fitted, history = lbfgs_fit(dbmm_hmm(dbmm), obs, act, mask, evaluations=block["polish_lbfgs_passes"])
     else:
         fitted, history = baum_welch(dbmm_hmm(dbmm).to(torch.float32), obs, act, mask,
                                      iterations=block["polish_iterations"])
     per_step = obs.shape[0] / mask.sum().clamp_min(1).item()
     load_hmm(dbmm, fitted)
-    return {"own_loglik": history[0, 0].item() * per_step, "polished_loglik": history[-1, 0].item() * per_step,
-            "seconds": time.perf_counter() - start_time}
+    return {"method": method, "own_loglik": history[0, 0].item() * per_step,
+            "polished_loglik": history[-1, 0].item() * per_step, "seconds": time.perf_counter() - start_time}
 
 
 @torch.no_grad()

@@ -745,9 +745,9 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
                     _seed_update(cfg, loop, buffer)
                     update(cfg, member.loss_module, member.optimizer, member.scheduler, buffer, step_before, loop,
                            average=member.average)
-                if search is not None and loop in search.polish_loops:  # EM to the top of the basin
-                    from dbmm_rl.global_init import polish
+                from dbmm_rl.global_init import polish, polish_method
 
+                if search is not None and polish_method(search, loop) is not None:  # to the top of the basin
                     polished = polish(dbmm, buffer.all(), search, loop)
                     optimizer.state.clear()
                     log.info("loop %d: polish %s", loop, polished)

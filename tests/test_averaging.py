@@ -164,6 +164,11 @@ def test_average_with_a_basin_search_is_refused_and_with_a_population_allowed():
         bridge = compose("config", overrides=["env=bridge", "optim.ema_decay=0.9"])  # basin search on
     with pytest.raises(C.ConfigError, match=r"'optim.ema_decay' = 0.9 must be null while loop.init_search.loops"):
         C.validate_config(bridge)
+    with initialize_config_dir(config_dir=CONF_DIR, version_base=None):  # the polish alone
+        polish_only = compose("config", overrides=["env=bridge", "optim.ema_decay=0.9", "loop.init_search.loops=[]",
+                                                   "loop.init_search.split_merge_loops=[]"])
+    with pytest.raises(C.ConfigError, match=r"polish_from = 0 are set"):
+        C.validate_config(polish_only)
     C.validate_config(_cfg("optim.ema_decay=0.9", *POP_EMA[1:]))
 
 

@@ -281,7 +281,7 @@ def test_optional_sections_are_typed_when_present():
     search = {"loops": [0, 1], "restarts": 16, "iterations": 25, "max_trials": 1500, "holdout": 0.2,
               "concentration": 5.0, "noise": 0.5, "keep": 4, "significance": 2.0, "split_merge_loops": [1],
               "split_merge_top": 4, "split_merge_screen": 10, "split_merge_trials": 1500, "split_merge_perturb": 0.5,
-              "split_merge_draws": 3, "polish_loops": [5], "polish_iterations": 25, "polish_lbfgs_loops": [], "polish_lbfgs_passes": 20,
+              "split_merge_draws": 3, "polish_from": 5, "polish_iterations": 25, "polish_lbfgs_from": None, "polish_lbfgs_passes": 20,
               "reference": "own_fit"}
     base = _compose()
     cfg = OmegaConf.merge(base, {"loop": {"init_search": search}, "checkpoint": {"buffer": False}})

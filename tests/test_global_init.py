@@ -12,7 +12,7 @@ from dbmm_rl.dbmm import build_dbmm
 from dbmm_rl.global_init import (HMMParams, baum_welch, dbmm_hmm, hmm_filter, hmm_loglik, init_search, lbfgs_fit,
                                  load_hmm,
                                  merge_states, random_hmm, split_merge_candidates, split_merge_search, split_state,
-                                 polish, structured_hmm)
+                                 polish, polish_method, structured_hmm)
 from dbmm_rl.loss import DBMMLoss
 from envs.models import DiscretePOMDP
 
@@ -148,7 +148,7 @@ def _search_cfg(**over):
     cfg = dict(loops=[0], restarts=4, keep=3, iterations=10, max_trials=200, holdout=0.25, concentration=5.0,
                noise=0.5, significance=2.0, split_merge_loops=[], split_merge_top=4, split_merge_screen=5,
                split_merge_trials=200, split_merge_perturb=0.5, split_merge_draws=1,
-               polish_loops=[], polish_iterations=10, polish_lbfgs_loops=[], polish_lbfgs_passes=20,
+               polish_from=None, polish_iterations=10, polish_lbfgs_from=None, polish_lbfgs_passes=20,
                reference="own_fit")
     cfg.update(over)
     return OmegaConf.create(cfg)
@@ -186,7 +186,8 @@ def test_init_search_replaces_a_random_dbmm_by_a_more_likely_fit():
                                              ("split_merge_loops", [1], "not a search loop"),
                                              ("split_merge_perturb", 0.0, "split_merge_perturb"),
                                              ("split_merge_screen", 0, "split_merge_screen"),
-                                             ("polish_lbfgs_loops", [3], "not a polish loop"),
+                                             ("polish_lbfgs_from", 3, "expected >= loop.init_search.polish_from"),
+                                             ("polish_from", -1, "polish_from"),
                                              ("polish_lbfgs_passes", 0, "polish_lbfgs_passes")])
 def test_init_search_rejects_bad_config(key, value, match):
     from tensordict import TensorDict
@@ -443,15 +444,45 @@ def test_lbfgs_fit_climbs_from_probabilities_at_the_floor_as_a_dbmm_leaves_them(
     assert _objective(fit, obs, act) - f_start > 0.8 * (_objective(em, obs, act) - f_start) > 5.0
 
 
+def test_polish_runs_after_every_loop_from_its_first_one():
+    cfg = _search_cfg(polish_from=2, polish_lbfgs_from=5)
+    assert [polish_method(cfg, i) for i in range(7)] == [None, None, "em", "em", "em", "lbfgs", "lbfgs"]
+    assert polish_method(cfg, 39) == "lbfgs"  # a run longer than the default polishes to its end
+    assert {polish_method(_search_cfg(polish_from=0), i) for i in range(40)} == {"em"}
+    assert {polish_method(_search_cfg(), i) for i in range(40)} == {None}
+
+
 def test_polish_by_lbfgs_loads_its_fit():
     obs, act, seq, off, dbmm, loss = _polish_case()
-    cfg = _search_cfg(polish_loops=[0, 1], polish_lbfgs_loops=[1], polish_lbfgs_passes=20)
+    cfg = _search_cfg(polish_from=0, polish_lbfgs_from=1, polish_lbfgs_passes=20)
     info = polish(dbmm, seq, cfg, loop=1)
+    assert info["method"] == "lbfgs"
     expected, hist = lbfgs_fit(off, obs, act, evaluations=20)
     assert info["polished_loglik"] * 30 == pytest.approx(hist[-1, 0].item(), abs=1e-3)
     assert loss(seq)["elbo"].item() == pytest.approx(info["polished_loglik"], abs=1e-4)  # its exact filter
     torch.testing.assert_close(dbmm_hmm(dbmm).emission.double(), expected.emission, atol=1e-4, rtol=0)
     load_hmm(dbmm, off)  # loop 0 is a polish loop but not an L-BFGS one: EM's polish_iterations
     info = polish(dbmm, seq, cfg, loop=0)
+    assert info["method"] == "em"
     _, hist = baum_welch(off, obs, act, iterations=10)
     assert info["polished_loglik"] * 30 == pytest.approx(hist[-1, 0].item(), abs=1e-3)
+
+
+def test_trainer_polishes_after_every_loop_from_polish_from(tmp_path, caplog):
+    import re
+
+    from hydra import compose, initialize_config_dir
+
+    from dbmm_rl.config import CONF_DIR
+    from dbmm_rl.train import run
+
+    with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
+        cfg = compose("config", overrides=[
+            "env=bridge", "env.horizon=30", "loop.evaluations=4", "loop.trials=16", "loop.updates=3",
+            "loop.batch_size=8", "loop.simulator_trials=16", "loop.progress=false", "loop.figures=false",
+            "loop.init_search.loops=[]", "loop.init_search.split_merge_loops=[]", "loop.init_search.polish_from=1",
+            "loop.init_search.polish_lbfgs_from=2", "loop.init_search.polish_lbfgs_passes=5"])
+    with caplog.at_level("INFO", logger="dbmm_rl.train"):
+        run(cfg, tmp_path)
+    polished = {int(m[1]): m[2] for m in re.finditer(r"loop (\d+): polish \{'method': '(\w+)'", caplog.text)}
+    assert polished == {1: "em", 2: "lbfgs", 3: "lbfgs"}  # none before polish_from, L-BFGS to the last loop

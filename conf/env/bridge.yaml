@@ -35,13 +35,13 @@ loop:
     split_merge_trials: 500
     # Adam at lr 1e-2 jitters 0.02-0.06 % below the top of the likelihood; EM from the DBMM's own
     # IO-HMM after every update removes that (same section).
-    polish_loops: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19]
+    polish_from: 0
     polish_iterations: 10
     # From loop 8 on (4500+ buffer trials) L-BFGS in EM's metric instead: the top lies along a long
     # flat ridge (the boundary of the weakly separated states 1 and 2) that EM crawls along; on
     # the small buffers of the first loops the faster climb can carry the fit into a wrong basin.
     # Why: docs/EXPERIMENTS.md, "The polish by L-BFGS".
-    polish_lbfgs_loops: [8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19]
+    polish_lbfgs_from: 8
     polish_lbfgs_passes: 20
 # The search hands the gradient steps a maximum-likelihood start: KL annealing (a down-weighted
 # KL in the first update) would pull it away from the ELBO's optimum.

@@ -43,14 +43,15 @@ init_search:
   split_merge_trials: 1500  # screening trials (the first of the seeded fitting subsample)
   split_merge_perturb: 0.5  # log-scale noise that pulls the two halves of a split apart
   split_merge_draws: 3      # independent perturbations per move (EM escapes along some faster)
-  # After the gradient steps of these loops, the DBMM's own IO-HMM fitted over the whole buffer
-  # (polish_iterations EM iterations) replaces the DBMM's matrices (any loops, not limited to `loops`).
-  polish_loops: []
+  # After the gradient steps of every loop from this one on, the DBMM's own IO-HMM fitted over the
+  # whole buffer (polish_iterations EM iterations) replaces the DBMM's matrices (not limited to
+  # `loops`). null = off.
+  polish_from: null
   polish_iterations: 25
-  # In these polish loops (a subset of polish_loops) the fit is L-BFGS in EM's metric
-  # (global_init.lbfgs_fit) with polish_lbfgs_passes forward-backward passes instead of EM: the
-  # same objective, followed many times faster along the likelihood's flat ridges.
-  polish_lbfgs_loops: []
+  # From this loop on (>= polish_from) the polish is L-BFGS in EM's metric (global_init.lbfgs_fit)
+  # with polish_lbfgs_passes forward-backward passes instead of EM: the same objective, followed
+  # many times faster along the likelihood's flat ridges. null = EM in every polish loop.
+  polish_lbfgs_from: null
   polish_lbfgs_passes: 20
 # A population of DBMM restarts (dbmm_rl/population.py): `size` DBMMs from different
 # initialisation seeds train side by side on the same minibatches; while more than one is alive,

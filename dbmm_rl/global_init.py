@@ -210,6 +210,12 @@ def hmm_filter(params: HMMParams, observation: Tensor, action: Tensor, mask: Ten
     return _forward_backward(params, observation, action, mask, return_filter=True)[1]
 
 
+def _m_step(counts: tuple[Tensor, Tensor, Tensor], pseudo_count: float) -> HMMParams:
+    """EM's M-step: every probability row of the expected counts ``counts`` (as returned by
+    :func:`_forward_backward`) plus ``pseudo_count``, normalised."""
+    return HMMParams(*((c + pseudo_count) / (c + pseudo_count).sum(-1, keepdim=True) for c in counts))
+
+
 def baum_welch(params: HMMParams, observation: Tensor, action: Tensor, mask: Tensor | None = None, *,
                iterations: int = 100, pseudo_count: float = 1e-3, tol: float = 0.0) -> tuple[HMMParams, Tensor]:
     """EM for every restart at once.
@@ -236,11 +242,9 @@ def baum_welch(params: HMMParams, observation: Tensor, action: Tensor, mask: Ten
         raise ValueError(f"iterations: expected >= 0, got {iterations}")
     history = []
     for _ in range(iterations):
-        loglik, (c_init, c_trans, c_emit) = _forward_backward(params, observation, action, mask)
+        loglik, counts = _forward_backward(params, observation, action, mask)
         history.append(loglik.mean(1))
-        c_init, c_trans, c_emit = c_init + pseudo_count, c_trans + pseudo_count, c_emit + pseudo_count
-        params = HMMParams(c_init / c_init.sum(-1, keepdim=True), c_trans / c_trans.sum(-1, keepdim=True),
-                           c_emit / c_emit.sum(-1, keepdim=True))
+        params = _m_step(counts, pseudo_count)
         if tol > 0 and len(history) > 1 and (history[-1] - history[-2]).max() <= tol:
             break
     history.append(hmm_loglik(params, observation, action, mask).mean(1))
@@ -330,7 +334,7 @@ def _lbfgs_one(start: HMMParams, observation: Tensor, action: Tensor, mask: Tens
     # Pass 2 at one EM step from the start: EM lifts entries a gradient step cannot (a probability at
     # the 1e-12 floor that the prior pulls up to ~1e-7 is a move of 11 in its logit), and the metric
     # of the L-BFGS is taken there.
-    em_rows = [(c + pseudo_count) / (c + pseudo_count).sum(-1, keepdim=True) for c in rows(HMMParams(*counts))]
+    em_rows = rows(_m_step(counts, pseudo_count))
     ll_em, counts = _forward_backward(tables(em_rows), observation, action, mask)
     state["passes"] = 2
     if value_of(ll_em, em_rows) > state["value"]:

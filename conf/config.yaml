@@ -1,8 +1,8 @@
 # dbmm-train: the paper's Algorithm 1 (online DBMM training and evaluation loop).
-# Default: the bridge benchmark. Groups mirror the code: env (envs/), model (dbmm_rl/dbmm.py),
-# loss (dbmm_rl/loss.py), optim, loop (dbmm_rl/train.py), logger, collector (dbmm_rl/data.py).
+# Default: the bridge benchmark. Groups mirror the code: env (envs/), model (dbmm_rl/model/dbmm.py),
+# loss (dbmm_rl/model/loss.py), optim, loop (dbmm_rl/training/train.py), logger, collector (dbmm_rl/training/data.py).
 defaults:
-  # The schema (dbmm_rl/config.py TrainConfig): unknown keys and wrongly typed values are refused.
+  # The schema (dbmm_rl/training/config.py TrainConfig): unknown keys and wrongly typed values are refused.
   - train_schema
   # Bayes-structured networks (not the paper's gated MLPs), measured on the bridge default run
   # (20 loops, Adam 1e-2, batch 250, 100 steps per loop; seeds 0-2): final ELBO within 0.1-0.5 %

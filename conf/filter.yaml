@@ -1,4 +1,4 @@
-# dbmm-filter: beliefs of a fitted DBMM on records (dbmm_rl/filter_app.py).
+# dbmm-filter: beliefs of a fitted DBMM on records (dbmm_rl/records/filter_app.py).
 #   dbmm-filter run=runs/fit1 data=new_records.csv out=beliefs.csv
 defaults:
   - filter_schema

@@ -1,4 +1,4 @@
-# dbmm-fit: fit a DBMM from logged records (dbmm_rl/fit.py; record format: docs/records.md).
+# dbmm-fit: fit a DBMM from logged records (dbmm_rl/records/fit.py; record format: docs/records.md).
 #   dbmm-fit data=records.csv model.n_states=5 hydra.run.dir=runs/fit1
 defaults:
   - fit_schema

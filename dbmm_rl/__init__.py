@@ -1,75 +1,85 @@
 """dbmm-rl: Deep Belief Markov Models for POMDP belief inference, as TorchRL components.
 
-The public API is exported lazily (PEP 562), so ``import dbmm_rl.bayes`` from the
-environments does not pull in the trainer, Hydra or matplotlib, and the package has no import
-cycles with :mod:`envs`.
+The public API is exported lazily (PEP 562): ``import dbmm_rl`` imports nothing else, and
+``dbmm_rl.build_dbmm`` imports the model package only, not the trainer, Hydra or matplotlib.
+
+The packages, each allowed to import only those above it (``tests/test_public_api.py`` walks
+the import graph):
+
+- :mod:`envs` (top-level): the benchmark POMDPs and known-model inference; imports no ``dbmm_rl``;
+- :mod:`dbmm_rl.common`: atomic files, checkpoints, lazy exports;
+- :mod:`dbmm_rl.model`: the DBMM, its loss and the belief-filter transform;
+- :mod:`dbmm_rl.benchmarks`: the benchmark registry, reference filters, metrics;
+- :mod:`dbmm_rl.training`: the online trainer (``dbmm-train``);
+- :mod:`dbmm_rl.records`: your own records (``dbmm-fit``, ``dbmm-filter``);
+- :mod:`dbmm_rl.decisions`: solver, RL, learned simulator (``dbmm-solve``, ``dbmm-rl``).
 
 >>> import dbmm_rl
->>> sorted(dbmm_rl.BENCHMARKS) == sorted(dbmm_rl.benchmarks.BENCHMARKS)
+>>> sorted(dbmm_rl.BENCHMARKS) == sorted(dbmm_rl.benchmarks.registry.BENCHMARKS)
 True
 """
 from __future__ import annotations
 
-import importlib
+from dbmm_rl.common.lazy import lazy_exports
 
 __version__ = "0.1.0"
 
 _EXPORTS = {
     # shared numerics
-    "bayes_update": "dbmm_rl.bayes",
-    "predict": "dbmm_rl.bayes",
-    "forward_loglik": "dbmm_rl.bayes",
-    "TruncatedNormal": "dbmm_rl.distributions",
-    "TruncatedStudentT": "dbmm_rl.distributions",
+    "bayes_update": "envs.inference",
+    "predict": "envs.inference",
+    "forward_loglik": "envs.inference",
+    "TruncatedNormal": "envs.distributions",
+    "TruncatedStudentT": "envs.distributions",
     # the DBMM
-    "BeliefFamily": "dbmm_rl.beliefs",
-    "CategoricalBelief": "dbmm_rl.beliefs",
-    "GaussianBelief": "dbmm_rl.beliefs",
-    "DBMM": "dbmm_rl.dbmm",
-    "KalmanInference": "dbmm_rl.inference",
-    "OBS_MEANS": "dbmm_rl.observation",
-    "build_dbmm": "dbmm_rl.dbmm",
-    "DBMMLoss": "dbmm_rl.loss",
-    "elbo_terms": "dbmm_rl.loss",
-    "BeliefFilter": "dbmm_rl.filter",
-    "BeliefFilterKeys": "dbmm_rl.filter",
+    "BeliefFamily": "dbmm_rl.model.beliefs",
+    "CategoricalBelief": "dbmm_rl.model.beliefs",
+    "GaussianBelief": "dbmm_rl.model.beliefs",
+    "DBMM": "dbmm_rl.model.dbmm",
+    "KalmanInference": "dbmm_rl.model.inference",
+    "OBS_MEANS": "dbmm_rl.model.observation",
+    "build_dbmm": "dbmm_rl.model.dbmm",
+    "DBMMLoss": "dbmm_rl.model.loss",
+    "elbo_terms": "dbmm_rl.model.loss",
+    "BeliefFilter": "dbmm_rl.model.filter",
+    "BeliefFilterKeys": "dbmm_rl.model.filter",
     # reference filters and behaviour policies
-    "ExactBayesFilter": "dbmm_rl.reference_filters",
-    "EnsembleKalmanFilter": "dbmm_rl.reference_filters",
-    "ParticleFilter": "dbmm_rl.reference_filters",
-    "EnsembleKalmanFilterConfig": "dbmm_rl.reference_filters",
-    "ParticleFilterConfig": "dbmm_rl.reference_filters",
-    "systematic_resample": "dbmm_rl.reference_filters",
-    "UniformRandomPolicy": "dbmm_rl.policies",
-    "EpsilonDoNothingPolicy": "dbmm_rl.policies",
+    "ExactBayesFilter": "dbmm_rl.benchmarks.reference_filters",
+    "EnsembleKalmanFilter": "dbmm_rl.benchmarks.reference_filters",
+    "ParticleFilter": "dbmm_rl.benchmarks.reference_filters",
+    "EnsembleKalmanFilterConfig": "dbmm_rl.benchmarks.reference_filters",
+    "ParticleFilterConfig": "dbmm_rl.benchmarks.reference_filters",
+    "systematic_resample": "dbmm_rl.benchmarks.reference_filters",
+    "UniformRandomPolicy": "dbmm_rl.training.policies",
+    "EpsilonDoNothingPolicy": "dbmm_rl.training.policies",
     # data
-    "make_collector": "dbmm_rl.data",
-    "make_replay_buffer": "dbmm_rl.data",
-    "trajectories_to_sequences": "dbmm_rl.data",
-    "TrialReplayBuffer": "dbmm_rl.data",
-    "SliceBatch": "dbmm_rl.data",
+    "make_collector": "dbmm_rl.training.data",
+    "make_replay_buffer": "dbmm_rl.training.data",
+    "trajectories_to_sequences": "dbmm_rl.training.data",
+    "TrialReplayBuffer": "dbmm_rl.training.data",
+    "SliceBatch": "dbmm_rl.training.data",
     # benchmarks, training loop, configuration, checkpoints
-    "BENCHMARKS": "dbmm_rl.benchmarks",
-    "Benchmark": "dbmm_rl.benchmarks",
-    "ReferenceFilter": "dbmm_rl.benchmarks",
-    "run": "dbmm_rl.train",
-    "evaluate": "dbmm_rl.train",
-    "metric_columns": "dbmm_rl.train",
-    "validate_config": "dbmm_rl.config",
-    "ConfigError": "dbmm_rl.config",
-    "TrainConfig": "dbmm_rl.config",
-    "save_checkpoint": "dbmm_rl.checkpoint",
-    "load_checkpoint": "dbmm_rl.checkpoint",
-    "CheckpointError": "dbmm_rl.checkpoint",
+    "BENCHMARKS": "dbmm_rl.benchmarks.registry",
+    "Benchmark": "dbmm_rl.benchmarks.registry",
+    "ReferenceFilter": "dbmm_rl.benchmarks.registry",
+    "run": "dbmm_rl.training.train",
+    "evaluate": "dbmm_rl.training.train",
+    "metric_columns": "dbmm_rl.training.train",
+    "validate_config": "dbmm_rl.training.config",
+    "ConfigError": "dbmm_rl.training.config",
+    "TrainConfig": "dbmm_rl.training.config",
+    "save_checkpoint": "dbmm_rl.common.checkpoint",
+    "load_checkpoint": "dbmm_rl.common.checkpoint",
+    "CheckpointError": "dbmm_rl.common.checkpoint",
     # offline records: load, fit, filter
-    "load_model": "dbmm_rl.io",
-    "save_model": "dbmm_rl.io",
-    "Records": "dbmm_rl.records",
-    "load_records": "dbmm_rl.records",
-    "records_from_dataframe": "dbmm_rl.records",
-    "filter_records": "dbmm_rl.records",
+    "load_model": "dbmm_rl.records.io",
+    "save_model": "dbmm_rl.records.io",
+    "Records": "dbmm_rl.records.format",
+    "load_records": "dbmm_rl.records.format",
+    "records_from_dataframe": "dbmm_rl.records.format",
+    "filter_records": "dbmm_rl.records.format",
     # evaluation metrics
-    **{name: "dbmm_rl.metrics" for name in (
+    **{name: "dbmm_rl.benchmarks.metrics" for name in (
         "paper_ce", "proper_ce", "kl_categorical", "align_states", "permute_belief",
         "multiclass_accuracy", "kl_gaussian", "mse", "gaussian_pit", "pit_ks",
         "reliability_bins", "gen_tv", "gen_w1", "MetricSuite", "DiscreteBeliefMetrics",
@@ -78,14 +88,4 @@ _EXPORTS = {
 
 __all__ = sorted(_EXPORTS)
 
-
-def __getattr__(name: str):
-    try:
-        module = _EXPORTS[name]
-    except KeyError:
-        raise AttributeError(f"module 'dbmm_rl' has no attribute {name!r}") from None
-    return getattr(importlib.import_module(module), name)
-
-
-def __dir__():
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())

@@ -57,7 +57,7 @@ Ground truth: by default an env emits only what an agent may read (``observation
 ``env.ground_truth_keys`` (empty otherwise).
 
 Reproducibility: the env draws only from its own generator (``set_seed``); pass a seeded policy
-(:mod:`dbmm_rl.policies`) to ``rollout``, since TorchRL's default random actions use the global
+(:mod:`dbmm_rl.training.policies`) to ``rollout``, since TorchRL's default random actions use the global
 RNG. Speed: the per-step tensors are tiny, so ``torch.set_num_threads(1)`` is fastest (see
 ``experiments/bench_env.py``).
 """

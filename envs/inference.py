@@ -7,7 +7,7 @@ dynamax's ``hmm_filter``: the algorithm is written once and every user calls it.
 * The exact discrete filter: :func:`exact_filter_step` (one step, online) and
   :func:`exact_filter` (whole sequences, with padding and missing observations); the
   forward-algorithm log-likelihood :func:`forward_loglik` is its evidence. The env's
-  ``exact_belief``, :class:`~dbmm_rl.reference_filters.ExactBayesFilter`, the evaluation's
+  ``exact_belief``, :class:`~dbmm_rl.benchmarks.reference_filters.ExactBayesFilter`, the evaluation's
   exact log-likelihood and the experiments all run on these, so they agree to the last bit.
 * Simulation: :func:`sample_start` / :func:`sample_step` (one step, used by the envs) and
   :func:`sample_trajectory` (whole trials under a policy or a fixed action sequence). Given
@@ -313,7 +313,7 @@ def sample_trajectory(model: DiscretePOMDP | ContinuousPOMDP, policy_or_actions:
         policy_or_actions: either actions ``[N, L, *action_shape]`` (``action[:, t]`` follows o_t;
             the last one is unused), or a policy: a callable ``policy(observation [N, ...], t,
             generator) -> action [N, ...]``, or a TensorDict module writing ``"action"`` from
-            ``"observation"`` and ``"step_count"`` (e.g. :class:`dbmm_rl.policies.UniformRandomPolicy`,
+            ``"observation"`` and ``"step_count"`` (e.g. :class:`dbmm_rl.training.policies.UniformRandomPolicy`,
             which draws from its own generator).
         generator: the random source of states and observations.
         n, length: number of trials and steps; required with a policy, implied by the actions.

@@ -26,7 +26,7 @@ def train(benchmark: str, args: argparse.Namespace) -> tuple[list[dict], float]:
     """Run the default config of ``benchmark``; returns (metrics rows, wall seconds)."""
     from hydra import compose, initialize_config_dir
 
-    from dbmm_rl.train import run
+    from dbmm_rl.training.train import run
 
     overrides = [f"env={benchmark}", f"seed={args.seed}", f"resume={str(args.resume).lower()}", *args.overrides]
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base=None):

@@ -3,7 +3,7 @@
     python experiments/adam_after_polish.py runs/q_bridge_0 [--steps 300] [--lr 1e-2]
 
 Loads a finished run's DBMM and replay buffer, fits its IO-HMM by Baum–Welch on the whole
-buffer, loads the fit into the DBMM (:func:`dbmm_rl.global_init.load_hmm`: residual and
+buffer, loads the fit into the DBMM (:func:`dbmm_rl.training.global_init.load_hmm`: residual and
 correction zeroed) and then runs the run's own gradient steps (minibatches of 250 trials from
 the buffer, Adam with fresh moments at ``--lr``), printing the ELBO gap to the true
 log-likelihood on fresh ε = 0.2 trials every ``--every`` steps.
@@ -15,8 +15,8 @@ from pathlib import Path
 import torch
 from search_bridge import load_run, sample_bridge, true_params
 
-from dbmm_rl import config as C
-from dbmm_rl.global_init import HMMParams, _dbmm_elbo_per_trial, baum_welch, dbmm_hmm, hmm_loglik, load_hmm
+from dbmm_rl.training import config as C
+from dbmm_rl.training.global_init import HMMParams, _dbmm_elbo_per_trial, baum_welch, dbmm_hmm, hmm_loglik, load_hmm
 
 
 def main():

@@ -13,8 +13,8 @@ from pathlib import Path
 import torch
 from search_bridge import load_run, sample_bridge, true_params
 
-from dbmm_rl import metrics as M
-from dbmm_rl.global_init import HMMParams, baum_welch, dbmm_hmm, hmm_filter
+from dbmm_rl.benchmarks import metrics as M
+from dbmm_rl.training.global_init import HMMParams, baum_welch, dbmm_hmm, hmm_filter
 
 
 def scores(belief, state):

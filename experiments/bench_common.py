@@ -92,7 +92,7 @@ def trainer_config(overrides: tuple[str, ...] | list[str] = (), trials: int | No
     ``loop.trials = trials`` if given), validated like the trainer does."""
     from hydra import compose, initialize_config_dir
 
-    from dbmm_rl.config import validate_config
+    from dbmm_rl.training.config import validate_config
 
     extra = [] if trials is None else [f"loop.trials={trials}"]
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base=None):

@@ -33,7 +33,7 @@ def main(cfg: BenchConfig) -> dict:
     import torch
     from tensordict import TensorDict
 
-    from dbmm_rl.policies import UniformRandomPolicy
+    from dbmm_rl.training.policies import UniformRandomPolicy
     from envs.bridge import BridgeMaintenanceEnv
 
     torch.set_num_threads(cfg.threads)

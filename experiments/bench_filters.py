@@ -1,4 +1,4 @@
-"""Speed of the known-model reference filters (dbmm_rl.reference_filters).
+"""Speed of the known-model reference filters (dbmm_rl.benchmarks.reference_filters).
 
 Measures
   * ``exact_step_ms``: one :class:`ExactBayesFilter` ``_step`` on bridge data at batch 4096
@@ -54,8 +54,8 @@ def bench_exact(cfg: BenchConfig) -> dict:
     import torch
     from torchrl.envs import TransformedEnv
 
-    from dbmm_rl.policies import UniformRandomPolicy
-    from dbmm_rl.reference_filters import ExactBayesFilter
+    from dbmm_rl.benchmarks.reference_filters import ExactBayesFilter
+    from dbmm_rl.training.policies import UniformRandomPolicy
     from envs.bridge import BridgeMaintenanceEnv
 
     base = BridgeMaintenanceEnv(batch_size=cfg.bridge_batch, seed=cfg.seed)
@@ -90,8 +90,8 @@ def bench_exact(cfg: BenchConfig) -> dict:
 def bench_continuous(cfg: BenchConfig) -> dict:
     from torchrl.envs import TransformedEnv
 
-    from dbmm_rl.policies import UniformRandomPolicy
-    from dbmm_rl.reference_filters import EnsembleKalmanFilter, ParticleFilter
+    from dbmm_rl.benchmarks.reference_filters import EnsembleKalmanFilter, ParticleFilter
+    from dbmm_rl.training.policies import UniformRandomPolicy
     from envs.continuous import ContinuousMaintenanceEnv
 
     scale = 100 / cfg.continuous_steps  # report per 100-step trials

@@ -25,8 +25,8 @@ import time
 import torch
 from tensordict import TensorDict
 
-from dbmm_rl.dbmm import build_dbmm
-from dbmm_rl.loss import DBMMLoss
+from dbmm_rl.model.dbmm import build_dbmm
+from dbmm_rl.model.loss import DBMMLoss
 
 
 def bridge_batch(batch: int, length: int, seed: int = 0) -> TensorDict:

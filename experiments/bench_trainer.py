@@ -1,6 +1,6 @@
 """Trainer benchmarks: collection, one epoch of updates, the filter ratio, time to quality.
 
-Each part runs the trainer's own code paths (``dbmm_rl.train.build_parts`` / ``collect`` /
+Each part runs the trainer's own code paths (``dbmm_rl.training.train.build_parts`` / ``collect`` /
 ``update``) with the trainer's config; ``bench.py`` runs them and maps their results to its
 JSON keys. Run alone for one part::
 
@@ -27,15 +27,14 @@ __all__ = ["collect", "epoch", "filter_ratio", "architectures", "quality_times",
 
 
 def _parts(cfg):
-    from dbmm_rl.train import build_parts
+    from dbmm_rl.training.train import build_parts
 
     set_threads(cfg)
     return build_parts(cfg)
 
 
 def _collect_once(cfg, parts, loop: int):
-    from dbmm_rl import train as T
-
+    from dbmm_rl.training import train as T
     parts.dbmm.eval()
     return T.collect(cfg, parts.env, parts.policy, parts.dbmm, loop, parts.horizon)
 
@@ -58,8 +57,8 @@ def epoch(cfg, bench: BenchConfig, rollout, parts=None) -> dict[str, Any]:
     """``epoch_s``: one epoch of the trainer's ``update`` (``loop.epochs=1``) over the trials of ``rollout``."""
     from omegaconf import OmegaConf
 
-    from dbmm_rl import train as T
-    from dbmm_rl.data import make_replay_buffer, trajectories_to_sequences
+    from dbmm_rl.training import train as T
+    from dbmm_rl.training.data import make_replay_buffer, trajectories_to_sequences
 
     parts = parts or _parts(cfg)
     sequences = trajectories_to_sequences(rollout)
@@ -87,9 +86,9 @@ def filter_ratio(cfg, bench: BenchConfig) -> dict[str, Any]:
     import torch
     from torchrl.envs import Compose, TransformedEnv
 
-    from dbmm_rl import config as C
-    from dbmm_rl.filter import BeliefFilter
-    from dbmm_rl.reference_filters import ExactBayesFilter
+    from dbmm_rl.benchmarks.reference_filters import ExactBayesFilter
+    from dbmm_rl.model.filter import BeliefFilter
+    from dbmm_rl.training import config as C
 
     set_threads(cfg)
     base = C.build_env(cfg, batch_size=bench.filter_batch, seed=0)
@@ -190,14 +189,14 @@ def _read_rows(path: Path) -> list[dict[str, str]]:
 
 
 def time_to_quality(bench: BenchConfig, run_dir: Path | None = None) -> dict[str, Any]:
-    """Run the default bridge trainer (``python -m dbmm_rl.train``) until every criterion of
+    """Run the default bridge trainer (``python -m dbmm_rl.training.train``) until every criterion of
     :func:`quality_times` holds,
     the run ends, or ``bench.ttq_timeout`` seconds pass; times from its ``metrics.csv``."""
     tmp = None
     if run_dir is None:
         tmp = tempfile.TemporaryDirectory(prefix="dbmm-bench-")
         run_dir = Path(tmp.name) / "run"
-    command = [sys.executable, "-m", "dbmm_rl.train", f"hydra.run.dir={run_dir}", "loop.progress=false",
+    command = [sys.executable, "-m", "dbmm_rl.training.train", f"hydra.run.dir={run_dir}", "loop.progress=false",
                "loop.figures=false", *bench.overrides]
     import resource
 
@@ -245,7 +244,7 @@ def time_to_quality(bench: BenchConfig, run_dir: Path | None = None) -> dict[str
               # row's appearance (1 s polling) minus that loop's own seconds
               "startup_s": None if first_row_at is None or not rows else
               first_row_at - sum(float(rows[0][k]) for k in ("collect_seconds", "eval_seconds", "train_seconds")),
-              "command": " ".join(["python", "-m", "dbmm_rl.train", "hydra.run.dir=<tmp>", *command[4:]]),
+              "command": " ".join(["python", "-m", "dbmm_rl.training.train", "hydra.run.dir=<tmp>", *command[4:]]),
               "per_loop": [{k: float(r[k]) for k in ("paper_ce_dbmm", "paper_ce_exact", "ce_dbmm", "ce_exact",
                                                      "collect_seconds", "eval_seconds", "train_seconds")}
                            for r in rows]}

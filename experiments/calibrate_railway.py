@@ -47,12 +47,12 @@ def simulate_model(model: RailwayModel, trials: int, horizon: int, seed: int):
 
 def simulate_env(params: RailwayParams, trials: int, seed: int):
     """Same measurement through the TorchRL env: ``batch_size=(trials,)``, ``seed``, and the
-    project's :class:`~dbmm_rl.policies.UniformRandomPolicy` seeded with ``seed + 1``.
+    project's :class:`~dbmm_rl.training.policies.UniformRandomPolicy` seeded with ``seed + 1``.
 
     Returns:
         ``(state [trials, horizon] int64, belief [trials, horizon, S] float32)`` of rows t = 0..T−1.
     """
-    from dbmm_rl.policies import UniformRandomPolicy
+    from dbmm_rl.training.policies import UniformRandomPolicy
     from envs.railway import RailwayMaintenanceEnv
 
     env = RailwayMaintenanceEnv(params, batch_size=(trials,), seed=seed, ground_truth=True)

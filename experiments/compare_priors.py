@@ -92,7 +92,7 @@ def sample_railway(n_trials: int, horizon: int, epsilon: float, seed: int) -> Te
 
 
 def build_variant(env: str, arch: str, hidden: int, matrix_init: str, obs_init: str, residual: bool):
-    from dbmm_rl.dbmm import build_dbmm
+    from dbmm_rl.model.dbmm import build_dbmm
 
     if env == "bridge":
         return build_dbmm(belief="categorical", n_states=5, n_actions=4, observation="categorical",
@@ -105,8 +105,8 @@ def build_variant(env: str, arch: str, hidden: int, matrix_init: str, obs_init: 
 
 @torch.no_grad()
 def evaluate(dbmm, data: TensorDict) -> dict:
-    from dbmm_rl import metrics as M
-    from dbmm_rl.loss import elbo_terms
+    from dbmm_rl.benchmarks import metrics as M
+    from dbmm_rl.model.loss import elbo_terms
 
     filtered = dbmm.filter(data["observation"], data["action"])
     exp_ll, kl = elbo_terms(filtered, "filtering")
@@ -132,7 +132,7 @@ def evaluate(dbmm, data: TensorDict) -> dict:
 
 
 def train_variant(variant: str, train: TensorDict, test: TensorDict, cfg: RunConfig, env: str = "bridge") -> dict:
-    from dbmm_rl.loss import DBMMLoss
+    from dbmm_rl.model.loss import DBMMLoss
 
     parts = variant.split(":")
     prior, arch = parts[0], parts[1]

@@ -62,9 +62,9 @@ def adf(model, observation, action, nodes: int = 801, width: float = 8.0):
 def main() -> None:
     from torchrl.envs import Compose, TransformedEnv
 
-    from dbmm_rl.metrics import gaussian_pit, kl_gaussian, mse, pit_ks
-    from dbmm_rl.policies import UniformRandomPolicy
-    from dbmm_rl.reference_filters import ParticleFilter
+    from dbmm_rl.benchmarks.metrics import gaussian_pit, kl_gaussian, mse, pit_ks
+    from dbmm_rl.benchmarks.reference_filters import ParticleFilter
+    from dbmm_rl.training.policies import UniformRandomPolicy
     from envs.continuous import ContinuousMaintenanceEnv
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -79,7 +79,7 @@ def main() -> None:
     dbmm = None
     if args.run:
         from dbmm_rl import load_model
-        from dbmm_rl.filter import BeliefFilter
+        from dbmm_rl.model.filter import BeliefFilter
         dbmm = load_model(args.run)
         transforms.append(BeliefFilter(dbmm))
     tenv = TransformedEnv(env, Compose(*transforms))

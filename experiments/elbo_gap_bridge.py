@@ -15,8 +15,8 @@ from pathlib import Path
 import torch
 from search_bridge import load_run, sample_bridge, true_params
 
-from dbmm_rl import config as C
-from dbmm_rl.global_init import HMMParams, _dbmm_elbo_per_trial, baum_welch, dbmm_hmm, hmm_loglik
+from dbmm_rl.training import config as C
+from dbmm_rl.training.global_init import HMMParams, _dbmm_elbo_per_trial, baum_welch, dbmm_hmm, hmm_loglik
 
 
 def main():

@@ -47,7 +47,7 @@ def float64_copy(model):
 
 
 def measure(trials: int, seed: int) -> dict:
-    from dbmm_rl.policies import UniformRandomPolicy
+    from dbmm_rl.training.policies import UniformRandomPolicy
     from envs.bridge import BridgeMaintenanceEnv
     from envs.inference import forward_loglik
     from envs.railway import RailwayMaintenanceEnv

@@ -132,7 +132,7 @@ def parse(argv: list[str]) -> dict[str, str]:
 
 
 def main(argv: list[str] | None = None) -> Path:
-    from dbmm_rl.records import write_table
+    from dbmm_rl.records.format import write_table
 
     args = parse(sys.argv[1:] if argv is None else argv)
     name = args.get("env", "bridge")

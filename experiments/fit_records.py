@@ -26,7 +26,7 @@ sys.path.insert(0, str(ROOT / "experiments"))
 
 def true_loglik_per_step(model, records) -> float | None:
     """log p(o_observed) / #observed under the true discrete model (None if not computable)."""
-    from dbmm_rl.bayes import bayes_update, log_predict
+    from envs.inference import bayes_update, log_predict
 
     data = records.data
     obs, act, mask, observed = data["observation"], data["action"], data["mask"], data["observed"]
@@ -83,8 +83,8 @@ def main(argv: list[str]) -> dict:
     from export_records import DEFAULTS, make_env, simulate, to_dataframe
     from hydra import compose, initialize_config_dir
 
-    from dbmm_rl.fit import fit
-    from dbmm_rl.records import load_records, write_table
+    from dbmm_rl.records.fit import fit
+    from dbmm_rl.records.format import load_records, write_table
 
     args = dict(a.split("=", 1) for a in argv)
     name = args.pop("env", "bridge")

@@ -17,11 +17,11 @@ def main() -> None:
     import torch
     from omegaconf import OmegaConf
 
-    from dbmm_rl.averaging import WeightAverage, averaged_state_dict
-    from dbmm_rl.checkpoint import load_checkpoint
-    from dbmm_rl.data import trajectories_to_sequences
-    from dbmm_rl.population import Population
-    from dbmm_rl.train import build_parts, collect, evaluate
+    from dbmm_rl.common.checkpoint import load_checkpoint
+    from dbmm_rl.training.averaging import WeightAverage, averaged_state_dict
+    from dbmm_rl.training.data import trajectories_to_sequences
+    from dbmm_rl.training.population import Population
+    from dbmm_rl.training.train import build_parts, collect, evaluate
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run", type=Path)

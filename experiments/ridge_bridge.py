@@ -21,7 +21,7 @@ import torch
 from search_bridge import load_run, sample_bridge, true_params
 from split_merge_bridge import proper_ce
 
-from dbmm_rl.global_init import HMMParams, baum_welch, dbmm_hmm, hmm_loglik, lbfgs_fit
+from dbmm_rl.training.global_init import HMMParams, baum_welch, dbmm_hmm, hmm_loglik, lbfgs_fit
 
 
 def main():

@@ -29,12 +29,13 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dbmm_rl.heuristics import ConstantPolicy, PeriodicPolicy, ThresholdPolicy  # noqa: E402
-from dbmm_rl.rl import base_env, env_horizon, evaluate_policy, load_frozen_dbmm, load_policy, make_env  # noqa: E402
+from dbmm_rl.benchmarks.registry import discrete_env  # noqa: E402
+from dbmm_rl.decisions.heuristics import ConstantPolicy, PeriodicPolicy, ThresholdPolicy  # noqa: E402
+from dbmm_rl.decisions.rl import env_horizon, evaluate_policy, load_frozen_dbmm, load_policy, make_env  # noqa: E402
 
 
 def evaluate(policy, env_name: str, belief: str, trials: int, seed: int, gamma: float, dbmm=None, primers=()):
-    env = make_env(base_env(env_name, trials, seed), belief, dbmm)
+    env = make_env(discrete_env(env_name, trials, seed), belief, dbmm)
     for primer in primers:
         env.append_transform(primer.clone())
     env.set_seed(seed)
@@ -42,7 +43,7 @@ def evaluate(policy, env_name: str, belief: str, trials: int, seed: int, gamma: 
 
 
 def best_heuristics(env_name: str, tune_trials: int, tune_seed: int, gamma: float) -> dict:
-    probe = base_env(env_name, 1, 0)
+    probe = discrete_env(env_name, 1, 0)
     n_actions, failed = probe.n_actions, probe.n_states - 1
     horizon = probe.horizon
     found = {}
@@ -87,13 +88,13 @@ def main(argv=None) -> None:
     common = dict(env_name=args.env, trials=args.trials, seed=args.seed, gamma=args.gamma)
 
     if args.env == "bridge":
-        from dbmm_rl.solver import AlphaVectorPolicy, load_solution, pomdp_arrays, solve_pomdp
+        from dbmm_rl.decisions.solver import AlphaVectorPolicy, load_solution, pomdp_arrays, solve_pomdp
 
         if args.solution:
             policy = load_solution(args.solution)
             bounds = json.loads((Path(args.solution) / "solution.json").read_text())
         else:
-            sol = solve_pomdp(pomdp_arrays(base_env("bridge", 1, 0)), args.gamma)
+            sol = solve_pomdp(pomdp_arrays(discrete_env("bridge", 1, 0)), args.gamma)
             policy = AlphaVectorPolicy(sol.alphas, sol.actions)
             bounds = {"lower": sol.lower, "upper": sol.upper}
         rows["pbvi (exact belief)"] = evaluate(policy, belief="exact", **common)
@@ -114,7 +115,7 @@ def main(argv=None) -> None:
     rows["always do nothing"] = evaluate(ConstantPolicy(0), belief="exact", **common)
     tuned = best_heuristics(args.env, args.tune_trials, args.tune_seed, args.gamma)
     p, t = tuned["periodic"], tuned["threshold"]
-    failed = base_env(args.env, 1, 0).n_states - 1
+    failed = discrete_env(args.env, 1, 0).n_states - 1
     rows[f"every {p['period']} steps: action {p['action']}"] = evaluate(PeriodicPolicy(p["period"], p["action"]),
                                                                         belief="exact", **common)
     rows[f"b(failed) > {t['threshold']}: action {t['action']}"] = evaluate(
@@ -135,7 +136,7 @@ def main(argv=None) -> None:
     table = "\n".join(lines)
     print(table)
     print(f"\n{args.trials} trials, env seed {args.seed}, γ = {args.gamma}, horizon "
-          f"{env_horizon(base_env(args.env, 1, 0))}; {time.perf_counter() - start:.0f} s")
+          f"{env_horizon(discrete_env(args.env, 1, 0))}; {time.perf_counter() - start:.0f} s")
     (out.with_suffix(".md")).write_text(table + "\n")
     for r in rows.values():
         r.pop("returns")

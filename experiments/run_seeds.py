@@ -3,7 +3,7 @@
     python experiments/run_seeds.py --env bridge --seeds 0 1 2 3 4 --out runs/seeds
     python experiments/run_seeds.py --env railway --seeds 0 1 2 3 4 --parallel 1
 
-Each seed runs ``nice -n 10 python -m dbmm_rl.train env=<env> seed=<s> loop.progress=false
+Each seed runs ``nice -n 10 python -m dbmm_rl.training.train env=<env> seed=<s> loop.progress=false
 hydra.run.dir=<out>/<env>_<s>`` (extra Hydra overrides after ``--``); finished run directories
 (with a ``summary.json``) are not rerun. The table (experiments/seed_table.py) lists every seed.
 """
@@ -30,7 +30,7 @@ def main() -> None:
             seed = todo.pop(0)
             run_dir = args.out / f"{args.env}_{seed}"
             run_dir.mkdir(parents=True, exist_ok=True)
-            cmd = ["nice", "-n", "10", sys.executable, "-m", "dbmm_rl.train", f"env={args.env}", f"seed={seed}",
+            cmd = ["nice", "-n", "10", sys.executable, "-m", "dbmm_rl.training.train", f"env={args.env}", f"seed={seed}",
                    "loop.progress=false", f"hydra.run.dir={run_dir}", *args.overrides]
             print(" ".join(cmd), flush=True)
             running.append(subprocess.Popen(cmd, stdout=open(run_dir / "stdout.log", "w"), stderr=subprocess.STDOUT))

@@ -12,8 +12,8 @@ import time
 
 import torch
 
-from dbmm_rl import metrics as M
-from dbmm_rl.global_init import HMMParams, baum_welch, hmm_filter, hmm_loglik, random_hmm, structured_hmm
+from dbmm_rl.benchmarks import metrics as M
+from dbmm_rl.training.global_init import HMMParams, baum_welch, hmm_filter, hmm_loglik, random_hmm, structured_hmm
 
 
 def sample_bridge(n, seed, epsilon=0.2):
@@ -44,8 +44,8 @@ def load_run(run):
 
     from omegaconf import OmegaConf
 
-    from dbmm_rl import config as C
-    from dbmm_rl.checkpoint import load_checkpoint
+    from dbmm_rl.common.checkpoint import load_checkpoint
+    from dbmm_rl.training import config as C
 
     state = load_checkpoint(Path(run) / "checkpoint.pt")
     cfg = OmegaConf.create(state["config"])

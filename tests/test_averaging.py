@@ -14,14 +14,14 @@ import torch
 from hydra import compose, initialize_config_dir
 from torch import nn
 
-from dbmm_rl import config as C
-from dbmm_rl.averaging import WeightAverage, averaged_state_dict
-from dbmm_rl.checkpoint import FAULT_ENV, load_checkpoint
-from dbmm_rl.data import make_replay_buffer, trajectories_to_sequences
-from dbmm_rl.dbmm import build_dbmm
-from dbmm_rl.io import load_model
-from dbmm_rl.population import POPULATION_COLUMNS, Population, heldout_elbo
-from dbmm_rl.train import TIMING_COLUMNS, build_parts, collect, run, update
+from dbmm_rl.training import config as C
+from dbmm_rl.training.averaging import WeightAverage, averaged_state_dict
+from dbmm_rl.common.checkpoint import FAULT_ENV, load_checkpoint
+from dbmm_rl.training.data import make_replay_buffer, trajectories_to_sequences
+from dbmm_rl.model.dbmm import build_dbmm
+from dbmm_rl.records.io import load_model
+from dbmm_rl.training.population import POPULATION_COLUMNS, Population, heldout_elbo
+from dbmm_rl.training.train import TIMING_COLUMNS, build_parts, collect, run, update
 from _csvfile import read_csv
 
 ROOT = Path(__file__).parents[1]
@@ -278,7 +278,7 @@ def test_population_with_the_average_in_the_trainer(tmp_path, monkeypatch):
 def _start_population(fault, run_dir, *extra):
     overrides = [*SHORT, *POP_EMA, f"hydra.run.dir={run_dir}", *extra]
     environ = {**os.environ, FAULT_ENV: fault}
-    return subprocess.run([sys.executable, "-m", "dbmm_rl.train", *overrides], cwd=ROOT, env=environ,
+    return subprocess.run([sys.executable, "-m", "dbmm_rl.training.train", *overrides], cwd=ROOT, env=environ,
                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, timeout=300)
 
 

@@ -142,7 +142,7 @@ def test_exact_filter_bad_input():
 
 @pytest.mark.parametrize("name", ["bridge", "railway"])
 def test_exact_filter_reproduces_the_env_belief_bit_for_bit(name):
-    from dbmm_rl.policies import UniformRandomPolicy
+    from dbmm_rl.training.policies import UniformRandomPolicy
     from envs.bridge import BridgeMaintenanceEnv
     from envs.railway import RailwayMaintenanceEnv
 
@@ -161,7 +161,7 @@ def test_exact_filter_reproduces_the_env_belief_bit_for_bit(name):
 @pytest.mark.parametrize("name", ["bridge", "railway", "continuous"])
 def test_sample_trajectory_makes_the_env_draws(name):
     """Same seed, same actions: sample_trajectory reproduces an env rollout's states and observations."""
-    from dbmm_rl.policies import UniformRandomPolicy
+    from dbmm_rl.training.policies import UniformRandomPolicy
     from envs.bridge import BridgeMaintenanceEnv
     from envs.continuous import ContinuousMaintenanceEnv
     from envs.railway import RailwayMaintenanceEnv
@@ -200,7 +200,7 @@ def test_sample_trajectory_policy_sees_observations_and_validates():
 
 
 def test_simulate_observations_is_sample_trajectory():
-    from dbmm_rl.train import simulate_observations
+    from dbmm_rl.training.train import simulate_observations
     from envs.railway import RailwayModel
 
     action = torch.randint(0, 3, (4, 9), generator=torch.Generator().manual_seed(1))

@@ -13,10 +13,10 @@ import torch
 from torchrl.envs import Compose, ParallelEnv, SerialEnv, Transform, TransformedEnv
 from torchrl.envs.utils import step_mdp
 
-from dbmm_rl.bayes import predict
-from dbmm_rl.dbmm import build_dbmm
-from dbmm_rl.filter import BeliefFilter
-from dbmm_rl.policies import EpsilonDoNothingPolicy, UniformRandomPolicy
+from envs.inference import predict
+from dbmm_rl.model.dbmm import build_dbmm
+from dbmm_rl.model.filter import BeliefFilter
+from dbmm_rl.training.policies import EpsilonDoNothingPolicy, UniformRandomPolicy
 from envs.bridge import BridgeMaintenanceEnv, BridgeModel, BridgeParams
 from envs.continuous import ContinuousMaintenanceEnv, ContinuousParams
 
@@ -75,7 +75,7 @@ def test_exact_dbmm_reproduces_exact_belief_over_rollout_with_resets():
 
 
 def test_matches_exact_bayes_reference_filter():
-    from dbmm_rl.reference_filters import ExactBayesFilter
+    from dbmm_rl.benchmarks.reference_filters import ExactBayesFilter
 
     env = bridge_env(n=8, horizon=10, seed=3)
     dbmm = exact_bridge_dbmm(env.model)

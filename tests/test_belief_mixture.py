@@ -5,9 +5,9 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from dbmm_rl.belief_mixture import MixtureGaussianBelief
-from dbmm_rl.dbmm import build_dbmm
-from dbmm_rl.loss import DBMMLoss
+from dbmm_rl.model.belief_mixture import MixtureGaussianBelief
+from dbmm_rl.model.dbmm import build_dbmm
+from dbmm_rl.model.loss import DBMMLoss
 
 FAM = MixtureGaussianBelief(1, n_components=3)
 Q = torch.tensor([0.2, 0.5, 0.3, -1.5, 0.0, 2.0, 0.4, 0.7, 0.3], dtype=torch.float64)

@@ -4,7 +4,7 @@ import math
 import pytest
 import torch
 
-from dbmm_rl.beliefs import CategoricalBelief, GaussianBelief
+from dbmm_rl.model.beliefs import CategoricalBelief, GaussianBelief
 
 
 def test_categorical_kl_matches_torch_and_handles_zeros():

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from dbmm_rl.checkpoint import CheckpointError, capture_rng_state, load_checkpoint, restore_rng_state, save_checkpoint
+from dbmm_rl.common.checkpoint import CheckpointError, capture_rng_state, load_checkpoint, restore_rng_state, save_checkpoint
 
 
 def _state():

@@ -4,8 +4,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from dbmm_rl import config as C
-
+from dbmm_rl.training import config as C
 CONF_DIR = C.CONF_DIR  # the packaged conf/ (dbmm_rl.conf)
 
 
@@ -136,7 +135,7 @@ def test_packaged_config_module_composes_like_the_directory():
 
 
 def test_choices_come_from_the_implementing_modules(monkeypatch):
-    from dbmm_rl import dbmm, loss
+    from dbmm_rl.model import dbmm, loss
 
     cfg = OmegaConf.to_container(_compose(), resolve=True)
     cfg["model"]["architecture"] = "rnn"
@@ -152,8 +151,8 @@ def test_choices_come_from_the_implementing_modules(monkeypatch):
 def test_a_new_benchmark_is_one_registry_entry(monkeypatch):
     import dataclasses
 
-    from dbmm_rl import benchmarks
-    from dbmm_rl.train import metric_columns
+    from dbmm_rl.benchmarks import registry as benchmarks
+    from dbmm_rl.training.train import metric_columns
 
     monkeypatch.setitem(benchmarks.BENCHMARKS, "bridge_short",
                         dataclasses.replace(benchmarks.get("bridge"), name="bridge_short"))
@@ -167,8 +166,7 @@ def test_a_new_benchmark_is_one_registry_entry(monkeypatch):
 
 @pytest.mark.parametrize("env", ["bridge", "continuous", "railway"])
 def test_registry_builds_what_the_config_names(env):
-    from dbmm_rl import benchmarks
-
+    from dbmm_rl.benchmarks import registry as benchmarks
     cfg = _compose(f"env={env}", "env.horizon=7")
     built = C.build_env(cfg, batch_size=2, seed=0)
     bench = benchmarks.get(env)
@@ -254,7 +252,7 @@ def _cli(*args, cwd):
     import subprocess
     import sys
 
-    return subprocess.run([sys.executable, "-m", "dbmm_rl.train", *args], cwd=cwd, capture_output=True,
+    return subprocess.run([sys.executable, "-m", "dbmm_rl.training.train", *args], cwd=cwd, capture_output=True,
                           text=True, timeout=300)
 
 
@@ -304,7 +302,7 @@ def test_optional_sections_are_typed_when_present():
 
 
 def test_initial_prior_lr_and_mc_samples_reach_the_optimiser_and_the_loss():
-    from dbmm_rl.train import build_parts
+    from dbmm_rl.training.train import build_parts
 
     parts = build_parts(_compose("env=continuous", "loop.trials=2", "loop.batch_size=2", "optim.initial_prior_lr=0.05",
                                  "loss.n_samples=4", "optim.lr_decay=0.999", "env.reference_filters.pf.particles=10",

@@ -10,7 +10,7 @@ import pytest
 import torch
 from scipy.stats import norm
 
-from dbmm_rl.dbmm import build_dbmm
+from dbmm_rl.model.dbmm import build_dbmm
 
 
 def _build(obs_mean="free", inference_architecture=None, **kw):
@@ -127,7 +127,7 @@ def _grid_moments(density: torch.Tensor, grid: torch.Tensor) -> tuple[float, flo
 def test_moment_inference_is_the_projected_bayes_update_of_kappa(prior, obs, n_nodes, tolerance, monkeypatch):
     # independent computation: the posterior prior(s)·κ(o | s) on a dense grid, with κ's own std
     # network (random weights: the std depends on the state, with ReLU kinks inside a broad prior)
-    from dbmm_rl.inference import MomentInference
+    from dbmm_rl.model.inference import MomentInference
 
     if n_nodes is not None:
         monkeypatch.setattr(MomentInference, "n_nodes", n_nodes)
@@ -153,7 +153,7 @@ def test_moment_inference_is_the_projected_bayes_update_of_kappa(prior, obs, n_n
 def test_moment_transition_is_the_projected_predict_step(belief, action, n_nodes, tolerance, monkeypatch):
     # independent computation: mean and variance of s' under ∫ N(s; m, S) N(s'; μ(s), σ(s)²) ds
     # on a dense grid over s, with the network's own state transition μ, σ
-    from dbmm_rl.transition import MomentTransition
+    from dbmm_rl.model.transition import MomentTransition
 
     if n_nodes is not None:
         monkeypatch.setattr(MomentTransition, "n_nodes", n_nodes)
@@ -195,7 +195,7 @@ def test_moment_dbmm_learns_to_filter_the_continuous_benchmark():
     # random start to beliefs better than reading the sensor, with a better ELBO
     from tensordict import TensorDict
 
-    from dbmm_rl.loss import DBMMLoss
+    from dbmm_rl.model.loss import DBMMLoss
     from envs.continuous import ContinuousMaintenanceModel
     from envs.inference import sample_trajectory
 

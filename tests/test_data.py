@@ -9,10 +9,10 @@ from tensordict import TensorDict
 from torchrl.data import Categorical
 from torchrl.envs import TransformedEnv
 
-from dbmm_rl.data import make_collector, make_replay_buffer, trajectories_to_sequences
-from dbmm_rl.dbmm import build_dbmm
-from dbmm_rl.filter import BeliefFilter
-from dbmm_rl.policies import UniformRandomPolicy
+from dbmm_rl.training.data import make_collector, make_replay_buffer, trajectories_to_sequences
+from dbmm_rl.model.dbmm import build_dbmm
+from dbmm_rl.model.filter import BeliefFilter
+from dbmm_rl.training.policies import UniformRandomPolicy
 from envs.bridge import BridgeMaintenanceEnv, BridgeParams
 
 try:  # pytest imports test modules by file name (tests/ has no __init__.py)

@@ -3,9 +3,9 @@ the true bridge model plugged in vs an independent Bayes filter, masks, generati
 import pytest
 import torch
 
-from dbmm_rl.bayes import bayes_update, predict
-from dbmm_rl.dbmm import build_dbmm
-from dbmm_rl.recursion import fused_bayes_filter
+from envs.inference import bayes_update, predict
+from dbmm_rl.model.dbmm import build_dbmm
+from dbmm_rl.model.recursion import fused_bayes_filter
 from envs.bridge import BridgeModel
 
 

@@ -4,8 +4,8 @@ import torch
 from tensordict import TensorDict
 from torch.utils._python_dispatch import TorchDispatchMode
 
-from dbmm_rl.dbmm import build_dbmm
-from dbmm_rl.loss import DBMMLoss
+from dbmm_rl.model.dbmm import build_dbmm
+from dbmm_rl.model.loss import DBMMLoss
 
 MODELS = {
     "bridge": dict(belief="categorical", n_states=4, n_actions=3, observation="categorical", n_observations=3,
@@ -72,7 +72,7 @@ def test_float64_model_creates_no_float32_tensor(name, fused):
 def test_float64_belief_filter_transform_creates_no_float32_tensor():
     from envs import BridgeMaintenanceEnv
     from torchrl.envs import TransformedEnv
-    from dbmm_rl.filter import BeliefFilter
+    from dbmm_rl.model.filter import BeliefFilter
 
     rec = _Recorder()
 

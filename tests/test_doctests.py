@@ -38,7 +38,7 @@ def test_module_examples(name):
 
 def test_examples_are_found_and_a_wrong_one_fails():
     attempted = {name: run_doctests(importlib.import_module(name)).attempted
-                 for name in ("dbmm_rl.config", "dbmm_rl.benchmarks", "dbmm_rl.metrics")}
+                 for name in ("dbmm_rl.training.config", "dbmm_rl.benchmarks.registry", "dbmm_rl.benchmarks.metrics")}
     assert all(count > 0 for count in attempted.values()), attempted
     module = types.ModuleType("wrong_example")
     module.__doc__ = ">>> 1 + 1\n3\n"

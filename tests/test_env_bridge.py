@@ -16,7 +16,7 @@ from tensordict import TensorDict
 from torchrl.data import Unbounded
 from torchrl.envs.utils import check_env_specs
 
-from dbmm_rl.policies import EpsilonDoNothingPolicy, UniformRandomPolicy
+from dbmm_rl.training.policies import EpsilonDoNothingPolicy, UniformRandomPolicy
 from envs._base import BatchedPOMDPEnv
 from envs.bridge import BridgeMaintenanceEnv, BridgeModel, BridgeParams
 from envs.inference import sample_trajectory

@@ -11,7 +11,7 @@ from scipy import stats
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
-from dbmm_rl.policies import UniformRandomPolicy
+from dbmm_rl.training.policies import UniformRandomPolicy
 from envs.continuous import ContinuousMaintenanceEnv, ContinuousMaintenanceModel
 from envs.models import ContinuousPOMDP
 

@@ -39,12 +39,12 @@ def test_envs_never_imports_dbmm_rl():
     assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-3000:]
 
 
-def test_dbmm_rl_shims_re_export_the_envs_numerics():
-    import dbmm_rl.bayes
-    import dbmm_rl.distributions
+def test_the_public_api_exports_the_envs_numerics():
     import envs.distributions
     import envs.inference
 
-    assert dbmm_rl.bayes.bayes_update is envs.inference.bayes_update
-    assert dbmm_rl.bayes.forward_loglik is envs.inference.forward_loglik
-    assert dbmm_rl.distributions.TruncatedStudentT is envs.distributions.TruncatedStudentT
+    import dbmm_rl
+
+    assert dbmm_rl.bayes_update is envs.inference.bayes_update
+    assert dbmm_rl.forward_loglik is envs.inference.forward_loglik
+    assert dbmm_rl.TruncatedStudentT is envs.distributions.TruncatedStudentT

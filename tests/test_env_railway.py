@@ -1,8 +1,8 @@
 """Railway env: physics against SciPy, exact belief against brute-force enumeration, API.
 
 The references here are independent of the code under test: likelihoods come from
-``scipy.stats.t`` with manual renormalisation (not ``dbmm_rl.distributions``), the exact
-belief from a NumPy sum over all state paths (not ``dbmm_rl.bayes``).
+``scipy.stats.t`` with manual renormalisation (not ``envs.distributions``), the exact
+belief from a NumPy sum over all state paths (not ``envs.inference``).
 """
 from __future__ import annotations
 
@@ -20,9 +20,9 @@ from hypothesis import strategies as hs
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from dbmm_rl.bayes import bayes_update, forward_loglik
-from dbmm_rl.policies import UniformRandomPolicy
-from dbmm_rl.reference_filters import ExactBayesFilter
+from envs.inference import bayes_update, forward_loglik
+from dbmm_rl.training.policies import UniformRandomPolicy
+from dbmm_rl.benchmarks.reference_filters import ExactBayesFilter
 from envs.railway import RailwayMaintenanceEnv, RailwayModel, RailwayParams
 
 PARAMS = RailwayParams()
@@ -184,7 +184,7 @@ def test_exact_belief_matches_brute_force_enumeration():
     beliefs = torch.cat([td["exact_belief"][:, :1], td["next", "exact_belief"]], 1).numpy()
     actions = td["action"].numpy()
     b0 = np.array(PARAMS.initial_belief)
-    # The forward algorithm of dbmm_rl.bayes on the same model: per-step log p(o_t | o_<t, a_<t).
+    # The forward algorithm of envs.inference on the same model: per-step log p(o_t | o_<t, a_<t).
     fwd = forward_loglik(env.model, torch.tensor(obs).unsqueeze(-1), td["action"]).numpy()
     for row in range(6):
         loglik = [ref_obs_loglik(obs[row, 0], None, None, True)]

@@ -9,10 +9,10 @@ import torch
 import torch.nn.functional as F
 from torchrl.data import Categorical
 
-from dbmm_rl.beliefs import CategoricalBelief, GaussianBelief
-from dbmm_rl.filter import _check_tensor
-from dbmm_rl.inference import InferenceConfig, make_inference
-from dbmm_rl.transition import DiscreteInput, TransitionConfig, make_transition
+from dbmm_rl.model.beliefs import CategoricalBelief, GaussianBelief
+from dbmm_rl.model.filter import _check_tensor
+from dbmm_rl.model.inference import InferenceConfig, make_inference
+from dbmm_rl.model.transition import DiscreteInput, TransitionConfig, make_transition
 
 TOL = 1e-6
 

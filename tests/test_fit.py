@@ -11,11 +11,11 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-from dbmm_rl.bayes import forward_loglik
-from dbmm_rl.dbmm import build_dbmm
-from dbmm_rl.fit import elbo_sums, fit
-from dbmm_rl.io import load_model
-from dbmm_rl.records import filter_records, load_records, records_from_dataframe
+from envs.inference import forward_loglik
+from dbmm_rl.model.dbmm import build_dbmm
+from dbmm_rl.records.fit import elbo_sums, fit
+from dbmm_rl.records.io import load_model
+from dbmm_rl.records.format import filter_records, load_records, records_from_dataframe
 from envs.models import DiscretePOMDP
 
 CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
@@ -250,7 +250,7 @@ def test_fit_with_gaps_learns(tmp_path):
 
 
 def test_default_architecture_kwargs(tmp_path):
-    from dbmm_rl.fit import build_kwargs_for
+    from dbmm_rl.records.fit import build_kwargs_for
 
     obs, act = _simulate(n=3, length=4)
     rec = load_records(_csv(tmp_path / "r.csv", obs, act))

@@ -1,5 +1,5 @@
 """Batched Baum–Welch and the basin search, against enumeration, the forward algorithm of
-dbmm_rl.bayes and a synthetic HMM with well-separated states."""
+envs.inference and a synthetic HMM with well-separated states."""
 import itertools
 import math
 
@@ -7,18 +7,18 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from dbmm_rl.bayes import forward_loglik
-from dbmm_rl.dbmm import build_dbmm
-from dbmm_rl.global_init import (HMMParams, baum_welch, dbmm_hmm, hmm_filter, hmm_loglik, init_search, lbfgs_fit,
+from envs.inference import forward_loglik
+from dbmm_rl.model.dbmm import build_dbmm
+from dbmm_rl.training.global_init import (HMMParams, baum_welch, dbmm_hmm, hmm_filter, hmm_loglik, init_search, lbfgs_fit,
                                  load_hmm,
                                  merge_states, random_hmm, split_merge_candidates, split_merge_search, split_state,
                                  polish, polish_method, structured_hmm)
-from dbmm_rl.loss import DBMMLoss
+from dbmm_rl.model.loss import DBMMLoss
 from envs.models import DiscretePOMDP
 
 
 class _Table(DiscretePOMDP):
-    """The HMM of one restart as an env model (for dbmm_rl.bayes.forward_loglik)."""
+    """The HMM of one restart as an env model (for envs.inference.forward_loglik)."""
 
     def __init__(self, p: HMMParams):
         self.transition, self.initial_belief, self.emission = p.transition[0], p.initial[0], p.emission[0]
@@ -211,7 +211,7 @@ def test_structured_starts_are_stochastic_and_seeded():
 
 
 def test_check_search_rejects_a_model_the_search_cannot_fit():
-    from dbmm_rl.global_init import check_search
+    from dbmm_rl.training.global_init import check_search
 
     gated = build_dbmm(belief="categorical", n_states=5, n_actions=4, observation="categorical", n_observations=3,
                        architecture="gated", hidden=8)
@@ -473,8 +473,8 @@ def test_trainer_polishes_after_every_loop_from_polish_from(tmp_path, caplog):
 
     from hydra import compose, initialize_config_dir
 
-    from dbmm_rl.config import CONF_DIR
-    from dbmm_rl.train import run
+    from dbmm_rl.training.config import CONF_DIR
+    from dbmm_rl.training.train import run
 
     with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
         cfg = compose("config", overrides=[
@@ -482,7 +482,7 @@ def test_trainer_polishes_after_every_loop_from_polish_from(tmp_path, caplog):
             "loop.batch_size=8", "loop.simulator_trials=16", "loop.progress=false", "loop.figures=false",
             "loop.init_search.loops=[]", "loop.init_search.split_merge_loops=[]", "loop.init_search.polish_from=1",
             "loop.init_search.polish_lbfgs_from=2", "loop.init_search.polish_lbfgs_passes=5"])
-    with caplog.at_level("INFO", logger="dbmm_rl.train"):
+    with caplog.at_level("INFO", logger="dbmm_rl.training.train"):
         run(cfg, tmp_path)
     polished = {int(m[1]): m[2] for m in re.finditer(r"loop (\d+): polish \{'method': '(\w+)'", caplog.text)}
     assert polished == {1: "em", 2: "lbfgs", 3: "lbfgs"}  # none before polish_from, L-BFGS to the last loop

@@ -6,10 +6,10 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from dbmm_rl import config as C
-from dbmm_rl.checkpoint import save_checkpoint
-from dbmm_rl.dbmm import build_dbmm
-from dbmm_rl.io import MODEL_FORMAT, load_model, save_model
+from dbmm_rl.training import config as C
+from dbmm_rl.common.checkpoint import save_checkpoint
+from dbmm_rl.model.dbmm import build_dbmm
+from dbmm_rl.records.io import MODEL_FORMAT, load_model, save_model
 
 CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
 

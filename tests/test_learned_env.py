@@ -2,9 +2,9 @@
 import pytest
 import torch
 
-from dbmm_rl.dbmm import build_dbmm
-from dbmm_rl.learned_env import LearnedPOMDPEnv, aligned_reward_table
-from dbmm_rl.heuristics import ConstantPolicy
+from dbmm_rl.model.dbmm import build_dbmm
+from dbmm_rl.decisions.learned_env import LearnedPOMDPEnv, aligned_reward_table
+from dbmm_rl.decisions.heuristics import ConstantPolicy
 from envs import BridgeMaintenanceEnv
 
 

@@ -5,10 +5,10 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType
 
-from dbmm_rl.bayes import forward_loglik
-from dbmm_rl.beliefs import CategoricalBelief
-from dbmm_rl.dbmm import build_dbmm
-from dbmm_rl.loss import DBMMLoss, elbo_terms
+from envs.inference import forward_loglik
+from dbmm_rl.model.beliefs import CategoricalBelief
+from dbmm_rl.model.dbmm import build_dbmm
+from dbmm_rl.model.loss import DBMMLoss, elbo_terms
 from envs.bridge import BridgeModel
 
 from tests.test_dbmm import bridge, bridge_data, perturb  # noqa: E402

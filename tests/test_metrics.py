@@ -8,9 +8,7 @@ import scipy.integrate
 import scipy.stats
 import torch
 
-from dbmm_rl import metrics
-
-
+from dbmm_rl.benchmarks import metrics
 def _random_beliefs(n, s, seed=0):
     g = torch.Generator().manual_seed(seed)
     logits = torch.randn(n, s, generator=g) * 2
@@ -143,7 +141,7 @@ def test_reference_figures_of_the_exact_bridge_belief():
     paper-CE 1.066, proper CE 0.331, MCA [0.963, 0.367, 0.435, 0.079, 0.990] (one sample of
     500 trials; tolerances cover the seed-to-seed spread, measured ≈ 0.003 / 0.005 / ≤ 0.07).
     Simulated straight from the model description (no env plumbing), beliefs b_1..b_100."""
-    from dbmm_rl.bayes import bayes_update, predict
+    from envs.inference import bayes_update, predict
     from envs.bridge import BridgeModel
 
     model = BridgeModel()
@@ -190,8 +188,8 @@ def test_reliability_bins_match_loop():
 def _rollout(env, filters, steps=8):
     from torchrl.envs import Compose, TransformedEnv
 
-    from dbmm_rl.data import trajectories_to_sequences
-    from dbmm_rl.policies import UniformRandomPolicy
+    from dbmm_rl.training.data import trajectories_to_sequences
+    from dbmm_rl.training.policies import UniformRandomPolicy
 
     tenv = TransformedEnv(env, Compose(*filters))
     rollout = tenv.rollout(steps, UniformRandomPolicy(env.action_spec, seed=0), break_when_any_done=False)
@@ -201,7 +199,7 @@ def _rollout(env, filters, steps=8):
 def test_discrete_suite_scores_a_relabelled_exact_belief_as_exact():
     from envs import BridgeMaintenanceEnv
 
-    from dbmm_rl.reference_filters import ExactBayesFilter
+    from dbmm_rl.benchmarks.reference_filters import ExactBayesFilter
 
     env = BridgeMaintenanceEnv(batch_size=(40,), seed=0, ground_truth=True)
     rollout, sequences = _rollout(env, [ExactBayesFilter(env.model)])
@@ -228,8 +226,8 @@ def test_gaussian_suite_scores_the_particle_filter_belief_as_the_particle_filter
 
     from envs import ContinuousMaintenanceEnv
 
-    from dbmm_rl.beliefs import GaussianBelief
-    from dbmm_rl.reference_filters import EnsembleKalmanFilter, ParticleFilter
+    from dbmm_rl.model.beliefs import GaussianBelief
+    from dbmm_rl.benchmarks.reference_filters import EnsembleKalmanFilter, ParticleFilter
 
     env = ContinuousMaintenanceEnv(batch_size=(30,), seed=0, ground_truth=True)
     filters = [EnsembleKalmanFilter(env.model, seed=0, members=50), ParticleFilter(env.model, seed=1, particles=200)]
@@ -261,8 +259,8 @@ def test_gaussian_suite_scores_reference_columns_on_the_filtered_trials_only():
 
     from envs import ContinuousMaintenanceEnv
 
-    from dbmm_rl.beliefs import GaussianBelief
-    from dbmm_rl.reference_filters import EnsembleKalmanFilter, ParticleFilter
+    from dbmm_rl.model.beliefs import GaussianBelief
+    from dbmm_rl.benchmarks.reference_filters import EnsembleKalmanFilter, ParticleFilter
 
     env = ContinuousMaintenanceEnv(batch_size=(12,), seed=1, ground_truth=True)
     filters = [EnsembleKalmanFilter(env.model, seed=0, members=50, trials=8),

@@ -4,11 +4,11 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from dbmm_rl.bayes import bayes_update, predict
-from dbmm_rl.beliefs import CategoricalBelief, GaussianBelief
-from dbmm_rl.inference import InferenceConfig, make_inference
-from dbmm_rl.observation import ObservationConfig, make_observation
-from dbmm_rl.transition import TransitionConfig, make_transition
+from envs.inference import bayes_update, predict
+from dbmm_rl.model.beliefs import CategoricalBelief, GaussianBelief
+from dbmm_rl.model.inference import InferenceConfig, make_inference
+from dbmm_rl.model.observation import ObservationConfig, make_observation
+from dbmm_rl.model.transition import TransitionConfig, make_transition
 
 
 K, A, O = 5, 4, 3
@@ -106,7 +106,7 @@ def test_categorical_kappa_is_normalised_over_observations():
 
 @pytest.mark.parametrize("family", ["truncated_normal", "truncated_student_t"])
 def test_truncated_kappa_matches_distribution_and_enumeration(family):
-    from dbmm_rl.distributions import TruncatedNormal, TruncatedStudentT
+    from envs.distributions import TruncatedNormal, TruncatedStudentT
 
     fam = CategoricalBelief(4)
     net = make_observation(fam, ObservationConfig(family, hidden=8, obs_upper_bound=0.0, autoregressive=True),
@@ -145,7 +145,7 @@ def test_bad_inputs_name_the_key():
 
 
 def test_structured_initialisations():
-    from dbmm_rl.dbmm import build_dbmm
+    from dbmm_rl.model.dbmm import build_dbmm
 
     model = build_dbmm(belief="categorical", n_states=K, n_actions=A, observation="categorical", n_observations=O,
                        architecture="bayes_kappa", hidden=8, matrix_init="deteriorating", obs_init="ordinal")

@@ -11,7 +11,7 @@ from tensordict import TensorDict
 from torchrl.collectors import Collector
 from torchrl.data import Bounded, Categorical, Composite
 
-from dbmm_rl.policies import EpsilonDoNothingPolicy, UniformRandomPolicy
+from dbmm_rl.training.policies import EpsilonDoNothingPolicy, UniformRandomPolicy
 from envs.bridge import BridgeMaintenanceEnv
 from envs.continuous import ContinuousMaintenanceEnv
 

@@ -11,14 +11,14 @@ import torch
 from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 
-from dbmm_rl.bayes import forward_loglik
-from dbmm_rl.checkpoint import FAULT_ENV, load_checkpoint
-from dbmm_rl.config import ConfigError, validate_config
-from dbmm_rl.dbmm import build_dbmm
-from dbmm_rl.global_init import HMMParams, load_hmm
-from dbmm_rl.loss import DBMMLoss
-from dbmm_rl.population import POPULATION_COLUMNS, Member, Population, heldout_elbo
-from dbmm_rl.train import TIMING_COLUMNS, run
+from envs.inference import forward_loglik
+from dbmm_rl.common.checkpoint import FAULT_ENV, load_checkpoint
+from dbmm_rl.training.config import ConfigError, validate_config
+from dbmm_rl.model.dbmm import build_dbmm
+from dbmm_rl.training.global_init import HMMParams, load_hmm
+from dbmm_rl.model.loss import DBMMLoss
+from dbmm_rl.training.population import POPULATION_COLUMNS, Member, Population, heldout_elbo
+from dbmm_rl.training.train import TIMING_COLUMNS, run
 from _csvfile import read_csv
 
 ROOT = Path(__file__).parents[1]
@@ -139,7 +139,7 @@ def test_extra_members_leave_slot_0_as_without_a_population(tmp_path, monkeypatc
 def test_every_member_is_set_up_like_slot_0():
     """Members 1.. get the trainer's loss and optimiser set-up: with ``optim.initial_prior_lr`` b̃_0
     is its own parameter group in every member, so a member's optimiser state fits slot 0's."""
-    from dbmm_rl.train import build_parts
+    from dbmm_rl.training.train import build_parts
 
     cfg = _cfg(*POP, "optim.initial_prior_lr=0.05")
     population = Population.build(cfg, build_parts(cfg))
@@ -164,7 +164,7 @@ def test_population_run_scores_slot_0_as_the_row_and_reproduces(tmp_path):
 def _start(fault, run_dir, *extra):
     overrides = [*SHORT, *POP, f"hydra.run.dir={run_dir}", *extra]
     environ = {**os.environ, FAULT_ENV: fault}
-    return subprocess.run([sys.executable, "-m", "dbmm_rl.train", *overrides], cwd=ROOT, env=environ,
+    return subprocess.run([sys.executable, "-m", "dbmm_rl.training.train", *overrides], cwd=ROOT, env=environ,
                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, timeout=300)
 
 

@@ -6,7 +6,7 @@ import pandas as pd
 import pytest
 import torch
 
-from dbmm_rl.records import load_records, records_to_dataframe, write_table
+from dbmm_rl.records.format import load_records, records_to_dataframe, write_table
 
 GOOD = """trial,t,action,observation,reward
 a,0,1,0,1.5

@@ -20,7 +20,7 @@ from torchrl.data import Bounded, Categorical
 from torchrl.envs import SerialEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs, step_mdp
 
-from dbmm_rl.reference_filters import (
+from dbmm_rl.benchmarks.reference_filters import (
     EnsembleKalmanFilter,
     ExactBayesFilter,
     ParticleFilter,

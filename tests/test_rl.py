@@ -4,7 +4,7 @@ import json
 import pytest
 from omegaconf import OmegaConf
 
-from dbmm_rl.rl import PPOConfig, DQNConfig, RLConfig, load_policy, train
+from dbmm_rl.decisions.rl import PPOConfig, DQNConfig, RLConfig, load_policy, train
 
 
 def _cfg(**over):
@@ -46,8 +46,8 @@ def test_every_input_runs(tmp_path, belief, algo):
 
 
 def test_dbmm_input_and_learned_simulator(tmp_path):
-    from dbmm_rl.dbmm import build_dbmm
-    from dbmm_rl.io import save_model
+    from dbmm_rl.model.dbmm import build_dbmm
+    from dbmm_rl.records.io import save_model
     from envs import BridgeMaintenanceEnv
 
     dbmm = build_dbmm(belief="categorical", n_states=5, n_actions=4, observation="categorical",

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from dbmm_rl.solver import (AlphaVectorPolicy, PBVIConfig, POMDPArrays, fast_informed_bound, load_solution,
+from dbmm_rl.decisions.solver import (AlphaVectorPolicy, PBVIConfig, POMDPArrays, fast_informed_bound, load_solution,
                             pomdp_arrays, save_solution, solve_pomdp, tiger_pomdp)
 
 
@@ -108,7 +108,7 @@ def test_bridge_rewards_include_inspection():
 def test_policy_acts_in_env_on_exact_belief(bridge_solution, tmp_path):
     from torchrl.envs import TransformedEnv
 
-    from dbmm_rl.reference_filters import ExactBayesFilter
+    from dbmm_rl.benchmarks.reference_filters import ExactBayesFilter
     from envs import BridgeMaintenanceEnv
 
     save_solution(bridge_solution, tmp_path)
@@ -149,7 +149,7 @@ def test_solve_app_writes_solution(tmp_path):
 
     from hydra import compose, initialize_config_dir
 
-    from dbmm_rl.solve import CONF_DIR, solve
+    from dbmm_rl.decisions.solve import CONF_DIR, solve
 
     with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
         cfg = compose("solve", overrides=["env=bridge", "gamma=0.9", "pbvi.max_beliefs=30", "pbvi.expansions=3",

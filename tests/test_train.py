@@ -13,9 +13,9 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-from dbmm_rl.checkpoint import FAULT_ENV, CheckpointError, load_checkpoint
-from dbmm_rl.data import make_replay_buffer, trajectories_to_sequences
-from dbmm_rl.train import TIMING_COLUMNS, TrainingInterrupted, build_parts, collect, metric_columns, run, update
+from dbmm_rl.common.checkpoint import FAULT_ENV, CheckpointError, load_checkpoint
+from dbmm_rl.training.data import make_replay_buffer, trajectories_to_sequences
+from dbmm_rl.training.train import TIMING_COLUMNS, TrainingInterrupted, build_parts, collect, metric_columns, run, update
 from _csvfile import read_csv
 
 ROOT = Path(__file__).parents[1]
@@ -134,7 +134,7 @@ def _start(env, fault, run_dir, *extra):
     overrides = [f"env={env}", f"env.horizon={HORIZON[env]}", *SHORT, "loop.evaluations=3",
                  f"hydra.run.dir={run_dir}", *_ENV_EXTRA.get(env, []), *extra]
     environ = {**os.environ, FAULT_ENV: fault}
-    return subprocess.run([sys.executable, "-m", "dbmm_rl.train", *overrides], cwd=ROOT, env=environ,
+    return subprocess.run([sys.executable, "-m", "dbmm_rl.training.train", *overrides], cwd=ROOT, env=environ,
                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, timeout=300)
 
 
@@ -201,7 +201,7 @@ def test_sigint_inside_the_checkpoint_write_finishes_it_and_exits_130(tmp_path):
 def test_sigterm_during_an_update_drops_that_loop(tmp_path, monkeypatch):
     # In process: run() raises TrainingInterrupted after writing the outputs of the loops done.
     monkeypatch.setenv(FAULT_ENV, "update:2:TERM")  # inside loop 1's update
-    monkeypatch.setattr("dbmm_rl.checkpoint._fault_hits", collections.Counter())
+    monkeypatch.setattr("dbmm_rl.common.checkpoint._fault_hits", collections.Counter())
     handler = signal.getsignal(signal.SIGTERM)
     with pytest.raises(TrainingInterrupted, match="SIGTERM: stopped after 1 of 2 loops") as err:
         run(_cfg("bridge", "loop.figures=false"), tmp_path)

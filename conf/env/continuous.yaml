@@ -25,7 +25,7 @@ env:
     n_components: null # mixture only (null: 2)
     observation: gaussian
     autoregressive_obs: false
-    # κ's location (dbmm_rl/observation.py): free | identity | identity_residual. The sensor
+    # κ's location (dbmm_rl/model/observation.py): free | identity | identity_residual. The sensor
     # measures the state with noise (paper 4.2), so μ_κ(s) = s: it pins the latent to the state's
     # scale, which the ELBO alone does not (measurements: docs/EXPERIMENTS.md, "Continuous
     # benchmark: moment-matched Gaussian networks").
@@ -49,7 +49,7 @@ loop:
     keep: [1]
 optim:
   # 1e-3 held for all 2000 steps (the paper: 1e-4 decaying 0.999 per step), collecting and
-  # evaluating with the average of the weights over the last ≈ 100 steps (dbmm_rl/averaging.py):
+  # evaluating with the average of the weights over the last ≈ 100 steps (dbmm_rl/training/averaging.py):
   # the noise scales need the steps, the average removes the last steps' parameter noise. Runs
   # in docs/EXPERIMENTS.md, "Continuous benchmark: lr schedule and weight averaging".
   lr: 1.0e-3

@@ -17,7 +17,7 @@ storage: memory       # memory | memmap (on-disk buffer under <run dir>/buffer)
 simulator_trials: ${loop.trials}
 progress: true        # tqdm bars
 figures: true         # PNG figures, redrawn after every loop
-# Global search of the likelihood basin (dbmm_rl/global_init.py): at the start of the update of
+# Global search of the likelihood basin (dbmm_rl/training/global_init.py): at the start of the update of
 # the loops listed, a population of IO-HMMs (plus the DBMM's own) runs batched Baum–Welch on the
 # replay buffer; the restart with the best held-out log-likelihood replaces the DBMM's matrices
 # if it beats the DBMM's held-out ELBO by `significance` standard errors. [] = off. Needs a
@@ -53,7 +53,7 @@ init_search:
   # many times faster along the likelihood's flat ridges. null = EM in every polish loop.
   polish_lbfgs_from: null
   polish_lbfgs_passes: 20
-# A population of DBMM restarts (dbmm_rl/population.py): `size` DBMMs from different
+# A population of DBMM restarts (dbmm_rl/training/population.py): `size` DBMMs from different
 # initialisation seeds train side by side on the same minibatches; while more than one is alive,
 # every loop scores them by the ELBO on the trials just collected (not yet trained on) and the
 # best becomes the DBMM that collects and is evaluated; at the loops in `select_at` only the best

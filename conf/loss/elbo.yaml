@@ -1,4 +1,4 @@
-# DBMMLoss (dbmm_rl/loss.py): the variational lower bound of the paper (eq. vlb_bdmm).
+# DBMMLoss (dbmm_rl/model/loss.py): the variational lower bound of the paper (eq. vlb_bdmm).
 name: elbo
 # enumerate: exact expectation over categorical states + analytic KL (no score function);
 # mc: the paper's single-sample Monte Carlo estimator. Gaussian beliefs always use mc (reparam.).

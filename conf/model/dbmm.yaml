@@ -1,4 +1,4 @@
-# DBMM architecture (dbmm_rl/dbmm.py build_dbmm). Paper: one hidden layer of 100 ReLU units;
+# DBMM architecture (dbmm_rl/model/dbmm.py build_dbmm). Paper: one hidden layer of 100 ReLU units;
 # gated transition network (learned gate mixing a linear map and an MLP), MLP inference net.
 name: dbmm
 architecture: gated   # mlp | gated (the authors') | bayes | bayes_kappa (Bayes-structured T_ω, Q_ψ) | moment (Gaussian)

@@ -9,5 +9,5 @@ clip_value: 10.0      # element-wise gradient clipping (Pyro ClippedAdam style);
 lr_decay: 1.0         # multiplicative lr decay per gradient step (1.0: none)
 initial_prior_lr: null  # b̃_0's own lr (a second parameter group); null: optim.lr
 # Collect and evaluate with an exponential moving average of the trained weights, this decay per
-# gradient step (dbmm_rl/averaging.py); null: with the trained weights themselves.
+# gradient step (dbmm_rl/training/averaging.py); null: with the trained weights themselves.
 ema_decay: null

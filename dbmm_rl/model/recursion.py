@@ -1,8 +1,8 @@
 """The fast path of the Bayes-structured filter: one recursion with a hand-written backward.
 
-A DBMM whose T_ω is :class:`~dbmm_rl.transition.BayesTransition` and whose Q_ψ is
-:class:`~dbmm_rl.inference.BayesInference` (depth 1 each) filters with the recursion below.
-:meth:`DBMM.filter <dbmm_rl.dbmm.DBMM.filter>` keeps the generic autograd loop as the reference;
+A DBMM whose T_ω is :class:`~dbmm_rl.model.transition.BayesTransition` and whose Q_ψ is
+:class:`~dbmm_rl.model.inference.BayesInference` (depth 1 each) filters with the recursion below.
+:meth:`DBMM.filter <dbmm_rl.model.dbmm.DBMM.filter>` keeps the generic autograd loop as the reference;
 this module is the same computation with the backward pass through time written by hand,
 because autograd would record ~35 nodes per step and that bookkeeping dominates the tiny
 per-step tensors. The recursion is written once, over an array backend:
@@ -25,7 +25,7 @@ The backward runs the same recursion in reverse; weight gradients are accumulate
 matmul over all stacked steps, after the loop (:func:`weight_gradients`).
 
 >>> import torch
->>> from dbmm_rl.dbmm import build_dbmm
+>>> from dbmm_rl.model.dbmm import build_dbmm
 >>> model = build_dbmm(belief="categorical", n_states=3, n_actions=2, observation="categorical",
 ...                    n_observations=2, architecture="bayes_kappa", hidden=4)
 >>> obs, act = torch.tensor([[0, 1, 1]]), torch.tensor([[1, 0, 0]])

@@ -41,7 +41,7 @@ import torch.nn.functional as F
 from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 
-from dbmm_rl.beliefs import BeliefFamily, has_values
+from dbmm_rl.model.beliefs import BeliefFamily, has_values
 
 __all__ = [
     "TransitionConfig",
@@ -266,7 +266,7 @@ class _TransitionBase(nn.Module):
 class MLPTransition(_TransitionBase):
     """``T_ω(b, a) = head(MLP([features(b), a]))``.
 
-    >>> from dbmm_rl.beliefs import GaussianBelief
+    >>> from dbmm_rl.model.beliefs import GaussianBelief
     >>> t = make_transition(GaussianBelief(1), action_dim=1, config=TransitionConfig("mlp", hidden=4))
     >>> t.module(torch.tensor([[0.0, 1.0]]), torch.tensor([[0.5]])).shape
     torch.Size([1, 2])
@@ -294,7 +294,7 @@ class GatedTransition(_TransitionBase):
     ``softplus(W_s relu(p_scale)) + min_scale`` as in the DMM. The three first layers share one
     fused ``[P, 2H + O]`` matrix so a step costs one matmul for all of them.
 
-    >>> from dbmm_rl.beliefs import CategoricalBelief
+    >>> from dbmm_rl.model.beliefs import CategoricalBelief
     >>> t = make_transition(CategoricalBelief(3), n_actions=2, config=TransitionConfig("gated", hidden=4))
     >>> round(float(t.module(torch.full((1, 3), 1 / 3), torch.tensor([0])).detach().sum()), 5)
     1.0
@@ -379,7 +379,7 @@ class BayesTransition(_TransitionBase):
     the residual MLP ``r`` is zero-initialised, so at initialisation (and whenever ``r = 0``) this
     is the exact prediction step of a Markov chain. :meth:`set_matrices` plugs in known matrices.
 
-    >>> from dbmm_rl.beliefs import CategoricalBelief
+    >>> from dbmm_rl.model.beliefs import CategoricalBelief
     >>> t = make_transition(CategoricalBelief(2), n_actions=1, config=TransitionConfig("bayes", hidden=4)).module
     >>> t.set_matrices(torch.tensor([[[0.9, 0.1], [0.0, 1.0]]]))
     >>> t(torch.tensor([[1.0, 0.0]]), torch.tensor([0])).detach()       # r = 0: one Markov-chain step
@@ -447,7 +447,7 @@ class MomentTransition(_TransitionBase):
     is —, so T_ω only has to learn the state transition, not how beliefs move. A point-mass
     belief (scale 0) gives the transition law of its state.
 
-    >>> from dbmm_rl.beliefs import GaussianBelief
+    >>> from dbmm_rl.model.beliefs import GaussianBelief
     >>> t = make_transition(GaussianBelief(1), action_dim=1, config=TransitionConfig("moment", hidden=4))
     >>> t.module(torch.tensor([[0.0, 1.0]]), torch.tensor([[0.5]])).shape
     torch.Size([1, 2])
@@ -457,7 +457,7 @@ class MomentTransition(_TransitionBase):
     n_nodes = 8
 
     def __init__(self, family: BeliefFamily, action_input: nn.Module, config: TransitionConfig):
-        from dbmm_rl.beliefs import GaussianBelief
+        from dbmm_rl.model.beliefs import GaussianBelief
 
         super().__init__()
         if not isinstance(family, GaussianBelief):
@@ -506,7 +506,7 @@ def make_transition(family: BeliefFamily, *, n_actions: int | None = None, actio
                     action_bounds: tuple[float, float] | None = None) -> TensorDictModule:
     """Build the belief transition as a ``TensorDictModule`` ``(belief_key, action_key) → out_key``.
 
-    >>> from dbmm_rl.beliefs import CategoricalBelief
+    >>> from dbmm_rl.model.beliefs import CategoricalBelief
     >>> t = make_transition(CategoricalBelief(3), n_actions=2, config=TransitionConfig("bayes", hidden=4))
     >>> t.module(torch.tensor([[1.0, 0.0, 0.0]]), torch.tensor([1])).shape
     torch.Size([1, 3])

@@ -3,7 +3,7 @@
 ``dbmm-solve env=bridge gamma=0.95 hydra.run.dir=DIR`` prints and writes ``DIR/solution.json``
 (``lower``, ``upper``, ``gamma``, ``belief``: the bounds at the env's initial belief before
 o_0, averaged over o_0) and ``DIR/policy.pt`` (the alpha vectors; load them with
-:func:`dbmm_rl.solver.load_solution` to act on the exact belief ``bayes_belief``).
+:func:`dbmm_rl.decisions.solver.load_solution` to act on the exact belief ``bayes_belief``).
 """
 from __future__ import annotations
 
@@ -17,8 +17,8 @@ import hydra
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
-from dbmm_rl.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
-from dbmm_rl.solver import PBVIConfig, pomdp_arrays, save_solution, solve_pomdp
+from dbmm_rl.decisions.solver import PBVIConfig, pomdp_arrays, save_solution, solve_pomdp
+from dbmm_rl.training.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
 
 SOLVABLE_ENVS = ("bridge",)
 
@@ -73,7 +73,7 @@ def solve(cfg: DictConfig, run_dir: str | Path) -> dict:
 
 @hydra.main(config_path=CONF_PATH, config_name="solve", version_base=None)
 def main(cfg: DictConfig) -> None:
-    """Hydra entry point (``dbmm-solve``, ``python -m dbmm_rl.solve``)."""
+    """Hydra entry point (``dbmm-solve``, ``python -m dbmm_rl.decisions.solve``)."""
     from hydra.core.hydra_config import HydraConfig
 
     try:

@@ -10,7 +10,7 @@ The agent acts on one of four inputs (``belief=``):
 
 Algorithms (``rl=``): PPO (``ClipPPOLoss`` + ``GAE``) and DQN (``DQNLoss`` with a replay buffer,
 ε-greedy exploration and a soft-updated target network). With ``sim=learned`` the agent is
-trained entirely inside :class:`~dbmm_rl.learned_env.LearnedPOMDPEnv` (the DBMM as a simulator,
+trained entirely inside :class:`~dbmm_rl.decisions.learned_env.LearnedPOMDPEnv` (the DBMM as a simulator,
 rewards from a cost table over learned states) and evaluated in the true env.
 
 Every evaluation runs ``eval_trials`` fresh trials of the env's horizon with the same env seed
@@ -39,7 +39,8 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 
-from dbmm_rl.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
+from dbmm_rl.benchmarks.registry import discrete_env
+from dbmm_rl.training.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
 
 __all__ = ["RLConfig", "PPOConfig", "DQNConfig", "make_env", "build_policy", "evaluate_policy", "train", "load_policy",
            "BELIEF_INPUTS"]
@@ -85,7 +86,7 @@ class DQNConfig:
 
 @dataclasses.dataclass
 class LearnedSimConfig:
-    """Options of ``sim=learned`` (see :mod:`dbmm_rl.learned_env`)."""
+    """Options of ``sim=learned`` (see :mod:`dbmm_rl.decisions.learned_env`)."""
 
     # [A][K] reward of taking a in learned state k; null: align the learned states to the true
     # ones on simulated training data and map the env's own reward table through the alignment
@@ -152,16 +153,6 @@ def validate(cfg) -> None:
 
 
 # ------------------------------------------------------------------------------ envs
-def base_env(name: str, batch_size: int, seed: int, ground_truth: bool = False):
-    """The true benchmark env (a discrete-state benchmark of :mod:`dbmm_rl.benchmarks`)."""
-    from dbmm_rl.benchmarks import BENCHMARKS
-
-    discrete = sorted(n for n, b in BENCHMARKS.items() if b.metrics.kind == "discrete")
-    if name not in discrete:
-        raise ValueError(f"env.name: expected one of {discrete} (discrete-state benchmarks), got {name!r}")
-    return BENCHMARKS[name].make_env(batch_size, seed=seed, ground_truth=ground_truth)
-
-
 def belief_key(belief: str) -> str:
     return {"exact": "bayes_belief", "dbmm": "posterior_belief", "none": "observation", "lstm": "observation"}[belief]
 
@@ -169,12 +160,12 @@ def belief_key(belief: str) -> str:
 def make_env(env, belief: str, dbmm=None, lstm_primer=None):
     """``TransformedEnv(env, <belief transform>)`` for the input ``belief``.
 
-    ``env`` is a true benchmark env or a :class:`~dbmm_rl.learned_env.LearnedPOMDPEnv`.
+    ``env`` is a true benchmark env or a :class:`~dbmm_rl.decisions.learned_env.LearnedPOMDPEnv`.
     """
     from torchrl.envs import InitTracker, TransformedEnv
 
-    from dbmm_rl.filter import BeliefFilter
-    from dbmm_rl.reference_filters import ExactBayesFilter
+    from dbmm_rl.benchmarks.reference_filters import ExactBayesFilter
+    from dbmm_rl.model.filter import BeliefFilter
 
     tenv = TransformedEnv(env)
     if belief == "exact":
@@ -284,7 +275,7 @@ def evaluate_policy(policy, env, gamma: float) -> dict[str, float]:
     per-trial discounted returns ``[N]``, for paired comparisons under common random numbers).
 
     >>> import torch
-    >>> from dbmm_rl.solver import AlphaVectorPolicy
+    >>> from dbmm_rl.decisions.solver import AlphaVectorPolicy
     >>> from envs import BridgeMaintenanceEnv
     >>> env = make_env(BridgeMaintenanceEnv(batch_size=(8,), seed=0), "exact")
     >>> nothing = AlphaVectorPolicy(torch.zeros(1, 5), torch.zeros(1, dtype=torch.long))
@@ -307,7 +298,7 @@ def evaluate_policy(policy, env, gamma: float) -> dict[str, float]:
 
 def make_eval_env(cfg, dbmm=None, primers=()):
     """The true env with ``eval_trials`` rows, seeded with ``eval_seed`` (common random numbers)."""
-    env = make_env(base_env(cfg.env.name, cfg.eval_trials, cfg.eval_seed), cfg.belief, dbmm)
+    env = make_env(discrete_env(cfg.env.name, cfg.eval_trials, cfg.eval_seed), cfg.belief, dbmm)
     for primer in primers:
         env.append_transform(primer.clone())
     return env
@@ -362,7 +353,7 @@ def _dqn_update(cfg, loss_module, updater, optimizer, buffer, batch: TensorDictB
 
 def load_frozen_dbmm(path):
     """The DBMM of a run dir, frozen (no gradients, eval mode)."""
-    from dbmm_rl.io import load_model
+    from dbmm_rl.records.io import load_model
 
     dbmm = load_model(path)
     dbmm.requires_grad_(False)
@@ -391,13 +382,13 @@ def train(cfg, run_dir: str | os.PathLike) -> dict:
     dbmm = load_frozen_dbmm(cfg.dbmm_path) if cfg.dbmm_path and cfg.belief == "dbmm" else None
     table = None
     if cfg.sim == "learned":
-        from dbmm_rl.learned_env import LearnedPOMDPEnv, reward_table_for
+        from dbmm_rl.decisions.learned_env import LearnedPOMDPEnv, reward_table_for
 
         table = reward_table_for(dbmm, cfg.env.name, cfg.learned.reward_table, cfg.learned.align_trials, cfg.seed)
-        train_base = LearnedPOMDPEnv(dbmm, table, horizon=base_env(cfg.env.name, 1, 0).horizon,
+        train_base = LearnedPOMDPEnv(dbmm, table, horizon=discrete_env(cfg.env.name, 1, 0).horizon,
                                      batch_size=(cfg.n_envs,), seed=cfg.seed)
     else:
-        train_base = base_env(cfg.env.name, cfg.n_envs, cfg.seed)
+        train_base = discrete_env(cfg.env.name, cfg.n_envs, cfg.seed)
     probe = make_env(train_base, cfg.belief, dbmm)
     policy = build_policy(cfg, probe)
     train_env = probe
@@ -477,7 +468,7 @@ def train(cfg, run_dir: str | os.PathLike) -> dict:
                "final_eval_return": rows[-1]["eval_return"],
                "env_steps": env_steps, "seconds": time.perf_counter() - start,
                "config": OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else cfg}
-    from dbmm_rl.checkpoint import atomic_write_text
+    from dbmm_rl.common.checkpoint import atomic_write_text
 
     atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2, default=str))
     _plot(rows, run_dir / "learning_curve.png", f"{cfg.rl.name} on {cfg.belief} ({cfg.env.name}, sim={cfg.sim})")
@@ -487,7 +478,7 @@ def train(cfg, run_dir: str | os.PathLike) -> dict:
 def _write_metrics(path: Path, rows: list[dict]) -> None:
     import io
 
-    from dbmm_rl.checkpoint import atomic_write_text
+    from dbmm_rl.common.checkpoint import atomic_write_text
 
     text = io.StringIO(newline="")
     writer = csv.DictWriter(text, fieldnames=list(rows[0]))
@@ -500,7 +491,7 @@ def _save_policy(path: Path, cfg, policy: Policy, row: dict) -> None:
     container = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
     payload = {"format": "dbmm-rl/policy", "version": 1, "config": container,
                "actor": policy.actor.state_dict(), "eval": row}
-    from dbmm_rl.checkpoint import atomic_torch_save
+    from dbmm_rl.common.checkpoint import atomic_torch_save
 
     atomic_torch_save(path, payload)
 
@@ -522,7 +513,7 @@ def load_policy(path: str | os.PathLike, env=None):
     cfg = OmegaConf.create(payload["config"])
     if env is None:
         dbmm = load_frozen_dbmm(cfg.dbmm_path) if cfg.belief == "dbmm" else None
-        env = make_env(base_env(cfg.env.name, 1, 0), cfg.belief, dbmm)
+        env = make_env(discrete_env(cfg.env.name, 1, 0), cfg.belief, dbmm)
     policy = build_policy(cfg, env)
     policy.actor.load_state_dict(payload["actor"])
     return policy, cfg
@@ -550,7 +541,7 @@ def _plot(rows: list[dict], path: Path, title: str) -> None:
 
 @hydra.main(config_path=CONF_PATH, config_name="rl", version_base=None)
 def main(cfg: DictConfig) -> None:
-    """Hydra entry point (``dbmm-rl``, ``python -m dbmm_rl.rl``)."""
+    """Hydra entry point (``dbmm-rl``, ``python -m dbmm_rl.decisions.rl``)."""
     from hydra.core.hydra_config import HydraConfig
 
     try:

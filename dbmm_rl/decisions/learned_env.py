@@ -22,6 +22,8 @@ from torch import Tensor
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from dbmm_rl.benchmarks.registry import discrete_env
+
 __all__ = ["LearnedPOMDPEnv", "aligned_reward_table", "reward_table_for"]
 
 
@@ -29,7 +31,7 @@ class LearnedPOMDPEnv(EnvBase):
     """``N`` parallel trials sampled from a categorical DBMM.
 
     Args:
-        dbmm: a trained :class:`~dbmm_rl.dbmm.DBMM` with a categorical belief and discrete actions
+        dbmm: a trained :class:`~dbmm_rl.model.dbmm.DBMM` with a categorical belief and discrete actions
             (used frozen, under ``no_grad``).
         reward_table: ``[A, K]`` reward of taking a in learned state k.
         horizon: steps per trial (flagged ``truncated`` at the end, like the benchmark envs).
@@ -40,7 +42,7 @@ class LearnedPOMDPEnv(EnvBase):
     ``[N, 1]``, ``state`` int64 ``[N]`` (the learned state), ``step_count``, ``done`` /
     ``terminated`` / ``truncated``.
 
-    >>> from dbmm_rl.dbmm import build_dbmm
+    >>> from dbmm_rl.model.dbmm import build_dbmm
     >>> dbmm = build_dbmm(belief="categorical", n_states=3, n_actions=2, observation="categorical",
     ...                   n_observations=4)
     >>> env = LearnedPOMDPEnv(dbmm, torch.zeros(2, 3), horizon=5, batch_size=(2,), seed=0)
@@ -150,8 +152,8 @@ def aligned_reward_table(dbmm, env, true_reward: Tensor, trials: int = 500, seed
     """
     from torchrl.envs import TransformedEnv
 
-    from dbmm_rl.filter import BeliefFilter
-    from dbmm_rl.policies import EpsilonDoNothingPolicy
+    from dbmm_rl.model.filter import BeliefFilter
+    from dbmm_rl.training.policies import EpsilonDoNothingPolicy
 
     if "state" not in getattr(env, "ground_truth_keys", ()):
         raise ValueError("env: aligning the reward table needs the true states: build the env with ground_truth=True")
@@ -177,9 +179,7 @@ def reward_table_for(dbmm, env_name: str, table, trials: int, seed: int) -> Tens
     """The ``[A, K]`` table of ``sim=learned``: the user's, or aligned to the true env's rewards."""
     if table is not None:
         return torch.as_tensor([list(row) for row in table], dtype=torch.float32)
-    from dbmm_rl.rl import base_env
-
-    env = base_env(env_name, trials, seed, ground_truth=True)
+    env = discrete_env(env_name, trials, seed, ground_truth=True)
     states = torch.arange(env.n_states).repeat(env.n_actions)
     actions = torch.arange(env.n_actions).repeat_interleave(env.n_states)
     true_reward = env._reward(states, actions).reshape(env.n_actions, env.n_states)

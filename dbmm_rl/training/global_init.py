@@ -84,7 +84,7 @@ def structured_hmm(restarts: int, n_states: int, n_actions: int, n_obs: int, gen
     >>> bool(torch.allclose(p.transition.sum(-1), torch.ones(3, 2, 4, dtype=torch.float64)))
     True
     """
-    from dbmm_rl.transition import initial_matrix_logits
+    from dbmm_rl.model.transition import initial_matrix_logits
 
     trans = torch.softmax(initial_matrix_logits(n_actions, n_states, "deteriorating").to(dtype), -1)
     centre = torch.arange(n_states, dtype=dtype) * (n_obs - 1) / max(n_states - 1, 1)
@@ -574,7 +574,7 @@ def load_hmm(dbmm, params: HMMParams, floor: float = 1e-12) -> None:
     ``g_ψ`` = 0 (``bayes_kappa``) or ``g_ψ(b̃, o) = log κ(o | ·)`` (``bayes``, whose ``Q_ψ`` does
     not read κ: the first ``M`` hidden units become the one-hot of ``o``).
 
-    >>> from dbmm_rl.dbmm import build_dbmm
+    >>> from dbmm_rl.model.dbmm import build_dbmm
     >>> d = build_dbmm(belief="categorical", n_states=2, n_actions=1, observation="categorical",
     ...                n_observations=2, architecture="bayes")
     >>> p = random_hmm(1, 2, 1, 2, torch.Generator().manual_seed(0)); load_hmm(d, p)
@@ -718,7 +718,7 @@ def init_search(dbmm, loss_module, sequences, cfg, seed: int, population: HMMPar
 
     Args:
         dbmm: a Bayes-structured categorical DBMM with a non-autoregressive categorical κ.
-        loss_module: its :class:`~dbmm_rl.loss.DBMMLoss` (scores the DBMM on the held-out trials).
+        loss_module: its :class:`~dbmm_rl.model.loss.DBMMLoss` (scores the DBMM on the held-out trials).
         sequences: ``[N, L]`` trials with ``observation``, ``action`` and ``mask``, in storage order.
         cfg: the ``loop.init_search`` block (see ``conf/loop/default.yaml``).
         seed: seeds the subsample and the first population.
@@ -860,7 +860,7 @@ def polish(dbmm, sequences, cfg, loop: int | None = None) -> dict:
 @torch.no_grad()
 def _dbmm_elbo_per_trial(dbmm, loss_module, observation: Tensor, action: Tensor, mask: Tensor) -> Tensor:
     """The DBMM's enumerated ELBO of every trial (summed over its steps) ``[N]``, float64."""
-    from dbmm_rl.loss import elbo_terms
+    from dbmm_rl.model.loss import elbo_terms
 
     was_training = dbmm.training
     dbmm.eval()

@@ -42,8 +42,8 @@ from torch import Tensor
 from torchrl.envs.utils import ExplorationType
 from torchrl.objectives import LossModule
 
-from dbmm_rl.beliefs import CategoricalBelief, has_values
-from dbmm_rl.dbmm import DBMM
+from dbmm_rl.model.beliefs import CategoricalBelief, has_values
+from dbmm_rl.model.dbmm import DBMM
 
 __all__ = ["DBMMLoss", "elbo_terms", "ESTIMATORS", "PRIORS"]
 
@@ -60,7 +60,7 @@ def _expected_loglik(belief: Tensor, obs_loglik: Tensor) -> Tensor:
 def elbo_terms(filtered: TensorDictBase, prior: str = "filtering") -> tuple[Tensor, Tensor]:
     """Enumerated ``(expected log-likelihood, KL)`` ``[B, L]`` from a categorical ``DBMM.filter`` output.
 
-    >>> from dbmm_rl.dbmm import build_dbmm
+    >>> from dbmm_rl.model.dbmm import build_dbmm
     >>> model = build_dbmm(belief="categorical", n_states=2, n_actions=1, observation="categorical",
     ...                    n_observations=2, architecture="bayes_kappa", hidden=4)
     >>> exp_ll, kl = elbo_terms(model.filter(torch.tensor([[0, 1]]), torch.tensor([[0, 0]])))
@@ -79,7 +79,7 @@ def elbo_terms(filtered: TensorDictBase, prior: str = "filtering") -> tuple[Tens
 
 
 class DBMMLoss(LossModule):
-    """Negative ELBO of a :class:`~dbmm_rl.dbmm.DBMM` on sequences ``[B, L]``.
+    """Negative ELBO of a :class:`~dbmm_rl.model.dbmm.DBMM` on sequences ``[B, L]``.
 
     Args:
         dbmm: the model.
@@ -99,7 +99,7 @@ class DBMMLoss(LossModule):
     ``observed`` ``[B, L]`` (optional bool, False where the observation is missing: no likelihood
     term there, and the per-step means run over observed, unpadded steps only).
 
-    >>> from dbmm_rl.dbmm import build_dbmm
+    >>> from dbmm_rl.model.dbmm import build_dbmm
     >>> model = build_dbmm(belief="categorical", n_states=3, n_actions=2, observation="categorical",
     ...                    n_observations=2, architecture="bayes_kappa", hidden=4)
     >>> loss = DBMMLoss(model)

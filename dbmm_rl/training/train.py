@@ -12,11 +12,11 @@ Per evaluation loop ``i = 0 .. loop.evaluations-1``:
 4. update the DBMM (Adam, element-wise gradient clipping, lr decay, KL annealing); with
    ``loop.population`` first score every member on the loop's trials (held out: not trained
    on yet), move the best into the trainer's slot, drop losers at a selection loop, then update
-   every live member (:mod:`dbmm_rl.population`);
+   every live member (:mod:`dbmm_rl.training.population`);
 5. write ``metrics.csv``, then an atomic checkpoint, then the figures.
 
 With ``optim.ema_decay`` steps 1–2 use an exponential moving average of the weights over the
-gradient steps (:mod:`dbmm_rl.averaging`) and step 4 moves the trained weights; in a population
+gradient steps (:mod:`dbmm_rl.training.averaging`) and step 4 moves the trained weights; in a population
 every member has its own average and is scored with it.
 
 The pieces are public: :func:`build_parts` (DBMM, filtered env, policy, loss, optimiser),
@@ -30,7 +30,7 @@ optimiser, lr schedule, population members, weight average (``optim.ema_decay``)
 RNG states and the rows so far: a run killed at any point and resumed with ``resume=true`` reproduces the
 uninterrupted run's ``metrics.csv``.
 
-Entry points: ``dbmm-train`` / ``python -m dbmm_rl.train`` (Hydra CLI, e.g.
+Entry points: ``dbmm-train`` / ``python -m dbmm_rl.training.train`` (Hydra CLI, e.g.
 ``dbmm-train env=<benchmark> seed=1 loop.evaluations=5 hydra.run.dir=runs/r1``), or
 :func:`run` with a composed config and a run directory.
 """
@@ -58,8 +58,7 @@ from tensordict import TensorDictBase
 from torch import Tensor
 from tqdm.auto import tqdm
 
-from dbmm_rl import config as C
-from dbmm_rl.checkpoint import (
+from dbmm_rl.common.checkpoint import (
     CheckpointError,
     atomic_write_text,
     capture_rng_state,
@@ -68,6 +67,7 @@ from dbmm_rl.checkpoint import (
     restore_rng_state,
     save_checkpoint,
 )
+from dbmm_rl.training import config as C
 
 __all__ = ["main", "run", "build_parts", "TrainingParts", "collect", "update", "evaluate", "metric_columns", "TIMING_COLUMNS",
            "simulate_observations", "TrainingInterrupted"]
@@ -98,19 +98,19 @@ def _derive_seed(seed: int, loop: int, stream: str) -> int:
 
 def metric_columns(env_name: str, n_states: int | None = None, population: bool = False) -> list[str]:
     """Columns of ``metrics.csv`` for a benchmark, in file order: the ELBO, the benchmark's metric
-    suite (:mod:`dbmm_rl.benchmarks`), then the loop's bookkeeping (with ``population``: the
-    population's, :data:`dbmm_rl.population.POPULATION_COLUMNS`) and timing columns.
+    suite (:mod:`dbmm_rl.benchmarks.registry`), then the loop's bookkeeping (with ``population``: the
+    population's, :data:`dbmm_rl.training.population.POPULATION_COLUMNS`) and timing columns.
 
-    >>> from dbmm_rl.benchmarks import BENCHMARKS
+    >>> from dbmm_rl.benchmarks.registry import BENCHMARKS
     >>> {tuple(metric_columns(name, n_states=4)[:4]) for name in BENCHMARKS}
     {('loop', 'elbo', 'nll', 'kl')}
     """
-    from dbmm_rl.benchmarks import get as get_benchmark  # imports the envs: not needed for --help
+    from dbmm_rl.benchmarks.registry import get as get_benchmark  # imports the envs: not needed for --help
 
     suite = list(get_benchmark(env_name).metrics.columns(n_states))
     if "loglik_exact" in suite:  # the ELBO's gap to the true model's log-likelihood, in % (evaluate)
         suite.insert(suite.index("loglik_exact") + 1, "elbo_gap_pct")
-    from dbmm_rl.population import POPULATION_COLUMNS
+    from dbmm_rl.training.population import POPULATION_COLUMNS
 
     return ["loop", "elbo", "nll", "kl", *suite, "buffer_trials", "update_steps", "train_loss", "lr", "kl_weight",
             *(POPULATION_COLUMNS if population else ()), *TIMING_COLUMNS]
@@ -147,7 +147,7 @@ def _make_filtered_env(cfg_container: dict, model_state: dict | None, n_trials: 
     """
     from torchrl.envs import Compose, TransformedEnv
 
-    from dbmm_rl.filter import BeliefFilter
+    from dbmm_rl.model.filter import BeliefFilter
 
     cfg = OmegaConf.create(cfg_container)
     # Ground truth (state, exact belief) for the evaluation; the env's exact belief is reused by
@@ -247,7 +247,7 @@ def collect(cfg: DictConfig, env, policy, dbmm, loop: int, horizon: int) -> Tens
         >>> collect(cfg, parts.env, parts.policy, parts.dbmm, loop=0, horizon=3)["next", "posterior_belief"].shape
         torch.Size([2, 3, 5])
     """
-    from dbmm_rl.data import make_collector
+    from dbmm_rl.training.data import make_collector
 
     n = int(cfg.loop.trials)
     env_seed = _derive_seed(cfg.seed, loop, "env")
@@ -288,14 +288,14 @@ def evaluate(cfg: DictConfig, rollout: TensorDictBase, sequences: TensorDictBase
     Args:
         rollout: ``[N, T]`` collected trials with the online DBMM and reference beliefs.
         sequences: the same trials as ``[N, T + 1]`` sequences (``trajectories_to_sequences``).
-        dbmm, loss_module: the model being trained and its :class:`~dbmm_rl.loss.DBMMLoss`.
+        dbmm, loss_module: the model being trained and its :class:`~dbmm_rl.model.loss.DBMMLoss`.
         model: the env's model description (``env.model``).
 
     Returns:
         ``(row, diagnostics)``: the loop's metric columns (all but the trainer's bookkeeping) and
         the last loop's figure data.
     """
-    from dbmm_rl.benchmarks import get as get_benchmark
+    from dbmm_rl.benchmarks.registry import get as get_benchmark
 
     suite = get_benchmark(cfg.env.name).metrics
     row: dict[str, float] = {}
@@ -347,12 +347,12 @@ def update(cfg: DictConfig, loss_module, optimizer, scheduler, buffer, global_st
     ``loop.epochs`` set: that many passes over the buffer; else ``loop.updates`` steps on whole
     trials (``loop.slice_len`` null) or on windows. The KL weight follows its annealing schedule
     by ``global_step``; gradients are clipped element-wise at ``optim.clip_value``. ``average``
-    (a :class:`~dbmm_rl.averaging.WeightAverage` of ``loss_module.dbmm``) takes in the weights
+    (a :class:`~dbmm_rl.training.averaging.WeightAverage` of ``loss_module.dbmm``) takes in the weights
     after every step.
 
     Examples:
         >>> from hydra import compose, initialize_config_dir
-        >>> from dbmm_rl.data import make_replay_buffer, trajectories_to_sequences
+        >>> from dbmm_rl.training.data import make_replay_buffer, trajectories_to_sequences
         >>> with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
         ...     cfg = compose("config", overrides=["loop.trials=4", "env.horizon=5",
         ...                                        "loop.batch_size=2", "loop.updates=3"])
@@ -527,8 +527,8 @@ class _SignalGuard:
 
 # ----------------------------------------------------------------------------- the loop
 def _write_figures(rows: list[dict], diagnostics: Mapping, cfg: DictConfig, run_dir: Path) -> None:
-    from dbmm_rl.benchmarks import get as get_benchmark
-    from dbmm_rl.plots import plot_run
+    from dbmm_rl.benchmarks.registry import get as get_benchmark
+    from dbmm_rl.training.plots import plot_run
 
     plot_run(rows, diagnostics, run_dir / FIGURES, discrete=get_benchmark(cfg.env.name).metrics.kind == "discrete",
              title=f"{cfg.env.name}, seed {cfg.seed}")
@@ -623,16 +623,16 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
     loss_module, optimizer, scheduler = parts.loss_module, parts.optimizer, parts.scheduler
     average = None  # optim.ema_decay: the weight average that collects and evaluates
     if cfg.optim.get("ema_decay") is not None:
-        from dbmm_rl.averaging import WeightAverage
+        from dbmm_rl.training.averaging import WeightAverage
 
         average = WeightAverage(dbmm, float(cfg.optim.ema_decay))
     n_trials = int(cfg.loop.trials)
     if cfg.loop.get("init_search") is not None:
-        from dbmm_rl.global_init import check_search
+        from dbmm_rl.training.global_init import check_search
 
         check_search(cfg.loop.init_search, dbmm)
     capacity = n_trials * (int(cfg.loop.evaluations) if cfg.loop.buffer == "all" else 1)
-    from dbmm_rl.data import make_replay_buffer, trajectories_to_sequences
+    from dbmm_rl.training.data import make_replay_buffer, trajectories_to_sequences
 
     if cfg.loop.storage == "memmap":
         # The checkpoint holds the trials; stale memmap files of a killed run must not be reused.
@@ -648,7 +648,7 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
     population = None  # the basin search's IO-HMM population (loop.init_search)
     restarts = None  # the DBMM population (loop.population), slot 0 = dbmm
     if _population_size(cfg) > 1:
-        from dbmm_rl.population import Population
+        from dbmm_rl.training.population import Population
 
         restarts = Population.build(cfg, parts, average)  # with optim.ema_decay: an average per member
     generators = {"policy": policy.generator} if policy is not None else {}
@@ -681,7 +681,7 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
         diagnostics = state.get("diagnostics", {})
         first_loop, global_step = int(state["loop"]), int(state["global_step"])
         if state.get("search") is not None:
-            from dbmm_rl.global_init import HMMParams
+            from dbmm_rl.training.global_init import HMMParams
 
             population = HMMParams(**state["search"])
         if restarts is not None:
@@ -696,7 +696,7 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
     elif cfg.resume:
         log.info("resume=true but no checkpoint in %s: starting a new run", run_dir)
 
-    from dbmm_rl.benchmarks import get as get_benchmark
+    from dbmm_rl.benchmarks.registry import get as get_benchmark
 
     columns = metric_columns(cfg.env.name, getattr(model, "n_states", None), population=restarts is not None)
     benchmark = get_benchmark(cfg.env.name)
@@ -727,7 +727,7 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
                 dbmm.train()
                 search = cfg.loop.get("init_search")
                 if search is not None and loop in search.loops:  # global search of the likelihood basin
-                    from dbmm_rl.global_init import init_search
+                    from dbmm_rl.training.global_init import init_search
 
                     found, population = init_search(dbmm, loss_module, buffer.all(), search,
                                                     _derive_seed(cfg.seed, loop, "search"), population, loop)
@@ -745,7 +745,7 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
                     _seed_update(cfg, loop, buffer)
                     update(cfg, member.loss_module, member.optimizer, member.scheduler, buffer, step_before, loop,
                            average=member.average)
-                from dbmm_rl.global_init import polish, polish_method
+                from dbmm_rl.training.global_init import polish, polish_method
 
                 if search is not None and polish_method(search, loop) is not None:  # to the top of the basin
                     polished = polish(dbmm, buffer.all(), search, loop)
@@ -829,7 +829,7 @@ CONF_DIR = C.CONF_DIR
 
 @hydra.main(config_path=C.CONF_PATH, config_name="config", version_base=None)
 def main(cfg: DictConfig) -> None:
-    """Hydra entry point (``dbmm-train``, ``python -m dbmm_rl.train``; ``--help`` lists the groups).
+    """Hydra entry point (``dbmm-train``, ``python -m dbmm_rl.training.train``; ``--help`` lists the groups).
 
     A config error is printed as one message, without a traceback, and exits with status 2.
     """

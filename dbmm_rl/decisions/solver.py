@@ -36,7 +36,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-from dbmm_rl.checkpoint import atomic_torch_save, atomic_write_text
+from dbmm_rl.common.checkpoint import atomic_torch_save, atomic_write_text
 
 __all__ = [
     "POMDPArrays",

@@ -10,7 +10,7 @@ A ``model.pt`` file is ``torch.save`` of a plain dict, loadable with
 
 :func:`load_model` accepts such a file, a ``dbmm-fit`` run directory (it holds ``model.pt``), a
 ``dbmm-train`` run directory or its ``checkpoint.pt`` (the integrity-checked checkpoint of
-:mod:`dbmm_rl.checkpoint`, whose ``config`` entry describes the architecture). No environment is
+:mod:`dbmm_rl.common.checkpoint`, whose ``config`` entry describes the architecture). No environment is
 built: the state and action spaces of a benchmark run come from the benchmark's model
 description.
 """
@@ -24,7 +24,7 @@ from typing import Any
 
 import torch
 
-from dbmm_rl.checkpoint import atomic_write_bytes
+from dbmm_rl.common.checkpoint import atomic_write_bytes
 
 __all__ = ["MODEL_FORMAT", "MODEL_VERSION", "save_model", "load_model", "model_build_kwargs"]
 
@@ -57,7 +57,7 @@ def save_model(dbmm, path: str | os.PathLike, meta: Mapping[str, Any] | None = N
     """Write ``dbmm`` to ``path`` (a file, or a directory that receives ``model.pt``), atomically.
 
     Args:
-        dbmm: a :class:`~dbmm_rl.dbmm.DBMM` built by ``build_dbmm`` (it carries ``build_kwargs``).
+        dbmm: a :class:`~dbmm_rl.model.dbmm.DBMM` built by ``build_dbmm`` (it carries ``build_kwargs``).
         path: target file, or an existing directory.
         meta: JSON-like information stored beside the weights.
 
@@ -65,7 +65,7 @@ def save_model(dbmm, path: str | os.PathLike, meta: Mapping[str, Any] | None = N
         the path written.
 
     >>> import tempfile, torch
-    >>> from dbmm_rl.dbmm import build_dbmm
+    >>> from dbmm_rl.model.dbmm import build_dbmm
     >>> m = build_dbmm(belief="categorical", n_states=3, n_actions=2, observation="categorical",
     ...                n_observations=4, architecture="bayes_kappa", hidden=8)
     >>> d = tempfile.mkdtemp()
@@ -83,7 +83,7 @@ def save_model(dbmm, path: str | os.PathLike, meta: Mapping[str, Any] | None = N
 
 
 def _build(kwargs: Mapping[str, Any]):
-    from dbmm_rl.dbmm import build_dbmm
+    from dbmm_rl.model.dbmm import build_dbmm
 
     kwargs = dict(kwargs)
     dbmm = build_dbmm(**kwargs)
@@ -157,14 +157,14 @@ def _load_model_file(path: Path):
 
 
 def _load_checkpoint_file(path: Path):
-    from dbmm_rl.checkpoint import load_checkpoint
+    from dbmm_rl.common.checkpoint import load_checkpoint
 
     state = load_checkpoint(path)
     for key in ("config", "model"):
         if key not in state:
             raise ValueError(f"{str(path)!r}: checkpoint has no {key!r} entry")
     dbmm = _build(_train_build_kwargs(state["config"]))
-    from dbmm_rl.averaging import averaged_state_dict
+    from dbmm_rl.training.averaging import averaged_state_dict
 
     # optim.ema_decay: the averaged weights are the ones the run collected and was evaluated with
     dbmm.load_state_dict(averaged_state_dict(state["model"], state.get("average")))
@@ -173,7 +173,7 @@ def _load_checkpoint_file(path: Path):
 
 
 def load_model(path: str | os.PathLike):
-    """The trained :class:`~dbmm_rl.dbmm.DBMM` at ``path``, in eval mode, on the CPU.
+    """The trained :class:`~dbmm_rl.model.dbmm.DBMM` at ``path``, in eval mode, on the CPU.
 
     Args:
         path: a ``dbmm-fit`` run directory or its ``model.pt``; a ``dbmm-train`` run directory

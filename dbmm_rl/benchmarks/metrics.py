@@ -10,7 +10,7 @@ learned beliefs are aligned to the true states (:func:`align_states`,
 
 A benchmark's metric suite (:class:`MetricSuite`: :class:`DiscreteBeliefMetrics`,
 :class:`GaussianBeliefMetrics`, each with a :class:`SimulatorMetric`) turns these functions into
-the columns of one ``metrics.csv`` row; :mod:`dbmm_rl.benchmarks` names each benchmark's suite.
+the columns of one ``metrics.csv`` row; :mod:`dbmm_rl.benchmarks.registry` names each benchmark's suite.
 """
 from __future__ import annotations
 
@@ -461,7 +461,7 @@ class DiscreteBeliefMetrics(MetricSuite):
                              f"{model.n_states} states for the aligned discrete metrics (null: the env's)")
 
     def score_beliefs(self, rollout, sequences, dbmm, model) -> tuple[dict[str, float], dict]:
-        from dbmm_rl.bayes import forward_loglik
+        from envs.inference import forward_loglik
 
         row: dict[str, float] = {}
         nxt = rollout["next"]

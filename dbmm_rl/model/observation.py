@@ -5,7 +5,7 @@ Likelihood families (``family``):
 - ``"categorical"``: ``n_observations`` classes, observations int64 ``[...]``;
 - ``"gaussian"``: diagonal Gaussian, observations float ``[..., obs_dim]``;
 - ``"truncated_normal"`` / ``"truncated_student_t"``: upper-truncated at ``obs_upper_bound``
-  (:mod:`dbmm_rl.distributions`), observations float ``[..., 1]``; the Student-t degrees of
+  (:mod:`envs.distributions`), observations float ``[..., 1]``; the Student-t degrees of
   freedom are a network output (``1 + softplus``).
 
 The network input is the latent state (one-hot for categorical beliefs, the sample ``s`` for
@@ -34,8 +34,8 @@ import torch.nn.functional as F
 from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 
-from dbmm_rl.beliefs import BeliefFamily, has_values
-from dbmm_rl.transition import _uniform_, make_input
+from dbmm_rl.model.beliefs import BeliefFamily, has_values
+from dbmm_rl.model.transition import _uniform_, make_input
 
 __all__ = ["ObservationConfig", "ObservationModel", "make_observation", "OBS_FAMILIES", "OBS_MEANS",
            "ObservationFamily", "CategoricalObservation", "GaussianObservation", "TruncatedNormalObservation",
@@ -174,7 +174,7 @@ class GaussianObservation(ObservationFamily):
 
 
 class _Truncated(ObservationFamily):
-    """Univariate families upper-truncated at ``upper_bound`` (:mod:`dbmm_rl.distributions`)."""
+    """Univariate families upper-truncated at ``upper_bound`` (:mod:`envs.distributions`)."""
 
     bounded = True
 
@@ -200,7 +200,7 @@ class TruncatedNormalObservation(_Truncated):
         return location_params + self.obs_dim
 
     def distribution(self, loc, raw, bound=None):
-        from dbmm_rl.distributions import TruncatedNormal
+        from envs.distributions import TruncatedNormal
         return _Squeeze(TruncatedNormal(loc[..., 0], self._scale(raw)[..., 0], bound, validate_args=False))
 
 
@@ -223,7 +223,7 @@ class TruncatedStudentTObservation(_Truncated):
         return location_params + 2 * self.obs_dim
 
     def distribution(self, loc, raw, bound=None):
-        from dbmm_rl.distributions import TruncatedStudentT
+        from envs.distributions import TruncatedStudentT
         d = self.obs_dim
         df = 1.0 + F.softplus(raw[..., d:2 * d])
         return _Squeeze(TruncatedStudentT(df[..., 0], loc[..., 0], self._scale(raw)[..., 0], bound,
@@ -256,7 +256,7 @@ class ObservationConfig:
 class ObservationModel(nn.Module):
     """κ as an MLP from (state[, a_{t-1}, o_{t-1}, is_first]) to the likelihood's parameters.
 
-    >>> from dbmm_rl.beliefs import CategoricalBelief
+    >>> from dbmm_rl.model.beliefs import CategoricalBelief
     >>> kappa = ObservationModel(CategoricalBelief(3), ObservationConfig("categorical", hidden=4), n_observations=2)
     >>> kappa.enumerated_loglik(torch.tensor([0, 1])).shape           # log p(o | s) for every state
     torch.Size([2, 3])
@@ -488,7 +488,7 @@ def make_observation(belief: BeliefFamily, config: ObservationConfig, *, n_obser
                      out_key="obs_loglik") -> TensorDictModule:
     """Build κ as a ``TensorDictModule`` writing ``obs_loglik``.
 
-    >>> from dbmm_rl.beliefs import GaussianBelief
+    >>> from dbmm_rl.model.beliefs import GaussianBelief
     >>> make_observation(GaussianBelief(1), ObservationConfig("gaussian", hidden=4)).in_keys
     ['observation', 'state']
     """

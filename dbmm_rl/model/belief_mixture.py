@@ -35,7 +35,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from dbmm_rl.beliefs import _RAW_UNIT_SCALE, BeliefFamily
+from dbmm_rl.model.beliefs import _RAW_UNIT_SCALE, BeliefFamily
 
 __all__ = ["MixtureGaussianBelief"]
 

@@ -48,7 +48,7 @@ def save_figure(fig, path: str | os.PathLike, *, tight: bool = False) -> Path:
     """
     import io
 
-    from dbmm_rl.checkpoint import atomic_write_bytes
+    from dbmm_rl.common.checkpoint import atomic_write_bytes
 
     path = Path(path)
     buffer = io.BytesIO()

@@ -7,7 +7,7 @@ autoregressive observation models) and writes the new prior ``T(b_t, a_t)`` and 
 into the ``"next"`` tensordict. The beliefs are observation keys, so they travel through
 ``step_mdp``, ``env.rollout`` and collectors like any other observation.
 
-The transform holds a *reference* to the :class:`~dbmm_rl.dbmm.DBMM` it is given, never a
+The transform holds a *reference* to the :class:`~dbmm_rl.model.dbmm.DBMM` it is given, never a
 copy: the module the trainer optimises is the module that filters the next rollout. That
 guarantee holds in the process that owns the module, so put the filter on the *outer* env:
 ``TransformedEnv(ParallelEnv(n, make_env), BeliefFilter(dbmm))`` filters all workers'
@@ -49,7 +49,7 @@ class BeliefFilter(Transform):
     """Online DBMM belief filter as a torchrl ``Transform``.
 
     Args:
-        dbmm: the :class:`~dbmm_rl.dbmm.DBMM` (or any module with the same ``initial_posterior``
+        dbmm: the :class:`~dbmm_rl.model.dbmm.DBMM` (or any module with the same ``initial_posterior``
             / ``step`` / ``family.param_dim`` interface). Held by reference: in-place parameter
             updates by an optimiser change the very next filtering step.
         observation_key, action_key, prior_key, posterior_key: keys, see
@@ -60,7 +60,7 @@ class BeliefFilter(Transform):
             a NaN observation counts as missing data and the posterior equals the prior for
             that row (no update). Infinite observations always raise. For autoregressive
             models the step after a gap has no o_{t-1} and uses the model's "no previous
-            observation" branch, as :meth:`DBMM.filter <dbmm_rl.dbmm.DBMM.filter>` does.
+            observation" branch, as :meth:`DBMM.filter <dbmm_rl.model.dbmm.DBMM.filter>` does.
 
     Shapes (env batch ``[*B]``): ``observation [*B, *obs]``, ``action [*B, *act]``, beliefs
     ``[*B, param_dim]``. Batched envs, ``SerialEnv``/``ParallelEnv`` (with the filter outside)
@@ -69,7 +69,7 @@ class BeliefFilter(Transform):
 
     >>> from torchrl.envs import TransformedEnv
     >>> from envs import BridgeMaintenanceEnv
-    >>> from dbmm_rl.dbmm import build_dbmm
+    >>> from dbmm_rl.model.dbmm import build_dbmm
     >>> env = BridgeMaintenanceEnv(batch_size=(2,), seed=0)
     >>> dbmm = build_dbmm(belief="categorical", n_states=5, n_actions=4, observation="categorical",
     ...                   n_observations=3, architecture="bayes_kappa", hidden=8)

@@ -9,7 +9,7 @@ Parameterisations, wrapped by :func:`make_inference` into a ``TensorDictModule``
 - ``"bayes_kappa"`` (categorical beliefs): ``b = softmax(log b̃ + log κ(o | s) + g_ψ(b̃, o))``: at
   initialisation this *is* the Bayes update for the learned observation model κ; ``g_ψ`` learns the
   correction. It reads the enumerated ``obs_loglik`` ``[..., K]`` (the DBMM computes it anyway);
-  the Bayes step itself is :func:`dbmm_rl.bayes.bayes_update`.
+  the Bayes step itself is :func:`envs.inference.bayes_update`.
 - ``"kalman"`` (Gaussian beliefs, observations of the state's dimension): the Kalman form of the
   Bayes update for an observation centred on the state (κ with ``obs_mean="identity"``), with
   the gain learned: ``k = sigmoid(g_ψ(b̃, o))``, ``loc = m̃ + k (o − m̃)``,
@@ -35,9 +35,9 @@ import torch
 from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 
-from dbmm_rl.bayes import bayes_update
-from dbmm_rl.beliefs import BeliefFamily, GaussianBelief
-from dbmm_rl.transition import ContinuousInput, _Head, _Trunk, _uniform_, flat_step, make_input
+from dbmm_rl.model.beliefs import BeliefFamily, GaussianBelief
+from dbmm_rl.model.transition import ContinuousInput, _Head, _Trunk, _uniform_, flat_step, make_input
+from envs.inference import bayes_update
 
 __all__ = ["InferenceConfig", "MLPInference", "BayesInference", "KalmanInference", "MomentInference",
            "make_inference"]
@@ -127,7 +127,7 @@ class _InferenceBase(nn.Module):
 class MLPInference(_InferenceBase):
     """``Q_ψ(b̃, o) = head(MLP([features(b̃), o_t[, o_{t-1}, is_first]]))``.
 
-    >>> from dbmm_rl.beliefs import CategoricalBelief
+    >>> from dbmm_rl.model.beliefs import CategoricalBelief
     >>> q = make_inference(CategoricalBelief(3), n_observations=2, config=InferenceConfig("mlp", hidden=4))
     >>> round(float(q.module(torch.full((1, 3), 1 / 3), torch.tensor([1])).detach().sum()), 5)
     1.0
@@ -143,7 +143,7 @@ class MLPInference(_InferenceBase):
 class BayesInference(_InferenceBase):
     """``b = softmax(log b̃ [+ log κ(o|s)] + g_ψ(b̃, o))``, ``g_ψ`` zero-initialised.
 
-    >>> from dbmm_rl.beliefs import CategoricalBelief
+    >>> from dbmm_rl.model.beliefs import CategoricalBelief
     >>> q = make_inference(CategoricalBelief(2), n_observations=2, config=InferenceConfig("bayes_kappa", hidden=4))
     >>> loglik = torch.log(torch.tensor([[0.9, 0.3]]))            # κ(o | s) for both states
     >>> q.module(torch.tensor([[0.5, 0.5]]), torch.tensor([0]), loglik).detach()   # g_ψ = 0: Bayes' rule
@@ -174,7 +174,7 @@ class BayesInference(_InferenceBase):
 class KalmanInference(_InferenceBase):
     """``k = sigmoid(g_ψ(b̃, o))``, ``b = (m̃ + k (o − m̃), s̃ √(1 − k) + min_scale)`` ``[..., 2D]``.
 
-    >>> from dbmm_rl.beliefs import GaussianBelief
+    >>> from dbmm_rl.model.beliefs import GaussianBelief
     >>> q = make_inference(GaussianBelief(1), obs_dim=1, config=InferenceConfig("kalman", hidden=4))
     >>> post = q.module(torch.tensor([[0.0, 1.0]]), torch.tensor([[1.0]]))
     >>> bool(0 < post[0, 0] < 1), bool(post[0, 1] < 1)            # between prior mean and o; narrower
@@ -214,11 +214,11 @@ class MomentInference(nn.Module):
     posterior of κ's noise at the prior mean, ``N(m̃ + k (o − m̃), s̃² (1 − k))`` with
     ``k = s̃² / (s̃² + r(m̃)²)``, which is already close to the target, each node weighted by
     ``prior · κ / proposal``. κ must be a Gaussian observation centred on the state
-    (``obs_mean="identity"``); it is attached by :func:`~dbmm_rl.dbmm.build_dbmm`
+    (``obs_mean="identity"``); it is attached by :func:`~dbmm_rl.model.dbmm.build_dbmm`
     (:meth:`attach_observation`) and not registered as a submodule (its parameters belong to κ).
 
-    >>> from dbmm_rl.beliefs import GaussianBelief
-    >>> from dbmm_rl.observation import ObservationConfig, make_observation
+    >>> from dbmm_rl.model.beliefs import GaussianBelief
+    >>> from dbmm_rl.model.observation import ObservationConfig, make_observation
     >>> fam = GaussianBelief(1)
     >>> q = make_inference(fam, obs_dim=1, config=InferenceConfig("moment"))
     >>> q.module.attach_observation(make_observation(fam, ObservationConfig("gaussian", obs_mean="identity")).module)
@@ -253,7 +253,7 @@ class MomentInference(nn.Module):
         return False
 
     def attach_observation(self, observation) -> None:
-        """Use ``observation`` (an :class:`~dbmm_rl.observation.ObservationModel`) as κ."""
+        """Use ``observation`` (an :class:`~dbmm_rl.model.observation.ObservationModel`) as κ."""
         if getattr(observation, "obs_mean", None) != "identity" or observation.family.name != "gaussian":
             raise ValueError("architecture: 'moment' inference needs a gaussian observation model with "
                              "obs_mean='identity'")
@@ -313,7 +313,7 @@ def make_inference(family: BeliefFamily, *, n_observations: int | None = None, o
                    obs_loglik_key="obs_loglik", out_key="posterior_belief") -> TensorDictModule:
     """Build the belief inference as a ``TensorDictModule``.
 
-    >>> from dbmm_rl.beliefs import CategoricalBelief
+    >>> from dbmm_rl.model.beliefs import CategoricalBelief
     >>> make_inference(CategoricalBelief(3), n_observations=2).in_keys
     ['prior_belief', 'observation']
     """

@@ -23,7 +23,7 @@ quantities (softmax of the Bayes matrices). The loop itself runs on raw tensors;
 is built once at the end.
 
 Speed: for the Bayes-structured networks (``architecture="bayes"``/``"bayes_kappa"``, depth 1)
-``filter`` runs through :mod:`dbmm_rl.recursion`, the same recursion with a hand-written backward
+``filter`` runs through :mod:`dbmm_rl.model.recursion`, the same recursion with a hand-written backward
 through time (NumPy on CPU, torch elsewhere; ``DBMM.fused = "torch"`` forces torch); ``DBMM.fused
 = False`` switches back to the generic autograd loop, the reference; the tests check they agree.
 Run training with ``torch.set_num_threads(1)``: every tensor in the loop is tiny (why:
@@ -47,11 +47,11 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 
-from dbmm_rl.beliefs import BeliefFamily, belief_family, has_values
-from dbmm_rl.inference import InferenceConfig, make_inference
-from dbmm_rl.recursion import backend_for, fused_bayes_filter
-from dbmm_rl.observation import OBS_FAMILIES, ObservationConfig, make_observation
-from dbmm_rl.transition import TransitionConfig, make_transition
+from dbmm_rl.model.beliefs import BeliefFamily, belief_family, has_values
+from dbmm_rl.model.inference import InferenceConfig, make_inference
+from dbmm_rl.model.recursion import backend_for, fused_bayes_filter
+from dbmm_rl.model.observation import OBS_FAMILIES, ObservationConfig, make_observation
+from dbmm_rl.model.transition import TransitionConfig, make_transition
 
 __all__ = ["DBMM", "build_dbmm", "ARCHITECTURES"]
 
@@ -64,10 +64,10 @@ class DBMM(nn.Module):
     """A DBMM: ``family``, ``transition`` (T_ω), ``inference`` (Q_ψ), ``observation`` (κ) and b̃_0.
 
     Args:
-        family: the belief family (a :class:`~dbmm_rl.beliefs.BeliefFamily`).
+        family: the belief family (a :class:`~dbmm_rl.model.beliefs.BeliefFamily`).
         transition, inference, observation: ``TensorDictModule`` s from
-            :func:`~dbmm_rl.transition.make_transition`, :func:`~dbmm_rl.inference.make_inference`,
-            :func:`~dbmm_rl.observation.make_observation`.
+            :func:`~dbmm_rl.model.transition.make_transition`, :func:`~dbmm_rl.model.inference.make_inference`,
+            :func:`~dbmm_rl.model.observation.make_observation`.
         learn_initial_prior: whether b̃_0 is a parameter (True) or fixed at its initial value.
 
     >>> model = build_dbmm(belief="gaussian", n_states=1, action_dim=1, observation="gaussian",
@@ -220,7 +220,7 @@ class DBMM(nn.Module):
         return prior, posterior
 
     def _q_step(self, prior, log_prior, observation, prev_obs, is_first, obs_ll):
-        from dbmm_rl.transition import flat_step
+        from dbmm_rl.model.transition import flat_step
         q = self._q
         enc = q.encode(observation, prev_obs, is_first, obs_ll)
         return flat_step(q.step, q.prepare(), prior, log_prior, enc)
@@ -382,8 +382,8 @@ class DBMM(nn.Module):
         return TensorDict(out, batch_size=[batch, length])
 
     def _fusable(self) -> bool:
-        from dbmm_rl.inference import BayesInference
-        from dbmm_rl.transition import BayesTransition
+        from dbmm_rl.model.inference import BayesInference
+        from dbmm_rl.model.transition import BayesTransition
         t, q = self._t, self._q
         return (isinstance(t, BayesTransition) and t.use_residual and len(t.residual.hidden_w) == 0
                 and isinstance(q, BayesInference) and len(q.trunk.hidden_w) == 0)
@@ -479,7 +479,7 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
     """Build a :class:`DBMM`.
 
     Args:
-        belief: a name in :data:`~dbmm_rl.beliefs.BELIEF_FAMILIES`: ``"categorical"`` (``n_states`` =
+        belief: a name in :data:`~dbmm_rl.model.beliefs.BELIEF_FAMILIES`: ``"categorical"`` (``n_states`` =
             K latent states), ``"gaussian"`` (``n_states`` = D) or ``"mixture"`` (a mixture of
             ``n_components`` diagonal Gaussians over ``R^n_states``).
         n_actions / action_dim: discrete action count, or continuous action dimension (exactly one).
@@ -503,7 +503,7 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
             exact Bayes update for κ); it cannot overfit through the residual MLPs.
         obs_mean: Gaussian κ with a Gaussian belief: ``"free"`` (MLP location), ``"identity"``
             (location = state, learned std) or ``"identity_residual"`` (state + zero-initialised
-            MLP residual); see :mod:`dbmm_rl.observation`.
+            MLP residual); see :mod:`dbmm_rl.model.observation`.
         n_components: the mixture belief's number of components (default 2; other families take none).
         action_bounds: ``(low, high)`` of continuous actions (the env's action space); actions
             outside it are refused with a ``ValueError``. None: no range check.
@@ -576,7 +576,7 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
 @torch.no_grad()
 def _init_noise_scale(transition, init_scale: float, min_scale: float) -> None:
     """Start T_ω's state-transition std at ``init_scale`` everywhere (``build_dbmm(init_scale=...)``)."""
-    from dbmm_rl.transition import MomentTransition
+    from dbmm_rl.model.transition import MomentTransition
 
     if not isinstance(transition, MomentTransition):
         raise ValueError(f"init_scale: needs the 'moment' transition (a learned Gaussian state transition), got "

@@ -2,7 +2,7 @@
 
 ``dbmm-fit data=PATH model.n_states=K hydra.run.dir=DIR`` (config ``conf/fit.yaml``):
 
-1. load the records (:mod:`dbmm_rl.records`) and split them by trial into training and
+1. load the records (:mod:`dbmm_rl.records.format`) and split them by trial into training and
    validation (``validation`` fraction, seeded by ``seed``);
 2. for each number of states K (``model.n_states``: an int, a list, or ``auto`` =
    ``model.auto_states``) train ``restarts`` randomly initialised models for ``screen_epochs``
@@ -10,7 +10,7 @@
    improved for ``optim.patience`` epochs (or ``optim.max_epochs``), and keep its best epoch;
 3. pick the K with the best validation ELBO per step (BIC-style penalised values are reported too);
 4. write ``metrics.csv`` (one row per epoch of every restart: training and validation ELBO per
-   observed step), ``summary.json``, ``model.pt`` (:func:`dbmm_rl.io.save_model`),
+   observed step), ``summary.json``, ``model.pt`` (:func:`dbmm_rl.records.io.save_model`),
    ``learned_model.json`` (transition matrices per action, observation model, initial belief;
    states ordered so that state 0 is the most frequent initial state) and ``figures/``.
 
@@ -43,8 +43,8 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 from tensordict import TensorDict
 from tqdm.auto import tqdm
 
-from dbmm_rl.checkpoint import atomic_write_text
-from dbmm_rl.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
+from dbmm_rl.common.checkpoint import atomic_write_text
+from dbmm_rl.training.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
 
 __all__ = ["FitConfig", "fit", "main", "elbo_sums", "learned_model", "METRIC_COLUMNS"]
 
@@ -121,7 +121,7 @@ def _rank_world() -> tuple[int, int]:
 def _supports_observed() -> bool:
     import inspect
 
-    from dbmm_rl.dbmm import DBMM
+    from dbmm_rl.model.dbmm import DBMM
 
     return "observed" in inspect.signature(DBMM.filter).parameters
 
@@ -141,7 +141,7 @@ def _model_input(data: TensorDict) -> TensorDict:
 
 
 def _validate(cfg: Any) -> list[int]:
-    from dbmm_rl.records import SPACE_KINDS
+    from dbmm_rl.records.format import SPACE_KINDS
 
     def bad(key, value, expected):
         raise ValueError(f"config key {key!r} = {value!r}: expected {expected}")
@@ -201,7 +201,7 @@ def build_kwargs_for(cfg: Any, records, n_states: int) -> dict[str, Any]:
 
 
 def _build(kwargs: dict):
-    from dbmm_rl.dbmm import build_dbmm
+    from dbmm_rl.model.dbmm import build_dbmm
 
     dbmm = build_dbmm(**kwargs)
     if getattr(dbmm, "build_kwargs", None) is None:
@@ -218,7 +218,7 @@ def elbo_sums(dbmm, data: TensorDict, mc_samples: int = 16, generator: torch.Gen
     reparameterised draws of E_b[log κ] and the closed-form KL.
 
     >>> from tensordict import TensorDict
-    >>> from dbmm_rl.dbmm import build_dbmm
+    >>> from dbmm_rl.model.dbmm import build_dbmm
     >>> m = build_dbmm(belief="categorical", n_states=2, n_actions=2, observation="categorical",
     ...                n_observations=3, architecture="bayes_kappa", hidden=4)
     >>> ones = torch.ones(1, 3, dtype=torch.bool)
@@ -228,7 +228,7 @@ def elbo_sums(dbmm, data: TensorDict, mc_samples: int = 16, generator: torch.Gen
     >>> count, total < 0
     (2, True)
     """
-    from dbmm_rl.loss import elbo_terms
+    from dbmm_rl.model.loss import elbo_terms
 
     inp = _model_input(data)
     kwargs = {"observed": inp["observed"]} if "observed" in inp.keys() else {}
@@ -268,7 +268,7 @@ class _Trainer:
     """One model: Adam on the negative ELBO, one epoch at a time, tracking its best state."""
 
     def __init__(self, cfg, kwargs: dict, train: TensorDict, val: TensorDict, seed: int):
-        from dbmm_rl.loss import DBMMLoss
+        from dbmm_rl.model.loss import DBMMLoss
 
         torch.manual_seed(seed)
         self.cfg, self.seed = cfg, seed
@@ -379,7 +379,7 @@ def learned_model(dbmm, order: list[int] | None = None, n_draws: int = 2000) -> 
     stochastic matrices), ``observation`` (categorical κ: p(o | s); otherwise mean and std of
     ``n_draws`` draws at a trial's first step) and ``initial_belief``.
 
-    >>> from dbmm_rl.dbmm import build_dbmm
+    >>> from dbmm_rl.model.dbmm import build_dbmm
     >>> m = build_dbmm(belief="categorical", n_states=3, n_actions=2, observation="categorical",
     ...                n_observations=4, architecture="bayes_kappa", hidden=4)
     >>> d = learned_model(m, order=[2, 0, 1])
@@ -447,7 +447,7 @@ def _figures(run_dir: Path, rows: list[dict], learned: dict, per_k: list[dict]) 
     fig_dir = run_dir / "figures"
     fig_dir.mkdir(exist_ok=True)
 
-    from dbmm_rl.plots import save_figure
+    from dbmm_rl.training.plots import save_figure
 
     def save(fig, name):
         save_figure(fig, fig_dir / name, tight=True)
@@ -518,8 +518,8 @@ def fit(cfg: DictConfig | FitConfig, run_dir: str | os.PathLike) -> dict[str, An
     Raises:
         ValueError: a bad config key, bad records (naming file, row and column).
     """
-    from dbmm_rl.io import save_model
-    from dbmm_rl.records import load_records
+    from dbmm_rl.records.format import load_records
+    from dbmm_rl.records.io import save_model
 
     if not isinstance(cfg, DictConfig):
         cfg = OmegaConf.structured(cfg)
@@ -634,7 +634,7 @@ def _fit(cfg, run_dir: Path, ks, rank, world, load_records, save_model) -> dict[
 
 @hydra.main(config_path=CONF_PATH, config_name="fit", version_base=None)
 def main(cfg: DictConfig) -> None:
-    """Hydra entry point (``dbmm-fit``, ``python -m dbmm_rl.fit``)."""
+    """Hydra entry point (``dbmm-fit``, ``python -m dbmm_rl.records.fit``)."""
     from hydra.core.hydra_config import HydraConfig
 
     fit(cfg, HydraConfig.get().runtime.output_dir)

@@ -4,7 +4,7 @@
 ``trial, t, b_0..b_{K-1}`` (categorical beliefs; Gaussian: ``mean_i, std_i``) — the filtered
 belief after o_t, the prior where o_t is missing — and ``predictive_loglik``
 ``log p(o_t | o_<t, a_<t)`` (empty where o_t is missing). The Python API is
-:func:`dbmm_rl.records.filter_records` (on :class:`~dbmm_rl.records.Records` or a DataFrame).
+:func:`dbmm_rl.records.format.filter_records` (on :class:`~dbmm_rl.records.format.Records` or a DataFrame).
 """
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ import torch
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig
 
-from dbmm_rl.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
+from dbmm_rl.training.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
 
 __all__ = ["FilterConfig", "main", "run_filter"]
 
@@ -40,8 +40,8 @@ ConfigStore.instance().store(name="filter_schema", node=FilterConfig)
 
 def run_filter(run: str, data: str, out: str, *, batch_size: int = 512, mc_samples: int = 64, seed: int = 0):
     """Load the model at ``run``, filter the records ``data``, write ``out`` atomically; returns the DataFrame."""
-    from dbmm_rl.io import load_model
-    from dbmm_rl.records import dbmm_spaces_of, filter_records, load_records, write_table
+    from dbmm_rl.records.format import dbmm_spaces_of, filter_records, load_records, write_table
+    from dbmm_rl.records.io import load_model
 
     if batch_size < 1:
         raise ValueError(f"config key 'batch_size' = {batch_size!r}: expected an int >= 1")
@@ -70,7 +70,7 @@ def run_filter(run: str, data: str, out: str, *, batch_size: int = 512, mc_sampl
 
 @hydra.main(config_path=CONF_PATH, config_name="filter", version_base=None)
 def main(cfg: DictConfig) -> None:
-    """Hydra entry point (``dbmm-filter``, ``python -m dbmm_rl.filter_app``)."""
+    """Hydra entry point (``dbmm-filter``, ``python -m dbmm_rl.records.filter_app``)."""
     if cfg.threads is not None:
         torch.set_num_threads(int(cfg.threads))
     run_filter(cfg.run, cfg.data, cfg.out, batch_size=int(cfg.batch_size), mc_samples=int(cfg.mc_samples),

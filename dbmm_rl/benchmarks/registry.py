@@ -19,8 +19,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from dbmm_rl import metrics as M
-from dbmm_rl.reference_filters import (
+from dbmm_rl.benchmarks import metrics as M
+from dbmm_rl.benchmarks.reference_filters import (
     EnsembleKalmanFilter,
     EnsembleKalmanFilterConfig,
     ExactBayesFilter,
@@ -32,7 +32,7 @@ from envs.continuous import ContinuousMaintenanceEnv, ContinuousParams
 from envs.models import ContinuousPOMDP, DiscretePOMDP
 from envs.railway import RailwayMaintenanceEnv, RailwayParams
 
-__all__ = ["ReferenceFilter", "Benchmark", "BENCHMARKS", "register", "get"]
+__all__ = ["ReferenceFilter", "Benchmark", "BENCHMARKS", "register", "get", "discrete_env"]
 
 
 @dataclass(frozen=True)
@@ -96,7 +96,7 @@ class Benchmark:
             (:class:`~envs.models.DiscretePOMDP` or :class:`~envs.models.ContinuousPOMDP`).
         reference_filters: name (key of ``env.reference_filters``) → :class:`ReferenceFilter`;
             every one is required, since the metric suite reads their beliefs.
-        metrics: the :class:`~dbmm_rl.metrics.MetricSuite` scoring each evaluation loop.
+        metrics: the :class:`~dbmm_rl.benchmarks.metrics.MetricSuite` scoring each evaluation loop.
         doc: one line for listings.
 
     >>> bridge = get("bridge")
@@ -153,6 +153,18 @@ def get(name: str) -> Benchmark:
         return BENCHMARKS[name]
     except KeyError:
         raise ValueError(f"benchmark {name!r} is not registered; registered: {', '.join(BENCHMARKS)}") from None
+
+
+def discrete_env(name: str, batch_size: int, seed: int, ground_truth: bool = False):
+    """The env of the discrete-state benchmark ``name`` (``ValueError`` naming them otherwise).
+
+    >>> discrete_env("bridge", 2, seed=0).n_states
+    5
+    """
+    discrete = sorted(n for n, b in BENCHMARKS.items() if b.discrete)
+    if name not in discrete:
+        raise ValueError(f"env.name: expected one of {discrete} (discrete-state benchmarks), got {name!r}")
+    return BENCHMARKS[name].make_env(batch_size, seed=seed, ground_truth=ground_truth)
 
 
 register(Benchmark(

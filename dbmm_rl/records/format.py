@@ -21,7 +21,7 @@ or inferred (integers everywhere → discrete, count = largest value + 1); infer
 logged, and recorded on the :class:`Records`.
 
 Loading gives :class:`Records`: ``data`` is the ``[B, L]`` sequence TensorDict of
-:class:`~dbmm_rl.loss.DBMMLoss` (``observation``, ``action``, ``mask`` False on padding) plus
+:class:`~dbmm_rl.model.loss.DBMMLoss` (``observation``, ``action``, ``mask`` False on padding) plus
 ``observed`` (bool ``[B, L]``, False where the observation is missing; there the observation is a
 placeholder: 0 for categorical, NaN for float observations) and ``reward`` (float ``[B, L]``,
 NaN where empty) when the file has it. Bad records raise ``ValueError`` naming the file, the
@@ -130,16 +130,16 @@ class Records:
         return self.subset(train), self.subset(val)
 
     def loss_input(self) -> TensorDict:
-        """``data`` without ``reward`` (the keys :class:`~dbmm_rl.loss.DBMMLoss` reads)."""
+        """``data`` without ``reward`` (the keys :class:`~dbmm_rl.model.loss.DBMMLoss` reads)."""
         return self.data.exclude("reward")
 
     def to_replay_buffer(self, buffer=None, **kwargs):
-        """Put the trials into a :class:`~dbmm_rl.data.TrialReplayBuffer` (a new one unless given).
+        """Put the trials into a :class:`~dbmm_rl.training.data.TrialReplayBuffer` (a new one unless given).
 
         The buffer validates real steps for finite values, so float placeholders of missing
         observations are stored as 0 (``observed`` says they are not observations).
         """
-        from dbmm_rl.data import make_replay_buffer
+        from dbmm_rl.training.data import make_replay_buffer
 
         data = self.loss_input().clone()
         obs = data["observation"]
@@ -448,10 +448,10 @@ def _csv_bytes(df) -> bytes:
 
 def write_table(df, path: str | os.PathLike) -> Path:
     """Write a DataFrame as CSV or Parquet (by suffix) atomically
-    (:func:`dbmm_rl.checkpoint.atomic_write_bytes`: a reader sees the old file or the new one)."""
+    (:func:`dbmm_rl.common.checkpoint.atomic_write_bytes`: a reader sees the old file or the new one)."""
     import io
 
-    from dbmm_rl.checkpoint import atomic_write_bytes
+    from dbmm_rl.common.checkpoint import atomic_write_bytes
 
     path = Path(path)
     if path.suffix.lower() in (".parquet", ".pq"):
@@ -560,7 +560,7 @@ def filter_records(dbmm, records: Records | Any, *, batch_size: int = 512, n_sam
         ``mean_i, std_i`` (Gaussian), and ``predictive_loglik`` (NaN where the observation is missing).
 
     >>> import pandas as pd
-    >>> from dbmm_rl.dbmm import build_dbmm
+    >>> from dbmm_rl.model.dbmm import build_dbmm
     >>> m = build_dbmm(belief="categorical", n_states=2, n_actions=2, observation="categorical",
     ...                n_observations=3, architecture="bayes_kappa", hidden=4)
     >>> df = pd.DataFrame({"trial": ["x", "x", "x"], "t": [0, 1, 2], "action": [0, 1, None],

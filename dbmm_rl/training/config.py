@@ -3,8 +3,8 @@
 The config groups of ``conf/`` have dataclass schemas (:class:`TrainConfig` and its parts),
 registered in Hydra's ``ConfigStore`` by :func:`register_configs`: Hydra refuses an unknown key
 or a value of the wrong type while composing. Each field's allowed values come from the
-module that implements the choice (env names from :mod:`dbmm_rl.benchmarks`, architectures
-from :mod:`dbmm_rl.dbmm`, estimators and priors from :mod:`dbmm_rl.loss`, ...), and its range
+module that implements the choice (env names from :mod:`dbmm_rl.benchmarks.registry`, architectures
+from :mod:`dbmm_rl.model.dbmm`, estimators and priors from :mod:`dbmm_rl.model.loss`, ...), and its range
 is field metadata.
 
 :func:`validate_config` checks a composed config (or a plain mapping) against the schema, then
@@ -20,7 +20,7 @@ True
 >>> _check_schema(CollectorConfig, {"name": "multi", "workers": 0}, "collector")
 Traceback (most recent call last):
     ...
-dbmm_rl.config.ConfigError: config key 'collector.workers' = 0 must be >= 1
+dbmm_rl.training.config.ConfigError: config key 'collector.workers' = 0 must be >= 1
 """
 from __future__ import annotations
 
@@ -105,8 +105,8 @@ LOGGERS = {
                                 extra="tensorboard"),
 }
 OPTIMIZERS = {"adam": "torch.optim:Adam"}
-LOSSES = {"elbo": "dbmm_rl.loss:DBMMLoss"}
-MODELS = {"dbmm": "dbmm_rl.dbmm:build_dbmm"}
+LOSSES = {"elbo": "dbmm_rl.model.loss:DBMMLoss"}
+MODELS = {"dbmm": "dbmm_rl.model.dbmm:build_dbmm"}
 
 
 def _resolve(target: str) -> Any:
@@ -140,10 +140,10 @@ def _bool_field() -> Any:
 
 @dataclass
 class ModelConfig:
-    """Group ``model`` (``conf/model/``): the DBMM's networks, see :func:`dbmm_rl.dbmm.build_dbmm`."""
+    """Group ``model`` (``conf/model/``): the DBMM's networks, see :func:`dbmm_rl.model.dbmm.build_dbmm`."""
 
     name: str = _field(choices=MODELS)
-    architecture: str = _field(choices=_registry("dbmm_rl.dbmm", "ARCHITECTURES"))
+    architecture: str = _field(choices=_registry("dbmm_rl.model.dbmm", "ARCHITECTURES"))
     hidden: int = _field(low=1)
     depth: int = _field(low=1)
     matrix_init: str = _field()
@@ -155,11 +155,11 @@ class ModelConfig:
 
 @dataclass
 class LossConfig:
-    """Group ``loss`` (``conf/loss/``): :class:`~dbmm_rl.loss.DBMMLoss` and KL annealing."""
+    """Group ``loss`` (``conf/loss/``): :class:`~dbmm_rl.model.loss.DBMMLoss` and KL annealing."""
 
     name: str = _field(choices=LOSSES)
-    estimator: str = _field(choices=_registry("dbmm_rl.loss", "ESTIMATORS"))
-    prior: str = _field(choices=_registry("dbmm_rl.loss", "PRIORS"))
+    estimator: str = _field(choices=_registry("dbmm_rl.model.loss", "ESTIMATORS"))
+    prior: str = _field(choices=_registry("dbmm_rl.model.loss", "PRIORS"))
     kl_anneal_start: float = _field(low=0.0, high=1.0)
     kl_anneal_steps: int = _field(low=0)
     n_samples: int = _field(low=1)  # Monte-Carlo draws per step ("mc" estimator)
@@ -183,7 +183,7 @@ class OptimConfig:
 @dataclass
 class InitSearchConfig:
     """``loop.init_search``: the global search of the likelihood basin before the listed loops'
-    updates (batched Baum-Welch restarts on the replay buffer, :mod:`dbmm_rl.global_init`)."""
+    updates (batched Baum-Welch restarts on the replay buffer, :mod:`dbmm_rl.training.global_init`)."""
 
     loops: list[int] = _field(low=0)
     restarts: int = _field(low=1)
@@ -204,13 +204,13 @@ class InitSearchConfig:
     polish_iterations: int = _field(low=1)
     polish_lbfgs_from: int | None = _field(low=0)
     polish_lbfgs_passes: int = _field(low=1)
-    reference: str = _field(choices=_registry("dbmm_rl.global_init", "SEARCH_REFERENCES"))
+    reference: str = _field(choices=_registry("dbmm_rl.training.global_init", "SEARCH_REFERENCES"))
 
 
 @dataclass
 class PopulationConfig:
     """``loop.population``: DBMM restarts trained side by side and selected by held-out ELBO
-    (:mod:`dbmm_rl.population`); ``size: 1`` is off."""
+    (:mod:`dbmm_rl.training.population`); ``size: 1`` is off."""
 
     size: int = _field(low=1)
     select_at: list[int] = _field(low=0)
@@ -227,8 +227,8 @@ class LoopConfig:
     epochs: int | None = _field(low=0)
     batch_size: int = _field(low=1)
     slice_len: int | None = _field(low=1)
-    buffer: str = _field(choices=_registry("dbmm_rl.data", "_BUFFER_MODES"))
-    storage: str = _field(choices=_registry("dbmm_rl.data", "_STORAGES"))
+    buffer: str = _field(choices=_registry("dbmm_rl.training.data", "_BUFFER_MODES"))
+    storage: str = _field(choices=_registry("dbmm_rl.training.data", "_STORAGES"))
     simulator_trials: int = _field(low=2)
     progress: Any = _bool_field()
     figures: Any = _bool_field()
@@ -247,15 +247,15 @@ class LoggerConfig:
 class CollectorConfig:
     """Group ``collector`` (``conf/collector/``): one process, or torchrl's multi-process collector."""
 
-    name: str = _field(choices=_registry("dbmm_rl.data", "_COLLECTOR_KINDS"))
+    name: str = _field(choices=_registry("dbmm_rl.training.data", "_COLLECTOR_KINDS"))
     workers: int = _field(low=1)
 
 
 @dataclass
 class PolicyConfig:
-    """``env.policy``: the behaviour policy (:data:`dbmm_rl.policies.POLICIES`) and its arguments."""
+    """``env.policy``: the behaviour policy (:data:`dbmm_rl.training.policies.POLICIES`) and its arguments."""
 
-    name: str = _field(choices=_registry("dbmm_rl.policies", "POLICIES"))
+    name: str = _field(choices=_registry("dbmm_rl.training.policies", "POLICIES"))
     epsilon: float | None = _field(None, low=0.0, high=1.0)
     do_nothing: Any = _field(None)  # an action index (discrete actions) or an action value
 
@@ -265,11 +265,11 @@ class EnvConfig:
     """Group ``env`` (``conf/env/``): the benchmark and what it fixes about the DBMM.
 
     ``reference_filters`` maps each of the benchmark's reference filters to its options;
-    ``dbmm`` holds :func:`~dbmm_rl.dbmm.build_dbmm` arguments of the benchmark (belief family,
+    ``dbmm`` holds :func:`~dbmm_rl.model.dbmm.build_dbmm` arguments of the benchmark (belief family,
     observation family, ...).
     """
 
-    name: str = _field(choices=_registry("dbmm_rl.benchmarks", "BENCHMARKS"))
+    name: str = _field(choices=_registry("dbmm_rl.benchmarks.registry", "BENCHMARKS"))
     horizon: int | None = _field(low=1)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     reference_filters: dict[str, Any] = _field()
@@ -436,7 +436,7 @@ def validate_config(cfg: DictConfig | Mapping) -> None:
     >>> validate_config({"seed": 0})
     Traceback (most recent call last):
         ...
-    dbmm_rl.config.ConfigError: config key 'model' is missing
+    dbmm_rl.training.config.ConfigError: config key 'model' is missing
     """
     if isinstance(cfg, DictConfig):
         cfg = OmegaConf.to_container(cfg, resolve=True)
@@ -477,7 +477,7 @@ def _check_logger(name: str) -> None:
 
 def _check_fields(cfg: Mapping) -> None:
     """The rules that tie two or more fields together."""
-    from dbmm_rl.benchmarks import get
+    from dbmm_rl.benchmarks.registry import get
 
     bench = get(cfg["env"]["name"])
     loop = cfg["loop"]
@@ -569,8 +569,8 @@ def _check_average(cfg: Mapping) -> None:
 
 def _check_dbmm_keys(cfg: Mapping) -> None:
     """``env.dbmm``: ``build_dbmm`` arguments the env or the ``model`` group do not set."""
-    from dbmm_rl import beliefs, observation
-    from dbmm_rl.dbmm import build_dbmm as _build
+    from dbmm_rl.model import beliefs, observation
+    from dbmm_rl.model.dbmm import build_dbmm as _build
 
     from_env = ("n_states", "n_actions", "action_dim", "n_observations", "obs_dim")
     from_model = tuple(k for k in cfg["model"] if k not in ("name", "n_latent"))
@@ -610,8 +610,8 @@ def _model_group_options(architectures: Iterable[str]) -> list[str]:
 def _check_builds(cfg: Mapping) -> None:
     """Build a one-trial env, the policy, the DBMM and the loss on the CPU; turn a builder's
     refusal into a message naming the config keys to change."""
-    from dbmm_rl.benchmarks import get
-    from dbmm_rl.dbmm import ARCHITECTURES
+    from dbmm_rl.benchmarks.registry import get
+    from dbmm_rl.model.dbmm import ARCHITECTURES
 
     bench = get(cfg["env"]["name"])
     probe = OmegaConf.create({**cfg, "device": "cpu"})
@@ -668,7 +668,7 @@ def build_env(cfg: DictConfig, batch_size: int, seed: int, ground_truth: bool = 
     >>> env.batch_size, env.horizon
     (torch.Size([2]), 5)
     """
-    from dbmm_rl.benchmarks import get
+    from dbmm_rl.benchmarks.registry import get
 
     return get(cfg.env.name).make_env(batch_size, seed=seed, device=cfg.device, horizon=cfg.env.get("horizon"),
                                     ground_truth=ground_truth)
@@ -686,7 +686,7 @@ def build_policy(cfg: DictConfig, env, seed: int):
     >>> type(policy).__name__, policy.epsilon
     ('EpsilonDoNothingPolicy', 0.2)
     """
-    from dbmm_rl.policies import POLICIES
+    from dbmm_rl.training.policies import POLICIES
 
     policy = OmegaConf.to_container(cfg.env.policy, resolve=True)
     cls = POLICIES[policy.pop("name")]
@@ -707,7 +707,7 @@ def build_reference_filters(cfg: DictConfig, env, seed: int) -> list:
     >>> [type(f).__name__ for f in build_reference_filters(cfg, build_env(cfg, 2, seed=0), seed=0)]
     ['ExactBayesFilter']
     """
-    from dbmm_rl.benchmarks import get
+    from dbmm_rl.benchmarks.registry import get
 
     specs = get(cfg.env.name).reference_filters
     return [specs[name].build(env.model, seed, dict(options or {}))
@@ -715,7 +715,7 @@ def build_reference_filters(cfg: DictConfig, env, seed: int) -> list:
 
 
 def dbmm_kwargs(cfg: DictConfig, env) -> dict[str, Any]:
-    """Keyword arguments of :func:`dbmm_rl.dbmm.build_dbmm`: the env's spaces, ``cfg.env.dbmm``
+    """Keyword arguments of :func:`dbmm_rl.model.dbmm.build_dbmm`: the env's spaces, ``cfg.env.dbmm``
     (belief family, observation likelihood of the benchmark) and ``cfg.model`` (architecture)."""
     kwargs = dict(OmegaConf.to_container(cfg.env.dbmm, resolve=True))
     model = OmegaConf.to_container(cfg.model, resolve=True)
@@ -756,7 +756,7 @@ def build_dbmm_from_config(cfg: DictConfig, env):
 
 
 def build_loss(cfg: DictConfig, dbmm):
-    """:class:`~dbmm_rl.loss.DBMMLoss` with the estimator and prior of ``cfg.loss``."""
+    """:class:`~dbmm_rl.model.loss.DBMMLoss` with the estimator and prior of ``cfg.loss``."""
     return _resolve(LOSSES[cfg.loss.name])(dbmm, estimator=cfg.loss.estimator, prior=cfg.loss.prior,
                                            n_samples=int(cfg.loss.n_samples))
 

@@ -14,7 +14,7 @@ A family owns everything that depends on the parameterisation: the networks' out
 Monte-Carlo draws of the ELBO, :meth:`~BeliefFamily.mc_states`), and whether the belief can be
 enumerated (``enumerable``: the ELBO and κ's likelihood are then computed for every state).
 A new family is one subclass plus one entry in :data:`BELIEF_FAMILIES`
-(e.g. :class:`~dbmm_rl.belief_mixture.MixtureGaussianBelief`).
+(e.g. :class:`~dbmm_rl.model.belief_mixture.MixtureGaussianBelief`).
 
 >>> fam = GaussianBelief(1)
 >>> params, _ = fam.head(torch.zeros(2, fam.raw_dim), min_scale=1e-3)
@@ -342,9 +342,9 @@ class GaussianBelief(BeliefFamily):
 #: belief families by name (``build_dbmm(belief=...)``): ``"module:Class"``, imported on first use
 #: so that a family's module may import this one; constructor ``(n_states, **options)``
 BELIEF_FAMILIES: dict[str, str] = {
-    "categorical": "dbmm_rl.beliefs:CategoricalBelief",
-    "gaussian": "dbmm_rl.beliefs:GaussianBelief",
-    "mixture": "dbmm_rl.belief_mixture:MixtureGaussianBelief",
+    "categorical": "dbmm_rl.model.beliefs:CategoricalBelief",
+    "gaussian": "dbmm_rl.model.beliefs:GaussianBelief",
+    "mixture": "dbmm_rl.model.belief_mixture:MixtureGaussianBelief",
 }
 
 

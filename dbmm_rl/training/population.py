@@ -17,7 +17,7 @@ env and the checkpoint's ``model`` entry refer to): a selection moves *states* b
 never objects. ``size: 1`` is no population at all (the trainer's code path without it).
 
 With ``optim.ema_decay`` every member has its own weight average
-(:class:`~dbmm_rl.averaging.WeightAverage`), fed by that member's gradient steps and moved
+(:class:`~dbmm_rl.training.averaging.WeightAverage`), fed by that member's gradient steps and moved
 between slots with the member's weights; members are scored with their averaged weights, the
 weights slot 0 collects and is evaluated with. Slot 0's average is the trainer's own (the
 checkpoint's ``average`` entry).
@@ -60,7 +60,7 @@ def member_seed(seed: int, member: int) -> int:
 class Member:
     """One DBMM of the population with its loss module, optimiser and lr schedule; ``ident`` is
     its index at creation (member 0: the trainer's initialisation). ``average``: the member's
-    :class:`~dbmm_rl.averaging.WeightAverage` (``optim.ema_decay``), or ``None``."""
+    :class:`~dbmm_rl.training.averaging.WeightAverage` (``optim.ema_decay``), or ``None``."""
 
     ident: int
     dbmm: Any
@@ -102,8 +102,8 @@ def heldout_elbo(loss_module, sequences, seed: int) -> float:
     """ELBO per step (``kl_weight`` 1, Monte-Carlo draws seeded with ``seed``) of ``sequences``
     under ``loss_module``'s DBMM, in eval mode — the figure of the trainer's ``elbo`` column.
 
-    >>> from dbmm_rl.dbmm import build_dbmm
-    >>> from dbmm_rl.loss import DBMMLoss
+    >>> from dbmm_rl.model.dbmm import build_dbmm
+    >>> from dbmm_rl.model.loss import DBMMLoss
     >>> from tensordict import TensorDict
     >>> d = build_dbmm(belief="categorical", n_states=2, n_actions=1, observation="categorical",
     ...                n_observations=3, architecture="bayes", hidden=4)
@@ -135,7 +135,7 @@ class Population:
 
     Examples:
         >>> from hydra import compose, initialize_config_dir
-        >>> from dbmm_rl.train import CONF_DIR, build_parts
+        >>> from dbmm_rl.training.train import CONF_DIR, build_parts
         >>> with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
         ...     cfg = compose("config", overrides=["env=railway", "loop.trials=2", "loop.batch_size=2",
         ...                                        "loop.population.size=3",
@@ -163,11 +163,11 @@ class Population:
 
         Members 1.. are built with their own initialisation seeds (:func:`member_seed`) inside a
         forked torch RNG, so building them leaves every other random stream of the run as it was.
-        ``average``: the trainer's :class:`~dbmm_rl.averaging.WeightAverage` of ``parts.dbmm``
+        ``average``: the trainer's :class:`~dbmm_rl.training.averaging.WeightAverage` of ``parts.dbmm``
         (``optim.ema_decay``; slot 0's), and every other member gets its own with the same decay.
         """
-        from dbmm_rl import config as C
-        from dbmm_rl.averaging import WeightAverage
+        from dbmm_rl.training import config as C
+        from dbmm_rl.training.averaging import WeightAverage
 
         block = cfg.loop.population
         members = [Member(0, parts.dbmm, parts.loss_module, parts.optimizer, parts.scheduler, average)]

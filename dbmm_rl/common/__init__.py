@@ -1,0 +1,12 @@
+"""What every part of dbmm-rl shares: atomic files and checkpoints, RNG capture, lazy exports.
+
+May import: the standard library, numpy and torch only (no other ``dbmm_rl`` package, no
+``envs``).
+"""
+from dbmm_rl.common.lazy import lazy_exports
+
+_EXPORTS = {name: "dbmm_rl.common.checkpoint" for name in (
+    "CheckpointError", "save_checkpoint", "load_checkpoint", "capture_rng_state", "restore_rng_state",
+    "atomic_write_bytes", "atomic_write_text", "atomic_torch_save")}
+__all__ = sorted(_EXPORTS)
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())

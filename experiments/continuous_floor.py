@@ -118,7 +118,7 @@ def main() -> None:
           f"{float((err - err_pf)[0] / (err - err_pf).sum()):.2f}")
     print("b0 prior:", dbmm.initial_prior().tolist())
     s = torch.linspace(0.0, 1.2, 7).unsqueeze(-1)
-    kappa = dbmm._kappa
+    kappa = dbmm.kappa
     with torch.no_grad():
         d = kappa._dist(s.float(), None, None, None).base_dist
     print("kappa std (learned vs true) at s =", [round(v, 2) for v in s[:, 0].tolist()])
@@ -130,7 +130,7 @@ def main() -> None:
         if b is None:
             break
         with torch.no_grad():
-            prior, _ = dbmm._t.log_forward(b, None, torch.full_like(s, a).float())
+            prior, _ = dbmm.transition_net.log_forward(b, None, torch.full_like(s, a).float())
         tm, ts = env.model.transition_mean_std(s, torch.full_like(s, a))
         ts = (ts**2 + 0.01**2 * 1.0).sqrt()
         lm, ls = fam.split(prior)

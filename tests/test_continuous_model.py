@@ -21,7 +21,7 @@ def _build(obs_mean="free", inference_architecture=None, **kw):
 
 def test_identity_mean_loglik_is_closed_form_gaussian():
     dbmm = _build("identity")
-    kappa = dbmm._kappa
+    kappa = dbmm.kappa
     bias = 0.3
     with torch.no_grad():  # constant std: softplus(bias) + min_scale for every state
         kappa.out.weight.zero_()
@@ -35,7 +35,7 @@ def test_identity_mean_loglik_is_closed_form_gaussian():
 
 def test_identity_mean_is_the_state_for_any_std_network():
     # with random weights the density must still be symmetric about o = s, and peak there
-    kappa = _build("identity")._kappa
+    kappa = _build("identity").kappa
     state = torch.tensor([[-0.5], [0.2], [1.3]])
     delta = torch.tensor([[0.07], [0.3], [0.01]])
     up, down = kappa.loglik(state + delta, state), kappa.loglik(state - delta, state)
@@ -44,7 +44,7 @@ def test_identity_mean_is_the_state_for_any_std_network():
 
 
 def test_identity_residual_starts_at_identity_then_adds_residual():
-    kappa = _build("identity_residual")._kappa
+    kappa = _build("identity_residual").kappa
     state = torch.tensor([[0.0], [0.8], [-1.5]])
     dist = kappa._dist(state, None, None, None)
     torch.testing.assert_close(dist.base_dist.loc, state)
@@ -54,7 +54,7 @@ def test_identity_residual_starts_at_identity_then_adds_residual():
 
 
 def test_free_mean_is_not_the_state():
-    kappa = _build("free")._kappa
+    kappa = _build("free").kappa
     state = torch.tensor([[0.0], [0.8], [-1.5]])
     loc = kappa._dist(state, None, None, None).base_dist.loc
     assert (loc - state).abs().max() > 1e-3
@@ -62,7 +62,7 @@ def test_free_mean_is_not_the_state():
 
 def test_obs_mean_wired_through_build_dbmm_and_validated():
     for mean in ("free", "identity", "identity_residual"):
-        assert _build(mean)._kappa.obs_mean == mean
+        assert _build(mean).kappa.obs_mean == mean
     with pytest.raises(ValueError, match="obs_mean"):
         _build("centre")
     with pytest.raises(ValueError, match="obs_mean"):  # needs a Gaussian belief
@@ -75,7 +75,7 @@ def test_obs_mean_wired_through_build_dbmm_and_validated():
 
 def test_gradients_reach_the_std_network():
     dbmm = _build("identity")
-    kappa = dbmm._kappa
+    kappa = dbmm.kappa
     obs, act = torch.randn(3, 6, 1), torch.rand(3, 6, 1)
     post = dbmm.filter(obs, act)["posterior_belief"]
     state = dbmm.family.rsample(post)
@@ -84,12 +84,12 @@ def test_gradients_reach_the_std_network():
         assert getattr(kappa, name).grad.abs().sum() > 0, name
     assert kappa.out.weight.grad.abs().sum() > 0
     # the reparameterised sample carries the gradient back into the filter's networks
-    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in dbmm._q.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in dbmm.inference_net.parameters())
 
 
 def test_kalman_inference_is_the_conjugate_gaussian_update():
     dbmm = _build("identity", inference_architecture="kalman")
-    q = dbmm._q
+    q = dbmm.inference_net
     k = 0.3
     with torch.no_grad():  # constant gain k
         q.trunk.w_out.zero_()
@@ -132,7 +132,7 @@ def test_moment_inference_is_the_projected_bayes_update_of_kappa(prior, obs, n_n
     if n_nodes is not None:
         monkeypatch.setattr(MomentInference, "n_nodes", n_nodes)
     dbmm = _moment_dbmm().double()
-    kappa = dbmm._kappa
+    kappa = dbmm.kappa
     m, s = prior
     grid = torch.linspace(m - 10 * s, m + 10 * s, 200_001, dtype=torch.float64).unsqueeze(-1)
     with torch.no_grad():
@@ -158,7 +158,7 @@ def test_moment_transition_is_the_projected_predict_step(belief, action, n_nodes
     if n_nodes is not None:
         monkeypatch.setattr(MomentTransition, "n_nodes", n_nodes)
     dbmm = _moment_dbmm().double()
-    t = dbmm._t
+    t = dbmm.transition_net
     m, s = belief
     grid = torch.linspace(m - 9 * s, m + 9 * s, 20_001, dtype=torch.float64).unsqueeze(-1)
     a = torch.full_like(grid, action)

@@ -308,7 +308,7 @@ def test_gaussian_filter_records_against_quadrature():
         mu, sd = float(prior[t, 0]), float(prior[t, 1])
         grid = torch.linspace(mu - 8 * sd, mu + 8 * sd, 4001).unsqueeze(-1)
         with torch.no_grad():
-            ll = m._kappa.loglik(obs[0, t].expand(4001, 1), grid)
+            ll = m.kappa.loglik(obs[0, t].expand(4001, 1), grid)
         log_prior = -0.5 * ((grid[:, 0] - mu) / sd) ** 2 - math.log(sd * math.sqrt(2 * math.pi))
         dx = float(grid[1, 0] - grid[0, 0])
         exact = torch.logsumexp(ll + log_prior, 0).item() + math.log(dx)

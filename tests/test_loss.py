@@ -268,7 +268,7 @@ def test_autoregressive_gap_uses_the_first_step_branch():
     td = model.filter(nan_obs, act, observed=observed)
     assert td["is_first"][0, 3] and not td["is_first"][1, 3] and td["is_first"][:, 0].all()
     # κ at the step after the gap is κ's first-step law: the trial restarted from o_3 on ...
-    restart = model._kappa.enumerated_loglik(obs[0, 3], obs[0, 2], act[0, 2], torch.tensor(True))
+    restart = model.kappa.enumerated_loglik(obs[0, 3], obs[0, 2], act[0, 2], torch.tensor(True))
     torch.testing.assert_close(td["obs_loglik"][0, 3], restart)
     # ... and the online step with a NaN o_{t-1} does the same as filter
     prior, post = model.initial_posterior(obs[:, 0])
@@ -329,11 +329,11 @@ def test_gaussian_mc_expected_loglik_matches_closed_form():
     # κ with identity mean and a state-independent std r: E_{s~N(m, v)}[log N(o; s, r²)] =
     # −½ log(2π r²) − ((o − m)² + v) / (2 r²). Evaluating κ at the posterior mean misses v / (2 r²).
     model = continuous_model(inference_architecture="mlp")
-    kappa = model._kappa
+    kappa = model.kappa
     with torch.no_grad():
         kappa.w_state.zero_()  # κ's hidden layer no longer sees the state: r is a constant
         kappa.out.bias.fill_(-1.5)  # r = softplus(·) + min_scale ≈ 0.2 (against a posterior sd ~ 1)
-        model._q.head.min_scale = 0.8  # wide posteriors: v / (2 r²) is large
+        model.inference_net.head.min_scale = 0.8  # wide posteriors: v / (2 r²) is large
     td = continuous_batch(seed=3, batch_size=4, length=6)
     filtered = model.filter(td["observation"], td["action"])
     m, sd = model.family.split(filtered["posterior_belief"])

@@ -105,7 +105,9 @@ class LearnedPOMDPEnv(EnvBase):
         n, dbmm, g = self.batch_size[0], self.dbmm, self._generator
         state = dbmm.family.sample(dbmm.initial_prior((n,)), g)
         first = torch.ones(n, dtype=torch.bool)
-        obs = self._kappa.sample(state, dbmm._zero_observation((n,)), dbmm._zero_action((n,)), first, generator=g)
+        obs = self._kappa.sample(
+            state, dbmm.placeholder_observation((n,)), dbmm.placeholder_action((n,)), first, generator=g
+        )
         step_count = torch.zeros(n, 1, dtype=torch.int64)
         reset = None if tensordict is None else tensordict.get("_reset", None)
         if reset is not None and self._state is not None and not bool(reset.all()):

@@ -120,15 +120,18 @@ class DBMM(nn.Module):
         return self.family.enumerable
 
     @property
-    def _t(self):
+    def transition_net(self):
+        """T_ω, the network inside the ``transition`` TensorDictModule."""
         return self.transition.module
 
     @property
-    def _q(self):
+    def inference_net(self):
+        """Q_ψ, the network inside the ``inference`` TensorDictModule."""
         return self.inference.module
 
     @property
-    def _kappa(self):
+    def kappa(self):
+        """κ, the observation model inside the ``observation`` TensorDictModule."""
         return self.observation.module
 
     @torch.no_grad()
@@ -145,12 +148,12 @@ class DBMM(nn.Module):
         table, b̃_0 = ``model.initial_belief``. With ``architecture="bayes_kappa"`` (g_ψ = 0 at
         initialisation) the DBMM is then exactly the Bayes filter of the model.
         """
-        if not hasattr(self._t, "set_matrices"):
+        if not hasattr(self.transition_net, "set_matrices"):
             raise ValueError("architecture: load_discrete_model needs the Bayes-structured transition")
-        self._t.set_matrices(model.transition)
-        n_obs = self._kappa.n_params
+        self.transition_net.set_matrices(model.transition)
+        n_obs = self.kappa.n_params
         table = model.obs_loglik(torch.arange(n_obs)).T  # [K, n_obs]
-        self._kappa.set_table(table)
+        self.kappa.set_table(table)
         self.initial_prior_raw.copy_(torch.log(model.initial_belief))
 
     def _initial(self, batch_shape) -> tuple[Tensor, Tensor | None]:
@@ -171,7 +174,7 @@ class DBMM(nn.Module):
                              f"data or the model (model.to({x.dtype}))")
 
     def _validate_action(self, action: Tensor, batch_shape, key="action") -> None:
-        net_input = self._t.action_input
+        net_input = self.transition_net.action_input
         net_input.validate(action, key)
         self._check_dtype(action, key)
         expected = tuple(batch_shape) + (() if hasattr(net_input, "n") else (net_input.dim,))
@@ -179,25 +182,60 @@ class DBMM(nn.Module):
             raise ValueError(f"{key}: expected shape {expected}, got {tuple(action.shape)}")
 
     def _validate_observation(self, observation: Tensor, batch_shape, key="observation") -> None:
-        self._kappa.validate_observation(observation, key)
+        self.kappa.validate_observation(observation, key)
         self._check_dtype(observation, key)
-        expected = tuple(batch_shape) + self._kappa.family.event_shape
+        expected = tuple(batch_shape) + self.kappa.family.event_shape
         if tuple(observation.shape) != expected:
             raise ValueError(f"{key}: expected shape {expected}, got {tuple(observation.shape)}")
 
-    def _zero_observation(self, batch_shape) -> Tensor:
-        return self._kappa.placeholder(tuple(batch_shape), self.dtype, self.device)
+    def placeholder_observation(self, batch_shape) -> Tensor:
+        """The "no previous observation" value ``[*batch_shape, ...]`` that κ and Q_ψ receive at
+        a trial's first step (and in place of a missing one)."""
+        return self.kappa.placeholder(tuple(batch_shape), self.dtype, self.device)
 
-    def _zero_action(self, batch_shape) -> Tensor:
-        if hasattr(self._t.action_input, "n"):
+    def placeholder_action(self, batch_shape) -> Tensor:
+        """The "no previous action" value ``[*batch_shape(, action_dim)]`` of a trial's first step."""
+        if hasattr(self.transition_net.action_input, "n"):
             return torch.zeros(batch_shape, dtype=torch.int64, device=self.device)
-        return torch.zeros(*batch_shape, self._t.action_input.dim, dtype=self.dtype, device=self.device)
+        return torch.zeros(*batch_shape, self.transition_net.action_input.dim, dtype=self.dtype, device=self.device)
+
+    def spaces(self) -> dict:
+        """The action and observation spaces the model was built for: ``n_actions`` (None for
+        continuous actions, then ``action_dim``) and ``n_observations`` (None for continuous
+        observations, then ``obs_dim``).
+
+        >>> build_dbmm(belief="categorical", n_states=3, n_actions=2, observation="categorical",
+        ...            n_observations=4).spaces()
+        {'n_actions': 2, 'n_observations': 4}
+        """
+        net_in, kappa = self.transition_net.action_input, self.kappa
+        out: dict = {"n_actions": getattr(net_in, "n", None)}
+        if out["n_actions"] is None:
+            out["action_dim"] = net_in.dim
+        if kappa.kind == "categorical":
+            out["n_observations"] = kappa.n_params
+        else:
+            out["n_observations"] = None
+            out["obs_dim"] = kappa.obs_dim
+        return out
+
+    def expected_obs_loglik(self, observation: Tensor, draws: tuple[Tensor, Tensor]) -> Tensor:
+        """Monte-Carlo ``E_{s ~ b}[log κ(o | s)]`` ``[...]`` for a non-enumerable family.
+
+        ``observation`` ``[..., obs_dim]``; ``draws = family.mc_states(b, n, generator)``
+        (:meth:`~dbmm_rl.model.beliefs.BeliefFamily.mc_states`: reparameterised, a mixture's
+        components summed exactly with their weights), so the estimate carries gradients to b.
+        """
+        states, weights = draws  # [N, ..., C, D], [..., C]
+        n = states.shape[0]
+        obs = observation.unsqueeze(-2).unsqueeze(0).expand(n, *observation.shape[:-1], 1, observation.shape[-1])
+        return (self.kappa.loglik(obs, states).mean(0) * weights).sum(-1)
 
     def _obs_loglik(self, observation, prev_observation, prev_action, is_first) -> Tensor | None:
         """κ's ``log p(o | s)`` for every state ``[..., K]`` (categorical beliefs) or None."""
         if not self.categorical:
             return None
-        return self._kappa.enumerated_loglik(observation, prev_observation, prev_action, is_first)
+        return self.kappa.enumerated_loglik(observation, prev_observation, prev_action, is_first)
 
     # --------------------------------------------------------------------- online API
     def initial_posterior(self, observation: Tensor, initial_prior: Tensor | None = None) -> tuple[Tensor, Tensor]:
@@ -206,7 +244,7 @@ class DBMM(nn.Module):
         Args:
             observation: o_0, int64 ``[*batch]`` or float ``[*batch, obs_dim]``.
         """
-        kappa = self._kappa
+        kappa = self.kappa
         batch_shape = observation.shape[:observation.dim() - len(kappa.family.event_shape)]
         self._validate_observation(observation, batch_shape)
         if initial_prior is None:
@@ -214,14 +252,14 @@ class DBMM(nn.Module):
         else:
             prior, log_prior = initial_prior, self._log(initial_prior)
         first = torch.ones(batch_shape, dtype=torch.bool, device=self.device)
-        prev_obs, prev_act = self._zero_observation(batch_shape), self._zero_action(batch_shape)
+        prev_obs, prev_act = self.placeholder_observation(batch_shape), self.placeholder_action(batch_shape)
         obs_ll = self._obs_loglik(observation, prev_obs, prev_act, first)
         posterior, _ = self._q_step(prior, log_prior, observation, prev_obs, first, obs_ll)
         return prior, posterior
 
     def _q_step(self, prior, log_prior, observation, prev_obs, is_first, obs_ll):
         from dbmm_rl.model.transition import flat_step
-        q = self._q
+        q = self.inference_net
         enc = q.encode(observation, prev_obs, is_first, obs_ll)
         return flat_step(q.step, q.prepare(), prior, log_prior, enc)
 
@@ -253,7 +291,7 @@ class DBMM(nn.Module):
                 if first.any():
                     prev_observation = self._fill_padding(prev_observation, ~first)
             self._validate_observation(prev_observation, batch_shape, "prev_observation")
-        prior, log_prior = self._t.log_forward(posterior_belief, self._log(posterior_belief), action)
+        prior, log_prior = self.transition_net.log_forward(posterior_belief, self._log(posterior_belief), action)
         obs_ll = self._obs_loglik(observation, prev_observation, action, first)
         posterior, _ = self._q_step(prior, log_prior, observation, prev_observation, first, obs_ll)
         return prior, posterior
@@ -314,13 +352,13 @@ class DBMM(nn.Module):
             observation = self._fill_padding(observation, observed)
         self._validate_observation(observation, (batch, length))
         self._validate_action(action, (batch, length))
-        t_net, q_net = self._t, self._q
+        t_net, q_net = self.transition_net, self.inference_net
 
         is_first = torch.zeros(batch, length, dtype=torch.bool, device=self.device)
         if prev_observation is None:
             is_first[:, 0] = True
-            prev_observation = self._zero_observation((batch,))
-            prev_action = self._zero_action((batch,))
+            prev_observation = self.placeholder_observation((batch,))
+            prev_action = self.placeholder_action((batch,))
         elif prev_action is None:
             raise ValueError("prev_action: required together with prev_observation")
         elif prev_observation.is_floating_point() and has_values(prev_observation):
@@ -351,6 +389,7 @@ class DBMM(nn.Module):
         q_enc = list(zip(*[e.unbind(1) for e in q_net.encode(observation, prev_obs_seq, is_first, obs_ll)]))
 
         ol, log_ol = prior, log_prior
+        post, log_post = prior, log_prior  # replaced at t = 0 before first use
         priors, log_priors, posts, log_posts, ols, log_ols = [], [], [], [], [], []
         for t in range(length):
             if t > 0:
@@ -384,7 +423,7 @@ class DBMM(nn.Module):
     def _fusable(self) -> bool:
         from dbmm_rl.model.inference import BayesInference
         from dbmm_rl.model.transition import BayesTransition
-        t, q = self._t, self._q
+        t, q = self.transition_net, self.inference_net
         return (isinstance(t, BayesTransition) and t.use_residual and len(t.residual.hidden_w) == 0
                 and isinstance(q, BayesInference) and len(q.trunk.hidden_w) == 0)
 
@@ -396,7 +435,7 @@ class DBMM(nn.Module):
     def _filter_fused(self, log_prior0, action, observation, prev_obs_seq, is_first, obs_ll,
                       observed=None) -> TensorDict:
         """:meth:`filter` through :class:`_FusedBayesFilter` (same values, hand-written backward)."""
-        t_net, q_net = self._t, self._q
+        t_net, q_net = self.transition_net, self.inference_net
         batch, length = observation.shape[:2]
         (m_stacked,) = t_net.prepare()
         # Encodings are computed time-major ([L, B, ·]) so per-step slices are contiguous.
@@ -421,7 +460,7 @@ class DBMM(nn.Module):
     def _fill_padding(self, observation: Tensor, mask: Tensor) -> Tensor:
         """Padded or missing observations (``mask`` False) may be anything (NaN): replace them by a
         valid value so that no network reads the placeholder."""
-        fill = self._zero_observation(())
+        fill = self.placeholder_observation(())
         m = mask if observation.dim() == mask.dim() else mask.unsqueeze(-1)
         return torch.where(m, observation, fill.to(observation.dtype))
 
@@ -448,14 +487,14 @@ class DBMM(nn.Module):
         batch, length = action.shape[:2]
         self._validate_action(action, (batch, length))
         belief = self.initial_prior((batch,)) if initial_prior is None else initial_prior
-        kappa, fam = self._kappa, self.family
-        prev_obs, prev_act = self._zero_observation((batch,)), self._zero_action((batch,))
+        kappa, fam = self.kappa, self.family
+        prev_obs, prev_act = self.placeholder_observation((batch,)), self.placeholder_action((batch,))
         states, observations, beliefs = [], [], []
         for t in range(length):
             first = torch.full((batch,), t == 0, dtype=torch.bool, device=self.device)
             if t > 0:
                 source = fam.point_mass(states[-1], self.dtype) if mode == "state" else belief
-                belief = self._t.log_forward(source, None, action[:, t - 1])[0]
+                belief = self.transition_net.log_forward(source, None, action[:, t - 1])[0]
                 prev_act = action[:, t - 1]
             state = fam.sample(belief, generator)
             obs = kappa.sample(state, prev_obs, prev_act, first, generator=generator)

@@ -243,9 +243,7 @@ class DBMMLoss(LossModule):
         post = filtered["posterior_belief"]
         prior = filtered["prior_belief" if self.prior == "filtering" else "open_loop_prior"]
         states, weights = fam.mc_states(post, self.n_samples, self.generator)  # [N, B, L, C, D], [B, L, C]
-        obs = observation.unsqueeze(-2).unsqueeze(0).expand(self.n_samples, *observation.shape[:-1], 1,
-                                                              observation.shape[-1])
-        log_k = (self.dbmm._kappa.loglik(obs, states).mean(0) * weights).sum(-1)
+        log_k = self.dbmm.expected_obs_loglik(observation, (states, weights))
         log_k = torch.where(filtered["observed"], log_k, torch.zeros_like(log_k))
         if self.analytic_kl:
             kl = fam.kl(post, prior)

@@ -40,14 +40,14 @@ ConfigStore.instance().store(name="filter_schema", node=FilterConfig)
 
 def run_filter(run: str, data: str, out: str, *, batch_size: int = 512, mc_samples: int = 64, seed: int = 0):
     """Load the model at ``run``, filter the records ``data``, write ``out`` atomically; returns the DataFrame."""
-    from dbmm_rl.records.format import dbmm_spaces_of, filter_records, load_records, write_table
+    from dbmm_rl.records.format import filter_records, load_records, write_table
     from dbmm_rl.records.io import load_model
 
     if batch_size < 1:
         raise ValueError(f"config key 'batch_size' = {batch_size!r}: expected an int >= 1")
     t0 = time.perf_counter()
     dbmm = load_model(run)
-    spaces = dbmm_spaces_of(dbmm)
+    spaces = dbmm.spaces()
     kw = {}
     if spaces["n_actions"] is not None:
         kw.update(actions="discrete", n_actions=spaces["n_actions"])

@@ -44,6 +44,7 @@ from tensordict import TensorDict
 from tqdm.auto import tqdm
 
 from dbmm_rl.common.checkpoint import atomic_write_text
+from dbmm_rl.model.dbmm import build_dbmm
 from dbmm_rl.training.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
 
 __all__ = ["FitConfig", "fit", "main", "elbo_sums", "learned_model", "METRIC_COLUMNS"]
@@ -200,14 +201,6 @@ def build_kwargs_for(cfg: Any, records, n_states: int) -> dict[str, Any]:
     return kwargs
 
 
-def _build(kwargs: dict):
-    from dbmm_rl.model.dbmm import build_dbmm
-
-    dbmm = build_dbmm(**kwargs)
-    if getattr(dbmm, "build_kwargs", None) is None:
-        dbmm.build_kwargs = dict(kwargs)
-    return dbmm
-
 
 @torch.no_grad()
 def elbo_sums(dbmm, data: TensorDict, mc_samples: int = 16, generator: torch.Generator | None = None
@@ -240,10 +233,8 @@ def elbo_sums(dbmm, data: TensorDict, mc_samples: int = 16, generator: torch.Gen
     else:
         fam = dbmm.family
         post, prior = out["posterior_belief"], out["prior_belief"]
-        expanded = post.unsqueeze(0).expand(mc_samples, *post.shape)
-        states = fam.rsample(expanded, generator)
-        obs = inp["observation"].unsqueeze(0).expand(mc_samples, *inp["observation"].shape)
-        terms = dbmm._kappa.loglik(obs, states).mean(0) - fam.kl(post, prior)
+        draws = fam.mc_states(post, mc_samples, generator)
+        terms = dbmm.expected_obs_loglik(inp["observation"], draws) - fam.kl(post, prior)
     terms = torch.where(weight, terms, torch.zeros_like(terms))
     return float(terms.double().sum()), int(weight.sum())
 
@@ -272,7 +263,7 @@ class _Trainer:
 
         torch.manual_seed(seed)
         self.cfg, self.seed = cfg, seed
-        self.dbmm = _build(kwargs)
+        self.dbmm = build_dbmm(**kwargs)
         self.loss = DBMMLoss(self.dbmm, estimator="enumerate" if self.dbmm.categorical else "mc",
                              n_samples=int(cfg.mc_samples) if not self.dbmm.categorical else 1)
         self.params = [p for p in self.loss.parameters() if p.requires_grad]
@@ -395,7 +386,7 @@ def learned_model(dbmm, order: list[int] | None = None, n_draws: int = 2000) -> 
     order = list(range(k)) if order is None else list(order)
     perm = torch.tensor(order)
     out["state_order"] = order
-    t_net = dbmm._t
+    t_net = dbmm.transition_net
     eye = torch.eye(k)
     if hasattr(t_net.action_input, "n"):
         rows = []
@@ -405,7 +396,7 @@ def learned_model(dbmm, order: list[int] | None = None, n_draws: int = 2000) -> 
         out["transition"] = torch.stack(rows).tolist()
     if hasattr(t_net, "matrices"):
         out["bayes_matrices"] = t_net.matrices()[:, perm][:, :, perm].tolist()
-    kappa = dbmm._kappa
+    kappa = dbmm.kappa
     if kappa.kind == "categorical" and not kappa.autoregressive:
         table = kappa.enumerated_loglik(torch.arange(kappa.n_params)).exp().T  # [K, n_obs]
         out["observation"] = {"kind": "categorical", "probabilities": table[perm].tolist()}
@@ -413,8 +404,8 @@ def learned_model(dbmm, order: list[int] | None = None, n_draws: int = 2000) -> 
         g = torch.Generator().manual_seed(0)
         states = torch.arange(k).repeat_interleave(n_draws)
         first = torch.ones(len(states), dtype=torch.bool)
-        prev_obs = dbmm._zero_observation((len(states),))
-        prev_act = dbmm._zero_action((len(states),))
+        prev_obs = dbmm.placeholder_observation((len(states),))
+        prev_act = dbmm.placeholder_action((len(states),))
         draws = kappa.sample(states, prev_obs, prev_act, first, generator=g).reshape(k, n_draws, -1).double()
         out["observation"] = {"kind": kappa.kind, "at": "first step of a trial", "draws": n_draws,
                               "mean": draws.mean(1)[perm].tolist(), "std": draws.std(1)[perm].tolist()}

@@ -534,7 +534,7 @@ def _filter_batch(dbmm, data: TensorDict, n_samples: int, generator: torch.Gener
         for lo in range(0, n_samples, 4):
             n = min(4, n_samples - lo)
             states = fam.rsample(prior.unsqueeze(0).expand(n, *prior.shape), generator)
-            parts.append(torch.logsumexp(dbmm._kappa.loglik(obs.unsqueeze(0).expand(n, *obs.shape), states), 0))
+            parts.append(torch.logsumexp(dbmm.kappa.loglik(obs.unsqueeze(0).expand(n, *obs.shape), states), 0))
         loglik = torch.logsumexp(torch.stack(parts), 0) - math.log(n_samples)
     loglik = torch.where(observed & mask, loglik, torch.full_like(loglik, float("nan")))
     return belief, loglik
@@ -573,7 +573,7 @@ def filter_records(dbmm, records: Records | Any, *, batch_size: int = 512, n_sam
 
     if not isinstance(records, Records):
         kw = dict(load_kwargs)
-        kinds = dbmm_spaces_of(dbmm)
+        kinds = dbmm.spaces()
         kw.setdefault("actions", "discrete" if kinds.get("n_actions") is not None else "continuous")
         kw.setdefault("observations", "discrete" if kinds.get("n_observations") is not None else "continuous")
         if kw["actions"] == "discrete":
@@ -615,26 +615,9 @@ def filter_records(dbmm, records: Records | Any, *, batch_size: int = 512, n_sam
     return pd.DataFrame(cols)
 
 
-def dbmm_spaces_of(dbmm) -> dict[str, Any]:
-    """``n_actions``/``action_dim`` and ``n_observations``/``obs_dim`` of a model (from its build kwargs
-    when it has them, else from its networks)."""
-    kw = getattr(dbmm, "build_kwargs", None) or {}
-    net_in = dbmm._t.action_input
-    kappa = dbmm._kappa
-    out: dict[str, Any] = {"n_actions": getattr(net_in, "n", None)}
-    if out["n_actions"] is None:
-        out["action_dim"] = getattr(net_in, "dim", kw.get("action_dim", 1))
-    if kappa.kind == "categorical":
-        out["n_observations"] = kw.get("n_observations", getattr(kappa, "n_params", None))
-    else:
-        out["n_observations"] = None
-        out["obs_dim"] = kappa.obs_dim
-    return out
-
-
 def check_compatible(dbmm, records: Records) -> None:
     """Raise ``ValueError`` if the records' spaces do not fit the model's."""
-    spaces = dbmm_spaces_of(dbmm)
+    spaces = dbmm.spaces()
     if records.discrete_actions != (spaces["n_actions"] is not None):
         raise ValueError(f"records {records.source!r}: {'discrete' if records.discrete_actions else 'continuous'} "
                          "actions, the model expects "

@@ -25,6 +25,7 @@ from typing import Any
 import torch
 
 from dbmm_rl.common.checkpoint import atomic_write_bytes
+from dbmm_rl.model.dbmm import build_dbmm
 
 __all__ = ["MODEL_FORMAT", "MODEL_VERSION", "save_model", "load_model", "model_build_kwargs"]
 
@@ -81,15 +82,6 @@ def save_model(dbmm, path: str | os.PathLike, meta: Mapping[str, Any] | None = N
                         "state_dict": state, "meta": dict(meta or {})}, path)
     return path
 
-
-def _build(kwargs: Mapping[str, Any]):
-    from dbmm_rl.model.dbmm import build_dbmm
-
-    kwargs = dict(kwargs)
-    dbmm = build_dbmm(**kwargs)
-    if getattr(dbmm, "build_kwargs", None) is None:
-        dbmm.build_kwargs = kwargs
-    return dbmm
 
 
 def _benchmark_spaces(env_name: str) -> dict[str, Any]:
@@ -150,7 +142,7 @@ def _load_model_file(path: Path):
     for key in ("build_kwargs", "state_dict"):
         if key not in payload:
             raise ValueError(f"{str(path)!r}: entry {key!r} is missing")
-    dbmm = _build(payload["build_kwargs"])
+    dbmm = build_dbmm(**payload["build_kwargs"])
     dbmm.load_state_dict(payload["state_dict"])
     dbmm.meta = dict(payload.get("meta") or {})
     return dbmm
@@ -163,7 +155,7 @@ def _load_checkpoint_file(path: Path):
     for key in ("config", "model"):
         if key not in state:
             raise ValueError(f"{str(path)!r}: checkpoint has no {key!r} entry")
-    dbmm = _build(_train_build_kwargs(state["config"]))
+    dbmm = build_dbmm(**_train_build_kwargs(state["config"]))
     from dbmm_rl.training.averaging import averaged_state_dict
 
     # optim.ema_decay: the averaged weights are the ones the run collected and was evaluated with

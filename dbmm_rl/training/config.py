@@ -306,7 +306,6 @@ class TrainConfig:
     resume: Any = _bool_field()
     device: str = _field()
     threads: int | None = _field(low=1)
-    checkpoint: CheckpointConfig | None = _field(None)
 
 
 def register_configs() -> None:

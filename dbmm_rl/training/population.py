@@ -99,7 +99,7 @@ class Member:
 
 @torch.no_grad()
 def heldout_elbo(loss_module, sequences, seed: int) -> float:
-    """ELBO per step (``kl_weight`` 1, Monte-Carlo draws seeded with ``seed``) of ``sequences``
+    """ELBO per step (the full KL, Monte-Carlo draws seeded with ``seed``) of ``sequences``
     under ``loss_module``'s DBMM, in eval mode — the figure of the trainer's ``elbo`` column.
 
     >>> from dbmm_rl.model.dbmm import build_dbmm
@@ -113,14 +113,12 @@ def heldout_elbo(loss_module, sequences, seed: int) -> float:
     True
     """
     dbmm = loss_module.dbmm
-    was_training, kl_weight = dbmm.training, loss_module.kl_weight
+    was_training = dbmm.training
     dbmm.eval()
-    loss_module.kl_weight = 1.0
     try:
         torch.manual_seed(int(seed))
-        return loss_module(sequences)["elbo"].item()
+        return loss_module(sequences)["elbo"].item()  # -(nll + kl): the KL weight scales only the loss
     finally:
-        loss_module.kl_weight = kl_weight
         dbmm.train(was_training)
 
 

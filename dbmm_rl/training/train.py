@@ -280,7 +280,7 @@ def evaluate(cfg: DictConfig, rollout: TensorDictBase, sequences: TensorDictBase
              model, loop: int) -> tuple[dict[str, float], dict[str, Any]]:
     """Metrics of one loop on its freshly collected trials, and the diagnostics for figures.
 
-    The ELBO (``kl_weight`` 1, Monte-Carlo draws seeded from ``(seed, loop)``) over the whole
+    The ELBO (the full KL whatever the annealing weight, Monte-Carlo draws seeded from ``(seed, loop)``) over the whole
     sequences o_0..o_T per step; then the benchmark's metric suite: belief quality over
     b_1..b_T (``("next", ...)``) and the DBMM as a simulator driven by the trials' actions,
     against a fresh sample of the true env (the noise floor).
@@ -299,11 +299,8 @@ def evaluate(cfg: DictConfig, rollout: TensorDictBase, sequences: TensorDictBase
 
     suite = get_benchmark(cfg.env.name).metrics
     row: dict[str, float] = {}
-    kl_weight = loss_module.kl_weight
-    loss_module.kl_weight = 1.0
     torch.manual_seed(_derive_seed(cfg.seed, loop, "eval"))  # Monte-Carlo ELBO draws
-    out = loss_module(sequences)
-    loss_module.kl_weight = kl_weight
+    out = loss_module(sequences)  # its "elbo" = -(nll + kl): the KL weight scales only the loss
     row.update(elbo=out["elbo"].item(), nll=out["nll"].item(), kl=out["kl"].item())
     beliefs, diagnostics = suite.score_beliefs(rollout, sequences, dbmm, model)
     row.update(beliefs)

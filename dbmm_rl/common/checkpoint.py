@@ -33,6 +33,8 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
+from dbmm_rl.common.errors import UserError
+
 __all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "capture_rng_state", "restore_rng_state",
            "fault_point", "FAULT_ENV", "atomic_write_bytes", "atomic_write_text", "atomic_torch_save"]
 
@@ -44,7 +46,7 @@ FAULT_ENV = "DBMM_RL_FAULT"
 _fault_hits: Counter = Counter()
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UserError):
     """A checkpoint file is missing, truncated, corrupt or of an unknown format.
 
     Examples:

@@ -38,6 +38,8 @@ from typing import Any
 import torch
 from omegaconf import MISSING, DictConfig, OmegaConf
 
+from dbmm_rl.common.errors import UserError
+
 __all__ = [
     "CONF_PATH",
     "CONF_DIR",
@@ -78,7 +80,7 @@ CONF_PATH = "pkg://dbmm_rl.conf"
 CONF_DIR = str(importlib.resources.files("dbmm_rl.conf"))
 
 
-class ConfigError(ValueError):
+class ConfigError(UserError):
     """A config value that cannot run; the message names the key, the value and what is allowed.
 
     ``dbmm-train`` prints the message alone (no traceback) and exits with status 2.

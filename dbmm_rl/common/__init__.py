@@ -1,7 +1,8 @@
-"""What every part of dbmm-rl shares: atomic files and checkpoints, RNG capture, lazy exports.
+"""What every part of dbmm-rl shares: atomic files and checkpoints, RNG capture, lazy exports,
+the user-error class, the config schema checks and the command-line apps' entry point.
 
-May import: the standard library, numpy and torch only (no other ``dbmm_rl`` package, no
-``envs``).
+May import: the standard library, numpy and torch; Hydra and OmegaConf (in ``config`` and
+``app`` only); no other ``dbmm_rl`` package, no ``envs``.
 """
 from dbmm_rl.common.lazy import lazy_exports
 

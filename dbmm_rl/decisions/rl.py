@@ -31,7 +31,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import hydra
 import torch
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
@@ -40,6 +39,9 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 
 from dbmm_rl.benchmarks.registry import discrete_env
+from dbmm_rl.common.app import hydra_app
+from dbmm_rl.common.config import ConfigError
+from dbmm_rl.common.errors import UserError
 from dbmm_rl.training.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
 
 __all__ = ["RLConfig", "PPOConfig", "DQNConfig", "make_env", "build_policy", "evaluate_policy", "train", "load_policy",
@@ -130,26 +132,26 @@ cs.store(group="rl", name="dqn_schema", node=DQNConfig)
 
 
 def validate(cfg) -> None:
-    """Raise ``ValueError`` naming the offending key."""
+    """Raise :class:`~dbmm_rl.common.config.ConfigError` naming the offending key."""
     if cfg.belief not in BELIEF_INPUTS:
-        raise ValueError(f"belief: expected one of {BELIEF_INPUTS}, got {cfg.belief!r}")
+        raise ConfigError(f"belief: expected one of {BELIEF_INPUTS}, got {cfg.belief!r}")
     if cfg.sim not in SIMULATORS:
-        raise ValueError(f"sim: expected one of {SIMULATORS}, got {cfg.sim!r}")
+        raise ConfigError(f"sim: expected one of {SIMULATORS}, got {cfg.sim!r}")
     if cfg.rl.name not in ALGORITHMS:
-        raise ValueError(f"rl.name: expected one of {ALGORITHMS}, got {cfg.rl.name!r}")
+        raise ConfigError(f"rl.name: expected one of {ALGORITHMS}, got {cfg.rl.name!r}")
     if cfg.belief == "lstm" and cfg.rl.name != "ppo":
-        raise ValueError("belief=lstm: supported with rl=ppo only (DQN here has no recurrent replay)")
+        raise ConfigError("belief=lstm: supported with rl=ppo only (DQN here has no recurrent replay)")
     if (cfg.belief == "dbmm" or cfg.sim == "learned") and not cfg.dbmm_path:
-        raise ValueError(f"dbmm_path: required for belief={cfg.belief} sim={cfg.sim} "
-                         "(a dbmm-train or dbmm-fit run dir)")
+        raise ConfigError(f"dbmm_path: required for belief={cfg.belief} sim={cfg.sim} "
+                          "(a dbmm-train or dbmm-fit run dir)")
     if cfg.sim == "learned" and cfg.belief != "dbmm":
-        raise ValueError(f"sim=learned: the learned simulator has no true state/observation law, so "
-                         f"belief must be 'dbmm', got {cfg.belief!r}")
+        raise ConfigError(f"sim=learned: the learned simulator has no true state/observation law, so "
+                          f"belief must be 'dbmm', got {cfg.belief!r}")
     if not 0 < cfg.gamma < 1:
-        raise ValueError(f"gamma: expected a discount in (0, 1), got {cfg.gamma!r}")
+        raise ConfigError(f"gamma: expected a discount in (0, 1), got {cfg.gamma!r}")
     for key in ("n_envs", "iterations", "eval_every", "eval_trials", "hidden"):
         if not isinstance(cfg[key], int) or cfg[key] < 1:
-            raise ValueError(f"{key}: expected a positive int, got {cfg[key]!r}")
+            raise ConfigError(f"{key}: expected a positive int, got {cfg[key]!r}")
 
 
 # ------------------------------------------------------------------------------ envs
@@ -506,10 +508,10 @@ def load_policy(path: str | os.PathLike, env=None):
     if path.is_dir():
         path = path / "policy.pt"
     if not path.exists():
-        raise ValueError(f"path: no policy at {path}")
+        raise UserError(f"path: no policy at {path}")
     payload = torch.load(path, weights_only=False)
     if payload.get("format") != "dbmm-rl/policy":
-        raise ValueError(f"path: {path} is not a dbmm-rl policy (format {payload.get('format')!r})")
+        raise UserError(f"path: {path} is not a dbmm-rl policy (format {payload.get('format')!r})")
     cfg = OmegaConf.create(payload["config"])
     if env is None:
         dbmm = load_frozen_dbmm(cfg.dbmm_path) if cfg.belief == "dbmm" else None
@@ -539,15 +541,12 @@ def _plot(rows: list[dict], path: Path, title: str) -> None:
     plt.close(fig)
 
 
-@hydra.main(config_path=CONF_PATH, config_name="rl", version_base=None)
+@hydra_app("rl", "dbmm-rl")
 def main(cfg: DictConfig) -> None:
     """Hydra entry point (``dbmm-rl``, ``python -m dbmm_rl.decisions.rl``)."""
     from hydra.core.hydra_config import HydraConfig
 
-    try:
-        summary = train(cfg, HydraConfig.get().runtime.output_dir)
-    except ValueError as err:
-        raise SystemExit(f"dbmm-rl: {err}") from None
+    summary = train(cfg, HydraConfig.get().runtime.output_dir)
     print(json.dumps({k: summary[k] for k in ("best_eval_return", "final_eval_return", "env_steps", "seconds")}))
 
 

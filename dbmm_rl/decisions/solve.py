@@ -13,10 +13,11 @@ import time
 from pathlib import Path
 from typing import Any
 
-import hydra
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
+from dbmm_rl.common.app import hydra_app
+from dbmm_rl.common.config import ConfigError
 from dbmm_rl.decisions.solver import PBVIConfig, pomdp_arrays, save_solution, solve_pomdp
 from dbmm_rl.training.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
 
@@ -52,16 +53,16 @@ def make_env(name: str, batch_size: int = 1, seed: int = 0):
         from envs import RailwayMaintenanceEnv
 
         return RailwayMaintenanceEnv(batch_size=(batch_size,), seed=seed)
-    raise ValueError(f"env: expected one of ('bridge', 'railway'), got {name!r}")
+    raise ConfigError(f"env: expected one of ('bridge', 'railway'), got {name!r}")
 
 
 def solve(cfg: DictConfig, run_dir: str | Path) -> dict:
     """Solve ``cfg.env`` and write the solution into ``run_dir``; returns the summary."""
     name = cfg.env.name
     if name not in SOLVABLE_ENVS:
-        raise ValueError(f"env: the solver supports {SOLVABLE_ENVS} (finite observations); got {name!r}. "
-                         "The railway's observations are continuous and depend on the previous one "
-                         "(see docs/decisions.md)")
+        raise ConfigError(f"env: the solver supports {SOLVABLE_ENVS} (finite observations); got {name!r}. "
+                          "The railway's observations are continuous and depend on the previous one "
+                          "(see docs/decisions.md)")
     pbvi = PBVIConfig(**OmegaConf.to_container(cfg.pbvi))
     arrays = pomdp_arrays(make_env(name, seed=cfg.seed))
     start = time.perf_counter()
@@ -71,15 +72,12 @@ def solve(cfg: DictConfig, run_dir: str | Path) -> dict:
     return json.loads((Path(run_dir) / "solution.json").read_text())
 
 
-@hydra.main(config_path=CONF_PATH, config_name="solve", version_base=None)
+@hydra_app("solve", "dbmm-solve")
 def main(cfg: DictConfig) -> None:
     """Hydra entry point (``dbmm-solve``, ``python -m dbmm_rl.decisions.solve``)."""
     from hydra.core.hydra_config import HydraConfig
 
-    try:
-        summary = solve(cfg, HydraConfig.get().runtime.output_dir)
-    except ValueError as err:
-        raise SystemExit(f"dbmm-solve: {err}") from None
+    summary = solve(cfg, HydraConfig.get().runtime.output_dir)
     print(json.dumps({k: summary[k] for k in ("lower", "upper", "gamma", "belief", "relative_gap")}))
 
 

@@ -12,11 +12,12 @@ import logging
 import time
 from dataclasses import dataclass
 
-import hydra
 import torch
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig
 
+from dbmm_rl.common.app import hydra_app
+from dbmm_rl.common.errors import UserError
 from dbmm_rl.training.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
 
 __all__ = ["FilterConfig", "main", "run_filter"]
@@ -44,7 +45,7 @@ def run_filter(run: str, data: str, out: str, *, batch_size: int = 512, mc_sampl
     from dbmm_rl.records.io import load_model
 
     if batch_size < 1:
-        raise ValueError(f"config key 'batch_size' = {batch_size!r}: expected an int >= 1")
+        raise UserError(f"config key 'batch_size' = {batch_size!r}: expected an int >= 1")
     t0 = time.perf_counter()
     dbmm = load_model(run)
     spaces = dbmm.spaces()
@@ -68,7 +69,7 @@ def run_filter(run: str, data: str, out: str, *, batch_size: int = 512, mc_sampl
     return df
 
 
-@hydra.main(config_path=CONF_PATH, config_name="filter", version_base=None)
+@hydra_app("filter", "dbmm-filter", log_key="log")
 def main(cfg: DictConfig) -> None:
     """Hydra entry point (``dbmm-filter``, ``python -m dbmm_rl.records.filter_app``)."""
     if cfg.threads is not None:

@@ -35,7 +35,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import hydra
 import numpy as np
 import torch
 from hydra.core.config_store import ConfigStore
@@ -43,7 +42,9 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 from tensordict import TensorDict
 from tqdm.auto import tqdm
 
+from dbmm_rl.common.app import hydra_app
 from dbmm_rl.common.checkpoint import atomic_write_text
+from dbmm_rl.common.config import ConfigError
 from dbmm_rl.model.dbmm import build_dbmm
 from dbmm_rl.training.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
 
@@ -145,7 +146,7 @@ def _validate(cfg: Any) -> list[int]:
     from dbmm_rl.records.format import SPACE_KINDS
 
     def bad(key, value, expected):
-        raise ValueError(f"config key {key!r} = {value!r}: expected {expected}")
+        raise ConfigError(f"config key {key!r} = {value!r}: expected {expected}")
 
     if cfg.actions not in SPACE_KINDS:
         bad("actions", cfg.actions, f"one of {SPACE_KINDS}")
@@ -623,7 +624,7 @@ def _fit(cfg, run_dir: Path, ks, rank, world, load_records, save_model) -> dict[
     return summary
 
 
-@hydra.main(config_path=CONF_PATH, config_name="fit", version_base=None)
+@hydra_app("fit", "dbmm-fit")
 def main(cfg: DictConfig) -> None:
     """Hydra entry point (``dbmm-fit``, ``python -m dbmm_rl.records.fit``)."""
     from hydra.core.hydra_config import HydraConfig

@@ -47,6 +47,8 @@ import torch
 from tensordict import TensorDict
 from torch import Tensor
 
+from dbmm_rl.common.errors import UserError, plain
+
 __all__ = ["Records", "load_records", "records_from_dataframe", "read_table", "filter_records",
            "write_table", "SPACE_KINDS"]
 
@@ -118,13 +120,13 @@ class Records:
         """Seeded split by trial into (training, validation); validation gets
         ``round(validation · B)`` trials (at least 1 of each when ``0 < validation < 1``)."""
         if not 0.0 <= validation < 1.0:
-            raise ValueError(f"validation: expected a fraction in [0, 1), got {validation!r}")
+            raise UserError(f"validation: expected a fraction in [0, 1), got {validation!r}")
         n = len(self)
         n_val = int(round(validation * n))
         if validation > 0:
             n_val = min(max(n_val, 1), n - 1)
         if n - n_val < 1:
-            raise ValueError(f"split: {n} trials cannot be split into training and validation")
+            raise UserError(f"split: {n} trials cannot be split into training and validation")
         order = torch.randperm(n, generator=torch.Generator().manual_seed(int(seed)))
         val, train = order[:n_val].sort().values, order[n_val:].sort().values
         return self.subset(train), self.subset(val)
@@ -162,7 +164,7 @@ def read_table(path: str | os.PathLike):
 
     path = Path(path)
     if not path.is_file():
-        raise ValueError(f"records file {str(path)!r} does not exist")
+        raise UserError(f"records file {str(path)!r} does not exist")
     suffix = path.suffix.lower()
     try:
         if suffix in (".parquet", ".pq"):
@@ -171,14 +173,14 @@ def read_table(path: str | os.PathLike):
             df = pd.read_csv(path, keep_default_na=False, na_values=[""], dtype={"trial": str},
                              skipinitialspace=True)
         else:
-            raise ValueError(f"records file {str(path)!r}: unknown format {suffix!r}; expected .csv or .parquet")
+            raise UserError(f"records file {str(path)!r}: unknown format {suffix!r}; expected .csv or .parquet")
     except pd.errors.EmptyDataError:
-        raise ValueError(f"records file {str(path)!r} is empty (expected a header trial,t,action,observation "
-                         "and one row per step)") from None
+        raise UserError(f"records file {str(path)!r} is empty (expected a header trial,t,action,observation "
+                        "and one row per step)") from None
     except (pd.errors.ParserError, OSError) as err:
-        raise ValueError(f"records file {str(path)!r} could not be read: {err}") from None
+        raise UserError(f"records file {str(path)!r} could not be read: {err}") from None
     except ImportError as err:  # pragma: no cover - pyarrow is a dependency
-        raise ValueError(f"records file {str(path)!r}: reading Parquet needs pyarrow ({err})") from None
+        raise UserError(f"records file {str(path)!r}: reading Parquet needs pyarrow ({err})") from None
     return df
 
 
@@ -228,7 +230,7 @@ def _numeric(df, column: str, where: _Where) -> np.ndarray:
 
     series = df[column]
     if pd.api.types.is_bool_dtype(series):
-        raise ValueError(f"{where(0, column)}: boolean column, expected numbers")
+        raise UserError(f"{where(0, column)}: boolean column, expected numbers")
     if pd.api.types.is_numeric_dtype(series):
         values = series.to_numpy(dtype=np.float64, na_value=np.nan)
     else:
@@ -237,11 +239,11 @@ def _numeric(df, column: str, where: _Where) -> np.ndarray:
         bad = np.isnan(values) & ~text.isin(["", "nan", "NaN"]).to_numpy()
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
-            raise ValueError(f"{where(i, column)}: {series.iloc[i]!r} is not a number")
+            raise UserError(f"{where(i, column)}: {plain(series.iloc[i])} is not a number")
     inf = np.isinf(values)
     if inf.any():
         i = int(np.flatnonzero(inf)[0])
-        raise ValueError(f"{where(i, column)}: {values[i]!r} is not finite")
+        raise UserError(f"{where(i, column)}: {plain(values[i])} is not finite")
     return values
 
 
@@ -252,14 +254,14 @@ def _is_integral(values: np.ndarray) -> bool:
 
 def _kind(name: str, declared: str, values: np.ndarray, count: int | None, inferred: dict) -> bool:
     if declared not in SPACE_KINDS:
-        raise ValueError(f"{name}: expected one of {SPACE_KINDS}, got {declared!r}")
+        raise UserError(f"{name}: expected one of {SPACE_KINDS}, got {declared!r}")
     if declared == "auto":
         discrete = count is not None or _is_integral(values)
         if count is None:
             inferred[name] = "discrete" if discrete else "continuous"
         return discrete
     if declared == "continuous" and count is not None:
-        raise ValueError(f"n_{name}: given ({count}) for continuous {name}")
+        raise UserError(f"n_{name}: given ({count}) for continuous {name}")
     return declared == "discrete"
 
 
@@ -270,21 +272,21 @@ def _categories(values: np.ndarray, rows: np.ndarray, column: str, count: int | 
     nonint = present & (values != np.round(values))
     if nonint.any():
         i = int(np.flatnonzero(nonint)[0])
-        raise ValueError(f"{where(rows[i], column)}: {values[i]!r} is not an integer category "
-                         f"(discrete {name}: 0..n-1)")
+        raise UserError(f"{where(rows[i], column)}: {plain(values[i])} is not an integer category "
+                        f"(discrete {name}: 0..n-1)")
     if count is not None:
         if isinstance(count, bool) or not isinstance(count, int) or count < 1:
-            raise ValueError(f"n_{name}: expected a positive int, got {count!r}")
+            raise UserError(f"n_{name}: expected a positive int, got {count!r}")
         out = present & ((values < 0) | (values >= count))
         if out.any():
             i = int(np.flatnonzero(out)[0])
-            raise ValueError(f"{where(rows[i], column)}: {int(values[i])} is outside the declared range "
-                             f"0..{count - 1} (n_{name}={count})")
+            raise UserError(f"{where(rows[i], column)}: {int(values[i])} is outside the declared range "
+                            f"0..{count - 1} (n_{name}={count})")
         return count
     neg = present & (values < 0)
     if neg.any():
         i = int(np.flatnonzero(neg)[0])
-        raise ValueError(f"{where(rows[i], column)}: {int(values[i])} is negative; discrete {name} are 0..n-1")
+        raise UserError(f"{where(rows[i], column)}: {int(values[i])} is negative; discrete {name} are 0..n-1")
     count = int(np.nanmax(values)) + 1 if present.any() else 1
     inferred[f"n_{name}"] = count
     return count
@@ -306,7 +308,7 @@ def records_from_dataframe(df, *, source: str = "<DataFrame>", actions: str = "a
 
     csv = source.lower().endswith((".csv", ".txt")) if csv is None else csv
     if len(df.columns) == 0 or len(df) == 0:
-        raise ValueError(f"records {source!r} is empty (no rows); expected one row per step")
+        raise UserError(f"records {source!r} is empty (no rows); expected one row per step")
     columns = [str(c) for c in df.columns]
     df = df.copy()
     df.columns = columns
@@ -316,18 +318,18 @@ def records_from_dataframe(df, *, source: str = "<DataFrame>", actions: str = "a
     if "observation" not in columns and not vector_cols:
         missing.append("observation (or observation_0, observation_1, ...)")
     if missing:
-        raise ValueError(f"records {source!r}: missing column(s) {', '.join(missing)}; found {columns}")
+        raise UserError(f"records {source!r}: missing column(s) {', '.join(missing)}; found {columns}")
     if "observation" in columns and vector_cols:
-        raise ValueError(f"records {source!r}: both 'observation' and {vector_cols} columns; use one form")
+        raise UserError(f"records {source!r}: both 'observation' and {vector_cols} columns; use one form")
     if vector_cols:
         expected = [f"observation_{i}" for i in range(len(vector_cols))]
         if vector_cols != expected:
-            raise ValueError(f"records {source!r}: vector observation columns {vector_cols}, expected {expected}")
+            raise UserError(f"records {source!r}: vector observation columns {vector_cols}, expected {expected}")
     trial_raw = df["trial"]
     if trial_raw.isna().any():
         i = int(np.flatnonzero(trial_raw.isna().to_numpy())[0])
-        raise ValueError(f"records {source!r}, {'line ' + str(i + 2) if csv else 'row ' + str(i)}, column 'trial': "
-                         "empty trial id")
+        raise UserError(f"records {source!r}, {'line ' + str(i + 2) if csv else 'row ' + str(i)}, column 'trial': "
+                        "empty trial id")
     trial_values = trial_raw.tolist()
     t_raw = df["t"].tolist()
     where = _Where(source, trial_values, [None] * len(df), csv)
@@ -336,7 +338,7 @@ def records_from_dataframe(df, *, source: str = "<DataFrame>", actions: str = "a
     bad_t = np.isnan(t) | (t != np.round(t))
     if bad_t.any():
         i = int(np.flatnonzero(bad_t)[0])
-        raise ValueError(f"{where(i, 't')}: {t_raw[i]!r} is not an integer step index")
+        raise UserError(f"{where(i, 't')}: {t_raw[i]!r} is not an integer step index")
     codes, uniques = pd.factorize(trial_raw, sort=False)
     order = np.lexsort((t, codes))  # by trial (first appearance), then t
     sc, st = codes[order], t[order].astype(np.int64)
@@ -346,12 +348,12 @@ def records_from_dataframe(df, *, source: str = "<DataFrame>", actions: str = "a
     dup = ~start & (st == np.r_[-1, st[:-1]])
     if dup.any():
         j = int(np.flatnonzero(dup)[0])
-        raise ValueError(f"{where(int(order[j]), 't')}: duplicate t={st[j]} in trial {trial_values[order[j]]!r}")
+        raise UserError(f"{where(int(order[j]), 't')}: duplicate t={st[j]} in trial {trial_values[order[j]]!r}")
     gap = st != position
     if gap.any():
         j = int(np.flatnonzero(gap)[0])
-        raise ValueError(f"{where(int(order[j]), 't')}: t is not contiguous in trial {trial_values[order[j]]!r}: "
-                         f"expected t={position[j]}, got t={st[j]} (steps run 0..L-1)")
+        raise UserError(f"{where(int(order[j]), 't')}: t is not contiguous in trial {trial_values[order[j]]!r}: "
+                        f"expected t={position[j]}, got t={st[j]} (steps run 0..L-1)")
     n_trials = len(uniques)
     lengths = np.bincount(sc, minlength=n_trials)
     length = int(lengths.max())
@@ -363,8 +365,8 @@ def records_from_dataframe(df, *, source: str = "<DataFrame>", actions: str = "a
     empty_act = np.isnan(act) & ~is_last
     if empty_act.any():
         j = int(np.flatnonzero(empty_act)[0])
-        raise ValueError(f"{where(int(order[j]), 'action')}: empty/NaN action before the trial's last row "
-                         "(only the last row of a trial may have no action)")
+        raise UserError(f"{where(int(order[j]), 'action')}: empty/NaN action before the trial's last row "
+                        "(only the last row of a trial may have no action)")
     act_used = np.where(is_last, np.nan, act)  # the last row's action is never used
     discrete_actions = _kind("actions", actions, act_used, n_actions, inferred)
     if discrete_actions:
@@ -377,16 +379,16 @@ def records_from_dataframe(df, *, source: str = "<DataFrame>", actions: str = "a
     if partial.any():
         j = int(np.flatnonzero(partial)[0])
         col = obs_cols[int(np.flatnonzero(empty[j])[0])]
-        raise ValueError(f"{where(int(order[j]), col)}: partly missing vector observation (leave every "
-                         "component empty for a missing observation)")
+        raise UserError(f"{where(int(order[j]), col)}: partly missing vector observation (leave every "
+                        "component empty for a missing observation)")
     observed_flat = ~empty.all(-1)
     if vector_cols:
         if observations == "discrete":
-            raise ValueError(f"observations: 'discrete' needs a single 'observation' column, records {source!r} "
-                             f"have {len(vector_cols)} components")
+            raise UserError(f"observations: 'discrete' needs a single 'observation' column, records {source!r} "
+                            f"have {len(vector_cols)} components")
         discrete_obs = False
         if n_observations is not None:
-            raise ValueError(f"n_observations: given ({n_observations}) for vector (continuous) observations")
+            raise UserError(f"n_observations: given ({n_observations}) for vector (continuous) observations")
     else:
         discrete_obs = _kind("observations", observations, obs[:, 0], n_observations, inferred)
     if discrete_obs:
@@ -516,7 +518,7 @@ def _filter_batch(dbmm, data: TensorDict, n_samples: int, generator: torch.Gener
     if _supports_observed(dbmm):
         kwargs["observed"] = observed
     elif missing_any:
-        raise ValueError("records have missing observations, but this DBMM's filter has no 'observed' argument")
+        raise UserError("records have missing observations, but this DBMM's filter has no 'observed' argument")
     if obs.is_floating_point():
         nan = torch.isnan(obs)
         if nan.any():
@@ -601,8 +603,8 @@ def filter_records(dbmm, records: Records | Any, *, batch_size: int = 512, n_sam
         order = (getattr(dbmm, "meta", None) or {}).get("state_order")
         if order is not None:
             if sorted(order) != list(range(flat.shape[-1])):
-                raise ValueError(f"model meta 'state_order' = {order!r} is not a permutation of "
-                                 f"0..{flat.shape[-1] - 1}")
+                raise UserError(f"model meta 'state_order' = {order!r} is not a permutation of "
+                                f"0..{flat.shape[-1] - 1}")
             flat = flat[:, list(order)]
         for k in range(flat.shape[-1]):
             cols[f"b_{k}"] = flat[:, k]
@@ -619,19 +621,19 @@ def check_compatible(dbmm, records: Records) -> None:
     """Raise ``ValueError`` if the records' spaces do not fit the model's."""
     spaces = dbmm.spaces()
     if records.discrete_actions != (spaces["n_actions"] is not None):
-        raise ValueError(f"records {records.source!r}: {'discrete' if records.discrete_actions else 'continuous'} "
-                         "actions, the model expects "
-                         f"{'discrete' if spaces['n_actions'] is not None else 'continuous'}")
+        raise UserError(f"records {records.source!r}: {'discrete' if records.discrete_actions else 'continuous'} "
+                        "actions, the model expects "
+                        f"{'discrete' if spaces['n_actions'] is not None else 'continuous'}")
     if records.discrete_actions and records.n_actions > spaces["n_actions"]:
-        raise ValueError(f"records {records.source!r}: n_actions={records.n_actions}, the model has "
-                         f"{spaces['n_actions']}")
+        raise UserError(f"records {records.source!r}: n_actions={records.n_actions}, the model has "
+                        f"{spaces['n_actions']}")
     if records.discrete_observations != (spaces["n_observations"] is not None):
-        raise ValueError(f"records {records.source!r}: "
-                         f"{'discrete' if records.discrete_observations else 'continuous'} observations, the model "
-                         f"expects {'discrete' if spaces['n_observations'] is not None else 'continuous'}")
+        raise UserError(f"records {records.source!r}: "
+                        f"{'discrete' if records.discrete_observations else 'continuous'} observations, the model "
+                        f"expects {'discrete' if spaces['n_observations'] is not None else 'continuous'}")
     if records.discrete_observations and records.n_observations > spaces["n_observations"]:
-        raise ValueError(f"records {records.source!r}: n_observations={records.n_observations}, the model has "
-                         f"{spaces['n_observations']}")
+        raise UserError(f"records {records.source!r}: n_observations={records.n_observations}, the model has "
+                        f"{spaces['n_observations']}")
     if not records.discrete_observations and records.obs_dim != spaces["obs_dim"]:
-        raise ValueError(f"records {records.source!r}: observation dimension {records.obs_dim}, the model has "
-                         f"{spaces['obs_dim']}")
+        raise UserError(f"records {records.source!r}: observation dimension {records.obs_dim}, the model has "
+                        f"{spaces['obs_dim']}")

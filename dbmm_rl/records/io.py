@@ -25,6 +25,7 @@ from typing import Any
 import torch
 
 from dbmm_rl.common.checkpoint import atomic_write_bytes
+from dbmm_rl.common.errors import UserError
 from dbmm_rl.model.dbmm import build_dbmm
 
 __all__ = ["MODEL_FORMAT", "MODEL_VERSION", "save_model", "load_model", "model_build_kwargs"]
@@ -43,8 +44,8 @@ def model_build_kwargs(dbmm) -> dict[str, Any]:
     """
     kwargs = getattr(dbmm, "build_kwargs", None)
     if not isinstance(kwargs, Mapping):
-        raise ValueError("dbmm: has no build_kwargs (build it with dbmm_rl.build_dbmm, or set "
-                         "dbmm.build_kwargs to the dict of build_dbmm arguments)")
+        raise UserError("dbmm: has no build_kwargs (build it with dbmm_rl.build_dbmm, or set "
+                        "dbmm.build_kwargs to the dict of build_dbmm arguments)")
     return dict(kwargs)
 
 
@@ -100,8 +101,8 @@ def _benchmark_spaces(env_name: str) -> dict[str, Any]:
                 "n_observations": getattr(model, "n_observations", None), "obs_dim": 1}
     if env_name == "continuous":
         return {"discrete": False, "n_states": 1, "action_dim": 1, "obs_dim": 1}
-    raise ValueError(f"checkpoint config: env.name = {env_name!r} is not a known benchmark "
-                     "(bridge, continuous, railway)")
+    raise UserError(f"checkpoint config: env.name = {env_name!r} is not a known benchmark "
+                    "(bridge, continuous, railway)")
 
 
 def _train_build_kwargs(config: Mapping[str, Any]) -> dict[str, Any]:
@@ -111,7 +112,7 @@ def _train_build_kwargs(config: Mapping[str, Any]) -> dict[str, Any]:
         kwargs = dict(config["env"]["dbmm"])
         model = dict(config["model"])
     except (KeyError, TypeError) as err:
-        raise ValueError(f"checkpoint config: missing entry {err} (expected env.name, env.dbmm, model)") from None
+        raise UserError(f"checkpoint config: missing entry {err} (expected env.name, env.dbmm, model)") from None
     model.pop("name", None)
     n_latent = model.pop("n_latent", None)
     kwargs.update(model)
@@ -133,15 +134,15 @@ def _load_model_file(path: Path):
     try:
         payload = torch.load(path, weights_only=True, map_location="cpu")
     except Exception as err:
-        raise ValueError(f"{str(path)!r}: not a readable model file ({err})") from err
+        raise UserError(f"{str(path)!r}: not a readable model file ({err})") from err
     if not isinstance(payload, dict) or payload.get("format") != MODEL_FORMAT:
-        raise ValueError(f"{str(path)!r}: format {payload.get('format') if isinstance(payload, dict) else None!r}, "
-                         f"expected {MODEL_FORMAT!r}")
+        raise UserError(f"{str(path)!r}: format {payload.get('format') if isinstance(payload, dict) else None!r}, "
+                        f"expected {MODEL_FORMAT!r}")
     if payload.get("version") != MODEL_VERSION:
-        raise ValueError(f"{str(path)!r}: version {payload.get('version')!r}, expected {MODEL_VERSION}")
+        raise UserError(f"{str(path)!r}: version {payload.get('version')!r}, expected {MODEL_VERSION}")
     for key in ("build_kwargs", "state_dict"):
         if key not in payload:
-            raise ValueError(f"{str(path)!r}: entry {key!r} is missing")
+            raise UserError(f"{str(path)!r}: entry {key!r} is missing")
     dbmm = build_dbmm(**payload["build_kwargs"])
     dbmm.load_state_dict(payload["state_dict"])
     dbmm.meta = dict(payload.get("meta") or {})
@@ -154,7 +155,7 @@ def _load_checkpoint_file(path: Path):
     state = load_checkpoint(path)
     for key in ("config", "model"):
         if key not in state:
-            raise ValueError(f"{str(path)!r}: checkpoint has no {key!r} entry")
+            raise UserError(f"{str(path)!r}: checkpoint has no {key!r} entry")
     dbmm = build_dbmm(**_train_build_kwargs(state["config"]))
     from dbmm_rl.training.averaging import averaged_state_dict
 
@@ -184,10 +185,10 @@ def load_model(path: str | os.PathLike):
         elif (path / CHECKPOINT_FILE).is_file():
             path = path / CHECKPOINT_FILE
         else:
-            raise ValueError(f"{str(path)!r}: the directory holds neither {MODEL_FILE} (dbmm-fit) nor "
-                             f"{CHECKPOINT_FILE} (dbmm-train)")
+            raise UserError(f"{str(path)!r}: the directory holds neither {MODEL_FILE} (dbmm-fit) nor "
+                            f"{CHECKPOINT_FILE} (dbmm-train)")
     elif not path.is_file():
-        raise ValueError(f"{str(path)!r}: no such file or directory")
+        raise UserError(f"{str(path)!r}: no such file or directory")
     with open(path, "rb") as handle:
         head = handle.read(8)
     dbmm = _load_checkpoint_file(path) if head == b"DBMMCKPT" else _load_model_file(path)

@@ -22,6 +22,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from dbmm_rl.common.config import ConfigError
+
 __all__ = ["HMMParams", "random_hmm", "structured_hmm", "hmm_loglik", "hmm_filter", "baum_welch", "lbfgs_fit",
            "merge_states", "split_state", "split_merge_moves", "split_merge_candidates", "split_merge_search",
            "state_occupancy", "load_hmm", "dbmm_hmm",
@@ -624,45 +626,46 @@ def _check_search_config(cfg) -> dict:
     block = dict(cfg)
     unknown = sorted(set(block) - set(SEARCH_KEYS))
     if unknown:
-        raise ValueError(f"config key 'loop.init_search.{unknown[0]}' is unknown; expected keys {sorted(SEARCH_KEYS)}")
+        raise ConfigError(f"config key 'loop.init_search.{unknown[0]}' is unknown; expected keys {sorted(SEARCH_KEYS)}")
     missing = sorted(set(SEARCH_KEYS) - set(block))
     if missing:
-        raise ValueError(f"config key 'loop.init_search.{missing[0]}' is missing")
+        raise ConfigError(f"config key 'loop.init_search.{missing[0]}' is missing")
     for key in ("loops", "split_merge_loops"):
         loops = list(block[key])
         if not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in loops):
-            raise ValueError(f"config key 'loop.init_search.{key}' = {loops!r}: expected a list of loop indices >= 0")
+            raise ConfigError(f"config key 'loop.init_search.{key}' = {loops!r}: expected a list of loop indices >= 0")
         block[key] = loops
     stray = sorted(set(block["split_merge_loops"]) - set(block["loops"]))
     if stray:
-        raise ValueError(f"config key 'loop.init_search.split_merge_loops' = {block['split_merge_loops']!r}: loop "
-                         f"{stray[0]} is not a search loop (loop.init_search.loops = {block['loops']!r})")
+        raise ConfigError(f"config key 'loop.init_search.split_merge_loops' = {block['split_merge_loops']!r}: loop "
+                          f"{stray[0]} is not a search loop (loop.init_search.loops = {block['loops']!r})")
     for key in ("polish_from", "polish_lbfgs_from"):
         value = block[key]
         if value is not None and (not isinstance(value, int) or isinstance(value, bool) or value < 0):
-            raise ValueError(f"config key 'loop.init_search.{key}' = {value!r}: expected a loop index >= 0 or null")
+            raise ConfigError(f"config key 'loop.init_search.{key}' = {value!r}: expected a loop index >= 0 or null")
     first, lbfgs = block["polish_from"], block["polish_lbfgs_from"]
     if lbfgs is not None and (first is None or lbfgs < first):
-        raise ValueError(f"config key 'loop.init_search.polish_lbfgs_from' = {lbfgs!r}: the L-BFGS polish starts "
-                         f"in a polish loop, expected >= loop.init_search.polish_from = {first!r} (null: no polish)")
+        raise ConfigError(f"config key 'loop.init_search.polish_lbfgs_from' = {lbfgs!r}: the L-BFGS polish starts "
+                          f"in a polish loop, expected >= loop.init_search.polish_from = {first!r} (null: no polish)")
     for key in ("restarts", "keep", "iterations", "max_trials", "split_merge_top", "split_merge_screen",
                 "split_merge_trials", "split_merge_draws", "polish_iterations", "polish_lbfgs_passes"):
         value = block[key]
         if not isinstance(value, int) or isinstance(value, bool) or value < (0 if key == "iterations" else 1):
-            raise ValueError(f"config key 'loop.init_search.{key}' = {value!r}: expected a positive integer")
+            raise ConfigError(f"config key 'loop.init_search.{key}' = {value!r}: expected a positive integer")
     if not 0.0 < float(block["holdout"]) < 1.0:
-        raise ValueError(f"config key 'loop.init_search.holdout' = {block['holdout']!r}: expected a fraction in (0, 1)")
+        raise ConfigError(f"config key 'loop.init_search.holdout' = {block['holdout']!r}: "
+                          "expected a fraction in (0, 1)")
     for key in ("concentration", "noise"):
         if float(block[key]) < 0 or (key == "noise" and float(block[key]) == 0):
-            raise ValueError(f"config key 'loop.init_search.{key}' = {block[key]!r}: expected > 0")
+            raise ConfigError(f"config key 'loop.init_search.{key}' = {block[key]!r}: expected > 0")
     if not float(block["split_merge_perturb"]) > 0:
-        raise ValueError(f"config key 'loop.init_search.split_merge_perturb' = {block['split_merge_perturb']!r}: "
-                         "expected > 0")
+        raise ConfigError(f"config key 'loop.init_search.split_merge_perturb' = {block['split_merge_perturb']!r}: "
+                          "expected > 0")
     if block["reference"] not in SEARCH_REFERENCES:
-        raise ValueError(f"config key 'loop.init_search.reference' = {block['reference']!r}: expected one of "
-                         f"{list(SEARCH_REFERENCES)}")
+        raise ConfigError(f"config key 'loop.init_search.reference' = {block['reference']!r}: expected one of "
+                          f"{list(SEARCH_REFERENCES)}")
     if float(block["significance"]) < 0:
-        raise ValueError(f"config key 'loop.init_search.significance' = {block['significance']!r}: expected >= 0")
+        raise ConfigError(f"config key 'loop.init_search.significance' = {block['significance']!r}: expected >= 0")
     return block
 
 
@@ -672,9 +675,9 @@ def check_search(cfg, dbmm) -> None:
     block = _check_search_config(cfg)
     for key, off in (("loops", "[]"), ("polish_from", "null")):
         if block[key] not in ([], None) and not _categorical_kappa(dbmm):
-            raise ValueError(f"config key 'loop.init_search.{key}' = {block[key]!r}: the basin search needs "
-                             "model.architecture 'bayes' or 'bayes_kappa' with a non-autoregressive categorical "
-                             f"observation model; set loop.init_search.{key}={off} for this model")
+            raise ConfigError(f"config key 'loop.init_search.{key}' = {block[key]!r}: the basin search needs "
+                              "model.architecture 'bayes' or 'bayes_kappa' with a non-autoregressive categorical "
+                              f"observation model; set loop.init_search.{key}={off} for this model")
 
 
 def polish_method(cfg, loop: int) -> str | None:

@@ -50,7 +50,6 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
-import hydra
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
@@ -58,6 +57,7 @@ from tensordict import TensorDictBase
 from torch import Tensor
 from tqdm.auto import tqdm
 
+from dbmm_rl.common.app import hydra_app
 from dbmm_rl.common.checkpoint import (
     CheckpointError,
     atomic_write_text,
@@ -67,6 +67,7 @@ from dbmm_rl.common.checkpoint import (
     restore_rng_state,
     save_checkpoint,
 )
+from dbmm_rl.common.errors import UserError
 from dbmm_rl.training import config as C
 
 __all__ = ["main", "run", "build_parts", "TrainingParts", "collect", "update", "evaluate", "metric_columns", "TIMING_COLUMNS",
@@ -443,8 +444,8 @@ def _check_resume_config(saved: Mapping, current: Mapping, path: Path) -> None:
     diff = sorted(k for k in set(a) | set(b) if not free(k) and a.get(k) != b.get(k))
     if diff:
         details = ", ".join(f"{k}: checkpoint {a.get(k)!r} vs now {b.get(k)!r}" for k in diff[:8])
-        raise ValueError(f"resume=true: the config differs from the one in {str(path)!r} ({details}); "
-                         "resume with the same config or start a new run directory")
+        raise UserError(f"resume=true: the config differs from the one in {str(path)!r} ({details}); "
+                        "resume with the same config or start a new run directory")
 
 
 def _to_jsonable(obj: Any) -> Any:
@@ -566,8 +567,8 @@ def _checkpoint_buffer(cfg: DictConfig) -> bool:
     section = cfg.get("checkpoint", None)
     value = True if section is None else section.get("buffer", True)
     if not isinstance(value, bool):
-        raise ValueError(f"checkpoint.buffer={value!r}: expected true (exact resume) or false (smaller "
-                         "checkpoints without the replay buffer)")
+        raise UserError(f"checkpoint.buffer={value!r}: expected true (exact resume) or false (smaller "
+                        "checkpoints without the replay buffer)")
     return value
 
 
@@ -582,7 +583,7 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
     its message, how to resume, and exits with status 130).
 
     Raises:
-        ValueError: a bad config (before any work), ``resume=false`` with a checkpoint already
+        UserError: a bad config (before any work), ``resume=false`` with a checkpoint already
             in ``run_dir``, ``resume=true`` with a different config or with a checkpoint that
             holds no replay buffer (``checkpoint.buffer=false``).
         CheckpointError: ``resume=true`` and the checkpoint is truncated or corrupt.
@@ -608,8 +609,8 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
     for stale in run_dir.glob(f".{CHECKPOINT}.*.tmp"):  # left by a kill during a checkpoint write
         stale.unlink()
     if ckpt_path.exists() and not cfg.resume:
-        raise ValueError(f"{str(ckpt_path)!r} exists: pass resume=true to continue that run, or choose a new "
-                         "hydra.run.dir")
+        raise UserError(f"{str(ckpt_path)!r} exists: pass resume=true to continue that run, or choose a new "
+                        "hydra.run.dir")
     start, cpu_start = time.perf_counter(), time.process_time()
     if cfg.threads is not None:
         torch.set_num_threads(int(cfg.threads))
@@ -662,16 +663,16 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
             raise CheckpointError(f"checkpoint {str(ckpt_path)!r}: {len(state['rows'])} metrics rows for "
                                   f"{state['loop']} finished loops")
         if state["buffer"] is None and state["loop"] < int(cfg.loop.evaluations):
-            raise ValueError(f"resume=true: {str(ckpt_path)!r} was written with checkpoint.buffer=false and holds "
-                             "no replay buffer, so the run cannot continue as it would have; start a new "
-                             "hydra.run.dir (the model weights in the checkpoint can still be loaded)")
+            raise UserError(f"resume=true: {str(ckpt_path)!r} was written with checkpoint.buffer=false and holds "
+                            "no replay buffer, so the run cannot continue as it would have; start a new "
+                            "hydra.run.dir (the model weights in the checkpoint can still be loaded)")
         dbmm.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         if state["buffer"] is not None:
             if capacity < int(state["buffer"]["n_trials"]):
-                raise ValueError(f"resume=true: loop.evaluations = {cfg.loop.evaluations} leaves a buffer of "
-                                 f"{capacity} trials, the checkpoint holds {state['buffer']['n_trials']}")
+                raise UserError(f"resume=true: loop.evaluations = {cfg.loop.evaluations} leaves a buffer of "
+                                f"{capacity} trials, the checkpoint holds {state['buffer']['n_trials']}")
             buffer.load_state_dict(state["buffer"])
         restore_rng_state(state["rng"], generators)
         rows = list(state["rows"])
@@ -824,19 +825,16 @@ def _headline(row: dict, headline: tuple[str, ...]) -> dict[str, str]:
 CONF_DIR = C.CONF_DIR
 
 
-@hydra.main(config_path=C.CONF_PATH, config_name="config", version_base=None)
+@hydra_app("config", "dbmm-train")
 def main(cfg: DictConfig) -> None:
     """Hydra entry point (``dbmm-train``, ``python -m dbmm_rl.training.train``; ``--help`` lists the groups).
 
-    A config error is printed as one message, without a traceback, and exits with status 2.
+    A user error (a bad config key, an existing checkpoint, a resume that does not match) is
+    printed as one line, without a traceback, and exits with status 2.
     """
     from hydra.core.hydra_config import HydraConfig
 
-    try:
-        C.validate_config(cfg)
-    except C.ConfigError as err:
-        print(f"dbmm-train: config error: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
+    C.validate_config(cfg)
     try:
         run(cfg, HydraConfig.get().runtime.output_dir)
     except TrainingInterrupted as stop:

@@ -2,6 +2,7 @@
 #   dbmm-fit data=records.csv model.n_states=5 hydra.run.dir=runs/fit1
 defaults:
   - fit_schema
+  - override hydra/help: fit
   - _self_
 
 data: ???              # CSV or Parquet records file

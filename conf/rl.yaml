@@ -4,6 +4,7 @@ defaults:
   - rl: ppo
   - model: bayes     # unused here; present because an env file may override it (railway)
   - env: bridge
+  - override hydra/help: rl
   - _self_
 
 belief: exact        # exact | dbmm | none | lstm

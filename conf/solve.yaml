@@ -5,6 +5,7 @@ defaults:
   # not supported by the solver (docs/decisions.md)
   - model: bayes     # unused here; present because an env file may override it (railway)
   - env: bridge
+  - override hydra/help: solve
   - _self_
 
 gamma: 0.95

@@ -173,3 +173,50 @@ def test_one_line_joins_hydra_messages():
 
     assert one_line("Could not override 'x'.\nTo append to your config use +x=1\nKey 'x' not in 'C'\n"
                     "    full_key: x") == "Could not override 'x'. To append to your config use +x=1; Key 'x' not in 'C'; full_key: x"
+
+
+# ------------------------------------------------------------------ help
+@pytest.mark.parametrize("app, words", [
+    ("dbmm-fit", ["data=PATH", "model.n_states=5", "model.pt", "learned_model.json", "metrics.csv"]),
+    ("dbmm-filter", ["run=DIR", "out=beliefs.csv", "log=null", "predictive_loglik"]),
+    ("dbmm-solve", ["gamma=0.95", "pbvi.max_beliefs=300", "solution.json", "policy.pt"]),
+    ("dbmm-rl", ["belief=exact", "dbmm_path=DIR", "metrics.csv", "policy_best.pt"]),
+])
+def test_each_app_has_its_own_help(tmp_path, app, words):
+    result = _run(app, "--help", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    out = result.stdout
+    assert out.startswith(f"{app}: ") and f"Usage: {app} " in out and f"Example: {app} " in out
+    for word in words:
+        assert word in out, word
+    # not the trainer's groups, not Hydra's generic text
+    assert "collector" not in out and "powered by Hydra" not in out and "$APP_CONFIG_GROUPS" not in out
+    assert list(tmp_path.iterdir()) == []
+
+
+# ------------------------------------------------------------------ files written
+def _tree(root: Path) -> set[str]:
+    return {str(p.relative_to(root)) for p in root.rglob("*")}
+
+
+def test_fit_and_filter_write_only_where_asked(tmp_path):
+    """A fit writes only into its run dir; a filter run writes only ``out=`` and ``log=``:
+    no outputs/, .hydra/ or log file in the working directory."""
+    rows = [f"{trial},{t},{(trial + t) % 2},{(trial * t) % 3}" for trial in range(6) for t in range(4)]
+    _records(tmp_path / "r.csv", rows)
+    before = _tree(tmp_path)
+    fit = _run("dbmm-fit", "data=r.csv", "model.n_states=2", "restarts=1", "screen_epochs=0", "optim.max_epochs=2",
+               "optim.batch_size=4", "figures=false", "progress=false", f"hydra.run.dir={tmp_path / 'fit1'}",
+               cwd=tmp_path)
+    assert fit.returncode == 0, fit.stderr[-3000:]
+    new = _tree(tmp_path) - before
+    assert {p.split("/")[0] for p in new} == {"fit1"} and {"fit1/model.pt", "fit1/.hydra"} <= new
+    before = _tree(tmp_path)
+    filtered = _run("dbmm-filter", "run=fit1", "data=r.csv", "out=out/beliefs.csv", cwd=tmp_path)
+    assert filtered.returncode == 0, filtered.stderr[-3000:]
+    assert _tree(tmp_path) - before == {"out", "out/beliefs.csv"}
+    before = _tree(tmp_path)
+    logged = _run("dbmm-filter", "run=fit1", "data=r.csv", "out=out/b2.parquet", "log=out/b2.log", cwd=tmp_path)
+    assert logged.returncode == 0, logged.stderr[-3000:]
+    assert _tree(tmp_path) - before == {"out/b2.parquet", "out/b2.log"}
+    assert "24 rows" in (tmp_path / "out" / "b2.log").read_text()

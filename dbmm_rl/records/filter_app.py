@@ -30,6 +30,7 @@ class FilterConfig:
     run: str = MISSING
     data: str = MISSING
     out: str = "beliefs.csv"
+    log: str | None = None
     batch_size: int = 512
     mc_samples: int = 64
     seed: int = 0

@@ -22,7 +22,6 @@ column ``sim_return``) and ``summary.json``.
 """
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 import math
@@ -42,6 +41,7 @@ from dbmm_rl.benchmarks.registry import discrete_env
 from dbmm_rl.common.app import hydra_app
 from dbmm_rl.common.config import ConfigError
 from dbmm_rl.common.errors import UserError
+from dbmm_rl.common.metrics_csv import write_metrics
 from dbmm_rl.training.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
 
 __all__ = ["RLConfig", "PPOConfig", "DQNConfig", "make_env", "build_policy", "evaluate_policy", "train", "load_policy",
@@ -478,15 +478,7 @@ def train(cfg, run_dir: str | os.PathLike) -> dict:
 
 
 def _write_metrics(path: Path, rows: list[dict]) -> None:
-    import io
-
-    from dbmm_rl.common.checkpoint import atomic_write_text
-
-    text = io.StringIO(newline="")
-    writer = csv.DictWriter(text, fieldnames=list(rows[0]))
-    writer.writeheader()
-    writer.writerows(rows)
-    atomic_write_text(path, text.getvalue())
+    write_metrics(path, rows)
 
 
 def _save_policy(path: Path, cfg, policy: Policy, row: dict) -> None:

@@ -53,7 +53,7 @@ def make_env(name: str, batch_size: int = 1, seed: int = 0):
         from envs import RailwayMaintenanceEnv
 
         return RailwayMaintenanceEnv(batch_size=(batch_size,), seed=seed)
-    raise ConfigError(f"env: expected one of ('bridge', 'railway'), got {name!r}")
+    raise ValueError(f"env: expected one of ('bridge', 'railway'), got {name!r}")
 
 
 def solve(cfg: DictConfig, run_dir: str | Path) -> dict:

@@ -25,7 +25,6 @@ process's at the same global batch. Rank 0 writes the outputs.
 """
 from __future__ import annotations
 
-import csv
 import json
 import logging
 import math
@@ -45,6 +44,7 @@ from tqdm.auto import tqdm
 from dbmm_rl.common.app import hydra_app
 from dbmm_rl.common.checkpoint import atomic_write_text
 from dbmm_rl.common.config import ConfigError
+from dbmm_rl.common.metrics_csv import write_metrics
 from dbmm_rl.model.dbmm import build_dbmm
 from dbmm_rl.training.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
 
@@ -420,14 +420,7 @@ def _atomic_text(path: Path, text: str) -> None:
 
 
 def _write_metrics(path: Path, rows: list[dict]) -> None:
-    import io
-
-    buf = io.StringIO()
-    w = csv.writer(buf)
-    w.writerow(METRIC_COLUMNS)
-    for r in rows:
-        w.writerow([repr(r[c]) if isinstance(r[c], float) else r[c] for c in METRIC_COLUMNS])
-    _atomic_text(path, buf.getvalue())
+    write_metrics(path, rows, METRIC_COLUMNS)
 
 
 def _figures(run_dir: Path, rows: list[dict], learned: dict, per_k: list[dict]) -> None:

@@ -36,7 +36,6 @@ Entry points: ``dbmm-train`` / ``python -m dbmm_rl.training.train`` (Hydra CLI, 
 """
 from __future__ import annotations
 
-import csv
 import json
 import logging
 import math
@@ -68,6 +67,7 @@ from dbmm_rl.common.checkpoint import (
     save_checkpoint,
 )
 from dbmm_rl.common.errors import UserError
+from dbmm_rl.common.metrics_csv import write_metrics
 from dbmm_rl.training import config as C
 
 __all__ = ["main", "run", "build_parts", "TrainingParts", "collect", "update", "evaluate", "metric_columns", "TIMING_COLUMNS",
@@ -403,22 +403,9 @@ def update(cfg: DictConfig, loss_module, optimizer, scheduler, buffer, global_st
 
 
 # ----------------------------------------------------------------------------- outputs
-def _format(value: Any) -> str:
-    if isinstance(value, float):
-        return repr(value)
-    return str(value)
-
-
 def _write_metrics(path: Path, rows: list[dict], columns: list[str]) -> None:
     """``metrics.csv`` from all rows so far, atomically (rewritten whole every loop)."""
-    import io
-
-    text = io.StringIO(newline="")
-    writer = csv.writer(text)
-    writer.writerow(columns)
-    for row in rows:
-        writer.writerow([_format(row[c]) for c in columns])
-    atomic_write_text(path, text.getvalue())
+    write_metrics(path, rows, columns)
 
 
 def _make_logger(cfg: DictConfig, run_dir: Path):

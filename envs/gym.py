@@ -15,13 +15,15 @@ imported (``import envs``) — or, with nothing imported, through gymnasium's ow
 
 >>> import gymnasium, envs
 >>> env = gymnasium.make("dbmm/BridgeMaintenance-v0")
->>> env.spec.max_episode_steps, env.reset(seed=0)[1]["state"]
-(100, 0)
+>>> env.spec.max_episode_steps, env.reset(seed=0)[1]
+(100, {'step_count': 0})
+>>> gymnasium.make("dbmm/BridgeMaintenance-v0", ground_truth=True).reset(seed=0)[1]["state"]
+0
 
 Spaces are derived from the specs: ``Categorical(n)`` → ``Discrete(n)``, ``Bounded`` /
-``Unbounded`` → ``Box``. ``info`` carries the ground truth: ``state`` and, for
-discrete-state envs, ``exact_belief`` (the Bayes posterior after the returned observation),
-plus ``step_count``.
+``Unbounded`` → ``Box``. ``info`` holds ``step_count``; with ``ground_truth=True`` (opt-in, as for
+the TorchRL envs) also the ground truth an agent must not see: the hidden ``state`` and, for
+discrete-state envs, ``exact_belief`` (the Bayes posterior after the returned observation).
 """
 from __future__ import annotations
 
@@ -75,13 +77,16 @@ def _to_space(spec) -> spaces.Space:
 class POMDPGymEnv(gymnasium.Env):
     """One trial of a :class:`~envs._base.BatchedPOMDPEnv` as a gymnasium env.
 
-    >>> env = POMDPGymEnv("envs.bridge:BridgeMaintenanceEnv")
+    >>> env = POMDPGymEnv("envs.bridge:BridgeMaintenanceEnv", ground_truth=True)
     >>> obs, info = env.reset(seed=0)
     >>> sorted(info), env.step(0)[1]
     (['exact_belief', 'state', 'step_count'], -4.0)
+    >>> sorted(POMDPGymEnv("envs.bridge:BridgeMaintenanceEnv").reset(seed=0)[1])
+    ['step_count']
 
     Args:
         env_class: the batched env class, or its ``"module:Class"`` path.
+        ground_truth: put the hidden ``state`` (and ``exact_belief``) in ``info``; default off.
         **env_kwargs: passed to ``env_class`` (e.g. ``params=...``); ``batch_size`` is fixed to 1.
 
     Observations: ``int`` for a ``Categorical`` spec, else a numpy array of the spec's shape
@@ -92,16 +97,16 @@ class POMDPGymEnv(gymnasium.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, env_class, **env_kwargs):
+    def __init__(self, env_class, ground_truth: bool = False, **env_kwargs):
         import torch
 
         if "batch_size" in env_kwargs:
             raise ValueError("batch_size: a gymnasium env runs a single trial; do not pass batch_size")
+        if not isinstance(ground_truth, bool):
+            raise ValueError(f"ground_truth: expected true or false, got {ground_truth!r}")
         self._torch = torch
-        if "ground_truth" in env_kwargs:
-            raise ValueError("ground_truth: a gymnasium env always reports the ground truth in info; do not pass it")
-        # Ground truth goes to ``info``, where gymnasium keeps what the agent is not meant to see.
-        self.env = _resolve(env_class)(batch_size=(1,), ground_truth=True, **env_kwargs)
+        # With ground_truth the env's state (and exact belief) go to ``info`` (env.ground_truth_keys).
+        self.env = _resolve(env_class)(batch_size=(1,), ground_truth=ground_truth, **env_kwargs)
         self.model = self.env.model
         self.horizon = self.env.horizon
         self.observation_space = _to_space(self.env.observation_spec["observation"][0])

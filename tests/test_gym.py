@@ -36,7 +36,7 @@ assert "envs" not in sys.modules
 for gym_id in {gym_ids!r}:
     env = gymnasium.make({prefix!r} + gym_id)
     obs, info = env.reset(seed=0)
-    print(gym_id, env.spec.max_episode_steps, "state" in info)
+    print(gym_id, env.spec.max_episode_steps, "step_count" in info)
 """
 
 
@@ -61,13 +61,17 @@ def test_max_episode_steps_is_the_horizon():
         assert gymnasium.make(gym_id).unwrapped.horizon == horizon
 
 
+# The continuous benchmark observes the state plus Gaussian noise and the railway a Student-t
+# process truncated above only, so their observation spaces are unbounded (Box(-inf, inf)) by
+# nature; gymnasium's checker warns about every infinite bound, which here is the true space.
+@pytest.mark.filterwarnings("ignore:.*A Box observation space (minimum|maximum) value is -?infinity:UserWarning")
 @pytest.mark.parametrize("gym_id", list(GYM_IDS))
 def test_env_checker_and_episode(gym_id):
     env = gymnasium.make(gym_id)
     check_env(env.unwrapped, skip_render_check=True)
     obs, info = env.reset(seed=0)
     assert env.observation_space.contains(obs)
-    assert "state" in info and info["step_count"] == 0
+    assert info == {"step_count": 0}
     horizon = MAX_EPISODE_STEPS[gym_id]
     for t in range(horizon):
         obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
@@ -76,8 +80,24 @@ def test_env_checker_and_episode(gym_id):
     assert info["step_count"] == horizon
 
 
+def test_ground_truth_is_opt_in():
+    """By default ``info`` holds only the step count, on reset and on every step; the hidden state
+    and the exact belief come with ``ground_truth=True`` (as for the TorchRL envs)."""
+    for gym_id in GYM_IDS:
+        env = gymnasium.make(gym_id)
+        _, info = env.reset(seed=0)
+        assert info == {"step_count": 0}
+        *_, info = env.step(env.action_space.sample())
+        assert info == {"step_count": 1}
+        assert env.unwrapped.env.ground_truth_keys == ()
+        _, info = gymnasium.make(gym_id, ground_truth=True).reset(seed=0)
+        assert "state" in info and ("exact_belief" in info) == (gym_id != "dbmm/ContinuousMaintenance-v0")
+    with pytest.raises(ValueError, match="ground_truth"):
+        POMDPGymEnv(BridgeMaintenanceEnv, ground_truth="yes")
+
+
 def test_bridge_info_and_spaces():
-    env = gymnasium.make("dbmm/BridgeMaintenance-v0")
+    env = gymnasium.make("dbmm/BridgeMaintenance-v0", ground_truth=True)
     assert env.observation_space == gymnasium.spaces.Discrete(3)
     assert env.action_space == gymnasium.spaces.Discrete(4)
     obs, info = env.reset(seed=1)
@@ -98,7 +118,7 @@ def test_continuous_spaces():
                                              (ContinuousMaintenanceEnv, "dbmm/ContinuousMaintenance-v0"),
                                              (RailwayMaintenanceEnv, "dbmm/RailwayMaintenance-v0")])
 def test_same_trajectory_as_batched_env(env_cls, gym_id):
-    gym_env = gymnasium.make(gym_id)
+    gym_env = gymnasium.make(gym_id, ground_truth=True)
     gym_env.action_space.seed(0)
     actions = [gym_env.action_space.sample() for _ in range(30)]
     obs, info = gym_env.reset(seed=42)
@@ -154,7 +174,7 @@ def test_batch_size_rejected():
 
 
 def test_railway_make_and_step():
-    env = gymnasium.make("dbmm/RailwayMaintenance-v0")
+    env = gymnasium.make("dbmm/RailwayMaintenance-v0", ground_truth=True)
     obs, info = env.reset(seed=0)
     assert "state" in info and "exact_belief" in info
     for _ in range(3):

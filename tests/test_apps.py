@@ -220,3 +220,14 @@ def test_fit_and_filter_write_only_where_asked(tmp_path):
     assert logged.returncode == 0, logged.stderr[-3000:]
     assert _tree(tmp_path) - before == {"out/b2.parquet", "out/b2.log"}
     assert "24 rows" in (tmp_path / "out" / "b2.log").read_text()
+
+
+def test_solve_and_rl_configs_go_through_the_schema_walker(tmp_path):
+    _assert_one_line(_run("dbmm-solve", "gamma=1.5", f"hydra.run.dir={tmp_path / 's'}", cwd=tmp_path),
+                     "dbmm-solve", "config key 'gamma' = 1.5 must be < 1.0")
+    _assert_one_line(_run("dbmm-solve", "seed=-1", f"hydra.run.dir={tmp_path / 's'}", cwd=tmp_path),
+                     "dbmm-solve", "config key 'seed' = -1 must be >= 0")
+    # a key added on the command line (+key=...) that no schema has
+    _assert_one_line(_run("dbmm-rl", "+foo=1", f"hydra.run.dir={tmp_path / 'r'}", cwd=tmp_path),
+                     "dbmm-rl", "config key 'foo' is not a key of 'the config'")
+    assert not (tmp_path / "s" / "solution.json").exists() and not (tmp_path / "r" / "metrics.csv").exists()

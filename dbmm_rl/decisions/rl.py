@@ -39,7 +39,7 @@ from torch import nn
 
 from dbmm_rl.benchmarks.registry import discrete_env
 from dbmm_rl.common.app import hydra_app
-from dbmm_rl.common.config import ConfigError
+from dbmm_rl.common.config import ConfigError, validate_schema
 from dbmm_rl.common.errors import UserError
 from dbmm_rl.common.metrics_csv import write_metrics
 from dbmm_rl.training.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
@@ -133,6 +133,7 @@ cs.store(group="rl", name="dqn_schema", node=DQNConfig)
 
 def validate(cfg) -> None:
     """Raise :class:`~dbmm_rl.common.config.ConfigError` naming the offending key."""
+    validate_schema(RLConfig, cfg)  # unknown keys and wrong types first (the schema walker)
     if cfg.belief not in BELIEF_INPUTS:
         raise ConfigError(f"belief: expected one of {BELIEF_INPUTS}, got {cfg.belief!r}")
     if cfg.sim not in SIMULATORS:

@@ -17,7 +17,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
 from dbmm_rl.common.app import hydra_app
-from dbmm_rl.common.config import ConfigError
+from dbmm_rl.common.config import ConfigError, schema_field, validate_schema
 from dbmm_rl.decisions.solver import PBVIConfig, pomdp_arrays, save_solution, solve_pomdp
 from dbmm_rl.training.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
 
@@ -35,9 +35,9 @@ class SolveConfig:
     loss: Any = None
     optim: Any = None
     loop: Any = None
-    gamma: float = 0.95
+    gamma: float = schema_field(0.95, low=0.0, high=1.0, low_open=True, high_open=True)
     pbvi: PBVIConfig = dataclasses.field(default_factory=PBVIConfig)
-    seed: int = 0
+    seed: int = schema_field(0, low=0)
 
 
 ConfigStore.instance().store(name="solve_schema", node=SolveConfig)
@@ -58,6 +58,7 @@ def make_env(name: str, batch_size: int = 1, seed: int = 0):
 
 def solve(cfg: DictConfig, run_dir: str | Path) -> dict:
     """Solve ``cfg.env`` and write the solution into ``run_dir``; returns the summary."""
+    validate_schema(SolveConfig, cfg)  # keys, types, ranges (ConfigError naming the key)
     name = cfg.env.name
     if name not in SOLVABLE_ENVS:
         raise ConfigError(f"env: the solver supports {SOLVABLE_ENVS} (finite observations); got {name!r}. "

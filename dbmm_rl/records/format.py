@@ -140,6 +140,18 @@ class Records:
 
         The buffer validates real steps for finite values, so float placeholders of missing
         observations are stored as 0 (``observed`` says they are not observations).
+
+        >>> import pandas as pd
+        >>> rec = records_from_dataframe(pd.DataFrame({"trial": [0, 0, 1, 1, 2, 2], "t": [0, 1] * 3,
+        ...                                            "action": [0, 1] * 3, "observation": [0, 1, 1, 2, 0, 0]}))
+        >>> rec.trials, rec.data.batch_size, rec.n_observations
+        ([0, 1, 2], torch.Size([3, 2]), 3)
+        >>> train, val = rec.split(1 / 3, seed=0)  # by trial
+        >>> train.trials, val.trials
+        ([0, 1], [2])
+        >>> buffer = train.to_replay_buffer()
+        >>> len(buffer), buffer.sample(2)["observation"].shape
+        (2, torch.Size([2, 2]))
         """
         from dbmm_rl.training.data import make_replay_buffer
 

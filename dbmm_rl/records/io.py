@@ -174,6 +174,15 @@ def load_model(path: str | os.PathLike):
 
     The returned model has ``build_kwargs`` and ``meta`` (what was saved beside the weights).
 
+    >>> import tempfile
+    >>> from dbmm_rl.model.dbmm import build_dbmm
+    >>> run_dir = tempfile.mkdtemp()  # as a dbmm-fit run directory holds model.pt
+    >>> _ = save_model(build_dbmm(belief="categorical", n_states=2, n_actions=2, observation="categorical",
+    ...                           n_observations=3), f"{run_dir}/model.pt", meta={"source": "example"})
+    >>> model = load_model(run_dir)
+    >>> model.meta["source"], model.training, model.spaces()["n_observations"]
+    ('example', False, 3)
+
     Raises:
         ValueError: the path does not exist, holds neither file, or the file is not a model
             (``CheckpointError``, a ``ValueError``, for a truncated or corrupt checkpoint).

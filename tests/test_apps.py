@@ -142,6 +142,15 @@ def test_train_run_errors_are_one_line(tmp_path):
     _assert_one_line(_run("dbmm-train", "loop.foo=1", cwd=tmp_path), "dbmm-train", "config error", "loop.foo")
 
 
+def test_train_resume_mismatch_is_one_line(tmp_path):
+    tiny = ["env.horizon=4", "loop.evaluations=1", "loop.trials=4", "loop.batch_size=2", "loop.updates=1",
+            "loop.simulator_trials=2", "loop.progress=false", "loop.figures=false", f"hydra.run.dir={tmp_path / 'run'}"]
+    first = _run("dbmm-train", *tiny, cwd=tmp_path)
+    assert first.returncode == 0, first.stderr[-3000:]
+    _assert_one_line(_run("dbmm-train", *tiny, "resume=true", "seed=1", cwd=tmp_path), "dbmm-train",
+                     "resume=true: the config differs", "seed: checkpoint 0 vs now 1")
+
+
 def test_a_bug_keeps_its_traceback_and_full_error_shows_user_errors(tmp_path, monkeypatch):
     """Only user errors are shortened: any other exception is reported by Hydra with its traceback
     (exit 1), and HYDRA_FULL_ERROR=1 shows a user error's traceback too."""

@@ -33,7 +33,11 @@ import logging
 import os
 import sys
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
+
+import hydra
+from omegaconf.errors import MissingMandatoryValue
 
 from dbmm_rl.common.config import CONF_PATH, ConfigError
 from dbmm_rl.common.errors import UserError
@@ -86,8 +90,6 @@ def _exit_user_error(app: str, message: str, kind: str = "error") -> None:
 
 def _report_user_errors(task: Callable[[Any], Any], app: str) -> Callable[[Any], Any]:
     """``task`` with a :class:`UserError` (or an unset mandatory key) turned into one line and exit 2."""
-    from omegaconf.errors import MissingMandatoryValue
-
     @functools.wraps(task)
     def guarded(cfg: Any) -> Any:
         try:
@@ -162,8 +164,6 @@ def _omegaconf_message(err: Exception) -> str:
 
 
 def _add_log_file(path: str) -> logging.Handler:
-    from pathlib import Path
-
     Path(path).expanduser().parent.mkdir(parents=True, exist_ok=True)
     handler = logging.FileHandler(path)
     handler.setFormatter(logging.Formatter("[%(asctime)s][%(name)s][%(levelname)s] - %(message)s"))
@@ -184,8 +184,6 @@ def hydra_app(config_name: str, app: str, *, log_key: str | None = None
     ``main(cfg)`` called with a config runs the task directly (as ``hydra.main`` does), user
     errors included.
     """
-    import hydra
-
     def decorate(task: Callable[[Any], Any]) -> Callable[..., Any]:
         def with_log(cfg: Any) -> Any:
             path = cfg.get(log_key) if log_key is not None else None

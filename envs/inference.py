@@ -1,7 +1,9 @@
 """Known-model inference and simulation: pure functions on a model description.
 
 A benchmark is a model description (:mod:`envs.models`) plus these functions, in the spirit of
-dynamax's ``hmm_filter``: the algorithm is written once and every user calls it.
+dynamax's ``hmm_filter``: the algorithm is written once and every user calls it. The forward
+algorithm itself is :mod:`envs.hmm`'s (shared with the basin search and the records' smoothing);
+this module turns a model description into its arrays.
 
 * Bayes primitives: :func:`predict`, :func:`log_predict`, :func:`bayes_update` (log-space).
 * The exact discrete filter: :func:`exact_filter_step` (one step, online) and
@@ -24,6 +26,7 @@ import torch
 from tensordict import TensorDict
 from torch import Tensor
 
+from envs import hmm
 from envs.models import ContinuousPOMDP, DiscretePOMDP
 
 __all__ = [
@@ -56,15 +59,12 @@ def predict(belief: Tensor, transition: Tensor, action: Tensor) -> Tensor:
     >>> predict(torch.tensor([[1.0, 0.0]]), P, torch.tensor([0]))
     tensor([[0.9000, 0.1000]])
     """
-    n_actions, n_states, _ = transition.shape
     if belief.shape[:-1] != action.shape:
         matrices = transition[action]  # [..., S, S], broadcasting belief against action
         return (belief.unsqueeze(-2) @ matrices).squeeze(-2)
     # One [.., S] x [S, A*S] matmul for every action at once, then pick each row's action: about
     # 4x faster than gathering a [..., S, S] matrix per row at batch 4096 (measured, CPU time).
-    every_action = belief @ transition.permute(1, 0, 2).reshape(n_states, n_actions * n_states)
-    index = action.reshape(*action.shape, 1, 1).expand(*action.shape, 1, n_states)
-    return every_action.view(*action.shape, n_actions, n_states).gather(-2, index).squeeze(-2)
+    return hmm.predict(belief, transition, action)
 
 
 def log_predict(log_belief: Tensor, log_transition: Tensor, action: Tensor) -> Tensor:
@@ -135,21 +135,20 @@ def exact_filter_step(model: DiscretePOMDP, belief: Tensor | None, observation: 
     else:
         if prev_action is None:
             raise ValueError("exact_filter_step: key 'prev_action' is required after the first step")
-        predicted = predict(belief, model.transition, prev_action)
-    log_evidence, filtered = _update(model, predicted, observation, prev_observation, prev_action, belief is None)
-    return log_evidence, filtered, predicted
+        predicted = hmm.predict(belief, model.transition, prev_action)
+    loglik = _obs_loglik(model, observation, prev_observation, prev_action, belief is None)
+    filtered, log_evidence = hmm.update(predicted, loglik.to(predicted.dtype))
+    # Beliefs stay in the model's dtype (an observation of another dtype must not change it).
+    return log_evidence, filtered.to(predicted.dtype), predicted
 
 
-def _update(model: DiscretePOMDP, predicted: Tensor, observation: Tensor, prev_observation: Tensor | None,
-            prev_action: Tensor | None, first: bool) -> tuple[Tensor, Tensor]:
-    """Bayes update of the prediction ``[N, S]`` with o_t: ``(log_evidence [N], filtered [N, S])``."""
+def _obs_loglik(model: DiscretePOMDP, observation: Tensor, prev_observation: Tensor | None,
+                prev_action: Tensor | None, first: bool) -> Tensor:
+    """``log p(o_t | s, a_{t-1}, o_{t-1})`` ``[N, S]`` of the rows of one step."""
     n = observation.shape[0]
     is_first = torch.full((n,), first, dtype=torch.bool, device=observation.device)
-    loglik = model.obs_loglik(observation, None if first else prev_observation, None if first else prev_action,
-                              is_first)
-    log_posterior, log_evidence = bayes_update(torch.log(predicted), loglik)
-    # Beliefs stay in the model's dtype (an observation of another dtype must not change it).
-    return log_evidence, log_posterior.exp().to(predicted.dtype)
+    return model.obs_loglik(observation, None if first else prev_observation, None if first else prev_action,
+                            is_first)
 
 
 class ExactFilterResult(NamedTuple):
@@ -216,31 +215,21 @@ def exact_filter(model: DiscretePOMDP, observation: Tensor, action: Tensor, mask
             raise ValueError(f"exact_filter: observation at batch {row}, step {t + 1} follows a missing one, but "
                              f"{type(model).__name__}'s observation law needs o_(t-1); expected no observed step "
                              "right after a missing one")
-    evidences, filtered_all, predicted_all = [], [], []
-    belief = None
+    # κ's log-likelihood of every observed step (one call per step: the env's online filter makes
+    # the same calls, so both agree to the last bit), then the shared forward algorithm.
+    initial = model.initial_belief
+    loglik = torch.zeros(batch, length, model.n_states, dtype=initial.dtype, device=initial.device)
     for t in range(length):
         prev_obs = None if t == 0 else observation[:, t - 1]
         prev_act = None if t == 0 else action[:, t - 1]
         if present is None:
-            log_evidence, belief, predicted = exact_filter_step(model, belief, observation[:, t], prev_obs, prev_act)
-        else:
-            rows = present[:, t]
-            if t == 0:
-                predicted = model.initial_belief.expand(batch, -1)
-            else:
-                predicted = predict(belief, model.transition, prev_act)
-            log_evidence = torch.zeros(batch, dtype=predicted.dtype, device=predicted.device)
-            belief = predicted.clone()
-            if bool(rows.any()):
-                idx = rows.nonzero().squeeze(-1)
-                ev, post = _update(model, predicted[idx], observation[idx, t], None if t == 0 else prev_obs[idx],
-                                   None if t == 0 else prev_act[idx], t == 0)
-                log_evidence[idx] = ev.to(log_evidence.dtype)
-                belief[idx] = post.to(belief.dtype)
-        evidences.append(log_evidence)
-        filtered_all.append(belief)
-        predicted_all.append(predicted)
-    return ExactFilterResult(torch.stack(evidences, 1), torch.stack(filtered_all, 1), torch.stack(predicted_all, 1))
+            loglik[:, t] = _obs_loglik(model, observation[:, t], prev_obs, prev_act, t == 0)
+        elif bool(present[:, t].any()):
+            idx = present[:, t].nonzero().squeeze(-1)
+            loglik[idx, t] = _obs_loglik(model, observation[idx, t], None if t == 0 else prev_obs[idx],
+                                         None if t == 0 else prev_act[idx], t == 0).to(loglik.dtype)
+    result = hmm.hmm_filter(initial, model.transition, loglik, action, observed=present)
+    return ExactFilterResult(result.log_evidence, result.filtered, result.predicted)
 
 
 def forward_loglik(model: DiscretePOMDP, observation: Tensor, action: Tensor, mask: Tensor | None = None,

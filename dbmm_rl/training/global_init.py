@@ -22,6 +22,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from envs import hmm
+
 __all__ = ["HMMParams", "random_hmm", "structured_hmm", "hmm_loglik", "hmm_filter", "baum_welch", "lbfgs_fit",
            "merge_states", "split_state", "split_merge_moves", "split_merge_candidates", "split_merge_search",
            "state_occupancy", "load_hmm", "dbmm_hmm",
@@ -133,65 +135,39 @@ def _check_data(observation: Tensor, action: Tensor, mask: Tensor | None) -> Ten
 
 
 def _forward_backward(params: HMMParams, observation: Tensor, action: Tensor, mask: Tensor,
-                      need_counts: bool = True, return_filter: bool = False):
-    """Scaled forward–backward for all restarts at once.
+                      need_counts: bool = True, return_filter: bool = False, observed: Tensor | None = None):
+    """Forward–backward for all restarts at once (:mod:`envs.hmm`, the restarts its model batch).
+
+    ``mask`` False after a trial's end is padding; a False inside a trial (or ``observed`` False)
+    is a missing observation: the state moves, the step adds no likelihood (and no emission count).
 
     Returns ``(loglik [R, N], counts)`` with ``counts = (initial [R, K], transition [R, A, K, K],
-    emission [R, K, M])`` expected sufficient statistics (None if ``need_counts`` is False).
+    emission [R, K, M])`` expected sufficient statistics (None if ``need_counts`` is False), or
+    ``(loglik, filtered [R, N, L, K])`` with ``return_filter``.
     """
-    r, k = params.initial.shape
-    n, length = observation.shape
-    a_count, m_count = params.transition.shape[1], params.emission.shape[2]
-    dtype = params.initial.dtype
-    maskf = mask.to(dtype)
-    emission_t = params.emission.transpose(1, 2)  # [R, M, K]
-    one = torch.ones((), dtype=dtype)
-
-    def lik(t: int) -> Tensor:  # p(o_t | s) [R, N, K]; 1 on padding (no evidence there)
-        return torch.where(mask[:, t].view(1, n, 1), emission_t[:, observation[:, t]], one)
-
-    # All actions' matrices side by side: [R, K, A*K]; a step multiplies once, then gathers.
-    stacked = params.transition.permute(0, 2, 1, 3).reshape(r, k, a_count * k)
-    gather_index = (action.unsqueeze(-1) * k + torch.arange(k)).unsqueeze(0).expand(r, n, length, k)
-    alpha = torch.empty(r, n, length, k, dtype=dtype)
-    log_c = torch.empty(r, n, length, dtype=dtype)
-    a = params.initial.unsqueeze(1) * lik(0)
-    for t in range(length):
-        if t > 0:
-            a = torch.gather(torch.bmm(alpha[:, :, t - 1], stacked), 2, gather_index[:, :, t - 1]) * lik(t)
-        c = a.sum(-1, keepdim=True).clamp_min(1e-300)
-        a = a / c
-        alpha[:, :, t] = a
-        log_c[:, :, t] = torch.log(c.squeeze(-1))
-    loglik = log_c.sum(-1)
-    if return_filter:
-        return loglik, alpha
-    if not need_counts:
-        return loglik, None
-    transposed = params.transition.transpose(2, 3).permute(0, 2, 1, 3).reshape(r, k, a_count * k)
-    obs_onehot = torch.nn.functional.one_hot(observation, m_count).to(dtype) * maskf.unsqueeze(-1)
-    beta = torch.ones(r, n, k, dtype=dtype)
-    xi_outer = torch.zeros(r, a_count, k, k, dtype=dtype)
-    em_counts = torch.zeros(r, k, m_count, dtype=dtype)
-    for t in range(length - 1, -1, -1):
-        gamma = alpha[:, :, t] * beta  # ∝ p(s_t | all), already normalised by construction
-        em_counts += torch.bmm(gamma.transpose(1, 2), obs_onehot[:, t].expand(r, n, m_count))
-        if t == 0:
-            init_counts = gamma.sum(1)
-            break
-        # w_t(j) = p(o_t | j) β_t(j) / c_t: ξ_{t-1}(i, j) = α_{t-1}(i) T[a](i, j) w_t(j)
-        w_full = lik(t) * beta / torch.exp(log_c[:, :, t]).unsqueeze(-1)
-        w = w_full * maskf[:, t].view(1, n, 1)
-        # α_{t-1} placed in its action's block [R, N, A·K], then one bmm sums over the trials
-        placed = torch.zeros(r, n, a_count * k, dtype=dtype).scatter_(2, gather_index[:, :, t - 1], alpha[:, :, t - 1])
-        xi_outer += torch.bmm(placed.transpose(1, 2), w).view(r, a_count, k, k)
-        # β_{t-1}(i) = Σ_j T[a](i, j) w_t(j) (padding: w = 1/c·β with lik 1, T rows sum to 1)
-        beta = torch.gather(torch.bmm(w_full, transposed), 2, gather_index[:, :, t - 1])
-    return loglik, (init_counts, xi_outer * params.transition, em_counts)
+    present = mask if observed is None else mask & observed.bool()
+    length = observation.shape[1]
+    end = torch.where(mask.any(1), length - mask.flip(1).to(torch.int64).argmax(1), 0)  # after the last True
+    padding = torch.arange(length) < end.unsqueeze(1)
+    log_emission = torch.log(params.emission).transpose(1, 2)  # [R, M, K]
+    obs_loglik = log_emission[:, observation]  # [R, N, L, K]; absent steps are never read
+    if return_filter or not need_counts:
+        result = hmm.hmm_filter(params.initial, params.transition, obs_loglik, action, observed=present,
+                                mask=padding)
+        return result.log_likelihood, (result.filtered if return_filter else None)
+    post = hmm.hmm_smoother(params.initial, params.transition, obs_loglik, action, observed=present,
+                            mask=padding, pairwise=True, filtered=False)
+    m_count = params.emission.shape[2]
+    weights = post.smoothed * present.unsqueeze(-1).to(post.smoothed.dtype)  # [R, N, L, K]
+    obs_onehot = torch.nn.functional.one_hot(observation, m_count).to(weights.dtype).reshape(-1, m_count)
+    em_counts = weights.flatten(1, 2).transpose(1, 2) @ obs_onehot  # [R, K, M]
+    return post.log_likelihood, (post.smoothed[:, :, 0].sum(1), post.pairwise, em_counts)
 
 
-def hmm_loglik(params: HMMParams, observation: Tensor, action: Tensor, mask: Tensor | None = None) -> Tensor:
-    """Log-likelihood ``log p(o_0..o_{L-1} | a)`` of every trial under every restart: ``[R, N]``.
+def hmm_loglik(params: HMMParams, observation: Tensor, action: Tensor, mask: Tensor | None = None, *,
+               observed: Tensor | None = None) -> Tensor:
+    """Log-likelihood ``log p(o_0..o_{L-1} | a)`` of every trial under every restart: ``[R, N]``
+    (``observed [N, L]`` False at missing observations, which add no likelihood).
 
     >>> p = random_hmm(1, 2, 1, 2, torch.Generator().manual_seed(0))
     >>> obs, act = torch.tensor([[0, 1]]), torch.zeros(1, 2, dtype=torch.long)
@@ -201,13 +177,14 @@ def hmm_loglik(params: HMMParams, observation: Tensor, action: Tensor, mask: Ten
     True
     """
     mask = _check_data(observation, action, mask)
-    return _forward_backward(params, observation, action, mask, need_counts=False)[0]
+    return _forward_backward(params, observation, action, mask, need_counts=False, observed=observed)[0]
 
 
-def hmm_filter(params: HMMParams, observation: Tensor, action: Tensor, mask: Tensor | None = None) -> Tensor:
+def hmm_filter(params: HMMParams, observation: Tensor, action: Tensor, mask: Tensor | None = None, *,
+               observed: Tensor | None = None) -> Tensor:
     """Filtering beliefs ``p(s_t | o_0..o_t, a_<t)`` of every restart: ``[R, N, L, K]``."""
     mask = _check_data(observation, action, mask)
-    return _forward_backward(params, observation, action, mask, return_filter=True)[1]
+    return _forward_backward(params, observation, action, mask, return_filter=True, observed=observed)[1]
 
 
 def _m_step(counts: tuple[Tensor, Tensor, Tensor], pseudo_count: float) -> HMMParams:

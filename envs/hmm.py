@@ -9,7 +9,8 @@ of the trainer, the smoothing and decoding of records), in the spirit of dynamax
   (an input-output HMM; ``A = 1`` for a plain HMM);
 * ``obs_loglik [*P, N, L, K]``: ``log p(o_t | s_t = k, ...)`` of every step of ``N`` trials of
   ``L`` steps, so any emission family works (categorical tables, Gaussians, laws that read the
-  previous observation or action).
+  previous observation or action). Or, keyword ``obs_lik``, the likelihoods themselves (e.g. a
+  lookup in an emission table: no log and exp per entry; only where they cannot underflow).
 
 ``*P`` is an optional batch of models sharing the same ``N`` trials (e.g. restarts of a fit).
 ``action [N, L]`` (or ``[*P, N, L]``, or ``[.., L - 1]``) int64: ``action[:, t]`` is taken after
@@ -131,8 +132,8 @@ def _scaled(obs_loglik: Tensor) -> tuple[Tensor, Tensor]:
 # ---------------------------------------------------------------------------------- validation
 def _prepare(initial: Tensor, transition: Tensor, obs_loglik: Tensor, action: Tensor | None,
              observed: Tensor | None, mask: Tensor | None):
-    """Check shapes; return ``(action [*P, N, L] int64, observed [*P?, N, L] or None,
-    mask [N, L] or None)`` with ``observed`` already combined with ``mask``."""
+    """Check shapes; return ``(action, observed or None, mask or None)``, each ``[*P, N, L]``, with
+    ``observed`` already combined with ``mask``."""
     batch = tuple(initial.shape[:-1])
     k = initial.shape[-1]
     if transition.ndim != len(batch) + 3 or tuple(transition.shape[:-3]) != batch or transition.shape[-2:] != (k, k):
@@ -165,53 +166,72 @@ def _prepare(initial: Tensor, transition: Tensor, obs_loglik: Tensor, action: Te
             raise ValueError("hmm: 'mask' must be True up to a trial's end and False after it (padding); "
                              "mark missing steps inside a trial with 'observed'")
         observed = mask if observed is None else observed & mask
+        mask = mask.expand(*batch, n, length)
+    if observed is not None:
+        observed = observed.expand(*batch, n, length)
     return action, observed, mask
 
 
-def _likelihoods(obs_loglik: Tensor, observed: Tensor | None) -> tuple[Tensor, Tensor]:
-    """Rescaled likelihoods ``[*P, N, L, K]`` (1 where absent) and their shifts ``[*P, N, L]``."""
-    lik, shift = _scaled(obs_loglik)
+def _likelihoods(obs_loglik: Tensor | None, obs_lik: Tensor | None, observed: Tensor | None) -> tuple[Tensor, Tensor]:
+    """Rescaled likelihoods, time-major ``[L, *P, N, K]`` (1 where absent), and their shifts
+    ``[L, *P, N]``."""
+    if obs_lik is not None:
+        lik = obs_lik.movedim(-2, 0).contiguous()
+        shift = torch.zeros(lik.shape[:-1], dtype=lik.dtype, device=lik.device)
+    else:
+        lik, shift = _scaled(obs_loglik.movedim(-2, 0))
     if observed is not None:
-        lik = torch.where(observed.unsqueeze(-1), lik, torch.ones_like(lik))
-        shift = torch.where(observed, shift, torch.zeros_like(shift))
+        absent = ~observed.movedim(-1, 0)
+        lik = lik.masked_fill(absent.unsqueeze(-1), 1.0)
+        shift = shift.masked_fill(absent, 0.0)
     return lik, shift
+
+
+def _inputs(obs_loglik: Tensor | None, obs_lik: Tensor | None) -> Tensor:
+    if (obs_loglik is None) == (obs_lik is None):
+        raise ValueError("hmm: give exactly one of 'obs_loglik' (log p(o_t | s)) and 'obs_lik' (p(o_t | s))")
+    return obs_loglik if obs_lik is None else obs_lik
 
 
 def _forward(initial: Tensor, transition: Tensor, lik: Tensor, shift: Tensor, action: Tensor,
              observed: Tensor | None, keep_predicted: bool):
-    """The forward pass: ``(log_evidence [*P, N, L], filtered, predicted or None)``."""
-    n, length, k = lik.shape[-3:]
-    batch = tuple(initial.shape[:-1])
-    filtered = torch.empty(*batch, n, length, k, dtype=lik.dtype, device=lik.device)
-    predicted_all = torch.empty_like(filtered) if keep_predicted else None
-    log_c = torch.empty(*batch, n, length, dtype=lik.dtype, device=lik.device)
-    for t in range(length):
+    """The forward pass on time-major arrays (``lik [L, *P, N, K]``, ``action [L, *P, N]``,
+    ``observed [L, ..., N]``): ``(log_evidence [L, *P, N], filtered [L, *P, N, K], predicted or None)``.
+    Time-major keeps every step's slice contiguous."""
+    filtered = torch.empty_like(lik)
+    predicted_all = torch.empty_like(lik) if keep_predicted else None
+    log_c = torch.empty_like(shift)
+    for t in range(lik.shape[0]):
         if t == 0:
-            predicted = initial.unsqueeze(-2).expand(*batch, n, k)
+            predicted = initial.unsqueeze(-2).expand(lik.shape[1:])
         else:
-            predicted = predict(filtered[..., t - 1, :], transition, action[..., t - 1])
+            predicted = predict(filtered[t - 1], transition, action[t - 1])
         if keep_predicted:
-            predicted_all[..., t, :] = predicted
-        joint = predicted * lik[..., t, :]
+            predicted_all[t] = predicted
+        joint = predicted * lik[t]
         total = joint.sum(-1, keepdim=True)
-        belief = joint / total
-        c = torch.log(total.squeeze(-1))
-        if observed is not None:  # nothing observed: the belief is the prediction, no evidence
-            rows = observed[..., t]
-            belief = torch.where(rows.unsqueeze(-1), belief, predicted)
-            c = torch.where(rows, c, torch.zeros_like(c))
-        filtered[..., t, :] = belief
-        log_c[..., t] = c
+        if observed is not None:  # nothing observed (likelihood 1): the belief is the prediction
+            total = total.masked_fill(~observed[t].unsqueeze(-1), 1.0)
+        torch.div(joint, total, out=filtered[t])
+        torch.log(total.squeeze(-1), out=log_c[t])
     return log_c + shift, filtered, predicted_all
 
 
+def _batch_major(x: Tensor, event: int) -> Tensor:
+    """``[L, *P, N, ...]`` → ``[*P, N, L, ...]`` (a view) with ``event`` trailing event dims."""
+    return x.movedim(0, x.ndim - 1 - event)
+
+
 # ---------------------------------------------------------------------------------- public API
-def hmm_filter(initial: Tensor, transition: Tensor, obs_loglik: Tensor, action: Tensor | None = None, *,
-               observed: Tensor | None = None, mask: Tensor | None = None) -> HMMFilterResult:
+def hmm_filter(initial: Tensor, transition: Tensor, obs_loglik: Tensor | None, action: Tensor | None = None, *,
+               obs_lik: Tensor | None = None,
+               observed: Tensor | None = None, mask: Tensor | None = None,
+               keep_predicted: bool = True) -> HMMFilterResult:
     """The forward algorithm: filtered and predicted beliefs and the log-likelihood of every trial.
 
     Args: see the module docstring (``initial [*P, K]``, ``transition [*P, A, K, K]``,
-    ``obs_loglik [*P, N, L, K]``, ``action [N, L]``, ``observed``/``mask [N, L]``).
+    ``obs_loglik [*P, N, L, K]`` or ``obs_lik``, ``action [N, L]``, ``observed``/``mask [N, L]``);
+    ``keep_predicted=False`` skips storing the predicted beliefs (``predicted`` is then None).
 
     Returns:
         :class:`HMMFilterResult` ``(log_likelihood [*P, N], log_evidence [*P, N, L],
@@ -227,13 +247,17 @@ def hmm_filter(initial: Tensor, transition: Tensor, obs_loglik: Tensor, action: 
     >>> round(result.log_likelihood[0].item(), 6) == round(result.log_evidence[0].sum().item(), 6)
     True
     """
-    action, observed, _ = _prepare(initial, transition, obs_loglik, action, observed, mask)
-    lik, shift = _likelihoods(obs_loglik, observed)
-    log_evidence, filtered, predicted = _forward(initial, transition, lik, shift, action, observed, True)
-    return HMMFilterResult(log_evidence.sum(-1), log_evidence, filtered, predicted)
+    action, observed, _ = _prepare(initial, transition, _inputs(obs_loglik, obs_lik), action, observed, mask)
+    lik, shift = _likelihoods(obs_loglik, obs_lik, observed)
+    log_evidence, filtered, predicted = _forward(initial, transition, lik, shift, action.movedim(-1, 0),
+                                                 None if observed is None else observed.movedim(-1, 0),
+                                                 keep_predicted)
+    return HMMFilterResult(log_evidence.sum(0), _batch_major(log_evidence, 0), _batch_major(filtered, 1),
+                           None if predicted is None else _batch_major(predicted, 1))
 
 
-def hmm_smoother(initial: Tensor, transition: Tensor, obs_loglik: Tensor, action: Tensor | None = None, *,
+def hmm_smoother(initial: Tensor, transition: Tensor, obs_loglik: Tensor | None, action: Tensor | None = None, *,
+                 obs_lik: Tensor | None = None,
                  observed: Tensor | None = None, mask: Tensor | None = None, pairwise: bool = False,
                  filtered: bool = True) -> HMMSmootherResult:
     """Forward–backward: p(s_t | the whole trial) and, with ``pairwise=True``, EM's transition counts.
@@ -257,36 +281,41 @@ def hmm_smoother(initial: Tensor, transition: Tensor, obs_loglik: Tensor, action
     >>> round(post.pairwise.sum().item(), 6)  # one trial, two transitions
     2.0
     """
-    action, observed, mask = _prepare(initial, transition, obs_loglik, action, observed, mask)
-    lik, shift = _likelihoods(obs_loglik, observed)
-    log_evidence, alpha, _ = _forward(initial, transition, lik, shift, action, observed, False)
-    n, length, k = lik.shape[-3:]
-    batch = tuple(initial.shape[:-1])
+    action, observed, mask = _prepare(initial, transition, _inputs(obs_loglik, obs_lik), action, observed, mask)
+    lik, shift = _likelihoods(obs_loglik, obs_lik, observed)
+    action = action.movedim(-1, 0)  # time-major from here on: [L, *P, N, ...]
+    log_evidence, alpha, _ = _forward(initial, transition, lik, shift, action,
+                                      None if observed is None else observed.movedim(-1, 0), False)
+    length, k = lik.shape[0], lik.shape[-1]
     n_actions = transition.shape[-3]
+    live = None if mask is None else mask.movedim(-1, 0).unsqueeze(-1).to(lik.dtype)
     smoothed = alpha.clone() if filtered else alpha
     # Rescaled backward messages: β_t(i) = p(o_>t | s_t = i) / Π_{u>t} c_u, so γ_t = α_t β_t.
     # The c_u are the forward normalisers: exp(log evidence − shift), 1 where nothing was observed.
-    scale = torch.exp(log_evidence - shift)
+    scale = torch.exp(log_evidence - shift).unsqueeze(-1)
     transposed = transition.transpose(-1, -2)  # β_{t-1} = T[a] (lik_t β_t / c_t): predict with Tᵀ
-    beta = torch.ones(*batch, n, k, dtype=lik.dtype, device=lik.device)
-    counts = torch.zeros(*batch, n_actions * k, k, dtype=lik.dtype, device=lik.device) if pairwise else None
+    beta = torch.ones(lik.shape[1:], dtype=lik.dtype, device=lik.device)
+    counts = torch.zeros(*transition.shape[:-3], n_actions * k, k, dtype=lik.dtype, device=lik.device) \
+        if pairwise else None
+    offsets = torch.arange(k, device=lik.device)
     for t in range(length - 1, 0, -1):
-        smoothed[..., t, :] = alpha[..., t, :] * beta
-        w = lik[..., t, :] * beta / scale[..., t].unsqueeze(-1)
+        smoothed[t] = alpha[t] * beta
+        w = lik[t] * beta / scale[t]
         if pairwise:
-            wc = w if mask is None else w * mask[..., t].unsqueeze(-1).to(w.dtype)
+            wc = w if live is None else w * live[t]
             # α_{t-1} placed in its action's block [*P, N, A*K], then one matmul sums over trials.
-            placed = torch.zeros(*batch, n, n_actions * k, dtype=lik.dtype, device=lik.device)
-            index = (action[..., t - 1].unsqueeze(-1) * k + torch.arange(k, device=lik.device))
-            placed.scatter_(-1, index, alpha[..., t - 1, :])
+            placed = torch.zeros(*w.shape[:-1], n_actions * k, dtype=lik.dtype, device=lik.device)
+            placed.scatter_(-1, action[t - 1].unsqueeze(-1) * k + offsets, alpha[t - 1])
             counts += placed.transpose(-1, -2) @ wc
-        beta = predict(w, transposed, action[..., t - 1])
-    smoothed[..., 0, :] = alpha[..., 0, :] * beta
+        beta = predict(w, transposed, action[t - 1])
+    smoothed[0] = alpha[0] * beta
     pair = None if counts is None else counts.unflatten(-2, (n_actions, k)) * transition
-    return HMMSmootherResult(log_evidence.sum(-1), alpha if filtered else None, smoothed, pair)
+    return HMMSmootherResult(log_evidence.sum(0), _batch_major(alpha, 1) if filtered else None,
+                             _batch_major(smoothed, 1), pair)
 
 
-def hmm_viterbi(initial: Tensor, transition: Tensor, obs_loglik: Tensor, action: Tensor | None = None, *,
+def hmm_viterbi(initial: Tensor, transition: Tensor, obs_loglik: Tensor | None, action: Tensor | None = None, *,
+                obs_lik: Tensor | None = None,
                 observed: Tensor | None = None, mask: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """The most likely state path of every trial (max-product in log-space).
 
@@ -305,7 +334,8 @@ def hmm_viterbi(initial: Tensor, transition: Tensor, obs_loglik: Tensor, action:
     >>> path.tolist()
     [[1, 1, 1, -1]]
     """
-    action, observed, mask = _prepare(initial, transition, obs_loglik, action, observed, mask)
+    action, observed, mask = _prepare(initial, transition, _inputs(obs_loglik, obs_lik), action, observed, mask)
+    obs_loglik = torch.log(obs_lik) if obs_loglik is None else obs_loglik
     ll = obs_loglik if observed is None else torch.where(observed.unsqueeze(-1), obs_loglik,
                                                          torch.zeros_like(obs_loglik))
     n, length, k = ll.shape[-3:]

@@ -149,13 +149,12 @@ def _forward_backward(params: HMMParams, observation: Tensor, action: Tensor, ma
     length = observation.shape[1]
     end = torch.where(mask.any(1), length - mask.flip(1).to(torch.int64).argmax(1), 0)  # after the last True
     padding = torch.arange(length) < end.unsqueeze(1)
-    log_emission = torch.log(params.emission).transpose(1, 2)  # [R, M, K]
-    obs_loglik = log_emission[:, observation]  # [R, N, L, K]; absent steps are never read
+    obs_lik = params.emission.transpose(1, 2)[:, observation]  # [R, N, L, K]; absent steps are never read
     if return_filter or not need_counts:
-        result = hmm.hmm_filter(params.initial, params.transition, obs_loglik, action, observed=present,
-                                mask=padding)
+        result = hmm.hmm_filter(params.initial, params.transition, None, action, obs_lik=obs_lik,
+                                observed=present, mask=padding, keep_predicted=False)
         return result.log_likelihood, (result.filtered if return_filter else None)
-    post = hmm.hmm_smoother(params.initial, params.transition, obs_loglik, action, observed=present,
+    post = hmm.hmm_smoother(params.initial, params.transition, None, action, obs_lik=obs_lik, observed=present,
                             mask=padding, pairwise=True, filtered=False)
     m_count = params.emission.shape[2]
     weights = post.smoothed * present.unsqueeze(-1).to(post.smoothed.dtype)  # [R, N, L, K]

@@ -11,6 +11,7 @@ batch_size: 512        # trials per filter call (larger batches fall out of cach
 mc_samples: 64         # Gaussian beliefs: draws for the predictive log-likelihood
 seed: 0
 threads: 1
+smooth: false          # also smoothed_k = p(s_t | whole trial) and viterbi (most likely state path)
 
 hydra:
   run:

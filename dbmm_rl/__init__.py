@@ -78,6 +78,7 @@ _EXPORTS = {
     "load_records": "dbmm_rl.records.format",
     "records_from_dataframe": "dbmm_rl.records.format",
     "filter_records": "dbmm_rl.records.format",
+    "smooth_records": "dbmm_rl.records.smoothing",
     # evaluation metrics
     **{name: "dbmm_rl.benchmarks.metrics" for name in (
         "paper_ce", "proper_ce", "kl_categorical", "align_states", "permute_belief",

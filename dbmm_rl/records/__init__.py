@@ -11,6 +11,7 @@ _EXPORTS = {
     **{name: "dbmm_rl.records.format" for name in (
         "Records", "load_records", "records_from_dataframe", "filter_records", "read_table", "write_table")},
     **{name: "dbmm_rl.records.io" for name in ("load_model", "save_model")},
+    "smooth_records": "dbmm_rl.records.smoothing",
 }
 __all__ = sorted(_EXPORTS)
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())

@@ -3,7 +3,9 @@
 ``dbmm-filter run=DIR data=PATH out=beliefs.csv`` writes one row per (trial, t):
 ``trial, t, b_0..b_{K-1}`` (categorical beliefs; Gaussian: ``mean_i, std_i``) — the filtered
 belief after o_t, the prior where o_t is missing — and ``predictive_loglik``
-``log p(o_t | o_<t, a_<t)`` (empty where o_t is missing). The Python API is
+``log p(o_t | o_<t, a_<t)`` (empty where o_t is missing). With ``smooth=true`` also
+``smoothed_0..smoothed_{K-1}`` = p(s_t | the whole trial) and ``viterbi``, the most likely state
+path (models with a hidden-Markov structure). The Python API is
 :func:`dbmm_rl.records.format.filter_records` (on :class:`~dbmm_rl.records.format.Records` or a DataFrame).
 """
 from __future__ import annotations
@@ -33,13 +35,18 @@ class FilterConfig:
     mc_samples: int = 64
     seed: int = 0
     threads: int | None = 1
+    smooth: bool = False
 
 
 ConfigStore.instance().store(name="filter_schema", node=FilterConfig)
 
 
-def run_filter(run: str, data: str, out: str, *, batch_size: int = 512, mc_samples: int = 64, seed: int = 0):
-    """Load the model at ``run``, filter the records ``data``, write ``out`` atomically; returns the DataFrame."""
+def run_filter(run: str, data: str, out: str, *, batch_size: int = 512, mc_samples: int = 64, seed: int = 0,
+               smooth: bool = False):
+    """Load the model at ``run``, filter the records ``data``, write ``out`` atomically; returns the DataFrame.
+
+    ``smooth``: also the columns ``smoothed_k`` and ``viterbi``
+    (:func:`dbmm_rl.records.smoothing.smooth_records`)."""
     from dbmm_rl.records.format import filter_records, load_records, write_table
     from dbmm_rl.records.io import load_model
 
@@ -60,6 +67,11 @@ def run_filter(run: str, data: str, out: str, *, batch_size: int = 512, mc_sampl
     records = load_records(data, **kw)
     t1 = time.perf_counter()
     df = filter_records(dbmm, records, batch_size=batch_size, n_samples=mc_samples, seed=seed)
+    if smooth:
+        from dbmm_rl.records.smoothing import smooth_records
+
+        smoothed = smooth_records(dbmm, records, batch_size=batch_size)
+        df = df.join(smoothed.drop(columns=["trial", "t"]))
     t2 = time.perf_counter()
     write_table(df, out)
     t3 = time.perf_counter()
@@ -74,7 +86,7 @@ def main(cfg: DictConfig) -> None:
     if cfg.threads is not None:
         torch.set_num_threads(int(cfg.threads))
     run_filter(cfg.run, cfg.data, cfg.out, batch_size=int(cfg.batch_size), mc_samples=int(cfg.mc_samples),
-               seed=int(cfg.seed))
+               seed=int(cfg.seed), smooth=bool(cfg.smooth))
 
 
 if __name__ == "__main__":

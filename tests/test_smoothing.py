@@ -72,7 +72,7 @@ def enumerate_trial(initial, transition, table, obs, act):
     filtered = np.zeros((length, K))
     for t in range(length):
         w = np.zeros(K)
-        for path, p_full in weights.items():
+        for path in weights:
             p = float(initial[path[0]])
             for u in range(t + 1):
                 if u > 0:

@@ -53,7 +53,7 @@ from dbmm_rl.model.recursion import backend_for, fused_bayes_filter
 from dbmm_rl.model.observation import OBS_FAMILIES, ObservationConfig, make_observation
 from dbmm_rl.model.transition import TransitionConfig, make_transition
 
-__all__ = ["DBMM", "build_dbmm", "ARCHITECTURES"]
+__all__ = ["DBMM", "build_dbmm", "ARCHITECTURES", "stationary_distribution"]
 
 # build_dbmm presets: architecture -> (transition architecture, inference architecture).
 ARCHITECTURES = {"mlp": ("mlp", "mlp"), "gated": ("gated", "mlp"), "bayes": ("bayes", "bayes"), "bayes_kappa": ("bayes", "bayes_kappa"),
@@ -93,6 +93,9 @@ class DBMM(nn.Module):
         #: "numpy" (default: NumPy on CPU, torch on other devices), "torch", or False (the generic
         #: autograd loop)
         self.fused: str | bool = "numpy"
+        #: b̃_0: "learned" (a parameter), "fixed" (a buffer) or "stationary" (the stationary
+        #: distribution of T_ω's matrix for action 0, recomputed from the matrices; build_dbmm(initial=...))
+        self.initial_mode = "learned" if learn_initial_prior else "fixed"
         if learn_initial_prior:
             self.initial_prior_raw = nn.Parameter(init)
         else:
@@ -156,7 +159,61 @@ class DBMM(nn.Module):
         self.kappa.set_table(table)
         self.initial_prior_raw.copy_(torch.log(model.initial_belief))
 
+    @torch.no_grad()
+    def permute_states(self, order) -> None:
+        """Relabel the latent states of a categorical DBMM: new state ``j`` is old state ``order[j]``.
+
+        Permutes b̃_0, T_ω's stochastic matrices and the belief input and output layers of its
+        residual network, Q_ψ's belief input and correction output, and κ's state input (and its
+        per-state autoregressive coefficients). The model computes the same function with its
+        belief's entries permuted: ``filter(...)["posterior_belief"]`` of the new model equals
+        ``[..., order]`` of the old one. Bayes-structured networks only (``architecture="bayes"`` or
+        ``"bayes_kappa"``).
+
+        >>> m = build_dbmm(belief="categorical", n_states=3, n_actions=2, observation="categorical",
+        ...                n_observations=2, architecture="bayes_kappa", hidden=4)
+        >>> obs, act = torch.tensor([[0, 1, 1]]), torch.tensor([[1, 0, 0]])
+        >>> before = m.filter(obs, act)["posterior_belief"]
+        >>> m.permute_states([2, 0, 1])
+        >>> torch.allclose(m.filter(obs, act)["posterior_belief"], before[..., [2, 0, 1]], atol=1e-6)
+        True
+        """
+        from dbmm_rl.model.inference import BayesInference
+        from dbmm_rl.model.transition import BayesTransition
+
+        if not self.categorical:
+            raise ValueError(f"permute_states: needs a categorical belief, got {type(self.family).__name__}")
+        k = self.family.n_states
+        order = [int(i) for i in order]
+        if sorted(order) != list(range(k)):
+            raise ValueError(f"permute_states: order = {order!r} is not a permutation of 0..{k - 1}")
+        t_net, q_net, kappa = self.transition_net, self.inference_net, self.kappa
+        if not isinstance(t_net, BayesTransition) or not isinstance(q_net, BayesInference):
+            raise ValueError(f"permute_states: needs the Bayes-structured networks (architecture 'bayes' or "
+                             f"'bayes_kappa'), got {type(t_net).__name__} and {type(q_net).__name__}")
+        idx = torch.tensor(order, device=self.device)
+
+        def rows(p: Tensor) -> None:
+            p.copy_(p[idx])
+
+        def cols(p: Tensor) -> None:
+            p.copy_(p[:, idx])
+
+        rows(self.initial_prior_raw)
+        t_net.matrix_logits.copy_(t_net.matrix_logits[:, idx][:, :, idx])
+        for trunk in (t_net.residual, q_net.trunk):  # belief in (rows), one value per state out
+            rows(trunk.w_belief)
+            cols(trunk.w_out)
+            rows(trunk.b_out)
+        rows(kappa.w_state)  # κ reads the state as a one-hot: its rows
+        if getattr(kappa, "ar_coef", None) is not None:
+            rows(kappa.ar_coef)
+
     def _initial(self, batch_shape) -> tuple[Tensor, Tensor | None]:
+        if self.initial_mode == "stationary":
+            params = stationary_distribution(self.transition_net.matrices()[0])
+            log_params = torch.log(params.clamp_min(torch.finfo(params.dtype).tiny))
+            return params.expand(*batch_shape, -1), log_params.expand(*batch_shape, -1)
         params, log_params = self.family.from_raw(self.initial_prior_raw)
         return (params.expand(*batch_shape, -1),
                 None if log_params is None else log_params.expand(*batch_shape, -1))
@@ -514,7 +571,8 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
                matrix_init: str = "sticky", obs_init: str = "random", residual: bool = True,
                min_scale: float = 1e-3, learn_initial_prior: bool = True, obs_mean: str = "free",
                n_components: int | None = None, action_bounds: tuple[float, float] | list | None = None,
-               init_scale: float | None = None) -> DBMM:
+               init_scale: float | None = None, initial: str = "learned",
+               initial_probs: list[float] | None = None) -> DBMM:
     """Build a :class:`DBMM`.
 
     Args:
@@ -552,6 +610,12 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
             initialisation (std ≈ 0.7). κ's std keeps its random initialisation: started small
             it makes the belief follow the observations, a wrong optimum of the ELBO
             (docs/EXPERIMENTS.md).
+        initial: the initial prior b̃_0 of a categorical belief: ``"learned"`` (a parameter; with
+            ``learn_initial_prior=False`` fixed at uniform), ``"fixed"`` (``initial_probs``, not
+            learned) or ``"stationary"`` (the stationary distribution of the transition matrix of
+            action 0 — the no-op of the benchmarks —, recomputed from T_ω's matrices: needs the
+            Bayes-structured transition).
+        initial_probs: the ``[K]`` probabilities of ``initial="fixed"``.
 
     >>> model = build_dbmm(belief="categorical", n_states=5, n_actions=4, observation="categorical",
     ...                    n_observations=3, architecture="bayes_kappa")
@@ -607,9 +671,54 @@ def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, acti
         _init_noise_scale(transition.module, float(init_scale), min_scale)
     if hasattr(inference.module, "attach_observation"):  # 'moment' inference: the Bayes update with κ
         inference.module.attach_observation(kappa.module)
-    model = DBMM(family, transition, inference, kappa, learn_initial_prior=learn_initial_prior)
+    if initial not in ("learned", "fixed", "stationary"):
+        raise ValueError(f"initial: expected 'learned', 'fixed' or 'stationary', got {initial!r}")
+    if (initial_probs is not None) != (initial == "fixed"):
+        raise ValueError(f"initial_probs: give it exactly with initial='fixed' (got initial={initial!r}, "
+                         f"initial_probs={initial_probs!r})")
+    if initial != "learned" and not family.enumerable:
+        raise ValueError(f"initial: {initial!r} needs a categorical belief, got belief={belief!r}")
+    if initial == "stationary" and not hasattr(transition.module, "matrices"):
+        raise ValueError("initial: 'stationary' needs the Bayes-structured transition (its stochastic matrices)")
+    model = DBMM(family, transition, inference, kappa, learn_initial_prior=learn_initial_prior and initial == "learned")
+    if initial == "fixed":
+        probs = torch.as_tensor(list(initial_probs), dtype=model.dtype)
+        if (probs.shape != (n_states,) or not bool(torch.isfinite(probs).all()) or bool((probs < 0).any())
+                or abs(float(probs.sum()) - 1.0) > 1e-6):
+            raise ValueError(f"initial_probs: expected {n_states} non-negative probabilities summing to 1, "
+                             f"got {list(initial_probs)!r}")
+        model.set_initial_prior(probs / probs.sum())
+    if initial == "stationary":
+        model.initial_mode = "stationary"
+    if initial_probs is not None:
+        build_kwargs["initial_probs"] = [float(p) for p in initial_probs]
     model.build_kwargs = build_kwargs
     return model
+
+
+def stationary_distribution(matrix: Tensor) -> Tensor:
+    """The stationary distribution ``π = π P`` of a stochastic matrix ``P [K, K]`` (differentiable).
+
+    Solves ``(Pᵀ − I) π = 0`` with ``Σ π = 1``; when that system is singular (several closed
+    classes), the long-run average from the uniform start is used instead.
+
+    >>> stationary_distribution(torch.tensor([[0.9, 0.1], [0.2, 0.8]], dtype=torch.float64))
+    tensor([0.6667, 0.3333], dtype=torch.float64)
+    """
+    k = matrix.shape[-1]
+    system = matrix.transpose(-1, -2) - torch.eye(k, dtype=matrix.dtype, device=matrix.device)
+    system = torch.cat([system[:-1], torch.ones(1, k, dtype=matrix.dtype, device=matrix.device)])
+    rhs = torch.zeros(k, dtype=matrix.dtype, device=matrix.device)
+    rhs[-1] = 1.0
+    pi, info = torch.linalg.solve_ex(system, rhs)
+    if int(info) != 0 or not bool(torch.isfinite(pi).all()) or bool((pi < -1e-6).any()):
+        power = torch.linalg.matrix_power(matrix, 64)
+        steps = [torch.full((k,), 1.0 / k, dtype=matrix.dtype, device=matrix.device)]
+        for _ in range(63):
+            steps.append(steps[-1] @ power)
+        pi = torch.stack(steps).mean(0)
+    pi = pi.clamp_min(0)
+    return pi / pi.sum()
 
 
 @torch.no_grad()

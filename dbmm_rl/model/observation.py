@@ -442,6 +442,12 @@ class ObservationModel(nn.Module):
                              f"{self.kind!r} with obs_mean={self.obs_mean!r}")
         return self.family._scale(self._raw(self.state_input.project(state, self.w_state), None))
 
+    def state_distribution(self, state: Tensor, prev_observation: Tensor | None = None,
+                           prev_action: Tensor | None = None, is_first: Tensor | None = None):
+        """The likelihood ``p(· | state[, a_{t-1}, o_{t-1}, is_first])`` as a torch distribution
+        (batch ``[...]``): its parameters are what ``learned_model.json`` reports per state."""
+        return self._dist(state, prev_observation, prev_action, is_first)
+
     def loglik(self, observation: Tensor, state: Tensor, prev_observation: Tensor | None = None,
                prev_action: Tensor | None = None, is_first: Tensor | None = None) -> Tensor:
         """``log p(o | state)`` ``[...]``; ``state`` int64 ``[...]`` or float ``[..., D]``."""

@@ -45,6 +45,7 @@ from tqdm.auto import tqdm
 
 from dbmm_rl.common.checkpoint import atomic_write_text
 from dbmm_rl.model.dbmm import build_dbmm
+from dbmm_rl.records.learned import learned_model, publish_state_order, state_order  # noqa: F401  (re-exported)
 from dbmm_rl.training.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
 
 __all__ = ["FitConfig", "fit", "main", "elbo_sums", "learned_model", "METRIC_COLUMNS"]
@@ -345,74 +346,6 @@ def _count_parameters(dbmm) -> tuple[int, int]:
 
 
 # ----------------------------------------------------------------------------- learned model
-@torch.no_grad()
-def state_order(dbmm, data: TensorDict) -> list[int]:
-    """States sorted by how often they are the most likely state at t = 0 (then by mean posterior
-    at t = 0): ``order[0]`` is the most frequent initial state."""
-    if not dbmm.categorical:
-        return list(range(dbmm.family.n_states if hasattr(dbmm.family, "n_states") else 1))
-    inp = _model_input(data[:2000])
-    kwargs = {"observed": inp["observed"]} if "observed" in inp.keys() else {}
-    post = dbmm.filter(inp["observation"][:, :1], inp["action"][:, :1], mask=inp["mask"][:, :1],
-                       **{k: v[:, :1] for k, v in kwargs.items()})["posterior_belief"][:, 0]
-    k = post.shape[-1]
-    counts = torch.bincount(post.argmax(-1), minlength=k).double()
-    key = counts * 10 + post.mean(0).double()  # counts first, mean posterior breaks ties
-    return torch.argsort(key, descending=True).tolist()
-
-
-@torch.no_grad()
-def learned_model(dbmm, order: list[int] | None = None, n_draws: int = 2000) -> dict[str, Any]:
-    """What was learned, as numbers (states permuted by ``order``).
-
-    Categorical beliefs: ``transition[a][i][j]`` = p(s' = j | s = i, a) of T_ω applied to point
-    masses (including any residual network), ``bayes_matrices`` (the structured networks' own
-    stochastic matrices), ``observation`` (categorical κ: p(o | s); otherwise mean and std of
-    ``n_draws`` draws at a trial's first step) and ``initial_belief``.
-
-    >>> from dbmm_rl.model.dbmm import build_dbmm
-    >>> m = build_dbmm(belief="categorical", n_states=3, n_actions=2, observation="categorical",
-    ...                n_observations=4, architecture="bayes_kappa", hidden=4)
-    >>> d = learned_model(m, order=[2, 0, 1])
-    >>> len(d["transition"]), len(d["transition"][0]), len(d["observation"]["probabilities"][0])
-    (2, 3, 4)
-    """
-    kw = dict(getattr(dbmm, "build_kwargs", {}) or {})
-    out: dict[str, Any] = {"build_kwargs": kw}
-    if not dbmm.categorical:
-        out["initial_belief"] = dbmm.initial_prior().tolist()
-        return out
-    k = dbmm.family.n_states
-    order = list(range(k)) if order is None else list(order)
-    perm = torch.tensor(order)
-    out["state_order"] = order
-    t_net = dbmm.transition_net
-    eye = torch.eye(k)
-    if hasattr(t_net.action_input, "n"):
-        rows = []
-        for a in range(t_net.action_input.n):
-            prior, _ = t_net.log_forward(eye, torch.log(eye), torch.full((k,), a, dtype=torch.int64))
-            rows.append(prior[perm][:, perm])
-        out["transition"] = torch.stack(rows).tolist()
-    if hasattr(t_net, "matrices"):
-        out["bayes_matrices"] = t_net.matrices()[:, perm][:, :, perm].tolist()
-    kappa = dbmm.kappa
-    if kappa.kind == "categorical" and not kappa.autoregressive:
-        table = kappa.enumerated_loglik(torch.arange(kappa.n_params)).exp().T  # [K, n_obs]
-        out["observation"] = {"kind": "categorical", "probabilities": table[perm].tolist()}
-    else:
-        g = torch.Generator().manual_seed(0)
-        states = torch.arange(k).repeat_interleave(n_draws)
-        first = torch.ones(len(states), dtype=torch.bool)
-        prev_obs = dbmm.placeholder_observation((len(states),))
-        prev_act = dbmm.placeholder_action((len(states),))
-        draws = kappa.sample(states, prev_obs, prev_act, first, generator=g).reshape(k, n_draws, -1).double()
-        out["observation"] = {"kind": kappa.kind, "at": "first step of a trial", "draws": n_draws,
-                              "mean": draws.mean(1)[perm].tolist(), "std": draws.std(1)[perm].tolist()}
-    out["initial_belief"] = dbmm.initial_prior()[perm].tolist()
-    return out
-
-
 # ----------------------------------------------------------------------------- outputs
 def _atomic_text(path: Path, text: str) -> None:
     atomic_write_text(path, text)
@@ -610,7 +543,7 @@ def _fit(cfg, run_dir: Path, ks, rank, world, load_records, save_model) -> dict[
         "config": OmegaConf.to_container(cfg, resolve=True),
     }
     if rank == 0:
-        order = state_order(dbmm, train.data)
+        order = publish_state_order(dbmm, train.data)  # the network's own states become the published order
         learned = learned_model(dbmm, order)
         save_model(dbmm, run_dir / "model.pt", meta={"source": "dbmm-fit", "data": str(cfg.data), "n_states": k_best,
                                                      "val_elbo": best.best, "state_order": order})

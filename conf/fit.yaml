@@ -31,6 +31,10 @@ model:
   observation: null    # null: categorical / gaussian; or truncated_normal, truncated_student_t
   obs_upper_bound: null
   autoregressive_obs: false
+  # Initial distribution b̃_0: learned | stationary (of the action-0 transition matrix) | fixed
+  # (initial_probs, e.g. [0.9, 0.1]): docs/records.md, "Initial distribution".
+  initial: learned
+  initial_probs: null
   extra: {}            # more build_dbmm arguments, e.g. {obs_mean: identity}
 
 optim:

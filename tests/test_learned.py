@@ -165,3 +165,85 @@ def test_dbmm_fit_publishes_its_order_in_the_network(tmp_path):
     first = beliefs[beliefs["t"] == 0][[f"b_{k}" for k in range(3)]].to_numpy().argmax(1)
     counts = np.bincount(first, minlength=3)
     assert counts[0] == counts.max()
+
+
+# ------------------------------------------------------------------------------ initial distribution
+def test_stationary_distribution_solves_pi_p_equals_pi():
+    from dbmm_rl.model.dbmm import stationary_distribution
+
+    g = torch.Generator().manual_seed(5)
+    p = torch.softmax(torch.randn(4, 4, generator=g, dtype=torch.float64), -1)
+    pi = stationary_distribution(p)
+    torch.testing.assert_close(pi @ p, pi, rtol=0, atol=1e-12)
+    assert abs(pi.sum().item() - 1) < 1e-12 and bool((pi > 0).all())
+    absorbing = torch.tensor([[0.8, 0.2, 0.0], [0.0, 0.7, 0.3], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    torch.testing.assert_close(stationary_distribution(absorbing), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
+    two_classes = torch.eye(2, dtype=torch.float64)  # singular system: the long-run average from uniform
+    torch.testing.assert_close(stationary_distribution(two_classes), torch.tensor([0.5, 0.5], dtype=torch.float64))
+
+
+def test_initial_stationary_follows_the_matrices_and_is_differentiable():
+    from dbmm_rl.model.dbmm import stationary_distribution
+
+    m = build_dbmm(belief="categorical", n_states=K, n_actions=A, observation="categorical", n_observations=M,
+                   architecture="bayes_kappa", hidden=8, residual=False, initial="stationary")
+    assert not m.initial_prior_raw.requires_grad
+    with torch.no_grad():
+        m.transition_net.matrix_logits.copy_(torch.randn(A, K, K, generator=torch.Generator().manual_seed(6)))
+    expected = stationary_distribution(m.transition_net.matrices()[0].detach().double())
+    torch.testing.assert_close(m.initial_prior(()).double(), expected, rtol=0, atol=1e-6)
+    obs, act, mask, observed = _data()
+    td = m.filter(obs, act, mask=mask, observed=observed)
+    torch.testing.assert_close(td["prior_belief"][:, 0].double(), expected.expand(obs.shape[0], -1),
+                               rtol=0, atol=1e-6)
+    td["log_posterior_belief"][:, 0, 0].sum().backward()
+    assert m.transition_net.matrix_logits.grad[0].abs().sum() > 0  # b̃_0 depends on T[0]
+
+
+def test_initial_fixed_is_kept_and_saved(tmp_path):
+    from dbmm_rl.records.io import load_model, save_model
+
+    probs = [0.7, 0.2, 0.1]
+    m = build_dbmm(belief="categorical", n_states=K, n_actions=A, observation="categorical", n_observations=M,
+                   architecture="bayes_kappa", hidden=8, initial="fixed", initial_probs=probs)
+    assert "initial_prior_raw" not in dict(m.named_parameters())
+    torch.testing.assert_close(m.initial_prior(()), torch.tensor(probs))
+    torch.testing.assert_close(load_model(save_model(m, tmp_path)).initial_prior(()), torch.tensor(probs))
+    with pytest.raises(ValueError, match="initial_probs"):
+        build_dbmm(belief="categorical", n_states=K, n_actions=A, observation="categorical", n_observations=M,
+                   architecture="bayes_kappa", initial="fixed", initial_probs=[0.5, 0.5])
+    with pytest.raises(ValueError, match="initial_probs"):
+        build_dbmm(belief="categorical", n_states=K, n_actions=A, observation="categorical", n_observations=M,
+                   architecture="bayes_kappa", initial="fixed")
+    with pytest.raises(ValueError, match="'stationary' needs the Bayes-structured transition"):
+        build_dbmm(belief="categorical", n_states=K, n_actions=A, observation="categorical", n_observations=M,
+                   architecture="gated", initial="stationary")
+    with pytest.raises(ValueError, match="initial: expected"):
+        build_dbmm(belief="categorical", n_states=K, n_actions=A, observation="categorical", n_observations=M,
+                   architecture="bayes_kappa", initial="ergodic")
+
+
+@pytest.mark.parametrize("initial", ["stationary", "fixed"])
+def test_dbmm_fit_model_initial(tmp_path, initial):
+    from dbmm_rl.model.dbmm import stationary_distribution
+    from dbmm_rl.records.fit import fit
+    from dbmm_rl.records.io import load_model
+
+    obs, act, mask, observed = _data(n=30, length=10, seed=7)
+    mask[:] = True
+    _records_frame(obs, act, mask, observed).to_csv(tmp_path / "records.csv", index=False)
+    extra = ["model.initial_probs=[0.6,0.3,0.1]"] if initial == "fixed" else []
+    with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
+        cfg = compose("fit", overrides=[f"data={tmp_path / 'records.csv'}", "model.n_states=3", "model.hidden=8",
+                                        "restarts=1", "screen_epochs=0", "optim.max_epochs=3", "progress=false",
+                                        "figures=false", f"model.initial={initial}", *extra])
+    fit(cfg, tmp_path / "run")
+    model = load_model(tmp_path / "run")
+    learned = json.loads((tmp_path / "run" / "learned_model.json").read_text())
+    b0 = torch.tensor(learned["initial_belief"], dtype=torch.float64)
+    if initial == "stationary":
+        torch.testing.assert_close(b0, stationary_distribution(model.transition_net.matrices()[0].double()),
+                                   rtol=0, atol=1e-6)
+    else:  # the given vector, relabelled with the states into the published order
+        assert sorted(b0.tolist()) == pytest.approx(sorted([0.6, 0.3, 0.1]), abs=1e-6)
+    assert model.build_kwargs["initial"] == initial

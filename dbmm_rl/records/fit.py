@@ -68,6 +68,8 @@ class FitModelConfig:
     observation: str | None = None    # null: categorical / gaussian from the records
     obs_upper_bound: float | None = None
     autoregressive_obs: bool = False
+    initial: str = "learned"          # learned | stationary | fixed (b̃_0; build_dbmm(initial=...))
+    initial_probs: list | None = None  # the fixed b̃_0, with initial=fixed
     extra: dict = field(default_factory=dict)  # further build_dbmm keyword arguments
 
 
@@ -195,6 +197,8 @@ def build_kwargs_for(cfg: Any, records, n_states: int) -> dict[str, Any]:
         residual = residual or bool(m.autoregressive_obs)
     if not residual:
         kwargs["residual"] = False
+    if m.get("initial", "learned") != "learned":  # b̃_0 convention (model.initial, model.initial_probs)
+        kwargs.update(initial=str(m.initial), initial_probs=None if m.initial_probs is None else list(m.initial_probs))
     kwargs.update(records.dbmm_spaces())
     if observation != "categorical":
         kwargs.pop("n_observations", None)

@@ -12,6 +12,7 @@ mc_samples: 64         # Gaussian beliefs: draws for the predictive log-likeliho
 seed: 0
 threads: 1
 smooth: false          # also smoothed_k = p(s_t | whole trial) and viterbi (most likely state path)
+plot: 0                # N: figures of the first N trials; [id, ...]: of those trials (beside out: <out stem>_plots/)
 
 hydra:
   run:

@@ -5,7 +5,8 @@
 belief after o_t, the prior where o_t is missing — and ``predictive_loglik``
 ``log p(o_t | o_<t, a_<t)`` (empty where o_t is missing). With ``smooth=true`` also
 ``smoothed_0..smoothed_{K-1}`` = p(s_t | the whole trial) and ``viterbi``, the most likely state
-path (models with a hidden-Markov structure). The Python API is
+path (models with a hidden-Markov structure). ``plot=N`` (or ``plot=[id,...]``) draws those
+trials' beliefs, observations, missing steps and actions into ``<out stem>_plots/``. The Python API is
 :func:`dbmm_rl.records.format.filter_records` (on :class:`~dbmm_rl.records.format.Records` or a DataFrame).
 """
 from __future__ import annotations
@@ -13,11 +14,12 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import hydra
 import torch
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING, DictConfig
+from omegaconf import MISSING, DictConfig, OmegaConf
 
 from dbmm_rl.training.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
 
@@ -36,17 +38,20 @@ class FilterConfig:
     seed: int = 0
     threads: int | None = 1
     smooth: bool = False
+    plot: Any = 0
 
 
 ConfigStore.instance().store(name="filter_schema", node=FilterConfig)
 
 
 def run_filter(run: str, data: str, out: str, *, batch_size: int = 512, mc_samples: int = 64, seed: int = 0,
-               smooth: bool = False):
+               smooth: bool = False, plot: Any = 0):
     """Load the model at ``run``, filter the records ``data``, write ``out`` atomically; returns the DataFrame.
 
     ``smooth``: also the columns ``smoothed_k`` and ``viterbi``
-    (:func:`dbmm_rl.records.smoothing.smooth_records`)."""
+    (:func:`dbmm_rl.records.smoothing.smooth_records`). ``plot``: a number of trials (the first
+    ones) or a list of trial ids whose figures go to ``<out stem>_plots/``
+    (:func:`dbmm_rl.records.belief_plots.plot_trials`)."""
     from dbmm_rl.records.format import filter_records, load_records, write_table
     from dbmm_rl.records.io import load_model
 
@@ -74,6 +79,12 @@ def run_filter(run: str, data: str, out: str, *, batch_size: int = 512, mc_sampl
         df = df.join(smoothed.drop(columns=["trial", "t"]))
     t2 = time.perf_counter()
     write_table(df, out)
+    if plot:
+        from dbmm_rl.records.belief_plots import plot_dir, plot_trials, select_trials
+
+        chosen = select_trials(plot, list(records.trials))
+        plot_trials(df, records, chosen, plot_dir(out))
+        log.info("figures of %d trials -> %s", len(chosen), plot_dir(out))
     t3 = time.perf_counter()
     log.info("%d trials, %d rows: load %.2f s, filter %.2f s, write %.2f s -> %s", len(records), len(df),
              t1 - t0, t2 - t1, t3 - t2, out)
@@ -86,7 +97,8 @@ def main(cfg: DictConfig) -> None:
     if cfg.threads is not None:
         torch.set_num_threads(int(cfg.threads))
     run_filter(cfg.run, cfg.data, cfg.out, batch_size=int(cfg.batch_size), mc_samples=int(cfg.mc_samples),
-               seed=int(cfg.seed), smooth=bool(cfg.smooth))
+               seed=int(cfg.seed), smooth=bool(cfg.smooth),
+               plot=OmegaConf.to_container(cfg.plot) if OmegaConf.is_config(cfg.plot) else cfg.plot)
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
-# dbmm-fit: fit a DBMM from logged records (dbmm_rl/records/fit.py; record format: docs/records.md).
+# dbmm-fit: fit a DBMM from logged records (dbmm_rl/records/fit.py; record format and the fit's
+# search, validation and choice of K: docs/records.md).
 #   dbmm-fit data=records.csv model.n_states=5 hydra.run.dir=runs/fit1
 defaults:
   - fit_schema
@@ -9,10 +10,15 @@ actions: auto          # auto | discrete | continuous (auto: integers everywhere
 observations: auto
 n_actions: null        # null: inferred (largest action + 1), logged
 n_observations: null
-validation: 0.2        # fraction of trials held out (split by trial, seeded)
+validation: 0.2        # trials scheme: fraction of trials held out (split by trial, seeded)
+validation_scheme: auto   # trials | blocks | auto (trials when >= min_validation_trials are held out)
+block: 0.2             # blocks scheme: the last fraction of every trial is held out and scored
+min_validation_trials: 10
+select_k: one_se       # one_se: the smallest K within one standard error of the best; best
+refit: true            # refit the chosen model on every record (validation included) before export
 seed: 0
-restarts: 4            # random initialisations per K
-screen_epochs: 8       # every restart trains this long; the best one continues (0: each to the end)
+restarts: 4            # Adam restarts per K (models the basin search does not fit)
+screen_steps: 64       # every Adam restart trains this many steps; the best one continues (0: each to the end)
 mc_samples: 16         # Monte-Carlo draws of the Gaussian-belief ELBO
 threads: 1             # torch intra-op threads (tiny ops: one thread is fastest)
 progress: true
@@ -33,13 +39,26 @@ model:
   autoregressive_obs: false
   extra: {}            # more build_dbmm arguments, e.g. {obs_mean: identity}
 
-optim:
+optim:                 # Adam (models the basin search does not fit; refits of those)
   lr: 1.0e-2
   batch_size: 50       # trials per gradient step (global, over all torchrun processes)
-  max_epochs: 300
-  patience: 15         # early stopping: epochs without a better validation ELBO
+  max_steps: 2400      # optimiser steps per restart
+  patience_steps: 120  # early stopping: optimiser steps without a better validation score
   min_delta: 1.0e-5
   clip_value: 10.0     # element-wise gradient clipping; null = off
+
+search:                # basin search of hidden Markov models (dbmm_rl.training.global_init.basin_search)
+  enabled: auto        # auto: categorical beliefs, bayes/bayes_kappa, no residual, categorical observations
+  random: 8            # starts with every row ~ Dirichlet(concentration)
+  structured: 4        # starts around an ordered deterioration model
+  concentration: 1.0
+  em_iterations: 60    # Baum-Welch iterations of every start
+  keep: 3              # the most likely starts polished by L-BFGS
+  lbfgs_passes: 150    # forward-backward passes per L-BFGS polish (and of the refit)
+  split_merge_rounds: 2   # rounds of split-merge moves from the most likely fit (K >= 3)
+  split_merge_top: 3   # candidates per round polished by L-BFGS
+  split_merge_screen: 10  # EM iterations screening every split-merge candidate
+  polish_steps: 0      # Adam steps after the search (kept only if validation improves)
 
 hydra:
   run:

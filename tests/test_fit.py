@@ -63,8 +63,10 @@ def _csv(path, obs, act, missing=None):
 def _cfg(data, *extra):
     with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
         return compose("fit", overrides=[f"data={data}", "model.n_states=2", "model.hidden=8", "restarts=3",
-                                         "+model.extra.residual=false", "screen_epochs=4", "optim.max_epochs=40",
-                                         "optim.batch_size=16", "optim.lr=0.05", "optim.patience=5", "progress=false", "figures=false",
+                                         "+model.extra.residual=false", "screen_steps=16", "optim.max_steps=160",
+                                         "optim.batch_size=16", "optim.lr=0.05", "optim.patience_steps=20",
+                                         "search.random=3", "search.structured=1", "search.lbfgs_passes=30",
+                                         "progress=false", "figures=false",
                                          *extra])
 
 
@@ -94,14 +96,14 @@ def test_outputs_consistent(fitted):
                  "figures/learned_model.png"):
         assert (run / name).is_file(), name
     rows = list(csv.DictReader(open(run / "metrics.csv")))
-    assert set(rows[0]) == {"n_states", "restart", "epoch", "train_elbo", "val_elbo", "steps", "seconds"}
+    assert set(rows[0]) == {"n_states", "restart", "stage", "epoch", "train_elbo", "val_elbo", "steps", "seconds"}
     assert max(float(r["val_elbo"]) for r in rows) == pytest.approx(summary["val_elbo"])
-    # The saved model reproduces the reported validation ELBO when recomputed from scratch.
+    # The saved model (refitted on every record) reproduces the reported ELBO when recomputed from scratch.
     model = load_model(run)
     records = load_records(data)
-    val = records.subset([records.trials.index(t) for t in summary["validation_trials"]])
-    total, count = elbo_sums(model, val.data)
-    assert total / count == pytest.approx(summary["val_elbo"], abs=1e-6)
+    total, count = elbo_sums(model, records.data)
+    assert summary["refit"]["all_elbo"] >= summary["refit"]["all_elbo_before"] - 1e-9
+    assert total / count == pytest.approx(summary["refit"]["all_elbo"], abs=1e-6)
     learned = json.loads((run / "learned_model.json").read_text())
     trans = np.asarray(learned["transition"])
     assert trans.shape == (2, 2, 2) and np.allclose(trans.sum(-1), 1, atol=1e-5)
@@ -123,7 +125,7 @@ def test_seeded_reproduces(fitted, tmp_path):
 def test_n_states_list(tmp_path):
     obs, act = _simulate(n=40, length=20, seed=1)
     data = _csv(tmp_path / "r.csv", obs, act)
-    summary = fit(_cfg(data, "model.n_states=[1,2]", "restarts=1", "optim.max_epochs=15"), tmp_path / "run")
+    summary = fit(_cfg(data, "model.n_states=[1,2]", "restarts=1", "optim.max_steps=60"), tmp_path / "run")
     ks = [p["n_states"] for p in summary["per_k"]]
     assert ks == [1, 2]
     best = max(summary["per_k"], key=lambda p: p["val_elbo"])

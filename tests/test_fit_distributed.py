@@ -12,7 +12,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_fit import _csv, _simulate  # noqa: E402
 
-ARGS = ["model.n_states=2", "model.hidden=8", "restarts=2", "screen_epochs=2", "optim.max_epochs=6",
+ARGS = ["model.n_states=2", "model.hidden=8", "restarts=2", "screen_steps=8", "optim.max_steps=24", "search.enabled=false",
         "optim.batch_size=16", "optim.lr=0.05", "progress=false", "figures=false"]
 
 

@@ -15,6 +15,8 @@ Record format (CSV or Parquet; one row per step)::
   discrete observations are integers ``0..n_observations-1``, continuous ones floats. An empty
   cell means the observation is *missing* at that step (for a vector: every component empty).
 - ``reward`` (optional): the reward received for that step's action.
+- One series: without a ``trial`` column the file is one trial; without an ``action`` column
+  there is one action (``n_actions = 1``, never a choice), e.g. ``t,observation``.
 
 Whether actions/observations are discrete, and ``n_actions``/``n_observations``, are declared
 or inferred (integers everywhere → discrete, count = largest value + 1); inferred values are
@@ -69,8 +71,11 @@ class Records:
         discrete_actions, discrete_observations: the spaces' kinds.
         n_actions, n_observations: category counts (None for continuous spaces).
         obs_dim: observation dimension (1 for a discrete observation).
-        inferred: which of kinds/counts were inferred rather than declared.
+        inferred: which of kinds/counts were inferred rather than declared (and ``trial`` /
+            ``actions`` when the file has no such column: one trial / one action).
         source: the file (or ``"<DataFrame>"``).
+        warnings: doubts about inferred spaces (a category seen in only a few rows, levels
+            never seen), each saying how to declare the spaces; also logged.
     """
 
     data: TensorDict
@@ -83,6 +88,7 @@ class Records:
     obs_dim: int
     inferred: dict = field(default_factory=dict)
     source: str = "<DataFrame>"
+    warnings: list = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.trials)
@@ -112,7 +118,7 @@ class Records:
         data = self.data[index][:, :length].clone()
         return Records(data, [self.trials[i] for i in index.tolist()], lengths, self.discrete_actions,
                        self.discrete_observations, self.n_actions, self.n_observations, self.obs_dim,
-                       dict(self.inferred), self.source)
+                       dict(self.inferred), self.source, list(self.warnings))
 
     def split(self, validation: float = 0.2, seed: int = 0) -> tuple[Records, Records]:
         """Seeded split by trial into (training, validation); validation gets
@@ -208,6 +214,11 @@ def load_records(path: str | os.PathLike, *, actions: str = "auto", observations
                                   n_actions=n_actions, n_observations=n_observations)
 
 
+def _plain(value) -> str:
+    """A value as a user reads it: ``2.5``, ``3``, ``'high'`` (never ``np.float64(2.5)``)."""
+    return repr(value.item() if isinstance(value, np.generic) else value)
+
+
 class _Where:
     """Names a row of the source: ``line`` for CSV (header = line 1), ``row`` otherwise."""
 
@@ -219,7 +230,7 @@ class _Where:
         t = self.t[i]
         t_text = "?" if t is None or (isinstance(t, float) and math.isnan(t)) else (
             int(t) if float(t).is_integer() else t)
-        return f"records {self.source!r}, {place} (trial {self.trial[i]!r}, t={t_text}), column {column!r}"
+        return f"records {self.source!r}, {place} (trial {_plain(self.trial[i])}, t={t_text}), column {column!r}"
 
 
 def _numeric(df, column: str, where: _Where) -> np.ndarray:
@@ -237,11 +248,11 @@ def _numeric(df, column: str, where: _Where) -> np.ndarray:
         bad = np.isnan(values) & ~text.isin(["", "nan", "NaN"]).to_numpy()
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
-            raise ValueError(f"{where(i, column)}: {series.iloc[i]!r} is not a number")
+            raise ValueError(f"{where(i, column)}: {_plain(series.iloc[i])} is not a number")
     inf = np.isinf(values)
     if inf.any():
         i = int(np.flatnonzero(inf)[0])
-        raise ValueError(f"{where(i, column)}: {values[i]!r} is not finite")
+        raise ValueError(f"{where(i, column)}: {_plain(values[i])} is not finite")
     return values
 
 
@@ -263,14 +274,21 @@ def _kind(name: str, declared: str, values: np.ndarray, count: int | None, infer
     return declared == "discrete"
 
 
+RARE_ROWS = 5  # an inferred category seen in fewer rows than this (in >= 100 rows) is reported
+
+
 def _categories(values: np.ndarray, rows: np.ndarray, column: str, count: int | None, where: _Where,
-                name: str, inferred: dict) -> int:
-    """Check integer categories ``0..count-1`` (inferring ``count``); returns the count."""
+                name: str, inferred: dict, warnings: list | None = None) -> int:
+    """Check integer categories ``0..count-1`` (inferring ``count``); returns the count.
+
+    An inferred count comes with ``warnings`` (appended) when a level is seen in fewer than
+    ``RARE_ROWS`` rows or a level below the largest is never seen: one stray cell would
+    otherwise silently become a new category."""
     present = ~np.isnan(values)
     nonint = present & (values != np.round(values))
     if nonint.any():
         i = int(np.flatnonzero(nonint)[0])
-        raise ValueError(f"{where(rows[i], column)}: {values[i]!r} is not an integer category "
+        raise ValueError(f"{where(rows[i], column)}: {_plain(values[i])} is not an integer category "
                          f"(discrete {name}: 0..n-1)")
     if count is not None:
         if isinstance(count, bool) or not isinstance(count, int) or count < 1:
@@ -287,6 +305,22 @@ def _categories(values: np.ndarray, rows: np.ndarray, column: str, count: int | 
         raise ValueError(f"{where(rows[i], column)}: {int(values[i])} is negative; discrete {name} are 0..n-1")
     count = int(np.nanmax(values)) + 1 if present.any() else 1
     inferred[f"n_{name}"] = count
+    if warnings is not None and present.any():
+        seen = np.bincount(values[present].astype(np.int64), minlength=count)
+        unseen = np.flatnonzero(seen == 0).tolist()
+        rare = [c for c in np.flatnonzero((seen > 0) & (seen < RARE_ROWS)).tolist()] if present.sum() >= 100 else []
+        if unseen or rare:
+            parts = []
+            for c in rare:
+                first = int(np.flatnonzero(present & (values == c))[0])
+                parts.append(f"{name[:-1]} {c} is seen in {int(seen[c])} row(s) only (first at "
+                             f"{where(rows[first], column)})")
+            if unseen:
+                parts.append(f"{name[:-1]} level(s) {', '.join(map(str, unseen))} never appear")
+            warnings.append(f"records {where.source!r}: n_{name}={count} was inferred from the largest value, but "
+                            + "; ".join(parts) + f". If the {name} are 0..N-1, declare them: n_{name}=N "
+                            f"(dbmm-fit and load_records take n_{name} and {name}=discrete); a stray value is "
+                            "better corrected in the file.")
     return count
 
 
@@ -311,6 +345,22 @@ def records_from_dataframe(df, *, source: str = "<DataFrame>", actions: str = "a
     df = df.copy()
     df.columns = columns
     vector_cols = sorted((c for c in columns if _VECTOR.match(c)), key=lambda c: int(_VECTOR.match(c).group(1)))
+    inferred: dict = {}
+    # One series: no 'trial' column means one trial; no 'action' column, one action (never taken).
+    if "trial" not in columns:
+        df["trial"] = "0"
+        columns.append("trial")
+        inferred["trial"] = "one trial (no 'trial' column)"
+    if "action" not in columns and "t" in columns:
+        if actions == "continuous" or (n_actions is not None and n_actions != 1):
+            raise ValueError(f"records {source!r}: no 'action' column, but actions={actions!r}, "
+                             f"n_actions={n_actions!r} were declared (without the column: one discrete action)")
+        last = df.groupby("trial", sort=False)["t"].transform("max")
+        df["action"] = np.where(pd.to_numeric(df["t"], errors="coerce") == pd.to_numeric(last, errors="coerce"),
+                                np.nan, 0.0)
+        columns.append("action")
+        inferred["actions"] = "one action (no 'action' column)"
+        actions, n_actions = "discrete", 1
     required = ["trial", "t", "action"]
     missing = [c for c in required if c not in columns]
     if "observation" not in columns and not vector_cols:
@@ -336,7 +386,7 @@ def records_from_dataframe(df, *, source: str = "<DataFrame>", actions: str = "a
     bad_t = np.isnan(t) | (t != np.round(t))
     if bad_t.any():
         i = int(np.flatnonzero(bad_t)[0])
-        raise ValueError(f"{where(i, 't')}: {t_raw[i]!r} is not an integer step index")
+        raise ValueError(f"{where(i, 't')}: {_plain(t_raw[i])} is not an integer step index")
     codes, uniques = pd.factorize(trial_raw, sort=False)
     order = np.lexsort((t, codes))  # by trial (first appearance), then t
     sc, st = codes[order], t[order].astype(np.int64)
@@ -346,18 +396,18 @@ def records_from_dataframe(df, *, source: str = "<DataFrame>", actions: str = "a
     dup = ~start & (st == np.r_[-1, st[:-1]])
     if dup.any():
         j = int(np.flatnonzero(dup)[0])
-        raise ValueError(f"{where(int(order[j]), 't')}: duplicate t={st[j]} in trial {trial_values[order[j]]!r}")
+        raise ValueError(f"{where(int(order[j]), 't')}: duplicate t={st[j]} in trial {_plain(trial_values[order[j]])}")
     gap = st != position
     if gap.any():
         j = int(np.flatnonzero(gap)[0])
-        raise ValueError(f"{where(int(order[j]), 't')}: t is not contiguous in trial {trial_values[order[j]]!r}: "
+        raise ValueError(f"{where(int(order[j]), 't')}: t is not contiguous in trial {_plain(trial_values[order[j]])}: "
                          f"expected t={position[j]}, got t={st[j]} (steps run 0..L-1)")
     n_trials = len(uniques)
     lengths = np.bincount(sc, minlength=n_trials)
     length = int(lengths.max())
     is_last = np.r_[sc[1:] != sc[:-1], True]
 
-    inferred: dict = {}
+    warnings: list[str] = []
     # actions
     act = _numeric(df, "action", where)[order]
     empty_act = np.isnan(act) & ~is_last
@@ -368,7 +418,7 @@ def records_from_dataframe(df, *, source: str = "<DataFrame>", actions: str = "a
     act_used = np.where(is_last, np.nan, act)  # the last row's action is never used
     discrete_actions = _kind("actions", actions, act_used, n_actions, inferred)
     if discrete_actions:
-        n_actions = _categories(act_used, order, "action", n_actions, where, "actions", inferred)
+        n_actions = _categories(act_used, order, "action", n_actions, where, "actions", inferred, warnings)
     # observations
     obs_cols = vector_cols or ["observation"]
     obs = np.stack([_numeric(df, c, where)[order] for c in obs_cols], -1)  # [N, D]
@@ -390,7 +440,8 @@ def records_from_dataframe(df, *, source: str = "<DataFrame>", actions: str = "a
     else:
         discrete_obs = _kind("observations", observations, obs[:, 0], n_observations, inferred)
     if discrete_obs:
-        n_observations = _categories(obs[:, 0], order, obs_cols[0], n_observations, where, "observations", inferred)
+        n_observations = _categories(obs[:, 0], order, obs_cols[0], n_observations, where, "observations", inferred,
+                                     warnings)
     reward = _numeric(df, "reward", where)[order] if "reward" in columns else None
 
     # scatter into [B, L]
@@ -424,9 +475,11 @@ def records_from_dataframe(df, *, source: str = "<DataFrame>", actions: str = "a
     if inferred:
         log.info("records %s: inferred %s (declare them to override)", source,
                  ", ".join(f"{k}={v}" for k, v in inferred.items()))
+    for text in warnings:
+        log.warning("%s", text)
     return Records(data, trials, torch.from_numpy(lengths.astype(np.int64)), discrete_actions, discrete_obs,
                    n_actions if discrete_actions else None, n_observations if discrete_obs else None,
-                   len(obs_cols), inferred, source)
+                   len(obs_cols), inferred, source, warnings)
 
 
 # ---------------------------------------------------------------------------------- writing

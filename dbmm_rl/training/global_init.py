@@ -24,7 +24,7 @@ from torch import Tensor
 
 __all__ = ["HMMParams", "random_hmm", "structured_hmm", "hmm_loglik", "hmm_filter", "baum_welch", "lbfgs_fit",
            "merge_states", "split_state", "split_merge_moves", "split_merge_candidates", "split_merge_search",
-           "state_occupancy", "load_hmm", "dbmm_hmm",
+           "state_occupancy", "load_hmm", "dbmm_hmm", "basin_search", "SearchRestart", "is_hidden_markov",
            "check_search", "init_search", "polish"]
 
 
@@ -341,6 +341,9 @@ def _lbfgs_one(start: HMMParams, observation: Tensor, action: Tensor, mask: Tens
         state.update(value=value_of(ll_em, em_rows), rows=em_rows, ll=ll_em.mean().item())
     scales = []  # S per table: [rows, width, width − 1]
     for c, p in zip(rows(HMMParams(*counts)), em_rows):
+        if p.shape[-1] == 1:  # a one-state model: its rows are fixed at 1, nothing to optimise
+            scales.append(torch.zeros(p.shape[0], 1, 0, dtype=torch.float64))
+            continue
         basis = _sum_zero_basis(p.shape[-1], torch.float64)
         n = (c + pseudo_count).sum(-1)[:, None, None]
         info = n * (torch.diag_embed(p) - p[:, :, None] * p[:, None, :])
@@ -544,6 +547,91 @@ def state_occupancy(params: HMMParams, observation: Tensor, action: Tensor, mask
     mask = _check_data(observation, action, mask)
     _, (_, _, em_counts) = _forward_backward(params, observation, action, mask)
     return em_counts.sum(-1)
+
+
+# ----------------------------------------------------------------------------- basin search on records
+@dataclass
+class SearchRestart:
+    """Where one restart of :func:`basin_search` started and how far it was fitted."""
+
+    origin: str                # "random", "structured" or "split-merge (i, j, k) of restart r"
+    em_iterations: int         # Baum–Welch iterations (screening included)
+    lbfgs_passes: int          # forward–backward passes of the L-BFGS polish (0: not polished)
+    train_loglik: float        # mean per-trial log-likelihood of the fitted trials at its end
+
+
+def basin_search(observation: Tensor, action: Tensor, mask: Tensor | None, n_states: int, n_actions: int,
+                 n_obs: int, generator: torch.Generator, *, random: int = 8, structured: int = 4,
+                 concentration: float = 1.0, em_iterations: int = 60, keep: int = 3, lbfgs_passes: int = 150,
+                 split_merge_rounds: int = 2, split_merge_top: int = 3, split_merge_screen: int = 10,
+                 perturb: float = 0.5, tol: float = 1e-6) -> tuple[HMMParams, list[SearchRestart]]:
+    """Maximum-likelihood IO-HMMs of the trials ``[N, L]`` from diverse starts: ``(fits [C], restarts)``.
+
+    1. ``random`` starts with every row ~ Dirichlet(``concentration``) (:func:`random_hmm`) and
+       ``structured`` starts around an ordered deterioration model (:func:`structured_hmm`) run
+       ``em_iterations`` Baum–Welch iterations as one batch;
+    2. the ``keep`` most likely on these trials are polished by :func:`lbfgs_fit`
+       (``lbfgs_passes`` passes each: EM crawls near the top, L-BFGS in EM's metric does not);
+    3. ``split_merge_rounds`` times (``n_states`` >= 3): the most likely fit so far gives every
+       split–merge candidate (:func:`split_merge_search`, screened by ``split_merge_screen``
+       EM iterations); the ``split_merge_top`` best are polished by L-BFGS and join the restarts;
+       the rounds stop once no candidate is more likely than its base by ``tol`` per trial.
+
+    Every restart is returned (float64), in that order, with :class:`SearchRestart` records; the
+    choice between them belongs to the caller (on held-out data). Only the fitted trials are read.
+
+    >>> g = torch.Generator().manual_seed(0)
+    >>> truth = random_hmm(1, 2, 1, 3, g, concentration=0.3)
+    >>> obs = torch.randint(0, 3, (40, 15), generator=g); act = torch.zeros(40, 15, dtype=torch.long)
+    >>> fits, info = basin_search(obs, act, None, 2, 1, 3, g, random=3, structured=1, lbfgs_passes=20)
+    >>> fits.restarts == len(info) == 4, info[0].origin, info[-1].origin
+    (True, 'random', 'structured')
+    """
+    mask = _check_data(observation, action, mask)
+    if random < 0 or structured < 0 or random + structured < 1:
+        raise ValueError(f"basin_search: random = {random!r}, structured = {structured!r}: expected >= 0, "
+                         "at least one start")
+    dtype = torch.float64
+    starts = [random_hmm(random, n_states, n_actions, n_obs, generator, concentration, dtype=dtype)] if random else []
+    if structured:
+        starts.append(structured_hmm(structured, n_states, n_actions, n_obs, generator, dtype=dtype))
+    fits, history = baum_welch(HMMParams.cat(starts), observation, action, mask, iterations=em_iterations)
+    restarts = [SearchRestart(origin, history.shape[0] - 1, 0, float(history[-1, r]))
+                for r, origin in enumerate(["random"] * random + ["structured"] * structured)]
+    top = torch.argsort(history[-1], descending=True)[:max(0, keep)]
+    if top.numel() and lbfgs_passes > 0:
+        polished, hist = lbfgs_fit(fits.select(top), observation, action, mask, evaluations=lbfgs_passes)
+        for slot, r in enumerate(top.tolist()):
+            fits.initial[r], fits.transition[r], fits.emission[r] = (polished.initial[slot], polished.transition[slot],
+                                                                     polished.emission[slot])
+            restarts[r].lbfgs_passes, restarts[r].train_loglik = lbfgs_passes, float(hist[1, slot])
+    all_fits = [fits]
+    for _ in range(split_merge_rounds if n_states >= 3 else 0):
+        base = max(range(len(restarts)), key=lambda r: restarts[r].train_loglik)
+        base_fit = HMMParams.cat(all_fits).select(base)
+        candidates, moves = split_merge_search(base_fit, observation, action, mask, generator, perturb=perturb,
+                                               screen_iterations=split_merge_screen, top=split_merge_top)
+        if lbfgs_passes > 0:
+            candidates, hist = lbfgs_fit(candidates, observation, action, mask, evaluations=lbfgs_passes)
+            final = hist[1]
+        else:
+            final = hmm_loglik(candidates, observation, action, mask).mean(1)
+        all_fits.append(candidates)
+        restarts += [SearchRestart(f"split-merge {move} of restart {base}", split_merge_screen, max(lbfgs_passes, 0),
+                                   float(final[c])) for c, move in enumerate(moves)]
+        if float(final.max()) <= restarts[base].train_loglik + tol:
+            break
+    return HMMParams.cat(all_fits), restarts
+
+
+def is_hidden_markov(dbmm) -> bool:
+    """True if the DBMM is an exact IO-HMM filter once :func:`load_hmm` has loaded one: categorical
+    beliefs, a Bayes-structured ``T_ω`` without residual network and a non-autoregressive
+    categorical κ (then :func:`basin_search` fits it, and its ELBO is the exact log-likelihood)."""
+    if not _categorical_kappa(dbmm):
+        return False
+    residual = (getattr(dbmm, "build_kwargs", None) or {}).get("residual", True)
+    return residual is False
 
 
 # ----------------------------------------------------------------------------- the DBMM side

@@ -573,9 +573,19 @@ def _gradient_restarts(cfg, kwargs: dict, plan: Validation, k: int, t0: float, o
             for r, t in enumerate(trainers)]
 
 
-def _best(restarts: list) -> int:
-    """The restart with the best validation score (the one :func:`fit` keeps)."""
-    return max(range(len(restarts)), key=lambda r: restarts[r].val)
+def _best(restarts: list, plan: Validation | None = None) -> int:
+    """The restart :func:`fit` keeps: the best validation score; with ``plan``, of the restarts
+    within one paired standard error of that best (held-out data cannot tell them apart, and the
+    maximum of many noisy scores favours luck), the one most likely on the fitted trials."""
+    top = max(range(len(restarts)), key=lambda r: restarts[r].val)
+    if plan is None:
+        return top
+    ties = []
+    for r, restart in enumerate(restarts):
+        diff, se = _paired(restarts[top].units, restart.units, plan.n_scored)
+        if r == top or (math.isfinite(se) and diff <= se):
+            ties.append(r)
+    return max(ties, key=lambda r: (restarts[r].train, r == top))
 
 
 def _polish(cfg, kwargs: dict, plan: Validation, winner: Restart, k: int, on_epoch) -> Restart:
@@ -844,7 +854,7 @@ def _fit(cfg, run_dir: Path, ks: list[int]) -> dict[str, Any]:
                       "seconds": r.seconds} for r in restarts]
         else:
             restarts = _gradient_restarts(cfg, kwargs, plan, k, t0, epoch_rows.for_k(k, t0))
-        winner = restarts[_best(restarts)]
+        winner = restarts[_best(restarts, plan if hidden_markov else None)]
         if hidden_markov and int(cfg.search.polish_steps) > 0:
             winner = _polish(cfg, kwargs, plan, winner, k, epoch_rows.for_k(k, t0))
         per_k.append(_k_entry(cfg, kwargs, k, restarts, winner, plan, hidden_markov, records, t0))

@@ -97,7 +97,9 @@ def test_outputs_consistent(fitted):
         assert (run / name).is_file(), name
     rows = list(csv.DictReader(open(run / "metrics.csv")))
     assert set(rows[0]) == {"n_states", "restart", "stage", "epoch", "train_elbo", "val_elbo", "steps", "seconds"}
-    assert max(float(r["val_elbo"]) for r in rows) == pytest.approx(summary["val_elbo"])
+    kept = [r for r in rows if int(r["restart"]) == summary["best_restart"] and r["stage"] == "search"]
+    assert len(kept) == 1 and float(kept[0]["val_elbo"]) == pytest.approx(summary["val_elbo"])
+    assert max(float(r["val_elbo"]) for r in rows) >= summary["val_elbo"] - 1e-12
     # The saved model (refitted on every record) reproduces the reported ELBO when recomputed from scratch.
     model = load_model(run)
     records = load_records(data)

@@ -22,6 +22,8 @@ _EXPORTS = {
     "BridgeParams": "envs.bridge",
     "BridgeModel": "envs.bridge",
     "BridgeMaintenanceEnv": "envs.bridge",
+    "BridgeNoisyParams": "envs.bridge",
+    "BridgeNoisyMaintenanceEnv": "envs.bridge",
     "ContinuousParams": "envs.continuous",
     "ContinuousMaintenanceModel": "envs.continuous",
     "ContinuousMaintenanceEnv": "envs.continuous",

@@ -17,7 +17,8 @@ from torchrl.data import Categorical, TensorSpec
 from envs._base import BatchedPOMDPEnv
 from envs.models import DiscretePOMDP
 
-__all__ = ["BridgeParams", "BridgeModel", "BridgeMaintenanceEnv"]
+__all__ = ["BridgeParams", "BridgeNoisyParams", "BridgeModel", "BridgeMaintenanceEnv", "BridgeNoisyMaintenanceEnv",
+           "mix_toward_uniform", "add_action_cost"]
 
 Matrix = tuple[tuple[float, ...], ...]
 
@@ -72,6 +73,44 @@ class BridgeParams:
     ))
     inspection_reward: float = -4.0
     horizon: int = 100
+
+
+def mix_toward_uniform(observation: Matrix, weight: float) -> Matrix:
+    """``(1 − weight) · O + weight / n_observations``: inspections made less informative.
+
+    >>> mix_toward_uniform(((1.0, 0.0), (0.0, 1.0)), 0.5)
+    ((0.75, 0.25), (0.25, 0.75))
+    """
+    if not 0.0 <= weight <= 1.0:
+        raise ValueError(f"weight: expected a mixing weight in [0, 1], got {weight!r}")
+    return tuple(tuple((1.0 - weight) * p + weight / len(row) for p in row) for row in observation)
+
+
+def add_action_cost(action_state_reward: Matrix, action: int, cost: float) -> Matrix:
+    """The reward table with ``cost`` more to pay for ``action`` in every state.
+
+    >>> add_action_cost(((0.0, -1.0), (-2.0, -3.0)), 1, 10.0)
+    ((0.0, -1.0), (-12.0, -13.0))
+    """
+    return tuple(tuple(r - cost if a == action else r for r in row) for a, row in enumerate(action_state_reward))
+
+
+@dataclass(frozen=True)
+class BridgeNoisyParams(BridgeParams):
+    """The bridge with noisy inspections and dear replacement: a benchmark where the belief matters.
+
+    The bridge's transitions, start state, inspection cost and horizon; inspections mixed toward
+    uniform, ``O' = 0.6 · O + 0.4 / 3``, and replacement (action 3) costing 1 000 more in every
+    state. On the plain bridge a rule on the last inspection is nearly optimal; here it is not
+    (docs/decisions.md, "The noisy bridge").
+
+    >>> p = BridgeNoisyParams()
+    >>> [round(x, 4) for x in p.observation[4]], p.action_state_reward[3][0]
+    ([0.1333, 0.1333, 0.7333], -1040.0)
+    """
+
+    observation: Matrix = mix_toward_uniform(BridgeParams.observation, 0.4)
+    action_state_reward: Matrix = add_action_cost(BridgeParams.action_state_reward, 3, 1000.0)
 
 
 def _check_stochastic(name: str, matrix: Tensor) -> None:
@@ -182,3 +221,17 @@ class BridgeMaintenanceEnv(BatchedPOMDPEnv):
 
     def _reward(self, state: Tensor, action: Tensor) -> Tensor:
         return self._reward_table[action * self.n_states + state].unsqueeze(-1)
+
+
+class BridgeNoisyMaintenanceEnv(BridgeMaintenanceEnv):
+    """The bridge env with :class:`BridgeNoisyParams` by default (same keys and specs).
+
+    >>> env = BridgeNoisyMaintenanceEnv(batch_size=(2,), seed=0)
+    >>> round(float(env.model.observation_matrix[0, 2]), 4)
+    0.1333
+    """
+
+    def __init__(self, params: BridgeParams = BridgeNoisyParams(), batch_size: int | tuple[int, ...] = (1,),
+                 device: torch.device | str | None = None, seed: int | None = None,
+                 ground_truth: bool = False):
+        super().__init__(params, batch_size=batch_size, device=device, seed=seed, ground_truth=ground_truth)

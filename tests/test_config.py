@@ -35,7 +35,7 @@ def test_env_files_retune_groups_and_cli_wins():
 
 
 @pytest.mark.parametrize("key, value, message", [
-    ("env.name", "moon", r"'env.name' = 'moon' is not allowed; allowed: bridge, continuous, railway"),
+    ("env.name", "moon", r"'env.name' = 'moon' is not allowed; allowed: bridge, bridge_noisy, continuous, railway"),
     ("model.name", "lstm", r"'model.name' = 'lstm' is not allowed; allowed: dbmm"),
     ("model.architecture", "rnn",
      r"'model.architecture' = 'rnn' is not allowed; allowed: mlp, gated, bayes, bayes_kappa"),
@@ -160,11 +160,11 @@ def test_a_new_benchmark_is_one_registry_entry(monkeypatch):
     cfg["env"]["name"] = "bridge_short"
     C.validate_config(cfg)
     assert metric_columns("bridge_short", 5) == metric_columns("bridge", 5)
-    with pytest.raises(ValueError, match="registered: bridge, continuous, railway, bridge_short"):
+    with pytest.raises(ValueError, match="registered: bridge, bridge_noisy, continuous, railway, bridge_short"):
         benchmarks.get("moon")
 
 
-@pytest.mark.parametrize("env", ["bridge", "continuous", "railway"])
+@pytest.mark.parametrize("env", ["bridge", "bridge_noisy", "continuous", "railway"])
 def test_registry_builds_what_the_config_names(env):
     from dbmm_rl.benchmarks import registry as benchmarks
     cfg = _compose(f"env={env}", "env.horizon=7")
@@ -269,7 +269,7 @@ def test_cli_help_lists_groups_overrides_and_outputs(tmp_path):
     result = _cli("--help", cwd=tmp_path)
     assert result.returncode == 0
     out = result.stdout
-    assert "env: bridge, continuous, railway" in out and "model: bayes, bayes_kappa, dbmm, mlp" in out
+    assert "env: bridge, bridge_noisy, continuous, railway" in out and "model: bayes, bayes_kappa, dbmm, mlp" in out
     for text in ("loop.evaluations=20", "seed=0", "metrics.csv", "checkpoint.pt", "outputs/<env>/<date>_<time>/"):
         assert text in out
     assert "powered by Hydra" not in out

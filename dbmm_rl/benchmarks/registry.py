@@ -7,7 +7,7 @@ the DBMM on them. The trainer and the config validation read only this registry,
 benchmark is one env file plus one :func:`register` call (see ``docs/ARCHITECTURE.md``).
 
 >>> sorted(BENCHMARKS)
-['bridge', 'continuous', 'railway']
+['bridge', 'bridge_noisy', 'continuous', 'railway']
 >>> get("railway").metrics.kind, list(get("railway").reference_filters)
 ('discrete', ['exact'])
 """
@@ -27,7 +27,7 @@ from dbmm_rl.benchmarks.reference_filters import (
     ParticleFilter,
     ParticleFilterConfig,
 )
-from envs.bridge import BridgeMaintenanceEnv, BridgeParams
+from envs.bridge import BridgeMaintenanceEnv, BridgeNoisyMaintenanceEnv, BridgeNoisyParams, BridgeParams
 from envs.continuous import ContinuousMaintenanceEnv, ContinuousParams
 from envs.models import ContinuousPOMDP, DiscretePOMDP
 from envs.railway import RailwayMaintenanceEnv, RailwayParams
@@ -171,6 +171,10 @@ register(Benchmark(
     "bridge", BridgeMaintenanceEnv, BridgeParams, DiscretePOMDP, {"exact": _EXACT},
     M.DiscreteBeliefMetrics(M.ObservationTV()),
     doc="bridge maintenance: 5 condition states, 4 actions, 3 inspection outcomes (paper 4.1)"))
+register(Benchmark(
+    "bridge_noisy", BridgeNoisyMaintenanceEnv, BridgeNoisyParams, DiscretePOMDP, {"exact": _EXACT},
+    M.DiscreteBeliefMetrics(M.ObservationTV()),
+    doc="the bridge with inspections mixed toward uniform (w = 0.4) and replacement 1 000 dearer"))
 register(Benchmark(
     "continuous", ContinuousMaintenanceEnv, ContinuousParams, ContinuousPOMDP,
     {"enkf": ReferenceFilter(EnsembleKalmanFilter, EnsembleKalmanFilterConfig, seed_offset=0),

@@ -1,7 +1,8 @@
-# dbmm-solve: PBVI lower bound + policy and FIB/sawtooth upper bound of a known discrete POMDP.
+# dbmm-solve: PBVI lower bound + policy and an upper bound (fast informed bound, Freudenthal grid,
+# sawtooth with heuristic-search trials) of a known discrete POMDP (docs/decisions.md, "The solver").
 defaults:
   - solve_schema
-  # the benchmark (conf/env/): bridge; railway's continuous autoregressive observations are
+  # the benchmark (conf/env/): bridge or bridge_noisy; railway's continuous autoregressive observations are
   # not supported by the solver (docs/decisions.md)
   - model: bayes     # unused here; present because an env file may override it (railway)
   - env: bridge
@@ -16,6 +17,11 @@ pbvi:
   backups: 400
   tol: 1.0e-6
   upper_sweeps: 200
+  grid_points: 150000  # the finest Freudenthal grid with at most this many beliefs (5 states: resolution 41)
+  trials: 2000         # heuristic-search trials while the gap is above target_gap ...
+  target_gap: 2.5e-3   # ... relative gap (upper - lower) / |lower| at the start
+  max_depth: 150
+  max_seconds: 100.0   # wall-clock limit of the trials
 
 hydra:
   run:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import time
 from pathlib import Path
 from typing import Any
 
@@ -17,10 +16,11 @@ import hydra
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
+from dbmm_rl.benchmarks.registry import BENCHMARKS
 from dbmm_rl.decisions.solver import PBVIConfig, pomdp_arrays, save_solution, solve_pomdp
 from dbmm_rl.training.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
 
-SOLVABLE_ENVS = ("bridge",)
+SOLVABLE_ENVS = ("bridge", "bridge_noisy")
 
 
 @dataclasses.dataclass
@@ -43,16 +43,10 @@ ConfigStore.instance().store(name="solve_schema", node=SolveConfig)
 
 
 def make_env(name: str, batch_size: int = 1, seed: int = 0):
-    """The benchmark env ``name`` (``bridge`` or ``railway``)."""
-    if name == "bridge":
-        from envs import BridgeMaintenanceEnv
-
-        return BridgeMaintenanceEnv(batch_size=(batch_size,), seed=seed)
-    if name == "railway":
-        from envs import RailwayMaintenanceEnv
-
-        return RailwayMaintenanceEnv(batch_size=(batch_size,), seed=seed)
-    raise ValueError(f"env: expected one of ('bridge', 'railway'), got {name!r}")
+    """The registered benchmark env ``name``."""
+    if name not in BENCHMARKS:
+        raise ValueError(f"env: expected one of {tuple(BENCHMARKS)}, got {name!r}")
+    return BENCHMARKS[name].make_env(batch_size, seed=seed)
 
 
 def solve(cfg: DictConfig, run_dir: str | Path) -> dict:
@@ -63,11 +57,11 @@ def solve(cfg: DictConfig, run_dir: str | Path) -> dict:
                          "The railway's observations are continuous and depend on the previous one "
                          "(see docs/decisions.md)")
     pbvi = PBVIConfig(**OmegaConf.to_container(cfg.pbvi))
-    arrays = pomdp_arrays(make_env(name, seed=cfg.seed))
-    start = time.perf_counter()
+    env = make_env(name, seed=cfg.seed)
+    arrays = pomdp_arrays(env)
     solution = solve_pomdp(arrays, float(cfg.gamma), pbvi)
-    seconds = time.perf_counter() - start
-    save_solution(solution, run_dir, meta={"env": name, "seconds": seconds})
+    save_solution(solution, run_dir, horizon=env.horizon, costs=f"the {name} benchmark's own rewards",
+                  model=name, benchmark=name, extra={"env": name})
     return json.loads((Path(run_dir) / "solution.json").read_text())
 
 
@@ -80,7 +74,7 @@ def main(cfg: DictConfig) -> None:
         summary = solve(cfg, HydraConfig.get().runtime.output_dir)
     except ValueError as err:
         raise SystemExit(f"dbmm-solve: {err}") from None
-    print(json.dumps({k: summary[k] for k in ("lower", "upper", "gamma", "belief", "relative_gap")}))
+    print(json.dumps({k: summary[k] for k in ("lower", "upper", "gap", "gamma", "seconds")}))
 
 
 if __name__ == "__main__":

@@ -276,6 +276,142 @@ def sawtooth_upper(query: np.ndarray, points: np.ndarray, point_values: np.ndarr
     return out
 
 
+class FreudenthalGrid:
+    """The regular grid of resolution ``m`` on the belief simplex and its Freudenthal triangulation.
+
+    Grid beliefs have coordinates in multiples of ``1/m``; there are ``C(m + S − 1, S − 1)`` of
+    them. Any belief lies in one simplex of the triangulation (Freudenthal, as in Lovejoy 1991)
+    and is the convex combination of its ``S`` vertices given by :meth:`interpolate`, found in
+    ``O(S log S)``. A convex function (``V*``) lies below the interpolation of its grid values,
+    so value iteration with interpolated successor values is an upper bound (:func:`grid_upper`).
+
+    >>> grid = FreudenthalGrid(3, 2)
+    >>> len(grid.beliefs)
+    6
+    >>> idx, w = grid.interpolate(np.array([[0.5, 0.25, 0.25]]))
+    >>> bool(np.allclose(w @ grid.beliefs[idx[0]], [0.5, 0.25, 0.25]))
+    True
+    """
+
+    def __init__(self, n_states: int, resolution: int):
+        import itertools
+
+        if n_states < 2 or resolution < 1:
+            raise ValueError(f"grid: expected n_states ≥ 2 and resolution ≥ 1, got {n_states}, {resolution}")
+        self.n_states, self.resolution = n_states, resolution
+        m, n = resolution, n_states - 1
+        # x_i = m Σ_{j ≥ i} b_j for i = 1..S−1: integers m ≥ x_1 ≥ ... ≥ x_{S−1} ≥ 0
+        combos = np.array(list(itertools.combinations_with_replacement(range(m + 1), n)), dtype=np.int64)
+        self._x = combos[:, ::-1].copy()
+        self._lookup = np.full((m + 1) ** n, -1, dtype=np.int64)
+        self._lookup[self._encode(self._x)] = np.arange(len(self._x))
+        full = np.concatenate([np.full((len(self._x), 1), m), self._x, np.zeros((len(self._x), 1), np.int64)], 1)
+        self.beliefs = (full[:, :-1] - full[:, 1:]) / m  # [G, S]
+
+    @staticmethod
+    def size(n_states: int, resolution: int) -> int:
+        """Number of grid beliefs, ``C(m + S − 1, S − 1)``."""
+        from math import comb
+
+        return comb(resolution + n_states - 1, n_states - 1)
+
+    def _encode(self, x: np.ndarray) -> np.ndarray:
+        code = np.zeros(len(x), dtype=np.int64)
+        for j in range(x.shape[1]):
+            code = code * (self.resolution + 1) + x[:, j]
+        return code
+
+    def interpolate(self, beliefs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Vertex indices ``[N, S]`` and barycentric weights ``[N, S]`` of ``beliefs [N, S]``."""
+        m, n = self.resolution, self.n_states - 1
+        x = m * np.cumsum(beliefs[:, ::-1], 1)[:, ::-1][:, 1:]
+        # x is non-increasing in exact arithmetic; keep it so under rounding (else a vertex
+        # could leave the simplex), and snap coordinates within 1e-9 of a grid line onto it
+        x = np.clip(np.minimum.accumulate(x, axis=1), 0.0, m)
+        x = np.where(np.abs(x - np.round(x)) < 1e-9, np.round(x), x)
+        base = np.floor(x)
+        frac = np.clip(x - base, 0.0, 1.0)
+        order = np.argsort(-frac, 1, kind="stable")
+        sorted_frac = np.take_along_axis(frac, order, 1)
+        weights = np.empty((len(beliefs), n + 1))
+        weights[:, 0] = 1.0 - sorted_frac[:, 0]
+        weights[:, 1:n] = sorted_frac[:, :-1] - sorted_frac[:, 1:]
+        weights[:, n] = sorted_frac[:, -1]
+        vertex = base.astype(np.int64)
+        rows = np.arange(len(beliefs))
+        index = np.empty((len(beliefs), n + 1), dtype=np.int64)
+        index[:, 0] = self._lookup[self._encode(vertex)]
+        for k in range(n):
+            vertex = vertex.copy()
+            vertex[rows, order[:, k]] += 1
+            # a vertex of zero weight may fall outside the simplex: point it anywhere valid
+            inside = (vertex <= m).all(1)
+            code = self._encode(np.minimum(vertex, m))
+            index[:, k + 1] = np.where(inside, self._lookup[code], -1)
+        index = np.where(weights > 1e-12, index, np.maximum(index, 0))
+        if (index < 0).any():
+            raise AssertionError("Freudenthal interpolation left the grid")
+        return index, weights
+
+    def value(self, beliefs: np.ndarray, values: np.ndarray) -> np.ndarray:
+        """Interpolated ``values [G]`` at ``beliefs [N, S]``: ``[N]``."""
+        index, weights = self.interpolate(beliefs)
+        return (values[index] * weights).sum(-1)
+
+
+def grid_resolution(n_states: int, max_points: int) -> int:
+    """The finest resolution whose grid has at most ``max_points`` beliefs (0 when none fits).
+
+    >>> grid_resolution(5, 150_000), FreudenthalGrid.size(5, 41)
+    (41, 148995)
+    """
+    m = 0
+    while FreudenthalGrid.size(n_states, m + 1) <= max_points and m < 100_000:
+        m += 1
+    return m
+
+
+def grid_upper(arrays: POMDPArrays, gamma: float, grid: FreudenthalGrid, start: np.ndarray,
+               tol: float = 1e-6, max_iter: int = 100_000) -> np.ndarray:
+    """Upper-bound values ``[G]`` at the grid beliefs: value iteration with interpolated successors.
+
+    ``U(g) = max_a [g·R_a + γ Σ_o p(o | g, a) Ũ(g^{a,o})]`` where ``Ũ`` interpolates U over the
+    triangulation. Since V* is convex, ``Ũ ≥ V*`` wherever ``U ≥ V*`` on the grid, so the fixed
+    point is above V*. Iteration stops at a sup-norm change below ``tol``; the result is raised by
+    ``γ·tol / (1 − γ)``, which bounds the distance to the fixed point, so it stays valid.
+    ``start [G]`` is the first iterate (e.g. the fast informed bound at the grid beliefs).
+    """
+    import scipy.sparse as sparse
+
+    n_grid, n_s, n_o = len(grid.beliefs), arrays.n_states, arrays.n_observations
+    operators = []
+    chunk = max(1, 200_000 // max(1, n_o))
+    for a in range(arrays.n_actions):
+        rows, cols, vals = [], [], []
+        for lo in range(0, n_grid, chunk):
+            b = grid.beliefs[lo:lo + chunk]
+            pred = b @ arrays.transition[a]  # [n, S']
+            joint = pred[:, :, None] * arrays.observation[a][None]  # [n, S', O]
+            p_o = joint.sum(1)  # [n, O]
+            post = (joint / np.maximum(p_o[:, None, :], 1e-300)).transpose(0, 2, 1).reshape(-1, n_s)
+            post = np.where(p_o.reshape(-1, 1) > 0, post, 1.0 / n_s)
+            index, weights = grid.interpolate(post)
+            rows.append(np.repeat(np.arange(lo, lo + len(b)), n_o * n_s))
+            cols.append(index.reshape(-1))
+            vals.append((weights * p_o.reshape(-1, 1)).reshape(-1))
+        operators.append(sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                                           shape=(n_grid, n_grid)))
+    immediate = grid.beliefs @ arrays.reward.T  # [G, A]
+    value = np.array(start, dtype=np.float64)
+    for _ in range(max_iter):
+        new = np.max([immediate[:, a] + gamma * (operators[a] @ value) for a in range(arrays.n_actions)], 0)
+        change = np.abs(new - value).max()
+        value = new
+        if change < tol:
+            break
+    return value + gamma * change / (1 - gamma)
+
+
 def _check_gamma(gamma: float) -> None:
     if not (isinstance(gamma, (int, float)) and 0.0 < gamma < 1.0):
         raise ValueError(f"gamma: expected a discount in (0, 1), got {gamma!r}")
@@ -295,6 +431,16 @@ class PBVIConfig:
         backups: point-based backup sweeps after each expansion (stops early at ``tol``).
         tol: stop the sweeps when no point's lower value changes by more than this.
         upper_sweeps: sawtooth upper-bound sweeps over the belief set (0: FIB only).
+        trials: at most this many heuristic search trials after the sweeps (HSVI, Smith &
+            Simmons 2004: from the start, follow the action best for the upper bound and the
+            observation whose successor's gap weighs most; back up both bounds at every belief
+            visited, on the way back). 0: none.
+        target_gap: stop the trials when the relative gap ``(upper − lower) / |lower|`` at
+            the start is at most this.
+        max_depth: length limit of a trial.
+        max_seconds: wall-clock limit of the trials (the bounds stay valid when it stops them).
+        grid_points: size limit of the Freudenthal grid of the grid upper bound (the finest
+            resolution that fits; 0: no grid).
     """
 
     max_beliefs: int = 300
@@ -303,13 +449,18 @@ class PBVIConfig:
     backups: int = 400
     tol: float = 1e-6
     upper_sweeps: int = 200
+    trials: int = 2000
+    target_gap: float = 2.5e-3
+    max_depth: int = 150
+    max_seconds: float = 100.0
+    grid_points: int = 150_000
 
     def __post_init__(self):
-        for name in ("max_beliefs", "expansions", "backups", "upper_sweeps"):
+        for name in ("max_beliefs", "expansions", "backups", "upper_sweeps", "trials", "max_depth", "grid_points"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 0 or (name == "max_beliefs" and value < 1):
                 raise ValueError(f"{name}: expected a non-negative int (max_beliefs ≥ 1), got {value!r}")
-        for name in ("min_distance", "tol"):
+        for name in ("min_distance", "tol", "target_gap", "max_seconds"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and value >= 0):
                 raise ValueError(f"{name}: expected a non-negative number, got {value!r}")
@@ -328,6 +479,8 @@ class Solution:
         belief: ``[S]`` the belief the bounds are reported for (before o_0).
         lower, upper: bounds on the optimal value at ``belief`` (averaged over o_0 when the
             process starts with an observation).
+        grid, grid_upper: the :class:`FreudenthalGrid` and its upper values ``[G]``, or ``None``.
+        stats: counts and timings of the phases (for ``solution.json``).
     """
 
     alphas: np.ndarray
@@ -340,19 +493,40 @@ class Solution:
     belief: np.ndarray
     lower: float
     upper: float
+    grid: FreudenthalGrid | None = None
+    grid_upper: np.ndarray | None = None
+    stats: dict = dataclasses.field(default_factory=dict)
 
     def lower_value(self, beliefs: np.ndarray) -> np.ndarray:
         """``max_k α_k·b`` ``[N]`` at ``beliefs [N, S]``."""
         return (beliefs @ self.alphas.T).max(-1)
 
     def upper_value(self, beliefs: np.ndarray) -> np.ndarray:
-        """The tightest valid upper bound ``[N]``: min(FIB, sawtooth over the points)."""
-        fib = (beliefs @ self.fib.T).max(-1)
-        return np.minimum(fib, sawtooth_upper(beliefs, self.points, self.point_upper, self.corner_upper))
+        """The tightest valid upper bound ``[N]``: min(FIB, grid, sawtooth over the points)."""
+        return _UpperBound(self.fib, self.grid, self.grid_upper, self.points, self.point_upper,
+                           self.corner_upper)(beliefs)
 
     def action(self, beliefs: np.ndarray) -> np.ndarray:
         """The PBVI policy's action ``[N]`` at ``beliefs [N, S]``."""
         return self.actions[(beliefs @ self.alphas.T).argmax(-1)]
+
+
+class _UpperBound:
+    """min(FIB, grid interpolation, sawtooth) — each an upper bound of V*, so the minimum is one."""
+
+    def __init__(self, fib, grid, grid_values, points, point_values, corners):
+        self.fib, self.grid, self.grid_values = fib, grid, grid_values
+        self.points, self.point_values, self.corners = points, point_values, corners
+
+    def fixed(self, beliefs: np.ndarray) -> np.ndarray:
+        """min(FIB, grid) ``[N]``: the part that the sawtooth sweeps do not change."""
+        value = (beliefs @ self.fib.T).max(-1)
+        if self.grid is not None:
+            value = np.minimum(value, self.grid.value(beliefs, self.grid_values))
+        return value
+
+    def __call__(self, beliefs: np.ndarray) -> np.ndarray:
+        return np.minimum(self.fixed(beliefs), sawtooth_upper(beliefs, self.points, self.point_values, self.corners))
 
 
 def _expand(points: np.ndarray, frontier: np.ndarray, arrays: POMDPArrays, cfg: PBVIConfig) -> np.ndarray:
@@ -380,34 +554,53 @@ def _expand(points: np.ndarray, frontier: np.ndarray, arrays: POMDPArrays, cfg: 
 
 def solve_pomdp(arrays: POMDPArrays, gamma: float = 0.95, config: PBVIConfig | None = None,
                 progress=None) -> Solution:
-    """PBVI lower bound + policy, FIB and sawtooth upper bound, for the start of ``arrays``.
+    """PBVI lower bound + policy and an upper bound (FIB, grid, sawtooth) for the start of ``arrays``.
+
+    Phases: (1) the fast informed bound; (2) the grid upper bound on the finest Freudenthal
+    grid of at most ``grid_points`` beliefs; (3) PBVI over the reachable beliefs with sawtooth
+    sweeps of the upper bound over the same points; (4) heuristic search trials (HSVI) refining
+    both bounds until the relative gap at the start is at most ``target_gap``.
 
     Args:
         arrays: the POMDP.
         gamma: discount in (0, 1).
         config: :class:`PBVIConfig`.
-        progress: optional callable ``(round, n_points, lower, upper)`` called after each round.
+        progress: optional callable ``(phase, n_points, lower, upper)`` called after each round.
 
     >>> sol = solve_pomdp(tiger_pomdp(), 0.95, PBVIConfig(max_beliefs=200, expansions=20))
     >>> round(sol.lower, 1), round(sol.upper, 1)
     (19.4, 19.4)
     """
+    import time
+
     _check_gamma(gamma)
     cfg = config or PBVIConfig()
+    clock = time.perf_counter()
+    stats: dict = {}
     starts, start_p = arrays.start_beliefs()
     fib = fast_informed_bound(arrays, gamma)
     corners = fib.max(0)
+    grid = grid_values = None
+    resolution = grid_resolution(arrays.n_states, cfg.grid_points) if cfg.grid_points else 0
+    if resolution >= 1:
+        grid = FreudenthalGrid(arrays.n_states, resolution)
+        grid_values = grid_upper(arrays, gamma, grid, (grid.beliefs @ fib.T).max(-1))
+        corners = np.minimum(corners, grid.value(np.eye(arrays.n_states), grid_values))
+    stats.update(grid_resolution=resolution, grid_points=0 if grid is None else len(grid.beliefs),
+                 seconds_grid=time.perf_counter() - clock)
     points = np.unique(np.concatenate([starts, arrays.initial_belief[None]]), axis=0)
     frontier = points
     alphas = blind_policy_alphas(arrays, gamma)
     actions = np.arange(arrays.n_actions)
-    upper_pts = np.minimum((points @ fib.T).max(-1), np.inf)
+
+    def upper_fn(point_set, point_values, corner_values):
+        return _UpperBound(fib, grid, grid_values, point_set, point_values, corner_values)
+
+    upper_pts = upper_fn(points[:0], np.zeros(0), corners)(points)
 
     def report() -> tuple[float, float]:
         lo = float(start_p @ (starts @ alphas.T).max(-1))
-        up_fib = (starts @ fib.T).max(-1)
-        up = np.minimum(up_fib, sawtooth_upper(starts, points, upper_pts, corners))
-        return lo, float(start_p @ up)
+        return lo, float(start_p @ upper_fn(points, upper_pts, corners)(starts))
 
     for rnd in range(cfg.expansions + 1):
         if rnd > 0:
@@ -416,8 +609,9 @@ def solve_pomdp(arrays: POMDPArrays, gamma: float = 0.95, config: PBVIConfig | N
                 break
             frontier = new
             if len(new):
+                new_upper = upper_fn(points, upper_pts, corners)(new)
                 points = np.concatenate([points, new])
-                upper_pts = np.concatenate([upper_pts, (new @ fib.T).max(-1)])
+                upper_pts = np.concatenate([upper_pts, new_upper])
         # lower bound: point-based backups until the point values settle
         values = (points @ alphas.T).max(-1)
         for _ in range(cfg.backups):
@@ -435,10 +629,13 @@ def solve_pomdp(arrays: POMDPArrays, gamma: float = 0.95, config: PBVIConfig | N
         # (the corners start at FIB and tighten too; without that, beliefs near a corner keep
         # the loose FIB value and it propagates back along the listen/do-nothing chains)
         corners_and_points = np.concatenate([np.eye(arrays.n_states), points])
+        post, p_o = _successors(corners_and_points, arrays)
+        n, a_n, o_n, s_n = post.shape
+        flat_post = post.reshape(-1, s_n)
+        # the FIB and grid parts of the successors' bound do not change between sweeps
+        fixed = upper_fn(points, upper_pts, corners).fixed(flat_post)
         for _ in range(cfg.upper_sweeps):
-            post, p_o = _successors(corners_and_points, arrays)
-            n, a_n, o_n, s_n = post.shape
-            succ = sawtooth_upper(post.reshape(-1, s_n), points, upper_pts, corners).reshape(n, a_n, o_n)
+            succ = np.minimum(fixed, sawtooth_upper(flat_post, points, upper_pts, corners)).reshape(n, a_n, o_n)
             q = corners_and_points @ arrays.reward.T + gamma * (p_o * succ).sum(-1)  # [S + N, A]
             backed = q.max(-1)
             new_corners = np.minimum(corners, backed[:s_n])
@@ -449,12 +646,135 @@ def solve_pomdp(arrays: POMDPArrays, gamma: float = 0.95, config: PBVIConfig | N
                 break
         lo, up = report()
         if progress is not None:
-            progress(rnd, len(points), lo, up)
+            progress(f"round {rnd}", len(points), lo, up)
         if len(frontier) == 0 and rnd > 0:
             break
+    stats.update(seconds_pbvi=time.perf_counter() - clock - stats["seconds_grid"], pbvi_points=len(points))
+    if cfg.trials > 0:
+        start_trials = time.perf_counter()
+        alphas, actions, points, upper_pts, corners, n_trials = _heuristic_search(
+            arrays, gamma, cfg, starts, start_p, upper_fn, alphas, actions, points, upper_pts, corners, progress)
+        stats.update(trials=n_trials, seconds_trials=time.perf_counter() - start_trials)
     lo, up = report()
+    stats.update(seconds=time.perf_counter() - clock, n_points=len(points))
     return Solution(alphas=alphas, actions=actions, fib=fib, points=points, point_upper=upper_pts, corner_upper=corners,
-                    gamma=float(gamma), belief=arrays.initial_belief.copy(), lower=lo, upper=up)
+                    gamma=float(gamma), belief=arrays.initial_belief.copy(), lower=lo, upper=up, grid=grid,
+                    grid_upper=grid_values, stats=stats)
+
+
+class _GrowingRows:
+    """Rows ``[n, S]`` (and one value per row) appended one at a time, stored with spare capacity."""
+
+    def __init__(self, rows: np.ndarray, values: np.ndarray):
+        self._rows = np.array(rows, dtype=np.float64).reshape(len(rows), -1)
+        self._values = np.array(values, dtype=np.float64)
+        self.n = len(rows)
+
+    @property
+    def rows(self) -> np.ndarray:
+        return self._rows[:self.n]
+
+    @property
+    def values(self) -> np.ndarray:
+        return self._values[:self.n]
+
+    def append(self, row: np.ndarray, value: float) -> None:
+        if self.n == len(self._rows):
+            self._rows = np.concatenate([self._rows, np.empty_like(self._rows)])
+            self._values = np.concatenate([self._values, np.empty_like(self._values)])
+        self._rows[self.n] = row
+        self._values[self.n] = value
+        self.n += 1
+
+
+def _heuristic_search(arrays, gamma, cfg, starts, start_p, upper_fn, alphas, actions, points, upper_pts, corners,
+                      progress):
+    """HSVI-style trials (Smith & Simmons 2004) refining both bounds where the start's value depends.
+
+    A trial starts at the start belief with the largest weighted gap, then repeatedly takes the
+    action with the best upper Q value and the observation whose successor has the largest
+    ``p(o | b, a) · (gap − ε γ^{−depth})``, until the gap at the current belief is below
+    ``ε γ^{−depth}`` (ε: the target gap at the start). On the way back every visited belief gets a
+    point-based backup of the lower bound (a new alpha vector when it improves the value there)
+    and an exact Bellman backup of the upper bound (a new sawtooth point). Both stay valid bounds:
+    a backup of a lower (upper) bound is a lower (upper) bound.
+    """
+    import time
+
+    t0 = time.perf_counter()
+    r = arrays.reward
+    tz = arrays.transition[:, :, :, None] * arrays.observation[:, None, :, :]  # [A, S, S', O]
+    lower_set = _GrowingRows(alphas, actions)
+    upper_set = _GrowingRows(points, upper_pts)
+    seen = _GrowingRows(points, np.zeros(len(points)))
+
+    def lower(b):
+        return (b @ lower_set.rows.T).max(-1)
+
+    def upper(b):
+        return upper_fn_now(b)
+
+    def refresh():
+        nonlocal upper_fn_now
+        upper_fn_now = upper_fn(upper_set.rows, upper_set.values, corners)
+
+    upper_fn_now = None
+    refresh()
+
+    def upper_q(b, post, p_o):
+        succ = upper(post.reshape(-1, arrays.n_states)).reshape(p_o.shape)
+        return r @ b + gamma * (p_o * succ).sum(-1)  # [A]
+
+    def backup(b):
+        post, p_o = _successors(b[None], arrays)
+        post, p_o = post[0], p_o[0]
+        value = upper_q(b, post, p_o).max()
+        if value < upper(b[None])[0] - 1e-9:
+            upper_set.append(b, value)
+            refresh()
+        # lower: for each (a, o) the best vector at b^{a,o}, then R_a + γ Σ_o P_a diag(Z_{a,·,o}) α
+        best = (post.reshape(-1, arrays.n_states) @ lower_set.rows.T).argmax(-1).reshape(p_o.shape)
+        cand = r + gamma * np.einsum("asto,aot->as", tz, lower_set.rows[best])  # [A, S]
+        act = int((cand @ b).argmax())
+        if cand[act] @ b > lower(b[None])[0] + 1e-9:
+            lower_set.append(cand[act], float(act))
+        seen.append(b, 0.0)
+
+    def root():
+        gaps = upper(starts) - lower(starts)
+        return gaps, float(start_p @ gaps), float(start_p @ lower(starts))
+
+    n_trials = 0
+    while n_trials < cfg.trials:
+        gaps, gap, lo = root()
+        eps = cfg.target_gap * abs(lo)
+        if gap <= eps or time.perf_counter() - t0 > cfg.max_seconds:
+            break
+        n_trials += 1
+        b = starts[int(np.argmax(start_p * gaps))]
+        path = []
+        for depth in range(cfg.max_depth):
+            threshold = eps * gamma ** -depth
+            if upper(b[None])[0] - lower(b[None])[0] <= threshold:
+                break
+            path.append(b)
+            post, p_o = _successors(b[None], arrays)
+            post, p_o = post[0], p_o[0]
+            a = int(upper_q(b, post, p_o).argmax())
+            excess = p_o[a] * (upper(post[a]) - lower(post[a]) - threshold / gamma)
+            b = post[a, int(excess.argmax())]
+        for b in reversed(path):
+            backup(b)
+        if n_trials % 25 == 0:
+            # keep only vectors that are best at some belief seen (the others set no value there)
+            keep = np.unique((seen.rows @ lower_set.rows.T).argmax(-1))
+            lower_set = _GrowingRows(lower_set.rows[keep], lower_set.values[keep])
+            if progress is not None:
+                _, gap, lo = root()
+                progress(f"trial {n_trials}", upper_set.n, lo, lo + gap)
+    keep = np.unique((seen.rows @ lower_set.rows.T).argmax(-1))
+    return (lower_set.rows[keep].copy(), lower_set.values[keep].astype(np.int64), upper_set.rows.copy(),
+            upper_set.values.copy(), corners, n_trials)
 
 
 def _prune_pointwise(points: np.ndarray, alphas: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -505,23 +825,42 @@ class AlphaVectorPolicy(TensorDictModuleBase):
 # ------------------------------------------------------------------------------- storage
 SOLUTION_JSON = "solution.json"
 POLICY_FILE = "policy.pt"
+POLICY_KIND = "alpha_vectors"
 
 
-def save_solution(solution: Solution, run_dir: str | os.PathLike, meta: dict | None = None) -> None:
-    """Write ``solution.json`` (bounds) and ``policy.pt`` (alpha vectors), atomically."""
+def save_solution(solution: Solution, run_dir: str | os.PathLike, *, horizon: int | None = None,
+                  costs: str = "", model: str = "", model_path: str | None = None, benchmark: str | None = None,
+                  extra: dict | None = None) -> Path:
+    """Write ``solution.json`` and ``policy.pt`` (the alpha-vector policy), atomically.
+
+    ``solution.json``: ``lower``, ``upper`` (bounds on the optimal discounted value at the start),
+    ``gap`` = (upper − lower) / |lower| (relative), ``gap_abs``, ``gamma``, ``horizon``,
+    ``n_alpha``, ``seconds``, ``costs`` (where the rewards came from), ``model`` (the fitted
+    model's file or the benchmark's name), the solver's phase statistics, plus ``extra``.
+
+    ``policy.pt``: ``{"kind": "alpha_vectors", "alphas": float64 [N, K], "actions": int64 [N],
+    "gamma", "model_path" (absolute path of the fitted model, or None), "benchmark" (or None),
+    "state_order": "learned_model.json"}``: acting greedily, ``actions[argmax_n alphas[n]·b]``,
+    on a belief ``b`` over the states in the order of ``learned_model.json`` (for a benchmark,
+    its own state order).
+
+    Returns the run dir.
+    """
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    summary = {"lower": solution.lower, "upper": solution.upper, "gamma": solution.gamma,
-               "belief": solution.belief.tolist(), "gap": solution.upper - solution.lower,
-               "relative_gap": (solution.upper - solution.lower) / max(abs(solution.lower), 1e-12),
-               "n_alphas": int(len(solution.alphas)), "n_points": int(len(solution.points)),
-               **(meta or {})}
+    gap_abs = solution.upper - solution.lower
+    summary = {"lower": solution.lower, "upper": solution.upper, "gap": gap_abs / max(abs(solution.lower), 1e-12),
+               "gap_abs": gap_abs, "gamma": solution.gamma, "horizon": horizon, "n_alpha": int(len(solution.alphas)),
+               "seconds": solution.stats.get("seconds"), "costs": costs, "model": model,
+               "belief": solution.belief.tolist(), "solver": solution.stats, **(extra or {})}
     atomic_write_text(run_dir / SOLUTION_JSON, json.dumps(summary, indent=2))
-    payload = {"format": "dbmm-rl/alpha-policy", "version": 1,
-               "alphas": torch.from_numpy(solution.alphas), "actions": torch.from_numpy(solution.actions).long(),
-               "fib": torch.from_numpy(solution.fib), "gamma": solution.gamma,
+    payload = {"kind": POLICY_KIND, "alphas": torch.from_numpy(np.ascontiguousarray(solution.alphas)).double(),
+               "actions": torch.from_numpy(np.asarray(solution.actions)).long(), "gamma": float(solution.gamma),
+               "model_path": None if model_path is None else str(Path(model_path).resolve()),
+               "benchmark": benchmark, "state_order": "learned_model.json",
                "belief": torch.from_numpy(solution.belief), "lower": solution.lower, "upper": solution.upper}
     atomic_torch_save(run_dir / POLICY_FILE, payload)
+    return run_dir
 
 
 def load_solution(path: str | os.PathLike, belief_key: NestedKey = "bayes_belief") -> AlphaVectorPolicy:
@@ -532,6 +871,7 @@ def load_solution(path: str | os.PathLike, belief_key: NestedKey = "bayes_belief
     if not path.exists():
         raise ValueError(f"path: no alpha-vector policy at {path}")
     payload = torch.load(path, weights_only=True)
-    if payload.get("format") != "dbmm-rl/alpha-policy":
-        raise ValueError(f"path: {path} is not an alpha-vector policy file (format {payload.get('format')!r})")
+    if not isinstance(payload, dict) or payload.get("kind") != POLICY_KIND:
+        kind = payload.get("kind") if isinstance(payload, dict) else type(payload).__name__
+        raise ValueError(f"path: {path} is not an alpha-vector policy file (kind {kind!r})")
     return AlphaVectorPolicy(payload["alphas"], payload["actions"], belief_key=belief_key)

@@ -10,6 +10,9 @@ defaults:
 
 gamma: 0.95
 seed: 0
+# exact values of the best rule on the last / last two inspections, the best periodic policy and
+# the fully observed MDP, with their loss against the lower bound (solution.json "heuristics")
+heuristics: true
 pbvi:
   max_beliefs: 300     # reachable beliefs kept (L1-separated by min_distance)
   min_distance: 1.0e-3

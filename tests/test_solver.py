@@ -3,8 +3,9 @@ import numpy as np
 import pytest
 import torch
 
-from dbmm_rl.decisions.solver import (AlphaVectorPolicy, PBVIConfig, POMDPArrays, fast_informed_bound, load_solution,
-                            pomdp_arrays, save_solution, solve_pomdp, tiger_pomdp)
+from dbmm_rl.decisions.solver import (AlphaVectorPolicy, FreudenthalGrid, PBVIConfig, POMDPArrays,
+                                     fast_informed_bound, grid_upper, load_solution, pomdp_arrays, save_solution,
+                                     solve_pomdp, tiger_pomdp)
 
 
 GRID = np.linspace(0.0, 1.0, 20_001)
@@ -153,7 +154,7 @@ def test_solve_app_writes_solution(tmp_path):
 
     with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
         cfg = compose("solve", overrides=["env=bridge", "gamma=0.9", "pbvi.max_beliefs=30", "pbvi.expansions=3",
-                                          "pbvi.upper_sweeps=50"])
+                                          "pbvi.upper_sweeps=50", "pbvi.grid_points=2000", "heuristics=false"])
         railway = compose("solve", overrides=["env=railway"])
     summary = solve(cfg, tmp_path)
     saved = json.loads((tmp_path / "solution.json").read_text())
@@ -162,3 +163,81 @@ def test_solve_app_writes_solution(tmp_path):
     assert load_solution(tmp_path).alphas.shape[1] == 5
     with pytest.raises(ValueError, match="railway"):
         solve(railway, tmp_path / "r")
+
+
+def test_freudenthal_interpolation_is_exact_and_convex():
+    grid = FreudenthalGrid(5, 7)
+    assert len(grid.beliefs) == FreudenthalGrid.size(5, 7) == 330
+    rng = np.random.default_rng(0)
+    beliefs = np.concatenate([rng.dirichlet(np.ones(5), 500), np.eye(5), grid.beliefs[:20]])
+    index, weights = grid.interpolate(beliefs)
+    assert (weights >= 0).all() and np.allclose(weights.sum(1), 1)
+    assert np.allclose(np.einsum("ns,nst->nt", weights, grid.beliefs[index]), beliefs, atol=1e-12)
+    # a linear function is reproduced; a convex one is over-estimated
+    c = rng.normal(size=5)
+    assert np.allclose(grid.value(beliefs, grid.beliefs @ c), beliefs @ c)
+    alphas = rng.normal(size=(5, 4))
+    convex_at_grid = (grid.beliefs @ alphas).max(-1)
+    interpolated = grid.value(beliefs, convex_at_grid)
+    assert (interpolated >= (beliefs @ alphas).max(-1) - 1e-12).all()
+    assert (interpolated > (beliefs @ alphas).max(-1) + 1e-3).any()
+
+
+def test_grid_upper_bound_brackets_tiger(tiger_exact):
+    arrays = tiger_pomdp()
+    grid = FreudenthalGrid(2, 200)
+    q = fast_informed_bound(arrays, 0.95)
+    values = grid_upper(arrays, 0.95, grid, (grid.beliefs @ q.T).max(-1))
+    p = grid.beliefs[:, 0]
+    # above the (upper-approximate) fine-grid reference minus its ~1e-3 error, and close to it
+    reference = np.interp(p, GRID, tiger_exact)
+    assert (values >= reference - 5e-3).all()
+    assert np.abs(values - reference).max() < 0.2
+
+
+GAP_COARSE = 0.02  # resolution 23 and 20 trials; the default (resolution 41) reaches 0.22 %
+
+
+@pytest.fixture(scope="module")
+def noisy_arrays():
+    from dbmm_rl.benchmarks.registry import get
+
+    return pomdp_arrays(get("bridge_noisy").make_env(1, seed=0))
+
+
+def _policy_returns(arrays, solution, trials=4000, steps=300, seed=0):
+    """Discounted returns of the alpha-vector policy on the exact belief (NumPy simulation)."""
+    rng = np.random.default_rng(seed)
+
+    def draw(p):
+        return (rng.random((len(p), 1)) > p.cumsum(1)).sum(1).clip(max=p.shape[1] - 1)
+
+    s = draw(np.broadcast_to(arrays.initial_belief, (trials, arrays.n_states)))
+    o = draw(arrays.first_observation[s])
+    b = arrays.initial_belief[None] * arrays.first_observation[:, o].T
+    b /= b.sum(1, keepdims=True)
+    ret = np.zeros(trials)
+    for t in range(steps):
+        a = solution.action(b)
+        ret += 0.95 ** t * arrays.reward[a, s]
+        s = draw(arrays.transition[a, s])
+        o = draw(arrays.observation[a, s])
+        b = np.einsum("ns,nst->nt", b, arrays.transition[a]) * arrays.observation[a, :, o]
+        b /= b.sum(1, keepdims=True)
+    return ret
+
+
+def test_noisy_bridge_bounds_bracket_the_policy_value(noisy_arrays):
+    # the published figures: lower -9225.8, upper -9199.3; a coarse grid here keeps it quick
+    sol = solve_pomdp(noisy_arrays, 0.95, PBVIConfig(max_beliefs=100, expansions=3, grid_points=20_000,
+                                                     trials=20, upper_sweeps=50))
+    assert sol.stats["grid_resolution"] == 23
+    assert sol.lower == pytest.approx(-9225.8, abs=1.0)
+    assert sol.lower <= sol.upper
+    assert (sol.upper - sol.lower) / abs(sol.lower) < GAP_COARSE
+    fib = (sol.belief @ sol.fib.T).max()
+    assert sol.upper < fib - 500  # the grid and sawtooth tighten the fast informed bound a lot
+    ret = _policy_returns(noisy_arrays, sol)
+    se = ret.std() / np.sqrt(len(ret))
+    # the policy's value lies between the bounds (it is at most V* ≤ upper, at least lower)
+    assert sol.lower - 4 * se <= ret.mean() <= sol.upper + 4 * se

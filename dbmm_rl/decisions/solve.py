@@ -17,6 +17,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
 from dbmm_rl.benchmarks.registry import BENCHMARKS
+from dbmm_rl.decisions.heuristics import best_heuristics
 from dbmm_rl.decisions.solver import PBVIConfig, pomdp_arrays, save_solution, solve_pomdp
 from dbmm_rl.training.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
 
@@ -36,6 +37,9 @@ class SolveConfig:
     loop: Any = None
     gamma: float = 0.95
     pbvi: PBVIConfig = dataclasses.field(default_factory=PBVIConfig)
+    # evaluate the rule baselines exactly (best rule on the last / last two inspections, best
+    # periodic policy) and the fully observed MDP; written to solution.json["heuristics"]
+    heuristics: bool = True
     seed: int = 0
 
 
@@ -49,6 +53,19 @@ def make_env(name: str, batch_size: int = 1, seed: int = 0):
     return BENCHMARKS[name].make_env(batch_size, seed=seed)
 
 
+def heuristics_summary(arrays, gamma: float, lower: float) -> dict:
+    """:func:`~dbmm_rl.decisions.heuristics.best_heuristics` with each value's ``loss`` against the
+    solver's lower bound, ``(lower − value) / |lower|`` (negative: better than the bound, as the MDP)."""
+    import time
+
+    start = time.perf_counter()
+    out = best_heuristics(arrays, gamma)
+    for entry in out.values():
+        entry["loss"] = (lower - entry["value"]) / abs(lower)
+    out["seconds"] = time.perf_counter() - start
+    return out
+
+
 def solve(cfg: DictConfig, run_dir: str | Path) -> dict:
     """Solve ``cfg.env`` and write the solution into ``run_dir``; returns the summary."""
     name = cfg.env.name
@@ -60,8 +77,11 @@ def solve(cfg: DictConfig, run_dir: str | Path) -> dict:
     env = make_env(name, seed=cfg.seed)
     arrays = pomdp_arrays(env)
     solution = solve_pomdp(arrays, float(cfg.gamma), pbvi)
+    extra = {"env": name}
+    if cfg.heuristics:
+        extra["heuristics"] = heuristics_summary(arrays, float(cfg.gamma), solution.lower)
     save_solution(solution, run_dir, horizon=env.horizon, costs=f"the {name} benchmark's own rewards",
-                  model=name, benchmark=name, extra={"env": name})
+                  model=name, benchmark=name, extra=extra)
     return json.loads((Path(run_dir) / "solution.json").read_text())
 
 

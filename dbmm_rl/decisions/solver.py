@@ -372,7 +372,7 @@ def grid_resolution(n_states: int, max_points: int) -> int:
 
 
 def grid_upper(arrays: POMDPArrays, gamma: float, grid: FreudenthalGrid, start: np.ndarray,
-               tol: float = 1e-6, max_iter: int = 100_000) -> np.ndarray:
+               tol: float = 1e-6, max_iter: int = 5_000) -> np.ndarray:
     """Upper-bound values ``[G]`` at the grid beliefs: value iteration with interpolated successors.
 
     ``U(g) = max_a [g·R_a + γ Σ_o p(o | g, a) Ũ(g^{a,o})]`` where ``Ũ`` interpolates U over the

@@ -8,7 +8,12 @@ defaults:
   - env: bridge
   - _self_
 
+# run=FIT_DIR: solve the model dbmm-fit learned (the env is then not used); its rewards come from
+# costs=FILE or, without it, from the fit's reward model (docs/decisions.md, "dbmm-solve run=")
+run: null
+costs: null
 gamma: 0.95
+horizon: null      # recorded in solution.json; null: the benchmark's own (none for a learned model)
 seed: 0
 # exact values of the best rule on the last / last two inspections, the best periodic policy and
 # the fully observed MDP, with their loss against the lower bound (solution.json "heuristics")

@@ -1,24 +1,38 @@
-"""``dbmm-solve``: bound the optimal discounted value of a benchmark and save the PBVI policy.
+"""``dbmm-solve``: bound the optimal discounted value of a known POMDP and save the PBVI policy.
 
-``dbmm-solve env=bridge gamma=0.95 hydra.run.dir=DIR`` prints and writes ``DIR/solution.json``
-(``lower``, ``upper``, ``gamma``, ``belief``: the bounds at the env's initial belief before
-o_0, averaged over o_0) and ``DIR/policy.pt`` (the alpha vectors; load them with
-:func:`dbmm_rl.decisions.solver.load_solution` to act on the exact belief ``bayes_belief``).
+Two sources of the POMDP:
+
+* ``dbmm-solve env=bridge_noisy gamma=0.95 hydra.run.dir=DIR`` — a benchmark, with its own
+  rewards;
+* ``dbmm-solve run=FIT_DIR [costs=costs.yaml] gamma=0.95 hydra.run.dir=DIR`` — the model
+  ``dbmm-fit`` learned from records (its transition matrices, categorical κ and initial belief,
+  in ``learned_model.json``'s state order), with the rewards of the fit's reward model (fitted
+  from the records' ``reward`` column) or of the cost file (which takes precedence). Without
+  either it is an error: a benchmark's rewards are never used for a learned model.
+
+Writes ``DIR/solution.json`` (``lower``, ``upper``, ``gap`` = relative gap, ``gamma``,
+``horizon``, ``n_alpha``, ``seconds``, ``costs``, ``model``, the solver's statistics and, by
+default, the exact values of the rule baselines, ``heuristics``) and ``DIR/policy.pt`` (the
+alpha vectors; see :func:`~dbmm_rl.decisions.solver.save_solution`).
 """
 from __future__ import annotations
 
 import dataclasses
 import json
+import time
 from pathlib import Path
 from typing import Any
 
 import hydra
+import numpy as np
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
 from dbmm_rl.benchmarks.registry import BENCHMARKS
+from dbmm_rl.common.errors import UserError
 from dbmm_rl.decisions.heuristics import best_heuristics
-from dbmm_rl.decisions.solver import PBVIConfig, pomdp_arrays, save_solution, solve_pomdp
+from dbmm_rl.decisions.solver import (PBVIConfig, learned_pomdp_arrays, pomdp_arrays, save_solution,
+                                      solve_pomdp)
 from dbmm_rl.training.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
 
 SOLVABLE_ENVS = ("bridge", "bridge_noisy")
@@ -28,14 +42,22 @@ SOLVABLE_ENVS = ("bridge", "bridge_noisy")
 class SolveConfig:
     """Schema of ``conf/solve.yaml``."""
 
-    # the benchmark group conf/env/<name>.yaml (shared with dbmm-train); only env.name is read
+    # the benchmark group conf/env/<name>.yaml (shared with dbmm-train); only env.name is read,
+    # and only without run=
     env: Any = None
     # set by the env group for dbmm-train (an env file may retune them); unused here
     model: Any = None
     loss: Any = None
     optim: Any = None
     loop: Any = None
+    # a dbmm-fit run dir (or its model.pt): solve the learned model instead of a benchmark
+    run: str | None = None
+    # a cost file (docs/decisions.md, "Costs in your terms"); with run= only
+    costs: str | None = None
     gamma: float = 0.95
+    # recorded in solution.json (the bounds are for the infinite discounted horizon); null: the
+    # benchmark's own horizon, or none for a learned model
+    horizon: int | None = None
     pbvi: PBVIConfig = dataclasses.field(default_factory=PBVIConfig)
     # evaluate the rule baselines exactly (best rule on the last / last two inspections, best
     # periodic policy) and the fully observed MDP; written to solution.json["heuristics"]
@@ -49,15 +71,13 @@ ConfigStore.instance().store(name="solve_schema", node=SolveConfig)
 def make_env(name: str, batch_size: int = 1, seed: int = 0):
     """The registered benchmark env ``name``."""
     if name not in BENCHMARKS:
-        raise ValueError(f"env: expected one of {tuple(BENCHMARKS)}, got {name!r}")
+        raise UserError(f"env: expected one of {tuple(BENCHMARKS)}, got {name!r}")
     return BENCHMARKS[name].make_env(batch_size, seed=seed)
 
 
 def heuristics_summary(arrays, gamma: float, lower: float) -> dict:
     """:func:`~dbmm_rl.decisions.heuristics.best_heuristics` with each value's ``loss`` against the
     solver's lower bound, ``(lower − value) / |lower|`` (negative: better than the bound, as the MDP)."""
-    import time
-
     start = time.perf_counter()
     out = best_heuristics(arrays, gamma)
     for entry in out.values():
@@ -66,22 +86,80 @@ def heuristics_summary(arrays, gamma: float, lower: float) -> dict:
     return out
 
 
+def model_file(run: str | Path) -> Path:
+    """The model file of a ``dbmm-fit`` run dir (or the file itself); ``UserError`` if absent."""
+    path = Path(run)
+    if path.is_dir():
+        path = path / "model.pt"
+    if not path.is_file():
+        raise UserError(f"run: no fitted model at {path} (expected a dbmm-fit run dir holding model.pt)")
+    return path
+
+
+def fitted_reward_model(dbmm, path: Path) -> np.ndarray | None:
+    """The reward model ``R[a, k]`` stored with a fit (learned_model.json's order), or None."""
+    entry = (getattr(dbmm, "meta", None) or {}).get("reward_model")
+    learned = path.parent / "learned_model.json"
+    if entry is None and learned.is_file():
+        entry = json.loads(learned.read_text()).get("reward_model")
+    if isinstance(entry, dict):
+        entry = entry.get("table")
+    return None if entry is None else np.asarray(entry, dtype=np.float64)
+
+
+def learned_problem(run: str | Path, costs: str | None):
+    """``(arrays, model path, costs description)`` of the fitted model at ``run``."""
+    from dbmm_rl.decisions.costs import describe_costs, load_costs, reward_table
+    from dbmm_rl.records.io import load_model
+
+    path = model_file(run)
+    try:
+        dbmm = load_model(path)
+    except UserError:
+        raise
+    except ValueError as err:
+        raise UserError(f"run: {err}") from None
+    arrays = learned_pomdp_arrays(dbmm, reward=None)
+    if costs is not None:
+        reward = reward_table(load_costs(costs), arrays.n_actions, arrays.n_states, arrays.observation[0],
+                              where=f"costs {costs}")
+        source = describe_costs(costs)
+    else:
+        reward = fitted_reward_model(dbmm, path)
+        if reward is None:
+            raise UserError(f"run: the fit at {path.parent} has no reward model (its records had no 'reward' "
+                            "column) and no costs= was given; give costs=FILE (docs/decisions.md, "
+                            "\"Costs in your terms\")")
+        source = f"the reward model fitted from the records' reward column ({path.parent / 'learned_model.json'})"
+    return dataclasses.replace(arrays, reward=reward), path, source
+
+
 def solve(cfg: DictConfig, run_dir: str | Path) -> dict:
-    """Solve ``cfg.env`` and write the solution into ``run_dir``; returns the summary."""
-    name = cfg.env.name
-    if name not in SOLVABLE_ENVS:
-        raise ValueError(f"env: the solver supports {SOLVABLE_ENVS} (finite observations); got {name!r}. "
-                         "The railway's observations are continuous and depend on the previous one "
-                         "(see docs/decisions.md)")
+    """Solve the benchmark ``cfg.env`` or the fit ``cfg.run`` into ``run_dir``; returns the summary."""
     pbvi = PBVIConfig(**OmegaConf.to_container(cfg.pbvi))
-    env = make_env(name, seed=cfg.seed)
-    arrays = pomdp_arrays(env)
-    solution = solve_pomdp(arrays, float(cfg.gamma), pbvi)
-    extra = {"env": name}
+    gamma = float(cfg.gamma)
+    if cfg.get("run") is not None:
+        arrays, path, source = learned_problem(cfg.run, cfg.get("costs"))
+        meta = {"horizon": cfg.get("horizon"), "costs": source, "model": str(path.resolve()),
+                "model_path": str(path), "benchmark": None}
+        extra: dict = {"run": str(Path(cfg.run).resolve())}
+    else:
+        if cfg.get("costs") is not None:
+            raise UserError("costs: a cost file is for a learned model (run=FIT_DIR); a benchmark has its own rewards")
+        name = cfg.env.name
+        if name not in SOLVABLE_ENVS:
+            raise UserError(f"env: the solver supports {SOLVABLE_ENVS} (finite observations); got {name!r}. "
+                            "The railway's observations are continuous and depend on the previous one "
+                            "(see docs/decisions.md)")
+        env = make_env(name, seed=cfg.seed)
+        arrays = pomdp_arrays(env)
+        meta = {"horizon": cfg.get("horizon") or env.horizon, "costs": f"the {name} benchmark's own rewards",
+                "model": name, "model_path": None, "benchmark": name}
+        extra = {"env": name}
+    solution = solve_pomdp(arrays, gamma, pbvi)
     if cfg.heuristics:
-        extra["heuristics"] = heuristics_summary(arrays, float(cfg.gamma), solution.lower)
-    save_solution(solution, run_dir, horizon=env.horizon, costs=f"the {name} benchmark's own rewards",
-                  model=name, benchmark=name, extra=extra)
+        extra["heuristics"] = heuristics_summary(arrays, gamma, solution.lower)
+    save_solution(solution, run_dir, extra=extra, **meta)
     return json.loads((Path(run_dir) / "solution.json").read_text())
 
 

@@ -43,6 +43,7 @@ __all__ = [
     "PBVIConfig",
     "Solution",
     "pomdp_arrays",
+    "learned_pomdp_arrays",
     "tiger_pomdp",
     "blind_policy_alphas",
     "fast_informed_bound",
@@ -158,6 +159,79 @@ def pomdp_arrays(env) -> POMDPArrays:
     return POMDPArrays(transition=transition, observation=np.broadcast_to(table, (n_actions, *table.shape)).copy(),
                        reward=reward, initial_belief=model.initial_belief.double().cpu().numpy(),
                        first_observation=table)
+
+
+SIMULATE_INSTEAD = "use `dbmm-rl sim=learned run=FIT_DIR` (PPO in the fitted model used as a simulator)"
+
+
+def learned_pomdp_arrays(dbmm, reward: np.ndarray | None, check_trials: int = 64, check_steps: int = 12,
+                         tol: float = 1e-4) -> POMDPArrays:
+    """The POMDP of a fitted DBMM, in learned_model.json's state order, with rewards ``[A, K]``.
+
+    ``transition[a][k, k']`` is T_ω at the point mass of k (with action a), ``observation`` the
+    categorical κ(o | k') (the same for every action) and ``initial_belief`` b̃_0; the first
+    observation is emitted by κ like every other. The solver is exact for the model only when
+    the DBMM's own filter is the Bayes filter of these arrays (a hidden-Markov structure): that
+    is checked by running both on random action/observation sequences. ``reward=None`` gives a
+    zero table (for callers that need only the sizes and κ).
+
+    Raises:
+        UserError: the model's belief is not categorical, its observations are not
+            categorical, κ reads the previous observation, or its filter is not the Bayes filter
+            of its matrices (residual networks); the message says to simulate instead.
+    """
+    from dbmm_rl.common.errors import UserError
+    from dbmm_rl.records.fit import learned_model
+
+    if not dbmm.categorical:
+        raise UserError(f"run: the solver needs categorical beliefs, the model's are {type(dbmm.family).__name__}; "
+                        f"{SIMULATE_INSTEAD}")
+    spaces = dbmm.spaces()
+    if spaces.get("n_actions") is None or spaces.get("n_observations") is None:
+        raise UserError(f"run: the solver needs discrete actions and observations, the model has {spaces}; "
+                        f"{SIMULATE_INSTEAD}")
+    if getattr(dbmm.kappa, "autoregressive", False):
+        raise UserError(f"run: the model's observation law reads the previous observation; {SIMULATE_INSTEAD}")
+    order = list((getattr(dbmm, "meta", None) or {}).get("state_order") or range(dbmm.family.n_states))
+    learned = learned_model(dbmm, order)
+    transition = np.asarray(learned["transition"], dtype=np.float64)
+    transition /= transition.sum(-1, keepdims=True)
+    table = np.asarray(learned["observation"]["probabilities"], dtype=np.float64)
+    table /= table.sum(-1, keepdims=True)
+    initial = np.asarray(learned["initial_belief"], dtype=np.float64)
+    initial /= initial.sum()
+    n_a, k = transition.shape[:2]
+    if reward is None:
+        reward = np.zeros((n_a, k))
+    reward = np.asarray(reward, dtype=np.float64)
+    if reward.shape != (n_a, k):
+        raise UserError(f"reward model: expected an [A={n_a}][K={k}] table, got shape {list(reward.shape)}")
+    arrays = POMDPArrays(transition=transition, observation=np.broadcast_to(table, (n_a, *table.shape)).copy(),
+                         reward=reward, initial_belief=initial, first_observation=table)
+    error = _filter_mismatch(dbmm, arrays, order, check_trials, check_steps)
+    if error > tol:
+        raise UserError(f"run: the model's filter is not the Bayes filter of its transition matrices and κ "
+                        f"(largest belief difference {error:.2g} on random sequences: a residual or correction "
+                        f"network is active), so the solver's values would not be the model's; {SIMULATE_INSTEAD}")
+    return arrays
+
+
+def _filter_mismatch(dbmm, arrays: POMDPArrays, order: list[int], trials: int, steps: int) -> float:
+    """Largest difference between the DBMM's posterior beliefs and the exact Bayes filter of ``arrays``."""
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randint(arrays.n_observations, (trials, steps), generator=g)
+    act = torch.randint(arrays.n_actions, (trials, steps), generator=g)
+    with torch.no_grad():
+        post = dbmm.filter(obs, act)["posterior_belief"].double().numpy()[..., order]  # published order
+    o, a = obs.numpy(), act.numpy()
+    b = arrays.initial_belief[None] * arrays.first_observation[:, o[:, 0]].T
+    b /= b.sum(1, keepdims=True)
+    worst = np.abs(b - post[:, 0]).max()
+    for t in range(1, steps):
+        b = np.einsum("ns,nst->nt", b, arrays.transition[a[:, t - 1]]) * arrays.first_observation[:, o[:, t]].T
+        b /= b.sum(1, keepdims=True)
+        worst = max(worst, np.abs(b - post[:, t]).max())
+    return float(worst)
 
 
 def tiger_pomdp(listen_accuracy: float = 0.85, listen_reward: float = -1.0, treasure: float = 10.0,

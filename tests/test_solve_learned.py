@@ -1,0 +1,152 @@
+"""dbmm-solve run=FIT_DIR: the learned model's POMDP, its state order, cost files and reward models."""
+import json
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from dbmm_rl.benchmarks.registry import get
+from dbmm_rl.common.errors import UserError
+from dbmm_rl.decisions.costs import reward_table
+from dbmm_rl.decisions.solver import PBVIConfig, learned_pomdp_arrays, pomdp_arrays, solve_pomdp
+from dbmm_rl.model.dbmm import build_dbmm
+from dbmm_rl.records.io import save_model
+
+SMALL = ["pbvi.max_beliefs=60", "pbvi.expansions=3", "pbvi.upper_sweeps=50", "pbvi.grid_points=5000",
+         "pbvi.trials=0", "heuristics=false"]
+PERM = [3, 0, 4, 1, 2]  # internal state i holds the true state PERM[i]
+
+
+class _Permuted:
+    """The noisy bridge's model with its states relabelled: internal i = true PERM[i]."""
+
+    def __init__(self, model):
+        p = torch.tensor(PERM)
+        self.transition = model.transition[:, p][:, :, p]
+        self.initial_belief = model.initial_belief[p]
+        self._model = model
+
+    def obs_loglik(self, observation, *args, **kwargs):
+        return self._model.obs_loglik(observation)[..., torch.tensor(PERM)]
+
+
+def _fit_dir(tmp_path, name, permuted=True, order=True, reward=None):
+    env = get("bridge_noisy").make_env(1, seed=0)
+    dbmm = build_dbmm(belief="categorical", n_states=5, n_actions=4, observation="categorical",
+                      n_observations=3, architecture="bayes_kappa", residual=False)
+    dbmm.load_discrete_model(_Permuted(env.model) if permuted else env.model)
+    meta = {"source": "test"}
+    if order:
+        # published state j (learned_model.json) is internal state order[j]: the true state j
+        meta["state_order"] = [PERM.index(j) for j in range(5)] if permuted else list(range(5))
+    if reward is not None:
+        meta["reward_model"] = {"table": reward}
+    run = tmp_path / name
+    save_model(dbmm, run / "model.pt", meta=meta)
+    return run
+
+
+def _costs_file(tmp_path, arrays):
+    """The noisy bridge's rewards as a cost file in the true state order."""
+    path = tmp_path / "costs.yaml"
+    path.write_text(yaml.safe_dump({"action_state": (-arrays.reward).tolist()}))
+    return path
+
+
+def _solve(tmp_path, overrides, out="solved"):
+    from hydra import compose, initialize_config_dir
+
+    from dbmm_rl.decisions.solve import CONF_DIR, solve
+
+    with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
+        cfg = compose("solve", overrides=[*SMALL, *overrides])
+    return solve(cfg, tmp_path / out)
+
+
+@pytest.fixture(scope="module")
+def truth():
+    arrays = pomdp_arrays(get("bridge_noisy").make_env(1, seed=0))
+    cfg = PBVIConfig(max_beliefs=60, expansions=3, upper_sweeps=50, grid_points=5000, trials=0)
+    return arrays, solve_pomdp(arrays, 0.95, cfg)
+
+
+def test_learned_arrays_of_a_permuted_model_are_the_truth(tmp_path, truth):
+    from dbmm_rl.records.io import load_model
+
+    arrays, _ = truth
+    dbmm = load_model(_fit_dir(tmp_path, "fit"))
+    learned = learned_pomdp_arrays(dbmm, arrays.reward)
+    assert np.abs(learned.transition - arrays.transition).max() < 1e-6
+    assert np.abs(learned.observation - arrays.observation).max() < 1e-6
+    assert np.abs(learned.initial_belief - arrays.initial_belief).max() < 1e-6
+
+
+def test_solve_run_reproduces_the_benchmark_solution(tmp_path, truth):
+    arrays, sol = truth
+    costs = _costs_file(tmp_path, arrays)
+    out = _solve(tmp_path, [f"run={_fit_dir(tmp_path, 'fit')}", f"costs={costs}"])
+    assert out["lower"] == pytest.approx(sol.lower, rel=1e-6)
+    assert out["upper"] == pytest.approx(sol.upper, rel=1e-6)
+    assert out["model"].endswith("model.pt") and "cost file" in out["costs"]
+    payload = torch.load(tmp_path / "solved" / "policy.pt", weights_only=True)
+    assert payload["kind"] == "alpha_vectors" and payload["state_order"] == "learned_model.json"
+    assert payload["model_path"].endswith("fit/model.pt") and payload["benchmark"] is None
+    # the policy acts on beliefs in the published order: the same actions as the true solution's
+    beliefs = np.random.default_rng(0).dirichlet(np.ones(5), 300)
+    actions = payload["actions"].numpy()[(beliefs @ payload["alphas"].numpy().T).argmax(-1)]
+    assert (actions == sol.action(beliefs)).mean() > 0.97
+
+
+def test_state_order_is_honoured(tmp_path, truth):
+    arrays, sol = truth
+    costs = _costs_file(tmp_path, arrays)
+    # without its state order the same model puts the costs on the wrong states
+    wrong = _solve(tmp_path, [f"run={_fit_dir(tmp_path, 'fit', order=False)}", f"costs={costs}"], out="w")
+    assert abs(wrong["lower"] - sol.lower) > 100
+
+
+def test_solve_run_reads_the_fitted_reward_model(tmp_path, truth):
+    arrays, sol = truth
+    out = _solve(tmp_path, [f"run={_fit_dir(tmp_path, 'fit', reward=arrays.reward.tolist())}"])
+    assert out["lower"] == pytest.approx(sol.lower, rel=1e-6)
+    assert "reward model" in out["costs"]
+
+
+def test_solve_run_errors(tmp_path):
+    with pytest.raises(UserError, match="no reward model .* costs=FILE"):
+        _solve(tmp_path, [f"run={_fit_dir(tmp_path, 'fit')}"])
+    with pytest.raises(UserError, match="no fitted model"):
+        _solve(tmp_path, [f"run={tmp_path / 'nothing'}"])
+    gated = build_dbmm(belief="categorical", n_states=5, n_actions=4, observation="categorical",
+                       n_observations=3, architecture="gated", hidden=8)
+    save_model(gated, tmp_path / "gated" / "model.pt", meta={"reward_model": {"table": np.zeros((4, 5)).tolist()}})
+    with pytest.raises(UserError, match=r"dbmm-rl sim=learned run=FIT_DIR"):
+        _solve(tmp_path, [f"run={tmp_path / 'gated'}"])
+    gaussian = build_dbmm(belief="gaussian", n_states=1, action_dim=1, observation="gaussian", obs_dim=1,
+                          architecture="mlp", hidden=8)
+    save_model(gaussian, tmp_path / "gauss" / "model.pt")
+    with pytest.raises(UserError, match=r"categorical beliefs.*dbmm-rl sim=learned run=FIT_DIR"):
+        _solve(tmp_path, [f"run={tmp_path / 'gauss'}", f"costs={tmp_path / 'c.yaml'}"])
+
+
+@pytest.mark.parametrize("costs, message", [
+    ({"actions": [0, 1]}, r"'actions' = \[0, 1\]: expected a list of 4 numbers \(one per action\)"),
+    ({"states": [0, 0, 0, 0, "x"]}, r"'states\[4\]' = 'x': expected a finite number"),
+    ({"state": [0] * 5}, r"unknown key 'state'; expected keys among step, actions, states"),
+    ({"states": [0] * 5, "observations": [0] * 3}, r"'states' or 'observations', not both"),
+    ({}, r"no costs given"),
+    ({"step": True}, r"'step' = True: expected a finite number"),
+    ({"action_state": [[0] * 5] * 3}, r"'action_state' = .*: expected 4 rows"),
+])
+def test_cost_file_errors_name_the_key(costs, message):
+    with pytest.raises(UserError, match=message):
+        reward_table(costs, 4, 5, np.full((5, 3), 1 / 3))
+
+
+def test_observation_costs_go_through_kappa():
+    kappa = np.array([[0.8, 0.2, 0.0], [0.1, 0.6, 0.3], [0.0, 0.0, 1.0]])
+    table = reward_table({"step": 4, "actions": [0, 50], "observations": [0, 10, 100]}, 2, 3, kappa)
+    state_cost = kappa @ np.array([0, 10, 100])
+    assert np.allclose(table, -(4 + np.array([0, 50])[:, None] + state_cost[None]))
+    assert json.dumps(table.tolist())

@@ -31,8 +31,7 @@ from omegaconf import DictConfig, OmegaConf
 from dbmm_rl.benchmarks.registry import BENCHMARKS
 from dbmm_rl.common.errors import UserError
 from dbmm_rl.decisions.heuristics import best_heuristics
-from dbmm_rl.decisions.solver import (PBVIConfig, learned_pomdp_arrays, pomdp_arrays, save_solution,
-                                      solve_pomdp)
+from dbmm_rl.decisions.solver import PBVIConfig, learned_pomdp_arrays, pomdp_arrays, save_solution, solve_pomdp
 from dbmm_rl.training.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
 
 SOLVABLE_ENVS = ("bridge", "bridge_noisy")

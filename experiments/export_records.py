@@ -21,19 +21,22 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-DEFAULTS = {"bridge": {"policy": "epsilon", "steps": 100}, "continuous": {"policy": "uniform", "steps": 100},
+DEFAULTS = {"bridge": {"policy": "epsilon", "steps": 100}, "bridge_noisy": {"policy": "epsilon", "steps": 100},
+            "continuous": {"policy": "uniform", "steps": 100},
             "railway": {"policy": "uniform", "steps": 50}}
 
 
 def make_env(name: str, n: int, seed: int):
     if name == "bridge":
         from envs.bridge import BridgeMaintenanceEnv as E
+    elif name == "bridge_noisy":
+        from envs.bridge import BridgeNoisyMaintenanceEnv as E
     elif name == "continuous":
         from envs.continuous import ContinuousMaintenanceEnv as E
     elif name == "railway":
         from envs.railway import RailwayMaintenanceEnv as E
     else:
-        raise ValueError(f"env={name!r}: expected bridge, continuous or railway")
+        raise ValueError(f"env={name!r}: expected bridge, bridge_noisy, continuous or railway")
     return E(batch_size=(n,), seed=seed)
 
 

@@ -45,6 +45,7 @@ from tqdm.auto import tqdm
 
 from dbmm_rl.common.checkpoint import atomic_write_text
 from dbmm_rl.model.dbmm import build_dbmm
+from dbmm_rl.records.rewards import attach_reward_model
 from dbmm_rl.training.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
 
 __all__ = ["FitConfig", "fit", "main", "elbo_sums", "learned_model", "METRIC_COLUMNS"]
@@ -612,8 +613,10 @@ def _fit(cfg, run_dir: Path, ks, rank, world, load_records, save_model) -> dict[
     if rank == 0:
         order = state_order(dbmm, train.data)
         learned = learned_model(dbmm, order)
+        # reward model from the records' reward column (records/rewards.py; into learned_model.json too)
+        reward_meta = attach_reward_model(dbmm, records, order, learned)
         save_model(dbmm, run_dir / "model.pt", meta={"source": "dbmm-fit", "data": str(cfg.data), "n_states": k_best,
-                                                     "val_elbo": best.best, "state_order": order})
+                                                     "val_elbo": best.best, "state_order": order, **reward_meta})
         _write_metrics(run_dir / "metrics.csv", rows)
         _atomic_text(run_dir / "learned_model.json", json.dumps(learned, indent=2))
         _atomic_text(run_dir / "summary.json", json.dumps(summary, indent=2))

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["fit_reward_model", "reward_model_for"]
+__all__ = ["fit_reward_model", "reward_model_for", "attach_reward_model"]
 
 log = logging.getLogger(__name__)
 
@@ -85,22 +85,53 @@ def fit_reward_model(beliefs: np.ndarray, actions: np.ndarray, rewards: np.ndarr
             "residual_sd": residual_sd, "used_for_belief": False}
 
 
-def reward_model_for(dbmm, records) -> dict[str, Any] | None:
+def reward_model_for(dbmm, records, order: list[int] | None = None) -> dict[str, Any] | None:
     """The reward model of ``records`` (a :class:`~dbmm_rl.records.format.Records` with a
-    ``reward`` column) under the fitted hidden-Markov ``dbmm``, in learned_model.json's order; None
-    when the records have no reward column."""
+    ``reward`` column) under the fitted hidden-Markov ``dbmm``, with states in the published
+    order ``order`` (learned_model.json's: published j = internal ``order[j]``; default the
+    model's ``meta["state_order"]``); None when the records have no reward column.
+
+    Raises:
+        UserError: the model has no hidden-Markov structure (no smoothed belief).
+    """
     from dbmm_rl.records.smoothing import smooth_records
 
     if "reward" not in records.data.keys():
         return None
-    smoothed = smooth_records(dbmm, records)
+    previous = getattr(dbmm, "meta", None)
+    if order is not None:
+        dbmm.meta = {**(previous or {}), "state_order": list(order)}
+    try:
+        smoothed = smooth_records(dbmm, records)
+    finally:
+        if order is not None:
+            dbmm.meta = previous
     mask = records.data["mask"].numpy()
-    b_idx, t_idx = np.nonzero(mask)
+    b_idx, t_idx = np.nonzero(mask)  # the rows of smooth_records, in its order
     actions = records.data["action"].numpy()[b_idx, t_idx]
     rewards = records.data["reward"].numpy()[b_idx, t_idx].astype(np.float64)
-    # a trial's last row has no action (the padding placeholder): its reward cell is empty too
+    # a trial's last row has no action (the padding placeholder): its reward is not used
     last = t_idx == records.lengths.numpy()[b_idx] - 1
     rewards = np.where(last, np.nan, rewards)
     k = sum(1 for c in smoothed.columns if c.startswith("smoothed_"))
     beliefs = smoothed[[f"smoothed_{j}" for j in range(k)]].to_numpy()
     return fit_reward_model(beliefs, actions, rewards, dbmm.spaces()["n_actions"])
+
+
+def attach_reward_model(dbmm, records, order: list[int], learned: dict[str, Any]) -> dict[str, Any]:
+    """The fit's hook: the reward model of ``records`` written into ``learned`` (learned_model.json)
+    and returned as model meta (``{"reward_model": ...}``; ``{}`` without a reward column or when the
+    model has no hidden-Markov structure, which is logged)."""
+    from dbmm_rl.common.errors import UserError
+
+    try:
+        model = reward_model_for(dbmm, records, order)
+    except UserError as err:
+        if "reward" in records.data.keys():
+            log.warning("reward model: not fitted (%s)", err)
+        return {}
+    if model is None:
+        return {}
+    learned["reward_model"] = model
+    log.info("reward model R[a, k] (learned_model.json's state order): %s", np.round(model["table"], 3).tolist())
+    return {"reward_model": model}

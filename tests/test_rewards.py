@@ -78,3 +78,42 @@ def test_exact_on_observed_states():
     rewards = truth[actions, states].astype(float)
     rewards[::7] = np.nan  # empty reward cells are skipped
     assert np.abs(np.array(fit_reward_model(np.eye(3)[states], actions, rewards, 2)["table"]) - truth).max() < 1e-3
+
+
+def test_reward_model_of_records_is_in_the_published_state_order():
+    """Records → smoothed beliefs of a fitted model whose internal states are relabelled → R in
+    learned_model.json's order (the true one here), and the fit's hook writes it out."""
+    import pandas as pd
+
+    from dbmm_rl.records.format import records_from_dataframe
+    from dbmm_rl.records.rewards import attach_reward_model
+    from tests.test_solve_learned import PERM, _Permuted
+
+    from dbmm_rl.model.dbmm import build_dbmm
+
+    env = get("bridge_noisy").make_env(1, seed=0)
+    arrays = pomdp_arrays(env)
+    rng = np.random.default_rng(2)
+    _, a, o, r = _simulate(arrays, 300, 40, noise=0.0, rng=rng)
+    trials, steps = a.shape
+    df = pd.DataFrame({"trial": np.repeat(np.arange(trials), steps), "t": np.tile(np.arange(steps), trials),
+                       "action": a.reshape(-1).astype(float), "observation": o.reshape(-1),
+                       "reward": r.reshape(-1)})
+    df.loc[df.t == steps - 1, ["action", "reward"]] = np.nan
+    records = records_from_dataframe(df, n_actions=4, n_observations=3)
+    dbmm = build_dbmm(belief="categorical", n_states=5, n_actions=4, observation="categorical",
+                      n_observations=3, architecture="bayes_kappa", residual=False)
+    dbmm.load_discrete_model(_Permuted(env.model))
+    order = [PERM.index(j) for j in range(5)]  # published j = internal order[j] = true state j
+    learned: dict = {}
+    meta = attach_reward_model(dbmm, records, order, learned)
+    table = np.array(meta["reward_model"]["table"])
+    assert learned["reward_model"] is meta["reward_model"]
+    # a well-supported entry per action is close to the truth, in the true (published) order
+    assert abs(table[0, 0] - arrays.reward[0, 0]) < 40 and abs(table[0, 4] - arrays.reward[0, 4]) < 40
+    assert abs(table[3, 0] - arrays.reward[3, 0]) < 150
+    # without the order, the same table comes out in the internal order instead
+    internal = np.array(attach_reward_model(dbmm, records, list(range(5)), {})["reward_model"]["table"])
+    assert np.allclose(internal[:, order], table, atol=1e-9)
+    assert attach_reward_model(dbmm, records_from_dataframe(df.drop(columns="reward"), n_actions=4,
+                                                            n_observations=3), order, {}) == {}

@@ -43,6 +43,8 @@ __all__ = [
     "PBVIConfig",
     "Solution",
     "pomdp_arrays",
+    "mixture_arrays",
+    "evaluate_alpha_policy",
     "learned_pomdp_arrays",
     "tiger_pomdp",
     "blind_policy_alphas",
@@ -377,8 +379,11 @@ class FreudenthalGrid:
         # x_i = m Σ_{j ≥ i} b_j for i = 1..S−1: integers m ≥ x_1 ≥ ... ≥ x_{S−1} ≥ 0
         combos = np.array(list(itertools.combinations_with_replacement(range(m + 1), n)), dtype=np.int64)
         self._x = combos[:, ::-1].copy()
-        self._lookup = np.full((m + 1) ** n, -1, dtype=np.int64)
-        self._lookup[self._encode(self._x)] = np.arange(len(self._x))
+        if (m + 1) ** n >= 2 ** 62:
+            raise ValueError(f"grid: resolution {m} with {n_states} states is too fine to index")
+        codes = self._encode(self._x)
+        self._order = np.argsort(codes)
+        self._codes = codes[self._order]
         full = np.concatenate([np.full((len(self._x), 1), m), self._x, np.zeros((len(self._x), 1), np.int64)], 1)
         self.beliefs = (full[:, :-1] - full[:, 1:]) / m  # [G, S]
 
@@ -394,6 +399,11 @@ class FreudenthalGrid:
         for j in range(x.shape[1]):
             code = code * (self.resolution + 1) + x[:, j]
         return code
+
+    def _lookup(self, codes: np.ndarray) -> np.ndarray:
+        """Grid index of each code, -1 where the code is not a grid belief."""
+        pos = np.clip(np.searchsorted(self._codes, codes), 0, len(self._codes) - 1)
+        return np.where(self._codes[pos] == codes, self._order[pos], -1)
 
     def interpolate(self, beliefs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Vertex indices ``[N, S]`` and barycentric weights ``[N, S]`` of ``beliefs [N, S]``."""
@@ -414,14 +424,14 @@ class FreudenthalGrid:
         vertex = base.astype(np.int64)
         rows = np.arange(len(beliefs))
         index = np.empty((len(beliefs), n + 1), dtype=np.int64)
-        index[:, 0] = self._lookup[self._encode(vertex)]
+        index[:, 0] = self._lookup(self._encode(vertex))
         for k in range(n):
             vertex = vertex.copy()
             vertex[rows, order[:, k]] += 1
             # a vertex of zero weight may fall outside the simplex: point it anywhere valid
             inside = (vertex <= m).all(1)
             code = self._encode(np.minimum(vertex, m))
-            index[:, k + 1] = np.where(inside, self._lookup[code], -1)
+            index[:, k + 1] = np.where(inside, self._lookup(code), -1)
         index = np.where(weights > 1e-12, index, np.maximum(index, 0))
         if (index < 0).any():
             raise AssertionError("Freudenthal interpolation left the grid")
@@ -440,7 +450,8 @@ def grid_resolution(n_states: int, max_points: int) -> int:
     (41, 148995)
     """
     m = 0
-    while FreudenthalGrid.size(n_states, m + 1) <= max_points and m < 100_000:
+    while (FreudenthalGrid.size(n_states, m + 1) <= max_points and m < 100_000
+           and (m + 2) ** (n_states - 1) < 2 ** 62):
         m += 1
     return m
 
@@ -855,6 +866,71 @@ def _prune_pointwise(points: np.ndarray, alphas: np.ndarray, actions: np.ndarray
     """Keep only the vectors that are best at some point (the rest never set a point value)."""
     keep = np.unique((points @ alphas.T).argmax(-1))
     return alphas[keep], actions[keep]
+
+
+# ------------------------------------------------------------------ several models at once
+def mixture_arrays(members: list[POMDPArrays], weights: np.ndarray | None = None) -> POMDPArrays:
+    """The POMDP whose hidden state is (member m, state k of m): one of the models is the true one.
+
+    Block-diagonal transitions (the member never changes), each member's observation law and
+    rewards, initial belief ``weights[m] · b0_m``. A belief over it is the posterior over which
+    member is right and its state; PBVI on it gives a policy robust across the members (it
+    maximises the weighted mean of their values, learning the member from the inspections).
+
+    >>> t = tiger_pomdp()
+    >>> mixture_arrays([t, t]).n_states
+    4
+    """
+    if not members:
+        raise ValueError("members: expected at least one POMDP")
+    a_n, o_n = members[0].n_actions, members[0].n_observations
+    for i, m in enumerate(members):
+        if (m.n_actions, m.n_observations) != (a_n, o_n):
+            raise ValueError(f"member {i}: {m.n_actions} actions and {m.n_observations} observations, "
+                             f"member 0 has {a_n} and {o_n}")
+    w = np.full(len(members), 1.0 / len(members)) if weights is None else np.asarray(weights, dtype=np.float64)
+    sizes = [m.n_states for m in members]
+    n = sum(sizes)
+    transition = np.zeros((a_n, n, n))
+    lo = 0
+    for m, k in zip(members, sizes):
+        transition[:, lo:lo + k, lo:lo + k] = m.transition
+        lo += k
+    first = None
+    if all(m.first_observation is not None for m in members):
+        first = np.concatenate([m.first_observation for m in members])
+    return POMDPArrays(transition=transition, observation=np.concatenate([m.observation for m in members], 1),
+                       reward=np.concatenate([m.reward for m in members], 1),
+                       initial_belief=np.concatenate([wi * m.initial_belief for wi, m in zip(w, members)]),
+                       first_observation=first)
+
+
+def evaluate_alpha_policy(world: POMDPArrays, belief_model: POMDPArrays, alphas: np.ndarray, actions: np.ndarray,
+                          gamma: float, trials: int = 2000, steps: int = 200, seed: int = 0) -> tuple[float, float]:
+    """Monte-Carlo value ``(mean, standard error)`` of an alpha-vector policy acting on the exact
+    belief of ``belief_model`` while the inspections come from ``world`` (another model, e.g. an
+    ensemble member). Discounted returns over ``steps`` steps (γ^200 ≈ 3.5e-5 at γ = 0.95)."""
+    rng = np.random.default_rng(seed)
+
+    def draw(p):
+        return (rng.random((len(p), 1)) > p.cumsum(1)).sum(1).clip(max=p.shape[1] - 1)
+
+    if world.first_observation is None or belief_model.first_observation is None:
+        raise ValueError("evaluate_alpha_policy: both models need the observation emitted at reset")
+    s = draw(np.broadcast_to(world.initial_belief, (trials, world.n_states)))
+    o = draw(world.first_observation[s])
+    b = belief_model.initial_belief[None] * belief_model.first_observation[:, o].T
+    b /= np.maximum(b.sum(1, keepdims=True), 1e-300)
+    ret = np.zeros(trials)
+    for t in range(steps):
+        a = actions[(b @ alphas.T).argmax(-1)]
+        ret += gamma ** t * world.reward[a, s]
+        s = draw(world.transition[a, s])
+        o = draw(world.observation[a, s])
+        b = np.einsum("ns,nst->nt", b, belief_model.transition[a]) * belief_model.observation[a, :, o]
+        total = b.sum(1, keepdims=True)
+        b = np.where(total > 0, b / np.maximum(total, 1e-300), belief_model.initial_belief[None])
+    return float(ret.mean()), float(ret.std() / np.sqrt(trials))
 
 
 # ---------------------------------------------------------------------------- the policy

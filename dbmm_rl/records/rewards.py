@@ -19,6 +19,7 @@ import logging
 from typing import Any
 
 import numpy as np
+from scipy.optimize import lsq_linear
 
 __all__ = ["fit_reward_model", "reward_model_for", "attach_reward_model"]
 
@@ -38,7 +39,8 @@ def fit_reward_model(beliefs: np.ndarray, actions: np.ndarray, rewards: np.ndarr
         n_actions: A.
         ridge: a penalty ``ridge · rows`` pulling each entry toward the action's mean reward, so that
             an entry the data do not determine (a state never seen with that action) takes that
-            mean instead of an arbitrary value; negligible for determined entries.
+            mean instead of an arbitrary value; negligible for determined entries. Each entry is
+            also bounded to the range of the rewards logged with its action.
 
     Returns:
         ``{"table": [A][K], "method", "rows": [A], "support": [A][K] (expected rows per (a, k):
@@ -70,8 +72,15 @@ def fit_reward_model(beliefs: np.ndarray, actions: np.ndarray, rewards: np.ndarr
             residual_sd.append(None)
             continue
         mean = r.mean()
-        gram = b.T @ b + ridge * len(r) * np.eye(k)
-        table[a] = mean + np.linalg.solve(gram, b.T @ (r - mean))
+        # least squares with the ridge rows appended, each entry bounded to the range of the
+        # rewards logged with that action (a learned state cannot earn more than any logged step)
+        design = np.concatenate([b, np.sqrt(ridge * len(r)) * np.eye(k)])
+        target = np.concatenate([r - mean, np.zeros(k)])
+        lo, hi = r.min() - mean, r.max() - mean
+        if hi - lo < 1e-12:
+            table[a] = mean
+        else:
+            table[a] = mean + lsq_linear(design, target, bounds=(lo, hi), method="bvls").x
         support[a] = b.sum(0)
         residual_sd.append(float(np.sqrt(np.mean((r - b @ table[a]) ** 2))))
     missing = [a for a in range(n_actions) if rows[a] == 0]

@@ -18,6 +18,15 @@ seed: 0
 # exact values of the best rule on the last / last two inspections, the best periodic policy and
 # the fully observed MDP, with their loss against the lower bound (solution.json "heuristics")
 heuristics: true
+# run=FIT_DIR of `dbmm-fit ensemble=N` (FIT_DIR/members/<i>/): the single-fit policy's value under
+# every member, each member's own policy (members/<i>/) and a policy robust across them (robust/)
+ensemble:
+  evaluate: true
+  robust: true
+  member_policies: true
+  trials: 2000         # Monte-Carlo trials per member
+  steps: 200
+  robust_seconds: 30.0 # time limit of the mixture's heuristic-search trials
 pbvi:
   max_beliefs: 300     # reachable beliefs kept (L1-separated by min_distance)
   min_distance: 1.0e-3

@@ -31,8 +31,8 @@ class _Permuted:
         return self._model.obs_loglik(observation)[..., torch.tensor(PERM)]
 
 
-def _fit_dir(tmp_path, name, permuted=True, order=True, reward=None):
-    env = get("bridge_noisy").make_env(1, seed=0)
+def _fit_dir(tmp_path, name, permuted=True, order=True, reward=None, env_name="bridge_noisy"):
+    env = get(env_name).make_env(1, seed=0)
     dbmm = build_dbmm(belief="categorical", n_states=5, n_actions=4, observation="categorical",
                       n_observations=3, architecture="bayes_kappa", residual=False)
     dbmm.load_discrete_model(_Permuted(env.model) if permuted else env.model)
@@ -150,3 +150,40 @@ def test_observation_costs_go_through_kappa():
     state_cost = kappa @ np.array([0, 10, 100])
     assert np.allclose(table, -(4 + np.array([0, 50])[:, None] + state_cost[None]))
     assert json.dumps(table.tolist())
+
+
+def test_ensemble_values_members_and_robust_policy(tmp_path, truth):
+    import shutil
+
+    arrays, sol = truth
+    costs = _costs_file(tmp_path, arrays)
+    fit = _fit_dir(tmp_path, "fit")
+    # two members holding the fit's model (one with other labels), one the plain bridge: inspections
+    # far more reliable there, a different world for the fit's policy
+    shutil.copytree(fit, fit / "members" / "0")
+    _fit_dir(tmp_path, "m1", permuted=False)
+    shutil.copytree(tmp_path / "m1", fit / "members" / "1")
+    _fit_dir(tmp_path, "m2", permuted=False, env_name="bridge")
+    shutil.copytree(tmp_path / "m2", fit / "members" / "2")
+    out = _solve(tmp_path, [f"run={fit}", f"costs={costs}", "ensemble.trials=1000", "ensemble.steps=150",
+                            "ensemble.robust_seconds=5"], out="ens")
+    ens = out["ensemble"]
+    assert len(ens["members"]) == 3
+    single = ens["single_fit_policy"]
+    # members 0 and 1 are the fit's own model: its policy's value there lies between the bounds
+    for value, se in zip(single["values"][:2], single["standard_errors"][:2]):
+        assert sol.lower - 4 * se <= value <= sol.upper + 4 * se
+    # on the plain bridge the same policy earns something else, and at most the member's optimum
+    plain = json.loads((tmp_path / "ens" / "members" / "2" / "solution.json").read_text())
+    assert abs(single["values"][2] - single["values"][0]) > 4 * (single["standard_errors"][0] + single["standard_errors"][2])
+    assert single["values"][2] <= plain["upper"] + 4 * single["standard_errors"][2]
+    assert single["worst"] == min(single["values"]) and single["mean"] == pytest.approx(np.mean(single["values"]))
+    robust = ens["robust_policy"]
+    assert robust["lower"] <= robust["upper"]
+    # the robust policy does at least about as well on average as the single fit's
+    assert robust["mean"] >= single["mean"] - 4 * max(single["standard_errors"]) - 0.02 * abs(sol.lower)
+    for i in range(2):
+        member = json.loads((tmp_path / "ens" / "members" / str(i) / "solution.json").read_text())
+        assert member["lower"] == pytest.approx(sol.lower, rel=1e-6)
+    payload = torch.load(tmp_path / "ens" / "robust" / "policy.pt", weights_only=True)
+    assert payload["alphas"].shape[1] == 15

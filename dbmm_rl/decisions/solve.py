@@ -31,10 +31,39 @@ from omegaconf import DictConfig, OmegaConf
 from dbmm_rl.benchmarks.registry import BENCHMARKS
 from dbmm_rl.common.errors import UserError
 from dbmm_rl.decisions.heuristics import best_heuristics
-from dbmm_rl.decisions.solver import PBVIConfig, learned_pomdp_arrays, pomdp_arrays, save_solution, solve_pomdp
+from dbmm_rl.decisions.solver import (
+    PBVIConfig,
+    evaluate_alpha_policy,
+    learned_pomdp_arrays,
+    mixture_arrays,
+    pomdp_arrays,
+    save_solution,
+    solve_pomdp,
+)
 from dbmm_rl.training.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
 
 SOLVABLE_ENVS = ("bridge", "bridge_noisy")
+
+
+@dataclasses.dataclass
+class EnsembleConfig:
+    """What ``dbmm-solve run=FIT_DIR`` does when FIT_DIR holds ``members/<i>/`` (``dbmm-fit ensemble=N``).
+
+    Attributes:
+        evaluate: the single-fit policy's value under every member (Monte Carlo).
+        robust: also solve the mixture of the members (joint (member, state) belief) into
+            ``DIR/robust/`` and evaluate it under every member.
+        member_policies: each member's own policy into ``DIR/members/<i>/`` (for agreement counts).
+        trials, steps: Monte-Carlo trials and steps per evaluation.
+        robust_seconds: time limit of the mixture's heuristic-search trials.
+    """
+
+    evaluate: bool = True
+    robust: bool = True
+    member_policies: bool = True
+    trials: int = 2000
+    steps: int = 200
+    robust_seconds: float = 30.0
 
 
 @dataclasses.dataclass
@@ -61,6 +90,7 @@ class SolveConfig:
     # evaluate the rule baselines exactly (best rule on the last / last two inspections, best
     # periodic policy) and the fully observed MDP; written to solution.json["heuristics"]
     heuristics: bool = True
+    ensemble: EnsembleConfig = dataclasses.field(default_factory=EnsembleConfig)
     seed: int = 0
 
 
@@ -158,8 +188,60 @@ def solve(cfg: DictConfig, run_dir: str | Path) -> dict:
     solution = solve_pomdp(arrays, gamma, pbvi)
     if cfg.heuristics:
         extra["heuristics"] = heuristics_summary(arrays, gamma, solution.lower)
+    if cfg.get("run") is not None and member_dirs(cfg.run):
+        extra["ensemble"] = solve_ensemble(cfg, arrays, solution, Path(run_dir), pbvi)
     save_solution(solution, run_dir, extra=extra, **meta)
     return json.loads((Path(run_dir) / "solution.json").read_text())
+
+
+def member_dirs(run: str | Path) -> list[Path]:
+    """The members ``members/<i>/`` of an ensemble fit dir, in index order (empty for a single fit)."""
+    root = Path(run)
+    root = root if root.is_dir() else root.parent
+    members = root / "members"
+    if not members.is_dir():
+        return []
+    dirs = [d for d in members.iterdir() if d.is_dir() and (d / "model.pt").is_file()]
+    return sorted(dirs, key=lambda d: (not d.name.isdigit(), int(d.name) if d.name.isdigit() else 0, d.name))
+
+
+def _values(worlds, belief_model, alphas, actions, gamma, cfg) -> dict:
+    runs = [evaluate_alpha_policy(w, belief_model, alphas, actions, gamma, cfg.ensemble.trials, cfg.ensemble.steps,
+                                  seed=cfg.seed + i) for i, w in enumerate(worlds)]
+    values = [v for v, _ in runs]
+    return {"values": values, "standard_errors": [se for _, se in runs], "mean": float(np.mean(values)),
+            "worst": float(np.min(values)), "worst_member": int(np.argmin(values))}
+
+
+def solve_ensemble(cfg, arrays, solution, run_dir: Path, pbvi: PBVIConfig) -> dict:
+    """Values of the single-fit policy under every member; the members' own policies; a policy
+    robust across them (PBVI over their mixture). Returns the ``ensemble`` entry of solution.json."""
+    gamma = float(cfg.gamma)
+    dirs = member_dirs(cfg.run)
+    problems = [learned_problem(d, cfg.get("costs")) for d in dirs]
+    worlds = [p[0] for p in problems]
+    out: dict = {"members": [str(p[1].resolve()) for p in problems],
+                 "note": "values: Monte-Carlo discounted returns over 'steps' steps in each member model"}
+    if cfg.ensemble.evaluate:
+        out["single_fit_policy"] = _values(worlds, arrays, solution.alphas, solution.actions, gamma, cfg)
+    if cfg.ensemble.member_policies:
+        for d, (member_arrays, path, source) in zip(dirs, problems):
+            sol = solve_pomdp(member_arrays, gamma, pbvi)
+            save_solution(sol, run_dir / "members" / d.name, costs=source, model=str(path.resolve()),
+                          model_path=str(path), horizon=cfg.get("horizon"))
+    if cfg.ensemble.robust:
+        mixture = mixture_arrays(worlds)
+        robust_cfg = dataclasses.replace(pbvi, max_seconds=float(cfg.ensemble.robust_seconds))
+        robust = solve_pomdp(mixture, gamma, robust_cfg)
+        save_solution(robust, run_dir / "robust", costs=problems[0][2], model="mixture of the ensemble's members",
+                      horizon=cfg.get("horizon"),
+                      extra={"members": out["members"], "member_sizes": [w.n_states for w in worlds],
+                             "state_order": "(member, state) blocks, each in its learned_model.json's order"})
+        entry = _values(worlds, mixture, robust.alphas, robust.actions, gamma, cfg)
+        entry.update(lower=robust.lower, upper=robust.upper,
+                     gap=(robust.upper - robust.lower) / max(abs(robust.lower), 1e-12), dir=str(run_dir / "robust"))
+        out["robust_policy"] = entry
+    return out
 
 
 @hydra.main(config_path=CONF_PATH, config_name="solve", version_base=None)

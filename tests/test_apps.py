@@ -214,7 +214,7 @@ def test_fit_and_filter_write_only_where_asked(tmp_path):
     rows = [f"{trial},{t},{(trial + t) % 2},{(trial * t) % 3}" for trial in range(6) for t in range(4)]
     _records(tmp_path / "r.csv", rows)
     before = _tree(tmp_path)
-    fit = _run("dbmm-fit", "data=r.csv", "model.n_states=2", "restarts=1", "screen_epochs=0", "optim.max_epochs=2",
+    fit = _run("dbmm-fit", "data=r.csv", "model.n_states=2", "restarts=1", "screen_steps=0", "optim.max_steps=2",
                "optim.batch_size=4", "figures=false", "progress=false", f"hydra.run.dir={tmp_path / 'fit1'}",
                cwd=tmp_path)
     assert fit.returncode == 0, fit.stderr[-3000:]

@@ -148,7 +148,7 @@ def test_dbmm_fit_publishes_its_order_in_the_network(tmp_path):
     df.to_csv(tmp_path / "records.csv", index=False)
     with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
         cfg = compose("fit", overrides=[f"data={tmp_path / 'records.csv'}", "model.n_states=3", "model.hidden=8",
-                                        "restarts=1", "screen_epochs=0", "optim.max_epochs=3", "progress=false",
+                                        "restarts=1", "screen_steps=0", "optim.max_steps=3", "progress=false",
                                         "figures=false", f"seed={int(torch.randint(0, 100, (1,), generator=g))}"])
     fit(cfg, tmp_path / "run")
     learned = json.loads((tmp_path / "run" / "learned_model.json").read_text())
@@ -235,7 +235,7 @@ def test_dbmm_fit_model_initial(tmp_path, initial):
     extra = ["model.initial_probs=[0.6,0.3,0.1]"] if initial == "fixed" else []
     with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
         cfg = compose("fit", overrides=[f"data={tmp_path / 'records.csv'}", "model.n_states=3", "model.hidden=8",
-                                        "restarts=1", "screen_epochs=0", "optim.max_epochs=3", "progress=false",
+                                        "restarts=1", "screen_steps=0", "optim.max_steps=3", "progress=false",
                                         "figures=false", f"model.initial={initial}", *extra])
     fit(cfg, tmp_path / "run")
     model = load_model(tmp_path / "run")

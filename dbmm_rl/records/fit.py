@@ -56,6 +56,7 @@ from dbmm_rl.common.config import ConfigError
 from dbmm_rl.common.metrics_csv import write_metrics
 from dbmm_rl.model.dbmm import build_dbmm
 from dbmm_rl.records.learned import learned_model, publish_state_order, state_order  # noqa: F401  (re-exported)
+from dbmm_rl.records.rewards import attach_reward_model
 from dbmm_rl.training import global_init
 from dbmm_rl.training.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
 
@@ -910,9 +911,11 @@ def _export(run_dir: Path, cfg, dbmm, records, rows, per_k, summary) -> None:
 
     order = publish_state_order(dbmm, records.data)  # the network's own states become the published order
     learned = learned_model(dbmm, order)
+    # reward model from the records' reward column (records/rewards.py; into learned_model.json too)
+    reward_meta = attach_reward_model(dbmm, records, order, learned)
     save_model(dbmm, run_dir / "model.pt", meta={"source": "dbmm-fit", "data": str(cfg.data),
                                                  "n_states": summary["n_states"], "val_elbo": summary["val_elbo"],
-                                                 "state_order": order})
+                                                 "state_order": order, **reward_meta})
     _write_metrics(run_dir / "metrics.csv", rows)
     _atomic_text(run_dir / "learned_model.json", json.dumps(learned, indent=2))
     _atomic_text(run_dir / "summary.json", json.dumps(summary, indent=2))

@@ -657,7 +657,9 @@ def load_hmm(dbmm, params: HMMParams, floor: float = 1e-12) -> None:
     dbmm.transition.module.set_matrices(transition)
     log_table = torch.log(emission)  # [K, M]
     dbmm.observation.module.set_table(log_table)
-    dbmm.initial_prior_raw.copy_(torch.log(initial))
+    if (getattr(dbmm, "build_kwargs", None) or {}).get("initial", "learned") == "learned":
+        # a b̃_0 given as initial="fixed" or "stationary" is the model's own, not the HMM's
+        dbmm.initial_prior_raw.copy_(torch.log(initial))
     q = dbmm.inference.module
     trunk = q.trunk
     trunk.w_out.zero_()

@@ -12,7 +12,8 @@ the import graph):
 - :mod:`dbmm_rl.benchmarks`: the benchmark registry, reference filters, metrics;
 - :mod:`dbmm_rl.training`: the online trainer (``dbmm-train``);
 - :mod:`dbmm_rl.records`: your own records (``dbmm-fit``, ``dbmm-filter``);
-- :mod:`dbmm_rl.decisions`: solver, RL, learned simulator (``dbmm-solve``, ``dbmm-rl``).
+- :mod:`dbmm_rl.decisions`: solver, RL, learned simulator, recommendations (``dbmm-solve``,
+  ``dbmm-rl``, ``dbmm-decide``).
 
 >>> import dbmm_rl
 >>> sorted(dbmm_rl.BENCHMARKS) == sorted(dbmm_rl.benchmarks.registry.BENCHMARKS)
@@ -78,6 +79,9 @@ _EXPORTS = {
     "load_records": "dbmm_rl.records.format",
     "records_from_dataframe": "dbmm_rl.records.format",
     "filter_records": "dbmm_rl.records.format",
+    # decisions: the next action for every asset
+    "load_policy": "dbmm_rl.decisions.policy",
+    "recommend": "dbmm_rl.decisions.policy",
     # evaluation metrics
     **{name: "dbmm_rl.benchmarks.metrics" for name in (
         "paper_ce", "proper_ce", "kl_categorical", "align_states", "permute_belief",

@@ -489,8 +489,10 @@ def _write_metrics(path: Path, rows: list[dict]) -> None:
 
 def _save_policy(path: Path, cfg, policy: Policy, row: dict) -> None:
     container = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
+    # the critic too: dbmm-decide reports its value (divided by reward_scale) beside the action
     payload = {"format": "dbmm-rl/policy", "version": 1, "config": container,
-               "actor": policy.actor.state_dict(), "eval": row}
+               "actor": policy.actor.state_dict(),
+               "critic": None if policy.critic is None else policy.critic.state_dict(), "eval": row}
     from dbmm_rl.common.checkpoint import atomic_torch_save
 
     atomic_torch_save(path, payload)

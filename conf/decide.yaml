@@ -1,0 +1,17 @@
+# dbmm-decide: the next action for every asset (dbmm_rl/decisions/decide.py).
+#   dbmm-decide policy=runs/solve1 data=records.csv out=actions.csv
+defaults:
+  - decide_schema
+  - _self_
+
+policy: ???            # dbmm-solve run dir (alpha vectors) or dbmm-rl run dir (its actor)
+data: ???              # CSV or Parquet records: trial, t, observation, action (last row's action empty)
+out: actions.csv       # CSV or Parquet (by suffix)
+threads: 1
+
+hydra:
+  run:
+    dir: outputs/decide/${now:%Y-%m-%d_%H-%M-%S}
+  output_subdir: null
+  job:
+    chdir: false

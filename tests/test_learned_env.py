@@ -83,3 +83,27 @@ def test_bad_inputs():
 
     with pytest.raises(ValueError, match="action"):
         env.step(TensorDict({"action": torch.tensor([0, 7])}, [2]))
+
+
+def test_rewards_and_states_in_learned_model_json_order():
+    """A fitted model whose internal state i is bridge state perm[i], with meta state_order
+    = the inverse permutation (so learned_model.json's state j is bridge state j): a cost on
+    JSON state j is paid with the probability of bridge state j, and ``state`` reports j."""
+    model = BridgeMaintenanceEnv(seed=0).model
+    perm = [3, 0, 4, 1, 2]
+    dbmm = _true_dbmm(_Permuted(model, torch.tensor(perm)))
+    dbmm.meta = {"state_order": torch.argsort(torch.tensor(perm)).tolist()}
+    n = 6000
+    for j in (0, 1, 2):
+        table = torch.zeros(4, 5)
+        table[0, j] = -1.0
+        sim = LearnedPOMDPEnv(dbmm, table, horizon=20, batch_size=(n,), seed=j)
+        with torch.no_grad():
+            td = sim.rollout(8, ConstantPolicy(0), break_when_any_done=False)
+        marg = model.initial_belief.double()
+        for t in range(8):
+            reward = td["next", "reward"][:, t, 0].double().mean()
+            assert float(reward) == pytest.approx(-float(marg[j]), abs=4 * (0.25 / n) ** 0.5), (j, t)
+            freq = torch.bincount(td["state"][:, t], minlength=5).double() / n
+            assert torch.allclose(freq, marg, atol=4 * (0.25 / n) ** 0.5), (j, t)
+            marg = marg @ model.transition[0].double()

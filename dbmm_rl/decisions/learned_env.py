@@ -6,13 +6,15 @@ p(o | k[, a_{t-1}, o_{t-1}])). The env samples exactly as :meth:`DBMM.generate` 
 ``"state"`` mode: k_0 ~ b̃_0, o_0 ~ κ(k_0); at each step the reward of (a_t, k_t), then
 k_{t+1} ~ T_ω(δ(k_t), a_t), o_{t+1} ~ κ(k_{t+1}, a_t, o_t). Same step order as the benchmark envs.
 
-Rewards come from a reward table over the *learned* states ``[A, K]``. A learned state is only
-defined up to a permutation (and may mix true states), so the table has to be expressed in the
-learned states. :func:`aligned_reward_table` fits it to the true reward table ``[A, S]`` on
-simulated trials of the true env (least squares of the true reward on the DBMM's filtered
-belief, so the belief-expected reward matches the true one); a user who only
-has records supplies the ``[A, K]`` table directly, after inspecting what the learned states
-mean (e.g. their observation laws κ).
+Rewards come from a reward table over the *learned* states ``[A, K]``, in the state order of
+the fit's ``learned_model.json`` (the order ``dbmm-filter`` and ``dbmm-decide`` report beliefs
+in; a fitted model records it as ``meta["state_order"]``), and the env's ``state`` key uses the
+same order. A learned state is only defined up to a permutation (and may mix true states), so
+the table has to be expressed in the learned states: the fit's reward model, a cost file, the
+user's table, or — a benchmark device, asked for by name — :func:`aligned_reward_table`, which
+fits it to a benchmark's true reward table ``[A, S]`` on simulated trials of that benchmark
+(least squares of the true reward on the DBMM's filtered belief, so the belief-expected reward
+matches the true one).
 """
 from __future__ import annotations
 
@@ -24,7 +26,19 @@ from torchrl.envs import EnvBase
 
 from dbmm_rl.benchmarks.registry import discrete_env
 
-__all__ = ["LearnedPOMDPEnv", "aligned_reward_table", "reward_table_for"]
+__all__ = ["LearnedPOMDPEnv", "aligned_reward_table", "reward_table_for", "json_state_order"]
+
+
+def json_state_order(dbmm) -> list[int] | None:
+    """``learned_model.json``'s state order of a fitted DBMM: its state j is the DBMM's internal
+    state ``order[j]`` (``None``: the two orders are the same)."""
+    order = (getattr(dbmm, "meta", None) or {}).get("state_order")
+    if order is None or list(order) == list(range(len(order))):
+        return None
+    n = int(dbmm.family.n_states)
+    if sorted(int(k) for k in order) != list(range(n)):
+        raise ValueError(f"model meta 'state_order' = {list(order)!r}: expected a permutation of 0..{n - 1}")
+    return [int(k) for k in order]
 
 
 class LearnedPOMDPEnv(EnvBase):
@@ -33,13 +47,14 @@ class LearnedPOMDPEnv(EnvBase):
     Args:
         dbmm: a trained :class:`~dbmm_rl.model.dbmm.DBMM` with a categorical belief and discrete actions
             (used frozen, under ``no_grad``).
-        reward_table: ``[A, K]`` reward of taking a in learned state k.
+        reward_table: ``[A, K]`` reward of taking a in learned state k, k in the state order of
+            ``learned_model.json`` (``dbmm.meta["state_order"]``; the DBMM's own order without it).
         horizon: steps per trial (flagged ``truncated`` at the end, like the benchmark envs).
         batch_size: ``(N,)``.
         seed: seed of the env's generator.
 
     Keys: ``observation`` (the DBMM's observation type), ``action`` int64 ``[N]``, ``reward``
-    ``[N, 1]``, ``state`` int64 ``[N]`` (the learned state), ``step_count``, ``done`` /
+    ``[N, 1]``, ``state`` int64 ``[N]`` (the learned state, in ``learned_model.json``'s order), ``step_count``, ``done`` /
     ``terminated`` / ``truncated``.
 
     >>> from dbmm_rl.model.dbmm import build_dbmm
@@ -72,6 +87,10 @@ class LearnedPOMDPEnv(EnvBase):
         self.dbmm = dbmm
         self.horizon = horizon
         self.reward_table = table
+        # internal state i is learned_model.json's state rank[i]
+        order = json_state_order(dbmm)
+        self._rank = torch.arange(self.n_states) if order is None else torch.argsort(torch.tensor(order))
+        self._internal_table = table[:, self._rank]
         self._kappa = dbmm.observation.module
         self._generator = torch.Generator()
         n = self.batch_size[0]
@@ -94,7 +113,7 @@ class LearnedPOMDPEnv(EnvBase):
 
     def _out(self, state, observation, step_count, reward=None) -> TensorDictBase:
         truncated = step_count >= self.horizon
-        out = {"observation": observation, "state": state, "step_count": step_count,
+        out = {"observation": observation, "state": self._rank[state], "step_count": step_count,
                "done": truncated.clone(), "terminated": torch.zeros_like(truncated), "truncated": truncated}
         if reward is not None:
             out["reward"] = reward
@@ -127,7 +146,7 @@ class LearnedPOMDPEnv(EnvBase):
                 not (int(action.min()) >= 0 and int(action.max()) < self.n_actions):
             raise ValueError(f"key 'action': expected int64 {tuple(self.batch_size)} in 0..{self.n_actions - 1}")
         dbmm, g, state = self.dbmm, self._generator, self._state
-        reward = self.reward_table[action, state].unsqueeze(-1)
+        reward = self._internal_table[action, state].unsqueeze(-1)
         prior = dbmm.transition.module.log_forward(dbmm.family.point_mass(state), None, action)[0]
         next_state = dbmm.family.sample(prior, g)
         first = torch.zeros(self.batch_size[0], dtype=torch.bool)
@@ -148,7 +167,8 @@ def aligned_reward_table(dbmm, env, true_reward: Tensor, trials: int = 500, seed
     training data, with the DBMM filtering and the true states read from the env's ground
     truth. So the reward the agent expects under its learned belief matches the true expected
     reward; for a DBMM equal to the true model (up to a relabelling of the states) the
-    solution is the true table (relabelled). Each entry is bounded to the range of the true
+    solution is the true table (relabelled). Returned in ``learned_model.json``'s state order
+    (see :func:`json_state_order`), the order :class:`LearnedPOMDPEnv` expects. Each entry is bounded to the range of the true
     rewards of its action: a learned state that mixes true ones cannot receive a reward outside
     the true range (which an agent in the simulator would exploit).
     """
@@ -174,7 +194,9 @@ def aligned_reward_table(dbmm, env, true_reward: Tensor, trials: int = 500, seed
         bounds = (low, high) if low < high else (-float("inf"), float("inf"))
         fit = lsq_linear(belief.numpy(), target[:, a].numpy(), bounds=bounds)
         rows.append(torch.from_numpy(fit.x))
-    return torch.stack(rows).float()  # [A, K]
+    table = torch.stack(rows).float()  # [A, K], internal order
+    order = json_state_order(dbmm)
+    return table if order is None else table[:, order]
 
 
 def reward_table_for(dbmm, env_name: str, table, trials: int, seed: int) -> Tensor:

@@ -80,13 +80,12 @@ def dbmm_beliefs(dbmm, records, batch_size: int = 2048) -> torch.Tensor:
 
 def json_state_order(dbmm) -> list[int] | None:
     """``learned_model.json``'s state order of a fitted DBMM (``None``: its own order)."""
-    order = (getattr(dbmm, "meta", None) or {}).get("state_order")
-    if order is None or list(order) == list(range(len(order))):
-        return None
-    if sorted(order) != list(range(dbmm.family.n_states)):
-        raise UserError(f"model meta 'state_order' = {order!r}: expected a permutation of "
-                        f"0..{dbmm.family.n_states - 1}")
-    return list(order)
+    from dbmm_rl.decisions.learned_env import json_state_order as order
+
+    try:
+        return order(dbmm)
+    except ValueError as err:
+        raise UserError(str(err)) from None
 
 
 def exact_beliefs(model, records) -> torch.Tensor:

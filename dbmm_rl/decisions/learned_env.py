@@ -54,8 +54,8 @@ class LearnedPOMDPEnv(EnvBase):
         seed: seed of the env's generator.
 
     Keys: ``observation`` (the DBMM's observation type), ``action`` int64 ``[N]``, ``reward``
-    ``[N, 1]``, ``state`` int64 ``[N]`` (the learned state, in ``learned_model.json``'s order), ``step_count``, ``done`` /
-    ``terminated`` / ``truncated``.
+    ``[N, 1]``, ``state`` int64 ``[N]`` (the learned state, in ``learned_model.json``'s order),
+    ``step_count``, ``done`` / ``terminated`` / ``truncated``.
 
     >>> from dbmm_rl.model.dbmm import build_dbmm
     >>> dbmm = build_dbmm(belief="categorical", n_states=3, n_actions=2, observation="categorical",
@@ -168,8 +168,8 @@ def aligned_reward_table(dbmm, env, true_reward: Tensor, trials: int = 500, seed
     truth. So the reward the agent expects under its learned belief matches the true expected
     reward; for a DBMM equal to the true model (up to a relabelling of the states) the
     solution is the true table (relabelled). Returned in ``learned_model.json``'s state order
-    (see :func:`json_state_order`), the order :class:`LearnedPOMDPEnv` expects. Each entry is bounded to the range of the true
-    rewards of its action: a learned state that mixes true ones cannot receive a reward outside
+    (see :func:`json_state_order`), the order :class:`LearnedPOMDPEnv` expects. Each entry is
+    bounded to the range of the true rewards of its action: a learned state that mixes true ones cannot receive a reward outside
     the true range (which an agent in the simulator would exploit).
     """
     from torchrl.envs import TransformedEnv

@@ -169,8 +169,9 @@ def aligned_reward_table(dbmm, env, true_reward: Tensor, trials: int = 500, seed
     reward; for a DBMM equal to the true model (up to a relabelling of the states) the
     solution is the true table (relabelled). Returned in ``learned_model.json``'s state order
     (see :func:`json_state_order`), the order :class:`LearnedPOMDPEnv` expects. Each entry is
-    bounded to the range of the true rewards of its action: a learned state that mixes true ones cannot receive a reward outside
-    the true range (which an agent in the simulator would exploit).
+    bounded to the range of the true rewards of its action: a learned state that mixes true
+    ones cannot receive a reward outside the true range (which an agent in the simulator would
+    exploit).
     """
     from torchrl.envs import TransformedEnv
 

@@ -6,9 +6,13 @@ defaults:
   - env: bridge
   - _self_
 
-belief: exact        # exact | dbmm | none | lstm
-sim: "true"          # "true": the benchmark env; learned: the DBMM as a simulator (needs dbmm_path)
-dbmm_path: null      # dbmm-train / dbmm-fit run dir (belief=dbmm, sim=learned)
+belief: null         # exact | dbmm | none | lstm; null: dbmm with run=, else exact
+sim: "true"          # "true": the benchmark env; learned: the fitted DBMM as a simulator
+dbmm_path: null      # dbmm-train / dbmm-fit run dir (belief=dbmm)
+run: null            # dbmm-fit run dir to simulate (sim=learned; spaces, belief and rewards from the fit)
+costs: null          # sim=learned: cost file (as dbmm-solve costs=) instead of the fit's reward model
+horizon: null        # sim=learned: steps per simulated trial (required unless eval_env names a benchmark)
+eval_env: null       # sim=learned: also evaluate in this benchmark (by name); otherwise in the simulator only
 gamma: 0.95
 seed: 0
 n_envs: 32           # trials per collected batch (each batch = n_envs full trials)
@@ -22,11 +26,12 @@ time_limit: null     # seconds; stop (after an evaluation) once exceeded
 progress: true
 threads: 1
 learned:
-  reward_table: null # [A][K] reward per learned state; null: align to the true states (docs/decisions.md)
+  reward_table: null # [A][K] reward per learned state (learned_model.json's states)
+  align_to: null     # a benchmark: fit the table to its true states (docs/decisions.md); never by default
   align_trials: 500
 
 hydra:
   run:
-    dir: outputs/rl/${env.name}/${belief}/${now:%Y-%m-%d_%H-%M-%S}
+    dir: outputs/rl/${now:%Y-%m-%d_%H-%M-%S}
   job:
     chdir: false

@@ -2,6 +2,7 @@
 import json
 
 import pytest
+import torch
 from omegaconf import OmegaConf
 
 from dbmm_rl.decisions.rl import PPOConfig, DQNConfig, RLConfig, load_policy, train
@@ -57,6 +58,9 @@ def test_dbmm_input_and_learned_simulator(tmp_path):
     for sim in ("true", "learned"):
         cfg = _cfg(belief="dbmm", sim=sim, dbmm_path=str(tmp_path / "model"), iterations=2, eval_every=2,
                    eval_trials=100, n_envs=16)
+        if sim == "learned":
+            # the benchmark's true states and its evaluation, each asked for by name
+            cfg.learned.align_to, cfg.eval_env = "bridge", "bridge"
         cfg.learned.align_trials = 100
         summary = train(cfg, tmp_path / sim)
         # a DBMM holding the true model: both learn to maintain the bridge, evaluated in the true env
@@ -83,3 +87,60 @@ def test_seeded_runs_reproduce_metrics(tmp_path):
             return [{k: v for k, v in row.items() if k != "seconds"} for row in csv.DictReader(f)]
 
     assert run("a") == run("b")
+
+
+def _small_model(tmp_path, reward_model=None):
+    """A fitted-model dir whose spaces differ from every benchmark: K=3, A=2, O=4."""
+    from dbmm_rl.model.dbmm import build_dbmm
+    from dbmm_rl.records.io import save_model
+
+    torch.manual_seed(0)
+    dbmm = build_dbmm(belief="categorical", n_states=3, n_actions=2, observation="categorical",
+                      n_observations=4, architecture="bayes_kappa", residual=False)
+    meta = {"source": "dbmm-fit", "state_order": [2, 0, 1]}
+    if reward_model is not None:
+        meta["reward_model"] = reward_model
+    save_model(dbmm, tmp_path / "model.pt", meta=meta)
+    return tmp_path
+
+
+def test_learned_simulator_of_a_fit_dir(tmp_path):
+    fit = _small_model(tmp_path / "fit", reward_model=[[0.0, -1.0, -5.0], [-2.0, -2.0, -2.0]])
+    cfg = _cfg(sim="learned", run=str(fit), horizon=12, iterations=1, eval_every=1, eval_trials=50, n_envs=4)
+    summary = train(cfg, tmp_path / "run")
+    header = (tmp_path / "run" / "metrics.csv").read_text().splitlines()[0].split(",")
+    # evaluated in the learned simulator only: no benchmark was named
+    assert "sim_return" in header and "eval_return" not in header
+    assert "best_eval_return" not in summary and summary["env_steps"] == 4 * 12
+    assert summary["config"]["belief"] == "dbmm" and summary["config"]["dbmm_path"] == str(fit)
+    # the sim return is a discounted sum of the table's entries: between 12 steps of the worst
+    # and of the best entry
+    disc = sum(0.95 ** t for t in range(12))
+    assert -5.0 * disc <= summary["final_score"] <= 0.0
+    policy, saved = load_policy(tmp_path / "run")
+    assert saved.sim == "learned"
+    # dbmm-decide on records in the model's own spaces (4 observation levels, 2 actions)
+    import pandas as pd
+
+    import dbmm_rl
+
+    records = pd.DataFrame({"trial": [0, 0, 0], "t": [0, 1, 2], "action": [1, 0, None], "observation": [3, None, 2]})
+    out = dbmm_rl.recommend(dbmm_rl.load_policy(tmp_path / "run"), records)
+    assert len(out) == 3 and set(out["action"]) <= {0, 1} and {"b_0", "b_1", "b_2"} <= set(out.columns)
+
+
+def test_learned_simulator_needs_a_reward_model_and_a_horizon(tmp_path):
+    from dbmm_rl.common.errors import UserError
+
+    fit = _small_model(tmp_path / "fit")
+    with pytest.raises(UserError, match="no reward model.*costs=FILE.*align_to"):
+        train(_cfg(sim="learned", run=str(fit), horizon=5), tmp_path / "a")
+    with pytest.raises(UserError, match="horizon: required"):
+        train(_cfg(sim="learned", run=str(fit)), tmp_path / "b")
+    with pytest.raises(UserError, match="run: .*sim=learned"):
+        train(_cfg(run=str(fit)), tmp_path / "c")
+    with pytest.raises(UserError, match="horizon: used with sim=learned only"):
+        train(_cfg(horizon=5), tmp_path / "d")
+    with pytest.raises(UserError, match="give one"):
+        train(_cfg(sim="learned", run=str(fit), horizon=5, **{"learned.reward_table": [[0, 0, 0], [0, 0, 0]],
+                                                               "learned.align_to": "bridge"}), tmp_path / "e")

@@ -200,12 +200,44 @@ def aligned_reward_table(dbmm, env, true_reward: Tensor, trials: int = 500, seed
     return table if order is None else table[:, order]
 
 
-def reward_table_for(dbmm, env_name: str, table, trials: int, seed: int) -> Tensor:
-    """The ``[A, K]`` table of ``sim=learned``: the user's, or aligned to the true env's rewards."""
+def reward_table_for(dbmm, align_to: str | None, table, trials: int, seed: int) -> Tensor:
+    """The ``[A, K]`` table of ``sim=learned``: the user's (learned_model.json's state order), or
+    fitted to the true rewards of the benchmark ``align_to`` through its true states."""
     if table is not None:
         return torch.as_tensor([list(row) for row in table], dtype=torch.float32)
-    env = discrete_env(env_name, trials, seed, ground_truth=True)
+    if align_to is None:
+        raise ValueError("learned.align_to: name the benchmark whose true states the reward table is fitted to")
+    env = discrete_env(align_to, trials, seed, ground_truth=True)
     states = torch.arange(env.n_states).repeat(env.n_actions)
     actions = torch.arange(env.n_actions).repeat_interleave(env.n_states)
     true_reward = env._reward(states, actions).reshape(env.n_actions, env.n_states)
     return aligned_reward_table(dbmm, env, true_reward, trials=trials, seed=seed)
+
+
+def fitted_reward_table(dbmm, model_path=None) -> Tensor | None:
+    """The reward model ``R[a, k]`` stored with a fit (learned_model.json's state order), or ``None``.
+
+    Read from the model's ``meta["reward_model"]``, else from the ``reward_model`` entry of the
+    ``learned_model.json`` beside the model file.
+    """
+    import json
+    from pathlib import Path
+
+    table = (getattr(dbmm, "meta", None) or {}).get("reward_model")
+    if table is None and model_path is not None:
+        path = Path(model_path)
+        learned = (path if path.is_dir() else path.parent) / "learned_model.json"
+        if learned.is_file():
+            table = json.loads(learned.read_text()).get("reward_model")
+    if isinstance(table, dict):
+        table = table.get("table", table.get("reward"))
+    return None if table is None else torch.as_tensor(table, dtype=torch.float32)
+
+
+def cost_file_table(path, dbmm) -> Tensor:
+    """The ``[A, K]`` reward table of a cost file (the format of ``dbmm-solve costs=``)."""
+    try:
+        from dbmm_rl.decisions.costs import reward_table_from_costs
+    except ImportError:
+        raise ValueError("costs: cost files are not supported by this installation") from None
+    return torch.as_tensor(reward_table_from_costs(path, dbmm), dtype=torch.float32)

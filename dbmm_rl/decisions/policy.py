@@ -168,12 +168,11 @@ def _rl_policy(path: Path, payload: dict) -> Policy:
     from torchrl.envs.utils import ExplorationType, set_exploration_type
     from torchrl.modules import set_recurrent_mode
 
-    from dbmm_rl.benchmarks.registry import discrete_env
-    from dbmm_rl.decisions.rl import belief_key, build_policy, load_frozen_dbmm, make_env
+    from dbmm_rl.decisions.rl import belief_key, build_policy, load_frozen_dbmm, probe_env
 
     cfg = OmegaConf.create(payload["config"])
     dbmm = load_frozen_dbmm(cfg.dbmm_path) if cfg.belief == "dbmm" else None
-    env = make_env(discrete_env(cfg.env.name, 1, 0), cfg.belief, dbmm)
+    env = probe_env(cfg, dbmm)
     built = build_policy(cfg, env)
     built.actor.load_state_dict(payload["actor"])
     critic = None

@@ -10,8 +10,12 @@ The agent acts on one of four inputs (``belief=``):
 
 Algorithms (``rl=``): PPO (``ClipPPOLoss`` + ``GAE``) and DQN (``DQNLoss`` with a replay buffer,
 ε-greedy exploration and a soft-updated target network). With ``sim=learned`` the agent is
-trained entirely inside :class:`~dbmm_rl.decisions.learned_env.LearnedPOMDPEnv` (the DBMM as a simulator,
-rewards from a cost table over learned states) and evaluated in the true env.
+trained entirely inside :class:`~dbmm_rl.decisions.learned_env.LearnedPOMDPEnv` (the DBMM as a
+simulator; spaces, belief and dynamics from the model, ``run=FIT_DIR``) with a reward table over
+the learned states (the fit's reward model, ``costs=FILE``, ``learned.reward_table``, or fitted
+to a benchmark's true states only when asked by name, ``learned.align_to=BENCHMARK``; none of
+them is an error), and evaluated in the simulator; in a benchmark too only when named
+(``eval_env=BENCHMARK``).
 
 Every evaluation runs ``eval_trials`` fresh trials of the env's horizon with the same env seed
 (common random numbers) and records the mean discounted return ``Σ_{t<T} γ^t r_t`` and its 95 %
@@ -40,6 +44,7 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 
 from dbmm_rl.benchmarks.registry import discrete_env
+from dbmm_rl.common.errors import UserError
 from dbmm_rl.training.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
 
 __all__ = ["RLConfig", "PPOConfig", "DQNConfig", "make_env", "build_policy", "evaluate_policy", "train", "load_policy",
@@ -88,9 +93,11 @@ class DQNConfig:
 class LearnedSimConfig:
     """Options of ``sim=learned`` (see :mod:`dbmm_rl.decisions.learned_env`)."""
 
-    # [A][K] reward of taking a in learned state k; null: align the learned states to the true
-    # ones on simulated training data and map the env's own reward table through the alignment
+    # [A][K] reward of taking a in learned state k (states in learned_model.json's order)
     reward_table: Any = None
+    # a benchmark name: fit the table to its true reward table through its true states on
+    # simulated trials (a benchmark device; never done unless asked)
+    align_to: Any = None
     align_trials: int = 500
 
 
@@ -98,9 +105,13 @@ class LearnedSimConfig:
 class RLConfig:
     """Schema of ``conf/rl.yaml``."""
 
-    belief: str = "exact"
+    belief: Any = None  # None: "dbmm" with run=, else "exact"
     sim: str = "true"
     dbmm_path: Any = None
+    run: Any = None      # a dbmm-fit run dir: the learned simulator and belief (sim=learned)
+    costs: Any = None    # a cost file (as dbmm-solve costs=) for the learned simulator
+    horizon: Any = None  # steps per trial in the learned simulator
+    eval_env: Any = None  # sim=learned: a benchmark to evaluate in too, by name
     gamma: float = 0.95
     seed: int = 0
     n_envs: int = 32
@@ -129,8 +140,33 @@ cs.store(group="rl", name="ppo_schema", node=PPOConfig)
 cs.store(group="rl", name="dqn_schema", node=DQNConfig)
 
 
+def resolve(cfg):
+    """A copy of ``cfg`` with ``belief`` and the model path filled in (``run=`` sets them)."""
+    cfg = cfg.copy() if isinstance(cfg, DictConfig) else OmegaConf.structured(cfg)
+    if cfg.belief is None:
+        cfg.belief = "dbmm" if cfg.run else "exact"
+    if cfg.run:
+        if cfg.dbmm_path and str(cfg.dbmm_path) != str(cfg.run):
+            raise UserError(f"run: {cfg.run!r} and dbmm_path {cfg.dbmm_path!r} name two models; give one")
+        cfg.dbmm_path = cfg.run
+    return cfg
+
+
 def validate(cfg) -> None:
     """Raise ``ValueError`` naming the offending key."""
+    if cfg.run and cfg.sim != "learned":
+        raise UserError(f"run: a fitted model is simulated with sim=learned (got sim={cfg.sim!r}); "
+                        "for sim=true (a benchmark) give belief=dbmm dbmm_path=DIR")
+    if cfg.sim != "learned":
+        for key in ("costs", "horizon", "eval_env"):
+            if cfg[key] is not None:
+                raise UserError(f"{key}: used with sim=learned only (got sim={cfg.sim!r}; "
+                                f"the benchmark {cfg.env.name!r} has its own)")
+    if cfg.sim == "learned" and cfg.horizon is None and cfg.eval_env is None:
+        raise UserError("horizon: required with sim=learned (steps per simulated trial), e.g. horizon=60")
+    if cfg.horizon is not None and (isinstance(cfg.horizon, bool) or not isinstance(cfg.horizon, int)
+                                    or cfg.horizon < 1):
+        raise UserError(f"horizon: expected a positive int, got {cfg.horizon!r}")
     if cfg.belief not in BELIEF_INPUTS:
         raise ValueError(f"belief: expected one of {BELIEF_INPUTS}, got {cfg.belief!r}")
     if cfg.sim not in SIMULATORS:
@@ -297,8 +333,10 @@ def evaluate_policy(policy, env, gamma: float) -> dict[str, float]:
 
 
 def make_eval_env(cfg, dbmm=None, primers=()):
-    """The true env with ``eval_trials`` rows, seeded with ``eval_seed`` (common random numbers)."""
-    env = make_env(discrete_env(cfg.env.name, cfg.eval_trials, cfg.eval_seed), cfg.belief, dbmm)
+    """The benchmark env (``env.name``; ``eval_env`` with ``sim=learned``) with ``eval_trials``
+    rows, seeded with ``eval_seed`` (common random numbers)."""
+    name = cfg.eval_env if cfg.sim == "learned" else cfg.env.name
+    env = make_env(discrete_env(name, cfg.eval_trials, cfg.eval_seed), cfg.belief, dbmm)
     for primer in primers:
         env.append_transform(primer.clone())
     return env
@@ -361,6 +399,38 @@ def load_frozen_dbmm(path):
     return dbmm
 
 
+def learned_horizon(cfg) -> int:
+    """Steps per trial in the learned simulator: ``horizon``, else ``eval_env``'s."""
+    return int(cfg.horizon) if cfg.horizon is not None else int(discrete_env(cfg.eval_env, 1, 0).horizon)
+
+
+def learned_reward_table(cfg, dbmm):
+    """The ``[A, K]`` reward table of the learned simulator (learned_model.json's state order).
+
+    Exactly one source: ``learned.reward_table``, ``costs=FILE``, ``learned.align_to=BENCHMARK``,
+    or else the reward model stored with the fit; none is an error.
+    """
+    from dbmm_rl.decisions.learned_env import fitted_reward_table, reward_table_for
+
+    given = [k for k, v in (("learned.reward_table", cfg.learned.reward_table), ("costs", cfg.costs),
+                            ("learned.align_to", cfg.learned.align_to)) if v is not None]
+    if len(given) > 1:
+        raise UserError(f"{' and '.join(given)}: give one reward model for the learned simulator")
+    if cfg.costs is not None:
+        from dbmm_rl.decisions.learned_env import cost_file_table
+
+        return cost_file_table(cfg.costs, dbmm)
+    if cfg.learned.reward_table is not None or cfg.learned.align_to is not None:
+        return reward_table_for(dbmm, cfg.learned.align_to, cfg.learned.reward_table, cfg.learned.align_trials,
+                                cfg.seed)
+    table = fitted_reward_table(dbmm, cfg.dbmm_path)
+    if table is None:
+        raise UserError(f"sim=learned: the model at {cfg.dbmm_path!r} has no reward model (fit records with a "
+                        "'reward' column), and none was given: give costs=FILE, learned.reward_table=[[...]] "
+                        "([A][K], states of learned_model.json) or, on a benchmark, learned.align_to=NAME")
+    return table
+
+
 def train(cfg, run_dir: str | os.PathLike) -> dict:
     """Train a policy as configured; write the run dir; returns the summary.
 
@@ -373,6 +443,7 @@ def train(cfg, run_dir: str | os.PathLike) -> dict:
     from torchrl.objectives.value import GAE
     from tqdm import tqdm
 
+    cfg = resolve(cfg)
     validate(cfg)
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
@@ -382,11 +453,11 @@ def train(cfg, run_dir: str | os.PathLike) -> dict:
     dbmm = load_frozen_dbmm(cfg.dbmm_path) if cfg.dbmm_path and cfg.belief == "dbmm" else None
     table = None
     if cfg.sim == "learned":
-        from dbmm_rl.decisions.learned_env import LearnedPOMDPEnv, reward_table_for
+        from dbmm_rl.decisions.learned_env import LearnedPOMDPEnv
 
-        table = reward_table_for(dbmm, cfg.env.name, cfg.learned.reward_table, cfg.learned.align_trials, cfg.seed)
-        train_base = LearnedPOMDPEnv(dbmm, table, horizon=discrete_env(cfg.env.name, 1, 0).horizon,
-                                     batch_size=(cfg.n_envs,), seed=cfg.seed)
+        table = learned_reward_table(cfg, dbmm)
+        train_base = LearnedPOMDPEnv(dbmm, table, horizon=learned_horizon(cfg), batch_size=(cfg.n_envs,),
+                                     seed=cfg.seed)
     else:
         train_base = discrete_env(cfg.env.name, cfg.n_envs, cfg.seed)
     probe = make_env(train_base, cfg.belief, dbmm)
@@ -394,7 +465,7 @@ def train(cfg, run_dir: str | os.PathLike) -> dict:
     train_env = probe
     for primer in policy.primers:
         train_env.append_transform(primer)
-    eval_env = make_eval_env(cfg, dbmm, policy.primers)
+    eval_env = make_eval_env(cfg, dbmm, policy.primers) if cfg.sim == "true" or cfg.eval_env else None
     sim_eval_env = None
     if cfg.sim == "learned":
         # model selection inside the simulator only: the true env is for the final evaluation
@@ -426,14 +497,18 @@ def train(cfg, run_dir: str | os.PathLike) -> dict:
 
     def record(iteration: int, loss: float) -> None:
         nonlocal best
-        eval_env.set_seed(cfg.eval_seed)
-        stats = evaluate_policy(policy.actor, eval_env, cfg.gamma)
-        row = {"iteration": iteration, "env_steps": env_steps, "seconds": round(time.perf_counter() - start, 3),
-               "eval_return": stats["mean"], "eval_ci95": stats["ci95"], "loss": loss}
-        score = stats["mean"]
+        row = {"iteration": iteration, "env_steps": env_steps, "seconds": round(time.perf_counter() - start, 3)}
+        if eval_env is not None:
+            eval_env.set_seed(cfg.eval_seed)
+            stats = evaluate_policy(policy.actor, eval_env, cfg.gamma)
+            row.update(eval_return=stats["mean"], eval_ci95=stats["ci95"])
+            score = stats["mean"]
+        row["loss"] = loss
         if sim_eval_env is not None:
             sim_eval_env.set_seed(cfg.eval_seed)
-            score = row["sim_return"] = evaluate_policy(policy.actor, sim_eval_env, cfg.gamma)["mean"]
+            stats = evaluate_policy(policy.actor, sim_eval_env, cfg.gamma)
+            row.update(sim_return=stats["mean"], sim_ci95=stats["ci95"])
+            score = stats["mean"]
         rows.append(row)
         _write_metrics(run_dir / "metrics.csv", rows)
         # policy.pt: the last evaluated policy; policy_best.pt: the best by the selection score,
@@ -443,7 +518,7 @@ def train(cfg, run_dir: str | os.PathLike) -> dict:
         if score > best:
             best = score
             _save_policy(run_dir / "policy_best.pt", cfg, policy, row)
-        bar.set_postfix(ret=f"{stats['mean']:.1f}")
+        bar.set_postfix(ret=f"{score:.1f}")
 
     record(0, float("nan"))
     for iteration, batch in enumerate(collector, start=1):
@@ -464,14 +539,17 @@ def train(cfg, run_dir: str | os.PathLike) -> dict:
             break
     bar.close()
     collector.shutdown()
-    summary = {"best_score": best, "best_eval_return": max(r["eval_return"] for r in rows),
-               "final_eval_return": rows[-1]["eval_return"],
+    score_key = "sim_return" if sim_eval_env is not None else "eval_return"
+    true_env = {"best_eval_return": max(r["eval_return"] for r in rows),
+                "final_eval_return": rows[-1]["eval_return"]} if eval_env is not None else {}
+    summary = {"best_score": best, "final_score": rows[-1][score_key], **true_env,
                "env_steps": env_steps, "seconds": time.perf_counter() - start,
                "config": OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else cfg}
     from dbmm_rl.common.checkpoint import atomic_write_text
 
     atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2, default=str))
-    _plot(rows, run_dir / "learning_curve.png", f"{cfg.rl.name} on {cfg.belief} ({cfg.env.name}, sim={cfg.sim})")
+    where = cfg.env.name if cfg.sim == "true" else f"learned {cfg.dbmm_path}"
+    _plot(rows, run_dir / "learning_curve.png", f"{cfg.rl.name} on {cfg.belief} ({where})")
     return summary
 
 
@@ -498,6 +576,21 @@ def _save_policy(path: Path, cfg, policy: Policy, row: dict) -> None:
     atomic_torch_save(path, payload)
 
 
+def probe_env(cfg, dbmm=None):
+    """A one-trial env with the specs a saved run's policy was built on: the benchmark
+    (``sim=true``) or the learned simulator (``sim=learned``: spaces from the model)."""
+    if cfg.belief == "dbmm" and dbmm is None:
+        dbmm = load_frozen_dbmm(cfg.dbmm_path)
+    if cfg.get("sim") == "learned":
+        from dbmm_rl.decisions.learned_env import LearnedPOMDPEnv
+
+        spaces = dbmm.spaces()
+        base = LearnedPOMDPEnv(dbmm, torch.zeros(spaces["n_actions"], dbmm.family.n_states), horizon=1)
+    else:
+        base = discrete_env(cfg.env.name, 1, 0)
+    return make_env(base, cfg.belief, dbmm)
+
+
 def load_policy(path: str | os.PathLike, env=None):
     """``(policy, config)`` from a ``dbmm-rl`` run dir (its ``policy.pt``) or a policy file.
 
@@ -514,8 +607,7 @@ def load_policy(path: str | os.PathLike, env=None):
         raise ValueError(f"path: {path} is not a dbmm-rl policy (format {payload.get('format')!r})")
     cfg = OmegaConf.create(payload["config"])
     if env is None:
-        dbmm = load_frozen_dbmm(cfg.dbmm_path) if cfg.belief == "dbmm" else None
-        env = make_env(discrete_env(cfg.env.name, 1, 0), cfg.belief, dbmm)
+        env = probe_env(cfg)
     policy = build_policy(cfg, env)
     policy.actor.load_state_dict(payload["actor"])
     return policy, cfg
@@ -528,11 +620,15 @@ def _plot(rows: list[dict], path: Path, title: str) -> None:
     import matplotlib.pyplot as plt
 
     steps = [r["env_steps"] for r in rows]
-    mean = [r["eval_return"] for r in rows]
-    ci = [r["eval_ci95"] for r in rows]
     fig, ax = plt.subplots(figsize=(6, 3.5))
-    ax.plot(steps, mean, marker="o")
-    ax.fill_between(steps, [m - c for m, c in zip(mean, ci)], [m + c for m, c in zip(mean, ci)], alpha=0.3)
+    for prefix, label in (("eval", "benchmark"), ("sim", "learned simulator")):
+        if f"{prefix}_return" not in rows[0]:
+            continue
+        mean = [r[f"{prefix}_return"] for r in rows]
+        ci = [r[f"{prefix}_ci95"] for r in rows]
+        ax.plot(steps, mean, marker="o", label=label)
+        ax.fill_between(steps, [m - c for m, c in zip(mean, ci)], [m + c for m, c in zip(mean, ci)], alpha=0.3)
+    ax.legend()
     ax.set_xlabel("env steps")
     ax.set_ylabel("discounted return (eval)")
     ax.set_title(title)
@@ -550,7 +646,8 @@ def main(cfg: DictConfig) -> None:
         summary = train(cfg, HydraConfig.get().runtime.output_dir)
     except ValueError as err:
         raise SystemExit(f"dbmm-rl: {err}") from None
-    print(json.dumps({k: summary[k] for k in ("best_eval_return", "final_eval_return", "env_steps", "seconds")}))
+    print(json.dumps({k: summary[k] for k in ("best_score", "final_score", "best_eval_return", "final_eval_return",
+                                              "env_steps", "seconds") if k in summary}))
 
 
 if __name__ == "__main__":

@@ -144,3 +144,66 @@ def test_learned_simulator_needs_a_reward_model_and_a_horizon(tmp_path):
     with pytest.raises(UserError, match="give one"):
         train(_cfg(sim="learned", run=str(fit), horizon=5, **{"learned.reward_table": [[0, 0, 0], [0, 0, 0]],
                                                                "learned.align_to": "bridge"}), tmp_path / "e")
+
+
+def _true_dbmm_dir(tmp_path, env_name):
+    from dbmm_rl.benchmarks.registry import discrete_env
+    from dbmm_rl.model.dbmm import build_dbmm
+    from dbmm_rl.records.io import save_model
+
+    env = discrete_env(env_name, 1, 0)
+    dbmm = build_dbmm(belief="categorical", n_states=env.n_states, n_actions=env.n_actions,
+                      observation="categorical", n_observations=env.model.n_observations,
+                      architecture="bayes_kappa", residual=False)
+    dbmm.load_discrete_model(env.model)
+    save_model(dbmm, tmp_path / "model.pt")
+    return tmp_path / "model.pt"
+
+
+def test_the_policy_input_is_the_posterior_belief(tmp_path):
+    """The actor's features are td["posterior_belief"] (after o_t), not the prior or zeros."""
+    from dbmm_rl.benchmarks.registry import discrete_env
+    from dbmm_rl.decisions.rl import build_policy, load_frozen_dbmm, make_env
+
+    cfg = _cfg(belief="dbmm", dbmm_path=str(_true_dbmm_dir(tmp_path, "bridge_noisy")))
+    dbmm = load_frozen_dbmm(cfg.dbmm_path)
+    env = make_env(discrete_env("bridge_noisy", 64, 0), "dbmm", dbmm)
+    policy = build_policy(cfg, env)
+    with torch.no_grad():
+        td = env.rollout(20, policy.actor, break_when_any_done=False)
+    post, prior = td["posterior_belief"], td["prior_belief"]
+    assert torch.equal(td["features"], post)
+    # the test can tell them apart: the posterior moves away from the prior and from zero
+    assert (post - prior).abs().max() > 0.2 and post.abs().min() >= 0 and post.sum(-1).allclose(torch.ones(()))
+    # the critic reads it too
+    with torch.no_grad():
+        policy.critic(td)
+    assert torch.equal(td["critic_features"], post)
+
+
+def test_ppo_on_the_dbmm_belief_beats_every_fixed_action(tmp_path):
+    """Learning test on bridge_noisy (where no fixed action maintains the bridge): PPO on the
+    DBMM belief, 3 iterations of 16 trials, against the best "always a" on the same evaluation
+    trials (common random numbers), by a paired margin."""
+    from dbmm_rl.benchmarks.registry import discrete_env
+    from dbmm_rl.decisions.heuristics import ConstantPolicy
+    from dbmm_rl.decisions.rl import evaluate_policy, load_frozen_dbmm, make_env
+
+    cfg = _cfg(belief="dbmm", dbmm_path=str(_true_dbmm_dir(tmp_path, "bridge_noisy")), iterations=3,
+               eval_every=3, eval_trials=200)
+    cfg.env = {"name": "bridge_noisy"}
+    train(cfg, tmp_path / "run")
+    policy, _ = load_policy(tmp_path / "run" / "policy.pt")
+    dbmm = load_frozen_dbmm(cfg.dbmm_path)
+
+    def returns(actor):
+        env = make_env(discrete_env("bridge_noisy", 200, cfg.eval_seed), "dbmm", dbmm)
+        env.set_seed(cfg.eval_seed)
+        return evaluate_policy(actor, env, cfg.gamma)["returns"]
+
+    learned = returns(policy.actor)
+    fixed = [returns(ConstantPolicy(a)) for a in range(4)]
+    best = max(fixed, key=lambda r: float(r.mean()))
+    diff = learned - best
+    assert float(diff.mean()) > 3 * float(diff.std()) / len(diff) ** 0.5
+    assert float(diff.mean()) > 0.3 * abs(float(best.mean()))

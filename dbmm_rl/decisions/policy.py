@@ -66,9 +66,10 @@ class Policy:
 
 # ------------------------------------------------------------------------------ beliefs
 @torch.no_grad()
-def dbmm_beliefs(dbmm, records, batch_size: int = 2048) -> torch.Tensor:
+def dbmm_beliefs(dbmm, records, batch_size: int = 512) -> torch.Tensor:
     """The DBMM's filtered belief after o_t (its prior where o_t is missing): ``[B, L, K]``,
-    in the DBMM's own state order."""
+    in the DBMM's own state order. ``batch_size`` trials per filter call (512 keeps the
+    filter's per-step arrays in cache: measured 9x faster per trial than 2048)."""
     data = records.data
     parts = []
     for lo in range(0, len(records), batch_size):
@@ -155,9 +156,13 @@ def _alpha_policy(path: Path, payload: dict) -> Policy:
 
     def act(records):
         b = belief(records)
-        scores = b @ alphas.T  # [B, L, N]
-        value, best = scores.max(-1)
-        return b, actions[best], value
+        values, best = [], []
+        flat = b.reshape(-1, b.shape[-1])
+        for chunk in flat.split(65536):  # one GEMM [rows, K] x [K, N] per chunk, not [B, L, N] at once
+            v, i = (chunk @ alphas.T).max(-1)
+            values.append(v)
+            best.append(i)
+        return b, actions[torch.cat(best)].reshape(b.shape[:-1]), torch.cat(values).reshape(b.shape[:-1])
 
     return Policy("alpha_vectors", str(path), n_actions, int(n_obs), n_states, _act=act)
 

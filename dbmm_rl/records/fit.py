@@ -95,6 +95,7 @@ class FitConfig:
     threads: int | None = 1
     progress: bool = True
     figures: bool = True
+    ensemble: int = 0  # N > 0: also N fits on bootstrap resamples of the trials (records/ensemble.py)
     model: FitModelConfig = field(default_factory=FitModelConfig)
     optim: FitOptimConfig = field(default_factory=FitOptimConfig)
 
@@ -629,6 +630,10 @@ def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
     fit(cfg, HydraConfig.get().runtime.output_dir)
+    if cfg.ensemble:  # ensemble=N: the members, in <run dir>/members/<i>/ (dbmm_rl/records/ensemble.py)
+        from dbmm_rl.records.ensemble import fit_ensemble
+
+        fit_ensemble(cfg, HydraConfig.get().runtime.output_dir, fit)
 
 
 if __name__ == "__main__":

@@ -1,168 +1,274 @@
-"""Decisions side by side: the discounted return of every policy on the same fresh trials.
+"""Decisions from records, measured in the true system: records → dbmm-fit → dbmm-solve → recommend.
 
-    python experiments/run_decisions.py --env bridge --policy ppo_exact=RUN_DIR --policy ...
+    python experiments/run_decisions.py --env bridge_noisy --seeds 0 1 2 3 4 [--ensemble 5]
+        [--policy NAME=DIR ...] [--fit-args "model.n_states=5 ..."] [--work runs/decisions]
 
-Evaluates, over ``--trials`` fresh trials of the env's horizon with common random numbers (one
-env seed for every policy: the env draws one uniform per transition and per observation, so
-every policy sees the same random stream), the mean discounted return ``Σ_{t<T} γ^t r_t`` from
-reset and its 95 % interval, for:
+Per data seed: records exported from the benchmark (``--trials`` 500 × ``--steps`` 60, the
+ε = 0.2 do-nothing behaviour policy, ``--missing`` 10 % of inspections removed, with the reward
+column), ``dbmm-fit`` on them (``--ensemble N``: and N bootstrap members), ``dbmm-solve run=FIT_DIR``
+(costs from the fitted reward model), then :func:`dbmm_rl.recommend` acting online in the true
+env: at every step the records so far of every trial go through ``recommend`` and its action for
+the trial's last row is taken. Beside it, on the same ``--eval-trials`` fresh trials (common
+random numbers: the env draws one uniform per transition and per observation, whatever the
+actions):
 
-* the PBVI policy on the exact belief (bridge; solved here unless ``--solution DIR``);
-* every ``dbmm-rl`` run dir given with ``--policy NAME=DIR`` (its own input: exact / dbmm / none
-  / lstm belief; learned-simulator runs are evaluated in the true env like the others);
-* heuristics: always do nothing; a repair action every k steps (best k and action); a repair
-  action when the exact belief's failure probability exceeds a threshold (best threshold and
-  action). The heuristics' parameters are chosen on separate tuning trials (``--tune-trials``,
-  another seed), then evaluated on the common trials.
+* the true model's PBVI policy (``dbmm-solve env=ENV``, through ``recommend`` too);
+* the best rule on the last inspection (all 4³ tables), on the last two inspections (coordinate
+  ascent over the 4⁹ tables from the best last-inspection rule) and the best periodic policy
+  (an action every k steps), each tuned on separate trials (``--tune-trials``, ``--tune-seed``);
+* every ``--policy NAME=DIR`` (a ``dbmm-solve`` or ``dbmm-rl`` run dir), through ``recommend``;
+* with ``--ensemble``, the robust policy ``dbmm-solve`` writes for the ensemble, when it does.
 
-Writes a markdown table (stdout and ``--table``), a JSON file and a bar chart PNG.
+Every number is the discounted return ``Σ_{t<T} γ^t r_t`` over the env's horizon, and the
+paired difference to the true model's PBVI policy in % of its value with a 95 % interval.
+Writes ``<out>.json`` and ``<out>.md`` and prints the table; timings per stage.
 """
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
+import os
+import subprocess
 import sys
 import time
 from pathlib import Path
 
+import numpy as np
+import pandas as pd
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 
 from dbmm_rl.benchmarks.registry import discrete_env  # noqa: E402
-from dbmm_rl.decisions.heuristics import ConstantPolicy, PeriodicPolicy, ThresholdPolicy  # noqa: E402
-from dbmm_rl.decisions.rl import env_horizon, evaluate_policy, load_frozen_dbmm, load_policy, make_env  # noqa: E402
+from dbmm_rl.decisions.policy import load_policy, recommend  # noqa: E402
+from dbmm_rl.records.format import records_from_dataframe, write_table  # noqa: E402
 
 
-def evaluate(policy, env_name: str, belief: str, trials: int, seed: int, gamma: float, dbmm=None, primers=()):
-    env = make_env(discrete_env(env_name, trials, seed), belief, dbmm)
-    for primer in primers:
-        env.append_transform(primer.clone())
+# ------------------------------------------------------------------------------ records
+@torch.no_grad()
+def export_records(env_name: str, trials: int, steps: int, seed: int, epsilon: float, missing: float) -> pd.DataFrame:
+    """Trials of the benchmark under the ε-do-nothing behaviour policy, in the record format."""
+    env = discrete_env(env_name, trials, seed)
+    model, g = env.model, torch.Generator().manual_seed(seed)
+    state = model.sample_initial_state((trials,), g)
+    obs = model.sample_observation(state, None, None, torch.ones(trials, dtype=torch.bool), g)
+    rows = {"observation": [], "action": [], "reward": []}
+    for _ in range(steps):
+        a = torch.randint(env.n_actions, (trials,), generator=g)
+        a = torch.where(torch.rand(trials, generator=g) < epsilon, a, torch.zeros_like(a))
+        rows["observation"].append(obs)
+        rows["action"].append(a)
+        rows["reward"].append(env._reward(state, a).reshape(trials))
+        state = model.sample_transition(state, a, g)
+        obs = model.sample_observation(state, obs, a, torch.zeros(trials, dtype=torch.bool), g)
+    o, a, r = (torch.stack(rows[k], 1).numpy() for k in ("observation", "action", "reward"))
+    observed = torch.rand(trials, steps, generator=g).numpy() >= missing
+    last = np.zeros((trials, steps), bool)
+    last[:, -1] = True
+    df = pd.DataFrame({"trial": np.repeat(np.arange(trials), steps), "t": np.tile(np.arange(steps), trials),
+                       "action": pd.array(a.reshape(-1), dtype="Int64"),
+                       "observation": pd.array(o.reshape(-1), dtype="Int64"),
+                       "reward": np.where(last, np.nan, r).reshape(-1)})
+    df.loc[last.reshape(-1), "action"] = pd.NA
+    df.loc[~observed.reshape(-1), "observation"] = pd.NA
+    return df
+
+
+def run_app(module: str, *overrides: str) -> float:
+    """``python -m module overrides...`` as a user would run it; returns the wall seconds."""
+    start = time.perf_counter()
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    done = subprocess.run([sys.executable, "-m", module, *overrides], capture_output=True, text=True, env=env)
+    if done.returncode != 0:
+        raise SystemExit(f"{module} {' '.join(overrides)} failed:\n{done.stderr[-3000:]}")
+    return time.perf_counter() - start
+
+
+# ------------------------------------------------------------------------------ acting online
+def act_online(env_name: str, trials: int, seed: int, gamma: float, decide) -> np.ndarray:
+    """Per-trial discounted returns ``[N]`` of ``decide(history) -> actions [N]`` in the true env.
+
+    ``history`` is ``{"observation": [N, t+1], "action": [N, t], "t": t}`` (every inspection is
+    observed online). The env is seeded with ``seed`` and draws the same random numbers whatever
+    the actions (common random numbers).
+    """
+    env = discrete_env(env_name, trials, seed)
     env.set_seed(seed)
-    return evaluate_policy(policy, env, gamma)
+    td = env.reset()
+    horizon = env.horizon
+    obs = np.zeros((trials, horizon), np.int64)
+    act = np.zeros((trials, horizon), np.int64)
+    returns = np.zeros(trials)
+    for t in range(horizon):
+        obs[:, t] = td["observation"].numpy()
+        act[:, t] = decide({"observation": obs[:, :t + 1], "action": act[:, :t], "t": t})
+        td["action"] = torch.from_numpy(act[:, t].copy())
+        td = env.step(td)
+        returns += gamma ** t * td["next", "reward"][:, 0].double().numpy()
+        td = td["next"].exclude("reward")
+    return returns
 
 
-def best_heuristics(env_name: str, tune_trials: int, tune_seed: int, gamma: float) -> dict:
-    probe = discrete_env(env_name, 1, 0)
-    n_actions, failed = probe.n_actions, probe.n_states - 1
-    horizon = probe.horizon
-    found = {}
-    best = None
-    for action in range(1, n_actions):
-        for period in range(1, min(horizon, 20) + 1):
-            stats = evaluate(PeriodicPolicy(period, action), env_name, "exact", tune_trials, tune_seed, gamma)
-            if best is None or stats["mean"] > best[0]:
-                best = (stats["mean"], period, action)
-    found["periodic"] = {"period": best[1], "action": best[2], "tune_mean": best[0]}
-    best = None
-    for action in range(1, n_actions):
-        for threshold in [0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9]:
-            stats = evaluate(ThresholdPolicy(threshold, action, failed_state=failed), env_name, "exact",
-                             tune_trials, tune_seed, gamma)
-            if best is None or stats["mean"] > best[0]:
-                best = (stats["mean"], threshold, action)
-    found["threshold"] = {"threshold": best[1], "action": best[2], "tune_mean": best[0]}
-    return found
+def recommender(policy):
+    """``decide`` for :func:`act_online` through :func:`dbmm_rl.recommend` on the records so far."""
+    def decide(history):
+        obs, act, t = history["observation"], history["action"], history["t"]
+        n = obs.shape[0]
+        actions = np.concatenate([act, np.full((n, 1), -1)], 1).astype(np.float64)
+        actions[:, -1] = np.nan  # the current decision: no action yet
+        df = pd.DataFrame({"trial": np.repeat(np.arange(n), t + 1), "t": np.tile(np.arange(t + 1), n),
+                           "action": actions.reshape(-1), "observation": obs.reshape(-1)})
+        records = records_from_dataframe(df, actions="discrete", n_actions=policy.n_actions,
+                                         observations="discrete", n_observations=policy.n_observations)
+        out = recommend(policy, records)
+        return out["action"].to_numpy()[out["t"].to_numpy() == t]
+    return decide
+
+
+def rule_last(table):
+    table = np.asarray(table)
+    return lambda h: table[h["observation"][:, -1]]
+
+
+def rule_last_two(table):
+    table = np.asarray(table).reshape(3, 3)
+    return lambda h: table[h["observation"][:, -2 if h["t"] > 0 else -1], h["observation"][:, -1]]
+
+
+def periodic(period, action):
+    return lambda h: np.full(h["observation"].shape[0], action if (h["t"] + 1) % period == 0 else 0)
+
+
+def tune_heuristics(env_name: str, trials: int, seed: int, gamma: float) -> dict:
+    """The best last-inspection, last-two-inspection and periodic rules on the tuning trials."""
+    n_actions = discrete_env(env_name, 1, 0).n_actions
+
+    def score(decide):
+        return float(act_online(env_name, trials, seed, gamma, decide).mean())
+
+    best_last = max(itertools.product(range(n_actions), repeat=3), key=lambda tab: score(rule_last(tab)))
+    table = [best_last[o2] for o1 in range(3) for o2 in range(3)]  # start: the last-inspection rule
+    current = score(rule_last_two(table))
+    for _ in range(4):  # coordinate ascent over the 9 entries
+        improved = False
+        for i, a in itertools.product(range(9), range(n_actions)):
+            if a == table[i]:
+                continue
+            trial = table.copy()
+            trial[i] = a
+            value = score(rule_last_two(trial))
+            if value > current + 1e-9:
+                table, current, improved = trial, value, True
+        if not improved:
+            break
+    best_periodic = max(((k, a) for k in range(1, 31) for a in range(1, n_actions)),
+                        key=lambda ka: score(periodic(*ka)))
+    return {"last": list(best_last), "last_two": table, "periodic": list(best_periodic)}
+
+
+# ------------------------------------------------------------------------------ report
+def paired(returns: np.ndarray, ref: np.ndarray) -> tuple[float, float]:
+    diff = (returns - ref) / abs(ref.mean()) * 100
+    return float(diff.mean()), float(1.96 * diff.std(ddof=1) / np.sqrt(len(diff)))
 
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--env", default="bridge", choices=("bridge", "railway"))
-    parser.add_argument("--trials", type=int, default=2000)
-    parser.add_argument("--seed", type=int, default=2026, help="env seed of the common trials")
-    parser.add_argument("--tune-trials", type=int, default=300)
+    parser.add_argument("--env", default="bridge_noisy")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0])
+    parser.add_argument("--trials", type=int, default=500)
+    parser.add_argument("--steps", type=int, default=60)
+    parser.add_argument("--epsilon", type=float, default=0.2)
+    parser.add_argument("--missing", type=float, default=0.1)
+    parser.add_argument("--eval-trials", type=int, default=2000)
+    parser.add_argument("--eval-seed", type=int, default=2026)
+    parser.add_argument("--tune-trials", type=int, default=500)
     parser.add_argument("--tune-seed", type=int, default=7)
     parser.add_argument("--gamma", type=float, default=0.95)
-    parser.add_argument("--solution", default=None, help="dbmm-solve run dir (bridge; solved here if absent)")
-    parser.add_argument("--policy", action="append", default=[], metavar="NAME=PATH",
-                        help="a dbmm-rl run dir (its policy.pt: the last policy) or a policy file (e.g. policy_best.pt)")
-    parser.add_argument("--reference", default=None, help="name of the row the others are compared to "
-                        "(default: pbvi on the bridge, else the first --policy)")
-    parser.add_argument("--out", default=None, help="output prefix (default docs/figures/decisions_<env>)")
+    parser.add_argument("--ensemble", type=int, default=0, help="bootstrap members per fit (0: none)")
+    parser.add_argument("--fit-args", default="", help="extra dbmm-fit overrides, space separated")
+    parser.add_argument("--solve-args", default="", help="extra dbmm-solve overrides, space separated")
+    parser.add_argument("--policy", action="append", default=[], metavar="NAME=DIR")
+    parser.add_argument("--work", default="runs/decisions")
+    parser.add_argument("--out", default=None, help="output prefix (default docs/figures/decisions_<env>_records)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    out = Path(args.out or f"docs/figures/decisions_{args.env}")
+    work = Path(args.work) / args.env
+    out = Path(args.out or f"docs/figures/decisions_{args.env}_records")
     out.parent.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    common = dict(env_name=args.env, trials=args.eval_trials, seed=args.eval_seed, gamma=args.gamma)
     rows: dict[str, dict] = {}
+
+    # the reference: the true model's PBVI policy, acting through recommend like the others
+    true_dir = work / "true_solve"
+    if not (true_dir / "policy.pt").is_file():
+        run_app("dbmm_rl.decisions.solve", f"env={args.env}", f"gamma={args.gamma}", f"hydra.run.dir={true_dir}")
+    bounds = json.loads((true_dir / "solution.json").read_text())
     start = time.perf_counter()
-    common = dict(env_name=args.env, trials=args.trials, seed=args.seed, gamma=args.gamma)
-
-    if args.env == "bridge":
-        from dbmm_rl.decisions.solver import AlphaVectorPolicy, load_solution, pomdp_arrays, solve_pomdp
-
-        if args.solution:
-            policy = load_solution(args.solution)
-            bounds = json.loads((Path(args.solution) / "solution.json").read_text())
-        else:
-            sol = solve_pomdp(pomdp_arrays(discrete_env("bridge", 1, 0)), args.gamma)
-            policy = AlphaVectorPolicy(sol.alphas, sol.actions)
-            bounds = {"lower": sol.lower, "upper": sol.upper}
-        rows["pbvi (exact belief)"] = evaluate(policy, belief="exact", **common)
-        rows["pbvi (exact belief)"]["note"] = f"bounds [{bounds['lower']:.1f}, {bounds['upper']:.1f}] (γ-discounted, ∞ horizon)"
-
+    ref = act_online(decide=recommender(load_policy(true_dir)), **common)
+    rows["true model, PBVI"] = {"returns": ref, "note": f"bounds [{bounds['lower']:.1f}, {bounds['upper']:.1f}], "
+                                f"{time.perf_counter() - start:.0f} s online"}
+    tuned = tune_heuristics(args.env, args.tune_trials, args.tune_seed, args.gamma)
+    rows["best last-inspection rule"] = {"returns": act_online(decide=rule_last(tuned["last"]), **common),
+                                         "note": f"action by o_t: {tuned['last']}"}
+    rows["best last-two-inspections rule"] = {"returns": act_online(decide=rule_last_two(tuned["last_two"]), **common),
+                                              "note": f"action by (o_t-1, o_t): {tuned['last_two']}"}
+    k, a = tuned["periodic"]
+    rows["best periodic"] = {"returns": act_online(decide=periodic(k, a), **common), "note": f"action {a} every {k}"}
     for item in args.policy:
         name, _, path = item.partition("=")
-        if not path:
-            raise SystemExit(f"--policy: expected NAME=DIR, got {item!r}")
-        pol, cfg = load_policy(path)
-        dbmm = load_frozen_dbmm(cfg.dbmm_path) if cfg.belief == "dbmm" else None
-        rows[name] = evaluate(pol.actor, belief=cfg.belief, dbmm=dbmm, primers=pol.primers, **common)
-        run_dir = Path(path) if Path(path).is_dir() else Path(path).parent
-        summary = json.loads((run_dir / "summary.json").read_text()) if (run_dir / "summary.json").exists() else {}
-        rows[name]["note"] = (f"{cfg.rl.name}, input {cfg.belief}, sim {cfg.sim}, "
-                              f"{summary.get('env_steps', '?')} env steps, {summary.get('seconds', 0):.0f} s")
+        rows[name] = {"returns": act_online(decide=recommender(load_policy(path)), **common), "note": path}
 
-    rows["always do nothing"] = evaluate(ConstantPolicy(0), belief="exact", **common)
-    tuned = best_heuristics(args.env, args.tune_trials, args.tune_seed, args.gamma)
-    p, t = tuned["periodic"], tuned["threshold"]
-    failed = discrete_env(args.env, 1, 0).n_states - 1
-    rows[f"every {p['period']} steps: action {p['action']}"] = evaluate(PeriodicPolicy(p["period"], p["action"]),
-                                                                        belief="exact", **common)
-    rows[f"b(failed) > {t['threshold']}: action {t['action']}"] = evaluate(
-        ThresholdPolicy(t["threshold"], t["action"], failed_state=failed), belief="exact", **common)
+    timings = {}
+    for seed in args.seeds:
+        seed_dir = work / f"seed{seed}"
+        seed_dir.mkdir(parents=True, exist_ok=True)
+        start = time.perf_counter()
+        data = write_table(export_records(args.env, args.trials, args.steps, seed, args.epsilon, args.missing),
+                           seed_dir / "records.csv")
+        fit_seconds = run_app("dbmm_rl.records.fit", f"data={data}", f"seed={seed}", "progress=false",
+                              f"ensemble={args.ensemble}", f"hydra.run.dir={seed_dir / 'fit'}",
+                              *args.fit_args.split())
+        solve_seconds = run_app("dbmm_rl.decisions.solve", f"run={seed_dir / 'fit'}", f"gamma={args.gamma}",
+                                f"hydra.run.dir={seed_dir / 'solve'}", *args.solve_args.split())
+        start_rec = time.perf_counter()
+        policy = load_policy(seed_dir / "solve")
+        recommend(policy, data)  # the path's last stage: the next action for every trial of the records
+        rec_seconds = time.perf_counter() - start_rec
+        timings[seed] = {"fit": fit_seconds, "solve": solve_seconds, "recommend_records": rec_seconds,
+                         "path": time.perf_counter() - start}
+        solution = json.loads((seed_dir / "solve" / "solution.json").read_text())
+        rows[f"records seed {seed}: PBVI on the fit"] = {
+            "returns": act_online(decide=recommender(policy), **common),
+            "note": f"K={policy.n_states}, bounds [{solution['lower']:.1f}, {solution['upper']:.1f}]; "
+                    f"fit {fit_seconds:.0f} s, solve {solution_seconds(solution, solve_seconds):.0f} s"}
+        robust = seed_dir / "solve" / "robust"
+        if (robust / "policy.pt").is_file():
+            rows[f"records seed {seed}: ensemble-robust"] = {
+                "returns": act_online(decide=recommender(load_policy(robust)), **common), "note": str(robust)}
 
-    ref_name = args.reference or ("pbvi (exact belief)" if args.env == "bridge" else next(iter(rows)))
-    ref = rows[ref_name]["mean"]
-    ref_returns = rows[ref_name]["returns"]
-    lines = [f"| policy | discounted return (95 % CI) | vs {ref_name} (paired 95 % CI) | note |",
-             "|---|---|---|---|"]
+    lines = ["| policy | discounted return (95 % CI) | vs true PBVI (paired 95 % CI) | note |", "|---|---|---|---|"]
     for name, r in rows.items():
-        # common random numbers: the per-trial difference has a far smaller spread than either return
-        diff = (r["returns"] - ref_returns) / abs(ref) * 100
-        half = 1.96 * float(diff.std()) / len(diff) ** 0.5
-        r["rel_diff_percent"], r["rel_diff_ci95"] = float(diff.mean()), half
-        lines.append(f"| {name} | {r['mean']:.1f} ± {r['ci95']:.1f} | {float(diff.mean()):+.2f} ± {half:.2f} % "
-                     f"| {r.get('note', '')} |")
+        rel, half = paired(r["returns"], ref)
+        ci = 1.96 * r["returns"].std(ddof=1) / np.sqrt(len(ref))
+        r.update(mean=float(r["returns"].mean()), ci95=float(ci), rel_percent=rel, rel_ci95=half)
+        lines.append(f"| {name} | {r['mean']:.1f} ± {ci:.1f} | {rel:+.2f} ± {half:.2f} % | {r['note']} |")
     table = "\n".join(lines)
     print(table)
-    print(f"\n{args.trials} trials, env seed {args.seed}, γ = {args.gamma}, horizon "
-          f"{env_horizon(discrete_env(args.env, 1, 0))}; {time.perf_counter() - start:.0f} s")
-    (out.with_suffix(".md")).write_text(table + "\n")
+    print(f"\n{args.eval_trials} trials, env seed {args.eval_seed}, γ = {args.gamma}; path timings {timings}; "
+          f"total {time.perf_counter() - t0:.0f} s")
+    out.with_suffix(".md").write_text(table + "\n")
     for r in rows.values():
         r.pop("returns")
-    (out.with_suffix(".json")).write_text(json.dumps({"rows": rows, "tuned": tuned, "args": vars(args)}, indent=2))
-    _bar_chart(rows, out.with_suffix(".png"), f"{args.env}: discounted return over {args.trials} common trials")
+    out.with_suffix(".json").write_text(json.dumps({"rows": rows, "tuned": tuned, "timings": timings,
+                                                    "args": vars(args)}, indent=2))
 
 
-def _bar_chart(rows: dict, path: Path, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    names = list(rows)
-    means = [rows[n]["mean"] for n in names]
-    cis = [rows[n]["ci95"] for n in names]
-    fig, ax = plt.subplots(figsize=(8, 0.45 * len(names) + 1.5))
-    ax.barh(range(len(names)), [-m for m in means], xerr=cis, color="tab:blue", alpha=0.8)
-    ax.set_yticks(range(len(names)), names)
-    ax.invert_yaxis()
-    ax.set_xscale("log")
-    ax.set_xlabel("discounted cost  −Σ γ^t r_t  (log scale, lower is better)")
-    ax.set_title(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+def solution_seconds(solution: dict, wall: float) -> float:
+    return float(solution.get("seconds", wall))
 
 
 if __name__ == "__main__":

@@ -232,3 +232,31 @@ def test_rl_run_dir_acts_as_in_the_env(tmp_path, fitted, belief):
         with torch.no_grad():
             value = critic(td.select("bayes_belief").clone())["state_value"][..., 0].double().numpy().reshape(-1)
         np.testing.assert_allclose(out["value"].to_numpy(), value / cfg.reward_scale, rtol=1e-5)
+
+
+def test_acting_online_through_recommend_is_the_alpha_vector_policy(tmp_path):
+    """experiments/run_decisions.py's online loop: recommend on the records so far, at every
+    step, earns exactly what the alpha-vector policy earns on the exact belief in a rollout of
+    the same seeded env (common random numbers), trial by trial."""
+    import importlib.util
+    from pathlib import Path
+
+    from dbmm_rl.benchmarks.registry import discrete_env
+    from dbmm_rl.decisions.rl import evaluate_policy, make_env
+    from dbmm_rl.decisions.solver import AlphaVectorPolicy, PBVIConfig, pomdp_arrays, solve_pomdp
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "run_decisions.py"
+    spec = importlib.util.spec_from_file_location("run_decisions", path)
+    run_decisions = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(run_decisions)
+    sol = solve_pomdp(pomdp_arrays(discrete_env("bridge", 1, 0)), 0.95, PBVIConfig(max_beliefs=60, expansions=6))
+    alphas = (torch.from_numpy(sol.alphas), torch.from_numpy(sol.actions))
+    solve = _solve_dir(tmp_path / "solve", alphas, benchmark="bridge")
+    online = run_decisions.act_online("bridge", 40, 11, 0.95, run_decisions.recommender(load_policy(solve)))
+    env = make_env(discrete_env("bridge", 40, 11), "exact")
+    env.set_seed(11)
+    rollout = evaluate_policy(AlphaVectorPolicy(*alphas), env, 0.95)["returns"].numpy()
+    np.testing.assert_allclose(online, rollout, rtol=1e-9)
+    # and a different policy earns something else on the same trials (the check can fail)
+    nothing = run_decisions.act_online("bridge", 40, 11, 0.95, lambda h: np.zeros(40, dtype=np.int64))
+    assert abs(nothing.mean() - rollout.mean()) > 1000

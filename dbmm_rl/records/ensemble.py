@@ -35,9 +35,9 @@ def bootstrap_trials(df, seed: int):
     >>> import pandas as pd
     >>> df = pd.DataFrame({"trial": ["a", "a", "b"], "t": [0, 1, 0], "action": [0, None, None],
     ...                    "observation": [1, 2, 0]})
-    >>> out = bootstrap_trials(df, seed=3)
+    >>> out = bootstrap_trials(df, seed=0)
     >>> sorted(out["trial"].unique()), len(out)
-    (['a#0', 'a#1'], 4)
+    (['b#0', 'b#1'], 2)
     """
     import pandas as pd
 

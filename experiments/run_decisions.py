@@ -215,6 +215,22 @@ def paired(returns: np.ndarray, ref: np.ndarray) -> tuple[float, float]:
     return float(diff.mean()), float(1.96 * diff.std(ddof=1) / np.sqrt(len(diff)))
 
 
+def write_report(rows: dict, ref: np.ndarray, out: Path, meta: dict) -> str:
+    """The table (markdown) and ``<out>.json``, rewritten after every row."""
+    lines = ["| policy | discounted return (95 % CI) | vs true PBVI (paired 95 % CI) | note |", "|---|---|---|---|"]
+    summary = {}
+    for name, r in rows.items():
+        rel, half = paired(r["returns"], ref)
+        ci = 1.96 * r["returns"].std(ddof=1) / np.sqrt(len(ref))
+        summary[name] = {"mean": float(r["returns"].mean()), "ci95": float(ci), "rel_percent": rel,
+                         "rel_ci95": half, "note": r["note"]}
+        lines.append(f"| {name} | {r['returns'].mean():.1f} ± {ci:.1f} | {rel:+.2f} ± {half:.2f} % | {r['note']} |")
+    table = "\n".join(lines)
+    out.with_suffix(".md").write_text(table + "\n")
+    out.with_suffix(".json").write_text(json.dumps({"rows": summary, **meta}, indent=2, default=str))
+    return table
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--env", default="bridge_noisy")
@@ -268,6 +284,8 @@ def main(argv=None) -> None:
         rows[name] = {"returns": act_online(decide=recommender(load_policy(path)), **common), "note": path}
 
     timings = {}
+    write_report(rows, ref, out, {"tuned": tuned, "args": vars(args)})
+    print(f"references done, {time.perf_counter() - t0:.0f} s", flush=True)
     for seed in args.seeds:
         seed_dir = work / f"seed{seed}"
         seed_dir.mkdir(parents=True, exist_ok=True)
@@ -296,26 +314,17 @@ def main(argv=None) -> None:
             "returns": act_online(decide=recommender(policy), **common),
             "note": f"K={policy.n_states}, bounds [{solution['lower']:.1f}, {solution['upper']:.1f}]; "
                     f"fit {fit_seconds:.0f} s, solve {solution_seconds(solution, solve_seconds):.0f} s"}
+        write_report(rows, ref, out, {"tuned": tuned, "timings": timings, "args": vars(args)})
+        print(f"seed {seed}: {timings[seed]}", flush=True)
         robust = seed_dir / "solve" / "robust"
         if (robust / "policy.pt").is_file():
             rows[f"records seed {seed}: ensemble-robust"] = {
                 "returns": act_online(decide=recommender(load_policy(robust)), **common), "note": str(robust)}
 
-    lines = ["| policy | discounted return (95 % CI) | vs true PBVI (paired 95 % CI) | note |", "|---|---|---|---|"]
-    for name, r in rows.items():
-        rel, half = paired(r["returns"], ref)
-        ci = 1.96 * r["returns"].std(ddof=1) / np.sqrt(len(ref))
-        r.update(mean=float(r["returns"].mean()), ci95=float(ci), rel_percent=rel, rel_ci95=half)
-        lines.append(f"| {name} | {r['mean']:.1f} ± {ci:.1f} | {rel:+.2f} ± {half:.2f} % | {r['note']} |")
-    table = "\n".join(lines)
+    table = write_report(rows, ref, out, {"tuned": tuned, "timings": timings, "args": vars(args)})
     print(table)
     print(f"\n{args.eval_trials} trials, env seed {args.eval_seed}, γ = {args.gamma}; path timings {timings}; "
           f"total {time.perf_counter() - t0:.0f} s")
-    out.with_suffix(".md").write_text(table + "\n")
-    for r in rows.values():
-        r.pop("returns")
-    out.with_suffix(".json").write_text(json.dumps({"rows": rows, "tuned": tuned, "timings": timings,
-                                                    "args": vars(args)}, indent=2))
 
 
 def solution_seconds(solution: dict, wall: float) -> float:

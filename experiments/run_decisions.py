@@ -107,7 +107,8 @@ def solve_fit_arrays(fit_dir: Path, data: Path, out_dir: Path, gamma: float) -> 
     records = load_records(data, actions="discrete", n_actions=spaces["n_actions"], observations="discrete",
                            n_observations=spaces["n_observations"])
     beliefs = filter_records(dbmm, records)
-    table = pd.read_csv(data).merge(beliefs, on=["trial", "t"])
+    beliefs["trial"] = beliefs["trial"].astype(str)
+    table = pd.read_csv(data, dtype={"trial": str}).merge(beliefs, on=["trial", "t"])
     table = table[table["reward"].notna()]
     k = P.shape[1]
     B = table[[f"b_{i}" for i in range(k)]].to_numpy()

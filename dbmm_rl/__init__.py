@@ -79,6 +79,7 @@ _EXPORTS = {
     "load_records": "dbmm_rl.records.format",
     "records_from_dataframe": "dbmm_rl.records.format",
     "filter_records": "dbmm_rl.records.format",
+    "smooth_records": "dbmm_rl.records.smoothing",
     # decisions: the next action for every asset
     "load_policy": "dbmm_rl.decisions.policy",
     "recommend": "dbmm_rl.decisions.policy",

@@ -5,8 +5,9 @@
 
 Per data seed: records exported from the benchmark (``--trials`` 500 × ``--steps`` 60, the
 ε = 0.2 do-nothing behaviour policy, ``--missing`` 10 % of inspections removed, with the reward
-column), ``dbmm-fit`` on them (``--ensemble N``: and N bootstrap members), ``dbmm-solve run=FIT_DIR``
-(costs from the fitted reward model), then :func:`dbmm_rl.recommend` acting online in the true
+column), ``dbmm-fit`` on them (``--ensemble N``: and N bootstrap members), the reward model of the
+records' reward column (stored in the fit's ``learned_model.json`` when the fit has none),
+``dbmm-solve run=FIT_DIR``, then :func:`dbmm_rl.recommend` acting online in the true
 env: at every step the records so far of every trial go through ``recommend`` and its action for
 the trial's last row is taken. Beside it, on the same ``--eval-trials`` fresh trials (common
 random numbers: the env draws one uniform per transition and per observation, whatever the
@@ -86,46 +87,26 @@ def run_app(module: str, *overrides: str) -> float:
     return time.perf_counter() - start
 
 
-def solve_fit_arrays(fit_dir: Path, data: Path, out_dir: Path, gamma: float) -> float:
-    """``--solver arrays``: PBVI on the fitted HMM read from ``learned_model.json`` (transition
-    [A][K][K], κ [K][O], initial belief, in its state order), with the reward model R[a, k] fitted
-    by least squares of the records' rewards on the filtered beliefs (``E[r_t | o_≤t, a_≤t] =
-    b_t · R[a_t]`` when the reward depends on (a, s) only). Writes ``policy.pt`` and
-    ``solution.json`` in ``dbmm-solve``'s format; returns the wall seconds."""
-    from dbmm_rl.decisions.solver import PBVIConfig, POMDPArrays, solve_pomdp
-    from dbmm_rl.records.format import filter_records, load_records
+def attach_reward_model(fit_dir: Path, data: Path) -> bool:
+    """Store the reward model of the records' ``reward`` column in the fit's
+    ``learned_model.json`` when the fit has none (:func:`dbmm_rl.records.rewards.reward_model_for`:
+    least squares on the smoothed beliefs); ``dbmm-solve run=`` and ``dbmm-rl sim=learned run=``
+    read it from there. Returns whether it was added."""
+    from dbmm_rl.records.format import load_records
     from dbmm_rl.records.io import load_model
+    from dbmm_rl.records.rewards import reward_model_for
 
-    start = time.perf_counter()
-    learned = json.loads((fit_dir / "learned_model.json").read_text())
-    P = np.asarray(learned["transition"], np.float64)
-    O = np.asarray(learned["observation"]["probabilities"], np.float64)
-    b0 = np.asarray(learned["initial_belief"], np.float64)
-    P, O, b0 = P / P.sum(-1, keepdims=True), O / O.sum(-1, keepdims=True), b0 / b0.sum()
+    path = fit_dir / "learned_model.json"
+    learned = json.loads(path.read_text())
+    if learned.get("reward_model") is not None:
+        return False
     dbmm = load_model(fit_dir)
     spaces = dbmm.spaces()
     records = load_records(data, actions="discrete", n_actions=spaces["n_actions"], observations="discrete",
                            n_observations=spaces["n_observations"])
-    beliefs = filter_records(dbmm, records)
-    beliefs["trial"] = beliefs["trial"].astype(str)
-    table = pd.read_csv(data, dtype={"trial": str}).merge(beliefs, on=["trial", "t"])
-    table = table[table["reward"].notna()]
-    k = P.shape[1]
-    B = table[[f"b_{i}" for i in range(k)]].to_numpy()
-    R = np.stack([np.linalg.lstsq(B[table["action"] == a], table.loc[table["action"] == a, "reward"], rcond=None)[0]
-                  for a in range(P.shape[0])])
-    arrays = POMDPArrays(transition=P, observation=np.broadcast_to(O, (P.shape[0], *O.shape)).copy(), reward=R,
-                         initial_belief=b0, first_observation=O)
-    sol = solve_pomdp(arrays, gamma, PBVIConfig())
-    out_dir.mkdir(parents=True, exist_ok=True)
-    torch.save({"kind": "alpha_vectors", "alphas": torch.from_numpy(sol.alphas),
-                "actions": torch.from_numpy(sol.actions).long(), "gamma": gamma,
-                "model_path": str((fit_dir / "model.pt").resolve()), "benchmark": None,
-                "state_order": "learned_model.json"}, out_dir / "policy.pt")
-    seconds = time.perf_counter() - start
-    (out_dir / "solution.json").write_text(json.dumps({"lower": sol.lower, "upper": sol.upper, "seconds": seconds,
-                                                       "reward_model": R.tolist()}, indent=2))
-    return seconds
+    learned["reward_model"] = reward_model_for(dbmm, records)
+    path.write_text(json.dumps(learned, indent=2))
+    return True
 
 
 # ------------------------------------------------------------------------------ acting online
@@ -248,9 +229,6 @@ def main(argv=None) -> None:
     parser.add_argument("--ensemble", type=int, default=0, help="bootstrap members per fit (0: none)")
     parser.add_argument("--fit-args", default="", help="extra dbmm-fit overrides, space separated")
     parser.add_argument("--solve-args", default="", help="extra dbmm-solve overrides, space separated")
-    parser.add_argument("--solver", default="app", choices=("app", "arrays"),
-                        help="app: dbmm-solve run=FIT_DIR; arrays: PBVI on learned_model.json's HMM with a "
-                             "least-squares reward model (solve_fit_arrays)")
     parser.add_argument("--skip-fit", action="store_true", help="reuse existing records and fit dirs")
     parser.add_argument("--policy", action="append", default=[], metavar="NAME=DIR")
     parser.add_argument("--work", default="runs/decisions")
@@ -299,16 +277,17 @@ def main(argv=None) -> None:
             fit_seconds = run_app("dbmm_rl.records.fit", f"data={data}", f"seed={seed}", "progress=false",
                                   f"ensemble={args.ensemble}", f"hydra.run.dir={seed_dir / 'fit'}",
                                   *args.fit_args.split())
-        if args.solver == "app":
-            solve_seconds = run_app("dbmm_rl.decisions.solve", f"run={seed_dir / 'fit'}", f"gamma={args.gamma}",
-                                    f"hydra.run.dir={seed_dir / 'solve'}", *args.solve_args.split())
-        else:
-            solve_seconds = solve_fit_arrays(seed_dir / "fit", data, seed_dir / "solve", args.gamma)
+        reward_start = time.perf_counter()
+        attached = attach_reward_model(seed_dir / "fit", data)
+        reward_seconds = time.perf_counter() - reward_start
+        solve_seconds = run_app("dbmm_rl.decisions.solve", f"run={seed_dir / 'fit'}", f"gamma={args.gamma}",
+                                f"hydra.run.dir={seed_dir / 'solve'}", *args.solve_args.split())
         start_rec = time.perf_counter()
         policy = load_policy(seed_dir / "solve")
         recommend(policy, data)  # the path's last stage: the next action for every trial of the records
         rec_seconds = time.perf_counter() - start_rec
-        timings[seed] = {"fit": fit_seconds, "solve": solve_seconds, "recommend_records": rec_seconds,
+        timings[seed] = {"fit": fit_seconds, "reward_model": reward_seconds if attached else 0.0,
+                         "solve": solve_seconds, "recommend_records": rec_seconds,
                          "path": time.perf_counter() - start}
         solution = json.loads((seed_dir / "solve" / "solution.json").read_text())
         rows[f"records seed {seed}: PBVI on the fit"] = {

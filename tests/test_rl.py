@@ -207,3 +207,27 @@ def test_ppo_on_the_dbmm_belief_beats_every_fixed_action(tmp_path):
     diff = learned - best
     assert float(diff.mean()) > 3 * float(diff.std()) / len(diff) ** 0.5
     assert float(diff.mean()) > 0.3 * abs(float(best.mean()))
+
+
+def test_learned_simulator_with_a_cost_file(tmp_path):
+    """costs=FILE: the same reward table as dbmm-solve's (decisions/costs.py), in
+    learned_model.json's state order; the fit's stored reward model is not used then."""
+    import numpy as np
+
+    from dbmm_rl.decisions.costs import reward_table_from_costs
+    from dbmm_rl.decisions.learned_env import cost_file_table
+    from dbmm_rl.decisions.rl import learned_reward_table, resolve
+    from dbmm_rl.records.io import load_model
+
+    fit = _small_model(tmp_path / "fit", reward_model=[[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    costs = tmp_path / "costs.yaml"
+    costs.write_text("step: 4\nactions: [0, 50]\nstates: [0, 10, 300]\n")
+    dbmm = load_model(fit)
+    expected = -(4 + np.array([[0, 50]]).T + np.array([[0, 10, 300]]))
+    np.testing.assert_allclose(cost_file_table(costs, dbmm).numpy(), expected)
+    np.testing.assert_allclose(reward_table_from_costs(costs, dbmm), expected)
+    cfg = resolve(_cfg(sim="learned", run=str(fit), horizon=5, costs=str(costs)))
+    np.testing.assert_allclose(learned_reward_table(cfg, dbmm).numpy(), expected)
+    # without costs=, the fit's stored reward model
+    cfg = resolve(_cfg(sim="learned", run=str(fit), horizon=5))
+    assert float(learned_reward_table(cfg, dbmm).abs().max()) == 0.0

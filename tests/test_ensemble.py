@@ -75,7 +75,7 @@ def test_dbmm_fit_ensemble_command(tmp_path):
     data = tmp_path / "r.csv"
     _df(n=20, length=6).to_csv(data, index=False)
     cmd = [sys.executable, "-m", "dbmm_rl.records.fit", f"data={data}", "ensemble=2", "model.n_states=2",
-           "model.hidden=8", "restarts=1", "screen_epochs=0", "optim.max_epochs=3", "progress=false",
+           "model.hidden=8", "restarts=1", "screen_steps=0", "optim.max_steps=3", "search.random=1", "search.structured=1", "search.em_iterations=3", "search.keep=1", "search.lbfgs_passes=3", "search.split_merge_rounds=0", "progress=false",
            "figures=false", f"hydra.run.dir={tmp_path / 'fit'}"]
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path)
     assert done.returncode == 0, done.stderr[-3000:]

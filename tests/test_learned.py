@@ -247,3 +247,40 @@ def test_dbmm_fit_model_initial(tmp_path, initial):
     else:  # the given vector, relabelled with the states into the published order
         assert sorted(b0.tolist()) == pytest.approx(sorted([0.6, 0.3, 0.1]), abs=1e-6)
     assert model.build_kwargs["initial"] == initial
+
+
+@pytest.mark.parametrize("observation", ["categorical", "gaussian", "truncated_normal", "truncated_student_t"])
+def test_autoregressive_observation_parameters_on_the_stated_grid(observation):
+    kw = {"n_observations": M} if observation == "categorical" else {}
+    if observation.startswith("truncated"):
+        kw["obs_upper_bound"] = 0.0
+    m = _perturb(build_dbmm(belief="categorical", n_states=K, n_actions=A, observation=observation,
+                            architecture="bayes_kappa", hidden=8, autoregressive_obs=True, **kw), seed=2)
+    o = json.loads(json.dumps(learned_model(m)))["observation"]
+    grid = o["prev_observation_grid"]
+    assert len(grid) == (M if observation == "categorical" else 9) and len(o["after"]) == A
+    states = torch.arange(K)
+    a, g = 1, len(grid) // 2
+    if observation == "categorical":
+        prev = torch.full((K,), int(grid[g]))
+    else:
+        prev = torch.full((K, 1), grid[g])
+        assert observation == "gaussian" or max(grid) <= 0.0
+    dist = m.kappa.state_distribution(states, prev, torch.full((K,), a), torch.zeros(K, dtype=torch.bool))
+    probe = torch.tensor([0, 1, 2]) if observation == "categorical" else torch.tensor([[-0.3], [-1.0], [-0.1]])
+    want = dist.log_prob(probe)  # one probe value per state
+    got = o["after"][a][g]
+    if observation == "categorical":
+        table = torch.tensor(got["probabilities"])
+        torch.testing.assert_close(table[states, probe].log(), want, atol=1e-5, rtol=0)
+    else:
+        loc, scale = torch.tensor(got["loc"]).reshape(K), torch.tensor(got["scale"]).reshape(K)
+        if observation == "gaussian":
+            ref = torch.distributions.Normal(loc, scale).log_prob(probe[:, 0])
+        elif observation == "truncated_normal":
+            from envs.distributions import TruncatedNormal
+            ref = TruncatedNormal(loc, scale, torch.tensor(0.0)).log_prob(probe[:, 0])
+        else:
+            from envs.distributions import TruncatedStudentT
+            ref = TruncatedStudentT(torch.tensor(got["df"]), loc, scale, torch.tensor(0.0)).log_prob(probe[:, 0])
+        torch.testing.assert_close(ref.float(), want.float(), atol=1e-4, rtol=0)

@@ -98,6 +98,19 @@ def _dist_params(kind: str, dist) -> dict[str, Any]:
     return out
 
 
+def _default_grid(first: dict[str, Any], points: int = 9) -> list[float]:
+    """``points`` previous-observation values spanning the first-step laws: from the lowest
+    ``loc − 2 scale`` to the highest ``loc + 2 scale`` over the states (first coordinate), cut at
+    the upper bound if there is one."""
+    loc = torch.tensor(first["loc"], dtype=torch.float64).reshape(len(first["loc"]), -1)[:, 0]
+    scale = torch.tensor(first["scale"], dtype=torch.float64).reshape(len(first["scale"]), -1)[:, 0]
+    low, high = float((loc - 2 * scale).min()), float((loc + 2 * scale).max())
+    if "upper_bound" in first:
+        high = min(high, first["upper_bound"])
+        low = min(low, high - 1e-6)
+    return torch.linspace(low, high, points, dtype=torch.float64).tolist()
+
+
 @torch.no_grad()
 def observation_parameters(dbmm, prev_observation_grid: list[float] | None = None) -> dict[str, Any]:
     """κ's parameters for every state, exactly (categorical beliefs).
@@ -108,7 +121,8 @@ def observation_parameters(dbmm, prev_observation_grid: list[float] | None = Non
     bound). Autoregressive κ (reads ``a_{t-1}`` and ``o_{t-1}``): ``first`` (a trial's first step
     and the step after a missing observation) and ``after[a][g]`` for every previous action ``a``
     and previous observation ``g`` of ``prev_observation_grid`` (every level for categorical
-    observations; the grid is written in the JSON).
+    observations; for continuous ones the given grid, by default 9 values from the lowest
+    ``loc − 2 scale`` to the highest ``loc + 2 scale`` of the first-step laws; written in the JSON).
     """
     kappa = dbmm.kappa
     k = dbmm.family.n_states
@@ -124,8 +138,9 @@ def observation_parameters(dbmm, prev_observation_grid: list[float] | None = Non
         grid = list(range(kappa.n_params))
     else:
         if prev_observation_grid is None:
-            raise ValueError("prev_observation_grid: required for an autoregressive continuous observation model")
-        grid = [float(g) for g in prev_observation_grid]
+            grid = _default_grid(out["first"])
+        else:
+            grid = [float(g) for g in prev_observation_grid]
     n_actions = dbmm.spaces()["n_actions"]
     if n_actions is None:
         raise UserError("observation_parameters: an autoregressive κ with continuous actions has no finite table")

@@ -403,7 +403,7 @@ def _figures(run_dir: Path, rows: list[dict], learned: dict, per_k: list[dict]) 
     if "transition" in learned:
         mats = np.asarray(learned["transition"])
         n_a = mats.shape[0]
-        extra = 1 if learned.get("observation", {}).get("kind") == "categorical" else 0
+        extra = 1 if "probabilities" in learned.get("observation", {}) else 0  # a table (not autoregressive)
         fig, axes = plt.subplots(1, n_a + extra, figsize=(2.8 * (n_a + extra), 2.8))
         axes = np.atleast_1d(axes)
         for a in range(n_a):

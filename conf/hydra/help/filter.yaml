@@ -17,11 +17,16 @@ template: |-
     mc_samples=64           Gaussian beliefs: draws for the predictive log-likelihood
     seed=0                  seed of those draws
     threads=1               torch intra-op threads
+    smooth=false            also smoothed_k = p(s_t | the whole trial) and viterbi (most likely state
+                            path); models with a hidden-Markov structure (bayes_kappa, no residuals)
+    plot=0                  N: a figure per trial for the first N trials; [id,...]: for those trials
 
   == Output ==
     out                     trial, t, b_0..b_{K-1} (categorical beliefs; Gaussian: mean_i, std_i):
                             the belief after o_t (the prior where o_t is missing), and
-                            predictive_loglik = log p(o_t | o_<t, a_<t) (empty where o_t is missing)
+                            predictive_loglik = log p(o_t | o_<t, a_<t) (empty where o_t is missing);
+                            with smooth=true also smoothed_0..smoothed_{K-1} and viterbi
+    <out stem>_plots/       with plot=: trial_<id>.png (beliefs, observations, missing steps, actions)
   Nothing else is written (no run directory); the log goes to the console, and to log= if set.
 
   Example: dbmm-filter run=runs/fit1 data=new_records.csv out=beliefs.parquet

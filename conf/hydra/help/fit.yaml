@@ -18,6 +18,8 @@ template: |-
     restarts=4              random initialisations per number of states
     screen_epochs=8         every restart trains this long; the best one continues
     model.architecture=bayes_kappa   mlp | gated | bayes | bayes_kappa
+    model.initial=learned   initial distribution: learned | stationary (of action 0's matrix) | fixed
+                            (with model.initial_probs=[...])
     optim.lr=0.01           Adam learning rate; optim.batch_size=50 trials per step
     optim.max_epochs=300    optim.patience=15: early stopping on the validation ELBO
     progress=false          no progress bars; figures=false: no PNG figures
@@ -25,7 +27,8 @@ template: |-
 
   == Outputs (in the run directory) ==
     model.pt                the fitted model (dbmm-filter run=DIR, dbmm_rl.load_model)
-    learned_model.json      transition matrices per action, observation model, initial belief
+    learned_model.json      the model: initial belief, transition matrices per action, per-state
+                            observation parameters, in the state order of every output
     metrics.csv             one row per epoch of every restart: training and validation ELBO per step
     summary.json            chosen number of states, validation ELBO, what was inferred, the config
     figures/*.png           ELBO curves, ELBO per number of states, the learned model

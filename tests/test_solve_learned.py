@@ -187,3 +187,15 @@ def test_ensemble_values_members_and_robust_policy(tmp_path, truth):
         assert member["lower"] == pytest.approx(sol.lower, rel=1e-6)
     payload = torch.load(tmp_path / "ens" / "robust" / "policy.pt", weights_only=True)
     assert payload["alphas"].shape[1] == 15
+
+
+def test_cost_file_for_a_model_the_solver_refuses(tmp_path):
+    from dbmm_rl.decisions.costs import reward_table_from_costs
+
+    gated = build_dbmm(belief="categorical", n_states=5, n_actions=4, observation="categorical",
+                       n_observations=3, architecture="gated", hidden=8)
+    gated.meta = {"state_order": [4, 3, 2, 1, 0]}
+    path = tmp_path / "c.yaml"
+    path.write_text(yaml.safe_dump({"step": 1, "states": [0, 10, 20, 30, 40]}))
+    table = reward_table_from_costs(path, gated)
+    assert np.allclose(table, -(1 + np.array([0, 10, 20, 30, 40]))[None].repeat(4, 0))

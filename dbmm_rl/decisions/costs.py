@@ -119,9 +119,18 @@ def describe_costs(path: str | os.PathLike) -> str:
 
 def reward_table_from_costs(path: str | os.PathLike, dbmm) -> np.ndarray:
     """The reward table ``[A, K]`` of the cost file ``path`` for the fitted model ``dbmm``, in
-    learned_model.json's state order."""
-    from dbmm_rl.decisions.solver import learned_pomdp_arrays
+    learned_model.json's state order (any categorical-belief model: also those the solver refuses,
+    for ``dbmm-rl sim=learned``)."""
+    from dbmm_rl.records.fit import learned_model
 
-    arrays = learned_pomdp_arrays(dbmm, reward=None)
-    return reward_table(load_costs(path), arrays.n_actions, arrays.n_states, arrays.observation[0],
-                        where=f"costs {path}")
+    if not dbmm.categorical:
+        raise UserError(f"costs {path}: per-state costs need a model with discrete (categorical) states")
+    n_actions = dbmm.spaces().get("n_actions")
+    if n_actions is None:
+        raise UserError(f"costs {path}: a cost file needs discrete actions")
+    k = dbmm.family.n_states
+    order = list((getattr(dbmm, "meta", None) or {}).get("state_order") or range(k))
+    observation = learned_model(dbmm, order)["observation"]
+    table = (np.asarray(observation["probabilities"], dtype=np.float64)
+             if observation.get("kind") == "categorical" and "probabilities" in observation else None)
+    return reward_table(load_costs(path), n_actions, k, table, where=f"costs {path}")

@@ -980,7 +980,7 @@ POLICY_KIND = "alpha_vectors"
 
 def save_solution(solution: Solution, run_dir: str | os.PathLike, *, horizon: int | None = None,
                   costs: str = "", model: str = "", model_path: str | None = None, benchmark: str | None = None,
-                  extra: dict | None = None) -> Path:
+                  extra: dict | None = None, policy_extra: dict | None = None) -> Path:
     """Write ``solution.json`` and ``policy.pt`` (the alpha-vector policy), atomically.
 
     ``solution.json``: ``lower``, ``upper`` (bounds on the optimal discounted value at the start),
@@ -992,7 +992,7 @@ def save_solution(solution: Solution, run_dir: str | os.PathLike, *, horizon: in
     "gamma", "model_path" (absolute path of the fitted model, or None), "benchmark" (or None),
     "state_order": "learned_model.json"}``: acting greedily, ``actions[argmax_n alphas[n]·b]``,
     on a belief ``b`` over the states in the order of ``learned_model.json`` (for a benchmark,
-    its own state order).
+    its own state order). ``policy_extra`` adds entries to ``policy.pt``.
 
     Returns the run dir.
     """
@@ -1008,7 +1008,8 @@ def save_solution(solution: Solution, run_dir: str | os.PathLike, *, horizon: in
                "actions": torch.from_numpy(np.asarray(solution.actions)).long(), "gamma": float(solution.gamma),
                "model_path": None if model_path is None else str(Path(model_path).resolve()),
                "benchmark": benchmark, "state_order": "learned_model.json",
-               "belief": torch.from_numpy(solution.belief), "lower": solution.lower, "upper": solution.upper}
+               "belief": torch.from_numpy(solution.belief), "lower": solution.lower, "upper": solution.upper,
+               **(policy_extra or {})}
     atomic_torch_save(run_dir / POLICY_FILE, payload)
     return run_dir
 

@@ -86,18 +86,22 @@ def save_model(dbmm, path: str | os.PathLike, meta: Mapping[str, Any] | None = N
 
 def _benchmark_spaces(env_name: str) -> dict[str, Any]:
     """State/action/observation sizes of a benchmark, from its model description (no env)."""
-    from dbmm_rl.benchmarks.registry import BENCHMARKS
+    if env_name in ("bridge", "bridge_noisy"):
+        from envs.bridge import BridgeModel, BridgeNoisyParams, BridgeParams
 
-    if env_name not in BENCHMARKS:
-        raise ValueError(f"checkpoint config: env.name = {env_name!r} is not a known benchmark "
-                         f"({', '.join(BENCHMARKS)})")
-    bench = BENCHMARKS[env_name]
-    if not bench.discrete:
+        model = BridgeModel(BridgeNoisyParams() if env_name == "bridge_noisy" else BridgeParams())
+        return {"discrete": True, "n_states": model.n_states, "n_actions": model.n_actions,
+                "n_observations": model.n_observations, "obs_dim": None}
+    if env_name == "railway":
+        from envs.railway import RailwayModel
+
+        model = RailwayModel()
+        return {"discrete": True, "n_states": model.n_states, "n_actions": model.n_actions,
+                "n_observations": getattr(model, "n_observations", None), "obs_dim": 1}
+    if env_name == "continuous":
         return {"discrete": False, "n_states": 1, "action_dim": 1, "obs_dim": 1}
-    model = bench.make_env(1, seed=0).model
-    return {"discrete": True, "n_states": model.n_states, "n_actions": model.n_actions,
-            "n_observations": getattr(model, "n_observations", None),
-            "obs_dim": None if getattr(model, "n_observations", None) is not None else 1}
+    raise ValueError(f"checkpoint config: env.name = {env_name!r} is not a known benchmark "
+                     "(bridge, bridge_noisy, continuous, railway)")
 
 
 def _train_build_kwargs(config: Mapping[str, Any]) -> dict[str, Any]:

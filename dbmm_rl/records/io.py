@@ -86,7 +86,7 @@ def save_model(dbmm, path: str | os.PathLike, meta: Mapping[str, Any] | None = N
 
 
 def _benchmark_spaces(env_name: str) -> dict[str, Any]:
-    """State/action/observation sizes of a benchmark, from its model description (no env)."""
+    """State/action/observation sizes of a benchmark, from the registry (a one-trial env's model)."""
     from dbmm_rl.benchmarks.registry import BENCHMARKS
 
     if env_name not in BENCHMARKS:

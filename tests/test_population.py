@@ -216,3 +216,108 @@ def test_population_and_basin_search_or_windows_are_not_combined():
         validate_config(cfg)
     with pytest.raises(ConfigError, match="loop.population.size.*loop.slice_len"):
         validate_config(windows)
+
+
+# ------------------------------------------------------------------ members filtering together
+def _railway_members(n, dtype=torch.float64, estimator="enumerate"):
+    """``n`` railway-shaped members (bayes_kappa, autoregressive Student-t κ) in ``dtype``."""
+    members = []
+    for ident in range(n):
+        torch.manual_seed(100 + ident)
+        dbmm = build_dbmm(belief="categorical", n_states=4, n_actions=3, observation="truncated_student_t",
+                          obs_upper_bound=0.0, autoregressive_obs=True, architecture="bayes_kappa",
+                          hidden=8).to(dtype)
+        with torch.no_grad():  # non-zero residuals, so that every weight gets a gradient
+            for p in dbmm.parameters():
+                p.add_(0.3 * torch.randn_like(p))
+        optimizer = torch.optim.Adam(dbmm.parameters(), lr=1e-2)
+        members.append(Member(ident, dbmm, DBMMLoss(dbmm, estimator=estimator), optimizer,
+                              torch.optim.lr_scheduler.ExponentialLR(optimizer, 0.99)))
+    return members
+
+
+def _railway_batch(batch=5, length=7, dtype=torch.float64, gaps=False):
+    g = torch.Generator().manual_seed(11)
+    td = {"observation": -torch.rand(batch, length, 1, generator=g, dtype=dtype) * 3,
+          "action": torch.randint(0, 3, (batch, length), generator=g),
+          "mask": torch.ones(batch, length, dtype=torch.bool)}
+    td["mask"][0, -2:] = False
+    if gaps:
+        td["observed"] = torch.rand(batch, length, generator=g) > 0.3
+    return TensorDict(td, batch_size=[batch, length])
+
+
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+@pytest.mark.parametrize("gaps", [False, True])
+def test_population_filter_matches_members_alone(backend, gaps):
+    """One recursion with a member dimension == every member's own fused filter: outputs, losses
+    and every parameter's gradient (float64, to 1e-10; in fact bit for bit)."""
+    from dbmm_rl.model.dbmm import filter_population
+    from dbmm_rl.training.population import PopulationLoss
+
+    members = _railway_members(3)
+    for m in members:
+        m.dbmm.fused = backend
+    batch = _railway_batch(gaps=gaps)
+    together = filter_population([m.dbmm for m in members], **members[0].loss_module.filter_inputs(batch))
+    outs = PopulationLoss(members).member_losses(batch)
+    sum(sum(v for k, v in o.items() if k.startswith("loss_")) for o in outs).backward()
+    grads = [{n: p.grad.clone() for n, p in m.dbmm.named_parameters()} for m in members]
+    for m, td, out, grad in zip(members, together, outs, grads):
+        m.dbmm.zero_grad(set_to_none=True)
+        alone = m.dbmm.filter(**m.loss_module.filter_inputs(batch))
+        for key in ("log_prior_belief", "log_posterior_belief", "obs_loglik"):
+            torch.testing.assert_close(td[key], alone[key], rtol=0, atol=1e-10)
+        ref = m.loss_module(batch)
+        (ref["loss_nll"] + ref["loss_kl"]).backward()
+        assert out["elbo"].item() == pytest.approx(ref["elbo"].item(), abs=1e-10)
+        for name, p in m.dbmm.named_parameters():
+            assert p.grad is not None and p.grad.abs().sum() > 0, name
+            torch.testing.assert_close(grad[name], p.grad, rtol=0, atol=1e-10, msg=name)
+
+
+@pytest.mark.parametrize("estimator", ["enumerate", "mc"])
+def test_population_steps_together_as_one_after_the_other(estimator):
+    """The trainer's update with :meth:`Population.together` == updating the members one after
+    the other from the same seed (weights, Adam state, lr after 4 steps; logged loss = slot 0's),
+    bit for bit; with Monte-Carlo draws every member sees the numbers it would have drawn alone."""
+    from omegaconf import OmegaConf
+
+    from dbmm_rl.training.data import make_replay_buffer
+    from dbmm_rl.training.train import update
+
+    cfg = OmegaConf.create({"loop": {"batch_size": 3, "epochs": None, "slice_len": None, "updates": 4,
+                                     "progress": False},
+                            "optim": {"clip_value": 0.05}, "loss": {"kl_anneal_start": 0.0, "kl_anneal_steps": 0}})
+    data = _railway_batch(batch=6, length=6)
+    alone = _railway_members(3, estimator=estimator)
+    together_members = _railway_members(3, estimator=estimator)  # twins: the same seeds
+    results = []
+    for m in alone:
+        buffer = make_replay_buffer(6)
+        buffer.extend(data)
+        buffer.seed(5)
+        torch.manual_seed(9)
+        results.append(update(cfg, m.loss_module, m.optimizer, m.scheduler, buffer, 0, 0))
+    buffer = make_replay_buffer(6)
+    buffer.extend(data)
+    buffer.seed(5)
+    torch.manual_seed(9)
+    together = Population(together_members, [1], [1]).together()
+    result = update(cfg, together.loss_module, together.optimizer, together.scheduler, buffer, 0, 0)
+    assert result == results[0]  # slot 0's steps and mean loss, exactly
+    for a, b in zip(alone, together_members):
+        for (name, p), q in zip(a.dbmm.named_parameters(), b.dbmm.parameters()):
+            assert torch.equal(p, q), (name, (p - q).abs().max().item())
+        assert a.scheduler.get_last_lr() == b.scheduler.get_last_lr()
+        sa, sb = a.optimizer.state_dict()["state"], b.optimizer.state_dict()["state"]
+        for i in sa:
+            torch.testing.assert_close(sa[i]["exp_avg_sq"], sb[i]["exp_avg_sq"], rtol=0, atol=1e-12)
+
+
+def test_population_score_matches_members_alone(bridge_data):
+    _, bridge_data = bridge_data
+    members = [_bridge_member(i) for i in range(3)]
+    population = Population(members, [1], [1])
+    scores = population.score(bridge_data[:50], seed=4)
+    assert scores.tolist() == [heldout_elbo(m.loss_module, bridge_data[:50], seed=4) for m in members]

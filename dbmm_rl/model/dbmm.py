@@ -53,7 +53,7 @@ from dbmm_rl.model.recursion import backend_for, fused_bayes_filter
 from dbmm_rl.model.observation import OBS_FAMILIES, ObservationConfig, make_observation
 from dbmm_rl.model.transition import TransitionConfig, make_transition
 
-__all__ = ["DBMM", "build_dbmm", "ARCHITECTURES"]
+__all__ = ["DBMM", "build_dbmm", "filter_population", "ARCHITECTURES"]
 
 # build_dbmm presets: architecture -> (transition architecture, inference architecture).
 ARCHITECTURES = {"mlp": ("mlp", "mlp"), "gated": ("gated", "mlp"), "bayes": ("bayes", "bayes"), "bayes_kappa": ("bayes", "bayes_kappa"),
@@ -337,47 +337,10 @@ class DBMM(nn.Module):
         >>> td.batch_size, torch.equal(td["posterior_belief"][0, 1], td["prior_belief"][0, 1])
         (torch.Size([1, 3]), True)
         """
-        if observation.dim() < 2:
-            raise ValueError(f"observation: expected [B, L, ...], got shape {tuple(observation.shape)}")
+        observation, action, prev_obs_seq, is_first, obs_ll, prior, log_prior = self._prepare_sequences(
+            observation, action, mask, initial_prior, prev_observation, prev_action, observed)
         batch, length = observation.shape[:2]
-        if mask is not None:
-            if not isinstance(mask, Tensor) or mask.dtype != torch.bool or tuple(mask.shape) != (batch, length):
-                raise ValueError(f"mask: expected a bool tensor of shape {(batch, length)}, got "
-                                 f"{getattr(mask, 'dtype', type(mask))} {tuple(getattr(mask, 'shape', ()))}")
-            observation = self._fill_padding(observation, mask)
-        if observed is not None:
-            if not isinstance(observed, Tensor) or observed.dtype != torch.bool or tuple(observed.shape) != (batch, length):
-                raise ValueError(f"observed: expected a bool tensor of shape {(batch, length)}, got "
-                                 f"{getattr(observed, 'dtype', type(observed))} {tuple(getattr(observed, 'shape', ()))}")
-            observation = self._fill_padding(observation, observed)
-        self._validate_observation(observation, (batch, length))
-        self._validate_action(action, (batch, length))
         t_net, q_net = self.transition_net, self.inference_net
-
-        is_first = torch.zeros(batch, length, dtype=torch.bool, device=self.device)
-        if prev_observation is None:
-            is_first[:, 0] = True
-            prev_observation = self.placeholder_observation((batch,))
-            prev_action = self.placeholder_action((batch,))
-        elif prev_action is None:
-            raise ValueError("prev_action: required together with prev_observation")
-        elif prev_observation.is_floating_point() and has_values(prev_observation):
-            prev_missing = torch.isnan(prev_observation).any(-1)
-            if prev_missing.any():
-                is_first[:, 0] = prev_missing
-                prev_observation = self._fill_padding(prev_observation.unsqueeze(1), ~prev_missing.unsqueeze(1))[:, 0]
-        if observed is not None:
-            # no o_{t-1} after a gap: the step uses the networks' "first step" branch
-            is_first[:, 1:] |= ~observed[:, :-1]
-        prev_obs_seq = torch.cat([prev_observation.unsqueeze(1), observation[:, :-1]], dim=1)
-        prev_act_seq = torch.cat([prev_action.unsqueeze(1), action[:, :-1]], dim=1)
-        obs_ll = self._obs_loglik(observation, prev_obs_seq, prev_act_seq, is_first)
-
-        if initial_prior is None:
-            prior, log_prior = self._initial((batch,))
-        else:
-            self.family.validate(initial_prior, "initial_prior")
-            prior, log_prior = initial_prior, self._log(initial_prior)
 
         if self.fused and not open_loop and self._fusable():
             return self._filter_fused(log_prior, action, observation, prev_obs_seq, is_first, obs_ll, observed)
@@ -420,6 +383,54 @@ class DBMM(nn.Module):
                 out["log_open_loop_prior"] = torch.stack(log_ols, 1)
         return TensorDict(out, batch_size=[batch, length])
 
+    def _prepare_sequences(self, observation, action, mask, initial_prior, prev_observation, prev_action,
+                           observed) -> tuple:
+        """Validation and the time-independent inputs of :meth:`filter`: ``(observation, action,
+        prev_obs_seq, is_first, obs_ll, prior_0, log_prior_0)`` (observations with padding and
+        missing values replaced by the placeholder)."""
+        if observation.dim() < 2:
+            raise ValueError(f"observation: expected [B, L, ...], got shape {tuple(observation.shape)}")
+        batch, length = observation.shape[:2]
+        if mask is not None:
+            if not isinstance(mask, Tensor) or mask.dtype != torch.bool or tuple(mask.shape) != (batch, length):
+                raise ValueError(f"mask: expected a bool tensor of shape {(batch, length)}, got "
+                                 f"{getattr(mask, 'dtype', type(mask))} {tuple(getattr(mask, 'shape', ()))}")
+            observation = self._fill_padding(observation, mask)
+        if observed is not None:
+            if not isinstance(observed, Tensor) or observed.dtype != torch.bool or tuple(observed.shape) != (batch, length):
+                raise ValueError(f"observed: expected a bool tensor of shape {(batch, length)}, got "
+                                 f"{getattr(observed, 'dtype', type(observed))} {tuple(getattr(observed, 'shape', ()))}")
+            observation = self._fill_padding(observation, observed)
+        self._validate_observation(observation, (batch, length))
+        self._validate_action(action, (batch, length))
+
+        is_first = torch.zeros(batch, length, dtype=torch.bool, device=self.device)
+        if prev_observation is None:
+            is_first[:, 0] = True
+            prev_observation = self.placeholder_observation((batch,))
+            prev_action = self.placeholder_action((batch,))
+        elif prev_action is None:
+            raise ValueError("prev_action: required together with prev_observation")
+        elif prev_observation.is_floating_point() and has_values(prev_observation):
+            prev_missing = torch.isnan(prev_observation).any(-1)
+            if prev_missing.any():
+                is_first[:, 0] = prev_missing
+                prev_observation = self._fill_padding(prev_observation.unsqueeze(1), ~prev_missing.unsqueeze(1))[:, 0]
+        if observed is not None:
+            # no o_{t-1} after a gap: the step uses the networks' "first step" branch
+            is_first[:, 1:] |= ~observed[:, :-1]
+        prev_obs_seq = torch.cat([prev_observation.unsqueeze(1), observation[:, :-1]], dim=1)
+        prev_act_seq = torch.cat([prev_action.unsqueeze(1), action[:, :-1]], dim=1)
+        obs_ll = self._obs_loglik(observation, prev_obs_seq, prev_act_seq, is_first)
+
+        if initial_prior is None:
+            prior, log_prior = self._initial((batch,))
+        else:
+            self.family.validate(initial_prior, "initial_prior")
+            prior, log_prior = initial_prior, self._log(initial_prior)
+
+        return observation, action, prev_obs_seq, is_first, obs_ll, prior, log_prior
+
     def _fusable(self) -> bool:
         from dbmm_rl.model.inference import BayesInference
         from dbmm_rl.model.transition import BayesTransition
@@ -435,6 +446,15 @@ class DBMM(nn.Module):
     def _filter_fused(self, log_prior0, action, observation, prev_obs_seq, is_first, obs_ll,
                       observed=None) -> TensorDict:
         """:meth:`filter` through :class:`_FusedBayesFilter` (same values, hand-written backward)."""
+        args = self._fused_inputs(log_prior0, action, observation, prev_obs_seq, is_first, obs_ll)
+        log_prior, log_post = fused_bayes_filter(*args, observed=observed, backend=backend_for(self.fused, self.device))
+        return self._fused_outputs(log_prior, log_post, obs_ll, is_first, observed)
+
+    #: dimension of each :func:`fused_bayes_filter` argument along which a population stacks its members
+    _FUSED_MEMBER_DIMS = (0, 0, 1, 1, 0, 0, 0, 1, 0, 0, 0, 1)
+
+    def _fused_inputs(self, log_prior0, action, observation, prev_obs_seq, is_first, obs_ll) -> tuple:
+        """The positional arguments of :func:`fused_bayes_filter` for these sequences."""
         t_net, q_net = self.transition_net, self.inference_net
         batch, length = observation.shape[:2]
         (m_stacked,) = t_net.prepare()
@@ -447,10 +467,12 @@ class DBMM(nn.Module):
         ll = obs_ll.transpose(0, 1).contiguous() if q_net.uses_obs_loglik else None
         enc_q = q_net.encode(observation.transpose(0, 1), prev_obs_seq.transpose(0, 1), is_first.t(), ll)[0]
         res, trunk = t_net.residual, q_net.trunk
-        log_prior, log_post = fused_bayes_filter(
-            log_prior0.contiguous(), m_stacked, index, enc_t, res.w_belief, res.w_out, res.b_out,
-            enc_q, trunk.w_belief, trunk.w_out, trunk.b_out, ll, observed=observed,
-            backend=backend_for(self.fused, self.device))
+        return (log_prior0.contiguous(), m_stacked, index, enc_t, res.w_belief, res.w_out, res.b_out,
+                enc_q, trunk.w_belief, trunk.w_out, trunk.b_out, ll)
+
+    def _fused_outputs(self, log_prior, log_post, obs_ll, is_first, observed) -> TensorDict:
+        """:meth:`filter`'s TensorDict from the time-major ``[L, B, K]`` outputs of the recursion."""
+        batch, length = is_first.shape
         log_prior, log_post = log_prior.transpose(0, 1), log_post.transpose(0, 1)
         return TensorDict({"prior_belief": log_prior.exp(), "posterior_belief": log_post.exp(),
                            "log_prior_belief": log_prior, "log_posterior_belief": log_post,
@@ -504,6 +526,61 @@ class DBMM(nn.Module):
             prev_obs = obs
         return TensorDict({"state": torch.stack(states, 1), "observation": torch.stack(observations, 1),
                            "prior_belief": torch.stack(beliefs, 1)}, batch_size=[batch, length])
+
+
+def filter_population(models: list[DBMM], observation: Tensor, action: Tensor, mask: Tensor | None = None,
+                      initial_prior: Tensor | None = None, *, prev_observation: Tensor | None = None,
+                      prev_action: Tensor | None = None, observed: Tensor | None = None) -> list[TensorDict]:
+    """:meth:`DBMM.filter` of the same sequences under every model of ``models`` (a population
+    of restarts), with one recursion for all of them where the models allow it.
+
+    Models of one fused architecture (``"bayes"`` / ``"bayes_kappa"`` with the same shapes) run
+    as a single :func:`~dbmm_rl.model.recursion.fused_bayes_filter` call with a member dimension:
+    the per-step work is shared, the time-independent parts (κ's log-likelihoods, encodings) are
+    computed per model. Member i's outputs and gradients are those of ``models[i].filter(...)``
+    (the tests compare them). Other architectures filter one model after the other.
+
+    >>> models = [build_dbmm(belief="categorical", n_states=3, n_actions=2, observation="categorical",
+    ...                      n_observations=2, architecture="bayes_kappa", hidden=4) for _ in range(2)]
+    >>> obs, act = torch.tensor([[0, 1, 1]]), torch.tensor([[1, 0, 0]])
+    >>> together = filter_population(models, obs, act)
+    >>> [torch.equal(td["posterior_belief"], m.filter(obs, act)["posterior_belief"]) for td, m in zip(together, models)]
+    [True, True]
+    """
+    def alone() -> list[TensorDict]:
+        return [m.filter(observation, action, mask, initial_prior, prev_observation=prev_observation,
+                         prev_action=prev_action, observed=observed) for m in models]
+
+    if len(models) < 2 or not all(m.fused and m._fusable() for m in models):
+        return alone()
+    backends = {backend_for(m.fused, m.device) for m in models}
+    prepared = [m._prepare_sequences(observation, action, mask, initial_prior, prev_observation, prev_action,
+                                     observed) for m in models]
+    inputs = [m._fused_inputs(p[6], p[1], p[0], p[2], p[3], p[4]) for m, p in zip(models, prepared)]
+    shapes = {tuple(None if x is None else tuple(x.shape) for x in args) for args in inputs}
+    if len(backends) > 1 or len(shapes) > 1 or len({(m.dtype, m.device) for m in models}) > 1:
+        return alone()  # different widths, dtypes or devices: no common recursion
+    stacked = [None if args[0] is None else _StackMembers.apply(dim, *args)
+               for args, dim in zip(zip(*inputs), DBMM._FUSED_MEMBER_DIMS)]
+    log_prior, log_post = fused_bayes_filter(*stacked, observed=observed, backend=backends.pop())
+    # contiguous per-member outputs: the losses then reduce them in the same order as one model's
+    return [m._fused_outputs(log_prior[:, i].contiguous(), log_post[:, i].contiguous(), p[4], p[3], observed)
+            for i, (m, p) in enumerate(zip(models, prepared))]
+
+
+class _StackMembers(torch.autograd.Function):
+    """``torch.stack(tensors, dim)`` whose backward hands every member a contiguous gradient:
+    a reduction over a strided slice (e.g. a bias gradient) may sum in another order than over
+    the gradient of a member filtering alone, and the population must reproduce that run exactly."""
+
+    @staticmethod
+    def forward(ctx, dim, *tensors):
+        ctx.dim = dim
+        return torch.stack(tensors, dim)
+
+    @staticmethod
+    def backward(ctx, grad):
+        return (None, *(g.contiguous() for g in grad.unbind(ctx.dim)))
 
 
 def build_dbmm(*, belief: str, n_states: int, n_actions: int | None = None, action_dim: int | None = None,

@@ -172,17 +172,21 @@ class DBMMLoss(LossModule):
             raise ValueError(f"{key!r}: missing from the input tensordict (DBMMLoss needs it)")
         return value
 
+    def filter_inputs(self, tensordict: TensorDictBase) -> dict:
+        """The keyword arguments of ``DBMM.filter`` that :meth:`forward` reads from ``tensordict``."""
+        return {"observation": self._get(tensordict, "observation"), "action": self._get(tensordict, "action"),
+                **{name: self._get(tensordict, name, required=False)
+                   for name in ("mask", "initial_prior", "prev_observation", "prev_action", "observed")}}
+
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        filtered = self.dbmm.filter(**self.filter_inputs(tensordict), open_loop=self.prior == "open_loop")
+        return self.from_filtered(tensordict, filtered)
+
+    def from_filtered(self, tensordict: TensorDictBase, filtered: TensorDictBase) -> TensorDict:
+        """:meth:`forward` given ``filtered = dbmm.filter(**filter_inputs(tensordict))`` (e.g. one
+        member's share of :func:`~dbmm_rl.model.dbmm.filter_population`)."""
         observation = self._get(tensordict, "observation")
-        action = self._get(tensordict, "action")
         mask = self._get(tensordict, "mask", required=False)
-        initial_prior = self._get(tensordict, "initial_prior", required=False)
-        prev_observation = self._get(tensordict, "prev_observation", required=False)
-        prev_action = self._get(tensordict, "prev_action", required=False)
-        observed = self._get(tensordict, "observed", required=False)
-        filtered = self.dbmm.filter(observation, action, mask=mask, initial_prior=initial_prior,
-                                    open_loop=self.prior == "open_loop", prev_observation=prev_observation,
-                                    prev_action=prev_action, observed=observed)
         # the mean runs over the steps that carry an observation: neither padding nor missing
         keep = filtered["observed"] if mask is None else filtered["observed"] & mask
         weights = keep.to(filtered["prior_belief"].dtype)

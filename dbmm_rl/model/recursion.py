@@ -77,11 +77,11 @@ class _NumpyOps:
 
     @staticmethod
     def take(x, index):
-        return np.take_along_axis(x, index, 1)
+        return np.take_along_axis(x, index, -1)
 
     @staticmethod
     def put(dst, index, values):
-        np.put_along_axis(dst, index, values, 1)
+        np.put_along_axis(dst, index, values, -1)
 
     @staticmethod
     def matmul(a, b, out):
@@ -112,7 +112,7 @@ class _NumpyOps:
 
     @staticmethod
     def transpose(x):
-        return np.ascontiguousarray(x.T)
+        return np.ascontiguousarray(np.swapaxes(x, -1, -2))
 
     where = staticmethod(np.where)
 
@@ -138,11 +138,11 @@ class _TorchOps:
 
     @staticmethod
     def take(x, index):
-        return torch.gather(x, 1, index)
+        return torch.gather(x, -1, index)
 
     @staticmethod
     def put(dst, index, values):
-        dst.scatter_(1, index, values)
+        dst.scatter_(-1, index, values)
 
     @staticmethod
     def matmul(a, b, out):
@@ -169,7 +169,7 @@ class _TorchOps:
 
     @staticmethod
     def transpose(x):
-        return x.t().contiguous()
+        return x.transpose(-1, -2).contiguous()
 
     where = staticmethod(torch.where)
 
@@ -224,23 +224,29 @@ class _FusedBayesFilter(torch.autograd.Function):
     def forward(ctx, backend, observed, log_prior0, m_stacked, index, enc_t, w1t, w2t, b2t, enc_q, w1q, w2q,
                 b2q, ll):
         ops = _OPS[backend]
-        length, batch, hq = enc_q.shape
-        k = log_prior0.shape[1]
-        bias = (ll + b2q) if ll is not None else b2q.expand(length, batch, k)
+        length, lead, hq = enc_q.shape[0], tuple(enc_q.shape[1:-1]), enc_q.shape[-1]  # lead: (B,) or (M, B)
+        k = log_prior0.shape[-1]
+        members = w1t.dim() == 3  # a population: every weight has a leading member dimension
+        if members:  # biases [M, K] broadcast over the batch as [M, 1, K]
+            b2q, b2t = b2q.unsqueeze(-2), b2t.unsqueeze(-2)
+        bias = (ll + b2q) if ll is not None else b2q.expand(length, *lead, k)
         m, i_, et, eq = ops.array(m_stacked), ops.array(index), ops.array(enc_t), ops.array(enc_q)
         w1t_, w2t_, b2t_, w1q_, w2q_ = (ops.array(x) for x in (w1t, w2t, b2t, w1q, w2q))
         bias = ops.array(bias)
-        # [L, B, 1] "is this step observed" (None: all are); masked rows keep posterior = prior
-        obs_ = None if observed is None else ops.array(observed.t().unsqueeze(-1).to(enc_q.dtype))
-        # Everything per step is written in place into preallocated [L, B, ·] buffers: stacking
-        # per-step results afterwards costs a copy as large as the buffers.
-        log_prior = ops.empty((length, batch, k), eq)
-        log_post = ops.empty((length, batch, k), eq)
-        prior = ops.empty((length, batch, k), eq)
-        post = ops.empty((length, batch, k), eq)
-        h_q = ops.empty((length, batch, hq), eq)
+        # [L, (1,) B, 1] "is this step observed" (None: all are); masked rows keep posterior = prior
+        obs_ = None
+        if observed is not None:
+            obs_ = observed.t().unsqueeze(-1).to(enc_q.dtype)
+            obs_ = ops.array(obs_.unsqueeze(1) if members else obs_)
+        # Everything per step is written in place into preallocated [L, (M,) B, ·] buffers:
+        # stacking per-step results afterwards costs a copy as large as the buffers.
+        log_prior = ops.empty((length, *lead, k), eq)
+        log_post = ops.empty((length, *lead, k), eq)
+        prior = ops.empty((length, *lead, k), eq)
+        post = ops.empty((length, *lead, k), eq)
+        h_q = ops.empty((length, *lead, hq), eq)
         h_t = ops.empty(tuple(et.shape), eq)
-        pred = ops.empty((max(length - 1, 0), batch, k), eq)
+        pred = ops.empty((max(length - 1, 0), *lead, k), eq)
         log_prior[0] = ops.array(log_prior0)
         prior[0] = ops.exp(log_prior[0])
         for t in range(length):
@@ -282,7 +288,7 @@ class _FusedBayesFilter(torch.autograd.Function):
         obs_ = ctx.observed
         m_stacked, index, w1t, w2t, w1q, w2q, prior_t, post_t, h_q_t, h_t_t, pred_t = ctx.saved_tensors
         prior, post, h_q, h_t, pred = (ops.array(x) for x in (prior_t, post_t, h_q_t, h_t_t, pred_t))
-        length, batch, k = prior.shape
+        length, lead, k = prior.shape[0], tuple(prior.shape[1:-1]), prior.shape[-1]
         gp = ops.zeros(tuple(prior.shape), prior) if g_prior is None else ops.array(g_prior)
         gq_all = ops.zeros(tuple(post.shape), post) if g_post is None else ops.array(g_post)
         w2q_t, w1q_t = ops.transpose(ops.array(w2q)), ops.transpose(ops.array(w1q))
@@ -291,9 +297,9 @@ class _FusedBayesFilter(torch.autograd.Function):
         idx = ops.array(index)
         gy_all = ops.empty(tuple(post.shape), post)
         ghq = ops.empty(tuple(h_q.shape), h_q)
-        gz_all = ops.empty((max(length - 1, 0), batch, k), prior)
+        gz_all = ops.empty((max(length - 1, 0), *lead, k), prior)
         ght = ops.empty(tuple(h_t.shape), h_t)
-        gbm = ops.zeros((max(length - 1, 0), batch, m_stacked.shape[1]), prior)
+        gbm = ops.zeros((max(length - 1, 0), *lead, m_stacked.shape[-1]), prior)
         carry = None
         g_lp0 = None
         for t in range(length - 1, -1, -1):
@@ -323,8 +329,14 @@ class _FusedBayesFilter(torch.autograd.Function):
             carry = gb
         gy, ghq_, ght_ = ops.tensor(gy_all), ops.tensor(ghq), ops.tensor(ght)
         gz = ops.tensor(gz_all) if length > 1 else None
-        g_m, g_w1t, g_w2t, g_b2t, g_w1q, g_w2q, g_b2q = weight_gradients(
-            prior_t, post_t, h_q_t, gy, ghq_, h_t_t, gz, ght_, ops.tensor(gbm), w1t, w2t, m_stacked)
+        per_step = (prior_t, post_t, h_q_t, gy, ghq_, h_t_t, gz, ght_, ops.tensor(gbm))
+        if w1t.dim() == 3:
+            # a population: each member's weight gradients from its own slices, as without one
+            grads = [weight_gradients(*(None if x is None else x[:, i].contiguous() for x in per_step), w1t[i], w2t[i],
+                                      m_stacked[i]) for i in range(w1t.shape[0])]
+            g_m, g_w1t, g_w2t, g_b2t, g_w1q, g_w2q, g_b2q = (torch.stack(g) for g in zip(*grads))
+        else:
+            g_m, g_w1t, g_w2t, g_b2t, g_w1q, g_w2q, g_b2q = weight_gradients(*per_step, w1t, w2t, m_stacked)
         return (None, None, ops.tensor(g_lp0), g_m, None, ght_, g_w1t, g_w2t, g_b2t, ghq_, g_w1q, g_w2q, g_b2q,
                 gy if ctx.has_ll else None)
 
@@ -346,8 +358,15 @@ def fused_bayes_filter(log_prior0: Tensor, m_stacked: Tensor, index: Tensor, enc
         observed: bool ``[B, L]``; where False the posterior is the prior.
         backend: ``"numpy"`` (CPU tensors only) or ``"torch"``.
 
+    A population of M models with the same shapes runs as one recursion: every weight then has a
+    leading member dimension (``m_stacked [M, K, A·K]``, ``w1t [M, K, Ht]``, ``b2t [M, K]``, ...),
+    every per-step input one after time (``log_prior0 [M, B, K]``, ``index``/``enc_t``
+    ``[L-1, M, B, ·]``, ``enc_q``/``ll`` ``[L, M, B, ·]``; ``observed`` stays ``[B, L]``, shared).
+    Member i's outputs and gradients are those of its own call (the per-member slices go through
+    the same operations).
+
     Returns:
-        ``(log_prior, log_post)``, each ``[L, B, K]`` (time-major).
+        ``(log_prior, log_post)``, each ``[L, B, K]`` (time-major; ``[L, M, B, K]`` for a population).
 
     >>> k, b, h, length = 2, 1, 3, 2
     >>> z = torch.zeros
@@ -365,6 +384,10 @@ def fused_bayes_filter(log_prior0: Tensor, m_stacked: Tensor, index: Tensor, enc
         raise ValueError(f"backend: expected one of {BACKENDS}, got {backend!r}")
     if backend == "numpy" and log_prior0.device.type != "cpu":
         raise ValueError(f"backend: 'numpy' runs on CPU tensors only, got device {log_prior0.device}")
+    members = w1t.dim() == 3
+    if members and (log_prior0.dim() != 3 or log_prior0.shape[0] != w1t.shape[0]):
+        raise ValueError(f"log_prior0: expected [M, B, K] for {w1t.shape[0]} members, got "
+                         f"{tuple(log_prior0.shape)}")
     if observed is not None and observed.device.type != "meta" and bool(observed.all()):
         observed = None  # the same numbers, without the masking work
     return _FusedBayesFilter.apply(backend, observed, log_prior0, m_stacked, index, enc_t, w1t, w2t, b2t,

@@ -27,15 +27,17 @@ trainer's ``[N, T + 1]`` sequences of one loop).
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
-__all__ = ["Member", "Population", "member_seed", "heldout_elbo", "POPULATION_COLUMNS"]
+__all__ = ["Member", "Population", "PopulationLoss", "Together", "member_seed", "heldout_elbo",
+           "POPULATION_COLUMNS"]
 
 # metrics.csv columns written when loop.population.size > 1 (see docs/training.md).
 POPULATION_COLUMNS = ("population_size", "population_member", "population_elbo_best", "population_elbo_worst")
@@ -122,6 +124,151 @@ def heldout_elbo(loss_module, sequences, seed: int) -> float:
         dbmm.train(was_training)
 
 
+@torch.no_grad()
+def _scores(loss_modules: list, sequences, seed: int) -> list[float]:
+    """:func:`heldout_elbo` of every loss module, the DBMMs filtering together."""
+    from dbmm_rl.model.dbmm import filter_population
+
+    if len(loss_modules) < 2 or any(lm.prior != loss_modules[0].prior for lm in loss_modules) \
+            or loss_modules[0].prior == "open_loop":
+        return [heldout_elbo(lm, sequences, seed) for lm in loss_modules]
+    dbmms = [lm.dbmm for lm in loss_modules]
+    modes = [d.training for d in dbmms]
+    try:
+        for d in dbmms:
+            d.eval()
+        filtered = filter_population(dbmms, **loss_modules[0].filter_inputs(sequences))
+        out = []
+        for lm, f in zip(loss_modules, filtered):
+            torch.manual_seed(int(seed))
+            out.append(lm.from_filtered(sequences, f)["elbo"].item())
+        return out
+    finally:
+        for d, mode in zip(dbmms, modes):
+            d.train(mode)
+
+
+class PopulationLoss(nn.Module):
+    """Every member's :class:`~dbmm_rl.model.loss.DBMMLoss` from one population filter call.
+
+    The output is slot 0's loss ``TensorDict`` (its ``elbo``, ``nll``, ``kl`` and the values of
+    its ``loss_*``), with the other members' losses added to ``loss_nll`` as ``rest − rest.detach()``:
+    zero in value, so the trainer's logged loss is slot 0's exactly, and the members' own
+    gradients in the backward. Every member draws the same Monte-Carlo numbers (the random
+    state is rewound before each member's loss), as when the members train one after the other
+    from the same seed.
+    """
+
+    def __init__(self, members: list[Member]):
+        super().__init__()
+        self.idents = [m.ident for m in members]
+        self.members = nn.ModuleList([m.loss_module for m in members])
+
+    @property
+    def dbmm(self):
+        """Slot 0's DBMM."""
+        return self.members[0].dbmm
+
+    @property
+    def kl_weight(self) -> float:
+        return self.members[0].kl_weight
+
+    @kl_weight.setter
+    def kl_weight(self, value: float) -> None:
+        for lm in self.members:
+            lm.kl_weight = value
+
+    def member_losses(self, tensordict) -> list:
+        """Every member's loss ``TensorDict`` (what each ``DBMMLoss`` alone returns)."""
+        from dbmm_rl.model.dbmm import filter_population
+
+        losses = list(self.members)
+        if any(lm.prior == "open_loop" for lm in losses):
+            filtered = [None] * len(losses)
+        else:
+            filtered = filter_population([lm.dbmm for lm in losses], **losses[0].filter_inputs(tensordict))
+        states = [torch.random.get_rng_state()] + [None if lm.generator is None else lm.generator.get_state()
+                                                   for lm in losses]
+        out = []
+        for i, (lm, f) in enumerate(zip(losses, filtered)):
+            if i:  # the same draws for every member
+                torch.random.set_rng_state(states[0])
+                if lm.generator is not None:
+                    lm.generator.set_state(states[1 + i])
+            out.append(lm(tensordict) if f is None else lm.from_filtered(tensordict, f))
+        return out
+
+    def forward(self, tensordict):
+        outs = self.member_losses(tensordict)
+        first = outs[0]
+        if len(outs) == 1:
+            return first
+        rest = 0.0
+        for ident, out in zip(self.idents[1:], outs[1:]):
+            loss = sum(v for k, v in out.items() if k.startswith("loss_"))
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"population member {ident}: the loss is {loss.item()} "
+                                         f"(elbo {out['elbo'].item()})")
+            rest = rest + loss
+        first = first.clone(recurse=False)
+        first["loss_nll"] = first["loss_nll"] + (rest - rest.detach())
+        return first
+
+
+class _Each:
+    """Calls a method on every object of a list (the population's optimisers, schedules, averages)."""
+
+    def __init__(self, items: list):
+        self.items = items
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        for item in self.items:
+            item.zero_grad(set_to_none=set_to_none)
+
+    def step(self) -> None:
+        for item in self.items:
+            item.step()
+
+    @property
+    def param_groups(self):
+        return self.items[0].param_groups
+
+
+class _EachAverage:
+    def __init__(self, members: list[Member]):
+        self.members = members
+
+    def update(self, module=None) -> None:
+        """Every member's average takes in that member's weights (``module``: slot 0's, ignored)."""
+        for m in self.members:
+            m.average.update(m.dbmm)
+
+
+class Together:
+    """The live members of a population as one trainable, for the trainer's ``update``:
+    ``loss_module`` (a :class:`PopulationLoss`), ``optimizer`` and ``scheduler`` (each member's
+    own, stepped together) and ``average`` (each member's weight average, or None).
+
+    One gradient step of ``Together`` is one gradient step of every member on the same
+    minibatch; the members' gradients, optimiser and schedule states and averages are those of
+    stepping the members one after the other (tests/test_population.py compares them).
+    """
+
+    def __init__(self, members: list[Member]):
+        self.members = list(members)
+        self.loss_module = PopulationLoss(self.members)
+        self.optimizer = _Each([m.optimizer for m in self.members])
+        self.scheduler = _Each([m.scheduler for m in self.members])
+        has_average = [m.average is not None for m in self.members]
+        if any(has_average) and not all(has_average):
+            raise ValueError("population: either every member has a weight average or none has")
+        self.average = _EachAverage(self.members) if all(has_average) else None
+
+    def train(self) -> None:
+        for m in self.members:
+            m.dbmm.train()
+
+
 class Population:
     """``members[0]`` is the trainer's DBMM; ``members[1:]`` the other live restarts.
 
@@ -198,8 +345,21 @@ class Population:
     # ------------------------------------------------------------------ selection
     def score(self, sequences, seed: int) -> Tensor:
         """Held-out ELBO per step of every live member on ``sequences`` (:meth:`Member.score`:
-        with a member's averaged weights if it has a weight average): ``[size]`` float64."""
-        return torch.tensor([m.score(sequences, seed) for m in self.members], dtype=torch.float64)
+        with a member's averaged weights if it has a weight average): ``[size]`` float64.
+
+        The members filter together (:func:`~dbmm_rl.model.dbmm.filter_population`); each score
+        is the number :meth:`Member.score` returns."""
+        with contextlib.ExitStack() as stack:
+            for m in self.members:
+                if m.average is not None:
+                    stack.enter_context(m.average.applied(m.dbmm))
+            values = _scores([m.loss_module for m in self.members], sequences, seed)
+        return torch.tensor(values, dtype=torch.float64)
+
+    def together(self) -> Together:
+        """The live members as one trainable: a loss, optimiser, lr schedule and weight average with
+        the interfaces of a single DBMM's, for the trainer's ``update`` (:class:`Together`)."""
+        return Together(self.members)
 
     def select(self, scores: Tensor, loop: int) -> dict[str, Any]:
         """Move the best-scoring member (weights, optimiser, schedule and weight average) into

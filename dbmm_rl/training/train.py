@@ -733,15 +733,17 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
                     log.info("loop %d: basin search %s", loop, found)
                 _seed_update(cfg, loop, buffer)
                 fault_point("update")
-                step_before = global_step
-                global_step, train_loss, steps = update(cfg, loss_module, optimizer, scheduler, buffer,
-                                                        global_step, loop, average=average)
-                for member in ([] if restarts is None else restarts.members[1:]):
-                    # the same minibatches and Monte-Carlo draws as slot 0: members differ by initialisation only
-                    member.dbmm.train()
-                    _seed_update(cfg, loop, buffer)
-                    update(cfg, member.loss_module, member.optimizer, member.scheduler, buffer, step_before, loop,
-                           average=member.average)
+                if restarts is not None and restarts.size > 1:
+                    # every live member steps on the same minibatches and Monte-Carlo draws, filtering
+                    # together: members differ by initialisation only
+                    together = restarts.together()
+                    together.train()
+                    global_step, train_loss, steps = update(cfg, together.loss_module, together.optimizer,
+                                                            together.scheduler, buffer, global_step, loop,
+                                                            average=together.average)
+                else:
+                    global_step, train_loss, steps = update(cfg, loss_module, optimizer, scheduler, buffer,
+                                                            global_step, loop, average=average)
                 from dbmm_rl.training.global_init import polish, polish_method
 
                 if search is not None and polish_method(search, loop) is not None:  # to the top of the basin

@@ -49,7 +49,7 @@ from torch import Tensor, nn
 
 from dbmm_rl.model.beliefs import BeliefFamily, belief_family, has_values
 from dbmm_rl.model.inference import InferenceConfig, make_inference
-from dbmm_rl.model.recursion import backend_for, fused_bayes_filter
+from dbmm_rl.model.recursion import backend_for, fused_bayes_filter, fused_moment_filter
 from dbmm_rl.model.observation import OBS_FAMILIES, ObservationConfig, make_observation
 from dbmm_rl.model.transition import TransitionConfig, make_transition
 
@@ -342,8 +342,13 @@ class DBMM(nn.Module):
         batch, length = observation.shape[:2]
         t_net, q_net = self.transition_net, self.inference_net
 
-        if self.fused and not open_loop and self._fusable():
+        kind = self._fused_kind() if self.fused and not open_loop else None
+        if kind == "bayes":
             return self._filter_fused(log_prior, action, observation, prev_obs_seq, is_first, obs_ll, observed)
+        if kind == "moment":
+            prior_seq, post_seq = fused_moment_filter(*self._moment_inputs(prior, action, observation),
+                                                      observed=observed, backend=backend_for(self.fused, self.device))
+            return self._moment_outputs(prior_seq, post_seq, is_first, observed)
         seen = None if observed is None else observed.unbind(1)
 
         # Time-independent parts, once per call; per-step slices are views (unbind).
@@ -432,11 +437,43 @@ class DBMM(nn.Module):
         return observation, action, prev_obs_seq, is_first, obs_ll, prior, log_prior
 
     def _fusable(self) -> bool:
-        from dbmm_rl.model.inference import BayesInference
-        from dbmm_rl.model.transition import BayesTransition
+        return self._fused_kind() is not None
+
+    def _fused_kind(self) -> str | None:
+        """Which fused recursion of :mod:`dbmm_rl.model.recursion` filters this model: ``"bayes"``
+        (Bayes-structured T_ω and Q_ψ, depth 1), ``"moment"`` (moment-matched Gaussian T_ω and
+        Q_ψ, depth-1 networks) or None (the generic loop)."""
+        from dbmm_rl.model.inference import BayesInference, MomentInference
+        from dbmm_rl.model.transition import BayesTransition, MomentTransition
         t, q = self.transition_net, self.inference_net
-        return (isinstance(t, BayesTransition) and t.use_residual and len(t.residual.hidden_w) == 0
-                and isinstance(q, BayesInference) and len(q.trunk.hidden_w) == 0)
+        if (isinstance(t, BayesTransition) and t.use_residual and len(t.residual.hidden_w) == 0
+                and isinstance(q, BayesInference) and len(q.trunk.hidden_w) == 0):
+            return "bayes"
+        kappa = self.kappa
+        if (isinstance(t, MomentTransition) and len(t.trunk.hidden_w) == 0 and isinstance(q, MomentInference)
+                and len(kappa.hidden_layers) == 0 and kappa.obs_dim == self.family.dim
+                and kappa.n_params == kappa.obs_dim):
+            return "moment"
+        return None
+
+    def _moment_inputs(self, prior0, action, observation) -> tuple:
+        """The positional arguments of :func:`fused_moment_filter` for these sequences."""
+        t_net, q_net, kappa = self.transition_net, self.inference_net, self.kappa
+        batch, length = observation.shape[:2]
+        if length > 1:
+            (enc_t,) = t_net.encode(action[:, :-1].transpose(0, 1))
+        else:
+            enc_t = torch.zeros(0, batch, t_net.trunk.w_belief.shape[1], dtype=self.dtype, device=self.device)
+        trunk = t_net.trunk
+        return (prior0.contiguous(), enc_t, trunk.w_belief, trunk.w_out, trunk.b_out, kappa.w_state, kappa.b_in,
+                kappa.out.weight, kappa.out.bias, observation.transpose(0, 1).contiguous(), t_net.prepare(),
+                q_net.prepare()[:2], (t_net.min_scale, kappa.family.min_scale, q_net.min_scale))
+
+    def _moment_outputs(self, prior, post, is_first, observed) -> TensorDict:
+        batch, length = is_first.shape
+        return TensorDict({"prior_belief": prior.transpose(0, 1), "posterior_belief": post.transpose(0, 1),
+                           "is_first": is_first, "observed": self._observed(observed, batch, length)},
+                          batch_size=[batch, length])
 
     def _observed(self, observed: Tensor | None, batch: int, length: int) -> Tensor:
         if observed is None:
@@ -534,8 +571,9 @@ def filter_population(models: list[DBMM], observation: Tensor, action: Tensor, m
     """:meth:`DBMM.filter` of the same sequences under every model of ``models`` (a population
     of restarts), with one recursion for all of them where the models allow it.
 
-    Models of one fused architecture (``"bayes"`` / ``"bayes_kappa"`` with the same shapes) run
-    as a single :func:`~dbmm_rl.model.recursion.fused_bayes_filter` call with a member dimension:
+    Models of one fused architecture (``"bayes"`` / ``"bayes_kappa"``, or ``"moment"`` for Gaussian
+    beliefs, with the same shapes) run as a single :func:`~dbmm_rl.model.recursion.fused_bayes_filter`
+    (:func:`~dbmm_rl.model.recursion.fused_moment_filter`) call with a member dimension:
     the per-step work is shared, the time-independent parts (κ's log-likelihoods, encodings) are
     computed per model. Member i's outputs and gradients are those of ``models[i].filter(...)``
     (the tests compare them). Other architectures filter one model after the other.
@@ -551,9 +589,13 @@ def filter_population(models: list[DBMM], observation: Tensor, action: Tensor, m
         return [m.filter(observation, action, mask, initial_prior, prev_observation=prev_observation,
                          prev_action=prev_action, observed=observed) for m in models]
 
-    if len(models) < 2 or not all(m.fused and m._fusable() for m in models):
+    kinds = {m._fused_kind() if m.fused else None for m in models}
+    if len(models) < 2 or len(kinds) > 1 or None in kinds:
         return alone()
     backends = {backend_for(m.fused, m.device) for m in models}
+    if kinds == {"moment"}:
+        return _filter_population_moment(models, backends, observation, action, mask, initial_prior,
+                                         prev_observation, prev_action, observed) or alone()
     prepared = [m._prepare_sequences(observation, action, mask, initial_prior, prev_observation, prev_action,
                                      observed) for m in models]
     inputs = [m._fused_inputs(p[6], p[1], p[0], p[2], p[3], p[4]) for m, p in zip(models, prepared)]
@@ -565,6 +607,26 @@ def filter_population(models: list[DBMM], observation: Tensor, action: Tensor, m
     log_prior, log_post = fused_bayes_filter(*stacked, observed=observed, backend=backends.pop())
     # contiguous per-member outputs: the losses then reduce them in the same order as one model's
     return [m._fused_outputs(log_prior[:, i].contiguous(), log_post[:, i].contiguous(), p[4], p[3], observed)
+            for i, (m, p) in enumerate(zip(models, prepared))]
+
+
+def _filter_population_moment(models, backends, observation, action, mask, initial_prior, prev_observation,
+                              prev_action, observed) -> list[TensorDict] | None:
+    """:func:`filter_population` for moment-matched Gaussian models (None: no common recursion)."""
+    prepared = [m._prepare_sequences(observation, action, mask, initial_prior, prev_observation, prev_action,
+                                     observed) for m in models]
+    inputs = [m._moment_inputs(p[5], p[1], p[0]) for m, p in zip(models, prepared)]
+    shared = [(args[9], args[10], args[11], args[12]) for args in inputs]  # obs, quadratures, min scales
+    same = all(torch.equal(a[0], shared[0][0]) and a[3] == shared[0][3]
+               and all(torch.equal(x, y) for x, y in zip((*a[1], *a[2]), (*shared[0][1], *shared[0][2])))
+               for a in shared)
+    shapes = {tuple(tuple(x.shape) for x in args[:9]) for args in inputs}
+    if len(backends) > 1 or len(shapes) > 1 or not same or len({(m.dtype, m.device) for m in models}) > 1:
+        return None
+    dims = (0, 1, 0, 0, 0, 0, 0, 0, 0)  # prior0 [M, B, 2D], enc_t [L-1, M, B, H], weights [M, ...]
+    stacked = [_StackMembers.apply(dim, *args) for args, dim in zip(zip(*(a[:9] for a in inputs)), dims)]
+    prior, post = fused_moment_filter(*stacked, *shared[0], observed=observed, backend=backends.pop())
+    return [m._moment_outputs(prior[:, i].contiguous(), post[:, i].contiguous(), p[3], observed)
             for i, (m, p) in enumerate(zip(models, prepared))]
 
 

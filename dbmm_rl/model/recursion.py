@@ -40,7 +40,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["BACKENDS", "backend_for", "fused_bayes_filter", "weight_gradients"]
+__all__ = ["BACKENDS", "backend_for", "fused_bayes_filter", "fused_moment_filter", "weight_gradients"]
 
 BACKENDS = ("numpy", "torch")
 
@@ -89,7 +89,14 @@ class _NumpyOps:
 
     @staticmethod
     def relu_(x):
-        return np.maximum(x, 0, out=x)
+        # torch's kernel on the same memory: several times faster than np.maximum, same values
+        torch.from_numpy(x).relu_()
+        return x
+
+    @staticmethod
+    def addcmul(add, a, b):
+        """``add + a * b`` (broadcast) in one pass."""
+        return torch.addcmul(torch.from_numpy(add), torch.from_numpy(a), torch.from_numpy(b)).numpy()
 
     @staticmethod
     def log(x):
@@ -115,6 +122,12 @@ class _NumpyOps:
         return np.ascontiguousarray(np.swapaxes(x, -1, -2))
 
     where = staticmethod(np.where)
+    sqrt = staticmethod(np.sqrt)
+    log1p = staticmethod(np.log1p)
+    minimum = staticmethod(np.minimum)
+    maximum = staticmethod(np.maximum)
+    ones_like = staticmethod(np.ones_like)
+    zeros_like = staticmethod(np.zeros_like)
 
 
 class _TorchOps:
@@ -172,6 +185,20 @@ class _TorchOps:
         return x.transpose(-1, -2).contiguous()
 
     where = staticmethod(torch.where)
+    sqrt = staticmethod(torch.sqrt)
+    log1p = staticmethod(torch.log1p)
+    ones_like = staticmethod(torch.ones_like)
+    zeros_like = staticmethod(torch.zeros_like)
+
+    addcmul = staticmethod(torch.addcmul)
+
+    @staticmethod
+    def minimum(x, value):
+        return torch.clamp_max(x, value)
+
+    @staticmethod
+    def maximum(x, value):
+        return torch.clamp_min(x, value)
 
 
 _OPS = {"numpy": _NumpyOps, "torch": _TorchOps}
@@ -392,3 +419,286 @@ def fused_bayes_filter(log_prior0: Tensor, m_stacked: Tensor, index: Tensor, enc
         observed = None  # the same numbers, without the masking work
     return _FusedBayesFilter.apply(backend, observed, log_prior0, m_stacked, index, enc_t, w1t, w2t, b2t,
                                    enc_q, w1q, w2q, b2q, ll)
+
+
+# ----------------------------------------------------------------------------- Gaussian beliefs
+def _softplus(ops, x):
+    """torch's ``softplus`` (threshold 20: ``x`` itself above it)."""
+    return ops.where(x > 20, x, ops.log1p(ops.exp(ops.minimum(x, 20.0))))
+
+
+def _softplus_grad(ops, x):
+    """``d softplus / dx`` as torch computes it: ``e^x / (e^x + 1)``, 1 above the threshold."""
+    e = ops.exp(ops.minimum(x, 20.0))
+    return ops.where(x > 20, ops.ones_like(x), e / (e + 1))
+
+
+def _mm_nodes(x, w):
+    """``x [..., B, G, I] @ w [..., I, O]`` → ``[..., B, G, O]`` as one matmul over the B·G rows."""
+    s = x.shape
+    return (x.reshape(*s[:-3], s[-3] * s[-2], s[-1]) @ w).reshape(*s[:-1], w.shape[-1])
+
+
+def _affine(ops, x, w, add, members: bool):
+    """``x @ w + add`` for ``x [..., I]``, ``w [(M,) I, O]``, broadcast over x's node axis; with
+    ``I = 1`` (one state dimension) a broadcast multiply-add, which is one pass instead of a
+    matmul with inner size 1 and an add."""
+    if w.shape[-2] != 1:
+        return (_mm_nodes(x, w) if x.ndim > w.ndim else x @ w) + add
+    if members and x.ndim > w.ndim:
+        w = w[:, None]  # [M, 1, 1, O]: over the batch and node axes
+    return ops.addcmul(add, x, w)
+
+
+def _rows(a, g):
+    """``Σ a^T g`` over every leading axis: ``a [..., I]``, ``g [..., O]`` → ``[I, O]``."""
+    return a.reshape(-1, a.shape[-1]).t() @ g.reshape(-1, g.shape[-1])
+
+
+def moment_weight_gradients(saved: dict, grads: dict) -> tuple[Tensor, ...]:
+    """One model's parameter gradients of the fused moment filter from its per-step arrays
+    (torch tensors, time-major, no member dimension): ``(g_w1t, g_w2t, g_b2t, g_wk, g_bk, g_wo, g_bo)``."""
+    g_w1t = _rows(saved["x_t"], grads["a_t"])
+    g_w2t = _rows(saved["h_t"], grads["o_t"])
+    g_b2t = grads["o_t"].reshape(-1, grads["o_t"].shape[-1]).sum(0)
+    g_wk = _rows(saved["x_q"], grads["a_q"]) + _rows(saved["loc"], grads["a_0"])
+    g_bk = grads["a_q"].reshape(-1, grads["a_q"].shape[-1]).sum(0) + grads["a_0"].reshape(-1, grads["a_0"].shape[-1]).sum(0)
+    g_wo = _rows(grads["r_q"], saved["h_q"]) + _rows(grads["r_0"], saved["h_0"])
+    g_bo = grads["r_q"].reshape(-1, grads["r_q"].shape[-1]).sum(0) + grads["r_0"].reshape(-1, grads["r_0"].shape[-1]).sum(0)
+    return g_w1t, g_w2t, g_b2t, g_wk, g_bk, g_wo, g_bo
+
+
+class _FusedMomentFilter(torch.autograd.Function):
+    """The moment-matched Gaussian filter (``"moment"`` T_ω and Q_ψ) with its backward by hand;
+    see :func:`fused_moment_filter`."""
+
+    @staticmethod
+    def forward(ctx, backend, observed, scales, prior0, enc_t, w1t, w2t, b2t, wk, bk, wo, bo, obs, nodes_t,
+                weights_t, nodes_q, weights_q):
+        ops = _OPS[backend]
+        min_t, min_k, min_q = scales
+        members = w1t.dim() == 3
+        length, lead, d = obs.shape[0], tuple(prior0.shape[:-1]), prior0.shape[-1] // 2
+        A = ops.array
+
+        def bias(b, extra):  # [.., n] → broadcastable over the batch (and node) axes of a member
+            return A(b.reshape(b.shape[0], *(1,) * extra, b.shape[-1]) if members else b)
+
+        zt, wt = A(nodes_t), A(weights_t.unsqueeze(-1))  # [Gt, D], [Gt, 1]
+        zq = A(nodes_q)
+        cq = A(torch.log(weights_q) + 0.5 * (nodes_q**2).sum(-1))  # [Gq]
+        W1, W2, WK = A(w1t), A(w2t), A(wk)
+        WOT = ops.transpose(A(wo))  # κ's output layer: raw = h @ wo^T + bo
+        B2g, BK, BKg, BO, BOg = bias(b2t, 2), bias(bk, 1), bias(bk, 2), bias(bo, 1), bias(bo, 2)
+        E, Y = A(enc_t), A(obs)
+        obs_ = None if observed is None else A(observed.t().unsqueeze(-1).to(prior0.dtype))  # [L, B, 1]
+        gt, gq, hid = zt.shape[0], zq.shape[0], W1.shape[-1]
+        like = A(prior0)
+
+        def buf(*shape):
+            return ops.empty(shape, like)
+
+        prior, post = buf(length, *lead, 2 * d), buf(length, *lead, 2 * d)
+        n1 = max(length - 1, 0)
+        s = {"x_t": buf(n1, *lead, gt, d), "h_t": buf(n1, *lead, gt, hid), "o2": buf(n1, *lead, gt, d),
+             "std": buf(n1, *lead, gt, d), "dev": buf(n1, *lead, gt, d),
+             "h_0": buf(length, *lead, hid), "r0": buf(length, *lead, d), "noise": buf(length, *lead, d),
+             "gain": buf(length, *lead, d), "qs_raw": buf(length, *lead, d),
+             "x_q": buf(length, *lead, gq, d), "h_q": buf(length, *lead, gq, hid), "rq": buf(length, *lead, gq, d),
+             "r": buf(length, *lead, gq, d), "zp": buf(length, *lead, gq, d), "zo": buf(length, *lead, gq, d),
+             "w": buf(length, *lead, gq), "dx": buf(length, *lead, gq, d), "psc": buf(length, *lead, d)}
+        prior[0] = like
+        for t in range(length):
+            if t > 0:
+                b = post[t - 1]
+                x = b[..., None, :d] + b[..., None, d:] * zt                      # [.., Gt, D]
+                h = _affine(ops, x, W1, E[t - 1][..., None, :], members)
+                ops.relu_(h)
+                o = _mm_nodes(h, W2) + B2g                                       # [.., Gt, 2D]
+                mean = x + o[..., :d]
+                std = _softplus(ops, o[..., d:]) + min_t
+                pm = (wt * mean).sum(-2)
+                dev = mean - pm[..., None, :]
+                pv = (wt * (std**2 + dev**2)).sum(-2)
+                prior[t][..., :d] = pm
+                prior[t][..., d:] = ops.sqrt(pv)
+                s["x_t"][t - 1], s["h_t"][t - 1], s["o2"][t - 1] = x, h, o[..., d:]
+                s["std"][t - 1], s["dev"][t - 1] = std, dev
+            loc, scale, y = prior[t][..., :d], prior[t][..., d:], Y[t]
+            h0 = _affine(ops, loc, WK, BK, members)
+            ops.relu_(h0)
+            r0 = h0 @ WOT + BO
+            noise = _softplus(ops, r0) + min_k
+            var = scale**2
+            gain = var / (var + noise**2)
+            q_loc = loc + gain * (y - loc)
+            qs_raw = ops.sqrt(var * (1 - gain))
+            qs = ops.maximum(qs_raw, 1e-12)
+            xq = q_loc[..., None, :] + qs[..., None, :] * zq                      # [.., Gq, D]
+            hq = _affine(ops, xq, WK, BKg, members)
+            ops.relu_(hq)
+            rq = _mm_nodes(hq, WOT) + BOg
+            r = _softplus(ops, rq) + min_k
+            zp = (xq - loc[..., None, :]) / scale[..., None, :]
+            zo = (y[..., None, :] - xq) / r
+            lw = cq - 0.5 * (zp**2 + zo**2).sum(-1) - ops.log(r).sum(-1)          # [.., Gq]
+            _, w = _log_softmax_(ops, lw)
+            pl = (w[..., None] * xq).sum(-2)
+            dx = xq - pl[..., None, :]
+            psc = ops.sqrt((w[..., None] * dx**2).sum(-2) + min_q**2)
+            post[t][..., :d] = pl
+            post[t][..., d:] = psc
+            if obs_ is not None:
+                post[t] = ops.where(obs_[t] > 0, post[t], prior[t])
+            for key, value in (("h_0", h0), ("r0", r0), ("noise", noise), ("gain", gain), ("qs_raw", qs_raw),
+                               ("x_q", xq), ("h_q", hq), ("rq", rq), ("r", r), ("zp", zp), ("zo", zo),
+                               ("w", w), ("dx", dx), ("psc", psc)):
+                s[key][t] = value
+        keys = sorted(s)
+        ctx.keys = keys
+        ctx.backend, ctx.obs_, ctx.scales, ctx.members = backend, obs_, scales, members
+        ctx.save_for_backward(prior0, w1t, w2t, wk, wo, obs, nodes_t, weights_t, nodes_q,
+                              ops.tensor(prior), ops.tensor(post), *(ops.tensor(s[k]) for k in keys))
+        return ops.tensor(prior), ops.tensor(post)
+
+    @staticmethod
+    def backward(ctx, g_prior_all, g_post_all):
+        ops = _OPS[ctx.backend]
+        A = ops.array
+        prior0, w1t, w2t, wk, wo, obs, nodes_t, weights_t, nodes_q, prior_t, post_t, *rest = ctx.saved_tensors
+        s_t = dict(zip(ctx.keys, rest))
+        s = {k: A(v) for k, v in s_t.items()}
+        prior, post, Y = A(prior_t), A(post_t), A(obs)
+        length, lead, d = prior.shape[0], tuple(prior.shape[1:-1]), prior.shape[-1] // 2
+        obs_ = ctx.obs_
+        zt, wt, zq = A(nodes_t), A(weights_t.unsqueeze(-1)), A(nodes_q)
+        W1T, W2T, WKT, WO = ops.transpose(A(w1t)), ops.transpose(A(w2t)), ops.transpose(A(wk)), A(wo)
+        gp_all = ops.zeros(tuple(prior.shape), prior) if g_prior_all is None else A(g_prior_all)
+        gq_all = ops.zeros(tuple(post.shape), post) if g_post_all is None else A(g_post_all)
+        n1 = max(length - 1, 0)
+        gt, gq, hid = zt.shape[0], zq.shape[0], W1T.shape[-2]
+        g = {"a_t": ops.empty((n1, *lead, gt, hid), prior), "o_t": ops.empty((n1, *lead, gt, 2 * d), prior),
+             "a_q": ops.empty((length, *lead, gq, hid), prior), "r_q": ops.empty((length, *lead, gq, d), prior),
+             "a_0": ops.empty((length, *lead, hid), prior), "r_0": ops.empty((length, *lead, d), prior)}
+        g_enc = ops.empty((n1, *lead, hid), prior)
+        carry = None
+        g_prior0 = None
+        for t in range(length - 1, -1, -1):
+            g_post = gq_all[t] if carry is None else gq_all[t] + carry
+            g_prior = gp_all[t] + 0  # a copy: it is accumulated into below
+            if obs_ is not None:
+                g_prior += g_post * (1 - obs_[t])
+                g_post = g_post * obs_[t]
+            loc, scale, y = prior[t][..., :d], prior[t][..., d:], Y[t]
+            w, xq, dx, zp, zo, r = s["w"][t], s["x_q"][t], s["dx"][t], s["zp"][t], s["zo"][t], s["r"][t]
+            # posterior moments of the weighted nodes
+            g_pl, g_pvq = g_post[..., :d], g_post[..., d:] / (2 * s["psc"][t])
+            g_w = (g_pl[..., None, :] * xq + g_pvq[..., None, :] * dx**2).sum(-1)                 # [.., Gq]
+            # (the variance's own dependence on the mean vanishes: Σ_g w_g dx_g = 0)
+            g_x = w[..., None] * (g_pl[..., None, :] + 2 * dx * g_pvq[..., None, :])
+            g_lw = w * (g_w - ops.sum_keep(w * g_w))
+            g_zp = -zp * g_lw[..., None]
+            g_zo = -zo * g_lw[..., None]
+            g_r = -g_lw[..., None] / r - g_zo * zo / r
+            g_x += g_zp / scale[..., None, :] - g_zo / r
+            g_loc = -(g_zp / scale[..., None, :]).sum(-2)
+            g_scale = -(g_zp * zp / scale[..., None, :]).sum(-2)
+            # κ's noise at the nodes
+            g_rq = g_r * _softplus_grad(ops, s["rq"][t])
+            g_aq = _mm_nodes(g_rq, WO)
+            g_aq *= s["h_q"][t] > 0
+            g_x += _mm_nodes(g_aq, WKT)
+            g["r_q"][t], g["a_q"][t] = g_rq, g_aq
+            # the Kalman proposal
+            g_qloc, g_qs = g_x.sum(-2), (g_x * zq).sum(-2)
+            qs_raw, gain, noise = s["qs_raw"][t], s["gain"][t], s["noise"][t]
+            var = scale**2
+            g_qv = ops.where(qs_raw >= 1e-12, g_qs / (2 * qs_raw), ops.zeros_like(qs_raw))
+            g_var = g_qv * (1 - gain)
+            g_gain = -g_qv * var + g_qloc * (y - loc)
+            g_loc += g_qloc * (1 - gain)
+            g_den = -g_gain * gain / (var + noise**2)
+            g_var += g_gain / (var + noise**2) + g_den
+            g_r0 = 2 * noise * g_den * _softplus_grad(ops, s["r0"][t])
+            g_a0 = g_r0 @ WO
+            g_a0 *= s["h_0"][t] > 0
+            g_loc += g_a0 @ WKT
+            g["r_0"][t], g["a_0"][t] = g_r0, g_a0
+            g_scale += 2 * scale * g_var
+            g_prior[..., :d] += g_loc
+            g_prior[..., d:] += g_scale
+            if t == 0:
+                g_prior0 = g_prior
+                break
+            # T_ω: moments of the transition law at the nodes of the previous posterior
+            std, dev = s["std"][t - 1], s["dev"][t - 1]
+            g_pm, g_pv = g_prior[..., :d], g_prior[..., d:] / (2 * scale)  # (Σ_g w_g dev_g = 0, as above)
+            g_mean = wt * (g_pm[..., None, :] + 2 * dev * g_pv[..., None, :])
+            g_o = g["o_t"][t - 1]
+            g_o[..., :d] = g_mean
+            g_o[..., d:] = wt * 2 * std * g_pv[..., None, :] * _softplus_grad(ops, s["o2"][t - 1])
+            g_a = _mm_nodes(g_o, W2T)
+            g_a *= s["h_t"][t - 1] > 0
+            g["a_t"][t - 1] = g_a
+            g_enc[t - 1] = g_a.sum(-2)
+            g_x = g_mean + _mm_nodes(g_a, W1T)
+            carry = ops.zeros(tuple(prior.shape[1:]), prior)
+            carry[..., :d] = g_x.sum(-2)
+            carry[..., d:] = (g_x * zt).sum(-2)
+        saved = {"x_t": s_t["x_t"], "h_t": s_t["h_t"], "x_q": s_t["x_q"], "h_q": s_t["h_q"], "h_0": s_t["h_0"],
+                 "loc": prior_t[..., :d]}
+        grads = {k: ops.tensor(v) for k, v in g.items()}
+        if ctx.members:
+            per = [moment_weight_gradients({k: v[:, i].contiguous() for k, v in saved.items()},
+                                           {k: v[:, i].contiguous() for k, v in grads.items()})
+                   for i in range(w1t.shape[0])]
+            weight_grads = tuple(torch.stack(x) for x in zip(*per))
+        else:
+            weight_grads = moment_weight_gradients(saved, grads)
+        return (None, None, None, ops.tensor(g_prior0), ops.tensor(g_enc), *weight_grads, None, None, None,
+                None, None)
+
+
+def fused_moment_filter(prior0: Tensor, enc_t: Tensor, w1t: Tensor, w2t: Tensor, b2t: Tensor, wk: Tensor,
+                        bk: Tensor, wo: Tensor, bo: Tensor, obs: Tensor, quadrature_t: tuple[Tensor, Tensor],
+                        quadrature_q: tuple[Tensor, Tensor], scales: tuple[float, float, float], *,
+                        observed: Tensor | None = None, backend: str = "numpy") -> tuple[Tensor, Tensor]:
+    """The moment-matched Gaussian filter (``architecture="moment"``) with a hand-written backward.
+
+    Per step, for the posterior ``b = (m, s)`` (``[B, D]`` each) — the computation of
+    :class:`~dbmm_rl.model.transition.MomentTransition` and
+    :class:`~dbmm_rl.model.inference.MomentInference`, depth 1::
+
+        x_g  = m + s·z_g                                   # T_ω's Gauss–Hermite nodes
+        o_g  = relu(x_g @ w1t + enc_t[t-1]) @ w2t + b2t
+        mean = x_g + o_g[:D],  std = softplus(o_g[D:]) + min_t
+        prior_t = (Σ w_g mean_g,  sqrt(Σ w_g (std_g² + (mean_g − m̃)²)))
+        σκ(x) = softplus(relu(x @ wk + bk) @ wo^T + bo) + min_k       # κ's noise std
+        Kalman proposal at the prior mean, nodes X_g, self-normalised weights of
+        prior · κ / proposal, posterior_t = (Σ w X, sqrt(Σ w (X − m)² + min_q²))
+
+    Args:
+        prior0: ``[B, 2D]`` b̃ at t = 0 (``cat(loc, scale)``).
+        enc_t: ``[L-1, B, H]`` T_ω's action encodings (``a @ w_context + b_in``).
+        w1t ``[D, H]``, w2t ``[H, 2D]``, b2t ``[2D]``: T_ω's trunk; wk ``[D, H]``, bk ``[H]``,
+            wo ``[D, H]``, bo ``[D]``: κ's noise network (``nn.Linear`` layout for ``wo``).
+        obs: ``[L, B, D]`` observations (no gradient).
+        quadrature_t, quadrature_q: ``(nodes [G, D], weights [G])`` of T_ω and Q_ψ.
+        scales: ``(min_t, min_k, min_q)``: the minimum stds of T_ω, κ and Q_ψ.
+        observed: bool ``[B, L]``; where False the posterior is the prior.
+        backend: ``"numpy"`` (CPU tensors only) or ``"torch"``.
+
+    A population stacks its members as :func:`fused_bayes_filter` does: weights ``[M, ...]``,
+    ``prior0 [M, B, 2D]``, ``enc_t [L-1, M, B, H]``; ``obs`` stays ``[L, B, D]``.
+
+    Returns:
+        ``(prior, posterior)``, each ``[L, B, 2D]`` (time-major; ``[L, M, B, 2D]`` for a population).
+    """
+    if backend not in _OPS:
+        raise ValueError(f"backend: expected one of {BACKENDS}, got {backend!r}")
+    if backend == "numpy" and prior0.device.type != "cpu":
+        raise ValueError(f"backend: 'numpy' runs on CPU tensors only, got device {prior0.device}")
+    if observed is not None and observed.device.type != "meta" and bool(observed.all()):
+        observed = None
+    return _FusedMomentFilter.apply(backend, observed, tuple(float(x) for x in scales), prior0, enc_t, w1t, w2t,
+                                    b2t, wk, bk, wo, bo, obs.detach(), *quadrature_t, *quadrature_q)

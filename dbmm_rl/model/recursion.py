@@ -94,6 +94,18 @@ class _NumpyOps:
         return x
 
     @staticmethod
+    def mm(a, b):
+        """``a @ b``; NumPy's matmul with an inner size of 1 is ~25× slower than torch's."""
+        if a.shape[-1] == 1:
+            return (torch.from_numpy(a) @ torch.from_numpy(b)).numpy()
+        return a @ b
+
+    @staticmethod
+    def sum_nodes(x):
+        """Sum over the node axis (-2) of a wide array (torch's reduction is ~4× faster here)."""
+        return torch.from_numpy(x).sum(-2).numpy()
+
+    @staticmethod
     def addcmul(add, a, b):
         """``add + a * b`` (broadcast) in one pass."""
         return torch.addcmul(torch.from_numpy(add), torch.from_numpy(a), torch.from_numpy(b)).numpy()
@@ -191,6 +203,14 @@ class _TorchOps:
     zeros_like = staticmethod(torch.zeros_like)
 
     addcmul = staticmethod(torch.addcmul)
+
+    @staticmethod
+    def mm(a, b):
+        return a @ b
+
+    @staticmethod
+    def sum_nodes(x):
+        return x.sum(-2)
 
     @staticmethod
     def minimum(x, value):
@@ -433,10 +453,10 @@ def _softplus_grad(ops, x):
     return ops.where(x > 20, ops.ones_like(x), e / (e + 1))
 
 
-def _mm_nodes(x, w):
+def _mm_nodes(ops, x, w):
     """``x [..., B, G, I] @ w [..., I, O]`` → ``[..., B, G, O]`` as one matmul over the B·G rows."""
     s = x.shape
-    return (x.reshape(*s[:-3], s[-3] * s[-2], s[-1]) @ w).reshape(*s[:-1], w.shape[-1])
+    return ops.mm(x.reshape(*s[:-3], s[-3] * s[-2], s[-1]), w).reshape(*s[:-1], w.shape[-1])
 
 
 def _affine(ops, x, w, add, members: bool):
@@ -444,7 +464,7 @@ def _affine(ops, x, w, add, members: bool):
     ``I = 1`` (one state dimension) a broadcast multiply-add, which is one pass instead of a
     matmul with inner size 1 and an add."""
     if w.shape[-2] != 1:
-        return (_mm_nodes(x, w) if x.ndim > w.ndim else x @ w) + add
+        return (_mm_nodes(ops, x, w) if x.ndim > w.ndim else x @ w) + add
     if members and x.ndim > w.ndim:
         w = w[:, None]  # [M, 1, 1, O]: over the batch and node axes
     return ops.addcmul(add, x, w)
@@ -452,7 +472,13 @@ def _affine(ops, x, w, add, members: bool):
 
 def _rows(a, g):
     """``Σ a^T g`` over every leading axis: ``a [..., I]``, ``g [..., O]`` → ``[I, O]``."""
-    return a.reshape(-1, a.shape[-1]).t() @ g.reshape(-1, g.shape[-1])
+    a, g = a.reshape(-1, a.shape[-1]), g.reshape(-1, g.shape[-1])
+    # a tall product with a narrow side is several times faster with the narrow side first
+    return (g.t() @ a).t() if g.shape[-1] < a.shape[-1] else a.t() @ g
+
+
+def _colsum(x):
+    return x.reshape(-1, x.shape[-1]).sum(0)
 
 
 def moment_weight_gradients(saved: dict, grads: dict) -> tuple[Tensor, ...]:
@@ -460,11 +486,11 @@ def moment_weight_gradients(saved: dict, grads: dict) -> tuple[Tensor, ...]:
     (torch tensors, time-major, no member dimension): ``(g_w1t, g_w2t, g_b2t, g_wk, g_bk, g_wo, g_bo)``."""
     g_w1t = _rows(saved["x_t"], grads["a_t"])
     g_w2t = _rows(saved["h_t"], grads["o_t"])
-    g_b2t = grads["o_t"].reshape(-1, grads["o_t"].shape[-1]).sum(0)
+    g_b2t = _colsum(grads["o_t"])
     g_wk = _rows(saved["x_q"], grads["a_q"]) + _rows(saved["loc"], grads["a_0"])
-    g_bk = grads["a_q"].reshape(-1, grads["a_q"].shape[-1]).sum(0) + grads["a_0"].reshape(-1, grads["a_0"].shape[-1]).sum(0)
+    g_bk = _colsum(grads["a_q"]) + _colsum(grads["a_0"])
     g_wo = _rows(grads["r_q"], saved["h_q"]) + _rows(grads["r_0"], saved["h_0"])
-    g_bo = grads["r_q"].reshape(-1, grads["r_q"].shape[-1]).sum(0) + grads["r_0"].reshape(-1, grads["r_0"].shape[-1]).sum(0)
+    g_bo = _colsum(grads["r_q"]) + _colsum(grads["r_0"])
     return g_w1t, g_w2t, g_b2t, g_wk, g_bk, g_wo, g_bo
 
 
@@ -514,7 +540,7 @@ class _FusedMomentFilter(torch.autograd.Function):
                 x = b[..., None, :d] + b[..., None, d:] * zt                      # [.., Gt, D]
                 h = _affine(ops, x, W1, E[t - 1][..., None, :], members)
                 ops.relu_(h)
-                o = _mm_nodes(h, W2) + B2g                                       # [.., Gt, 2D]
+                o = _mm_nodes(ops, h, W2) + B2g                                       # [.., Gt, 2D]
                 mean = x + o[..., :d]
                 std = _softplus(ops, o[..., d:]) + min_t
                 pm = (wt * mean).sum(-2)
@@ -537,7 +563,7 @@ class _FusedMomentFilter(torch.autograd.Function):
             xq = q_loc[..., None, :] + qs[..., None, :] * zq                      # [.., Gq, D]
             hq = _affine(ops, xq, WK, BKg, members)
             ops.relu_(hq)
-            rq = _mm_nodes(hq, WOT) + BOg
+            rq = _mm_nodes(ops, hq, WOT) + BOg
             r = _softplus(ops, rq) + min_k
             zp = (xq - loc[..., None, :]) / scale[..., None, :]
             zo = (y[..., None, :] - xq) / r
@@ -605,9 +631,9 @@ class _FusedMomentFilter(torch.autograd.Function):
             g_scale = -(g_zp * zp / scale[..., None, :]).sum(-2)
             # κ's noise at the nodes
             g_rq = g_r * _softplus_grad(ops, s["rq"][t])
-            g_aq = _mm_nodes(g_rq, WO)
+            g_aq = _mm_nodes(ops, g_rq, WO)
             g_aq *= s["h_q"][t] > 0
-            g_x += _mm_nodes(g_aq, WKT)
+            g_x += _mm_nodes(ops, g_aq, WKT)
             g["r_q"][t], g["a_q"][t] = g_rq, g_aq
             # the Kalman proposal
             g_qloc, g_qs = g_x.sum(-2), (g_x * zq).sum(-2)
@@ -620,7 +646,7 @@ class _FusedMomentFilter(torch.autograd.Function):
             g_den = -g_gain * gain / (var + noise**2)
             g_var += g_gain / (var + noise**2) + g_den
             g_r0 = 2 * noise * g_den * _softplus_grad(ops, s["r0"][t])
-            g_a0 = g_r0 @ WO
+            g_a0 = ops.mm(g_r0, WO)
             g_a0 *= s["h_0"][t] > 0
             g_loc += g_a0 @ WKT
             g["r_0"][t], g["a_0"][t] = g_r0, g_a0
@@ -637,11 +663,11 @@ class _FusedMomentFilter(torch.autograd.Function):
             g_o = g["o_t"][t - 1]
             g_o[..., :d] = g_mean
             g_o[..., d:] = wt * 2 * std * g_pv[..., None, :] * _softplus_grad(ops, s["o2"][t - 1])
-            g_a = _mm_nodes(g_o, W2T)
+            g_a = _mm_nodes(ops, g_o, W2T)
             g_a *= s["h_t"][t - 1] > 0
             g["a_t"][t - 1] = g_a
-            g_enc[t - 1] = g_a.sum(-2)
-            g_x = g_mean + _mm_nodes(g_a, W1T)
+            g_enc[t - 1] = ops.sum_nodes(g_a)
+            g_x = g_mean + _mm_nodes(ops, g_a, W1T)
             carry = ops.zeros(tuple(prior.shape[1:]), prior)
             carry[..., :d] = g_x.sum(-2)
             carry[..., d:] = (g_x * zt).sum(-2)

@@ -15,6 +15,10 @@ Every figure runs the project's own code paths with the trainer's defaults (comp
   until ``paper_ce_dbmm`` is within 1 % of exact, the proper CE within 10 % and within 2 % (report
   only) (``bench_trainer.py``);
 * ``env_steps_per_s``: bridge env rollout at batch 4096 (``bench_env.py``);
+* ``continuous_step_ms`` / ``continuous_step_ratio``, ``population_step_ms`` / ``population_step_ratio``,
+  ``continuous_population_step_ratio``, ``default_step_ratio``, ``grad_step_vs_authors``: the fast
+  paths side by side with their reference loops in this process, interleaved (ratio = fast /
+  reference; ``bench_speedup.py``);
 * ``compile_s``: 0 (nothing is compiled; the first-step overhead is ``warmup_s``);
 * full mode also: every architecture, thread counts, and ``collector=single`` against
   ``collector=multi`` on bridge and continuous (``details.collectors``).
@@ -43,6 +47,7 @@ if str(EXPERIMENTS) not in sys.path:  # the per-part scripts are plain modules, 
     sys.path.insert(0, str(EXPERIMENTS))
 
 import bench_grad_step  # noqa: E402
+import bench_speedup  # noqa: E402
 import bench_trainer  # noqa: E402
 from bench_common import ROOT, BenchConfig, machine_info, set_threads, trainer_config  # noqa: E402
 
@@ -69,6 +74,10 @@ TARGETS: dict[str, Target] = {
     "filter_ratio": Target(3.0, unit="×"),
     "time_to_quality_s": Target(120.0, unit="s"),
     "time_to_ce10_s": Target(300.0, unit="s"),
+    # side by side in one process, interleaved (bench_speedup.py): fused moment filter / generic loop
+    "continuous_step_ratio": Target(1 / 3, unit="×"),
+    # the authors' recorded 1256 ms over the default network's step (pyro is not installed here)
+    "grad_step_vs_authors": Target(50.0, higher_is_better=True, unit="×"),
 }
 
 
@@ -144,6 +153,13 @@ def run(bench: BenchConfig, log: Callable[[str], None] = lambda s: print(s, file
     if not bench.quick:
         log(f"time to quality (trainer subprocess, up to {bench.ttq_timeout:.0f} s) ...")
         details["time_to_quality"] = bench_trainer.time_to_quality(bench)
+    log("fast paths against their reference loops, interleaved (continuous step, populations) ...")
+    # the bridge overrides (sizes) apply to every benchmark of the comparison; its own sizes otherwise
+    speedup = bench_speedup.run(quick=bench.quick, trials=min(bench.trials, 60), batch=bench.grad_batch,
+                                length=bench.grad_length, hidden=bench.grad_hidden, overrides=bench.overrides)
+    details["speedup"] = speedup.pop("speedup_details")
+    details["speedup"]["loadavg"] = speedup.pop("speedup_loadavg")
+    result.update(speedup)
     ttq = details.get("time_to_quality", {})
     result.update(grad_step_ms=details["grad_step"]["grad_step_ms"],
                   compile_s=0.0,  # nothing in the training path is torch.compile'd

@@ -159,6 +159,30 @@ def write_markdown(result: dict[str, Any], path: Path, plot_path: Path | None, j
     if "threads" in det:
         lines += ["", "Gradient step against torch threads: " + ", ".join(
             f"{n} thread(s) {float(v):.1f} ms" for n, v in det["threads"].items()) + "."]
+    if "speedup" in det:
+        sp = det["speedup"]
+        names = {"continuous_step": "continuous step (fused moment filter / generic autograd loop)",
+                 "population_step": "railway population step, members together / one after the other",
+                 "continuous_population_step": "continuous population step, together / one after the other",
+                 "default_step": "bridge default step (fused Bayes filter / generic autograd loop)"}
+        lines += ["", "## Fast paths side by side (same process, interleaved)", "",
+                  "Each pair alternates fast and reference runs; the ratio is the median of the per-round "
+                  f"ratios (load average {sp['loadavg'][0]} at start, {sp['loadavg'][1]} at end).", "",
+                  "| pair | fast (ms, wall / CPU) | reference (ms, wall / CPU) | ratio (wall / CPU) | rounds |",
+                  "|---|---|---|---|---|"]
+        for key, label in names.items():
+            x = sp.get(key)
+            if x is None:
+                continue
+            extra = f" ({x['members']} members)" if "members" in x else ""
+            lines.append(f"| {label}{extra} | {x['fast_ms']:.1f} / {x['fast_cpu_ms']:.1f} | "
+                         f"{x['reference_ms']:.1f} / {x['reference_cpu_ms']:.1f} | {x['ratio']:.3f} / "
+                         f"{_fmt(x['cpu_ratio'])} | {x['rounds']} |")
+        if "default_step" in sp:
+            lines += ["", f"Default step against the authors' recorded 1256 ms: {sp['default_step']['vs_authors']:.1f}× "
+                          f"(wall), {sp['default_step']['vs_authors_cpu']:.1f}× (CPU). Their Pyro code cannot run "
+                          "in this environment (no `pyro`), so the comparison is against the recorded figure, not "
+                          "side by side."]
     lines += ["", "## Scaling of the gradient step", "",
               f"![grad step scaling]({os.path.relpath(plot_path, path.parent) if plot_path else ''})", "",
               "| axis | size → grad step (ms) |", "|---|---|"]
@@ -167,7 +191,7 @@ def write_markdown(result: dict[str, Any], path: Path, plot_path: Path | None, j
     lines += ["", "## Commands", "", "```",
               "python experiments/bench.py --json bench.json --markdown BENCHMARKS.md "
               "--plot docs/figures/bench_scaling.png   # full, ~6 min (mostly the trainer run)",
-              "python experiments/bench.py --quick --json /tmp/bench_quick.json                  # < 50 s idle",
+              "python experiments/bench.py --quick --json /tmp/bench_quick.json                  # ~1.5 min idle",
               "python experiments/bench.py --quick --profile /tmp/bench_profile                   # + cProfile dumps",
               "python experiments/bench_render.py bench.json --markdown BENCHMARKS.md          # re-render only",
               "```", "",

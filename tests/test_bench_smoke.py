@@ -20,6 +20,7 @@ import bench  # noqa: E402
 import bench_common  # noqa: E402
 import bench_grad_step  # noqa: E402
 import bench_render  # noqa: E402
+import bench_speedup  # noqa: E402
 import bench_trainer  # noqa: E402
 
 TINY_OVERRIDES = ("env.horizon=5", "loop.batch_size=2", "loop.updates=2", "loop.evaluations=2")
@@ -91,7 +92,10 @@ def tiny_result(tmp_path_factory):
 # The JSON keys of `bench.py --quick` (top level and per part), as the benchmark has always written them.
 QUICK_KEYS = {"bench_config", "bench_wall_s", "collect_s", "compile_s", "details", "env_steps_per_s", "epoch_s",
               "filter_ratio", "grad_step_ms", "loadavg_end", "loadavg_start", "machine", "mode", "scaling", "targets",
-              "time_to_ce10_s", "time_to_ce2_s", "time_to_quality_s", "trainer_defaults"}
+              "time_to_ce10_s", "time_to_ce2_s", "time_to_quality_s", "trainer_defaults",
+              # the fast paths against their reference loops (bench_speedup.py), added later
+              "continuous_step_ms", "continuous_step_ratio", "population_step_ms", "population_step_ratio",
+              "continuous_population_step_ratio", "default_step_ratio", "grad_step_vs_authors"}
 QUICK_DETAIL_KEYS = {
     "grad_step": {"T", "architecture", "batch", "cpu_share", "estimator", "grad_step_ms", "grad_step_ms_cpu",
                   "hidden", "prior", "warmup_s"},
@@ -102,6 +106,7 @@ QUICK_DETAIL_KEYS = {
             "steps"},
     "filter": {"architecture", "batch", "belief_filter_step_ms", "dbmm_step_ms", "exact_filter_step_ms",
                "filter_ratio", "transform_overhead_ms"},
+    "speedup": {"continuous_step", "population_step", "continuous_population_step", "default_step", "loadavg"},
 }
 
 
@@ -130,6 +135,13 @@ def test_run_tiny_has_every_key(tiny_result):
     f = d["filter"]
     assert f["filter_ratio"] == pytest.approx(f["belief_filter_step_ms"] / f["exact_filter_step_ms"])
     assert d["env"]["batch"] == 8
+    sp = d["speedup"]
+    for pair in ("continuous_step", "population_step", "continuous_population_step", "default_step"):
+        x = sp[pair]
+        assert x["rounds"] == 3 and x["fast_ms"] > 0 and x["reference_ms"] > 0, pair
+    assert sp["population_step"]["members"] == 4 and sp["continuous_population_step"]["members"] == 2
+    assert r["population_step_ratio"] == sp["population_step"]["ratio"]
+    assert r["grad_step_vs_authors"] == pytest.approx(bench_speedup.AUTHORS_STEP_MS / sp["default_step"]["fast_ms"])
     json.dumps(r)  # JSON-ready
 
 

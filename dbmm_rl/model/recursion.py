@@ -36,6 +36,8 @@ True
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 from torch import Tensor
@@ -77,11 +79,13 @@ class _NumpyOps:
 
     @staticmethod
     def take(x, index):
-        return np.take_along_axis(x, index, -1)
+        """``x.flat[index]`` (``index`` into the flattened contiguous ``x``)."""
+        return np.take(x, index)
 
     @staticmethod
     def put(dst, index, values):
-        np.put_along_axis(dst, index, values, -1)
+        """``dst.flat[index] = values`` in place (``dst`` contiguous)."""
+        np.put(dst, index, values)
 
     @staticmethod
     def matmul(a, b, out):
@@ -103,7 +107,13 @@ class _NumpyOps:
     @staticmethod
     def sum_nodes(x):
         """Sum over the node axis (-2) of a wide array (torch's reduction is ~4× faster here)."""
-        return torch.from_numpy(x).sum(-2).numpy()
+        return torch.from_numpy(np.ascontiguousarray(x)).sum(-2).numpy()
+
+    @staticmethod
+    def swap(x):
+        return np.swapaxes(x, -1, -2)
+
+    array_copy = staticmethod(np.ascontiguousarray)
 
     @staticmethod
     def addcmul(add, a, b):
@@ -163,11 +173,11 @@ class _TorchOps:
 
     @staticmethod
     def take(x, index):
-        return torch.gather(x, -1, index)
+        return torch.take(x, index)
 
     @staticmethod
     def put(dst, index, values):
-        dst.scatter_(-1, index, values)
+        dst.put_(index, values)
 
     @staticmethod
     def matmul(a, b, out):
@@ -213,6 +223,14 @@ class _TorchOps:
         return x.sum(-2)
 
     @staticmethod
+    def swap(x):
+        return x.transpose(-1, -2)
+
+    @staticmethod
+    def array_copy(x):
+        return x.contiguous()
+
+    @staticmethod
     def minimum(x, value):
         return torch.clamp_max(x, value)
 
@@ -232,6 +250,14 @@ def _log_softmax_(ops, z):
     z -= ops.log(s)
     e /= s
     return z, e
+
+
+def _flat_index(index: Tensor, width: int) -> Tensor:
+    """The columns ``index [L-1, ..., K]`` of each row's ``[..., width]`` block (``width = A·K``)
+    as indices into the flattened block: one flat gather per step instead of a gather along an axis."""
+    lead = index.shape[1:-1]
+    rows = torch.arange(math.prod(lead), device=index.device).reshape(*lead, 1)
+    return index + rows * width
 
 
 def weight_gradients(prior: Tensor, post: Tensor, h_q: Tensor, gy: Tensor, ghq: Tensor, h_t: Tensor,
@@ -277,7 +303,8 @@ class _FusedBayesFilter(torch.autograd.Function):
         if members:  # biases [M, K] broadcast over the batch as [M, 1, K]
             b2q, b2t = b2q.unsqueeze(-2), b2t.unsqueeze(-2)
         bias = (ll + b2q) if ll is not None else b2q.expand(length, *lead, k)
-        m, i_, et, eq = ops.array(m_stacked), ops.array(index), ops.array(enc_t), ops.array(enc_q)
+        m, et, eq = ops.array(m_stacked), ops.array(enc_t), ops.array(enc_q)
+        i_ = ops.array(_flat_index(index, m_stacked.shape[-1]))
         w1t_, w2t_, b2t_, w1q_, w2q_ = (ops.array(x) for x in (w1t, w2t, b2t, w1q, w2q))
         bias = ops.array(bias)
         # [L, (1,) B, 1] "is this step observed" (None: all are); masked rows keep posterior = prior
@@ -341,7 +368,7 @@ class _FusedBayesFilter(torch.autograd.Function):
         w2q_t, w1q_t = ops.transpose(ops.array(w2q)), ops.transpose(ops.array(w1q))
         w2t_t, w1t_t = ops.transpose(ops.array(w2t)), ops.transpose(ops.array(w1t))
         m_t = ops.transpose(ops.array(m_stacked))
-        idx = ops.array(index)
+        idx = ops.array(_flat_index(index, m_stacked.shape[-1]))
         gy_all = ops.empty(tuple(post.shape), post)
         ghq = ops.empty(tuple(h_q.shape), h_q)
         gz_all = ops.empty((max(length - 1, 0), *lead, k), prior)
@@ -470,28 +497,18 @@ def _affine(ops, x, w, add, members: bool):
     return ops.addcmul(add, x, w)
 
 
-def _rows(a, g):
-    """``Σ a^T g`` over every leading axis: ``a [..., I]``, ``g [..., O]`` → ``[I, O]``."""
-    a, g = a.reshape(-1, a.shape[-1]), g.reshape(-1, g.shape[-1])
-    # a tall product with a narrow side is several times faster with the narrow side first
-    return (g.t() @ a).t() if g.shape[-1] < a.shape[-1] else a.t() @ g
+def _accumulate(ops, acc, g, a, members: bool):
+    """``acc += Σ_rows g^T a`` per member: ``g [..., O]``, ``a [..., I]`` over their batch (and node)
+    rows → ``acc [(M,) O, I]``; one small product per step, while both arrays are in cache."""
+    lead = 1 if members else 0
+    g2 = g.reshape(*g.shape[:lead], -1, g.shape[-1])
+    a2 = a.reshape(*a.shape[:lead], -1, a.shape[-1])
+    acc += ops.swap(g2) @ a2
 
 
-def _colsum(x):
-    return x.reshape(-1, x.shape[-1]).sum(0)
-
-
-def moment_weight_gradients(saved: dict, grads: dict) -> tuple[Tensor, ...]:
-    """One model's parameter gradients of the fused moment filter from its per-step arrays
-    (torch tensors, time-major, no member dimension): ``(g_w1t, g_w2t, g_b2t, g_wk, g_bk, g_wo, g_bo)``."""
-    g_w1t = _rows(saved["x_t"], grads["a_t"])
-    g_w2t = _rows(saved["h_t"], grads["o_t"])
-    g_b2t = _colsum(grads["o_t"])
-    g_wk = _rows(saved["x_q"], grads["a_q"]) + _rows(saved["loc"], grads["a_0"])
-    g_bk = _colsum(grads["a_q"]) + _colsum(grads["a_0"])
-    g_wo = _rows(grads["r_q"], saved["h_q"]) + _rows(grads["r_0"], saved["h_0"])
-    g_bo = _colsum(grads["r_q"]) + _colsum(grads["r_0"])
-    return g_w1t, g_w2t, g_b2t, g_wk, g_bk, g_wo, g_bo
+def _accumulate_bias(ops, acc, g, members: bool):
+    lead = 1 if members else 0
+    acc += ops.sum_nodes(g.reshape(*g.shape[:lead], -1, g.shape[-1]))
 
 
 class _FusedMomentFilter(torch.autograd.Function):
@@ -601,12 +618,16 @@ class _FusedMomentFilter(torch.autograd.Function):
         W1T, W2T, WKT, WO = ops.transpose(A(w1t)), ops.transpose(A(w2t)), ops.transpose(A(wk)), A(wo)
         gp_all = ops.zeros(tuple(prior.shape), prior) if g_prior_all is None else A(g_prior_all)
         gq_all = ops.zeros(tuple(post.shape), post) if g_post_all is None else A(g_post_all)
-        n1 = max(length - 1, 0)
-        gt, gq, hid = zt.shape[0], zq.shape[0], W1T.shape[-2]
-        g = {"a_t": ops.empty((n1, *lead, gt, hid), prior), "o_t": ops.empty((n1, *lead, gt, 2 * d), prior),
-             "a_q": ops.empty((length, *lead, gq, hid), prior), "r_q": ops.empty((length, *lead, gq, d), prior),
-             "a_0": ops.empty((length, *lead, hid), prior), "r_0": ops.empty((length, *lead, d), prior)}
-        g_enc = ops.empty((n1, *lead, hid), prior)
+        gt, hid = zt.shape[0], W1T.shape[-2]
+        members = ctx.members
+        m_ = tuple(prior.shape[1:2]) if members else ()
+        # weight gradients, accumulated step by step (transposed: [(M,) out, in] for w1t, w2t, wk)
+        acc = {"w1t": ops.zeros((*m_, hid, d), prior), "w2t": ops.zeros((*m_, 2 * d, hid), prior),
+               "b2t": ops.zeros((*m_, 2 * d), prior), "wk": ops.zeros((*m_, hid, d), prior),
+               "bk": ops.zeros((*m_, hid), prior), "wo": ops.zeros((*m_, d, hid), prior),
+               "bo": ops.zeros((*m_, d), prior)}
+        g_o = ops.empty((*lead, gt, 2 * d), prior)
+        g_enc = ops.empty((max(length - 1, 0), *lead, hid), prior)
         carry = None
         g_prior0 = None
         for t in range(length - 1, -1, -1):
@@ -634,7 +655,10 @@ class _FusedMomentFilter(torch.autograd.Function):
             g_aq = _mm_nodes(ops, g_rq, WO)
             g_aq *= s["h_q"][t] > 0
             g_x += _mm_nodes(ops, g_aq, WKT)
-            g["r_q"][t], g["a_q"][t] = g_rq, g_aq
+            _accumulate(ops, acc["wk"], g_aq, xq, members)
+            _accumulate_bias(ops, acc["bk"], g_aq, members)
+            _accumulate(ops, acc["wo"], g_rq, s["h_q"][t], members)
+            _accumulate_bias(ops, acc["bo"], g_rq, members)
             # the Kalman proposal
             g_qloc, g_qs = g_x.sum(-2), (g_x * zq).sum(-2)
             qs_raw, gain, noise = s["qs_raw"][t], s["gain"][t], s["noise"][t]
@@ -649,7 +673,10 @@ class _FusedMomentFilter(torch.autograd.Function):
             g_a0 = ops.mm(g_r0, WO)
             g_a0 *= s["h_0"][t] > 0
             g_loc += g_a0 @ WKT
-            g["r_0"][t], g["a_0"][t] = g_r0, g_a0
+            _accumulate(ops, acc["wk"], g_a0, loc, members)
+            _accumulate_bias(ops, acc["bk"], g_a0, members)
+            _accumulate(ops, acc["wo"], g_r0, s["h_0"][t], members)
+            _accumulate_bias(ops, acc["bo"], g_r0, members)
             g_scale += 2 * scale * g_var
             g_prior[..., :d] += g_loc
             g_prior[..., d:] += g_scale
@@ -660,27 +687,21 @@ class _FusedMomentFilter(torch.autograd.Function):
             std, dev = s["std"][t - 1], s["dev"][t - 1]
             g_pm, g_pv = g_prior[..., :d], g_prior[..., d:] / (2 * scale)  # (Σ_g w_g dev_g = 0, as above)
             g_mean = wt * (g_pm[..., None, :] + 2 * dev * g_pv[..., None, :])
-            g_o = g["o_t"][t - 1]
             g_o[..., :d] = g_mean
             g_o[..., d:] = wt * 2 * std * g_pv[..., None, :] * _softplus_grad(ops, s["o2"][t - 1])
             g_a = _mm_nodes(ops, g_o, W2T)
             g_a *= s["h_t"][t - 1] > 0
-            g["a_t"][t - 1] = g_a
+            _accumulate(ops, acc["w2t"], g_o, s["h_t"][t - 1], members)
+            _accumulate_bias(ops, acc["b2t"], g_o, members)
+            _accumulate(ops, acc["w1t"], g_a, s["x_t"][t - 1], members)
             g_enc[t - 1] = ops.sum_nodes(g_a)
             g_x = g_mean + _mm_nodes(ops, g_a, W1T)
             carry = ops.zeros(tuple(prior.shape[1:]), prior)
             carry[..., :d] = g_x.sum(-2)
             carry[..., d:] = (g_x * zt).sum(-2)
-        saved = {"x_t": s_t["x_t"], "h_t": s_t["h_t"], "x_q": s_t["x_q"], "h_q": s_t["h_q"], "h_0": s_t["h_0"],
-                 "loc": prior_t[..., :d]}
-        grads = {k: ops.tensor(v) for k, v in g.items()}
-        if ctx.members:
-            per = [moment_weight_gradients({k: v[:, i].contiguous() for k, v in saved.items()},
-                                           {k: v[:, i].contiguous() for k, v in grads.items()})
-                   for i in range(w1t.shape[0])]
-            weight_grads = tuple(torch.stack(x) for x in zip(*per))
-        else:
-            weight_grads = moment_weight_gradients(saved, grads)
+        T = ops.swap
+        weight_grads = tuple(ops.tensor(ops.array_copy(x)) for x in (
+            T(acc["w1t"]), T(acc["w2t"]), acc["b2t"], T(acc["wk"]), acc["bk"], acc["wo"], acc["bo"]))
         return (None, None, None, ops.tensor(g_prior0), ops.tensor(g_enc), *weight_grads, None, None, None,
                 None, None)
 

@@ -22,10 +22,12 @@ step (one batched call), the actions' and observations' first-layer contribution
 quantities (softmax of the Bayes matrices). The loop itself runs on raw tensors; the TensorDict
 is built once at the end.
 
-Speed: for the Bayes-structured networks (``architecture="bayes"``/``"bayes_kappa"``, depth 1)
-``filter`` runs through :mod:`dbmm_rl.model.recursion`, the same recursion with a hand-written backward
-through time (NumPy on CPU, torch elsewhere; ``DBMM.fused = "torch"`` forces torch); ``DBMM.fused
-= False`` switches back to the generic autograd loop, the reference; the tests check they agree.
+Speed: for the Bayes-structured networks (``architecture="bayes"``/``"bayes_kappa"``, depth 1) and
+the moment-matched Gaussian filter (``architecture="moment"``) ``filter`` runs through
+:mod:`dbmm_rl.model.recursion`, the same recursion with a hand-written backward through time (NumPy
+on CPU, torch elsewhere; ``DBMM.fused = "torch"`` forces torch); ``DBMM.fused = False`` switches
+back to the generic autograd loop, the reference; the tests check they agree.
+:func:`filter_population` filters several models of one such architecture in one recursion.
 Run training with ``torch.set_num_threads(1)``: every tensor in the loop is tiny (why:
 docs/EXPERIMENTS.md, "Filter loop speed").
 
@@ -34,6 +36,7 @@ Public API::
     model = build_dbmm(belief="categorical", n_states=5, n_actions=4, action_dim=None,
                        observation="categorical", n_observations=3, architecture="bayes")
     td = model.filter(observation, action, mask)       # TensorDict [B, L]
+    tds = filter_population([model, other], observation, action)   # one TensorDict per model
     prior, posterior = model.initial_posterior(o_0)    # at reset
     prior, posterior = model.step(posterior, a, o)     # online
     sim = model.generate(action, generator)            # learned model as a simulator
@@ -435,9 +438,6 @@ class DBMM(nn.Module):
             prior, log_prior = initial_prior, self._log(initial_prior)
 
         return observation, action, prev_obs_seq, is_first, obs_ll, prior, log_prior
-
-    def _fusable(self) -> bool:
-        return self._fused_kind() is not None
 
     def _fused_kind(self) -> str | None:
         """Which fused recursion of :mod:`dbmm_rl.model.recursion` filters this model: ``"bayes"``

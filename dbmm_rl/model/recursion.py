@@ -1,4 +1,10 @@
-"""The fast path of the Bayes-structured filter: one recursion with a hand-written backward.
+"""The fast paths of the filter: recursions with a hand-written backward through time.
+
+Two of them: :func:`fused_bayes_filter` (Bayes-structured categorical networks, below) and
+:func:`fused_moment_filter` (the moment-matched Gaussian filter of ``architecture="moment"``,
+its docstring gives the per-step computation). Both take an optional leading member dimension on
+every weight, so that a population of models runs as one recursion (``filter_population`` in
+:mod:`dbmm_rl.model.dbmm`).
 
 A DBMM whose T_ω is :class:`~dbmm_rl.model.transition.BayesTransition` and whose Q_ψ is
 :class:`~dbmm_rl.model.inference.BayesInference` (depth 1 each) filters with the recursion below.

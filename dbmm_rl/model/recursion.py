@@ -112,7 +112,10 @@ class _NumpyOps:
 
     @staticmethod
     def sum_nodes(x):
-        """Sum over the node axis (-2) of a wide array (torch's reduction is ~4× faster here)."""
+        """Sum over axis -2; for wide arrays by torch's reduction (~4× faster than NumPy's there,
+        slower for narrow ones)."""
+        if x.shape[-1] < 32:
+            return x.sum(-2)
         return torch.from_numpy(np.ascontiguousarray(x)).sum(-2).numpy()
 
     @staticmethod

@@ -525,7 +525,7 @@ class _FusedMomentFilter(torch.autograd.Function):
     see :func:`fused_moment_filter`."""
 
     @staticmethod
-    def forward(ctx, backend, observed, scales, prior0, enc_t, w1t, w2t, b2t, wk, bk, wo, bo, obs, nodes_t,
+    def forward(ctx, backend, observed, scales, save, prior0, enc_t, w1t, w2t, b2t, wk, bk, wo, bo, obs, nodes_t,
                 weights_t, nodes_q, weights_q):
         ops = _OPS[backend]
         min_t, min_k, min_q = scales
@@ -551,14 +551,16 @@ class _FusedMomentFilter(torch.autograd.Function):
             return ops.empty(shape, like)
 
         prior, post = buf(length, *lead, 2 * d), buf(length, *lead, 2 * d)
-        n1 = max(length - 1, 0)
+        n1 = max(length - 1, 0) if save else 0  # save: keep what the backward reads (False: no gradient)
+        length_s = length if save else 0
         s = {"x_t": buf(n1, *lead, gt, d), "h_t": buf(n1, *lead, gt, hid), "o2": buf(n1, *lead, gt, d),
              "std": buf(n1, *lead, gt, d), "dev": buf(n1, *lead, gt, d),
-             "h_0": buf(length, *lead, hid), "r0": buf(length, *lead, d), "noise": buf(length, *lead, d),
-             "gain": buf(length, *lead, d), "qs_raw": buf(length, *lead, d),
-             "x_q": buf(length, *lead, gq, d), "h_q": buf(length, *lead, gq, hid), "rq": buf(length, *lead, gq, d),
-             "r": buf(length, *lead, gq, d), "zp": buf(length, *lead, gq, d), "zo": buf(length, *lead, gq, d),
-             "w": buf(length, *lead, gq), "dx": buf(length, *lead, gq, d), "psc": buf(length, *lead, d)}
+             "h_0": buf(length_s, *lead, hid), "r0": buf(length_s, *lead, d), "noise": buf(length_s, *lead, d),
+             "gain": buf(length_s, *lead, d), "qs_raw": buf(length_s, *lead, d),
+             "x_q": buf(length_s, *lead, gq, d), "h_q": buf(length_s, *lead, gq, hid),
+             "rq": buf(length_s, *lead, gq, d),
+             "r": buf(length_s, *lead, gq, d), "zp": buf(length_s, *lead, gq, d), "zo": buf(length_s, *lead, gq, d),
+             "w": buf(length_s, *lead, gq), "dx": buf(length_s, *lead, gq, d), "psc": buf(length_s, *lead, d)}
         prior[0] = like
         for t in range(length):
             if t > 0:
@@ -574,8 +576,9 @@ class _FusedMomentFilter(torch.autograd.Function):
                 pv = (wt * (std**2 + dev**2)).sum(-2)
                 prior[t][..., :d] = pm
                 prior[t][..., d:] = ops.sqrt(pv)
-                s["x_t"][t - 1], s["h_t"][t - 1], s["o2"][t - 1] = x, h, o[..., d:]
-                s["std"][t - 1], s["dev"][t - 1] = std, dev
+                if save:
+                    s["x_t"][t - 1], s["h_t"][t - 1], s["o2"][t - 1] = x, h, o[..., d:]
+                    s["std"][t - 1], s["dev"][t - 1] = std, dev
             loc, scale, y = prior[t][..., :d], prior[t][..., d:], Y[t]
             h0 = _affine(ops, loc, WK, BK, members)
             ops.relu_(h0)
@@ -602,7 +605,7 @@ class _FusedMomentFilter(torch.autograd.Function):
             post[t][..., d:] = psc
             if obs_ is not None:
                 post[t] = ops.where(obs_[t] > 0, post[t], prior[t])
-            for key, value in (("h_0", h0), ("r0", r0), ("noise", noise), ("gain", gain), ("qs_raw", qs_raw),
+            for key, value in () if not save else (("h_0", h0), ("r0", r0), ("noise", noise), ("gain", gain), ("qs_raw", qs_raw),
                                ("x_q", xq), ("h_q", hq), ("rq", rq), ("r", r), ("zp", zp), ("zo", zo),
                                ("w", w), ("dx", dx), ("psc", psc)):
                 s[key][t] = value
@@ -711,7 +714,7 @@ class _FusedMomentFilter(torch.autograd.Function):
         T = ops.swap
         weight_grads = tuple(ops.tensor(ops.array_copy(x)) for x in (
             T(acc["w1t"]), T(acc["w2t"]), acc["b2t"], T(acc["wk"]), acc["bk"], acc["wo"], acc["bo"]))
-        return (None, None, None, ops.tensor(g_prior0), ops.tensor(g_enc), *weight_grads, None, None, None,
+        return (None, None, None, None, ops.tensor(g_prior0), ops.tensor(g_enc), *weight_grads, None, None, None,
                 None, None)
 
 
@@ -756,5 +759,7 @@ def fused_moment_filter(prior0: Tensor, enc_t: Tensor, w1t: Tensor, w2t: Tensor,
         raise ValueError(f"backend: 'numpy' runs on CPU tensors only, got device {prior0.device}")
     if observed is not None and observed.device.type != "meta" and bool(observed.all()):
         observed = None
-    return _FusedMomentFilter.apply(backend, observed, tuple(float(x) for x in scales), prior0, enc_t, w1t, w2t,
-                                    b2t, wk, bk, wo, bo, obs.detach(), *quadrature_t, *quadrature_q)
+    params = (prior0, enc_t, w1t, w2t, b2t, wk, bk, wo, bo)
+    save = torch.is_grad_enabled() and any(x.requires_grad for x in params)
+    return _FusedMomentFilter.apply(backend, observed, tuple(float(x) for x in scales), save, *params, obs.detach(),
+                                    *quadrature_t, *quadrature_q)

@@ -605,10 +605,11 @@ class _FusedMomentFilter(torch.autograd.Function):
             post[t][..., d:] = psc
             if obs_ is not None:
                 post[t] = ops.where(obs_[t] > 0, post[t], prior[t])
-            for key, value in () if not save else (("h_0", h0), ("r0", r0), ("noise", noise), ("gain", gain), ("qs_raw", qs_raw),
-                               ("x_q", xq), ("h_q", hq), ("rq", rq), ("r", r), ("zp", zp), ("zo", zo),
-                               ("w", w), ("dx", dx), ("psc", psc)):
-                s[key][t] = value
+            if save:
+                for key, value in (("h_0", h0), ("r0", r0), ("noise", noise), ("gain", gain), ("qs_raw", qs_raw),
+                                   ("x_q", xq), ("h_q", hq), ("rq", rq), ("r", r), ("zp", zp), ("zo", zo),
+                                   ("w", w), ("dx", dx), ("psc", psc)):
+                    s[key][t] = value
         keys = sorted(s)
         ctx.keys = keys
         ctx.backend, ctx.obs_, ctx.scales, ctx.members = backend, obs_, scales, members

@@ -1,4 +1,10 @@
-"""The fast path of the Bayes-structured filter: one recursion with a hand-written backward.
+"""The fast paths of the filter: recursions with a hand-written backward through time.
+
+Two of them: :func:`fused_bayes_filter` (Bayes-structured categorical networks, below) and
+:func:`fused_moment_filter` (the moment-matched Gaussian filter of ``architecture="moment"``,
+its docstring gives the per-step computation). Both take an optional leading member dimension on
+every weight, so that a population of models runs as one recursion (``filter_population`` in
+:mod:`dbmm_rl.model.dbmm`).
 
 A DBMM whose T_ω is :class:`~dbmm_rl.model.transition.BayesTransition` and whose Q_ψ is
 :class:`~dbmm_rl.model.inference.BayesInference` (depth 1 each) filters with the recursion below.
@@ -36,11 +42,13 @@ True
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["BACKENDS", "backend_for", "fused_bayes_filter", "weight_gradients"]
+__all__ = ["BACKENDS", "backend_for", "fused_bayes_filter", "fused_moment_filter", "weight_gradients"]
 
 BACKENDS = ("numpy", "torch")
 
@@ -77,11 +85,13 @@ class _NumpyOps:
 
     @staticmethod
     def take(x, index):
-        return np.take_along_axis(x, index, 1)
+        """``x.flat[index]`` (``index`` into the flattened contiguous ``x``)."""
+        return np.take(x, index)
 
     @staticmethod
     def put(dst, index, values):
-        np.put_along_axis(dst, index, values, 1)
+        """``dst.flat[index] = values`` in place (``dst`` contiguous)."""
+        np.put(dst, index, values)
 
     @staticmethod
     def matmul(a, b, out):
@@ -89,7 +99,35 @@ class _NumpyOps:
 
     @staticmethod
     def relu_(x):
-        return np.maximum(x, 0, out=x)
+        # torch's kernel on the same memory: several times faster than np.maximum, same values
+        torch.from_numpy(x).relu_()
+        return x
+
+    @staticmethod
+    def mm(a, b):
+        """``a @ b``; NumPy's matmul with an inner size of 1 is ~25× slower than torch's."""
+        if a.shape[-1] == 1:
+            return (torch.from_numpy(a) @ torch.from_numpy(b)).numpy()
+        return a @ b
+
+    @staticmethod
+    def sum_nodes(x):
+        """Sum over axis -2; for wide arrays by torch's reduction (~4× faster than NumPy's there,
+        slower for narrow ones)."""
+        if x.shape[-1] < 32:
+            return x.sum(-2)
+        return torch.from_numpy(np.ascontiguousarray(x)).sum(-2).numpy()
+
+    @staticmethod
+    def swap(x):
+        return np.swapaxes(x, -1, -2)
+
+    array_copy = staticmethod(np.ascontiguousarray)
+
+    @staticmethod
+    def addcmul(add, a, b):
+        """``add + a * b`` (broadcast) in one pass."""
+        return torch.addcmul(torch.from_numpy(add), torch.from_numpy(a), torch.from_numpy(b)).numpy()
 
     @staticmethod
     def log(x):
@@ -112,9 +150,15 @@ class _NumpyOps:
 
     @staticmethod
     def transpose(x):
-        return np.ascontiguousarray(x.T)
+        return np.ascontiguousarray(np.swapaxes(x, -1, -2))
 
     where = staticmethod(np.where)
+    sqrt = staticmethod(np.sqrt)
+    log1p = staticmethod(np.log1p)
+    minimum = staticmethod(np.minimum)
+    maximum = staticmethod(np.maximum)
+    ones_like = staticmethod(np.ones_like)
+    zeros_like = staticmethod(np.zeros_like)
 
 
 class _TorchOps:
@@ -138,11 +182,11 @@ class _TorchOps:
 
     @staticmethod
     def take(x, index):
-        return torch.gather(x, 1, index)
+        return torch.take(x, index)
 
     @staticmethod
     def put(dst, index, values):
-        dst.scatter_(1, index, values)
+        dst.put_(index, values)
 
     @staticmethod
     def matmul(a, b, out):
@@ -169,9 +213,39 @@ class _TorchOps:
 
     @staticmethod
     def transpose(x):
-        return x.t().contiguous()
+        return x.transpose(-1, -2).contiguous()
 
     where = staticmethod(torch.where)
+    sqrt = staticmethod(torch.sqrt)
+    log1p = staticmethod(torch.log1p)
+    ones_like = staticmethod(torch.ones_like)
+    zeros_like = staticmethod(torch.zeros_like)
+
+    addcmul = staticmethod(torch.addcmul)
+
+    @staticmethod
+    def mm(a, b):
+        return a @ b
+
+    @staticmethod
+    def sum_nodes(x):
+        return x.sum(-2)
+
+    @staticmethod
+    def swap(x):
+        return x.transpose(-1, -2)
+
+    @staticmethod
+    def array_copy(x):
+        return x.contiguous()
+
+    @staticmethod
+    def minimum(x, value):
+        return torch.clamp_max(x, value)
+
+    @staticmethod
+    def maximum(x, value):
+        return torch.clamp_min(x, value)
 
 
 _OPS = {"numpy": _NumpyOps, "torch": _TorchOps}
@@ -185,6 +259,14 @@ def _log_softmax_(ops, z):
     z -= ops.log(s)
     e /= s
     return z, e
+
+
+def _flat_index(index: Tensor, width: int) -> Tensor:
+    """The columns ``index [L-1, ..., K]`` of each row's ``[..., width]`` block (``width = A·K``)
+    as indices into the flattened block: one flat gather per step instead of a gather along an axis."""
+    lead = index.shape[1:-1]
+    rows = torch.arange(math.prod(lead), device=index.device).reshape(*lead, 1)
+    return index + rows * width
 
 
 def weight_gradients(prior: Tensor, post: Tensor, h_q: Tensor, gy: Tensor, ghq: Tensor, h_t: Tensor,
@@ -224,23 +306,30 @@ class _FusedBayesFilter(torch.autograd.Function):
     def forward(ctx, backend, observed, log_prior0, m_stacked, index, enc_t, w1t, w2t, b2t, enc_q, w1q, w2q,
                 b2q, ll):
         ops = _OPS[backend]
-        length, batch, hq = enc_q.shape
-        k = log_prior0.shape[1]
-        bias = (ll + b2q) if ll is not None else b2q.expand(length, batch, k)
-        m, i_, et, eq = ops.array(m_stacked), ops.array(index), ops.array(enc_t), ops.array(enc_q)
+        length, lead, hq = enc_q.shape[0], tuple(enc_q.shape[1:-1]), enc_q.shape[-1]  # lead: (B,) or (M, B)
+        k = log_prior0.shape[-1]
+        members = w1t.dim() == 3  # a population: every weight has a leading member dimension
+        if members:  # biases [M, K] broadcast over the batch as [M, 1, K]
+            b2q, b2t = b2q.unsqueeze(-2), b2t.unsqueeze(-2)
+        bias = (ll + b2q) if ll is not None else b2q.expand(length, *lead, k)
+        m, et, eq = ops.array(m_stacked), ops.array(enc_t), ops.array(enc_q)
+        i_ = ops.array(_flat_index(index, m_stacked.shape[-1]))
         w1t_, w2t_, b2t_, w1q_, w2q_ = (ops.array(x) for x in (w1t, w2t, b2t, w1q, w2q))
         bias = ops.array(bias)
-        # [L, B, 1] "is this step observed" (None: all are); masked rows keep posterior = prior
-        obs_ = None if observed is None else ops.array(observed.t().unsqueeze(-1).to(enc_q.dtype))
-        # Everything per step is written in place into preallocated [L, B, ·] buffers: stacking
-        # per-step results afterwards costs a copy as large as the buffers.
-        log_prior = ops.empty((length, batch, k), eq)
-        log_post = ops.empty((length, batch, k), eq)
-        prior = ops.empty((length, batch, k), eq)
-        post = ops.empty((length, batch, k), eq)
-        h_q = ops.empty((length, batch, hq), eq)
+        # [L, (1,) B, 1] "is this step observed" (None: all are); masked rows keep posterior = prior
+        obs_ = None
+        if observed is not None:
+            obs_ = observed.t().unsqueeze(-1).to(enc_q.dtype)
+            obs_ = ops.array(obs_.unsqueeze(1) if members else obs_)
+        # Everything per step is written in place into preallocated [L, (M,) B, ·] buffers:
+        # stacking per-step results afterwards costs a copy as large as the buffers.
+        log_prior = ops.empty((length, *lead, k), eq)
+        log_post = ops.empty((length, *lead, k), eq)
+        prior = ops.empty((length, *lead, k), eq)
+        post = ops.empty((length, *lead, k), eq)
+        h_q = ops.empty((length, *lead, hq), eq)
         h_t = ops.empty(tuple(et.shape), eq)
-        pred = ops.empty((max(length - 1, 0), batch, k), eq)
+        pred = ops.empty((max(length - 1, 0), *lead, k), eq)
         log_prior[0] = ops.array(log_prior0)
         prior[0] = ops.exp(log_prior[0])
         for t in range(length):
@@ -282,18 +371,18 @@ class _FusedBayesFilter(torch.autograd.Function):
         obs_ = ctx.observed
         m_stacked, index, w1t, w2t, w1q, w2q, prior_t, post_t, h_q_t, h_t_t, pred_t = ctx.saved_tensors
         prior, post, h_q, h_t, pred = (ops.array(x) for x in (prior_t, post_t, h_q_t, h_t_t, pred_t))
-        length, batch, k = prior.shape
+        length, lead, k = prior.shape[0], tuple(prior.shape[1:-1]), prior.shape[-1]
         gp = ops.zeros(tuple(prior.shape), prior) if g_prior is None else ops.array(g_prior)
         gq_all = ops.zeros(tuple(post.shape), post) if g_post is None else ops.array(g_post)
         w2q_t, w1q_t = ops.transpose(ops.array(w2q)), ops.transpose(ops.array(w1q))
         w2t_t, w1t_t = ops.transpose(ops.array(w2t)), ops.transpose(ops.array(w1t))
         m_t = ops.transpose(ops.array(m_stacked))
-        idx = ops.array(index)
+        idx = ops.array(_flat_index(index, m_stacked.shape[-1]))
         gy_all = ops.empty(tuple(post.shape), post)
         ghq = ops.empty(tuple(h_q.shape), h_q)
-        gz_all = ops.empty((max(length - 1, 0), batch, k), prior)
+        gz_all = ops.empty((max(length - 1, 0), *lead, k), prior)
         ght = ops.empty(tuple(h_t.shape), h_t)
-        gbm = ops.zeros((max(length - 1, 0), batch, m_stacked.shape[1]), prior)
+        gbm = ops.zeros((max(length - 1, 0), *lead, m_stacked.shape[-1]), prior)
         carry = None
         g_lp0 = None
         for t in range(length - 1, -1, -1):
@@ -323,8 +412,14 @@ class _FusedBayesFilter(torch.autograd.Function):
             carry = gb
         gy, ghq_, ght_ = ops.tensor(gy_all), ops.tensor(ghq), ops.tensor(ght)
         gz = ops.tensor(gz_all) if length > 1 else None
-        g_m, g_w1t, g_w2t, g_b2t, g_w1q, g_w2q, g_b2q = weight_gradients(
-            prior_t, post_t, h_q_t, gy, ghq_, h_t_t, gz, ght_, ops.tensor(gbm), w1t, w2t, m_stacked)
+        per_step = (prior_t, post_t, h_q_t, gy, ghq_, h_t_t, gz, ght_, ops.tensor(gbm))
+        if w1t.dim() == 3:
+            # a population: each member's weight gradients from its own slices, as without one
+            grads = [weight_gradients(*(None if x is None else x[:, i].contiguous() for x in per_step), w1t[i], w2t[i],
+                                      m_stacked[i]) for i in range(w1t.shape[0])]
+            g_m, g_w1t, g_w2t, g_b2t, g_w1q, g_w2q, g_b2q = (torch.stack(g) for g in zip(*grads))
+        else:
+            g_m, g_w1t, g_w2t, g_b2t, g_w1q, g_w2q, g_b2q = weight_gradients(*per_step, w1t, w2t, m_stacked)
         return (None, None, ops.tensor(g_lp0), g_m, None, ght_, g_w1t, g_w2t, g_b2t, ghq_, g_w1q, g_w2q, g_b2q,
                 gy if ctx.has_ll else None)
 
@@ -346,8 +441,15 @@ def fused_bayes_filter(log_prior0: Tensor, m_stacked: Tensor, index: Tensor, enc
         observed: bool ``[B, L]``; where False the posterior is the prior.
         backend: ``"numpy"`` (CPU tensors only) or ``"torch"``.
 
+    A population of M models with the same shapes runs as one recursion: every weight then has a
+    leading member dimension (``m_stacked [M, K, A·K]``, ``w1t [M, K, Ht]``, ``b2t [M, K]``, ...),
+    every per-step input one after time (``log_prior0 [M, B, K]``, ``index``/``enc_t``
+    ``[L-1, M, B, ·]``, ``enc_q``/``ll`` ``[L, M, B, ·]``; ``observed`` stays ``[B, L]``, shared).
+    Member i's outputs and gradients are those of its own call (the per-member slices go through
+    the same operations).
+
     Returns:
-        ``(log_prior, log_post)``, each ``[L, B, K]`` (time-major).
+        ``(log_prior, log_post)``, each ``[L, B, K]`` (time-major; ``[L, M, B, K]`` for a population).
 
     >>> k, b, h, length = 2, 1, 3, 2
     >>> z = torch.zeros
@@ -365,7 +467,300 @@ def fused_bayes_filter(log_prior0: Tensor, m_stacked: Tensor, index: Tensor, enc
         raise ValueError(f"backend: expected one of {BACKENDS}, got {backend!r}")
     if backend == "numpy" and log_prior0.device.type != "cpu":
         raise ValueError(f"backend: 'numpy' runs on CPU tensors only, got device {log_prior0.device}")
+    members = w1t.dim() == 3
+    if members and (log_prior0.dim() != 3 or log_prior0.shape[0] != w1t.shape[0]):
+        raise ValueError(f"log_prior0: expected [M, B, K] for {w1t.shape[0]} members, got "
+                         f"{tuple(log_prior0.shape)}")
     if observed is not None and observed.device.type != "meta" and bool(observed.all()):
         observed = None  # the same numbers, without the masking work
     return _FusedBayesFilter.apply(backend, observed, log_prior0, m_stacked, index, enc_t, w1t, w2t, b2t,
                                    enc_q, w1q, w2q, b2q, ll)
+
+
+# ----------------------------------------------------------------------------- Gaussian beliefs
+def _softplus(ops, x):
+    """torch's ``softplus`` (threshold 20: ``x`` itself above it)."""
+    return ops.where(x > 20, x, ops.log1p(ops.exp(ops.minimum(x, 20.0))))
+
+
+def _softplus_grad(ops, x):
+    """``d softplus / dx`` as torch computes it: ``e^x / (e^x + 1)``, 1 above the threshold."""
+    e = ops.exp(ops.minimum(x, 20.0))
+    return ops.where(x > 20, ops.ones_like(x), e / (e + 1))
+
+
+def _mm_nodes(ops, x, w):
+    """``x [..., B, G, I] @ w [..., I, O]`` → ``[..., B, G, O]`` as one matmul over the B·G rows."""
+    s = x.shape
+    return ops.mm(x.reshape(*s[:-3], s[-3] * s[-2], s[-1]), w).reshape(*s[:-1], w.shape[-1])
+
+
+def _affine(ops, x, w, add, members: bool):
+    """``x @ w + add`` for ``x [..., I]``, ``w [(M,) I, O]``, broadcast over x's node axis; with
+    ``I = 1`` (one state dimension) a broadcast multiply-add, which is one pass instead of a
+    matmul with inner size 1 and an add."""
+    if w.shape[-2] != 1:
+        return (_mm_nodes(ops, x, w) if x.ndim > w.ndim else x @ w) + add
+    if members and x.ndim > w.ndim:
+        w = w[:, None]  # [M, 1, 1, O]: over the batch and node axes
+    return ops.addcmul(add, x, w)
+
+
+def _accumulate(ops, acc, g, a, members: bool):
+    """``acc += Σ_rows g^T a`` per member: ``g [..., O]``, ``a [..., I]`` over their batch (and node)
+    rows → ``acc [(M,) O, I]``; one small product per step, while both arrays are in cache."""
+    lead = 1 if members else 0
+    g2 = g.reshape(*g.shape[:lead], -1, g.shape[-1])
+    a2 = a.reshape(*a.shape[:lead], -1, a.shape[-1])
+    acc += ops.swap(g2) @ a2
+
+
+def _accumulate_bias(ops, acc, g, members: bool):
+    lead = 1 if members else 0
+    acc += ops.sum_nodes(g.reshape(*g.shape[:lead], -1, g.shape[-1]))
+
+
+class _FusedMomentFilter(torch.autograd.Function):
+    """The moment-matched Gaussian filter (``"moment"`` T_ω and Q_ψ) with its backward by hand;
+    see :func:`fused_moment_filter`."""
+
+    @staticmethod
+    def forward(ctx, backend, observed, scales, save, prior0, enc_t, w1t, w2t, b2t, wk, bk, wo, bo, obs, nodes_t,
+                weights_t, nodes_q, weights_q):
+        ops = _OPS[backend]
+        min_t, min_k, min_q = scales
+        members = w1t.dim() == 3
+        length, lead, d = obs.shape[0], tuple(prior0.shape[:-1]), prior0.shape[-1] // 2
+        A = ops.array
+
+        def bias(b, extra):  # [.., n] → broadcastable over the batch (and node) axes of a member
+            return A(b.reshape(b.shape[0], *(1,) * extra, b.shape[-1]) if members else b)
+
+        zt, wt = A(nodes_t), A(weights_t.unsqueeze(-1))  # [Gt, D], [Gt, 1]
+        zq = A(nodes_q)
+        cq = A(torch.log(weights_q) + 0.5 * (nodes_q**2).sum(-1))  # [Gq]
+        W1, W2, WK = A(w1t), A(w2t), A(wk)
+        WOT = ops.transpose(A(wo))  # κ's output layer: raw = h @ wo^T + bo
+        B2g, BK, BKg, BO, BOg = bias(b2t, 2), bias(bk, 1), bias(bk, 2), bias(bo, 1), bias(bo, 2)
+        E, Y = A(enc_t), A(obs)
+        obs_ = None if observed is None else A(observed.t().unsqueeze(-1).to(prior0.dtype))  # [L, B, 1]
+        gt, gq, hid = zt.shape[0], zq.shape[0], W1.shape[-1]
+        like = A(prior0)
+
+        def buf(*shape):
+            return ops.empty(shape, like)
+
+        prior, post = buf(length, *lead, 2 * d), buf(length, *lead, 2 * d)
+        n1 = max(length - 1, 0) if save else 0  # save: keep what the backward reads (False: no gradient)
+        length_s = length if save else 0
+        s = {"x_t": buf(n1, *lead, gt, d), "h_t": buf(n1, *lead, gt, hid), "o2": buf(n1, *lead, gt, d),
+             "std": buf(n1, *lead, gt, d), "dev": buf(n1, *lead, gt, d),
+             "h_0": buf(length_s, *lead, hid), "r0": buf(length_s, *lead, d), "noise": buf(length_s, *lead, d),
+             "gain": buf(length_s, *lead, d), "qs_raw": buf(length_s, *lead, d),
+             "x_q": buf(length_s, *lead, gq, d), "h_q": buf(length_s, *lead, gq, hid),
+             "rq": buf(length_s, *lead, gq, d),
+             "r": buf(length_s, *lead, gq, d), "zp": buf(length_s, *lead, gq, d), "zo": buf(length_s, *lead, gq, d),
+             "w": buf(length_s, *lead, gq), "dx": buf(length_s, *lead, gq, d), "psc": buf(length_s, *lead, d)}
+        prior[0] = like
+        for t in range(length):
+            if t > 0:
+                b = post[t - 1]
+                x = b[..., None, :d] + b[..., None, d:] * zt                      # [.., Gt, D]
+                h = _affine(ops, x, W1, E[t - 1][..., None, :], members)
+                ops.relu_(h)
+                o = _mm_nodes(ops, h, W2) + B2g                                       # [.., Gt, 2D]
+                mean = x + o[..., :d]
+                std = _softplus(ops, o[..., d:]) + min_t
+                pm = (wt * mean).sum(-2)
+                dev = mean - pm[..., None, :]
+                pv = (wt * (std**2 + dev**2)).sum(-2)
+                prior[t][..., :d] = pm
+                prior[t][..., d:] = ops.sqrt(pv)
+                if save:
+                    s["x_t"][t - 1], s["h_t"][t - 1], s["o2"][t - 1] = x, h, o[..., d:]
+                    s["std"][t - 1], s["dev"][t - 1] = std, dev
+            loc, scale, y = prior[t][..., :d], prior[t][..., d:], Y[t]
+            h0 = _affine(ops, loc, WK, BK, members)
+            ops.relu_(h0)
+            r0 = h0 @ WOT + BO
+            noise = _softplus(ops, r0) + min_k
+            var = scale**2
+            gain = var / (var + noise**2)
+            q_loc = loc + gain * (y - loc)
+            qs_raw = ops.sqrt(var * (1 - gain))
+            qs = ops.maximum(qs_raw, 1e-12)
+            xq = q_loc[..., None, :] + qs[..., None, :] * zq                      # [.., Gq, D]
+            hq = _affine(ops, xq, WK, BKg, members)
+            ops.relu_(hq)
+            rq = _mm_nodes(ops, hq, WOT) + BOg
+            r = _softplus(ops, rq) + min_k
+            zp = (xq - loc[..., None, :]) / scale[..., None, :]
+            zo = (y[..., None, :] - xq) / r
+            lw = cq - 0.5 * (zp**2 + zo**2).sum(-1) - ops.log(r).sum(-1)          # [.., Gq]
+            _, w = _log_softmax_(ops, lw)
+            pl = (w[..., None] * xq).sum(-2)
+            dx = xq - pl[..., None, :]
+            psc = ops.sqrt((w[..., None] * dx**2).sum(-2) + min_q**2)
+            post[t][..., :d] = pl
+            post[t][..., d:] = psc
+            if obs_ is not None:
+                post[t] = ops.where(obs_[t] > 0, post[t], prior[t])
+            if save:
+                for key, value in (("h_0", h0), ("r0", r0), ("noise", noise), ("gain", gain), ("qs_raw", qs_raw),
+                                   ("x_q", xq), ("h_q", hq), ("rq", rq), ("r", r), ("zp", zp), ("zo", zo),
+                                   ("w", w), ("dx", dx), ("psc", psc)):
+                    s[key][t] = value
+        keys = sorted(s)
+        ctx.keys = keys
+        ctx.backend, ctx.obs_, ctx.scales, ctx.members = backend, obs_, scales, members
+        ctx.save_for_backward(prior0, w1t, w2t, wk, wo, obs, nodes_t, weights_t, nodes_q,
+                              ops.tensor(prior), ops.tensor(post), *(ops.tensor(s[k]) for k in keys))
+        return ops.tensor(prior), ops.tensor(post)
+
+    @staticmethod
+    def backward(ctx, g_prior_all, g_post_all):
+        ops = _OPS[ctx.backend]
+        A = ops.array
+        prior0, w1t, w2t, wk, wo, obs, nodes_t, weights_t, nodes_q, prior_t, post_t, *rest = ctx.saved_tensors
+        s_t = dict(zip(ctx.keys, rest))
+        s = {k: A(v) for k, v in s_t.items()}
+        prior, post, Y = A(prior_t), A(post_t), A(obs)
+        length, lead, d = prior.shape[0], tuple(prior.shape[1:-1]), prior.shape[-1] // 2
+        obs_ = ctx.obs_
+        zt, wt, zq = A(nodes_t), A(weights_t.unsqueeze(-1)), A(nodes_q)
+        W1T, W2T, WKT, WO = ops.transpose(A(w1t)), ops.transpose(A(w2t)), ops.transpose(A(wk)), A(wo)
+        gp_all = ops.zeros(tuple(prior.shape), prior) if g_prior_all is None else A(g_prior_all)
+        gq_all = ops.zeros(tuple(post.shape), post) if g_post_all is None else A(g_post_all)
+        gt, hid = zt.shape[0], W1T.shape[-2]
+        members = ctx.members
+        m_ = tuple(prior.shape[1:2]) if members else ()
+        # weight gradients, accumulated step by step (transposed: [(M,) out, in] for w1t, w2t, wk)
+        acc = {"w1t": ops.zeros((*m_, hid, d), prior), "w2t": ops.zeros((*m_, 2 * d, hid), prior),
+               "b2t": ops.zeros((*m_, 2 * d), prior), "wk": ops.zeros((*m_, hid, d), prior),
+               "bk": ops.zeros((*m_, hid), prior), "wo": ops.zeros((*m_, d, hid), prior),
+               "bo": ops.zeros((*m_, d), prior)}
+        g_o = ops.empty((*lead, gt, 2 * d), prior)
+        g_enc = ops.empty((max(length - 1, 0), *lead, hid), prior)
+        carry = None
+        g_prior0 = None
+        for t in range(length - 1, -1, -1):
+            g_post = gq_all[t] if carry is None else gq_all[t] + carry
+            g_prior = gp_all[t] + 0  # a copy: it is accumulated into below
+            if obs_ is not None:
+                g_prior += g_post * (1 - obs_[t])
+                g_post = g_post * obs_[t]
+            loc, scale, y = prior[t][..., :d], prior[t][..., d:], Y[t]
+            w, xq, dx, zp, zo, r = s["w"][t], s["x_q"][t], s["dx"][t], s["zp"][t], s["zo"][t], s["r"][t]
+            # posterior moments of the weighted nodes
+            g_pl, g_pvq = g_post[..., :d], g_post[..., d:] / (2 * s["psc"][t])
+            g_w = (g_pl[..., None, :] * xq + g_pvq[..., None, :] * dx**2).sum(-1)                 # [.., Gq]
+            # (the variance's own dependence on the mean vanishes: Σ_g w_g dx_g = 0)
+            g_x = w[..., None] * (g_pl[..., None, :] + 2 * dx * g_pvq[..., None, :])
+            g_lw = w * (g_w - ops.sum_keep(w * g_w))
+            g_zp = -zp * g_lw[..., None]
+            g_zo = -zo * g_lw[..., None]
+            g_r = -g_lw[..., None] / r - g_zo * zo / r
+            g_x += g_zp / scale[..., None, :] - g_zo / r
+            g_loc = -(g_zp / scale[..., None, :]).sum(-2)
+            g_scale = -(g_zp * zp / scale[..., None, :]).sum(-2)
+            # κ's noise at the nodes
+            g_rq = g_r * _softplus_grad(ops, s["rq"][t])
+            g_aq = _mm_nodes(ops, g_rq, WO)
+            g_aq *= s["h_q"][t] > 0
+            g_x += _mm_nodes(ops, g_aq, WKT)
+            _accumulate(ops, acc["wk"], g_aq, xq, members)
+            _accumulate_bias(ops, acc["bk"], g_aq, members)
+            _accumulate(ops, acc["wo"], g_rq, s["h_q"][t], members)
+            _accumulate_bias(ops, acc["bo"], g_rq, members)
+            # the Kalman proposal
+            g_qloc, g_qs = g_x.sum(-2), (g_x * zq).sum(-2)
+            qs_raw, gain, noise = s["qs_raw"][t], s["gain"][t], s["noise"][t]
+            var = scale**2
+            g_qv = ops.where(qs_raw >= 1e-12, g_qs / (2 * qs_raw), ops.zeros_like(qs_raw))
+            g_var = g_qv * (1 - gain)
+            g_gain = -g_qv * var + g_qloc * (y - loc)
+            g_loc += g_qloc * (1 - gain)
+            g_den = -g_gain * gain / (var + noise**2)
+            g_var += g_gain / (var + noise**2) + g_den
+            g_r0 = 2 * noise * g_den * _softplus_grad(ops, s["r0"][t])
+            g_a0 = ops.mm(g_r0, WO)
+            g_a0 *= s["h_0"][t] > 0
+            g_loc += g_a0 @ WKT
+            _accumulate(ops, acc["wk"], g_a0, loc, members)
+            _accumulate_bias(ops, acc["bk"], g_a0, members)
+            _accumulate(ops, acc["wo"], g_r0, s["h_0"][t], members)
+            _accumulate_bias(ops, acc["bo"], g_r0, members)
+            g_scale += 2 * scale * g_var
+            g_prior[..., :d] += g_loc
+            g_prior[..., d:] += g_scale
+            if t == 0:
+                g_prior0 = g_prior
+                break
+            # T_ω: moments of the transition law at the nodes of the previous posterior
+            std, dev = s["std"][t - 1], s["dev"][t - 1]
+            g_pm, g_pv = g_prior[..., :d], g_prior[..., d:] / (2 * scale)  # (Σ_g w_g dev_g = 0, as above)
+            g_mean = wt * (g_pm[..., None, :] + 2 * dev * g_pv[..., None, :])
+            g_o[..., :d] = g_mean
+            g_o[..., d:] = wt * 2 * std * g_pv[..., None, :] * _softplus_grad(ops, s["o2"][t - 1])
+            g_a = _mm_nodes(ops, g_o, W2T)
+            g_a *= s["h_t"][t - 1] > 0
+            _accumulate(ops, acc["w2t"], g_o, s["h_t"][t - 1], members)
+            _accumulate_bias(ops, acc["b2t"], g_o, members)
+            _accumulate(ops, acc["w1t"], g_a, s["x_t"][t - 1], members)
+            g_enc[t - 1] = ops.sum_nodes(g_a)
+            g_x = g_mean + _mm_nodes(ops, g_a, W1T)
+            carry = ops.zeros(tuple(prior.shape[1:]), prior)
+            carry[..., :d] = g_x.sum(-2)
+            carry[..., d:] = (g_x * zt).sum(-2)
+        T = ops.swap
+        weight_grads = tuple(ops.tensor(ops.array_copy(x)) for x in (
+            T(acc["w1t"]), T(acc["w2t"]), acc["b2t"], T(acc["wk"]), acc["bk"], acc["wo"], acc["bo"]))
+        return (None, None, None, None, ops.tensor(g_prior0), ops.tensor(g_enc), *weight_grads, None, None, None,
+                None, None)
+
+
+def fused_moment_filter(prior0: Tensor, enc_t: Tensor, w1t: Tensor, w2t: Tensor, b2t: Tensor, wk: Tensor,
+                        bk: Tensor, wo: Tensor, bo: Tensor, obs: Tensor, quadrature_t: tuple[Tensor, Tensor],
+                        quadrature_q: tuple[Tensor, Tensor], scales: tuple[float, float, float], *,
+                        observed: Tensor | None = None, backend: str = "numpy") -> tuple[Tensor, Tensor]:
+    """The moment-matched Gaussian filter (``architecture="moment"``) with a hand-written backward.
+
+    Per step, for the posterior ``b = (m, s)`` (``[B, D]`` each) — the computation of
+    :class:`~dbmm_rl.model.transition.MomentTransition` and
+    :class:`~dbmm_rl.model.inference.MomentInference`, depth 1::
+
+        x_g  = m + s·z_g                                   # T_ω's Gauss–Hermite nodes
+        o_g  = relu(x_g @ w1t + enc_t[t-1]) @ w2t + b2t
+        mean = x_g + o_g[:D],  std = softplus(o_g[D:]) + min_t
+        prior_t = (Σ w_g mean_g,  sqrt(Σ w_g (std_g² + (mean_g − m̃)²)))
+        σκ(x) = softplus(relu(x @ wk + bk) @ wo^T + bo) + min_k       # κ's noise std
+        Kalman proposal at the prior mean, nodes X_g, self-normalised weights of
+        prior · κ / proposal, posterior_t = (Σ w X, sqrt(Σ w (X − m)² + min_q²))
+
+    Args:
+        prior0: ``[B, 2D]`` b̃ at t = 0 (``cat(loc, scale)``).
+        enc_t: ``[L-1, B, H]`` T_ω's action encodings (``a @ w_context + b_in``).
+        w1t ``[D, H]``, w2t ``[H, 2D]``, b2t ``[2D]``: T_ω's trunk; wk ``[D, H]``, bk ``[H]``,
+            wo ``[D, H]``, bo ``[D]``: κ's noise network (``nn.Linear`` layout for ``wo``).
+        obs: ``[L, B, D]`` observations (no gradient).
+        quadrature_t, quadrature_q: ``(nodes [G, D], weights [G])`` of T_ω and Q_ψ.
+        scales: ``(min_t, min_k, min_q)``: the minimum stds of T_ω, κ and Q_ψ.
+        observed: bool ``[B, L]``; where False the posterior is the prior.
+        backend: ``"numpy"`` (CPU tensors only) or ``"torch"``.
+
+    A population stacks its members as :func:`fused_bayes_filter` does: weights ``[M, ...]``,
+    ``prior0 [M, B, 2D]``, ``enc_t [L-1, M, B, H]``; ``obs`` stays ``[L, B, D]``.
+
+    Returns:
+        ``(prior, posterior)``, each ``[L, B, 2D]`` (time-major; ``[L, M, B, 2D]`` for a population).
+    """
+    if backend not in _OPS:
+        raise ValueError(f"backend: expected one of {BACKENDS}, got {backend!r}")
+    if backend == "numpy" and prior0.device.type != "cpu":
+        raise ValueError(f"backend: 'numpy' runs on CPU tensors only, got device {prior0.device}")
+    if observed is not None and observed.device.type != "meta" and bool(observed.all()):
+        observed = None
+    params = (prior0, enc_t, w1t, w2t, b2t, wk, bk, wo, bo)
+    save = torch.is_grad_enabled() and any(x.requires_grad for x in params)
+    return _FusedMomentFilter.apply(backend, observed, tuple(float(x) for x in scales), save, *params, obs.detach(),
+                                    *quadrature_t, *quadrature_q)

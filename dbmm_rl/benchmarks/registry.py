@@ -27,10 +27,10 @@ from dbmm_rl.benchmarks.reference_filters import (
     ParticleFilter,
     ParticleFilterConfig,
 )
-from envs.bridge import BridgeMaintenanceEnv, BridgeNoisyMaintenanceEnv, BridgeNoisyParams, BridgeParams
-from envs.continuous import ContinuousMaintenanceEnv, ContinuousParams
+from envs.bridge import BridgeMaintenanceEnv, BridgeModel, BridgeNoisyMaintenanceEnv, BridgeNoisyParams, BridgeParams
+from envs.continuous import ContinuousMaintenanceEnv, ContinuousMaintenanceModel, ContinuousParams
 from envs.models import ContinuousPOMDP, DiscretePOMDP
-from envs.railway import RailwayMaintenanceEnv, RailwayParams
+from envs.railway import RailwayMaintenanceEnv, RailwayModel, RailwayParams
 
 __all__ = ["ReferenceFilter", "Benchmark", "BENCHMARKS", "register", "get", "discrete_env"]
 
@@ -98,6 +98,8 @@ class Benchmark:
             every one is required, since the metric suite reads their beliefs.
         metrics: the :class:`~dbmm_rl.benchmarks.metrics.MetricSuite` scoring each evaluation loop.
         doc: one line for listings.
+        model_class: the model description's class, ``model_class(params)`` (what ``env.model``
+            is, built without an env: :meth:`make_model`).
 
     >>> bridge = get("bridge")
     >>> env = bridge.make_env(4, seed=0, horizon=10)
@@ -112,6 +114,13 @@ class Benchmark:
     reference_filters: Mapping[str, ReferenceFilter]
     metrics: M.MetricSuite
     doc: str = ""
+    model_class: type | None = None
+
+    def make_model(self, params: Any = None):
+        """The benchmark's model description with ``params`` (default: its own), no env built."""
+        if self.model_class is None:
+            raise ValueError(f"benchmark {self.name!r}: no model_class registered")
+        return self.model_class(self.params_class() if params is None else params)
 
     @property
     def discrete(self) -> bool:
@@ -170,18 +179,22 @@ def discrete_env(name: str, batch_size: int, seed: int, ground_truth: bool = Fal
 register(Benchmark(
     "bridge", BridgeMaintenanceEnv, BridgeParams, DiscretePOMDP, {"exact": _EXACT},
     M.DiscreteBeliefMetrics(M.ObservationTV()),
-    doc="bridge maintenance: 5 condition states, 4 actions, 3 inspection outcomes (paper 4.1)"))
+    doc="bridge maintenance: 5 condition states, 4 actions, 3 inspection outcomes (paper 4.1)",
+    model_class=BridgeModel))
 register(Benchmark(
     "bridge_noisy", BridgeNoisyMaintenanceEnv, BridgeNoisyParams, DiscretePOMDP, {"exact": _EXACT},
     M.DiscreteBeliefMetrics(M.ObservationTV()),
-    doc="the bridge with inspections mixed toward uniform (w = 0.4) and replacement 1 000 dearer"))
+    doc="the bridge with inspections mixed toward uniform (w = 0.4) and replacement 1 000 dearer",
+    model_class=BridgeModel))
 register(Benchmark(
     "continuous", ContinuousMaintenanceEnv, ContinuousParams, ContinuousPOMDP,
     {"enkf": ReferenceFilter(EnsembleKalmanFilter, EnsembleKalmanFilterConfig, seed_offset=0),
      "pf": ReferenceFilter(ParticleFilter, ParticleFilterConfig, seed_offset=1)},
     M.GaussianBeliefMetrics(M.ObservationW1()),
-    doc="continuous maintenance: real state, action in [0, 1], noisy measurement (paper 4.2)"))
+    doc="continuous maintenance: real state, action in [0, 1], noisy measurement (paper 4.2)",
+    model_class=ContinuousMaintenanceModel))
 register(Benchmark(
     "railway", RailwayMaintenanceEnv, RailwayParams, DiscretePOMDP, {"exact": _EXACT},
     M.DiscreteBeliefMetrics(M.ObservationW1()),
-    doc="railway track maintenance: 4 states, 3 actions, truncated Student-t measurements (paper 4.3)"))
+    doc="railway track maintenance: 4 states, 3 actions, truncated Student-t measurements (paper 4.3)",
+    model_class=RailwayModel))

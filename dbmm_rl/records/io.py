@@ -86,7 +86,7 @@ def save_model(dbmm, path: str | os.PathLike, meta: Mapping[str, Any] | None = N
 
 
 def _benchmark_spaces(env_name: str) -> dict[str, Any]:
-    """State/action/observation sizes of a benchmark, from the registry (a one-trial env's model)."""
+    """State/action/observation sizes of a benchmark, from its registered model description (no env)."""
     from dbmm_rl.benchmarks.registry import BENCHMARKS
 
     if env_name not in BENCHMARKS:
@@ -95,7 +95,7 @@ def _benchmark_spaces(env_name: str) -> dict[str, Any]:
     bench = BENCHMARKS[env_name]
     if not bench.discrete:
         return {"discrete": False, "n_states": 1, "action_dim": 1, "obs_dim": 1}
-    model = bench.make_env(1, seed=0).model
+    model = bench.make_model()
     return {"discrete": True, "n_states": model.n_states, "n_actions": model.n_actions,
             "n_observations": getattr(model, "n_observations", None),
             "obs_dim": None if getattr(model, "n_observations", None) is not None else 1}

@@ -140,7 +140,6 @@ BAD = {
     "NA text": ("trial,t,action,observation\na,0,0,NA\n", r"column 'observation'.*'NA' is not a number"),
     "infinite": ("trial,t,action,observation\na,0,0,inf\n", r"column 'observation'.*not finite"),
     "non-integer discrete": ("trial,t,action,observation\na,0,1.5,1\na,1,,1\n", r"column 'action'.*not an integer category"),
-    "missing column": ("trial,t,observation\na,0,1\n", r"missing column\(s\) action"),
     "missing observation column": ("trial,t,action\na,0,1\n", r"missing column\(s\) observation"),
     "header only": ("trial,t,action,observation\n", r"is empty"),
     "empty file": ("", r"is empty"),
@@ -178,3 +177,12 @@ def test_missing_file_and_format(tmp_path):
         load_records(p)
     with pytest.raises(ValueError, match="actions: expected one of"):
         load_records(_write(tmp_path, GOOD), actions="ordinal")
+
+
+def test_no_action_column_with_declared_actions_is_an_error(tmp_path):
+    # Without an 'action' column the records are one series of one action; declared actions
+    # that the file cannot hold are refused, naming the file and the keys.
+    path = _write(tmp_path, "trial,t,observation\na,0,1\n")
+    with pytest.raises(ValueError, match=r"r\.csv.*no 'action' column.*n_actions=4"):
+        load_records(path, n_actions=4)
+    assert load_records(path).n_actions == 1

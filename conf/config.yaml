@@ -54,7 +54,7 @@ hydra:
         loop.evaluations=20     evaluation loops (collect, evaluate, update)
         loop.trials=500         trials collected per loop
         loop.updates=100        gradient steps per loop (loop.epochs=N: N epochs instead)
-        loop.batch_size=250     sequences per minibatch
+        loop.batch_size=250     sequences per minibatch (default: 250 or loop.trials if fewer)
         optim.lr=0.01           Adam learning rate
         model.hidden=100        hidden units of every network
         env.horizon=20          shorter trials than the benchmark's own (quick runs)

@@ -34,6 +34,19 @@ def test_env_files_retune_groups_and_cli_wins():
     assert _compose("env=continuous", "optim.lr_decay=0.999").optim.lr_decay == 0.999
 
 
+@pytest.mark.parametrize("env, preferred", [("bridge", 250), ("railway", 50), ("continuous", 50)])
+def test_batch_size_default_follows_a_smaller_run_and_a_set_value_is_checked(env, preferred):
+    # dbmm-train loop.evaluations=2 loop.trials=100 must run as written: the default shrinks
+    for trials, expected in ((100, min(preferred, 100)), (30, 30), (500, preferred)):
+        cfg = _compose(f"env={env}", "loop.evaluations=2", f"loop.trials={trials}")
+        C.validate_config(cfg)
+        assert cfg.loop.batch_size == expected
+    # a batch size the user set is not changed: too large is an error naming it
+    with pytest.raises(C.ConfigError, match=r"'loop.batch_size' = 250 must be <= 100 \(loop.trials\)"):
+        C.validate_config(_compose(f"env={env}", "loop.trials=100", "loop.batch_size=250"))
+    assert _compose(f"env={env}", "loop.trials=100", "loop.batch_size=7").loop.batch_size == 7
+
+
 @pytest.mark.parametrize("key, value, message", [
     ("env.name", "moon", r"'env.name' = 'moon' is not allowed; allowed: bridge, continuous, railway"),
     ("model.name", "lstm", r"'model.name' = 'lstm' is not allowed; allowed: dbmm"),

@@ -3,6 +3,7 @@ import collections
 import json
 import math
 import os
+import shlex
 import signal
 import stat
 import subprocess
@@ -129,10 +130,14 @@ def test_same_seed_same_metrics_different_seed_differs(bridge_run, tmp_path):
     assert torch.equal(a["observation"], b["observation"]) and torch.equal(a["action"], b["action"])
 
 
+def _overrides(env, run_dir, *extra):
+    return [f"env={env}", f"env.horizon={HORIZON[env]}", *SHORT, "loop.evaluations=3",
+            f"hydra.run.dir={run_dir}", *_ENV_EXTRA.get(env, []), *extra]
+
+
 def _start(env, fault, run_dir, *extra):
     """``dbmm-train`` in a subprocess that ``DBMM_RL_FAULT=fault`` interrupts at an exact point."""
-    overrides = [f"env={env}", f"env.horizon={HORIZON[env]}", *SHORT, "loop.evaluations=3",
-                 f"hydra.run.dir={run_dir}", *_ENV_EXTRA.get(env, []), *extra]
+    overrides = _overrides(env, run_dir, *extra)
     environ = {**os.environ, FAULT_ENV: fault}
     return subprocess.run([sys.executable, "-m", "dbmm_rl.training.train", *overrides], cwd=ROOT, env=environ,
                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, timeout=300)
@@ -182,12 +187,15 @@ def test_sigkill_then_resume_matches_uninterrupted(env, fault, loops_in_checkpoi
     assert not list(run_dir.glob(".checkpoint.pt.*.tmp"))
 
 
-def test_sigint_inside_the_checkpoint_write_finishes_it_and_exits_130(tmp_path):
+def test_sigint_inside_the_checkpoint_write_finishes_it_and_exits_130(tmp_path, bridge_run):
     run_dir = tmp_path / "int"
     proc = _start("bridge", "checkpoint_write:2:INT", run_dir, "loop.figures=true")
     assert proc.returncode == 130, proc.stderr[-2000:]
     last = proc.stderr.strip().splitlines()[-1]
-    assert "SIGINT" in last and "resume=true" in last and str(run_dir) in last
+    # the literal command that resumes this run: its own overrides, resume=true, its run directory
+    overrides = [o for o in _overrides("bridge", run_dir, "loop.figures=true") if not o.startswith("hydra.run.dir=")]
+    command = shlex.join(["dbmm-train", *overrides, "resume=true", f"hydra.run.dir={run_dir}"])
+    assert last == f"SIGINT: stopped after 2 of 3 loops (outputs written to {run_dir}); resume with: {command}"
     assert "Traceback" not in proc.stderr
     # the write in progress was completed: loop 1's checkpoint and metrics, no temporary file
     assert load_checkpoint(run_dir / "checkpoint.pt")["loop"] == 2
@@ -196,6 +204,13 @@ def test_sigint_inside_the_checkpoint_write_finishes_it_and_exits_130(tmp_path):
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["loops"] == 2 and summary["interrupted"] == "SIGINT"
     assert {"elbo.png", "ce.png"} <= {p.name for p in (run_dir / "figures").glob("*.png")}
+    # the printed command, run as printed, finishes the run as the uninterrupted one
+    argv = shlex.split(command)
+    assert argv[0] == "dbmm-train"
+    subprocess.run([sys.executable, "-m", "dbmm_rl.training.train", *argv[1:]], cwd=ROOT, check=True,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=300)
+    header, expected = read_csv(bridge_run / "metrics.csv")
+    assert _without_timing(header, read_csv(run_dir / "metrics.csv")[1]) == _without_timing(header, expected)
 
 
 def test_sigterm_during_an_update_drops_that_loop(tmp_path, monkeypatch):
@@ -225,6 +240,16 @@ def test_existing_checkpoint_needs_resume_and_corrupt_checkpoint_is_clear(bridge
     (target / "checkpoint.pt").write_bytes(data)
     with pytest.raises(ValueError, match="optim.lr"):
         run(_cfg("bridge", "loop.evaluations=3", "resume=true", "optim.lr=0.1"), target)
+
+
+def test_the_derived_batch_size_is_logged(tmp_path, caplog):
+    overrides = ["env.horizon=10", "loop.evaluations=1", "loop.trials=6", "loop.updates=1", "loop.progress=false",
+                 "loop.figures=false", "loop.simulator_trials=6"]
+    with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
+        cfg = compose("config", overrides=overrides)
+    with caplog.at_level("INFO", logger="dbmm_rl.training.train"):
+        run(cfg, tmp_path)
+    assert "loop.batch_size = 6 (the default ${min:250,${loop.trials}} with loop.trials = 6)" in caplog.text
 
 
 def test_bad_config_stops_before_work(tmp_path):

@@ -36,7 +36,7 @@ env:
 loop:
   buffer: latest
   epochs: 10
-  batch_size: 50
+  batch_size: ${min:50,${loop.trials}}   # 50, or every trial of a smaller run
   # Two DBMM restarts scored by the ELBO on each loop's fresh (held-out) trials; the better one
   # survives loop 3. Some initialisations end in a wrong optimum in which the belief follows the
   # observations (mse_dbmm ≈ mse_obs); its held-out ELBO is ≈ 0.015 per step below the right

@@ -23,7 +23,7 @@ env:
 
 loop:
   buffer: all
-  batch_size: 50
+  batch_size: ${min:50,${loop.trials}}   # 50, or every trial of a smaller run
   updates: 200
   # Twelve DBMM restarts selected by the ELBO on each loop's fresh (held-out) trials: the best
   # three survive loop 2, the best one loop 4. Most initialisations miss a state for the whole

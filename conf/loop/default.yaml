@@ -7,7 +7,9 @@ trials: 500
 # 100 steps × 20 loops at batch 250 (bayes nets: 67 ms CPU per step) ≈ 2.5 min of updates.
 updates: 100
 epochs: null          # if set, overrides `updates` with epochs × ceil(buffer size / batch_size)
-batch_size: 250       # sequences per minibatch (the authors: 50)
+# Sequences per minibatch (the authors: 50): 250, or every trial of a smaller run. A number set
+# on the command line must be <= loop.trials.
+batch_size: ${min:250,${loop.trials}}
 # null: whole trials. An int: windows of that many steps starting at a random step, filtered
 # from the belief the online filter stored there (non-autoregressive models only).
 slice_len: null

@@ -330,6 +330,20 @@ def register_configs() -> None:
 register_configs()
 
 
+def _min_resolver(*values: Any) -> Any:
+    """``${min:a,b}`` in ``conf/``: the smallest argument, e.g. the default ``loop.batch_size``
+    ``${min:250,${loop.trials}}`` shrinks with a smaller run; a number set by the user is checked
+    against ``loop.trials`` as it is.
+
+    >>> OmegaConf.create({"trials": 100, "batch": "${min:250,${trials}}"}).batch
+    100
+    """
+    return min(values)
+
+
+OmegaConf.register_new_resolver("min", _min_resolver, replace=True)
+
+
 # ---------------------------------------------------------------------------------- checking
 _WORDS = {2: "two", 3: "three"}
 

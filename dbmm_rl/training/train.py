@@ -44,8 +44,8 @@ import os
 import sys
 import time
 from collections.abc import Iterator, Mapping
-from contextlib import contextmanager, nullcontext
-from dataclasses import dataclass
+from contextlib import ExitStack, contextmanager
+from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -205,8 +205,9 @@ class TrainingParts:
     scheduler: Any
 
 
-def build_parts(cfg: DictConfig) -> TrainingParts:
-    """The DBMM, filtered env, policy, loss, optimiser and lr schedule of ``cfg`` (validated).
+def build_parts(cfg: DictConfig, validated: bool = False) -> TrainingParts:
+    """The DBMM, filtered env, policy, loss, optimiser and lr schedule of ``cfg``, validated first
+    unless the caller has done so (``validated=True``).
 
     Examples:
         >>> from hydra import compose, initialize_config_dir
@@ -218,7 +219,8 @@ def build_parts(cfg: DictConfig) -> TrainingParts:
         >>> rollout.batch_size
         torch.Size([4, 5])
     """
-    C.validate_config(cfg)
+    if not validated:
+        C.validate_config(cfg)
     container = OmegaConf.to_container(cfg, resolve=True)
     probe_env = C.build_env(cfg, batch_size=1, seed=0)
     dbmm = C.build_dbmm_from_config(cfg, probe_env)
@@ -532,34 +534,28 @@ def _write_figures(rows: list[dict], diagnostics: Mapping, cfg: DictConfig, run_
 
 
 def _resume_command(run_dir: Path) -> str:
-    return f"dbmm-train <the same overrides> resume=true hydra.run.dir={run_dir}"
+    """The command that continues the run in ``run_dir``: ``dbmm-train``, the run's own overrides
+    (Hydra's task overrides, without ``resume``), ``resume=true`` and ``hydra.run.dir``, each
+    quoted for a POSIX shell. Outside a Hydra app (``run`` called from Python) there is no
+    command line: the sentence says what to call.
+
+    >>> _resume_command(Path("runs/r1"))
+    "run(cfg, 'runs/r1') again with resume=true in cfg"
+    """
+    import shlex
+
+    from hydra.core.hydra_config import HydraConfig
+
+    if not HydraConfig.initialized():
+        return f"run(cfg, {str(run_dir)!r}) again with resume=true in cfg"
+    overrides = [o for o in HydraConfig.get().overrides.task if o.split("=", 1)[0].lstrip("+~") != "resume"]
+    return shlex.join(["dbmm-train", *overrides, "resume=true", f"hydra.run.dir={run_dir}"])
 
 
 def _seed_update(cfg: DictConfig, loop: int, buffer) -> None:
     """Seed loop ``loop``'s update streams: Monte-Carlo draws (torch) and minibatch sampling."""
     torch.manual_seed(_derive_seed(cfg.seed, loop, "torch"))
     buffer.seed(_derive_seed(cfg.seed, loop, "sample"))
-
-
-def _population_size(cfg: DictConfig) -> int:
-    block = cfg.loop.get("population")
-    return 1 if block is None else int(block.size)
-
-
-def _population_step(cfg: DictConfig, restarts, sequences: TensorDictBase, loop: int) -> dict[str, float]:
-    """Score the live members on this loop's trials (held out: not trained on yet), move the best
-    into slot 0, drop the losers at a ``select_at`` loop; the row's population columns."""
-    evaluated = restarts.members[0].ident
-    if restarts.size == 1:
-        return {"population_size": 1, "population_member": evaluated,
-                "population_elbo_best": math.nan, "population_elbo_worst": math.nan}
-    # the evaluation's seed: slot 0's score is the row's own elbo (with optim.ema_decay every member
-    # is scored with its averaged weights, as slot 0's row is evaluated)
-    info = restarts.select(restarts.score(sequences, _derive_seed(cfg.seed, loop, "eval")), loop)
-    log.info("loop %d: population held-out ELBO %s; member %d kept in slot 0 (%d alive)", loop,
-             ", ".join(f"{k}: {v:.5f}" for k, v in info["scores"].items()), info["ident"], restarts.size)
-    return {"population_size": info["size"], "population_member": evaluated,
-            "population_elbo_best": info["elbo_best"], "population_elbo_worst": info["elbo_worst"]}
 
 
 def _checkpoint_buffer(cfg: DictConfig) -> bool:
@@ -571,6 +567,89 @@ def _checkpoint_buffer(cfg: DictConfig) -> bool:
     return value
 
 
+@dataclass
+class _Progress:
+    """What the loop has done so far: the checkpoint's ``loop``, ``global_step``, ``rows``, ``diagnostics``."""
+
+    loop: int = 0
+    global_step: int = 0
+    rows: list = field(default_factory=list)
+    diagnostics: dict = field(default_factory=dict)
+
+
+def _prepare_run_dir(cfg: DictConfig, run_dir: Path) -> Path:
+    run_dir.mkdir(parents=True, exist_ok=True)
+    ckpt_path = run_dir / CHECKPOINT
+    for stale in run_dir.glob(f".{CHECKPOINT}.*.tmp"):  # left by a kill during a checkpoint write
+        stale.unlink()
+    if ckpt_path.exists() and not cfg.resume:
+        raise ValueError(f"{str(ckpt_path)!r} exists: pass resume=true to continue that run, or choose a new "
+                         "hydra.run.dir")
+    if cfg.loop.storage == "memmap":
+        # The checkpoint holds the trials; stale memmap files of a killed run must not be reused.
+        import shutil
+
+        shutil.rmtree(run_dir / "buffer", ignore_errors=True)
+    return ckpt_path
+
+
+def _log_derived(cfg: DictConfig) -> None:
+    """Log the values the config derives from others (``loop.batch_size``'s ``${min:...}`` default)."""
+    raw = OmegaConf.to_container(cfg.loop, resolve=False).get("batch_size")
+    if isinstance(raw, str):
+        log.info("loop.batch_size = %d (the default %s with loop.trials = %d)", cfg.loop.batch_size, raw,
+                 cfg.loop.trials)
+
+
+def _resume(ckpt_path: Path, cfg: DictConfig, container: dict, parts: TrainingParts, buffer, capacity: int,
+            generators: dict, hooks: list) -> _Progress:
+    """The state of the run checkpointed at ``ckpt_path``, loaded into ``parts``, ``buffer``,
+    the RNGs and every hook; the loops done so far."""
+    state = load_checkpoint(ckpt_path)
+    for key in ("config", "loop", "global_step", "model", "optimizer", "scheduler", "buffer", "rows", "rng"):
+        if key not in state:
+            raise CheckpointError(f"checkpoint {str(ckpt_path)!r} has no {key!r} entry")
+    _check_resume_config(state["config"], container, ckpt_path)
+    if len(state["rows"]) != state["loop"]:
+        raise CheckpointError(f"checkpoint {str(ckpt_path)!r}: {len(state['rows'])} metrics rows for "
+                              f"{state['loop']} finished loops")
+    if state["buffer"] is None and state["loop"] < int(cfg.loop.evaluations):
+        raise ValueError(f"resume=true: {str(ckpt_path)!r} was written with checkpoint.buffer=false and holds "
+                         "no replay buffer, so the run cannot continue as it would have; start a new "
+                         "hydra.run.dir (the model weights in the checkpoint can still be loaded)")
+    parts.dbmm.load_state_dict(state["model"])
+    parts.optimizer.load_state_dict(state["optimizer"])
+    parts.scheduler.load_state_dict(state["scheduler"])
+    if state["buffer"] is not None:
+        if capacity < int(state["buffer"]["n_trials"]):
+            raise ValueError(f"resume=true: loop.evaluations = {cfg.loop.evaluations} leaves a buffer of "
+                             f"{capacity} trials, the checkpoint holds {state['buffer']['n_trials']}")
+        buffer.load_state_dict(state["buffer"])
+    restore_rng_state(state["rng"], generators)
+    for hook in hooks:
+        try:
+            hook.load_state_dict(state.get(hook.key))
+        except KeyError:
+            raise CheckpointError(f"checkpoint {str(ckpt_path)!r} has no {hook.key!r} entry") from None
+    log.info("resumed %s at loop %d (%d trials in the buffer)", ckpt_path, state["loop"], len(buffer))
+    return _Progress(int(state["loop"]), int(state["global_step"]), list(state["rows"]), state.get("diagnostics", {}))
+
+
+def _checkpoint(cfg: DictConfig, container: dict, parts: TrainingParts, buffer, generators: dict, hooks: list,
+                done: _Progress) -> dict:
+    entries = {key: None for key in _HOOK_KEYS}
+    entries.update({hook.key: hook.state_dict() for hook in hooks})
+    return {"format": 1, "config": container, "loop": done.loop, "global_step": done.global_step,
+            "model": parts.dbmm.state_dict(), "optimizer": parts.optimizer.state_dict(),
+            "scheduler": parts.scheduler.state_dict(),
+            "buffer": buffer.state_dict() if _checkpoint_buffer(cfg) else None,
+            "rows": done.rows, "diagnostics": done.diagnostics, "rng": capture_rng_state(generators), **entries}
+
+
+# Checkpoint entries of the hooks (dbmm_rl.training.hooks), None when a hook is off.
+_HOOK_KEYS = ("search", "population", "average")
+
+
 def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
     """Run (or resume) the training loop of ``cfg`` in ``run_dir``; returns the metrics rows.
 
@@ -579,12 +658,13 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
     figures. SIGINT/SIGTERM inside a loop drops that loop's work; during the writes it waits
     for them to finish. Either way ``metrics.csv``, ``summary.json`` and the figures of the
     loops done are written and :class:`TrainingInterrupted` is raised (``dbmm-train`` prints
-    its message, how to resume, and exits with status 130).
+    its message, the command that resumes the run, and exits with status 130).
 
     Raises:
-        ValueError: a bad config (before any work), ``resume=false`` with a checkpoint already
-            in ``run_dir``, ``resume=true`` with a different config or with a checkpoint that
-            holds no replay buffer (``checkpoint.buffer=false``).
+        ConfigError: a bad config (before any work).
+        ValueError: ``resume=false`` with a checkpoint already in ``run_dir``, ``resume=true``
+            with a different config or with a checkpoint that holds no replay buffer
+            (``checkpoint.buffer=false``).
         CheckpointError: ``resume=true`` and the checkpoint is truncated or corrupt.
         TrainingInterrupted: SIGINT or SIGTERM.
 
@@ -599,209 +679,161 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
         >>> len(rows), rows[0]["update_steps"]
         (1, 2)
     """
+    from dbmm_rl.benchmarks.registry import get as get_benchmark
+    from dbmm_rl.training.data import make_replay_buffer, trajectories_to_sequences
+    from dbmm_rl.training.hooks import build_hooks
+
+    # ---- set-up: the config checked once, the parts, the hooks, the replay buffer
     C.validate_config(cfg)
-    keep_buffer = _checkpoint_buffer(cfg)
+    _checkpoint_buffer(cfg)
     run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    ckpt_path = run_dir / CHECKPOINT
+    ckpt_path = _prepare_run_dir(cfg, run_dir)
     container = OmegaConf.to_container(cfg, resolve=True)
-    for stale in run_dir.glob(f".{CHECKPOINT}.*.tmp"):  # left by a kill during a checkpoint write
-        stale.unlink()
-    if ckpt_path.exists() and not cfg.resume:
-        raise ValueError(f"{str(ckpt_path)!r} exists: pass resume=true to continue that run, or choose a new "
-                         "hydra.run.dir")
     start, cpu_start = time.perf_counter(), time.process_time()
     if cfg.threads is not None:
         torch.set_num_threads(int(cfg.threads))
+    _log_derived(cfg)
     torch.manual_seed(_derive_seed(cfg.seed, 0, "torch"))  # network initialisation
-
-    parts = build_parts(cfg)
-    dbmm, tenv, policy, model = parts.dbmm, parts.env, parts.policy, parts.model
-    loss_module, optimizer, scheduler = parts.loss_module, parts.optimizer, parts.scheduler
-    average = None  # optim.ema_decay: the weight average that collects and evaluates
-    if cfg.optim.get("ema_decay") is not None:
-        from dbmm_rl.training.averaging import WeightAverage
-
-        average = WeightAverage(dbmm, float(cfg.optim.ema_decay))
-    n_trials = int(cfg.loop.trials)
-    if cfg.loop.get("init_search") is not None:
-        from dbmm_rl.training.global_init import check_search
-
-        check_search(cfg.loop.init_search, dbmm)
-    capacity = n_trials * (int(cfg.loop.evaluations) if cfg.loop.buffer == "all" else 1)
-    from dbmm_rl.training.data import make_replay_buffer, trajectories_to_sequences
-
-    if cfg.loop.storage == "memmap":
-        # The checkpoint holds the trials; stale memmap files of a killed run must not be reused.
-        import shutil
-
-        shutil.rmtree(run_dir / "buffer", ignore_errors=True)
+    parts = build_parts(cfg, validated=True)
+    dbmm, loss_module, optimizer = parts.dbmm, parts.loss_module, parts.optimizer
+    hooks = build_hooks(cfg, parts, update=update, seed_update=_seed_update, derive_seed=_derive_seed)
+    average = next((h.average for h in hooks if h.key == "average"), None)  # fed by every gradient step
+    capacity = int(cfg.loop.trials) * (int(cfg.loop.evaluations) if cfg.loop.buffer == "all" else 1)
     buffer = make_replay_buffer(capacity, storage=cfg.loop.storage, scratch_dir=run_dir / "buffer",
                                 buffer_mode="all" if cfg.loop.buffer == "all" else "latest",
                                 seed=_derive_seed(cfg.seed, 0, "sample"))
-    rows: list[dict[str, float]] = []
-    diagnostics: dict[str, Any] = {}
-    first_loop, global_step = 0, 0
-    population = None  # the basin search's IO-HMM population (loop.init_search)
-    restarts = None  # the DBMM population (loop.population), slot 0 = dbmm
-    if _population_size(cfg) > 1:
-        from dbmm_rl.training.population import Population
-
-        restarts = Population.build(cfg, parts, average)  # with optim.ema_decay: an average per member
-    generators = {"policy": policy.generator} if policy is not None else {}
-    if tenv is not None and isinstance(getattr(tenv.base_env, "_generator", None), torch.Generator):
-        generators["env"] = tenv.base_env._generator
-
+    generators = {"policy": parts.policy.generator} if parts.policy is not None else {}
+    if parts.env is not None and isinstance(getattr(parts.env.base_env, "_generator", None), torch.Generator):
+        generators["env"] = parts.env.base_env._generator
+    # ---- resume
+    done = _Progress()
     if cfg.resume and ckpt_path.exists():
-        state = load_checkpoint(ckpt_path)
-        for key in ("config", "loop", "global_step", "model", "optimizer", "scheduler", "buffer", "rows", "rng"):
-            if key not in state:
-                raise CheckpointError(f"checkpoint {str(ckpt_path)!r} has no {key!r} entry")
-        _check_resume_config(state["config"], container, ckpt_path)
-        if len(state["rows"]) != state["loop"]:
-            raise CheckpointError(f"checkpoint {str(ckpt_path)!r}: {len(state['rows'])} metrics rows for "
-                                  f"{state['loop']} finished loops")
-        if state["buffer"] is None and state["loop"] < int(cfg.loop.evaluations):
-            raise ValueError(f"resume=true: {str(ckpt_path)!r} was written with checkpoint.buffer=false and holds "
-                             "no replay buffer, so the run cannot continue as it would have; start a new "
-                             "hydra.run.dir (the model weights in the checkpoint can still be loaded)")
-        dbmm.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        if state["buffer"] is not None:
-            if capacity < int(state["buffer"]["n_trials"]):
-                raise ValueError(f"resume=true: loop.evaluations = {cfg.loop.evaluations} leaves a buffer of "
-                                 f"{capacity} trials, the checkpoint holds {state['buffer']['n_trials']}")
-            buffer.load_state_dict(state["buffer"])
-        restore_rng_state(state["rng"], generators)
-        rows = list(state["rows"])
-        diagnostics = state.get("diagnostics", {})
-        first_loop, global_step = int(state["loop"]), int(state["global_step"])
-        if state.get("search") is not None:
-            from dbmm_rl.training.global_init import HMMParams
-
-            population = HMMParams(**state["search"])
-        if restarts is not None:
-            if state.get("population") is None:
-                raise CheckpointError(f"checkpoint {str(ckpt_path)!r} has no 'population' entry")
-            restarts.load_state_dict(state["population"])
-        if average is not None:
-            if state.get("average") is None:
-                raise CheckpointError(f"checkpoint {str(ckpt_path)!r} has no 'average' entry")
-            average.load_state_dict(state["average"])
-        log.info("resumed %s at loop %d (%d trials in the buffer)", ckpt_path, first_loop, len(buffer))
+        done = _resume(ckpt_path, cfg, container, parts, buffer, capacity, generators, hooks)
     elif cfg.resume:
         log.info("resume=true but no checkpoint in %s: starting a new run", run_dir)
-
-    from dbmm_rl.benchmarks.registry import get as get_benchmark
-
-    columns = metric_columns(cfg.env.name, getattr(model, "n_states", None), population=restarts is not None)
     benchmark = get_benchmark(cfg.env.name)
+    columns = metric_columns(cfg.env.name, getattr(parts.model, "n_states", None),
+                             population=any(h.key == "population" for h in hooks))
     logger = _make_logger(cfg, run_dir)
     guard = _SignalGuard()
     interrupted: str | None = None
     with guard.installed():
         try:
-            loops = tqdm(range(first_loop, int(cfg.loop.evaluations)), desc="loops", initial=first_loop,
+            loops = tqdm(range(done.loop, int(cfg.loop.evaluations)), desc="loops", initial=done.loop,
                          total=int(cfg.loop.evaluations), disable=not cfg.loop.progress)
             for loop in loops:
+                # ---- collect, then evaluate on exactly those trials
                 t0 = time.perf_counter()
                 dbmm.eval()
-                # with optim.ema_decay the averaged weights collect and are evaluated, the trained ones step
-                with nullcontext() if average is None else average.applied(dbmm):
-                    rollout = collect(cfg, tenv, policy, dbmm, loop, parts.horizon)
+                with ExitStack() as weights:
+                    for hook in hooks:
+                        weights.enter_context(hook.collecting())
+                    rollout = collect(cfg, parts.env, parts.policy, dbmm, loop, parts.horizon)
                     t1 = time.perf_counter()
                     sequences = trajectories_to_sequences(rollout)
-                    row, loop_diagnostics = evaluate(cfg, rollout, sequences, dbmm, loss_module, model, loop)
+                    row, loop_diagnostics = evaluate(cfg, rollout, sequences, dbmm, loss_module, parts.model, loop)
                 t2 = time.perf_counter()
+                # ---- update: the trials join the buffer (ground truth and reference beliefs left out)
                 buffer.new_loop()
-                # Reference beliefs and done flags are evaluation-only; leaving them out keeps the
-                # buffer (and every checkpoint, which holds it) a quarter smaller.
                 buffer.extend(sequences.exclude(*_NOT_BUFFERED))
-                chosen = {}
-                if restarts is not None:
-                    chosen = _population_step(cfg, restarts, sequences, loop)
                 dbmm.train()
-                search = cfg.loop.get("init_search")
-                if search is not None and loop in search.loops:  # global search of the likelihood basin
-                    from dbmm_rl.training.global_init import init_search
-
-                    found, population = init_search(dbmm, loss_module, buffer.all(), search,
-                                                    _derive_seed(cfg.seed, loop, "search"), population, loop)
-                    if found["loaded"]:
-                        optimizer.state.clear()  # Adam's moments belong to the basin just left
-                    log.info("loop %d: basin search %s", loop, found)
+                for hook in hooks:
+                    row.update(hook.before_update(loop, sequences, buffer))
                 _seed_update(cfg, loop, buffer)
                 fault_point("update")
-                step_before = global_step
-                global_step, train_loss, steps = update(cfg, loss_module, optimizer, scheduler, buffer,
-                                                        global_step, loop, average=average)
-                for member in ([] if restarts is None else restarts.members[1:]):
-                    # the same minibatches and Monte-Carlo draws as slot 0: members differ by initialisation only
-                    member.dbmm.train()
-                    _seed_update(cfg, loop, buffer)
-                    update(cfg, member.loss_module, member.optimizer, member.scheduler, buffer, step_before, loop,
-                           average=member.average)
-                from dbmm_rl.training.global_init import polish, polish_method
-
-                if search is not None and polish_method(search, loop) is not None:  # to the top of the basin
-                    polished = polish(dbmm, buffer.all(), search, loop)
-                    optimizer.state.clear()
-                    log.info("loop %d: polish %s", loop, polished)
+                step_before = done.global_step
+                global_step, train_loss, steps = update(cfg, loss_module, optimizer, parts.scheduler, buffer,
+                                                        step_before, loop, average=average)
+                for hook in hooks:
+                    hook.after_update(loop, buffer, step_before)
                 t3 = time.perf_counter()
+                # ---- record: metrics.csv, then the checkpoint (atomic, signals deferred), logs, figures
                 row.update(loop=loop, buffer_trials=len(buffer), update_steps=steps, train_loss=train_loss,
                            lr=optimizer.param_groups[0]["lr"], kl_weight=float(loss_module.kl_weight),
-                           collect_seconds=t1 - t0, eval_seconds=t2 - t1, train_seconds=t3 - t2, **chosen)
-                done = [*rows, {c: row[c] for c in columns}]
+                           collect_seconds=t1 - t0, eval_seconds=t2 - t1, train_seconds=t3 - t2)
+                after = _Progress(loop + 1, global_step, [*done.rows, {c: row[c] for c in columns}], loop_diagnostics)
                 with guard.deferred():
                     # metrics.csv first: after a kill in between it is one loop ahead of the checkpoint
                     # (the resumed run rewrites that row identically), never behind.
-                    _write_metrics(run_dir / METRICS, done, columns)
-                    save_checkpoint(ckpt_path, {
-                        "format": 1, "config": container, "loop": loop + 1, "global_step": global_step,
-                        "model": dbmm.state_dict(), "optimizer": optimizer.state_dict(),
-                        "scheduler": scheduler.state_dict(), "buffer": buffer.state_dict() if keep_buffer else None,
-                        "rows": done, "diagnostics": loop_diagnostics, "rng": capture_rng_state(generators),
-                        "search": None if population is None else vars(population),
-                        "population": None if restarts is None else restarts.state_dict(),
-                        "average": None if average is None else average.state_dict(),
-                    })
-                    rows, diagnostics = done, loop_diagnostics
+                    _write_metrics(run_dir / METRICS, after.rows, columns)
+                    save_checkpoint(ckpt_path, _checkpoint(cfg, container, parts, buffer, generators, hooks, after))
+                    done = after
                 fault_point("after_checkpoint")
-                for key, value in row.items():
-                    logger.log_scalar(key, float(value), step=loop)
-                if cfg.loop.figures:
-                    _write_figures(rows, diagnostics, cfg, run_dir)
-                shown = _headline(row, benchmark.metrics.headline)
-                loops.set_postfix(shown)
-                log.info("loop %d: %s", loop, ", ".join(f"{k}={v}" for k, v in shown.items()))
+                _report_loop(cfg, row, done, logger, loops, benchmark, run_dir)
         except _Interrupted:
             import signal
 
             interrupted = signal.Signals(guard.received).name
         guard.hold()  # a second Ctrl-C must not cut the final outputs short
-        if rows:
-            _write_metrics(run_dir / METRICS, rows, columns)
-        summary = {"final": rows[-1] if rows else None, "loops": len(rows),
-                   "loops_planned": int(cfg.loop.evaluations), "interrupted": interrupted,
-                   "elbo_gap_pct": rows[-1].get("elbo_gap_pct") if rows else None,
-                   "wall_seconds_this_process": time.perf_counter() - start,
-                   # CPU time: with threads=1 it is what the wall time would be on an idle machine.
-                   "cpu_seconds_this_process": time.process_time() - cpu_start,
-                   "train_seconds_total": sum(r["train_seconds"] for r in rows),
-                   "config": container}
-        atomic_write_text(run_dir / SUMMARY, json.dumps(_to_jsonable(summary), indent=2))
-        if rows:
-            shown = _headline(rows[-1], benchmark.metrics.headline)
-            log.info("summary after %d loops (%s): %s", len(rows), run_dir / SUMMARY,
-                     ", ".join(f"{k}={v}" for k, v in shown.items()))
-        if rows and cfg.loop.figures and (interrupted or not (run_dir / FIGURES).exists()):
-            _write_figures(rows, diagnostics, cfg, run_dir)
+        _finish(cfg, done, columns, container, run_dir, interrupted, start, cpu_start, benchmark)
     if interrupted:
         raise TrainingInterrupted(
-            f"{interrupted}: stopped after {len(rows)} of {cfg.loop.evaluations} loops (outputs written to "
-            f"{run_dir}); resume with: {_resume_command(run_dir)}", len(rows), interrupted)
-    return rows
+            f"{interrupted}: stopped after {len(done.rows)} of {cfg.loop.evaluations} loops (outputs written to "
+            f"{run_dir}); resume with: {_resume_command(run_dir)}", len(done.rows), interrupted)
+    return done.rows
+
+
+def _report_loop(cfg: DictConfig, row: dict, done: _Progress, logger, loops, benchmark, run_dir: Path) -> None:
+    """A finished loop's scalars to the logger, its figures, its headline in the bar and the log."""
+    for key, value in row.items():
+        logger.log_scalar(key, float(value), step=row["loop"])
+    if cfg.loop.figures:
+        _write_figures(done.rows, done.diagnostics, cfg, run_dir)
+    shown = _headline(row, benchmark.metrics.headline)
+    loops.set_postfix(shown)
+    log.info("loop %d: %s", row["loop"], ", ".join(f"{k}={v}" for k, v in shown.items()))
+
+
+def _finish(cfg: DictConfig, done: _Progress, columns: list[str], container: dict, run_dir: Path,
+            interrupted: str | None, start: float, cpu_start: float, benchmark) -> None:
+    """``metrics.csv``, ``summary.json`` and the figures of the loops done (also after an interrupt)."""
+    rows = done.rows
+    if rows:
+        _write_metrics(run_dir / METRICS, rows, columns)
+    summary = {"final": rows[-1] if rows else None, "loops": len(rows),
+               "loops_planned": int(cfg.loop.evaluations), "interrupted": interrupted,
+               "elbo_gap_pct": rows[-1].get("elbo_gap_pct") if rows else None,
+               "last_loops": late_loop_quality(rows),
+               "wall_seconds_this_process": time.perf_counter() - start,
+               # CPU time: with threads=1 it is what the wall time would be on an idle machine.
+               "cpu_seconds_this_process": time.process_time() - cpu_start,
+               "train_seconds_total": sum(r["train_seconds"] for r in rows),
+               "config": container}
+    atomic_write_text(run_dir / SUMMARY, json.dumps(_to_jsonable(summary), indent=2))
+    if rows:
+        shown = _headline(rows[-1], benchmark.metrics.headline)
+        log.info("summary after %d loops (%s): %s", len(rows), run_dir / SUMMARY,
+                 ", ".join(f"{k}={v}" for k, v in shown.items()))
+    if rows and cfg.loop.figures and (interrupted or not (run_dir / FIGURES).exists()):
+        _write_figures(rows, done.diagnostics, cfg, run_dir)
+
+
+def late_loop_quality(rows: list[dict], last: int = 5) -> list[dict[str, float]]:
+    """The quality figures of the last ``last`` loops, one dict per loop (``summary.json``'s
+    ``last_loops``): the ELBO gap to the true log-likelihood in %, the proper cross-entropy as a
+    multiple of the exact belief's, the smallest per-class accuracy ratio over the classes the
+    exact belief gets right at least 30 % of the time (discrete benchmarks); the MSE as a multiple
+    of the particle filter's, the KL and PIT-KS (continuous).
+
+    >>> late_loop_quality([{"loop": 3, "elbo_gap_pct": 0.2, "ce_dbmm": 0.33, "ce_exact": 0.3,
+    ...                     "mca_dbmm_0": 0.9, "mca_exact_0": 1.0, "mca_dbmm_1": 0.0, "mca_exact_1": 0.1}])
+    [{'loop': 3, 'elbo_gap_pct': 0.2, 'ce_ratio': 1.1, 'mca_ratio_min': 0.9}]
+    """
+    out = []
+    for row in rows[-last:]:
+        entry: dict[str, float] = {"loop": row["loop"]}
+        if "elbo_gap_pct" in row:
+            entry["elbo_gap_pct"] = row["elbo_gap_pct"]
+        if "ce_exact" in row:
+            entry["ce_ratio"] = round(row["ce_dbmm"] / row["ce_exact"], 12)
+            ratios = [row[f"mca_dbmm_{k}"] / row[f"mca_exact_{k}"] for k in range(len(row))
+                      if f"mca_exact_{k}" in row and row[f"mca_exact_{k}"] >= 0.3]
+            entry["mca_ratio_min"] = min(ratios) if ratios else math.nan
+        for key in ("mse_ratio_pf", "kl_dbmm", "pit_ks_dbmm"):
+            if key in row:
+                entry[key] = row[key]
+        out.append(entry)
+    return out
 
 
 def _headline(row: dict, headline: tuple[str, ...]) -> dict[str, str]:
@@ -833,12 +865,10 @@ def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
     try:
-        C.validate_config(cfg)
+        run(cfg, HydraConfig.get().runtime.output_dir)  # validates the config before any work
     except C.ConfigError as err:
         print(f"dbmm-train: config error: {err}", file=sys.stderr)
         raise SystemExit(2) from None
-    try:
-        run(cfg, HydraConfig.get().runtime.output_dir)
     except TrainingInterrupted as stop:
         print(stop, file=sys.stderr)
         sys.exit(130)

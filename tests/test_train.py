@@ -14,7 +14,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-from dbmm_rl.common.checkpoint import FAULT_ENV, CheckpointError, load_checkpoint
+from dbmm_rl.common.checkpoint import FAULT_ENV, CheckpointError, load_checkpoint, save_checkpoint
 from dbmm_rl.training.data import make_replay_buffer, trajectories_to_sequences
 from dbmm_rl.training.train import TIMING_COLUMNS, TrainingInterrupted, build_parts, collect, metric_columns, run, update
 from _csvfile import read_csv
@@ -250,6 +250,17 @@ def test_the_derived_batch_size_is_logged(tmp_path, caplog):
     with caplog.at_level("INFO", logger="dbmm_rl.training.train"):
         run(cfg, tmp_path)
     assert "loop.batch_size = 6 (the default ${min:250,${loop.trials}} with loop.trials = 6)" in caplog.text
+
+
+@pytest.mark.parametrize("entry", ["average", "population"])
+def test_resume_needs_every_hook_entry(entry, reference_run, tmp_path):
+    # the continuous default averages its weights and trains a population: both are checkpoint entries
+    state = load_checkpoint(reference_run("continuous") / "checkpoint.pt")
+    assert state[entry] is not None and state["search"] is None
+    del state[entry]
+    save_checkpoint(tmp_path / "checkpoint.pt", state)
+    with pytest.raises(CheckpointError, match=f"has no '{entry}' entry"):
+        run(_cfg("continuous", "loop.evaluations=3", "resume=true"), tmp_path)
 
 
 def test_bad_config_stops_before_work(tmp_path):

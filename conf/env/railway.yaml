@@ -41,5 +41,12 @@ loop:
 # after 5 loops, and 100 steps per loop at 3e-3 reached 1.31x after 8 loops.
 optim:
   lr: 3.0e-3
+  # Late loops: Adam moves κ's location (a sharp direction of the Student-t likelihood) by about
+  # the lr per step, so the raw weights jitter across the optimum from loop to loop (ELBO gap
+  # 0.2–1.6 %). The lr decays to ≈ 0.3× by the last loop, and the weights that collect, are
+  # evaluated and saved are their average over ≈ 100 steps (docs/EXPERIMENTS.md, "Railway:
+  # late-loop stability").
+  lr_decay: 0.9997
+  ema_decay: 0.99
 loss:
   kl_anneal_steps: 0

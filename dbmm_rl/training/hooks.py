@@ -143,10 +143,7 @@ class BasinSearch(LoopHook):
     key = "search"
 
     def __init__(self, cfg: DictConfig, dbmm, loss_module, optimizer, search_seed: Callable[[int], int]):
-        from dbmm_rl.training.global_init import check_search
-
         self.search = cfg.loop.init_search
-        check_search(self.search, dbmm)
         self.dbmm, self.loss_module, self.optimizer, self.search_seed = dbmm, loss_module, optimizer, search_seed
         self.population = None  # the IO-HMM population, carried over between searches
 
@@ -197,10 +194,14 @@ def build_hooks(cfg: DictConfig, parts, *, update: Callable, seed_update: Callab
     if cfg.optim.get("ema_decay") is not None:
         hooks.append(Averaging(parts.dbmm, float(cfg.optim.ema_decay)))
         average = hooks[-1].average
-    if cfg.loop.get("init_search") is not None:
-        search = BasinSearch(cfg, parts.dbmm, parts.loss_module, parts.optimizer,
-                             lambda loop: derive_seed(cfg.seed, loop, "search"))
-        hooks.append(search)
+    search = cfg.loop.get("init_search")
+    if search is not None:
+        from dbmm_rl.training.global_init import check_search
+
+        check_search(search, parts.dbmm)
+        if list(search.loops) or search.polish_from is not None:
+            hooks.append(BasinSearch(cfg, parts.dbmm, parts.loss_module, parts.optimizer,
+                                     lambda loop: derive_seed(cfg.seed, loop, "search")))
     population = cfg.loop.get("population")
     if population is not None and int(population.size) > 1:
         hooks.append(Restarts(cfg, parts, average, update, seed_update,

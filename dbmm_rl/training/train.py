@@ -15,9 +15,12 @@ Per evaluation loop ``i = 0 .. loop.evaluations-1``:
    every live member (:mod:`dbmm_rl.training.population`);
 5. write ``metrics.csv``, then an atomic checkpoint, then the figures.
 
-With ``optim.ema_decay`` steps 1–2 use an exponential moving average of the weights over the
-gradient steps (:mod:`dbmm_rl.training.averaging`) and step 4 moves the trained weights; in a population
-every member has its own average and is scored with it.
+The optional features are hooks (:mod:`dbmm_rl.training.hooks`): with ``optim.ema_decay`` steps
+1–2 use an exponential moving average of the weights over the gradient steps
+(:mod:`dbmm_rl.training.averaging`) and step 4 moves the trained weights; in a population every
+member has its own average and is scored with it; ``loop.init_search`` searches the likelihood
+basin before the gradient steps and polishes after them. :func:`run` itself reads as the
+algorithm: set-up, resume, then per loop collect → evaluate → update → record.
 
 The pieces are public: :func:`build_parts` (DBMM, filtered env, policy, loss, optimiser),
 :func:`collect` (step 1) and :func:`update` (step 4). SIGINT/SIGTERM stop the run between two
@@ -593,6 +596,24 @@ def _prepare_run_dir(cfg: DictConfig, run_dir: Path) -> Path:
     return ckpt_path
 
 
+def _make_buffer(cfg: DictConfig, run_dir: Path):
+    """The replay buffer (every trial so far, or the newest loop's) and its capacity in trials."""
+    from dbmm_rl.training.data import make_replay_buffer
+
+    capacity = int(cfg.loop.trials) * (int(cfg.loop.evaluations) if cfg.loop.buffer == "all" else 1)
+    buffer = make_replay_buffer(capacity, storage=cfg.loop.storage, scratch_dir=run_dir / "buffer",
+                                buffer_mode="all" if cfg.loop.buffer == "all" else "latest",
+                                seed=_derive_seed(cfg.seed, 0, "sample"))
+    return buffer, capacity
+
+
+def _generators(parts: TrainingParts) -> dict[str, torch.Generator]:
+    generators = {"policy": parts.policy.generator} if parts.policy is not None else {}
+    if parts.env is not None and isinstance(getattr(parts.env.base_env, "_generator", None), torch.Generator):
+        generators["env"] = parts.env.base_env._generator
+    return generators
+
+
 def _log_derived(cfg: DictConfig) -> None:
     """Log the values the config derives from others (``loop.batch_size``'s ``${min:...}`` default)."""
     raw = OmegaConf.to_container(cfg.loop, resolve=False).get("batch_size")
@@ -680,7 +701,7 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
         (1, 2)
     """
     from dbmm_rl.benchmarks.registry import get as get_benchmark
-    from dbmm_rl.training.data import make_replay_buffer, trajectories_to_sequences
+    from dbmm_rl.training.data import trajectories_to_sequences
     from dbmm_rl.training.hooks import build_hooks
 
     # ---- set-up: the config checked once, the parts, the hooks, the replay buffer
@@ -698,13 +719,8 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
     dbmm, loss_module, optimizer = parts.dbmm, parts.loss_module, parts.optimizer
     hooks = build_hooks(cfg, parts, update=update, seed_update=_seed_update, derive_seed=_derive_seed)
     average = next((h.average for h in hooks if h.key == "average"), None)  # fed by every gradient step
-    capacity = int(cfg.loop.trials) * (int(cfg.loop.evaluations) if cfg.loop.buffer == "all" else 1)
-    buffer = make_replay_buffer(capacity, storage=cfg.loop.storage, scratch_dir=run_dir / "buffer",
-                                buffer_mode="all" if cfg.loop.buffer == "all" else "latest",
-                                seed=_derive_seed(cfg.seed, 0, "sample"))
-    generators = {"policy": parts.policy.generator} if parts.policy is not None else {}
-    if parts.env is not None and isinstance(getattr(parts.env.base_env, "_generator", None), torch.Generator):
-        generators["env"] = parts.env.base_env._generator
+    buffer, capacity = _make_buffer(cfg, run_dir)
+    generators = _generators(parts)  # the RNGs a checkpoint saves beside torch's and NumPy's
     # ---- resume
     done = _Progress()
     if cfg.resume and ckpt_path.exists():

@@ -111,7 +111,19 @@ def _check_outputs(cfg, run_dir):
         assert all(pf < obs for pf, obs in zip(col["mse_pf"], col["mse_obs"]))
     ckpt = load_checkpoint(run_dir / "checkpoint.pt")
     assert ckpt["loop"] == cfg.loop.evaluations and ckpt["buffer"]["n_trials"] == col["buffer_trials"][-1]
-    assert (run_dir / "summary.json").exists()
+    # summary.json: the quality of the last loops, from the rows (an independent computation here)
+    last = json.loads((run_dir / "summary.json").read_text())["last_loops"]
+    assert [e["loop"] for e in last] == col["loop"][-5:]
+    for e, i in zip(last, range(len(rows))[-5:]):
+        if "ce_exact" in col:
+            assert e["ce_ratio"] == pytest.approx(col["ce_dbmm"][i] / col["ce_exact"][i], rel=1e-9)
+            assert e["elbo_gap_pct"] == pytest.approx(col["elbo_gap_pct"][i], rel=1e-12)
+            ratios = [col[f"mca_dbmm_{k}"][i] / col[f"mca_exact_{k}"][i] for k in range(n_states)
+                      if col[f"mca_exact_{k}"][i] >= 0.3]
+            assert e["mca_ratio_min"] == pytest.approx(min(ratios), rel=1e-12)
+        else:
+            assert [e["mse_ratio_pf"], e["kl_dbmm"], e["pit_ks_dbmm"]] == \
+                [col["mse_ratio_pf"][i], col["kl_dbmm"][i], col["pit_ks_dbmm"][i]]
     figures = sorted(p.name for p in (run_dir / "figures").glob("*.png"))
     assert "reliability.png" in figures and ("ce.png" in figures or "mse.png" in figures)
 

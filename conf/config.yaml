@@ -67,7 +67,8 @@ hydra:
       == Outputs (in the run directory) ==
         metrics.csv             one row per loop: ELBO, belief quality against the truth and the
                                 reference filters, learned-simulator distance, timings
-        summary.json            last row, wall and CPU time, the full config
+        summary.json            last row, the last five loops' quality (ELBO gap, CE ratio, …),
+                                wall and CPU time, the full config
         checkpoint.pt           model, optimiser, replay buffer, RNG states (exact resume)
         figures/*.png           learning curves and the last loop's diagnostics
         logs/                   the csv or tensorboard logger's files

@@ -39,7 +39,6 @@ Entry points: ``dbmm-train`` / ``python -m dbmm_rl.training.train`` (Hydra CLI, 
 """
 from __future__ import annotations
 
-import csv
 import json
 import logging
 import math
@@ -53,7 +52,6 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
-import hydra
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
@@ -61,6 +59,7 @@ from tensordict import TensorDictBase
 from torch import Tensor
 from tqdm.auto import tqdm
 
+from dbmm_rl.common.app import hydra_app
 from dbmm_rl.common.checkpoint import (
     CheckpointError,
     atomic_write_text,
@@ -70,6 +69,8 @@ from dbmm_rl.common.checkpoint import (
     restore_rng_state,
     save_checkpoint,
 )
+from dbmm_rl.common.errors import UserError
+from dbmm_rl.common.metrics_csv import write_metrics
 from dbmm_rl.training import config as C
 
 __all__ = ["main", "run", "build_parts", "TrainingParts", "collect", "update", "evaluate", "metric_columns", "TIMING_COLUMNS",
@@ -407,22 +408,9 @@ def update(cfg: DictConfig, loss_module, optimizer, scheduler, buffer, global_st
 
 
 # ----------------------------------------------------------------------------- outputs
-def _format(value: Any) -> str:
-    if isinstance(value, float):
-        return repr(value)
-    return str(value)
-
-
 def _write_metrics(path: Path, rows: list[dict], columns: list[str]) -> None:
     """``metrics.csv`` from all rows so far, atomically (rewritten whole every loop)."""
-    import io
-
-    text = io.StringIO(newline="")
-    writer = csv.writer(text)
-    writer.writerow(columns)
-    for row in rows:
-        writer.writerow([_format(row[c]) for c in columns])
-    atomic_write_text(path, text.getvalue())
+    write_metrics(path, rows, columns)
 
 
 def _make_logger(cfg: DictConfig, run_dir: Path):
@@ -448,8 +436,8 @@ def _check_resume_config(saved: Mapping, current: Mapping, path: Path) -> None:
     diff = sorted(k for k in set(a) | set(b) if not free(k) and a.get(k) != b.get(k))
     if diff:
         details = ", ".join(f"{k}: checkpoint {a.get(k)!r} vs now {b.get(k)!r}" for k in diff[:8])
-        raise ValueError(f"resume=true: the config differs from the one in {str(path)!r} ({details}); "
-                         "resume with the same config or start a new run directory")
+        raise UserError(f"resume=true: the config differs from the one in {str(path)!r} ({details}); "
+                        "resume with the same config or start a new run directory")
 
 
 def _to_jsonable(obj: Any) -> Any:
@@ -565,8 +553,8 @@ def _checkpoint_buffer(cfg: DictConfig) -> bool:
     section = cfg.get("checkpoint", None)
     value = True if section is None else section.get("buffer", True)
     if not isinstance(value, bool):
-        raise ValueError(f"checkpoint.buffer={value!r}: expected true (exact resume) or false (smaller "
-                         "checkpoints without the replay buffer)")
+        raise UserError(f"checkpoint.buffer={value!r}: expected true (exact resume) or false (smaller "
+                        "checkpoints without the replay buffer)")
     return value
 
 
@@ -586,8 +574,8 @@ def _prepare_run_dir(cfg: DictConfig, run_dir: Path) -> Path:
     for stale in run_dir.glob(f".{CHECKPOINT}.*.tmp"):  # left by a kill during a checkpoint write
         stale.unlink()
     if ckpt_path.exists() and not cfg.resume:
-        raise ValueError(f"{str(ckpt_path)!r} exists: pass resume=true to continue that run, or choose a new "
-                         "hydra.run.dir")
+        raise UserError(f"{str(ckpt_path)!r} exists: pass resume=true to continue that run, or choose a new "
+                        "hydra.run.dir")
     if cfg.loop.storage == "memmap":
         # The checkpoint holds the trials; stale memmap files of a killed run must not be reused.
         import shutil
@@ -635,16 +623,16 @@ def _resume(ckpt_path: Path, cfg: DictConfig, container: dict, parts: TrainingPa
         raise CheckpointError(f"checkpoint {str(ckpt_path)!r}: {len(state['rows'])} metrics rows for "
                               f"{state['loop']} finished loops")
     if state["buffer"] is None and state["loop"] < int(cfg.loop.evaluations):
-        raise ValueError(f"resume=true: {str(ckpt_path)!r} was written with checkpoint.buffer=false and holds "
-                         "no replay buffer, so the run cannot continue as it would have; start a new "
-                         "hydra.run.dir (the model weights in the checkpoint can still be loaded)")
+        raise UserError(f"resume=true: {str(ckpt_path)!r} was written with checkpoint.buffer=false and holds "
+                        "no replay buffer, so the run cannot continue as it would have; start a new "
+                        "hydra.run.dir (the model weights in the checkpoint can still be loaded)")
     parts.dbmm.load_state_dict(state["model"])
     parts.optimizer.load_state_dict(state["optimizer"])
     parts.scheduler.load_state_dict(state["scheduler"])
     if state["buffer"] is not None:
         if capacity < int(state["buffer"]["n_trials"]):
-            raise ValueError(f"resume=true: loop.evaluations = {cfg.loop.evaluations} leaves a buffer of "
-                             f"{capacity} trials, the checkpoint holds {state['buffer']['n_trials']}")
+            raise UserError(f"resume=true: loop.evaluations = {cfg.loop.evaluations} leaves a buffer of "
+                            f"{capacity} trials, the checkpoint holds {state['buffer']['n_trials']}")
         buffer.load_state_dict(state["buffer"])
     restore_rng_state(state["rng"], generators)
     for hook in hooks:
@@ -682,10 +670,9 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
     its message, the command that resumes the run, and exits with status 130).
 
     Raises:
-        ConfigError: a bad config (before any work).
-        ValueError: ``resume=false`` with a checkpoint already in ``run_dir``, ``resume=true``
-            with a different config or with a checkpoint that holds no replay buffer
-            (``checkpoint.buffer=false``).
+        UserError: a bad config (before any work), ``resume=false`` with a checkpoint already
+            in ``run_dir``, ``resume=true`` with a different config or with a checkpoint that
+            holds no replay buffer (``checkpoint.buffer=false``).
         CheckpointError: ``resume=true`` and the checkpoint is truncated or corrupt.
         TrainingInterrupted: SIGINT or SIGTERM.
 
@@ -872,19 +859,17 @@ def _headline(row: dict, headline: tuple[str, ...]) -> dict[str, str]:
 CONF_DIR = C.CONF_DIR
 
 
-@hydra.main(config_path=C.CONF_PATH, config_name="config", version_base=None)
+@hydra_app("config", "dbmm-train")
 def main(cfg: DictConfig) -> None:
     """Hydra entry point (``dbmm-train``, ``python -m dbmm_rl.training.train``; ``--help`` lists the groups).
 
-    A config error is printed as one message, without a traceback, and exits with status 2.
+    A user error (a bad config key, an existing checkpoint, a resume that does not match) is
+    printed as one line, without a traceback, and exits with status 2.
     """
     from hydra.core.hydra_config import HydraConfig
 
     try:
-        run(cfg, HydraConfig.get().runtime.output_dir)  # validates the config before any work
-    except C.ConfigError as err:
-        print(f"dbmm-train: config error: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
+        run(cfg, HydraConfig.get().runtime.output_dir)  # validates the config once, before any work
     except TrainingInterrupted as stop:
         print(stop, file=sys.stderr)
         sys.exit(130)

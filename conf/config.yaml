@@ -54,7 +54,7 @@ hydra:
         loop.evaluations=20     evaluation loops (collect, evaluate, update)
         loop.trials=500         trials collected per loop
         loop.updates=100        gradient steps per loop (loop.epochs=N: N epochs instead)
-        loop.batch_size=250     sequences per minibatch
+        loop.batch_size=250     sequences per minibatch (default: 250 or loop.trials if fewer)
         optim.lr=0.01           Adam learning rate
         model.hidden=100        hidden units of every network
         env.horizon=20          shorter trials than the benchmark's own (quick runs)
@@ -67,7 +67,8 @@ hydra:
       == Outputs (in the run directory) ==
         metrics.csv             one row per loop: ELBO, belief quality against the truth and the
                                 reference filters, learned-simulator distance, timings
-        summary.json            last row, wall and CPU time, the full config
+        summary.json            last row, the last five loops' quality (ELBO gap, CE ratio, …),
+                                wall and CPU time, the full config
         checkpoint.pt           model, optimiser, replay buffer, RNG states (exact resume)
         figures/*.png           learning curves and the last loop's diagnostics
         logs/                   the csv or tensorboard logger's files

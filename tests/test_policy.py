@@ -138,7 +138,7 @@ def test_bad_records_name_file_trial_t_column(tmp_path, alphas):
     with pytest.raises(UserError, match=r"trial 'a', t=0\), column 'action'.*0\.\.3"):
         recommend(policy, path)
     path.write_text("trial,t,observation\na,0,1\n")
-    with pytest.raises(UserError, match="missing column.*action"):
+    with pytest.raises(UserError, match="no .action. column"):
         recommend(policy, path)
     path.write_text("trial,t,action,observation\na,0,0,1\na,2,,0\n")
     with pytest.raises(UserError, match=r"trial 'a', t=2\), column 't'.*contiguous"):

@@ -482,7 +482,7 @@ def test_trainer_polishes_after_every_loop_from_polish_from(tmp_path, caplog):
             "loop.batch_size=8", "loop.simulator_trials=16", "loop.progress=false", "loop.figures=false",
             "loop.init_search.loops=[]", "loop.init_search.split_merge_loops=[]", "loop.init_search.polish_from=1",
             "loop.init_search.polish_lbfgs_from=2", "loop.init_search.polish_lbfgs_passes=5"])
-    with caplog.at_level("INFO", logger="dbmm_rl.training.train"):
+    with caplog.at_level("INFO", logger="dbmm_rl.training"):
         run(cfg, tmp_path)
     polished = {int(m[1]): m[2] for m in re.finditer(r"loop (\d+): polish \{'method': '(\w+)'", caplog.text)}
     assert polished == {1: "em", 2: "lbfgs", 3: "lbfgs"}  # none before polish_from, L-BFGS to the last loop

@@ -33,6 +33,7 @@ from dataclasses import field
 from typing import Any
 
 from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf.errors import InterpolationResolutionError
 
 from dbmm_rl.common.errors import UserError
 
@@ -194,6 +195,28 @@ def validate_schema(schema: type, cfg: DictConfig | Mapping) -> dict:
     dbmm_rl.common.config.ConfigError: config key 'fraction' = 'half' must be a number
     """
     if isinstance(cfg, DictConfig):
-        cfg = OmegaConf.to_container(cfg, resolve=True)
+        cfg = _plain(schema, cfg)
     check_schema(schema, cfg)
     return dict(cfg)
+
+
+def _plain(schema: type, cfg: DictConfig) -> dict:
+    """``cfg`` as plain containers, resolved; a section the schema leaves untyped (``Any``, e.g. the
+    trainer's ``loop`` group that a benchmark's config file sets beside ``env``) stays unresolved
+    when it refers to keys this app does not have."""
+    loose = {f.name for f in dataclasses.fields(schema) if f.type in (Any, "Any")} if dataclasses.is_dataclass(
+        schema) else set()
+    try:
+        return OmegaConf.to_container(cfg, resolve=True)
+    except InterpolationResolutionError:
+        pass
+    out = OmegaConf.to_container(cfg, resolve=False)
+    for key in cfg:
+        if key in loose:
+            continue
+        node = cfg._get_node(key)
+        if OmegaConf.is_config(node):
+            out[key] = OmegaConf.to_container(node, resolve=True)
+        elif OmegaConf.is_interpolation(cfg, key):
+            out[key] = cfg[key]  # the error, if any, names this key
+    return out

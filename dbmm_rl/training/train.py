@@ -530,8 +530,9 @@ def _resume_command(run_dir: Path) -> str:
     quoted for a POSIX shell. Outside a Hydra app (``run`` called from Python) there is no
     command line: the sentence says what to call.
 
-    >>> _resume_command(Path("runs/r1"))
-    "run(cfg, 'runs/r1') again with resume=true in cfg"
+    >>> command = _resume_command(Path("runs/r1"))  # in dbmm-train: "dbmm-train <overrides> resume=true ..."
+    >>> command.endswith("resume=true hydra.run.dir=runs/r1") or command == "run(cfg, 'runs/r1') again with resume=true in cfg"
+    True
     """
     import shlex
 

@@ -106,6 +106,10 @@ def test_fit_bad_records_are_one_line(tmp_path, rows, args, fragments):
     (["validation=2.0"], ["config key 'validation' = 2.0"]),
     (["no_such_key=1"], ["config error", "no_such_key"]),  # refused by Hydra while composing
     (["restarts=many"], ["config error", "'restarts'"]),
+    # the shared schema walker: ranges and choices of nested keys, named in full
+    (["search.keep=-1"], ["config key 'search.keep' = -1 must be >= 0"]),
+    (["optim.lr=0"], ["config key 'optim.lr' = 0.0 must be > 0.0"]),
+    (["validation_scheme=folds"], ["config key 'validation_scheme' = 'folds' is not allowed", "blocks"]),
 ])
 def test_fit_bad_keys_are_one_line(tmp_path, args, fragments):
     _records(tmp_path / "r.csv", GOOD)

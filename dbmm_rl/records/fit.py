@@ -52,7 +52,7 @@ from tqdm.auto import tqdm
 
 from dbmm_rl.common.app import hydra_app
 from dbmm_rl.common.checkpoint import atomic_write_text
-from dbmm_rl.common.config import ConfigError
+from dbmm_rl.common.config import ConfigError, schema_field, validate_schema
 from dbmm_rl.common.metrics_csv import write_metrics
 from dbmm_rl.model.dbmm import build_dbmm
 from dbmm_rl.records.learned import learned_model, publish_state_order, state_order  # noqa: F401  (re-exported)
@@ -74,7 +74,7 @@ SELECT_K = ("one_se", "best")
 @dataclass
 class FitModelConfig:
     n_states: Any = 5                 # int, list of ints, or "auto"
-    auto_states: list = field(default_factory=lambda: [2, 3, 4, 5, 6])
+    auto_states: list[int] = field(default_factory=lambda: [2, 3, 4, 5, 6])
     architecture: str = "bayes_kappa"
     residual: bool | None = None      # null: false for the Bayes-structured architectures
     hidden: int = 100
@@ -84,16 +84,16 @@ class FitModelConfig:
     obs_upper_bound: float | None = None
     autoregressive_obs: bool = False
     initial: str = "learned"          # learned | stationary | fixed (b̃_0; build_dbmm(initial=...))
-    initial_probs: list | None = None  # the fixed b̃_0, with initial=fixed
-    extra: dict = field(default_factory=dict)  # further build_dbmm keyword arguments
+    initial_probs: list[float] | None = None  # the fixed b̃_0, with initial=fixed
+    extra: dict[str, Any] = field(default_factory=dict)  # further build_dbmm keyword arguments
 
 
 @dataclass
 class FitOptimConfig:
-    lr: float = 1.0e-2
-    batch_size: int = 50
-    max_steps: int = 2400
-    patience_steps: int = 120
+    lr: float = schema_field(1.0e-2, low=0.0, low_open=True)
+    batch_size: int = schema_field(50, low=1)
+    max_steps: int = schema_field(2400, low=1)
+    patience_steps: int = schema_field(120, low=1)
     min_delta: float = 1.0e-5
     clip_value: float | None = 10.0
 
@@ -101,35 +101,35 @@ class FitOptimConfig:
 @dataclass
 class FitSearchConfig:
     enabled: Any = "auto"             # auto | true | false
-    random: int = 8
-    structured: int = 4
-    concentration: float = 1.0
-    em_iterations: int = 60
-    keep: int = 3
-    lbfgs_passes: int = 150
-    split_merge_rounds: int = 2
-    split_merge_top: int = 3
-    split_merge_screen: int = 10
-    polish_steps: int = 0
+    random: int = schema_field(8, low=0)
+    structured: int = schema_field(4, low=0)
+    concentration: float = schema_field(1.0, low=0.0, low_open=True)
+    em_iterations: int = schema_field(60, low=0)
+    keep: int = schema_field(3, low=0)
+    lbfgs_passes: int = schema_field(150, low=0)
+    split_merge_rounds: int = schema_field(2, low=0)
+    split_merge_top: int = schema_field(3, low=1)
+    split_merge_screen: int = schema_field(10, low=0)
+    polish_steps: int = schema_field(0, low=0)
 
 
 @dataclass
 class FitConfig:
     data: str = MISSING
-    actions: str = "auto"
-    observations: str = "auto"
+    actions: str = schema_field("auto", choices=lambda: _space_kinds())
+    observations: str = schema_field("auto", choices=lambda: _space_kinds())
     n_actions: int | None = None
     n_observations: int | None = None
-    validation: float = 0.2
-    validation_scheme: str = "auto"
-    block: float = 0.2
-    min_validation_trials: int = 10
-    select_k: str = "one_se"
+    validation: float = schema_field(0.2, low=0.0, high=1.0, low_open=True, high_open=True)
+    validation_scheme: str = schema_field("auto", choices=lambda: VALIDATION_SCHEMES)
+    block: float = schema_field(0.2, low=0.0, high=1.0, low_open=True, high_open=True)
+    min_validation_trials: int = schema_field(10, low=1)
+    select_k: str = schema_field("one_se", choices=lambda: SELECT_K)
     refit: bool = True
     seed: int = 0
-    restarts: int = 4
-    screen_steps: int = 64
-    mc_samples: int = 16
+    restarts: int = schema_field(4, low=1)
+    screen_steps: int = schema_field(64, low=0)
+    mc_samples: int = schema_field(16, low=1)
     threads: int | None = 1
     progress: bool = True
     figures: bool = True
@@ -168,43 +168,21 @@ def _model_input(data: TensorDict) -> TensorDict:
     return out
 
 
-def _validate(cfg: Any) -> list[int]:
+def _space_kinds() -> tuple[str, ...]:
     from dbmm_rl.records.format import SPACE_KINDS
 
+    return tuple(SPACE_KINDS)
+
+
+def _validate(cfg: Any) -> list[int]:
     def bad(key, value, expected):
         raise ConfigError(f"config key {key!r} = {value!r}: expected {expected}")
 
-    if cfg.actions not in SPACE_KINDS:
-        bad("actions", cfg.actions, f"one of {SPACE_KINDS}")
-    if cfg.observations not in SPACE_KINDS:
-        bad("observations", cfg.observations, f"one of {SPACE_KINDS}")
-    if not (isinstance(cfg.validation, (int, float)) and 0 < cfg.validation < 1):
-        bad("validation", cfg.validation, "a fraction in (0, 1)")
-    if cfg.validation_scheme not in VALIDATION_SCHEMES:
-        bad("validation_scheme", cfg.validation_scheme, f"one of {VALIDATION_SCHEMES}")
-    if not (isinstance(cfg.block, (int, float)) and 0 < cfg.block < 1):
-        bad("block", cfg.block, "a fraction in (0, 1) (the held-out end of every trial)")
-    if cfg.select_k not in SELECT_K:
-        bad("select_k", cfg.select_k, f"one of {SELECT_K}")
-    for key, low in (("restarts", 1), ("screen_steps", 0), ("mc_samples", 1), ("min_validation_trials", 1)):
-        if not isinstance(cfg[key], int) or cfg[key] < low:
-            bad(key, cfg[key], f"an int >= {low}")
-    for key, low in (("batch_size", 1), ("max_steps", 1), ("patience_steps", 1)):
-        if not isinstance(cfg.optim[key], int) or cfg.optim[key] < low:
-            bad(f"optim.{key}", cfg.optim[key], f"an int >= {low}")
-    if not cfg.optim.lr > 0:
-        bad("optim.lr", cfg.optim.lr, "a number > 0")
+    validate_schema(FitConfig, cfg)  # keys, types, choices and ranges (ConfigError naming the key)
     if cfg.search.enabled not in ("auto", True, False):
         bad("search.enabled", cfg.search.enabled, "auto, true or false")
-    for key in ("random", "structured", "em_iterations", "keep", "lbfgs_passes", "split_merge_rounds",
-                "split_merge_top", "split_merge_screen", "polish_steps"):
-        value = cfg.search[key]
-        if not isinstance(value, int) or isinstance(value, bool) or value < (1 if key == "split_merge_top" else 0):
-            bad(f"search.{key}", value, "an int >= 0" if key != "split_merge_top" else "an int >= 1")
     if cfg.search.random + cfg.search.structured < 1:
         bad("search.random", cfg.search.random, "search.random + search.structured >= 1")
-    if not cfg.search.concentration > 0:
-        bad("search.concentration", cfg.search.concentration, "a number > 0")
     ns = cfg.model.n_states
     if ns == "auto":
         ns = list(cfg.model.auto_states)

@@ -49,7 +49,7 @@ import torch
 from tensordict import TensorDict
 from torch import Tensor
 
-from dbmm_rl.common.errors import UserError
+from dbmm_rl.common.errors import UserError, plain
 
 __all__ = ["Records", "load_records", "records_from_dataframe", "read_table", "filter_records",
            "write_table", "SPACE_KINDS"]
@@ -228,11 +228,6 @@ def load_records(path: str | os.PathLike, *, actions: str = "auto", observations
                                   n_actions=n_actions, n_observations=n_observations)
 
 
-def _plain(value) -> str:
-    """A value as a user reads it: ``2.5``, ``3``, ``'high'`` (never ``np.float64(2.5)``)."""
-    return repr(value.item() if isinstance(value, np.generic) else value)
-
-
 class _Where:
     """Names a row of the source: ``line`` for CSV (header = line 1), ``row`` otherwise."""
 
@@ -244,7 +239,7 @@ class _Where:
         t = self.t[i]
         t_text = "?" if t is None or (isinstance(t, float) and math.isnan(t)) else (
             int(t) if float(t).is_integer() else t)
-        return f"records {self.source!r}, {place} (trial {_plain(self.trial[i])}, t={t_text}), column {column!r}"
+        return f"records {self.source!r}, {place} (trial {plain(self.trial[i])}, t={t_text}), column {column!r}"
 
 
 def _numeric(df, column: str, where: _Where) -> np.ndarray:
@@ -262,11 +257,11 @@ def _numeric(df, column: str, where: _Where) -> np.ndarray:
         bad = np.isnan(values) & ~text.isin(["", "nan", "NaN"]).to_numpy()
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
-            raise UserError(f"{where(i, column)}: {_plain(series.iloc[i])} is not a number")
+            raise UserError(f"{where(i, column)}: {plain(series.iloc[i])} is not a number")
     inf = np.isinf(values)
     if inf.any():
         i = int(np.flatnonzero(inf)[0])
-        raise UserError(f"{where(i, column)}: {_plain(values[i])} is not finite")
+        raise UserError(f"{where(i, column)}: {plain(values[i])} is not finite")
     return values
 
 
@@ -302,7 +297,7 @@ def _categories(values: np.ndarray, rows: np.ndarray, column: str, count: int | 
     nonint = present & (values != np.round(values))
     if nonint.any():
         i = int(np.flatnonzero(nonint)[0])
-        raise UserError(f"{where(rows[i], column)}: {_plain(values[i])} is not an integer category "
+        raise UserError(f"{where(rows[i], column)}: {plain(values[i])} is not an integer category "
                          f"(discrete {name}: 0..n-1)")
     if count is not None:
         if isinstance(count, bool) or not isinstance(count, int) or count < 1:
@@ -400,7 +395,7 @@ def records_from_dataframe(df, *, source: str = "<DataFrame>", actions: str = "a
     bad_t = np.isnan(t) | (t != np.round(t))
     if bad_t.any():
         i = int(np.flatnonzero(bad_t)[0])
-        raise UserError(f"{where(i, 't')}: {_plain(t_raw[i])} is not an integer step index")
+        raise UserError(f"{where(i, 't')}: {plain(t_raw[i])} is not an integer step index")
     codes, uniques = pd.factorize(trial_raw, sort=False)
     order = np.lexsort((t, codes))  # by trial (first appearance), then t
     sc, st = codes[order], t[order].astype(np.int64)
@@ -410,11 +405,11 @@ def records_from_dataframe(df, *, source: str = "<DataFrame>", actions: str = "a
     dup = ~start & (st == np.r_[-1, st[:-1]])
     if dup.any():
         j = int(np.flatnonzero(dup)[0])
-        raise UserError(f"{where(int(order[j]), 't')}: duplicate t={st[j]} in trial {_plain(trial_values[order[j]])}")
+        raise UserError(f"{where(int(order[j]), 't')}: duplicate t={st[j]} in trial {plain(trial_values[order[j]])}")
     gap = st != position
     if gap.any():
         j = int(np.flatnonzero(gap)[0])
-        raise UserError(f"{where(int(order[j]), 't')}: t is not contiguous in trial {_plain(trial_values[order[j]])}: "
+        raise UserError(f"{where(int(order[j]), 't')}: t is not contiguous in trial {plain(trial_values[order[j]])}: "
                          f"expected t={position[j]}, got t={st[j]} (steps run 0..L-1)")
     n_trials = len(uniques)
     lengths = np.bincount(sc, minlength=n_trials)

@@ -54,24 +54,14 @@ def run_filter(run: str, data: str, out: str, *, batch_size: int = 512, mc_sampl
     (:func:`dbmm_rl.records.smoothing.smooth_records`). ``plot``: a number of trials (the first
     ones) or a list of trial ids whose figures go to ``<out stem>_plots/``
     (:func:`dbmm_rl.records.belief_plots.plot_trials`)."""
-    from dbmm_rl.records.format import filter_records, load_records, write_table
+    from dbmm_rl.records.format import filter_records, load_records, model_load_kwargs, write_table
     from dbmm_rl.records.io import load_model
 
     if batch_size < 1:
         raise UserError(f"config key 'batch_size' = {batch_size!r}: expected an int >= 1")
     t0 = time.perf_counter()
     dbmm = load_model(run)
-    spaces = dbmm.spaces()
-    kw = {}
-    if spaces["n_actions"] is not None:
-        kw.update(actions="discrete", n_actions=spaces["n_actions"])
-    else:
-        kw.update(actions="continuous")
-    if spaces["n_observations"] is not None:
-        kw.update(observations="discrete", n_observations=spaces["n_observations"])
-    else:
-        kw.update(observations="continuous")
-    records = load_records(data, **kw)
+    records = load_records(data, **model_load_kwargs(dbmm))
     t1 = time.perf_counter()
     df = filter_records(dbmm, records, batch_size=batch_size, n_samples=mc_samples, seed=seed)
     if smooth:

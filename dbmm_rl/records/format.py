@@ -602,6 +602,29 @@ def _filter_batch(dbmm, data: TensorDict, n_samples: int, generator: torch.Gener
     return belief, loglik
 
 
+def model_load_kwargs(dbmm, **given) -> dict:
+    """The loader's space keywords for records read against ``dbmm`` (its discrete or continuous
+    actions and observations and their counts), where ``given`` does not set them."""
+    kw = dict(given)
+    kinds = dbmm.spaces()
+    kw.setdefault("actions", "discrete" if kinds.get("n_actions") is not None else "continuous")
+    kw.setdefault("observations", "discrete" if kinds.get("n_observations") is not None else "continuous")
+    if kw["actions"] == "discrete":
+        kw.setdefault("n_actions", kinds["n_actions"])
+    if kw["observations"] == "discrete":
+        kw.setdefault("n_observations", kinds["n_observations"])
+    return kw
+
+
+def records_for_model(dbmm, records, **load_kwargs) -> Records:
+    """``records`` (:class:`Records` or a DataFrame, read with :func:`model_load_kwargs`), checked
+    against ``dbmm``'s spaces (:func:`check_compatible`)."""
+    if not isinstance(records, Records):
+        records = records_from_dataframe(records, **model_load_kwargs(dbmm, **load_kwargs))
+    check_compatible(dbmm, records)
+    return records
+
+
 @torch.no_grad()
 def filter_records(dbmm, records: Records | Any, *, batch_size: int = 512, n_samples: int = 64,
                    seed: int = 0, **load_kwargs):
@@ -633,17 +656,7 @@ def filter_records(dbmm, records: Records | Any, *, batch_size: int = 512, n_sam
     """
     import pandas as pd
 
-    if not isinstance(records, Records):
-        kw = dict(load_kwargs)
-        kinds = dbmm.spaces()
-        kw.setdefault("actions", "discrete" if kinds.get("n_actions") is not None else "continuous")
-        kw.setdefault("observations", "discrete" if kinds.get("n_observations") is not None else "continuous")
-        if kw["actions"] == "discrete":
-            kw.setdefault("n_actions", kinds["n_actions"])
-        if kw["observations"] == "discrete":
-            kw.setdefault("n_observations", kinds["n_observations"])
-        records = records_from_dataframe(records, **kw)
-    check_compatible(dbmm, records)
+    records = records_for_model(dbmm, records, **load_kwargs)
     generator = torch.Generator().manual_seed(int(seed))
     beliefs, logliks = [], []
     n = len(records)

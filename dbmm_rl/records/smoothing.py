@@ -23,6 +23,7 @@ import torch
 from torch import Tensor
 
 from dbmm_rl.common.errors import UserError
+from dbmm_rl.records.format import records_for_model
 from envs import hmm
 
 __all__ = ["hmm_structure", "smooth_batch", "smooth_records", "published_order"]
@@ -103,24 +104,6 @@ def smooth_batch(dbmm, observation: Tensor, action: Tensor, mask: Tensor, observ
     return post.filtered, post.smoothed, path, post.log_likelihood
 
 
-def _records(dbmm, records, load_kwargs):
-    from dbmm_rl.records.format import Records, check_compatible, records_from_dataframe
-
-    if not isinstance(records, Records):
-        kw = dict(load_kwargs)
-        kinds = dbmm.spaces()
-        kw.setdefault("actions", "discrete" if kinds.get("n_actions") is not None else "continuous")
-        kw.setdefault("observations", "discrete" if kinds.get("n_observations") is not None else "continuous")
-        if kw["actions"] == "discrete":
-            kw.setdefault("n_actions", kinds["n_actions"])
-        if kw["observations"] == "discrete":
-            kw.setdefault("n_observations", kinds["n_observations"])
-        records = records_from_dataframe(records, **kw)
-    check_compatible(dbmm, records)
-    return records
-
-
-@torch.no_grad()
 def smooth_records(dbmm, records: Any, *, batch_size: int = 512, **load_kwargs):
     """Smoothed beliefs and the most likely state path of every trial: one row per (trial, t).
 
@@ -149,7 +132,7 @@ def smooth_records(dbmm, records: Any, *, batch_size: int = 512, **load_kwargs):
     import pandas as pd
 
     _require_hmm(dbmm, "smooth")
-    records = _records(dbmm, records, load_kwargs)
+    records = records_for_model(dbmm, records, **load_kwargs)
     if batch_size < 1:
         raise UserError(f"batch_size = {batch_size!r}: expected an int >= 1")
     smoothed, paths = [], []

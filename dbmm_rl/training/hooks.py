@@ -101,11 +101,10 @@ class Restarts(LoopHook):
 
     key = "population"
 
-    def __init__(self, cfg: DictConfig, parts, average, update: Callable, seed_update: Callable,
-                 score_seed: Callable[[int], int]):
+    def __init__(self, cfg: DictConfig, parts, average, score_seed: Callable[[int], int]):
         from dbmm_rl.training.population import POPULATION_COLUMNS, Population
 
-        self.cfg, self.update, self.seed_update, self.score_seed = cfg, update, seed_update, score_seed
+        self.score_seed = score_seed
         self.columns = tuple(POPULATION_COLUMNS)
         self.population = Population.build(cfg, parts, average)  # with optim.ema_decay: an average per member
 
@@ -180,8 +179,7 @@ class BasinSearch(LoopHook):
         self.population = None if state is None else HMMParams(**state)
 
 
-def build_hooks(cfg: DictConfig, parts, *, update: Callable, seed_update: Callable,
-                derive_seed: Callable[[int, int, str], int]) -> list[LoopHook]:
+def build_hooks(cfg: DictConfig, parts, *, derive_seed: Callable[[int, int, str], int]) -> list[LoopHook]:
     """The hooks ``cfg`` asks for, in the order the loop calls them (averaging first: the
     population's members take its decay).
 
@@ -189,8 +187,7 @@ def build_hooks(cfg: DictConfig, parts, *, update: Callable, seed_update: Callab
     >>> from dbmm_rl.training import train
     >>> with initialize_config_dir(config_dir=train.CONF_DIR, version_base=None):
     ...     cfg = compose("config", overrides=["env=continuous", "loop.trials=2", "env.horizon=3"])
-    >>> hooks = build_hooks(cfg, train.build_parts(cfg), update=train.update, seed_update=train._seed_update,
-    ...                     derive_seed=train._derive_seed)
+    >>> hooks = build_hooks(cfg, train.build_parts(cfg), derive_seed=train._derive_seed)
     >>> [type(h).__name__ for h in hooks]
     ['Averaging', 'Restarts']
     """
@@ -209,6 +206,5 @@ def build_hooks(cfg: DictConfig, parts, *, update: Callable, seed_update: Callab
                                      lambda loop: derive_seed(cfg.seed, loop, "search")))
     population = cfg.loop.get("population")
     if population is not None and int(population.size) > 1:
-        hooks.append(Restarts(cfg, parts, average, update, seed_update,
-                              lambda loop: derive_seed(cfg.seed, loop, "eval")))
+        hooks.append(Restarts(cfg, parts, average, lambda loop: derive_seed(cfg.seed, loop, "eval")))
     return hooks

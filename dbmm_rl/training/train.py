@@ -705,7 +705,7 @@ def run(cfg: DictConfig, run_dir: str | os.PathLike) -> list[dict[str, float]]:
     torch.manual_seed(_derive_seed(cfg.seed, 0, "torch"))  # network initialisation
     parts = build_parts(cfg, validated=True)
     dbmm, loss_module, optimizer = parts.dbmm, parts.loss_module, parts.optimizer
-    hooks = build_hooks(cfg, parts, update=update, seed_update=_seed_update, derive_seed=_derive_seed)
+    hooks = build_hooks(cfg, parts, derive_seed=_derive_seed)
     average = next((h.average for h in hooks if h.key == "average"), None)  # fed by every gradient step
     buffer, capacity = _make_buffer(cfg, run_dir)
     generators = _generators(parts)  # the RNGs a checkpoint saves beside torch's and NumPy's

@@ -171,6 +171,13 @@ class BatchedPOMDPEnv(EnvBase):
         """Reward of taking ``action`` in ``state`` (before the transition): float32 ``[N, 1]``."""
         raise NotImplementedError
 
+    def reward_table(self) -> Tensor:
+        """``[A, S]``: the reward of every (action, state) pair of a discrete env, exactly as
+        :meth:`_reward` pays it (the per-step inspection cost included)."""
+        states = torch.arange(self.n_states, device=self.device).repeat(self.n_actions)
+        actions = torch.arange(self.n_actions, device=self.device).repeat_interleave(self.n_states)
+        return self._reward(states, actions).reshape(self.n_actions, self.n_states)
+
     # ------------------------------------------------------------------ specs
     def _make_specs(self) -> None:
         batch = tuple(self.batch_size)

@@ -208,10 +208,7 @@ def reward_table_for(dbmm, align_to: str | None, table, trials: int, seed: int) 
     if align_to is None:
         raise ValueError("learned.align_to: name the benchmark whose true states the reward table is fitted to")
     env = discrete_env(align_to, trials, seed, ground_truth=True)
-    states = torch.arange(env.n_states).repeat(env.n_actions)
-    actions = torch.arange(env.n_actions).repeat_interleave(env.n_states)
-    true_reward = env._reward(states, actions).reshape(env.n_actions, env.n_states)
-    return aligned_reward_table(dbmm, env, true_reward, trials=trials, seed=seed)
+    return aligned_reward_table(dbmm, env, env.reward_table(), trials=trials, seed=seed)
 
 
 def fitted_reward_table(dbmm, model_path=None) -> Tensor | None:

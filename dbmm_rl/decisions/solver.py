@@ -151,13 +151,11 @@ def pomdp_arrays(env) -> POMDPArrays:
             "(model.n_observations); observations that depend on the previous observation (railway) "
             "make the belief MDP continuous in o_{t-1} and are not supported by this solver")
     transition = model.transition.double().cpu().numpy()
-    n_actions, n_states = transition.shape[:2]
+    n_actions = transition.shape[0]
     loglik = model.obs_loglik(torch.arange(n_obs, device=model.transition.device))  # [O, S]
     table = loglik.double().exp().T.cpu().numpy()  # [S, O]
     table = table / table.sum(-1, keepdims=True)
-    states = torch.arange(n_states, device=env.device).repeat(n_actions)
-    actions = torch.arange(n_actions, device=env.device).repeat_interleave(n_states)
-    reward = env._reward(states, actions).reshape(n_actions, n_states).double().cpu().numpy()
+    reward = env.reward_table().double().cpu().numpy()
     return POMDPArrays(transition=transition, observation=np.broadcast_to(table, (n_actions, *table.shape)).copy(),
                        reward=reward, initial_belief=model.initial_belief.double().cpu().numpy(),
                        first_observation=table)

@@ -55,6 +55,7 @@ from dbmm_rl.common.checkpoint import atomic_write_text
 from dbmm_rl.common.config import ConfigError, schema_field, validate_schema
 from dbmm_rl.common.metrics_csv import write_metrics
 from dbmm_rl.model.dbmm import build_dbmm
+from dbmm_rl.records.format import SPACE_KINDS, load_records
 from dbmm_rl.records.learned import learned_model, publish_state_order, state_order  # noqa: F401  (re-exported)
 from dbmm_rl.records.rewards import attach_reward_model
 from dbmm_rl.training import global_init
@@ -116,8 +117,8 @@ class FitSearchConfig:
 @dataclass
 class FitConfig:
     data: str = MISSING
-    actions: str = schema_field("auto", choices=lambda: _space_kinds())
-    observations: str = schema_field("auto", choices=lambda: _space_kinds())
+    actions: str = schema_field("auto", choices=SPACE_KINDS)
+    observations: str = schema_field("auto", choices=SPACE_KINDS)
     n_actions: int | None = None
     n_observations: int | None = None
     validation: float = schema_field(0.2, low=0.0, high=1.0, low_open=True, high_open=True)
@@ -166,12 +167,6 @@ def _model_input(data: TensorDict) -> TensorDict:
     if obs.is_floating_point():
         out["observation"] = torch.nan_to_num(obs, nan=0.0)
     return out
-
-
-def _space_kinds() -> tuple[str, ...]:
-    from dbmm_rl.records.format import SPACE_KINDS
-
-    return tuple(SPACE_KINDS)
 
 
 def _validate(cfg: Any) -> list[int]:
@@ -735,8 +730,6 @@ def fit(cfg: DictConfig | FitConfig, run_dir: str | os.PathLike) -> dict[str, An
 
 
 def _fit(cfg, run_dir: Path, ks: list[int]) -> dict[str, Any]:
-    from dbmm_rl.records.format import load_records
-
     # set-up: records, validation scheme
     t_start, cpu_start = time.perf_counter(), time.process_time()
     rank, world = _rank_world()

@@ -52,7 +52,7 @@ from torch import Tensor
 from dbmm_rl.common.errors import UserError, plain
 
 __all__ = ["Records", "load_records", "records_from_dataframe", "read_table", "filter_records",
-           "write_table", "SPACE_KINDS"]
+           "model_load_kwargs", "records_for_model", "write_table", "SPACE_KINDS"]
 
 log = logging.getLogger(__name__)
 

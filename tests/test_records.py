@@ -115,6 +115,20 @@ def test_replay_buffer(tmp_path):
     assert stored["observed"].equal(r.data["observed"]) and torch.isfinite(stored["observation"]).all()
 
 
+def test_model_input_fills_only_missing_float_observations(tmp_path):
+    from dbmm_rl.records.format import model_input
+
+    r = load_records(_write(tmp_path, GOOD), observations="continuous")
+    raw = r.data["observation"]
+    assert torch.isnan(raw).any()  # the file has missing observations
+    inp = r.loss_input()
+    assert "reward" not in inp.keys() and torch.isnan(r.data["observation"]).any()  # data not changed
+    missing = torch.isnan(raw)
+    assert inp["observation"][missing].eq(0).all()
+    assert inp["observation"][~missing].equal(raw[~missing])
+    assert model_input(r.data)["observation"].equal(inp["observation"])
+
+
 def test_split(tmp_path):
     rows = "\n".join(f"{i},{t},0,1" for i in range(20) for t in range(3))
     r = load_records(_write(tmp_path, "trial,t,action,observation\n" + rows))

@@ -55,7 +55,7 @@ from dbmm_rl.common.checkpoint import atomic_write_text
 from dbmm_rl.common.config import ConfigError, schema_field, validate_schema
 from dbmm_rl.common.metrics_csv import write_metrics
 from dbmm_rl.model.dbmm import build_dbmm
-from dbmm_rl.records.format import SPACE_KINDS, load_records
+from dbmm_rl.records.format import SPACE_KINDS, load_records, model_input
 from dbmm_rl.records.learned import learned_model, publish_state_order, state_order  # noqa: F401  (re-exported)
 from dbmm_rl.records.rewards import attach_reward_model
 from dbmm_rl.training import global_init
@@ -160,15 +160,6 @@ def _rank_world() -> tuple[int, int]:
     return (d.get_rank(), d.get_world_size()) if d else (0, 1)
 
 
-def _model_input(data: TensorDict) -> TensorDict:
-    """Loss input: NaN placeholders of missing float observations replaced by 0 (never read)."""
-    out = data.exclude("reward")
-    obs = out["observation"]
-    if obs.is_floating_point():
-        out["observation"] = torch.nan_to_num(obs, nan=0.0)
-    return out
-
-
 def _validate(cfg: Any) -> list[int]:
     def bad(key, value, expected):
         raise ConfigError(f"config key {key!r} = {value!r}: expected {expected}")
@@ -231,7 +222,7 @@ def step_terms(dbmm, data: TensorDict, mc_samples: int = 16, generator: torch.Ge
     """
     from dbmm_rl.model.loss import elbo_terms
 
-    inp = _model_input(data)
+    inp = model_input(data)
     out = dbmm.filter(inp["observation"], inp["action"], mask=inp["mask"], observed=inp["observed"])
     weight = data["mask"] & data["observed"]
     if dbmm.categorical:
@@ -412,7 +403,7 @@ class _Trainer:
                              n_samples=int(cfg.mc_samples) if not self.dbmm.categorical else 1)
         self.params = [p for p in self.loss.parameters() if p.requires_grad]
         self.optimizer = torch.optim.Adam(self.params, lr=float(cfg.optim.lr))
-        self.train_data = _model_input(plan.fit)
+        self.train_data = model_input(plan.fit)
         self.generator = torch.Generator().manual_seed(seed + 1)
         self.epoch, self.steps, self.best_step, self.last_train = 0, 0, 0, float("nan")
         self.best, self.best_units = _score(self.dbmm, plan, cfg, seed)

@@ -51,7 +51,7 @@ from torch import Tensor
 
 from dbmm_rl.common.errors import UserError, plain
 
-__all__ = ["Records", "load_records", "records_from_dataframe", "read_table", "filter_records",
+__all__ = ["Records", "load_records", "model_input", "records_from_dataframe", "read_table", "filter_records",
            "model_load_kwargs", "records_for_model", "write_table", "SPACE_KINDS"]
 
 log = logging.getLogger(__name__)
@@ -138,14 +138,14 @@ class Records:
         return self.subset(train), self.subset(val)
 
     def loss_input(self) -> TensorDict:
-        """``data`` without ``reward`` (the keys :class:`~dbmm_rl.model.loss.DBMMLoss` reads)."""
-        return self.data.exclude("reward")
+        """The keys :class:`~dbmm_rl.model.loss.DBMMLoss` reads: :func:`model_input` of ``data``."""
+        return model_input(self.data)
 
     def to_replay_buffer(self, buffer=None, **kwargs):
         """Put the trials into a :class:`~dbmm_rl.training.data.TrialReplayBuffer` (a new one unless given).
 
-        The buffer validates real steps for finite values, so float placeholders of missing
-        observations are stored as 0 (``observed`` says they are not observations).
+        The buffer validates real steps for finite values; :meth:`loss_input` has stored the float
+        placeholders of missing observations as 0 (``observed`` says they are not observations).
 
         >>> import pandas as pd
         >>> rec = records_from_dataframe(pd.DataFrame({"trial": [0, 0, 1, 1, 2, 2], "t": [0, 1] * 3,
@@ -161,14 +161,31 @@ class Records:
         """
         from dbmm_rl.training.data import make_replay_buffer
 
-        data = self.loss_input().clone()
-        obs = data["observation"]
-        if obs.is_floating_point():
-            data["observation"] = torch.where(torch.isnan(obs), torch.zeros_like(obs), obs)
+        data = self.loss_input()
         if buffer is None:
             buffer = make_replay_buffer(max(len(self), 1), **kwargs)
         buffer.extend(data)
         return buffer
+
+
+def model_input(data: TensorDict) -> TensorDict:
+    """Records' ``[B, L]`` data as a model reads it: without ``reward``, the NaN placeholders of
+    missing float observations replaced by 0 (a new TensorDict; ``data`` is not changed).
+
+    The placeholder is never read as an observation (``observed`` is False there); 0 only keeps
+    the tensors finite for the networks, the replay buffer's checks and gradients.
+
+    >>> from tensordict import TensorDict
+    >>> data = TensorDict({"observation": torch.tensor([[[0.5], [float("nan")]]]), "reward": torch.zeros(1, 2)},
+    ...                   batch_size=[1, 2])
+    >>> model_input(data)["observation"].flatten().tolist(), "reward" in model_input(data).keys()
+    ([0.5, 0.0], False)
+    """
+    out = data.exclude("reward")
+    obs = out["observation"]
+    if obs.is_floating_point():
+        out["observation"] = torch.where(torch.isnan(obs), torch.zeros_like(obs), obs)  # inf stays inf
+    return out
 
 
 # ---------------------------------------------------------------------------------- reading

@@ -21,6 +21,7 @@ from tensordict import TensorDict
 from torch import Tensor
 
 from dbmm_rl.common.errors import UserError
+from dbmm_rl.records.format import model_input
 
 __all__ = ["state_order", "publish_state_order", "learned_model", "model_arrays", "observation_parameters"]
 
@@ -34,10 +35,8 @@ def state_order(dbmm, data: TensorDict) -> list[int]:
     ``observed``)."""
     if not dbmm.categorical:
         return list(range(dbmm.family.n_states if hasattr(dbmm.family, "n_states") else 1))
-    inp = data[:2000]
+    inp = model_input(data[:2000])
     obs = inp["observation"]
-    if obs.is_floating_point():
-        obs = torch.where(torch.isnan(obs), torch.zeros_like(obs), obs)
     kwargs = {"observed": inp["observed"][:, :1]} if "observed" in inp.keys() else {}
     post = dbmm.filter(obs[:, :1], inp["action"][:, :1], mask=inp["mask"][:, :1], **kwargs)["posterior_belief"][:, 0]
     k = post.shape[-1]

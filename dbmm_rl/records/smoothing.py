@@ -23,7 +23,7 @@ import torch
 from torch import Tensor
 
 from dbmm_rl.common.errors import UserError
-from dbmm_rl.records.format import records_for_model
+from dbmm_rl.records.format import model_input, records_for_model
 from envs import hmm
 
 __all__ = ["hmm_structure", "smooth_batch", "smooth_records", "published_order"]
@@ -137,11 +137,8 @@ def smooth_records(dbmm, records: Any, *, batch_size: int = 512, **load_kwargs):
         raise UserError(f"batch_size = {batch_size!r}: expected an int >= 1")
     smoothed, paths = [], []
     for lo in range(0, len(records), batch_size):
-        data = records.data[lo:lo + batch_size]
-        obs = data["observation"]
-        if obs.is_floating_point():
-            obs = torch.where(torch.isnan(obs), torch.zeros_like(obs), obs)
-        _, sm, path, _ = smooth_batch(dbmm, obs, data["action"], data["mask"], data["observed"])
+        data = model_input(records.data[lo:lo + batch_size])
+        _, sm, path, _ = smooth_batch(dbmm, data["observation"], data["action"], data["mask"], data["observed"])
         smoothed.append(sm)
         paths.append(path)
     smoothed_all, path_all = torch.cat(smoothed), torch.cat(paths)

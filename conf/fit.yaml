@@ -24,6 +24,19 @@ mc_samples: 16         # Monte-Carlo draws of the Gaussian-belief ELBO
 threads: 1             # torch intra-op threads (tiny ops: one thread is fastest)
 progress: true
 figures: true
+# Reward model of the records' 'reward' column: least_squares (of the logged reward on the smoothed
+# belief; the rewards do not touch the fit) or joint (EM on inspections and rewards together: the
+# rewards help tell the states apart). Either way the belief reads the inspections only.
+reward_model: least_squares
+reward_em:             # reward_model=joint
+  random: 12           # random starts (beside the inspection fit)
+  structured: 12       # starts around an ordered deterioration model
+  screen_iterations: 40   # EM iterations of every start
+  keep: 4              # the most likely starts continue
+  iterations: 400      # EM iterations in all (stops earlier at a gain below tol per trial)
+  tol: 1.0e-6
+  sd_floor: 1.0e-3     # smallest reward sd, as a fraction of the sd of the rewards logged with the action
+  pseudo_count: 1.0e-3
 
 model:
   n_states: 5          # an int, a list [2,3,4], or auto (= auto_states)

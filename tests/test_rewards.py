@@ -117,3 +117,124 @@ def test_reward_model_of_records_is_in_the_published_state_order():
     assert np.allclose(internal[:, order], table, atol=1e-9)
     assert attach_reward_model(dbmm, records_from_dataframe(df.drop(columns="reward"), n_actions=4,
                                                             n_observations=3), order, {}) == {}
+
+
+# ------------------------------------------------------------------ the joint fit (reward_model=joint)
+def _joint_loglik_by_enumeration(init, trans, emis, mean, sd, obs, act, rew, seen, outlier, width):
+    """log p(o, r | a) of one trial, summed over every state path (the independent computation);
+    each reward's law is (1 - outlier) N(mean, sd²) + outlier / width."""
+    import itertools
+    import math
+
+    total = 0.0
+    length, k = len(obs), len(init)
+    for path in itertools.product(range(k), repeat=length):
+        p = init[path[0]]
+        for t, s in enumerate(path):
+            if t:
+                p *= trans[act[t - 1], path[t - 1], s]
+            if seen[t]:
+                p *= emis[s, obs[t]]
+            if not math.isnan(rew[t]):
+                z = (rew[t] - mean[act[t], s]) / sd[act[t], s]
+                p *= ((1 - outlier) * math.exp(-0.5 * z * z) / (sd[act[t], s] * math.sqrt(2 * math.pi))
+                      + outlier / width)
+        total += p
+    return math.log(total)
+
+
+def test_joint_loglik_matches_enumeration_with_gaps():
+    import torch
+
+    from dbmm_rl.training import global_init as gi
+
+    g = torch.Generator().manual_seed(3)
+    params = gi.random_hmm(2, 3, 2, 3, g)
+    obs = torch.randint(0, 3, (3, 5), generator=g)
+    act = torch.randint(0, 2, (3, 5), generator=g)
+    rew = torch.randn(3, 5, generator=g, dtype=torch.float64) * 3
+    rew[0, 2] = rew[:, -1] = float("nan")  # a missing reward and the trials' last rows
+    observed = torch.ones(3, 5, dtype=torch.bool)
+    observed[1, 1] = observed[2, 0] = False
+    rewards = gi.RewardParams(torch.randn(2, 2, 3, generator=g, dtype=torch.float64) * 3,
+                              0.5 + torch.rand(2, 2, 3, generator=g, dtype=torch.float64) * 2)
+    ones = torch.ones(3, 5, dtype=torch.bool)
+    logged = rew[~torch.isnan(rew)]
+    width = float(logged.max() - logged.min())  # the uniform part spans the logged rewards
+    for outlier in (0.0, 0.05):
+        _, _, hist = gi.baum_welch_rewards(params, rewards, obs, act, ones, rew, observed=observed, iterations=0,
+                                           outlier=outlier)
+        for r in range(2):
+            brute = np.mean([_joint_loglik_by_enumeration(
+                params.initial[r].numpy(), params.transition[r].numpy(), params.emission[r].numpy(),
+                rewards.mean[r].numpy(), rewards.sd[r].numpy(), obs[n].tolist(), act[n].tolist(), rew[n].tolist(),
+                observed[n].tolist(), outlier, width) for n in range(3)])
+            assert abs(float(hist[0, r]) - brute) < 1e-9, (outlier, r)
+    # EM climbs the joint likelihood (no pseudo-count), missing values included
+    _, _, hist = gi.baum_welch_rewards(params, rewards, obs, act, ones, rew, observed=observed, iterations=20,
+                                       pseudo_count=0.0)
+    assert bool((hist[1:] >= hist[:-1] - 1e-9).all()) and bool((hist[-1] > hist[0] + 1e-3).all())
+
+
+def _records_of(arrays, rng, trials, steps):
+    import pandas as pd
+
+    from dbmm_rl.records.format import records_from_dataframe
+
+    _, a, o, r = _simulate(arrays, trials, steps, noise=0.0, rng=rng)
+    df = pd.DataFrame({"trial": np.repeat(np.arange(trials), steps), "t": np.tile(np.arange(steps), trials),
+                       "action": a.reshape(-1).astype(float), "observation": o.reshape(-1),
+                       "reward": r.reshape(-1)})
+    df.loc[df.t == steps - 1, ["action", "reward"]] = np.nan
+    return records_from_dataframe(df, n_actions=4, n_observations=3), df
+
+
+def test_joint_fit_recovers_the_costs_and_publishes_them_in_the_state_order():
+    """Records of the noisy bridge whose do-nothing cost differs by state: the joint EM, started from
+    the true model with relabelled states (and from random and structured starts), finds the exact
+    cost of every (action, state) and the true transitions, written in learned_model.json's order."""
+    import dataclasses
+    import itertools
+
+    from omegaconf import OmegaConf
+
+    from dbmm_rl.model.dbmm import build_dbmm
+    from dbmm_rl.records.learned import state_order
+    from dbmm_rl.records.rewards import attach_reward_model, joint_in_order, joint_reward_fit
+    from dbmm_rl.training import global_init as gi
+    from tests.test_solve_learned import _Permuted
+
+    env = get("bridge_noisy").make_env(1, seed=0)
+    arrays = pomdp_arrays(env)
+    cost = arrays.reward.copy()
+    cost[0] = [-4, -10, -30, -300, -2000]  # do-nothing (most rows) tells the states apart by its cost
+    arrays = dataclasses.replace(arrays, reward=cost)
+    records, _ = _records_of(arrays, np.random.default_rng(4), 300, 40)
+    dbmm = build_dbmm(belief="categorical", n_states=5, n_actions=4, observation="categorical",
+                      n_observations=3, architecture="bayes_kappa", residual=False)
+    dbmm.load_discrete_model(_Permuted(env.model))
+    cfg = OmegaConf.create({"random": 2, "structured": 2, "screen_iterations": 5, "keep": 2, "iterations": 40,
+                            "tol": 1e-7, "sd_floor": 1e-3, "pseudo_count": 1e-3})
+    joint = joint_reward_fit(dbmm, records, cfg)
+    published = state_order(dbmm, records.data)
+    meta = attach_reward_model(dbmm, records, published, learned := {}, joint_in_order(joint, published))
+    table = np.array(meta["reward_model"]["table"])
+    assert learned["reward_model"]["used_for_fit"] and not learned["reward_model"]["used_for_belief"]
+    # the published states matched to the true ones by do-nothing's transitions (all 120 relabellings)
+    fitted = gi.dbmm_hmm(dbmm).transition[0, 0].numpy()[published][:, published]
+    match = list(min(itertools.permutations(range(5)),
+                     key=lambda p: np.abs(fitted[list(p)][:, list(p)] - arrays.transition[0]).max()))
+    assert np.abs(fitted[match][:, match] - arrays.transition[0]).max() < 0.05
+    # every entry within 2 of the exact cost (costs range over -4 ... -5004)
+    assert np.abs(table[:, match] - arrays.reward).max() < 2.0, np.round(table[:, match] - arrays.reward, 2)
+
+
+def test_fit_with_joint_reward_model_needs_a_reward_column(tmp_path):
+    from tests.test_apps import _assert_one_line, _run
+
+    arrays = pomdp_arrays(get("bridge_noisy").make_env(1, seed=0))
+    _, df = _records_of(arrays, np.random.default_rng(5), 20, 10)
+    df.drop(columns="reward").to_csv(tmp_path / "r.csv", index=False)
+    _assert_one_line(_run("dbmm-fit", "data=r.csv", "reward_model=joint", f"hydra.run.dir={tmp_path / 'run'}",
+                          cwd=tmp_path), "dbmm-fit", "reward_model = 'joint'", "no 'reward' column")
+    assert not (tmp_path / "run" / "model.pt").exists()

@@ -57,7 +57,7 @@ from dbmm_rl.common.metrics_csv import write_metrics
 from dbmm_rl.model.dbmm import build_dbmm
 from dbmm_rl.records.format import SPACE_KINDS, load_records, model_input
 from dbmm_rl.records.learned import learned_model, publish_state_order, state_order  # noqa: F401  (re-exported)
-from dbmm_rl.records.rewards import attach_reward_model
+from dbmm_rl.records.rewards import attach_reward_model, check_joint, joint_in_order, joint_reward_fit
 from dbmm_rl.training import global_init
 from dbmm_rl.training.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
 
@@ -69,6 +69,7 @@ log = logging.getLogger(__name__)
 METRIC_COLUMNS = ["n_states", "restart", "stage", "epoch", "train_elbo", "val_elbo", "steps", "seconds"]
 VALIDATION_SCHEMES = ("auto", "trials", "blocks")
 SELECT_K = ("one_se", "best")
+REWARD_MODELS = ("least_squares", "joint")  # records/rewards.py
 
 
 # ----------------------------------------------------------------------------- config schema
@@ -115,6 +116,18 @@ class FitSearchConfig:
 
 
 @dataclass
+class FitRewardEMConfig:
+    random: int = schema_field(12, low=0)
+    structured: int = schema_field(12, low=0)
+    screen_iterations: int = schema_field(40, low=0)
+    keep: int = schema_field(4, low=1)
+    iterations: int = schema_field(400, low=0)
+    tol: float = schema_field(1.0e-6, low=0.0)
+    sd_floor: float = schema_field(1.0e-3, low=0.0, low_open=True)
+    pseudo_count: float = schema_field(1.0e-3, low=0.0)
+
+
+@dataclass
 class FitConfig:
     data: str = MISSING
     actions: str = schema_field("auto", choices=SPACE_KINDS)
@@ -135,6 +148,8 @@ class FitConfig:
     progress: bool = True
     figures: bool = True
     ensemble: int = 0  # N > 0: also N fits on bootstrap resamples of the trials (records/ensemble.py)
+    reward_model: str = schema_field("least_squares", choices=lambda: REWARD_MODELS)
+    reward_em: FitRewardEMConfig = field(default_factory=FitRewardEMConfig)
     model: FitModelConfig = field(default_factory=FitModelConfig)
     optim: FitOptimConfig = field(default_factory=FitOptimConfig)
     search: FitSearchConfig = field(default_factory=FitSearchConfig)
@@ -728,6 +743,9 @@ def _fit(cfg, run_dir: Path, ks: list[int]) -> dict[str, Any]:
         torch.set_num_threads(int(cfg.threads))
     records = load_records(cfg.data, actions=cfg.actions, observations=cfg.observations,
                            n_actions=cfg.n_actions, n_observations=cfg.n_observations)
+    if cfg.reward_model == "joint":
+        for k in ks:
+            check_joint(build_dbmm(**build_kwargs_for(cfg, records, k)), records)
     plan = make_validation(records, cfg)
     writer = rank == 0
     if writer:
@@ -872,10 +890,16 @@ def _k_note(ks: list[int], table: list[dict], chosen: int, rule: str) -> str:
 def _export(run_dir: Path, cfg, dbmm, records, rows, per_k, summary) -> None:
     from dbmm_rl.records.io import save_model
 
-    order = publish_state_order(dbmm, records.data)  # the network's own states become the published order
+    # reward_model=joint: the logged rewards refit the model with the inspections (records/rewards.py)
+    joint = joint_reward_fit(dbmm, records, cfg.reward_em, int(cfg.seed)) if cfg.reward_model == "joint" else None
+    published = state_order(dbmm, records.data)
+    order = publish_state_order(dbmm, records.data, published)  # the network's own states become the published order
+    if joint is not None:
+        summary["reward_fit"] = joint["info"]
+        joint = joint_in_order(joint, published)
     learned = learned_model(dbmm, order)
-    # reward model from the records' reward column (records/rewards.py; into learned_model.json too)
-    reward_meta = attach_reward_model(dbmm, records, order, learned)
+    # reward model from the records' reward column (into learned_model.json too)
+    reward_meta = attach_reward_model(dbmm, records, order, learned, joint)
     save_model(dbmm, run_dir / "model.pt", meta={"source": "dbmm-fit", "data": str(cfg.data),
                                                  "n_states": summary["n_states"], "val_elbo": summary["val_elbo"],
                                                  "state_order": order, **reward_meta})

@@ -179,12 +179,12 @@ def _permute_observation(obs: dict[str, Any], perm: list[int]) -> dict[str, Any]
     return out
 
 
-def publish_state_order(dbmm, data: TensorDict) -> list[int]:
-    """Relabel ``dbmm``'s states in place into the published order (:func:`state_order`) when its
-    networks allow it (:meth:`~dbmm_rl.model.dbmm.DBMM.permute_states`): returns the permutation
-    still to apply on output — the identity then, :func:`state_order` for other networks (which
-    ``dbmm-fit`` stores in ``meta["state_order"]``)."""
-    order = state_order(dbmm, data)
+def publish_state_order(dbmm, data: TensorDict, order: list[int] | None = None) -> list[int]:
+    """Relabel ``dbmm``'s states in place into the published order (``order``, default
+    :func:`state_order`) when its networks allow it (:meth:`~dbmm_rl.model.dbmm.DBMM.permute_states`):
+    returns the permutation still to apply on output — the identity then, ``order`` for other
+    networks (which ``dbmm-fit`` stores in ``meta["state_order"]``)."""
+    order = state_order(dbmm, data) if order is None else [int(i) for i in order]
     if dbmm.categorical:
         try:
             dbmm.permute_states(order)

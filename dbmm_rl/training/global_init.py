@@ -17,6 +17,7 @@ symbols; ``observation [N, L]`` and ``action [N, L]`` int64 (``action[:, t]`` fo
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -25,7 +26,9 @@ from torch import Tensor
 from dbmm_rl.common.config import ConfigError
 from envs import hmm
 
-__all__ = ["HMMParams", "random_hmm", "structured_hmm", "hmm_loglik", "hmm_filter", "baum_welch", "lbfgs_fit",
+__all__ = ["HMMParams", "random_hmm", "structured_hmm", "hmm_loglik", "hmm_filter", "baum_welch",
+           "RewardParams", "reward_loglik", "reward_floor", "reward_starts",
+           "baum_welch_rewards", "lbfgs_fit",
            "merge_states", "split_state", "split_merge_moves", "split_merge_candidates", "split_merge_search",
            "state_occupancy", "load_hmm", "dbmm_hmm", "basin_search", "SearchRestart", "is_hidden_markov",
            "check_search", "init_search", "polish"]
@@ -136,32 +139,43 @@ def _check_data(observation: Tensor, action: Tensor, mask: Tensor | None) -> Ten
 
 
 def _forward_backward(params: HMMParams, observation: Tensor, action: Tensor, mask: Tensor,
-                      need_counts: bool = True, return_filter: bool = False, observed: Tensor | None = None):
+                      need_counts: bool = True, return_filter: bool = False, observed: Tensor | None = None,
+                      extra_loglik: Tensor | None = None):
     """Forward–backward for all restarts at once (:mod:`envs.hmm`, the restarts its model batch).
 
     ``mask`` False after a trial's end is padding; a False inside a trial (or ``observed`` False)
     is a missing observation: the state moves, the step adds no likelihood (and no emission count).
+    ``extra_loglik [R, N, L, K]``: a second emission's log-likelihood of every step (the logged
+    rewards of :func:`baum_welch_rewards`), added whether or not the observation is present.
 
     Returns ``(loglik [R, N], counts)`` with ``counts = (initial [R, K], transition [R, A, K, K],
     emission [R, K, M])`` expected sufficient statistics (None if ``need_counts`` is False), or
-    ``(loglik, filtered [R, N, L, K])`` with ``return_filter``.
+    ``(loglik, filtered [R, N, L, K])`` with ``return_filter``; with ``extra_loglik`` and counts,
+    ``(loglik, counts, smoothed [R, N, L, K])``.
     """
     present = mask if observed is None else mask & observed.bool()
     length = observation.shape[1]
     end = torch.where(mask.any(1), length - mask.flip(1).to(torch.int64).argmax(1), 0)  # after the last True
     padding = torch.arange(length) < end.unsqueeze(1)
     obs_lik = params.emission.transpose(1, 2)[:, observation]  # [R, N, L, K]; absent steps are never read
+    lik_kwargs = {"obs_lik": obs_lik, "observed": present}
+    if extra_loglik is not None:
+        own = torch.where(present.unsqueeze(-1), obs_lik.clamp_min(1e-300).log(), torch.zeros_like(obs_lik))
+        lik_kwargs = {"obs_loglik": own + extra_loglik, "observed": None}
     if return_filter or not need_counts:
-        result = hmm.hmm_filter(params.initial, params.transition, None, action, obs_lik=obs_lik,
-                                observed=present, mask=padding, keep_predicted=False)
+        result = hmm.hmm_filter(params.initial, params.transition, lik_kwargs.pop("obs_loglik", None), action,
+                                **lik_kwargs, mask=padding, keep_predicted=False)
         return result.log_likelihood, (result.filtered if return_filter else None)
-    post = hmm.hmm_smoother(params.initial, params.transition, None, action, obs_lik=obs_lik, observed=present,
-                            mask=padding, pairwise=True, filtered=False)
+    post = hmm.hmm_smoother(params.initial, params.transition, lik_kwargs.pop("obs_loglik", None), action,
+                            **lik_kwargs, mask=padding, pairwise=True, filtered=False)
     m_count = params.emission.shape[2]
     weights = post.smoothed * present.unsqueeze(-1).to(post.smoothed.dtype)  # [R, N, L, K]
     obs_onehot = torch.nn.functional.one_hot(observation, m_count).to(weights.dtype).reshape(-1, m_count)
     em_counts = weights.flatten(1, 2).transpose(1, 2) @ obs_onehot  # [R, K, M]
-    return post.log_likelihood, (post.smoothed[:, :, 0].sum(1), post.pairwise, em_counts)
+    counts = (post.smoothed[:, :, 0].sum(1), post.pairwise, em_counts)
+    if extra_loglik is not None:
+        return post.log_likelihood, counts, post.smoothed
+    return post.log_likelihood, counts
 
 
 def hmm_loglik(params: HMMParams, observation: Tensor, action: Tensor, mask: Tensor | None = None, *,
@@ -226,6 +240,154 @@ def baum_welch(params: HMMParams, observation: Tensor, action: Tensor, mask: Ten
             break
     history.append(hmm_loglik(params, observation, action, mask).mean(1))
     return params, torch.stack(history)
+
+
+@dataclass
+class RewardParams:
+    """A Gaussian reward emission per restart: ``r_t | s_t = k, a_t = a ~ N(mean[r, a, k], sd[r, a, k]²)``
+    (``mean``, ``sd`` ``[R, A, K]``), the logged reward of each step's action."""
+
+    mean: Tensor
+    sd: Tensor
+
+    def select(self, index: Tensor | int) -> RewardParams:
+        if isinstance(index, int):
+            index = torch.tensor([index])
+        return RewardParams(self.mean[index], self.sd[index])
+
+    @staticmethod
+    def cat(params: list[RewardParams]) -> RewardParams:
+        return RewardParams(torch.cat([p.mean for p in params]), torch.cat([p.sd for p in params]))
+
+
+def reward_loglik(rewards: RewardParams, action: Tensor, reward: Tensor, outlier: float = 0.0,
+                  width: float = 1.0, gaussian: bool = False) -> Tensor:
+    """``log p(r_t | s_t = k, a_t)`` of every step and state, ``[R, N, L, K]``; 0 where ``reward
+    [N, L]`` is NaN (no logged reward: a trial's last row, padding).
+
+    The law is ``(1 − outlier) · N(mean[a_t, k], sd[a_t, k]²) + outlier / width``: a small uniform
+    part over the rewards' range keeps a reward far from every state's mean possible (a tight sd
+    would otherwise make a trial impossible and its likelihood 0). ``gaussian=True``: the log of the
+    Gaussian part alone, ``log((1 − outlier) N(...))`` (for the M-step's responsibilities).
+    """
+    logged = ~torch.isnan(reward)
+    r = torch.where(logged, reward, torch.zeros_like(reward)).to(rewards.mean.dtype)
+    mean, sd = rewards.mean[:, action], rewards.sd[:, action]  # [R, N, L, K]
+    z = (r.unsqueeze(-1) - mean) / sd
+    ll = -0.5 * z * z - torch.log(sd) - 0.5 * math.log(2 * math.pi)
+    if outlier > 0:
+        ll = ll + math.log1p(-outlier)
+        if not gaussian:
+            ll = torch.logaddexp(ll, torch.full_like(ll, math.log(outlier / width)))
+    return torch.where(logged.unsqueeze(-1), ll, torch.zeros_like(ll))
+
+
+def reward_floor(action: Tensor, reward: Tensor, n_actions: int, sd_floor: float) -> Tensor:
+    """The smallest reward sd per action ``[A]``: ``sd_floor`` times the sd of the rewards logged
+    with the action (1 where it has fewer than two), so that a state whose reward is constant keeps
+    a finite likelihood."""
+    logged = ~torch.isnan(reward)
+    out = torch.ones(n_actions, dtype=torch.float64)
+    for a in range(n_actions):
+        v = reward[logged & (action == a)].double()
+        if v.numel() > 1 and float(v.std()) > 0:
+            out[a] = float(v.std())
+    return sd_floor * out
+
+
+def reward_starts(restarts: int, n_states: int, action: Tensor, reward: Tensor, n_actions: int,
+                  generator: torch.Generator, ordered: bool = False) -> RewardParams:
+    """Random starts of the reward emission: every ``mean[r, a, k]`` one of the distinct rewards
+    logged with action ``a`` (of 50 quantiles when there are more), every sd that of all of them.
+    ``ordered``: the means fall with the state under every action (state 0 the cheapest), to pair
+    with :func:`structured_hmm`'s ordered deterioration."""
+    logged = ~torch.isnan(reward)
+    mean = torch.zeros(restarts, n_actions, n_states, dtype=torch.float64)
+    sd = torch.ones(restarts, n_actions, n_states, dtype=torch.float64)
+    for a in range(n_actions):
+        v = reward[logged & (action == a)].double()
+        if v.numel() == 0:
+            continue
+        levels = torch.unique(v)
+        if levels.numel() > 50:
+            levels = torch.quantile(v, torch.linspace(0, 1, 50, dtype=torch.float64))
+        pick = torch.randint(levels.numel(), (restarts, n_states), generator=generator)
+        if ordered:  # levels ascend: the largest reward (smallest cost) for state 0
+            pick = pick.sort(-1, descending=True).values
+        mean[:, a] = levels[pick]
+        sd[:, a] = max(float(v.std()), 1.0) if v.numel() > 1 else 1.0
+    return RewardParams(mean, sd)
+
+
+def _reward_m_step(smoothed: Tensor, action: Tensor, reward: Tensor, old: RewardParams, floor: Tensor,
+                   outlier: float, width: float) -> RewardParams:
+    """The reward emission's M-step: per (a, k), the mean and sd of the rewards logged with a,
+    weighted by the posterior of k and the Gaussian part's responsibility (sd at least
+    ``floor[a]``; an (a, k) with no weight keeps its old values)."""
+    logged = ~torch.isnan(reward)
+    r = torch.where(logged, reward, torch.zeros_like(reward)).to(smoothed.dtype)
+    if outlier > 0:
+        smoothed = smoothed * torch.exp(reward_loglik(old, action, reward, outlier, width, gaussian=True)
+                                        - reward_loglik(old, action, reward, outlier, width))
+    onehot = torch.nn.functional.one_hot(action, old.mean.shape[1]).to(smoothed.dtype) * logged.unsqueeze(-1)
+    w = torch.einsum("rnlk,nla->rak", smoothed, onehot)
+    s1 = torch.einsum("rnlk,nla,nl->rak", smoothed, onehot, r)
+    s2 = torch.einsum("rnlk,nla,nl->rak", smoothed, onehot, r * r)
+    has = w > 1e-9
+    mean = torch.where(has, s1 / w.clamp_min(1e-300), old.mean)
+    var = (s2 / w.clamp_min(1e-300) - mean * mean).clamp_min(0.0)
+    sd = torch.where(has, torch.maximum(var.sqrt(), floor.view(1, -1, 1).to(var.dtype)), old.sd)
+    return RewardParams(mean, sd)
+
+
+def baum_welch_rewards(params: HMMParams, rewards: RewardParams, observation: Tensor, action: Tensor,
+                       mask: Tensor, reward: Tensor, *, observed: Tensor | None = None, iterations: int = 200,
+                       pseudo_count: float = 1e-3, sd_floor: float = 1e-3, outlier: float = 1e-6,
+                       tol: float = 0.0) -> tuple[HMMParams, RewardParams, Tensor]:
+    """EM for every restart of an IO-HMM whose steps emit the observation and the logged reward:
+    ``p(o_t, r_t | s_t = k, a_t) = κ(o_t | k) · p(r_t | k, a_t)`` (a missing observation or reward
+    adds nothing), the reward's law a Gaussian per (action, state) with a uniform part ``outlier``
+    over the range of the logged rewards (:func:`reward_loglik`). The M-step of the reward is the
+    weighted mean and sd per (action, state), the sd at least :func:`reward_floor`.
+
+    Args: as :func:`baum_welch`, and ``rewards`` (the starts of the reward emission), ``mask``
+    (False on padding only), ``observed [N, L]`` (False at missing observations), ``reward [N, L]``
+    (NaN where none is logged).
+
+    Returns:
+        ``(params, rewards, history [iterations + 1, R])``: the mean per-trial joint log-likelihood
+        before every iteration and after the last (non-decreasing up to the pseudo-count's effect).
+
+    >>> g = torch.Generator().manual_seed(0)
+    >>> obs = torch.randint(0, 2, (30, 8), generator=g); act = torch.randint(0, 2, (30, 8), generator=g)
+    >>> rew = torch.randn(30, 8, generator=g, dtype=torch.float64)
+    >>> ones = torch.ones(30, 8, dtype=torch.bool)
+    >>> _, _, hist = baum_welch_rewards(random_hmm(3, 2, 2, 2, g), reward_starts(3, 2, act, rew, 2, g), obs, act,
+    ...                                 ones, rew, iterations=5, pseudo_count=0.0)
+    >>> bool((hist[1:] >= hist[:-1] - 1e-9).all())
+    True
+    """
+    _check_data(observation, action, mask)
+    if reward.shape != observation.shape:
+        raise ValueError(f"reward: expected shape {tuple(observation.shape)}, got {tuple(reward.shape)}")
+    if iterations < 0:
+        raise ValueError(f"iterations: expected >= 0, got {iterations}")
+    floor = reward_floor(action, reward, rewards.mean.shape[1], sd_floor)
+    logged = reward[~torch.isnan(reward)]
+    width = max(float(logged.max() - logged.min()), 1.0) if logged.numel() else 1.0
+    law = {"outlier": float(outlier), "width": width}
+    history = []
+    for _ in range(iterations):
+        loglik, counts, smoothed = _forward_backward(params, observation, action, mask, observed=observed,
+                                                     extra_loglik=reward_loglik(rewards, action, reward, **law))
+        history.append(loglik.mean(1))
+        params = _m_step(counts, pseudo_count)
+        rewards = _reward_m_step(smoothed, action, reward, rewards, floor, **law)
+        if tol > 0 and len(history) > 1 and (history[-1] - history[-2]).max() <= tol:
+            break
+    history.append(_forward_backward(params, observation, action, mask, need_counts=False, observed=observed,
+                                     extra_loglik=reward_loglik(rewards, action, reward, **law))[0].mean(1))
+    return params, rewards, torch.stack(history)
 
 
 class _BudgetSpent(Exception):

@@ -187,6 +187,51 @@ def test_ensemble_values_members_and_robust_policy(tmp_path, truth):
         assert member["lower"] == pytest.approx(sol.lower, rel=1e-6)
     payload = torch.load(tmp_path / "ens" / "robust" / "policy.pt", weights_only=True)
     assert payload["alphas"].shape[1] == 15
+    _robust_policy_acts_on_the_joint_belief(tmp_path / "ens" / "robust", payload,
+                                            [arrays, arrays, pomdp_arrays(get("bridge").make_env(1, seed=0))])
+
+
+def _joint_belief_by_enumeration(worlds, obs, act, seen):
+    """p(member, s_t | o_0..o_t, a) by summing over every member and state path (members equally likely)."""
+    import itertools
+
+    out = []
+    for t in range(len(obs)):
+        blocks = []
+        for w in worlds:
+            b = np.zeros(w.n_states)
+            for path in itertools.product(range(w.n_states), repeat=t + 1):
+                p = w.initial_belief[path[0]] * (w.first_observation[path[0], obs[0]] if seen[0] else 1.0)
+                for u in range(1, t + 1):
+                    p *= w.transition[act[u - 1], path[u - 1], path[u]]
+                    p *= w.observation[act[u - 1], path[u], obs[u]] if seen[u] else 1.0
+                b[path[-1]] += p / len(worlds)
+            blocks.append(b)
+        joint = np.concatenate(blocks)
+        out.append(joint / joint.sum())
+    return np.array(out)
+
+
+def _robust_policy_acts_on_the_joint_belief(robust_dir, payload, worlds):
+    import pandas as pd
+
+    from dbmm_rl.decisions.policy import load_policy, recommend
+
+    records = pd.DataFrame({"trial": ["a"] * 4 + ["b"] * 3, "t": [0, 1, 2, 3, 0, 1, 2],
+                            "action": [0, 0, 1, None, 0, 3, None],
+                            "observation": [0, 2, None, 2, 1, 2, 0]})
+    out = recommend(load_policy(robust_dir), records)
+    alphas, actions = payload["alphas"].numpy(), payload["actions"].numpy()
+    for trial, rows in records.groupby("trial", sort=False):
+        seen = rows["observation"].notna().to_numpy()
+        obs = rows["observation"].fillna(0).astype(int).to_numpy()
+        act = rows["action"].fillna(0).astype(int).to_numpy()
+        brute = _joint_belief_by_enumeration(worlds, obs, act, seen)
+        got = out[out.trial == trial]
+        belief = got[[f"b_{k}" for k in range(15)]].to_numpy()
+        assert np.abs(belief - brute).max() < 1e-6, trial
+        assert (got["action"].to_numpy() == actions[(brute @ alphas.T).argmax(-1)]).all()
+        assert np.allclose(got["value"].to_numpy(), (brute @ alphas.T).max(-1))
 
 
 def test_cost_file_for_a_model_the_solver_refuses(tmp_path):

@@ -7,7 +7,9 @@
   the states in the order of ``learned_model.json``), or the exact Bayes belief of the
   benchmark it solved; the action is ``actions[argmax_n α_n·b]`` and the value
   ``max_n α_n·b``, the expected discounted reward-to-go under the model from that belief (a
-  lower bound of the optimal one);
+  lower bound of the optimal one); the robust policy of an ensemble (``dbmm-solve run=`` on a
+  ``dbmm-fit ensemble=N`` dir, ``DIR/robust/``) acts on the exact joint belief over (member,
+  state) of the members' mixture, which learns from the inspections which member is right;
 * a ``dbmm-rl`` dir (``policy_best.pt``, else ``policy.pt``): its actor on its own input (the
   DBMM belief, the exact belief, the raw observation or the LSTM over the observations so far),
   acting deterministically; the value is its critic's (PPO; DQN: the largest action value),
@@ -97,6 +99,35 @@ def exact_beliefs(model, records) -> torch.Tensor:
     return exact_filter(model, d["observation"], d["action"], d["mask"], observed=d["observed"]).filtered.double()
 
 
+def arrays_beliefs(arrays, records) -> torch.Tensor:
+    """The exact Bayes filter of a finite POMDP given as arrays (:class:`~dbmm_rl.decisions.solver.
+    POMDPArrays`; prior where o_t is missing, kept where the model gives o_t probability 0):
+    ``[B, L, S]`` float64. o_0 is scored by ``first_observation``, o_t by ``observation[a_{t-1}]``."""
+    d = records.data
+    n_obs = arrays.n_observations
+    obs = d["observation"].long().clamp(0, n_obs - 1)  # placeholders of missing observations: never scored
+    act = d["action"].long().clamp(0, arrays.n_actions - 1)
+    seen = d["observed"] & d["mask"]
+    transition = torch.as_tensor(arrays.transition, dtype=torch.float64)
+    observation = torch.as_tensor(arrays.observation, dtype=torch.float64)
+    first = arrays.first_observation if arrays.first_observation is not None else arrays.observation[0]
+    first = torch.as_tensor(first, dtype=torch.float64)
+    n, length = obs.shape
+    b = torch.as_tensor(arrays.initial_belief, dtype=torch.float64).expand(n, -1)
+    out = torch.empty(n, length, arrays.n_states, dtype=torch.float64)
+    for t in range(length):
+        if t:
+            b = torch.einsum("ns,nst->nt", b, transition[act[:, t - 1]])
+            lik = observation[act[:, t - 1], :, obs[:, t]]  # [B, S]
+        else:
+            lik = first[:, obs[:, 0]].T
+        post = b * lik
+        total = post.sum(-1, keepdim=True)
+        b = torch.where(seen[:, t:t + 1] & (total > 0), post / total.clamp_min(1e-300), b)
+        out[:, t] = b
+    return out
+
+
 # ------------------------------------------------------------------------------ loading
 def _read_json(path: Path) -> dict:
     try:
@@ -124,7 +155,13 @@ def _alpha_policy(path: Path, payload: dict) -> Policy:
     benchmark = payload.get("benchmark")
     if model_path is None and benchmark is None:
         benchmark = _read_json(path.parent / "solution.json").get("env")
-    if model_path is not None:
+    if payload.get("member_sizes") is not None:  # the robust policy of an ensemble: the members' mixture
+        mixture = _mixture(path, payload)
+        n_obs, n_states = mixture.n_observations, mixture.n_states
+
+        def belief(records):
+            return arrays_beliefs(mixture, records)
+    elif model_path is not None:
         from dbmm_rl.records.io import load_model
 
         try:
@@ -151,7 +188,9 @@ def _alpha_policy(path: Path, payload: dict) -> Policy:
     if alphas.shape[1] != n_states:
         raise UserError(f"{str(path)!r}: alpha vectors over {alphas.shape[1]} states, the model has {n_states}")
     n_actions = int(actions.max()) + 1
-    if model_path is not None and dbmm.spaces()["n_actions"] is not None:
+    if payload.get("member_sizes") is not None:
+        n_actions = mixture.n_actions
+    elif model_path is not None and dbmm.spaces()["n_actions"] is not None:
         n_actions = int(dbmm.spaces()["n_actions"])
 
     def act(records):
@@ -165,6 +204,29 @@ def _alpha_policy(path: Path, payload: dict) -> Policy:
         return b, actions[torch.cat(best)].reshape(b.shape[:-1]), torch.cat(values).reshape(b.shape[:-1])
 
     return Policy("alpha_vectors", str(path), n_actions, int(n_obs), n_states, _act=act)
+
+
+def _mixture(path: Path, payload: dict):
+    """The POMDP of an ensemble-robust policy (``dbmm-solve run=`` on an ensemble): the members'
+    models (``payload["members"]``, model files) as one mixture, (member, state) blocks in each
+    member's learned_model.json order."""
+    from dbmm_rl.decisions.solver import learned_pomdp_arrays, mixture_arrays
+    from dbmm_rl.records.io import load_model
+
+    members, sizes = payload.get("members") or [], list(payload["member_sizes"])
+    if len(members) != len(sizes):
+        raise UserError(f"{str(path)!r}: {len(members)} member models for {len(sizes)} member_sizes")
+    worlds = []
+    for i, (member, size) in enumerate(zip(members, sizes)):
+        try:
+            arrays = learned_pomdp_arrays(load_model(member), reward=None)
+        except ValueError as err:
+            raise UserError(f"{str(path)!r}: member {i} ({member!r}): {err}") from None
+        if arrays.n_states != int(size):
+            raise UserError(f"{str(path)!r}: member {i} ({member!r}) has {arrays.n_states} states, the policy "
+                            f"was solved with {size}")
+        worlds.append(arrays)
+    return mixture_arrays(worlds)
 
 
 def _rl_policy(path: Path, payload: dict) -> Policy:

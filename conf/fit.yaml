@@ -24,10 +24,11 @@ mc_samples: 16         # Monte-Carlo draws of the Gaussian-belief ELBO
 threads: 1             # torch intra-op threads (tiny ops: one thread is fastest)
 progress: true
 figures: true
-# Reward model of the records' 'reward' column: least_squares (of the logged reward on the smoothed
-# belief; the rewards do not touch the fit) or joint (EM on inspections and rewards together: the
-# rewards help tell the states apart). Either way the belief reads the inspections only.
-reward_model: least_squares
+# Reward model of the records' 'reward' column: joint (EM on inspections and rewards together: the
+# rewards help tell the states apart; hidden Markov models only), least_squares (of the logged reward
+# on the smoothed belief; the rewards do not touch the fit), or auto (joint where it applies, else
+# least squares). Either way the belief reads the inspections only.
+reward_model: auto
 reward_em:             # reward_model=joint
   random: 12           # random starts (beside the inspection fit)
   structured: 12       # starts around an ordered deterioration model

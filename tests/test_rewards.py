@@ -238,3 +238,39 @@ def test_fit_with_joint_reward_model_needs_a_reward_column(tmp_path):
     _assert_one_line(_run("dbmm-fit", "data=r.csv", "reward_model=joint", f"hydra.run.dir={tmp_path / 'run'}",
                           cwd=tmp_path), "dbmm-fit", "reward_model = 'joint'", "no 'reward' column")
     assert not (tmp_path / "run" / "model.pt").exists()
+
+
+def test_fit_refits_with_the_rewards_by_default_and_by_least_squares_on_request(tmp_path):
+    """dbmm-fit on cost-identified noisy-bridge records: by default (reward_model=auto) the joint EM
+    runs and learned_model.json holds its exact costs on the states of its transitions; with
+    reward_model=least_squares the rewards do not touch the fit."""
+    import dataclasses
+    import itertools
+    import json
+
+    from dbmm_rl.records.fit import fit
+    from dbmm_rl.records.rewards import JOINT_METHOD, METHOD
+    from tests.test_fit import _cfg
+
+    arrays = pomdp_arrays(get("bridge_noisy").make_env(1, seed=0))
+    cost = arrays.reward.copy()
+    cost[0] = [-4, -10, -30, -300, -2000]
+    arrays = dataclasses.replace(arrays, reward=cost)
+    _, df = _records_of(arrays, np.random.default_rng(6), 200, 30)
+    df.to_csv(tmp_path / "r.csv", index=False)
+    small = ["model.n_states=5", "reward_em.random=2", "reward_em.structured=2", "reward_em.screen_iterations=5",
+             "reward_em.keep=2", "reward_em.iterations=60"]
+    summary = fit(_cfg(tmp_path / "r.csv", *small), tmp_path / "auto")
+    learned = json.loads((tmp_path / "auto" / "learned_model.json").read_text())
+    model = learned["reward_model"]
+    assert model["method"] == JOINT_METHOD and model["used_for_fit"] and "reward_fit" in summary
+    transition = np.array(learned["transition"])[0]
+    match = list(min(itertools.permutations(range(5)),
+                     key=lambda p: np.abs(transition[list(p)][:, list(p)] - arrays.transition[0]).max()))
+    assert np.abs(transition[match][:, match] - arrays.transition[0]).max() < 0.05
+    # do-nothing's costs (every state seen often) exact; the rare repairs' within 100 (of -9 ... -5004)
+    error = np.abs(np.array(model["table"])[:, match] - arrays.reward)
+    assert error[0].max() < 2.0 and error.max() < 100.0, np.round(error, 2)
+    summary = fit(_cfg(tmp_path / "r.csv", *small, "reward_model=least_squares"), tmp_path / "ls")
+    model = json.loads((tmp_path / "ls" / "learned_model.json").read_text())["reward_model"]
+    assert model["method"] == METHOD and not model["used_for_fit"] and "reward_fit" not in summary

@@ -57,7 +57,7 @@ from dbmm_rl.common.metrics_csv import write_metrics
 from dbmm_rl.model.dbmm import build_dbmm
 from dbmm_rl.records.format import SPACE_KINDS, load_records, model_input
 from dbmm_rl.records.learned import learned_model, publish_state_order, state_order  # noqa: F401  (re-exported)
-from dbmm_rl.records.rewards import attach_reward_model, check_joint, joint_in_order, joint_reward_fit
+from dbmm_rl.records.rewards import attach_reward_model, check_joint, joint_in_order, joint_reward_fit, uses_joint
 from dbmm_rl.training import global_init
 from dbmm_rl.training.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
 
@@ -69,7 +69,7 @@ log = logging.getLogger(__name__)
 METRIC_COLUMNS = ["n_states", "restart", "stage", "epoch", "train_elbo", "val_elbo", "steps", "seconds"]
 VALIDATION_SCHEMES = ("auto", "trials", "blocks")
 SELECT_K = ("one_se", "best")
-REWARD_MODELS = ("least_squares", "joint")  # records/rewards.py
+REWARD_MODELS = ("auto", "least_squares", "joint")  # records/rewards.py
 
 
 # ----------------------------------------------------------------------------- config schema
@@ -148,7 +148,7 @@ class FitConfig:
     progress: bool = True
     figures: bool = True
     ensemble: int = 0  # N > 0: also N fits on bootstrap resamples of the trials (records/ensemble.py)
-    reward_model: str = schema_field("least_squares", choices=lambda: REWARD_MODELS)
+    reward_model: str = schema_field("auto", choices=lambda: REWARD_MODELS)
     reward_em: FitRewardEMConfig = field(default_factory=FitRewardEMConfig)
     model: FitModelConfig = field(default_factory=FitModelConfig)
     optim: FitOptimConfig = field(default_factory=FitOptimConfig)
@@ -890,8 +890,9 @@ def _k_note(ks: list[int], table: list[dict], chosen: int, rule: str) -> str:
 def _export(run_dir: Path, cfg, dbmm, records, rows, per_k, summary) -> None:
     from dbmm_rl.records.io import save_model
 
-    # reward_model=joint: the logged rewards refit the model with the inspections (records/rewards.py)
-    joint = joint_reward_fit(dbmm, records, cfg.reward_em, int(cfg.seed)) if cfg.reward_model == "joint" else None
+    # joint: the logged rewards refit the model with the inspections (records/rewards.py)
+    joint = joint_reward_fit(dbmm, records, cfg.reward_em, int(cfg.seed)) \
+        if uses_joint(cfg.reward_model, dbmm, records) else None
     published = state_order(dbmm, records.data)
     order = publish_state_order(dbmm, records.data, published)  # the network's own states become the published order
     if joint is not None:

@@ -11,7 +11,9 @@ given the regressors (the smoothed belief is the posterior given everything the 
 depend on), so the estimate is consistent: it recovers R up to Monte-Carlo error. The belief
 itself is not informed by the reward (the policy acts on inspections only, as in the field).
 
-With ``reward_model=joint`` the logged rewards inform the fit as well (:func:`joint_reward_fit`):
+With ``reward_model=joint`` (and by default, ``auto``, whenever the records have a reward column
+and the model is a hidden Markov model) the logged rewards inform the fit as well
+(:func:`joint_reward_fit`):
 EM on inspections and rewards together, each step emitting its inspection and, given its action,
 a Gaussian reward per (action, state). A reward that depends on the state tells the states apart
 where noisy inspections hardly do (on the noisy bridge, failed and poor states are far apart in
@@ -37,7 +39,7 @@ from dbmm_rl.records.smoothing import smooth_records
 from dbmm_rl.training import global_init as gi
 
 __all__ = ["fit_reward_model", "reward_model_for", "joint_reward_fit", "joint_in_order", "check_joint",
-           "attach_reward_model"]
+           "uses_joint", "attach_reward_model"]
 
 log = logging.getLogger(__name__)
 
@@ -160,6 +162,16 @@ def check_joint(dbmm, records) -> None:
         raise UserError("reward_model = 'joint': needs a hidden Markov model (categorical beliefs and observations, "
                         "architecture bayes or bayes_kappa without residual networks); expected one, or "
                         "reward_model=least_squares")
+
+
+def uses_joint(mode: str, dbmm, records) -> bool:
+    """Whether ``dbmm-fit``'s ``reward_model`` = ``mode`` refits ``dbmm`` with the rewards: always for
+    ``joint`` (:func:`check_joint` raises when it cannot), for ``auto`` when the records have a
+    ``reward`` column and the model is a hidden Markov model, never for ``least_squares``."""
+    if mode == "joint":
+        check_joint(dbmm, records)
+        return True
+    return mode == "auto" and "reward" in records.data.keys() and gi.is_hidden_markov(dbmm)
 
 
 def joint_reward_fit(dbmm, records, cfg, seed: int = 0) -> dict[str, Any]:

@@ -22,13 +22,18 @@ template: |-
                             (with model.initial_probs=[...])
     optim.lr=0.01           Adam learning rate; optim.batch_size=50 trials per step
     optim.max_epochs=300    optim.patience=15: early stopping on the validation ELBO
+    reward_model=auto       the records' 'reward' column: joint (EM on inspections and rewards together;
+                            hidden Markov models) | least_squares (on the smoothed belief) | auto (joint
+                            where it applies); the belief reads the inspections only either way
+    ensemble=0              N > 0: also N fits on bootstrap resamples of the trials (model uncertainty)
     progress=false          no progress bars; figures=false: no PNG figures
     hydra.run.dir=DIR       run directory (default outputs/fit/<date>_<time>/)
 
   == Outputs (in the run directory) ==
     model.pt                the fitted model (dbmm-filter run=DIR, dbmm_rl.load_model)
     learned_model.json      the model: initial belief, transition matrices per action, per-state
-                            observation parameters, in the state order of every output
+                            observation parameters, the reward model R[a][k], in the state order of
+                            every output
     metrics.csv             one row per epoch of every restart: training and validation ELBO per step
     summary.json            chosen number of states, validation ELBO, what was inferred, the config
     figures/*.png           ELBO curves, ELBO per number of states, the learned model

@@ -5,9 +5,8 @@
 
 Per data seed: records exported from the benchmark (``--trials`` 500 × ``--steps`` 60, the
 ε = 0.2 do-nothing behaviour policy, ``--missing`` 10 % of inspections removed, with the reward
-column), ``dbmm-fit`` on them (``--ensemble N``: and N bootstrap members), the reward model of the
-records' reward column (stored in the fit's ``learned_model.json`` when the fit has none),
-``dbmm-solve run=FIT_DIR``, then :func:`dbmm_rl.recommend` acting online in the true
+column), ``dbmm-fit`` on them with its defaults (the reward model of the records' reward column
+included; ``--ensemble N``: and N bootstrap members), ``dbmm-solve run=FIT_DIR``, then :func:`dbmm_rl.recommend` acting online in the true
 env: at every step the records so far of every trial go through ``recommend`` and its action for
 the trial's last row is taken. Beside it, on the same ``--eval-trials`` fresh trials (common
 random numbers: the env draws one uniform per transition and per observation, whatever the
@@ -18,7 +17,8 @@ actions):
   ascent over the 4⁹ tables from the best last-inspection rule) and the best periodic policy
   (an action every k steps), each tuned on separate trials (``--tune-trials``, ``--tune-seed``);
 * every ``--policy NAME=DIR`` (a ``dbmm-solve`` or ``dbmm-rl`` run dir), through ``recommend``;
-* with ``--ensemble``, the robust policy ``dbmm-solve`` writes for the ensemble, when it does.
+* with ``--ensemble``, the robust policy ``dbmm-solve`` writes for the ensemble (acting on the
+  joint belief of the members' mixture).
 
 Every number is the discounted return ``Σ_{t<T} γ^t r_t`` over the env's horizon, and the
 paired difference to the true model's PBVI policy in % of its value with a 95 % interval.
@@ -85,28 +85,6 @@ def run_app(module: str, *overrides: str) -> float:
     if done.returncode != 0:
         raise SystemExit(f"{module} {' '.join(overrides)} failed:\n{done.stderr[-3000:]}")
     return time.perf_counter() - start
-
-
-def attach_reward_model(fit_dir: Path, data: Path) -> bool:
-    """Store the reward model of the records' ``reward`` column in the fit's
-    ``learned_model.json`` when the fit has none (:func:`dbmm_rl.records.rewards.reward_model_for`:
-    least squares on the smoothed beliefs); ``dbmm-solve run=`` and ``dbmm-rl sim=learned run=``
-    read it from there. Returns whether it was added."""
-    from dbmm_rl.records.format import load_records
-    from dbmm_rl.records.io import load_model
-    from dbmm_rl.records.rewards import reward_model_for
-
-    path = fit_dir / "learned_model.json"
-    learned = json.loads(path.read_text())
-    if learned.get("reward_model") is not None:
-        return False
-    dbmm = load_model(fit_dir)
-    spaces = dbmm.spaces()
-    records = load_records(data, actions="discrete", n_actions=spaces["n_actions"], observations="discrete",
-                           n_observations=spaces["n_observations"])
-    learned["reward_model"] = reward_model_for(dbmm, records)
-    path.write_text(json.dumps(learned, indent=2))
-    return True
 
 
 # ------------------------------------------------------------------------------ acting online
@@ -277,17 +255,13 @@ def main(argv=None) -> None:
             fit_seconds = run_app("dbmm_rl.records.fit", f"data={data}", f"seed={seed}", "progress=false",
                                   f"ensemble={args.ensemble}", f"hydra.run.dir={seed_dir / 'fit'}",
                                   *args.fit_args.split())
-        reward_start = time.perf_counter()
-        attached = attach_reward_model(seed_dir / "fit", data)
-        reward_seconds = time.perf_counter() - reward_start
         solve_seconds = run_app("dbmm_rl.decisions.solve", f"run={seed_dir / 'fit'}", f"gamma={args.gamma}",
                                 f"hydra.run.dir={seed_dir / 'solve'}", *args.solve_args.split())
         start_rec = time.perf_counter()
         policy = load_policy(seed_dir / "solve")
         recommend(policy, data)  # the path's last stage: the next action for every trial of the records
         rec_seconds = time.perf_counter() - start_rec
-        timings[seed] = {"fit": fit_seconds, "reward_model": reward_seconds if attached else 0.0,
-                         "solve": solve_seconds, "recommend_records": rec_seconds,
+        timings[seed] = {"fit": fit_seconds, "solve": solve_seconds, "recommend_records": rec_seconds,
                          "path": time.perf_counter() - start}
         solution = json.loads((seed_dir / "solve" / "solution.json").read_text())
         rows[f"records seed {seed}: PBVI on the fit"] = {

@@ -101,31 +101,23 @@ def exact_beliefs(model, records) -> torch.Tensor:
 
 def arrays_beliefs(arrays, records) -> torch.Tensor:
     """The exact Bayes filter of a finite POMDP given as arrays (:class:`~dbmm_rl.decisions.solver.
-    POMDPArrays`; prior where o_t is missing, kept where the model gives o_t probability 0):
-    ``[B, L, S]`` float64. o_0 is scored by ``first_observation``, o_t by ``observation[a_{t-1}]``."""
+    POMDPArrays`; prior where o_t is missing): ``[B, L, S]`` float64, by the one forward algorithm
+    (:func:`envs.hmm.hmm_filter`). o_0 is scored by ``first_observation``, o_t by
+    ``observation[a_{t-1}]``."""
+    from envs.hmm import hmm_filter
+
     d = records.data
-    n_obs = arrays.n_observations
-    obs = d["observation"].long().clamp(0, n_obs - 1)  # placeholders of missing observations: never scored
+    obs = d["observation"].long().clamp(0, arrays.n_observations - 1)  # missing: placeholders, never scored
     act = d["action"].long().clamp(0, arrays.n_actions - 1)
-    seen = d["observed"] & d["mask"]
-    transition = torch.as_tensor(arrays.transition, dtype=torch.float64)
-    observation = torch.as_tensor(arrays.observation, dtype=torch.float64)
+    observation = torch.as_tensor(arrays.observation, dtype=torch.float64)  # [A, S, O]
     first = arrays.first_observation if arrays.first_observation is not None else arrays.observation[0]
-    first = torch.as_tensor(first, dtype=torch.float64)
-    n, length = obs.shape
-    b = torch.as_tensor(arrays.initial_belief, dtype=torch.float64).expand(n, -1)
-    out = torch.empty(n, length, arrays.n_states, dtype=torch.float64)
-    for t in range(length):
-        if t:
-            b = torch.einsum("ns,nst->nt", b, transition[act[:, t - 1]])
-            lik = observation[act[:, t - 1], :, obs[:, t]]  # [B, S]
-        else:
-            lik = first[:, obs[:, 0]].T
-        post = b * lik
-        total = post.sum(-1, keepdim=True)
-        b = torch.where(seen[:, t:t + 1] & (total > 0), post / total.clamp_min(1e-300), b)
-        out[:, t] = b
-    return out
+    lik = torch.empty(*obs.shape, arrays.n_states, dtype=torch.float64)
+    lik[:, 0] = torch.as_tensor(first, dtype=torch.float64)[:, obs[:, 0]].T
+    lik[:, 1:] = observation[act[:, :-1], :, obs[:, 1:]]  # [B, L-1, S]
+    result = hmm_filter(torch.as_tensor(arrays.initial_belief, dtype=torch.float64),
+                        torch.as_tensor(arrays.transition, dtype=torch.float64), None, act, obs_lik=lik,
+                        observed=d["observed"] & d["mask"], keep_predicted=False)
+    return result.filtered
 
 
 # ------------------------------------------------------------------------------ loading

@@ -264,6 +264,8 @@ def test_fit_refits_with_the_rewards_by_default_and_by_least_squares_on_request(
     learned = json.loads((tmp_path / "auto" / "learned_model.json").read_text())
     model = learned["reward_model"]
     assert model["method"] == JOINT_METHOD and model["used_for_fit"] and "reward_fit" in summary
+    written = json.loads((tmp_path / "auto" / "summary.json").read_text())
+    assert written["wall_seconds"] > written["reward_fit"]["seconds"] > 0  # the run's time includes the refit
     transition = np.array(learned["transition"])[0]
     match = list(min(itertools.permutations(range(5)),
                      key=lambda p: np.abs(transition[list(p)][:, list(p)] - arrays.transition[0]).max()))

@@ -897,6 +897,8 @@ def _export(run_dir: Path, cfg, dbmm, records, rows, per_k, summary) -> None:
     order = publish_state_order(dbmm, records.data, published)  # the network's own states become the published order
     if joint is not None:
         summary["reward_fit"] = joint["info"]
+        summary["wall_seconds"] += joint["info"]["seconds"]  # the whole fit, the refit included
+        summary["cpu_seconds"] += joint["info"]["cpu_seconds"]
         joint = joint_in_order(joint, published)
     learned = learned_model(dbmm, order)
     # reward model from the records' reward column (into learned_model.json too)

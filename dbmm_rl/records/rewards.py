@@ -193,7 +193,7 @@ def joint_reward_fit(dbmm, records, cfg, seed: int = 0) -> dict[str, Any]:
         UserError: the records have no reward column, or the model is not a hidden Markov model.
     """
     check_joint(dbmm, records)
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     data = model_input(records.data)
     obs, act, mask, observed = data["observation"], data["action"], data["mask"], data["observed"]
     reward = _logged_rewards(records)
@@ -234,7 +234,7 @@ def joint_reward_fit(dbmm, records, cfg, seed: int = 0) -> dict[str, Any]:
             "joint_loglik_per_trial": float(hist[-1, best]),
             "screened_loglik_per_trial": [float(x) for x in screened],
             "inspection_loglik_per_step_before": inspect_before, "inspection_loglik_per_step_after": inspect_after,
-            "seconds": time.perf_counter() - t0}
+            "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - cpu0}
     log.info("reward model (joint EM): %d starts, best %d, joint log-likelihood %.4f per trial; inspection "
              "log-likelihood per step %.5f -> %.5f (%.1f s)", info["starts"], info["best_start"],
              info["joint_loglik_per_trial"], inspect_before, inspect_after, info["seconds"])

@@ -149,7 +149,7 @@ def _alpha_policy(path: Path, payload: dict) -> Policy:
         benchmark = _read_json(path.parent / "solution.json").get("env")
     if payload.get("member_sizes") is not None:  # the robust policy of an ensemble: the members' mixture
         mixture = _mixture(path, payload)
-        n_obs, n_states = mixture.n_observations, mixture.n_states
+        n_obs, n_states, model_actions = mixture.n_observations, mixture.n_states, mixture.n_actions
 
         def belief(records):
             return arrays_beliefs(mixture, records)
@@ -163,7 +163,7 @@ def _alpha_policy(path: Path, payload: dict) -> Policy:
         if not dbmm.categorical:
             raise UserError(f"{str(path)!r}: the model at {model_path!r} has no finite states")
         spaces = dbmm.spaces()
-        n_obs, n_states = spaces["n_observations"], dbmm.family.n_states
+        n_obs, n_states, model_actions = spaces["n_observations"], dbmm.family.n_states, spaces["n_actions"]
         order = json_state_order(dbmm)
 
         def belief(records):
@@ -171,7 +171,7 @@ def _alpha_policy(path: Path, payload: dict) -> Policy:
             return b if order is None else b[..., order]
     elif benchmark is not None:
         model = _benchmark_model(benchmark)
-        n_obs, n_states = model.n_observations, model.n_states
+        n_obs, n_states, model_actions = model.n_observations, model.n_states, None
 
         def belief(records):
             return exact_beliefs(model, records)
@@ -179,11 +179,7 @@ def _alpha_policy(path: Path, payload: dict) -> Policy:
         raise UserError(f"{str(path)!r}: the policy names neither a model file (model_path) nor a benchmark")
     if alphas.shape[1] != n_states:
         raise UserError(f"{str(path)!r}: alpha vectors over {alphas.shape[1]} states, the model has {n_states}")
-    n_actions = int(actions.max()) + 1
-    if payload.get("member_sizes") is not None:
-        n_actions = mixture.n_actions
-    elif model_path is not None and dbmm.spaces()["n_actions"] is not None:
-        n_actions = int(dbmm.spaces()["n_actions"])
+    n_actions = int(actions.max()) + 1 if model_actions is None else int(model_actions)
 
     def act(records):
         b = belief(records)

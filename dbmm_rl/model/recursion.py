@@ -42,6 +42,7 @@ True
 """
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numpy as np
@@ -95,7 +96,16 @@ class _NumpyOps:
 
     @staticmethod
     def matmul(a, b, out):
+        if a.ndim == 2 and b.ndim == 2:  # np.dot: the same BLAS product with less call overhead
+            return np.dot(a, b, out=out)
         return np.matmul(a, b, out=out)
+
+    @staticmethod
+    def dot(a, b):
+        """``a @ b``; ``np.dot`` for 2-D arrays (the same product, ~1 µs less per call)."""
+        if a.ndim == 2 and b.ndim == 2:
+            return np.dot(a, b)
+        return a @ b
 
     @staticmethod
     def relu_(x):
@@ -135,6 +145,17 @@ class _NumpyOps:
             return np.log(x)
 
     exp = staticmethod(np.exp)
+
+    @staticmethod
+    def quiet():
+        """The context in which :meth:`log_quiet` may meet zeros (one ``errstate`` for a whole loop)."""
+        return np.errstate(divide="ignore")
+
+    log_quiet = staticmethod(np.log)
+
+    @staticmethod
+    def exp_into(x, out):
+        np.exp(x, out=out)
 
     @staticmethod
     def sum_keep(x):
@@ -193,11 +214,21 @@ class _TorchOps:
         return torch.matmul(a, b, out=out)
 
     @staticmethod
+    def dot(a, b):
+        return a @ b
+
+    @staticmethod
     def relu_(x):
         return x.relu_()
 
     log = staticmethod(torch.log)
     exp = staticmethod(torch.exp)
+    log_quiet = staticmethod(torch.log)
+    quiet = staticmethod(contextlib.nullcontext)
+
+    @staticmethod
+    def exp_into(x, out):
+        torch.exp(x, out=out)
 
     @staticmethod
     def sum_keep(x):
@@ -259,6 +290,16 @@ def _log_softmax_(ops, z):
     z -= ops.log(s)
     e /= s
     return z, e
+
+
+def _log_softmax_into(ops, z, probs):
+    """``z ← log_softmax(z)`` in place and ``probs ← softmax(z)``, over the last axis (the same
+    operations as :func:`_log_softmax_`, written into the caller's buffers; inside ``ops.quiet()``)."""
+    z -= ops.max_keep(z)
+    ops.exp_into(z, probs)
+    s = ops.sum_keep(probs)
+    z -= ops.log_quiet(s)
+    probs /= s
 
 
 def _flat_index(index: Tensor, width: int) -> Tensor:
@@ -332,32 +373,30 @@ class _FusedBayesFilter(torch.autograd.Function):
         pred = ops.empty((max(length - 1, 0), *lead, k), eq)
         log_prior[0] = ops.array(log_prior0)
         prior[0] = ops.exp(log_prior[0])
-        for t in range(length):
-            if t > 0:
-                b = post[t - 1]
-                pr = ops.take(b @ m, i_[t - 1])
-                pred[t - 1] = pr
-                h = ops.matmul(b, w1t_, out=h_t[t - 1])
-                h += et[t - 1]
+        with ops.quiet():  # log 0 = −inf (an impossible transition) without a warning; set once for the loop
+            for t in range(length):
+                if t > 0:
+                    b = post[t - 1]
+                    pr = ops.take(ops.dot(b, m), i_[t - 1])
+                    pred[t - 1] = pr
+                    h = ops.matmul(b, w1t_, out=h_t[t - 1])
+                    h += et[t - 1]
+                    ops.relu_(h)
+                    z = ops.matmul(h, w2t_, out=log_prior[t])  # the logits, then log_softmax in place
+                    z += b2t_
+                    z += ops.log_quiet(pr)
+                    _log_softmax_into(ops, z, prior[t])
+                h = ops.matmul(prior[t], w1q_, out=h_q[t])
+                h += eq[t]
                 ops.relu_(h)
-                z = h @ w2t_
-                z += b2t_
-                z += ops.log(pr)
-                lp, p = _log_softmax_(ops, z)
-                log_prior[t] = lp
-                prior[t] = p
-            h = ops.matmul(prior[t], w1q_, out=h_q[t])
-            h += eq[t]
-            ops.relu_(h)
-            y = h @ w2q_
-            y += bias[t]
-            y += log_prior[t]
-            lq, q = _log_softmax_(ops, y)
-            if obs_ is not None:
-                seen = obs_[t] > 0
-                lq, q = ops.where(seen, lq, log_prior[t]), ops.where(seen, q, prior[t])
-            log_post[t] = lq
-            post[t] = q
+                y = ops.matmul(h, w2q_, out=log_post[t])
+                y += bias[t]
+                y += log_prior[t]
+                _log_softmax_into(ops, y, post[t])
+                if obs_ is not None:  # a missing observation: the posterior is the prior
+                    seen = obs_[t] > 0
+                    log_post[t] = ops.where(seen, log_post[t], log_prior[t])
+                    post[t] = ops.where(seen, post[t], prior[t])
         tensors = [ops.tensor(a) for a in (prior, post, h_q, h_t, pred)]
         ctx.save_for_backward(m_stacked, index, w1t, w2t, w1q, w2q, *tensors)
         ctx.has_ll = ll is not None
@@ -395,7 +434,7 @@ class _FusedBayesFilter(torch.autograd.Function):
             g_h = ops.matmul(gy, w2q_t, out=ghq[t])
             g_h *= h_q[t] > 0
             glp = gp[t] + gy
-            glp += (g_h @ w1q_t) * prior[t]
+            glp += ops.dot(g_h, w1q_t) * prior[t]
             if obs_ is not None:
                 glp += gq * (1 - obs_[t])
             if t == 0:
@@ -406,8 +445,8 @@ class _FusedBayesFilter(torch.autograd.Function):
             g_h = ops.matmul(gz, w2t_t, out=ght[t - 1])
             g_h *= h_t[t - 1] > 0
             ops.put(gbm[t - 1], idx[t - 1], gz / pred[t - 1])
-            gb = g_h @ w1t_t
-            gb += gbm[t - 1] @ m_t
+            gb = ops.dot(g_h, w1t_t)
+            gb += ops.dot(gbm[t - 1], m_t)
             gb *= post[t - 1]
             carry = gb
         gy, ghq_, ght_ = ops.tensor(gy_all), ops.tensor(ghq), ops.tensor(ght)

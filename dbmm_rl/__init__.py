@@ -72,6 +72,7 @@ _EXPORTS = {
     "save_checkpoint": "dbmm_rl.common.checkpoint",
     "load_checkpoint": "dbmm_rl.common.checkpoint",
     "CheckpointError": "dbmm_rl.common.checkpoint",
+    "keep_freed_memory": "dbmm_rl.common.memory",
     # offline records: load, fit, filter
     "load_model": "dbmm_rl.records.io",
     "save_model": "dbmm_rl.records.io",

@@ -49,7 +49,15 @@ if str(EXPERIMENTS) not in sys.path:  # the per-part scripts are plain modules, 
 import bench_grad_step  # noqa: E402
 import bench_speedup  # noqa: E402
 import bench_trainer  # noqa: E402
-from bench_common import ROOT, BenchConfig, machine_info, set_threads, trainer_config  # noqa: E402
+from bench_common import (  # noqa: E402
+    ROOT,
+    BenchConfig,
+    add_allocator_arg,
+    apply_allocator,
+    machine_info,
+    set_threads,
+    trainer_config,
+)
 
 __all__ = ["TARGETS", "evaluate_targets", "run", "main"]
 
@@ -186,7 +194,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--repeats", type=int, default=None)
     parser.add_argument("--ttq-timeout", type=float, default=None)
     parser.add_argument("overrides", nargs="*", help="Hydra overrides of the trainer config (e.g. loop.batch_size=250)")
+    add_allocator_arg(parser)
     args = parser.parse_args(argv)
+    allocator = apply_allocator(args.allocator)
     kwargs: dict[str, Any] = {"overrides": tuple(args.overrides)}
     if args.repeats is not None:
         kwargs["repeats"] = args.repeats
@@ -194,6 +204,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         kwargs["ttq_timeout"] = args.ttq_timeout
     bench = BenchConfig.quick_config(**kwargs) if args.quick else BenchConfig(**kwargs)
     result = run(bench)
+    result.update(allocator)
     if args.profile:
         result["profiles"] = bench_trainer.profile_all(trainer_config(bench.overrides, trials=bench.trials),
                                                        bench, Path(args.profile))

@@ -17,7 +17,9 @@ network with the enumerated ELBO; also the ``gated`` network (the paper's archit
 one ``svi.step`` of their discrete DMM with its defaults (gated transition, ``Trace_ELBO`` with one
 particle, ``ClippedAdam``) on the same trials, one-hot encoded as their code expects. The pairs
 run alternately (``bench_speedup.interleaved``), so a shared machine disturbs both alike; the
-figures are medians of the per-round ratios (theirs / ours), wall and process CPU.
+figures are medians of the per-round ratios (theirs / ours), wall and process CPU. ``--allocator``
+(``kept``, as the ``dbmm-*`` commands run, or ``default``) applies to the whole process, so to
+both codes alike.
 """
 from __future__ import annotations
 
@@ -87,11 +89,15 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--authors", type=Path, required=True, help="a checkout of the authors' code")
     parser.add_argument("--rounds", type=int, default=7)
     parser.add_argument("--threads", type=int, default=1)
+    from bench_common import add_allocator_arg, apply_allocator
+
+    add_allocator_arg(parser)
     args = parser.parse_args(argv)
     import torch
 
     torch.set_num_threads(args.threads)
-    out = run(args.authors.resolve(), args.rounds)
+    allocator = apply_allocator(args.allocator)  # one process: the setting applies to both codes alike
+    out = {**run(args.authors.resolve(), args.rounds), **allocator}
     print(json.dumps(out, indent=2))
     return out
 

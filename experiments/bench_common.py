@@ -19,7 +19,8 @@ EXPERIMENTS = Path(__file__).resolve().parent
 if str(EXPERIMENTS) not in sys.path:  # the per-part scripts are plain modules, not a package
     sys.path.insert(0, str(EXPERIMENTS))
 
-__all__ = ["ROOT", "BenchConfig", "machine_info", "trainer_config", "timed", "cpu_share", "set_threads"]
+__all__ = ["ROOT", "BenchConfig", "machine_info", "trainer_config", "timed", "cpu_share", "set_threads",
+           "add_allocator_arg", "apply_allocator"]
 
 
 @dataclass
@@ -132,3 +133,18 @@ def set_threads(cfg) -> None:
     if cfg.threads is not None:
         torch.set_num_threads(int(cfg.threads))
 
+
+def add_allocator_arg(parser) -> None:
+    """``--allocator kept|default``: measure with the allocator setting every ``dbmm-*`` command
+    uses (``kept``: freed buffers kept for reuse, :func:`dbmm_rl.common.memory.keep_freed_memory`)
+    or with glibc's defaults."""
+    parser.add_argument("--allocator", choices=("kept", "default"), default="kept",
+                        help="kept: as the dbmm-* commands run (freed buffers reused); default: glibc's settings")
+
+
+def apply_allocator(choice: str) -> dict[str, Any]:
+    """Apply ``--allocator`` (before anything is measured); the entry for the result's JSON."""
+    from dbmm_rl.common.memory import keep_freed_memory
+
+    applied = keep_freed_memory() if choice == "kept" else False
+    return {"allocator": choice, "allocator_applied": applied}

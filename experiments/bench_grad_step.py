@@ -146,13 +146,18 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--scaling", action="store_true")
     parser.add_argument("--variants", action="store_true")
+    from bench_common import add_allocator_arg, apply_allocator
+
+    add_allocator_arg(parser)
     args = parser.parse_args()
+    allocator = apply_allocator(args.allocator)
     if args.threads:
         torch.set_num_threads(args.threads)
     common = dict(architecture=args.architecture, estimator=args.estimator, prior=args.prior)
     result = time_grad_step(repeats=args.repeats, **common)
     result["machine"] = {"torch": torch.__version__, "threads": torch.get_num_threads(),
-                         "cpu_count": torch.multiprocessing.cpu_count(), "python": platform.python_version()}
+                         "cpu_count": torch.multiprocessing.cpu_count(), "python": platform.python_version(),
+                         **allocator}
     if args.variants:
         result["variants"] = [
             {k: v for k, v in time_grad_step(architecture=a, estimator=e, prior=p, repeats=args.repeats).items()

@@ -40,7 +40,7 @@ if str(EXPERIMENTS) not in sys.path:
     sys.path.insert(0, str(EXPERIMENTS))
 
 import torch  # noqa: E402
-from bench_common import trainer_config  # noqa: E402
+from bench_common import add_allocator_arg, apply_allocator, trainer_config  # noqa: E402
 
 __all__ = ["interleaved", "continuous_step", "population_step", "default_step", "run", "AUTHORS_STEP_MS"]
 
@@ -191,8 +191,10 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--quick", action="store_true", help="3 rounds, a railway population of 4")
     parser.add_argument("--rounds", type=int, default=None)
     parser.add_argument("--members", type=int, default=12, help="railway population size (full mode)")
+    add_allocator_arg(parser)
     args = parser.parse_args(argv)
-    result = run(args.quick, args.rounds, args.members)
+    allocator = apply_allocator(args.allocator)
+    result = {**run(args.quick, args.rounds, args.members), **allocator}
     print(json.dumps(result, indent=1))
     return result
 

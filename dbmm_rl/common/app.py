@@ -41,6 +41,7 @@ from omegaconf.errors import MissingMandatoryValue
 
 from dbmm_rl.common.config import CONF_PATH, ConfigError
 from dbmm_rl.common.errors import UserError
+from dbmm_rl.common.memory import keep_freed_memory
 
 __all__ = ["hydra_app", "one_line", "USER_ERROR_STATUS"]
 
@@ -182,7 +183,8 @@ def hydra_app(config_name: str, app: str, *, log_key: str | None = None
         log_key: a config key whose value, when set, is a file the run's log is written to too.
 
     ``main(cfg)`` called with a config runs the task directly (as ``hydra.main`` does), user
-    errors included.
+    errors included. Run from the command line, ``main()`` first sets the allocator to keep freed
+    memory for reuse (:func:`~dbmm_rl.common.memory.keep_freed_memory`).
     """
     def decorate(task: Callable[[Any], Any]) -> Callable[..., Any]:
         def with_log(cfg: Any) -> Any:
@@ -209,6 +211,7 @@ def hydra_app(config_name: str, app: str, *, log_key: str | None = None
         def main(cfg_passthrough: Any = None) -> Any:
             if cfg_passthrough is not None:
                 return hydra_main(cfg_passthrough)
+            keep_freed_memory()  # a command owns its process: reuse freed buffers (common.memory)
             state["started"] = False
             with _one_line_composition_errors(app, lambda: state["started"]):
                 return hydra_main()

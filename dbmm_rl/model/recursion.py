@@ -326,14 +326,15 @@ def weight_gradients(prior: Tensor, post: Tensor, h_q: Tensor, gy: Tensor, ghq: 
     [(3, 6), (3, 4), (4, 3), (3,), (3, 4), (4, 3), (3,)]
     """
     k = prior.shape[-1]
-    g_w2q = h_q.reshape(-1, h_q.shape[-1]).t() @ gy.reshape(-1, k)
+    # [H, K] products as (g^T h)^T: the skinny-output orientation h^T g runs ~4× slower on CPU
+    g_w2q = (gy.reshape(-1, k).t() @ h_q.reshape(-1, h_q.shape[-1])).t().contiguous()
     g_w1q = prior.reshape(-1, k).t() @ ghq.reshape(-1, ghq.shape[-1])
     g_b2q = gy.sum((0, 1))
     if gz is None:
         return (torch.zeros_like(m_stacked), torch.zeros_like(w1t), torch.zeros_like(w2t), w2t.new_zeros(k),
                 g_w1q, g_w2q, g_b2q)
     prev_post = post[:-1].reshape(-1, k)
-    g_w2t = h_t.reshape(-1, h_t.shape[-1]).t() @ gz.reshape(-1, k)
+    g_w2t = (gz.reshape(-1, k).t() @ h_t.reshape(-1, h_t.shape[-1])).t().contiguous()
     g_w1t = prev_post.t() @ ght.reshape(-1, ght.shape[-1])
     g_b2t = gz.sum((0, 1))
     g_m = prev_post.t() @ gbm.reshape(-1, m_stacked.shape[1])

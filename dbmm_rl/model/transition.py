@@ -82,8 +82,9 @@ def _uniform_(tensor: Tensor, fan_in: int) -> Tensor:
 class DiscreteInput(nn.Module):
     """A discrete input (action or observation index) fed to a first layer: a row lookup.
 
-    Projected as ``one_hot(x) @ W``: the row lookup ``W[x]`` is the same forward, but its
-    backward (an accumulating ``index_put``) costs ~5 ms per batch on CPU, the matmul ~0.1 ms.
+    Projected as the row gather ``W[x]`` by ``index_select``, whose backward is one ``index_add``
+    (~0.1 ms for a 50 × 100 batch on CPU, less than ``one_hot(x) @ W``'s two matmuls with an inner
+    size of ``n``; advanced indexing's accumulating ``index_put`` backward would cost ~5 ms).
 
     >>> DiscreteInput(3, "action").project(torch.tensor([2]), torch.eye(3)).tolist()
     [[0.0, 0.0, 1.0]]
@@ -105,15 +106,11 @@ class DiscreteInput(nn.Module):
                              f"[{int(x.min())}, {int(x.max())}]")
 
     def project(self, x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
-        """``one_hot(x) @ weight (+ bias)``, ``x [...]`` int64, ``weight [n, H]``, ``bias [H]`` → ``[..., H]``."""
-        # One-hot rows sum to 1, so one_hot(x) @ (W + b) == one_hot(x) @ W + b exactly: folding
-        # the bias into the [n, H] table saves a pass over [..., H] and its gradient reduction.
+        """``weight[x] (+ bias)``, ``x [...]`` int64, ``weight [n, H]``, ``bias [H]`` → ``[..., H]``."""
+        # W[x] + b == (W + b)[x]: folding the bias into the [n, H] table saves a pass over [..., H]
+        # and its gradient reduction
         table = weight if bias is None else weight + bias
-        if not (torch.is_grad_enabled() and table.requires_grad):
-            # no backward needed (online filtering): a row gather, one kernel, same values;
-            # index_select is cheaper than advanced indexing's generic path
-            return table.index_select(0, x.reshape(-1)).reshape(*x.shape, table.shape[-1])
-        return F.one_hot(x, self.n).to(weight.dtype) @ table
+        return table.index_select(0, x.reshape(-1)).reshape(*x.shape, table.shape[-1])
 
     def features(self, x: Tensor) -> Tensor:
         return F.one_hot(x, self.n).float()

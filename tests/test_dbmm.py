@@ -52,7 +52,7 @@ def test_filter_equals_repeated_step(arch):
         torch.testing.assert_close(post, td["posterior_belief"][:, t], atol=1e-5, rtol=1e-5)
 
 
-@pytest.mark.parametrize("backend", ["numpy", "torch"])
+@pytest.mark.parametrize("backend", ["numba", "numpy", "torch"])
 @pytest.mark.parametrize("arch", ["bayes", "bayes_kappa"])
 def test_fused_loop_matches_generic_loop_values_and_gradients(arch, backend):
     model = perturb(bridge(arch, hidden=6)).double()
@@ -77,7 +77,7 @@ def test_fused_loop_matches_generic_loop_values_and_gradients(arch, backend):
 
 
 @pytest.mark.parametrize("gaps", [False, True])
-@pytest.mark.parametrize("backend", ["numpy", "torch"])
+@pytest.mark.parametrize("backend", ["numba", "numpy", "torch"])
 def test_fused_function_gradcheck(backend, gaps):
     g = torch.Generator().manual_seed(0)
     b, k, a, h, length = 2, 3, 2, 4, 4
@@ -108,7 +108,7 @@ def exact_bayes_filter(model, obs, act):
     return torch.stack(out, 1)
 
 
-@pytest.mark.parametrize("fused", ["numpy", "torch", False])
+@pytest.mark.parametrize("fused", ["numba", "numpy", "torch", False])
 def test_true_bridge_model_reproduces_exact_belief(fused):
     true = BridgeModel()
     model = bridge("bayes_kappa")

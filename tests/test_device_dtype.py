@@ -45,7 +45,7 @@ def data(name, batch=3, length=5, dtype=torch.float64, device="cpu"):
     return obs.to(device), act.to(device)
 
 
-@pytest.mark.parametrize("fused", ["numpy", "torch", False])
+@pytest.mark.parametrize("fused", ["numba", "numpy", "torch", False])
 @pytest.mark.parametrize("name", sorted(MODELS))
 def test_float64_model_creates_no_float32_tensor(name, fused):
     model = build_dbmm(**MODELS[name]).double()

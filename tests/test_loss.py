@@ -21,7 +21,7 @@ def batch(obs, act, mask=None):
     return td
 
 
-@pytest.mark.parametrize("fused", ["numpy", "torch", False])
+@pytest.mark.parametrize("fused", ["numba", "numpy", "torch", False])
 def test_enumerated_elbo_of_true_model_is_exact_loglik(fused):
     true = BridgeModel()
     model = bridge("bayes_kappa")
@@ -198,7 +198,7 @@ def forward_algorithm_with_gaps(true, obs, act, observed):
     return total
 
 
-@pytest.mark.parametrize("fused", ["numpy", "torch", False])
+@pytest.mark.parametrize("fused", ["numba", "numpy", "torch", False])
 def test_enumerated_elbo_with_gaps_is_loglik_with_those_steps_skipped(fused):
     true = BridgeModel()
     model = bridge("bayes_kappa")
@@ -230,11 +230,11 @@ def test_fused_loop_with_gaps_matches_generic_gradients():
     observed = torch.rand(6, 12, generator=torch.Generator().manual_seed(2)) > 0.4
     params = [p for p in model.parameters() if p.requires_grad]
     grads = {}
-    for fused in ("numpy", "torch", False):
+    for fused in ("numba", "numpy", "torch", False):
         model.fused = fused
         out = DBMMLoss(model)(batch(obs, act).set("observed", observed))
         grads[fused] = torch.autograd.grad(out["loss_nll"] + out["loss_kl"], params, allow_unused=True)
-    for fused in ("numpy", "torch"):
+    for fused in ("numba", "numpy", "torch"):
         for a, b in zip(grads[fused], grads[False]):
             if b is not None:
                 torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-5)

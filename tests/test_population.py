@@ -247,7 +247,7 @@ def _railway_batch(batch=5, length=7, dtype=torch.float64, gaps=False):
     return TensorDict(td, batch_size=[batch, length])
 
 
-@pytest.mark.parametrize("backend", ["numpy", "torch"])
+@pytest.mark.parametrize("backend", ["numba", "numpy", "torch"])
 @pytest.mark.parametrize("gaps", [False, True])
 def test_population_filter_matches_members_alone(backend, gaps):
     """One recursion with a member dimension == every member's own fused filter: outputs, losses

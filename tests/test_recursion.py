@@ -36,7 +36,7 @@ def _outputs_and_grads(model, obs, act, observed):
     return td, {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
 
 
-@pytest.mark.parametrize("backend", ["numpy", "torch"])
+@pytest.mark.parametrize("backend", ["numba", "numpy", "torch"])
 @pytest.mark.parametrize("gaps", [False, True])
 def test_fused_moment_filter_matches_generic_loop(backend, gaps):
     model = _moment_model(0)
@@ -55,7 +55,7 @@ def test_fused_moment_filter_matches_generic_loop(backend, gaps):
         torch.testing.assert_close(fast_grads[name], grad, rtol=0, atol=1e-10, msg=name)
 
 
-@pytest.mark.parametrize("backend", ["numpy", "torch"])
+@pytest.mark.parametrize("backend", ["numba", "numpy", "torch"])
 def test_fused_moment_filter_gradcheck(backend):
     model = _moment_model(1, hidden=3)
     obs, act, observed = _moment_data(batch=2, length=3)
@@ -69,7 +69,7 @@ def test_fused_moment_filter_gradcheck(backend):
     assert torch.autograd.gradcheck(run, differentiable, eps=1e-6, atol=1e-7)
 
 
-@pytest.mark.parametrize("backend", ["numpy", "torch"])
+@pytest.mark.parametrize("backend", ["numba", "numpy", "torch"])
 def test_population_moment_filter_matches_members_alone(backend):
     models = [_moment_model(seed) for seed in range(3)]
     obs, act, observed = _moment_data()
@@ -87,9 +87,11 @@ def test_population_moment_filter_matches_members_alone(backend):
             torch.testing.assert_close(grad[name], p.grad, rtol=0, atol=1e-10, msg=name)
 
 
-@pytest.mark.parametrize("backend", ["numpy", "torch"])
+@pytest.mark.parametrize("backend", ["numba", "numpy", "torch"])
 def test_fused_bayes_filter_member_dimension_matches_members_alone(backend):
-    """Stacked members == one call per member, outputs and gradients of every input, bit for bit."""
+    """Stacked members == one call per member, outputs and gradients of every input, bit for bit
+    (a population runs NumPy's loops under "numba": the same bits as a "numpy" call per member,
+    and a compiled call per member within float rounding)."""
     torch.manual_seed(0)
     n_members, batch, length, k, n_actions, hidden = 3, 4, 6, 3, 2, 5
 
@@ -114,9 +116,31 @@ def test_fused_bayes_filter_member_dimension_matches_members_alone(backend):
     ((log_prior * weights[0]).sum() + (log_post * weights[1]).sum()).backward()
     for i, args in enumerate(members):
         alone = [x.clone().requires_grad_() if x.is_floating_point() else x for x in args]
-        lp, lq = fused_bayes_filter(*alone, observed=observed, backend=backend)
+        lp, lq = fused_bayes_filter(*alone, observed=observed, backend="numpy" if backend == "numba" else backend)
         ((lp * weights[0, :, i]).sum() + (lq * weights[1, :, i]).sum()).backward()
         assert torch.equal(lp, log_prior[:, i].detach()) and torch.equal(lq, log_post[:, i].detach())
+        if backend == "numba":
+            compiled = fused_bayes_filter(*alone, observed=observed, backend="numba")
+            torch.testing.assert_close(compiled, (lp, lq))
         for j, (x, d) in enumerate(zip(stacked, dims)):
             if alone[j].is_floating_point():
                 assert torch.equal(x.grad.select(d, i), alone[j].grad), j
+
+
+def test_the_numba_backend_runs_the_compiled_loops(monkeypatch):
+    from dbmm_rl.model import recursion_compiled
+    from dbmm_rl.model.recursion import backend_for
+
+    assert recursion_compiled.available()  # numba is a dependency: the default CPU path is compiled
+    assert backend_for(True, torch.device("cpu")) == backend_for("numba", torch.device("cpu")) == "numba"
+    calls = []
+    for name in ("bayes_forward", "bayes_backward"):
+        real = getattr(recursion_compiled, name)
+        monkeypatch.setattr(recursion_compiled, name, lambda *a, _real=real, _name=name: calls.append(_name) or _real(*a))
+    model = build_dbmm(belief="categorical", n_states=3, n_actions=2, observation="categorical", n_observations=2,
+                       architecture="bayes_kappa", hidden=4)
+    obs, act = torch.tensor([[0, 1, 1]]), torch.tensor([[1, 0, 0]])
+    model.filter(obs, act)["log_posterior_belief"].sum().backward()
+    assert calls == ["bayes_forward", "bayes_backward"]
+    monkeypatch.setattr(recursion_compiled, "available", lambda: False)  # without numba: NumPy's loops
+    assert backend_for("numba", torch.device("cpu")) == "numpy"

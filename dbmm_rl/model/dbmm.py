@@ -24,8 +24,9 @@ is built once at the end.
 
 Speed: for the Bayes-structured networks (``architecture="bayes"``/``"bayes_kappa"``, depth 1) and
 the moment-matched Gaussian filter (``architecture="moment"``) ``filter`` runs through
-:mod:`dbmm_rl.model.recursion`, the same recursion with a hand-written backward through time (NumPy
-on CPU, torch elsewhere; ``DBMM.fused = "torch"`` forces torch); ``DBMM.fused = False`` switches
+:mod:`dbmm_rl.model.recursion`, the same recursion with a hand-written backward through time (on
+CPU its time loops compiled with numba, or NumPy's with ``DBMM.fused = "numpy"``; torch elsewhere,
+``DBMM.fused = "torch"`` forces torch); ``DBMM.fused = False`` switches
 back to the generic autograd loop, the reference; the tests check they agree.
 :func:`filter_population` filters several models of one such architecture in one recursion.
 Run training with ``torch.set_num_threads(1)``: every tensor in the loop is tiny (why:
@@ -92,10 +93,10 @@ class DBMM(nn.Module):
         #: None for a DBMM assembled by hand)
         self.build_kwargs: dict | None = None
         init = family.initial_raw()
-        #: fused Bayes-structured filter loop when the networks allow it (same values):
-        #: "numpy" (default: NumPy on CPU, torch on other devices), "torch", or False (the generic
-        #: autograd loop)
-        self.fused: str | bool = "numpy"
+        #: fused Bayes-structured filter loop when the networks allow it (same values up to float
+        #: rounding): "numba" (default: on CPU the loops compiled with numba, NumPy's where numba
+        #: is missing; torch on other devices), "numpy", "torch", or False (the generic autograd loop)
+        self.fused: str | bool = "numba"
         #: b̃_0: "learned" (a parameter), "fixed" (a buffer) or "stationary" (the stationary
         #: distribution of T_ω's matrix for action 0, recomputed from the matrices; build_dbmm(initial=...))
         self.initial_mode = "learned" if learn_initial_prior else "fixed"
@@ -633,7 +634,8 @@ def filter_population(models: list[DBMM], observation: Tensor, action: Tensor, m
     (:func:`~dbmm_rl.model.recursion.fused_moment_filter`) call with a member dimension:
     the per-step work is shared, the time-independent parts (κ's log-likelihoods, encodings) are
     computed per model. Member i's outputs and gradients are those of ``models[i].filter(...)``
-    (the tests compare them). Other architectures filter one model after the other.
+    (the tests compare them). Other architectures, and Bayes-structured models on the compiled
+    ``"numba"`` backend (the default on CPU), filter one model after the other.
 
     >>> models = [build_dbmm(belief="categorical", n_states=3, n_actions=2, observation="categorical",
     ...                      n_observations=2, architecture="bayes_kappa", hidden=4) for _ in range(2)]
@@ -650,6 +652,10 @@ def filter_population(models: list[DBMM], observation: Tensor, action: Tensor, m
     if len(models) < 2 or len(kinds) > 1 or None in kinds:
         return alone()
     backends = {backend_for(m.fused, m.device) for m in models}
+    if backends == {"numba"} and kinds != {"moment"}:
+        # the compiled loops take one model at a time (a member dimension would run NumPy's loops,
+        # whose rounding differs from a member filtering alone); per model they are faster anyway
+        return alone()
     if kinds == {"moment"}:
         return _filter_population_moment(models, backends, observation, action, mask, initial_prior,
                                          prev_observation, prev_action, observed) or alone()

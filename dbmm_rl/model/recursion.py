@@ -15,7 +15,11 @@ per-step tensors. The recursion is written once, over an array backend:
 
 - ``"numpy"`` for CPU tensors (NumPy's per-call overhead is a fraction of torch's dispatcher,
   and the loop is nothing but small calls);
-- ``"torch"`` for every other device (and on CPU on request): the same operations on tensors.
+- ``"torch"`` for every other device (and on CPU on request): the same operations on tensors;
+- ``"numba"`` (the default on CPU): the Bayes recursion's two time loops compiled
+  (:mod:`~dbmm_rl.model.recursion_compiled`, the same steps written as plain loops, which then
+  pay no per-call overhead); set-up, weight gradients, populations and the moment filter as
+  ``"numpy"``.
 
 Per step (time-major, ``[B, ·]``)::
 
@@ -51,20 +55,26 @@ from torch import Tensor
 
 __all__ = ["BACKENDS", "backend_for", "fused_bayes_filter", "fused_moment_filter", "weight_gradients"]
 
-BACKENDS = ("numpy", "torch")
+BACKENDS = ("numba", "numpy", "torch")
 
 
 def backend_for(requested: str | bool, device: torch.device) -> str:
-    """The backend that runs for a model on ``device``: NumPy only for CPU tensors.
+    """The backend that runs for a model on ``device``: ``"numba"`` (the compiled loops of
+    :mod:`~dbmm_rl.model.recursion_compiled`) and ``"numpy"`` only for CPU tensors; ``"numba"``
+    becomes ``"numpy"`` where numba is not installed. ``True`` asks for the fastest.
 
-    >>> backend_for("numpy", torch.device("cpu")), backend_for("numpy", torch.device("meta"))
+    >>> backend_for("numpy", torch.device("cpu")), backend_for("numba", torch.device("meta"))
     ('numpy', 'torch')
     """
-    if requested not in ("numpy", "torch", True):
-        raise ValueError(f"fused: expected 'numpy', 'torch' or False, got {requested!r}")
+    if requested not in ("numba", "numpy", "torch", True):
+        raise ValueError(f"fused: expected 'numba', 'numpy', 'torch' or False, got {requested!r}")
     if requested == "torch" or torch.device(device).type != "cpu":
         return "torch"
-    return "numpy"
+    if requested == "numpy":
+        return "numpy"
+    from dbmm_rl.model import recursion_compiled
+
+    return "numba" if recursion_compiled.available() else "numpy"
 
 
 class _NumpyOps:
@@ -279,7 +289,7 @@ class _TorchOps:
         return torch.clamp_min(x, value)
 
 
-_OPS = {"numpy": _NumpyOps, "torch": _TorchOps}
+_OPS = {"numba": _NumpyOps, "numpy": _NumpyOps, "torch": _TorchOps}  # numba: NumPy arrays, compiled loops
 
 
 def _log_softmax_(ops, z):
@@ -341,6 +351,76 @@ def weight_gradients(prior: Tensor, post: Tensor, h_q: Tensor, gy: Tensor, ghq: 
     return g_m, g_w1t, g_w2t, g_b2t, g_w1q, g_w2q, g_b2q
 
 
+def _compiled(backend: str, members: bool):
+    """:mod:`~dbmm_rl.model.recursion_compiled` when its loops run this call (``"numba"``, one model,
+    numba installed), else None (the loops on the backend's arrays)."""
+    if backend != "numba" or members:
+        return None
+    from dbmm_rl.model import recursion_compiled
+
+    return recursion_compiled if recursion_compiled.available() else None
+
+
+def _bayes_forward_loop(ops, length, m, i_, et, w1t_, w2t_, b2t_, eq, w1q_, w2q_, bias, obs_,
+                        log_prior, log_post, prior, post, h_q, h_t, pred) -> None:
+    """The forward time loop on ``ops``' arrays, filling the buffers (``log_prior[0]``, ``prior[0]`` given)."""
+    with ops.quiet():  # log 0 = −inf (an impossible transition) without a warning; set once for the loop
+        for t in range(length):
+            if t > 0:
+                b = post[t - 1]
+                pr = ops.take(ops.dot(b, m), i_[t - 1])
+                pred[t - 1] = pr
+                h = ops.matmul(b, w1t_, out=h_t[t - 1])
+                h += et[t - 1]
+                ops.relu_(h)
+                z = ops.matmul(h, w2t_, out=log_prior[t])  # the logits, then log_softmax in place
+                z += b2t_
+                z += ops.log_quiet(pr)
+                _log_softmax_into(ops, z, prior[t])
+            h = ops.matmul(prior[t], w1q_, out=h_q[t])
+            h += eq[t]
+            ops.relu_(h)
+            y = ops.matmul(h, w2q_, out=log_post[t])
+            y += bias[t]
+            y += log_prior[t]
+            _log_softmax_into(ops, y, post[t])
+            if obs_ is not None:  # a missing observation: the posterior is the prior
+                seen = obs_[t] > 0
+                log_post[t] = ops.where(seen, log_post[t], log_prior[t])
+                post[t] = ops.where(seen, post[t], prior[t])
+
+
+def _bayes_backward_loop(ops, length, m_t, idx, w1t_t, w2t_t, w1q_t, w2q_t, obs_, prior, post, h_q, h_t, pred,
+                         gp, gq_all, gy_all, ghq, gz_all, ght, gbm, g_lp0) -> None:
+    """The backward time loop on ``ops``' arrays, filling the per-step gradients and ``g_lp0``."""
+    carry = None
+    for t in range(length - 1, -1, -1):
+        gq = gq_all[t] if carry is None else gq_all[t] + carry
+        gy = gy_all[t]
+        ops.subtract(gq, post[t] * ops.sum_keep(gq), out=gy)
+        if obs_ is not None:
+            # a missing observation: log_post[t] = log_prior[t], Q_ψ's branch is cut off
+            gy *= obs_[t]
+        g_h = ops.matmul(gy, w2q_t, out=ghq[t])
+        g_h *= h_q[t] > 0
+        glp = gp[t] + gy
+        glp += ops.dot(g_h, w1q_t) * prior[t]
+        if obs_ is not None:
+            glp += gq * (1 - obs_[t])
+        if t == 0:
+            g_lp0[...] = glp
+            break
+        gz = gz_all[t - 1]
+        ops.subtract(glp, prior[t] * ops.sum_keep(glp), out=gz)
+        g_h = ops.matmul(gz, w2t_t, out=ght[t - 1])
+        g_h *= h_t[t - 1] > 0
+        ops.put(gbm[t - 1], idx[t - 1], gz / pred[t - 1])
+        gb = ops.dot(g_h, w1t_t)
+        gb += ops.dot(gbm[t - 1], m_t)
+        gb *= post[t - 1]
+        carry = gb
+
+
 class _FusedBayesFilter(torch.autograd.Function):
     """The recursion of the module docstring with its hand-written backward through time."""
 
@@ -374,30 +454,13 @@ class _FusedBayesFilter(torch.autograd.Function):
         pred = ops.empty((max(length - 1, 0), *lead, k), eq)
         log_prior[0] = ops.array(log_prior0)
         prior[0] = ops.exp(log_prior[0])
-        with ops.quiet():  # log 0 = −inf (an impossible transition) without a warning; set once for the loop
-            for t in range(length):
-                if t > 0:
-                    b = post[t - 1]
-                    pr = ops.take(ops.dot(b, m), i_[t - 1])
-                    pred[t - 1] = pr
-                    h = ops.matmul(b, w1t_, out=h_t[t - 1])
-                    h += et[t - 1]
-                    ops.relu_(h)
-                    z = ops.matmul(h, w2t_, out=log_prior[t])  # the logits, then log_softmax in place
-                    z += b2t_
-                    z += ops.log_quiet(pr)
-                    _log_softmax_into(ops, z, prior[t])
-                h = ops.matmul(prior[t], w1q_, out=h_q[t])
-                h += eq[t]
-                ops.relu_(h)
-                y = ops.matmul(h, w2q_, out=log_post[t])
-                y += bias[t]
-                y += log_prior[t]
-                _log_softmax_into(ops, y, post[t])
-                if obs_ is not None:  # a missing observation: the posterior is the prior
-                    seen = obs_[t] > 0
-                    log_post[t] = ops.where(seen, log_post[t], log_prior[t])
-                    post[t] = ops.where(seen, post[t], prior[t])
+        compiled = _compiled(backend, members)
+        if compiled is not None:
+            compiled.bayes_forward(m, ops.array(index), et, w1t_, w2t_, b2t_, eq, w1q_, w2q_, bias, obs_,
+                                   log_prior, log_post, prior, post, h_q, h_t, pred)
+        else:
+            _bayes_forward_loop(ops, length, m, i_, et, w1t_, w2t_, b2t_, eq, w1q_, w2q_, bias, obs_,
+                                log_prior, log_post, prior, post, h_q, h_t, pred)
         tensors = [ops.tensor(a) for a in (prior, post, h_q, h_t, pred)]
         ctx.save_for_backward(m_stacked, index, w1t, w2t, w1q, w2q, *tensors)
         ctx.has_ll = ll is not None
@@ -423,33 +486,14 @@ class _FusedBayesFilter(torch.autograd.Function):
         gz_all = ops.empty((max(length - 1, 0), *lead, k), prior)
         ght = ops.empty(tuple(h_t.shape), h_t)
         gbm = ops.zeros((max(length - 1, 0), *lead, m_stacked.shape[-1]), prior)
-        carry = None
-        g_lp0 = None
-        for t in range(length - 1, -1, -1):
-            gq = gq_all[t] if carry is None else gq_all[t] + carry
-            gy = gy_all[t]
-            ops.subtract(gq, post[t] * ops.sum_keep(gq), out=gy)
-            if obs_ is not None:
-                # a missing observation: log_post[t] = log_prior[t], Q_ψ's branch is cut off
-                gy *= obs_[t]
-            g_h = ops.matmul(gy, w2q_t, out=ghq[t])
-            g_h *= h_q[t] > 0
-            glp = gp[t] + gy
-            glp += ops.dot(g_h, w1q_t) * prior[t]
-            if obs_ is not None:
-                glp += gq * (1 - obs_[t])
-            if t == 0:
-                g_lp0 = glp
-                break
-            gz = gz_all[t - 1]
-            ops.subtract(glp, prior[t] * ops.sum_keep(glp), out=gz)
-            g_h = ops.matmul(gz, w2t_t, out=ght[t - 1])
-            g_h *= h_t[t - 1] > 0
-            ops.put(gbm[t - 1], idx[t - 1], gz / pred[t - 1])
-            gb = ops.dot(g_h, w1t_t)
-            gb += ops.dot(gbm[t - 1], m_t)
-            gb *= post[t - 1]
-            carry = gb
+        g_lp0 = ops.empty((*lead, k), prior)
+        compiled = _compiled(ctx.backend, len(lead) > 1)
+        if compiled is not None:
+            compiled.bayes_backward(ops.array(m_stacked), ops.array(index), w1t_t, w2t_t, w1q_t, w2q_t, obs_, prior,
+                                    post, h_q, h_t, pred, gp, gq_all, gy_all, ghq, gz_all, ght, gbm, g_lp0)
+        else:
+            _bayes_backward_loop(ops, length, m_t, idx, w1t_t, w2t_t, w1q_t, w2q_t, obs_, prior, post, h_q, h_t,
+                                 pred, gp, gq_all, gy_all, ghq, gz_all, ght, gbm, g_lp0)
         gy, ghq_, ght_ = ops.tensor(gy_all), ops.tensor(ghq), ops.tensor(ght)
         gz = ops.tensor(gz_all) if length > 1 else None
         per_step = (prior_t, post_t, h_q_t, gy, ghq_, h_t_t, gz, ght_, ops.tensor(gbm))

@@ -89,9 +89,7 @@ def test_population_moment_filter_matches_members_alone(backend):
 
 @pytest.mark.parametrize("backend", ["numba", "numpy", "torch"])
 def test_fused_bayes_filter_member_dimension_matches_members_alone(backend):
-    """Stacked members == one call per member, outputs and gradients of every input, bit for bit
-    (a population runs NumPy's loops under "numba": the same bits as a "numpy" call per member,
-    and a compiled call per member within float rounding)."""
+    """Stacked members == one call per member, outputs and gradients of every input, bit for bit."""
     torch.manual_seed(0)
     n_members, batch, length, k, n_actions, hidden = 3, 4, 6, 3, 2, 5
 
@@ -116,12 +114,9 @@ def test_fused_bayes_filter_member_dimension_matches_members_alone(backend):
     ((log_prior * weights[0]).sum() + (log_post * weights[1]).sum()).backward()
     for i, args in enumerate(members):
         alone = [x.clone().requires_grad_() if x.is_floating_point() else x for x in args]
-        lp, lq = fused_bayes_filter(*alone, observed=observed, backend="numpy" if backend == "numba" else backend)
+        lp, lq = fused_bayes_filter(*alone, observed=observed, backend=backend)
         ((lp * weights[0, :, i]).sum() + (lq * weights[1, :, i]).sum()).backward()
         assert torch.equal(lp, log_prior[:, i].detach()) and torch.equal(lq, log_post[:, i].detach())
-        if backend == "numba":
-            compiled = fused_bayes_filter(*alone, observed=observed, backend="numba")
-            torch.testing.assert_close(compiled, (lp, lq))
         for j, (x, d) in enumerate(zip(stacked, dims)):
             if alone[j].is_floating_point():
                 assert torch.equal(x.grad.select(d, i), alone[j].grad), j

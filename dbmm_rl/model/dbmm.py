@@ -634,8 +634,7 @@ def filter_population(models: list[DBMM], observation: Tensor, action: Tensor, m
     (:func:`~dbmm_rl.model.recursion.fused_moment_filter`) call with a member dimension:
     the per-step work is shared, the time-independent parts (κ's log-likelihoods, encodings) are
     computed per model. Member i's outputs and gradients are those of ``models[i].filter(...)``
-    (the tests compare them). Other architectures, and Bayes-structured models on the compiled
-    ``"numba"`` backend (the default on CPU), filter one model after the other.
+    (the tests compare them). Other architectures filter one model after the other.
 
     >>> models = [build_dbmm(belief="categorical", n_states=3, n_actions=2, observation="categorical",
     ...                      n_observations=2, architecture="bayes_kappa", hidden=4) for _ in range(2)]
@@ -652,10 +651,6 @@ def filter_population(models: list[DBMM], observation: Tensor, action: Tensor, m
     if len(models) < 2 or len(kinds) > 1 or None in kinds:
         return alone()
     backends = {backend_for(m.fused, m.device) for m in models}
-    if backends == {"numba"} and kinds != {"moment"}:
-        # the compiled loops take one model at a time (a member dimension would run NumPy's loops,
-        # whose rounding differs from a member filtering alone); per model they are faster anyway
-        return alone()
     if kinds == {"moment"}:
         return _filter_population_moment(models, backends, observation, action, mask, initial_prior,
                                          prev_observation, prev_action, observed) or alone()

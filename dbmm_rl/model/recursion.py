@@ -18,7 +18,7 @@ per-step tensors. The recursion is written once, over an array backend:
 - ``"torch"`` for every other device (and on CPU on request): the same operations on tensors;
 - ``"numba"`` (the default on CPU): the Bayes recursion's two time loops compiled
   (:mod:`~dbmm_rl.model.recursion_compiled`, the same steps written as plain loops, which then
-  pay no per-call overhead); set-up, weight gradients, populations and the moment filter as
+  pay no per-call overhead; populations too); set-up, weight gradients and the moment filter as
   ``"numpy"``.
 
 Per step (time-major, ``[B, ·]``)::
@@ -351,10 +351,10 @@ def weight_gradients(prior: Tensor, post: Tensor, h_q: Tensor, gy: Tensor, ghq: 
     return g_m, g_w1t, g_w2t, g_b2t, g_w1q, g_w2q, g_b2q
 
 
-def _compiled(backend: str, members: bool):
-    """:mod:`~dbmm_rl.model.recursion_compiled` when its loops run this call (``"numba"``, one model,
-    numba installed), else None (the loops on the backend's arrays)."""
-    if backend != "numba" or members:
+def _compiled(backend: str):
+    """:mod:`~dbmm_rl.model.recursion_compiled` when its loops run this call (``"numba"``, numba
+    installed), else None (the loops on the backend's arrays)."""
+    if backend != "numba":
         return None
     from dbmm_rl.model import recursion_compiled
 
@@ -454,7 +454,7 @@ class _FusedBayesFilter(torch.autograd.Function):
         pred = ops.empty((max(length - 1, 0), *lead, k), eq)
         log_prior[0] = ops.array(log_prior0)
         prior[0] = ops.exp(log_prior[0])
-        compiled = _compiled(backend, members)
+        compiled = _compiled(backend)
         if compiled is not None:
             compiled.bayes_forward(m, ops.array(index), et, w1t_, w2t_, b2t_, eq, w1q_, w2q_, bias, obs_,
                                    log_prior, log_post, prior, post, h_q, h_t, pred)
@@ -487,7 +487,7 @@ class _FusedBayesFilter(torch.autograd.Function):
         ght = ops.empty(tuple(h_t.shape), h_t)
         gbm = ops.zeros((max(length - 1, 0), *lead, m_stacked.shape[-1]), prior)
         g_lp0 = ops.empty((*lead, k), prior)
-        compiled = _compiled(ctx.backend, len(lead) > 1)
+        compiled = _compiled(ctx.backend)
         if compiled is not None:
             compiled.bayes_backward(ops.array(m_stacked), ops.array(index), w1t_t, w2t_t, w1q_t, w2q_t, obs_, prior,
                                     post, h_q, h_t, pred, gp, gq_all, gy_all, ghq, gz_all, ght, gbm, g_lp0)

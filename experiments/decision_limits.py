@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import json
 import sys
 import time
@@ -104,6 +105,14 @@ def _failure_counts(truth: POMDPArrays, action: np.ndarray, reward: np.ndarray) 
     return out
 
 
+def _aligned_difference(a: np.ndarray, b: np.ndarray) -> float | None:
+    """Largest |a − b| of two ``[A, S, S]`` transition arrays under the relabelling of b's states
+    that makes it smallest (the fit's published state order need not be the truth's)."""
+    if a.shape != b.shape:
+        return None
+    return min(float(np.abs(a - b[:, p][:, :, p]).max()) for p in map(list, itertools.permutations(range(a.shape[1]))))
+
+
 def oracle(work: Path, env: str, seed: int, eval_seed: int) -> dict:
     start = time.perf_counter()
     run = work / env / f"seed{seed}"
@@ -128,8 +137,7 @@ def oracle(work: Path, env: str, seed: int, eval_seed: int) -> dict:
     out = {"seed": seed, "em_iterations": int(history.shape[0] - 1),
            "joint_loglik_per_trial": {"ml_from_truth": float(history[-1, 0]),
                                       "fit": fit_summary.get("joint_loglik_per_trial")},
-           "largest_transition_difference_ml_vs_fit": float(np.abs(ml.transition - fitted.transition).max())
-           if ml.transition.shape == fitted.transition.shape else None,
+           "largest_transition_difference_ml_vs_fit": _aligned_difference(ml.transition, fitted.transition),
            "failure_counts": _failure_counts(truth, act.numpy(), reward.numpy())}
     rows = {"true model": _solved(truth, truth, eval_seed), "ML from the truth": _solved(truth, ml, eval_seed),
             "the fit": _solved(truth, fitted, eval_seed)}

@@ -31,11 +31,13 @@ env:
     # benchmark: moment-matched Gaussian networks").
     obs_mean: identity
 
-# The authors' continuous regime: newest loop's trials only, 10 epochs per update at batch 50
-# (100 steps per loop).
+# The authors' continuous regime: newest loop's trials only, at batch 50; 15 epochs per update
+# (150 steps per loop, 3000 in all) instead of their 10: with 10 the belief of some seeds was still
+# improving at the last loop (seed 22: PIT-KS 0.032, KL 0.045; with 15: 0.025, 0.023; README,
+# "Continuous").
 loop:
   buffer: latest
-  epochs: 10
+  epochs: 15
   batch_size: ${min:50,${loop.trials}}   # 50, or every trial of a smaller run
   # Two DBMM restarts scored by the ELBO on each loop's fresh (held-out) trials; the better one
   # survives loop 3. Some initialisations end in a wrong optimum in which the belief follows the
@@ -48,7 +50,7 @@ loop:
     select_at: [3]
     keep: [1]
 optim:
-  # 1e-3 held for all 2000 steps (the paper: 1e-4 decaying 0.999 per step), collecting and
+  # 1e-3 held for all 3000 steps (the paper: 1e-4 decaying 0.999 per step), collecting and
   # evaluating with the average of the weights over the last ≈ 100 steps (dbmm_rl/training/averaging.py):
   # the noise scales need the steps, the average removes the last steps' parameter noise. Runs
   # in docs/EXPERIMENTS.md, "Continuous benchmark: lr schedule and weight averaging".

@@ -51,6 +51,7 @@ from dbmm_rl.decisions.solver import (  # noqa: E402
     solve_pomdp,
 )
 from dbmm_rl.records.format import load_records, model_input  # noqa: E402
+from dbmm_rl.records.rewards import logged_rewards  # noqa: E402
 from dbmm_rl.training import global_init as gi  # noqa: E402
 
 GAMMA, TRIALS, STEPS = 0.95, 2000, 100
@@ -120,9 +121,7 @@ def oracle(work: Path, env: str, seed: int, eval_seed: int) -> dict:
     spaces = {"n_actions": truth.n_actions, "n_observations": truth.n_observations}
     records = load_records(run / "records.csv", **spaces)
     data = model_input(records.data)
-    reward = records.data["reward"].double().clone()
-    last = torch.arange(reward.shape[1]).unsqueeze(0) == (records.lengths - 1).unsqueeze(1)
-    reward[last | ~records.data["mask"]] = float("nan")  # a trial's last row has no action
+    reward = logged_rewards(records)  # NaN where none is logged and on a trial's last row
     obs, act, mask, observed = data["observation"], data["action"], data["mask"], data["observed"]
     floor = gi.reward_floor(act, reward, truth.n_actions, EM["sd_floor"])
     mean = torch.tensor(truth.reward)[None]

@@ -111,13 +111,6 @@ class _NumpyOps:
         return np.matmul(a, b, out=out)
 
     @staticmethod
-    def dot(a, b):
-        """``a @ b``; ``np.dot`` for 2-D arrays (the same product, ~1 µs less per call)."""
-        if a.ndim == 2 and b.ndim == 2:
-            return np.dot(a, b)
-        return a @ b
-
-    @staticmethod
     def relu_(x):
         # torch's kernel on the same memory: several times faster than np.maximum, same values
         torch.from_numpy(x).relu_()
@@ -125,9 +118,12 @@ class _NumpyOps:
 
     @staticmethod
     def mm(a, b):
-        """``a @ b``; NumPy's matmul with an inner size of 1 is ~25× slower than torch's."""
+        """``a @ b``; NumPy's matmul with an inner size of 1 is ~25× slower than torch's, and
+        ``np.dot`` does the same BLAS product of 2-D arrays with ~1 µs less call overhead."""
         if a.shape[-1] == 1:
             return (torch.from_numpy(a) @ torch.from_numpy(b)).numpy()
+        if a.ndim == 2 and b.ndim == 2:
+            return np.dot(a, b)
         return a @ b
 
     @staticmethod
@@ -224,10 +220,6 @@ class _TorchOps:
         return torch.matmul(a, b, out=out)
 
     @staticmethod
-    def dot(a, b):
-        return a @ b
-
-    @staticmethod
     def relu_(x):
         return x.relu_()
 
@@ -292,24 +284,21 @@ class _TorchOps:
 _OPS = {"numba": _NumpyOps, "numpy": _NumpyOps, "torch": _TorchOps}  # numba: NumPy arrays, compiled loops
 
 
-def _log_softmax_(ops, z):
-    """``(log_softmax(z), softmax(z))`` over the last axis, in place on ``z``."""
-    z -= ops.max_keep(z)
-    e = ops.exp(z)
-    s = ops.sum_keep(e)
-    z -= ops.log(s)
-    e /= s
-    return z, e
-
-
 def _log_softmax_into(ops, z, probs):
-    """``z ← log_softmax(z)`` in place and ``probs ← softmax(z)``, over the last axis (the same
-    operations as :func:`_log_softmax_`, written into the caller's buffers; inside ``ops.quiet()``)."""
+    """``z ← log_softmax(z)`` in place and ``probs ← softmax(z)``, over the last axis, written into
+    the caller's buffers (the sum after subtracting the maximum is ≥ 1: its log never meets 0)."""
     z -= ops.max_keep(z)
     ops.exp_into(z, probs)
     s = ops.sum_keep(probs)
     z -= ops.log_quiet(s)
     probs /= s
+
+
+def _log_softmax_(ops, z):
+    """``(log_softmax(z), softmax(z))`` over the last axis, in place on ``z``."""
+    probs = ops.empty(tuple(z.shape), z)
+    _log_softmax_into(ops, z, probs)
+    return z, probs
 
 
 def _flat_index(index: Tensor, width: int) -> Tensor:
@@ -368,7 +357,7 @@ def _bayes_forward_loop(ops, length, m, i_, et, w1t_, w2t_, b2t_, eq, w1q_, w2q_
         for t in range(length):
             if t > 0:
                 b = post[t - 1]
-                pr = ops.take(ops.dot(b, m), i_[t - 1])
+                pr = ops.take(ops.mm(b, m), i_[t - 1])
                 pred[t - 1] = pr
                 h = ops.matmul(b, w1t_, out=h_t[t - 1])
                 h += et[t - 1]
@@ -404,7 +393,7 @@ def _bayes_backward_loop(ops, length, m_t, idx, w1t_t, w2t_t, w1q_t, w2q_t, obs_
         g_h = ops.matmul(gy, w2q_t, out=ghq[t])
         g_h *= h_q[t] > 0
         glp = gp[t] + gy
-        glp += ops.dot(g_h, w1q_t) * prior[t]
+        glp += ops.mm(g_h, w1q_t) * prior[t]
         if obs_ is not None:
             glp += gq * (1 - obs_[t])
         if t == 0:
@@ -415,8 +404,8 @@ def _bayes_backward_loop(ops, length, m_t, idx, w1t_t, w2t_t, w1q_t, w2q_t, obs_
         g_h = ops.matmul(gz, w2t_t, out=ght[t - 1])
         g_h *= h_t[t - 1] > 0
         ops.put(gbm[t - 1], idx[t - 1], gz / pred[t - 1])
-        gb = ops.dot(g_h, w1t_t)
-        gb += ops.dot(gbm[t - 1], m_t)
+        gb = ops.mm(g_h, w1t_t)
+        gb += ops.mm(gbm[t - 1], m_t)
         gb *= post[t - 1]
         carry = gb
 
@@ -435,7 +424,6 @@ class _FusedBayesFilter(torch.autograd.Function):
             b2q, b2t = b2q.unsqueeze(-2), b2t.unsqueeze(-2)
         bias = (ll + b2q) if ll is not None else b2q.expand(length, *lead, k)
         m, et, eq = ops.array(m_stacked), ops.array(enc_t), ops.array(enc_q)
-        i_ = ops.array(_flat_index(index, m_stacked.shape[-1]))
         w1t_, w2t_, b2t_, w1q_, w2q_ = (ops.array(x) for x in (w1t, w2t, b2t, w1q, w2q))
         bias = ops.array(bias)
         # [L, (1,) B, 1] "is this step observed" (None: all are); masked rows keep posterior = prior
@@ -459,6 +447,7 @@ class _FusedBayesFilter(torch.autograd.Function):
             compiled.bayes_forward(m, ops.array(index), et, w1t_, w2t_, b2t_, eq, w1q_, w2q_, bias, obs_,
                                    log_prior, log_post, prior, post, h_q, h_t, pred)
         else:
+            i_ = ops.array(_flat_index(index, m_stacked.shape[-1]))
             _bayes_forward_loop(ops, length, m, i_, et, w1t_, w2t_, b2t_, eq, w1q_, w2q_, bias, obs_,
                                 log_prior, log_post, prior, post, h_q, h_t, pred)
         tensors = [ops.tensor(a) for a in (prior, post, h_q, h_t, pred)]
@@ -479,8 +468,6 @@ class _FusedBayesFilter(torch.autograd.Function):
         gq_all = ops.zeros(tuple(post.shape), post) if g_post is None else ops.array(g_post)
         w2q_t, w1q_t = ops.transpose(ops.array(w2q)), ops.transpose(ops.array(w1q))
         w2t_t, w1t_t = ops.transpose(ops.array(w2t)), ops.transpose(ops.array(w1t))
-        m_t = ops.transpose(ops.array(m_stacked))
-        idx = ops.array(_flat_index(index, m_stacked.shape[-1]))
         gy_all = ops.empty(tuple(post.shape), post)
         ghq = ops.empty(tuple(h_q.shape), h_q)
         gz_all = ops.empty((max(length - 1, 0), *lead, k), prior)
@@ -492,6 +479,8 @@ class _FusedBayesFilter(torch.autograd.Function):
             compiled.bayes_backward(ops.array(m_stacked), ops.array(index), w1t_t, w2t_t, w1q_t, w2q_t, obs_, prior,
                                     post, h_q, h_t, pred, gp, gq_all, gy_all, ghq, gz_all, ght, gbm, g_lp0)
         else:
+            m_t = ops.transpose(ops.array(m_stacked))
+            idx = ops.array(_flat_index(index, m_stacked.shape[-1]))
             _bayes_backward_loop(ops, length, m_t, idx, w1t_t, w2t_t, w1q_t, w2q_t, obs_, prior, post, h_q, h_t,
                                  pred, gp, gq_all, gy_all, ghq, gz_all, ght, gbm, g_lp0)
         gy, ghq_, ght_ = ops.tensor(gy_all), ops.tensor(ghq), ops.tensor(ght)

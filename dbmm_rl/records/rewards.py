@@ -38,8 +38,8 @@ from dbmm_rl.records.format import model_input
 from dbmm_rl.records.smoothing import smooth_records
 from dbmm_rl.training import global_init as gi
 
-__all__ = ["fit_reward_model", "reward_model_for", "joint_reward_fit", "joint_in_order", "check_joint",
-           "uses_joint", "attach_reward_model"]
+__all__ = ["logged_rewards", "fit_reward_model", "reward_model_for", "joint_reward_fit", "joint_in_order",
+           "check_joint", "uses_joint", "attach_reward_model"]
 
 log = logging.getLogger(__name__)
 
@@ -144,7 +144,7 @@ def reward_model_for(dbmm, records, order: list[int] | None = None) -> dict[str,
     return fit_reward_model(beliefs, actions, rewards, dbmm.spaces()["n_actions"])
 
 
-def _logged_rewards(records) -> torch.Tensor:
+def logged_rewards(records) -> torch.Tensor:
     """``[N, L]`` float64 rewards, NaN where none is logged and on a trial's last row (no action)."""
     reward = records.data["reward"].double().clone()
     last = torch.arange(reward.shape[1]).unsqueeze(0) == (records.lengths - 1).unsqueeze(1)
@@ -196,7 +196,7 @@ def joint_reward_fit(dbmm, records, cfg, seed: int = 0) -> dict[str, Any]:
     t0, cpu0 = time.perf_counter(), time.process_time()
     data = model_input(records.data)
     obs, act, mask, observed = data["observation"], data["action"], data["mask"], data["observed"]
-    reward = _logged_rewards(records)
+    reward = logged_rewards(records)
     present = mask & observed
     n_actions, k = dbmm.spaces()["n_actions"], dbmm.family.n_states
     own = gi.dbmm_hmm(dbmm)

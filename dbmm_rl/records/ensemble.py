@@ -1,4 +1,8 @@
-"""Model uncertainty: ``dbmm-fit ensemble=N`` fits N members on bootstrap resamples of the trials.
+"""Model uncertainty: ``dbmm-fit ensemble=N`` adds N members beside the fit, of two kinds.
+
+``ensemble_kind=bootstrap`` (default): N fits on bootstrap resamples of the trials.
+``ensemble_kind=posterior``: N draws from the posterior of the fitted hidden Markov model's
+probabilities given the records (:func:`posterior_draws`; no refit, seconds instead of N fits).
 
 The run dir holds the fit on all records, as usual, plus ``members/<i>/`` for i = 0..N-1, each
 with the layout of a fit dir (``model.pt``, ``learned_model.json``, ``summary.json``, ...) and
@@ -11,6 +15,16 @@ the same actions and observation levels. ``ensemble.json`` lists the members.
 A bootstrap member's validation split is drawn from its own resample, so copies of one trial can
 fall on both sides; its validation score is then optimistic, which only matters for the choice
 of K and early stopping within that member.
+
+A posterior member keeps the fit's states, networks and reward model and draws every probability
+row of the fit's hidden Markov model (initial belief, transition row per action and state,
+observation row per state) from the Dirichlet posterior ``Dirichlet(n + prior)``: ``n`` the
+row's expected counts on all records under the fit (its smoothed posterior, the logged rewards
+included when the reward model was fitted jointly with the inspections), ``prior`` the pseudo
+count per entry (``ensemble_prior``, default 1: the uniform prior on each row). A row the records
+visit rarely (the states after a rare repair) is drawn widely; the spread is the
+uncertainty the records leave, the fit itself being the posterior's mode under a flat prior.
+Member i draws with the seed ``seed + 1 + i``; its states are the fit's, in the same order.
 """
 from __future__ import annotations
 
@@ -24,9 +38,11 @@ import numpy as np
 from dbmm_rl.common.checkpoint import atomic_write_text
 from dbmm_rl.common.errors import UserError
 
-__all__ = ["bootstrap_trials", "fit_ensemble", "MEMBERS_DIR"]
+__all__ = ["bootstrap_trials", "ENSEMBLE_KINDS", "fit_ensemble", "posterior_counts", "posterior_draws",
+           "posterior_ensemble", "MEMBERS_DIR"]
 
 MEMBERS_DIR = "members"
+ENSEMBLE_KINDS = ("bootstrap", "posterior")
 
 
 def bootstrap_trials(df, seed: int):
@@ -101,4 +117,114 @@ def fit_ensemble(cfg, run_dir: str | os.PathLike, fit) -> list[dict[str, Any]]:
         members.append({"member": i, "dir": str(member_dir), "seed": seed, "n_states": summary.get("n_states"),
                         "val_elbo": summary.get("val_elbo")})
         atomic_write_text(run_dir / "ensemble.json", json.dumps({"n_members": n, "members": members}, indent=2))
+    return members
+
+
+def posterior_counts(dbmm, records):
+    """Expected counts of the hidden Markov model inside ``dbmm`` on ``records``: an
+    :class:`~dbmm_rl.training.global_init.HMMParams` of counts ``(initial [1, K], transition
+    [1, A, K, K], emission [1, K, M])``, from the smoothed posterior of the model (missing
+    inspections add no emission count; with a jointly fitted reward model in ``dbmm.meta`` the
+    logged rewards weigh the states too, as in the fit)."""
+    import torch
+
+    from dbmm_rl.records.format import model_input
+    from dbmm_rl.records.rewards import JOINT_METHOD, logged_rewards
+    from dbmm_rl.training import global_init as gi
+
+    params = gi.dbmm_hmm(dbmm)
+    data = model_input(records.data)
+    obs, act, mask, observed = data["observation"], data["action"], data["mask"], data["observed"]
+    extra = None
+    entry = (getattr(dbmm, "meta", None) or {}).get("reward_model") or {}
+    if entry.get("method") == JOINT_METHOD and "reward" in records.data.keys():
+        reward = logged_rewards(records)
+        logged = reward[~torch.isnan(reward)]
+        width = max(float(logged.max() - logged.min()), 1.0) if logged.numel() else 1.0
+        law = gi.RewardParams(torch.tensor(entry["table"], dtype=torch.float64)[None],
+                              torch.tensor(entry["sd"], dtype=torch.float64)[None])
+        extra = gi.reward_loglik(law, act, reward, outlier=1e-6, width=width)
+    counts = gi.expected_counts(params, obs, act, mask, observed=observed, extra_loglik=extra)
+    return gi.HMMParams(*counts)
+
+
+def posterior_draws(counts, n: int, prior: float, seed: int):
+    """``n`` draws (a list of one-restart :class:`~dbmm_rl.training.global_init.HMMParams`): every
+    probability row ~ ``Dirichlet(count + prior)``, draw i from the generator seeded ``seed + i``.
+
+    >>> import torch
+    >>> from dbmm_rl.training.global_init import HMMParams
+    >>> c = HMMParams(torch.tensor([[30., 10.]]), torch.tensor([[[[8., 2.], [0., 10.]]]]),
+    ...               torch.tensor([[[5., 5.], [1., 9.]]]))
+    >>> d = posterior_draws(c, 2, 1.0, seed=0)
+    >>> len(d), [round(float(x.transition.sum(-1).max()), 6) for x in d]
+    (2, [1.0, 1.0])
+    """
+    import torch
+
+    from dbmm_rl.training import global_init as gi
+
+    if not (isinstance(prior, (int, float)) and prior > 0):
+        raise UserError(f"config key 'ensemble_prior' = {prior!r}: expected a pseudo count > 0")
+    out = []
+    for i in range(int(n)):
+        g = torch.Generator().manual_seed(int(seed) + i)
+        rows = (counts.initial, counts.transition, counts.emission)
+        out.append(gi.HMMParams(*(gi.dirichlet_rows(c.double() + float(prior), g) for c in rows)))
+    return out
+
+
+def posterior_ensemble(cfg, run_dir: str | os.PathLike) -> list[dict[str, Any]]:
+    """Write ``cfg.ensemble`` posterior draws of the fit at ``run_dir`` into ``run_dir/members/<i>/``
+    (each a fit dir: ``model.pt``, ``learned_model.json``, ``summary.json``). Returns their summaries.
+
+    Raises:
+        UserError: the fit is not a hidden Markov model with categorical observations (the
+            posterior is that of its probability tables), or ``ensemble_prior`` is not positive.
+    """
+    from dbmm_rl.records.format import read_table, records_from_dataframe
+    from dbmm_rl.records.io import load_model, save_model
+    from dbmm_rl.records.learned import learned_model
+    from dbmm_rl.training import global_init as gi
+
+    n = int(cfg.ensemble)
+    if isinstance(cfg.ensemble, bool) or n < 1:
+        raise UserError(f"config key 'ensemble' = {cfg.ensemble!r}: expected a number of members >= 1")
+    run_dir = Path(run_dir)
+    fit = load_model(run_dir / "model.pt")
+    order = (fit.meta or {}).get("state_order")
+    if not gi.is_hidden_markov(fit) or (order is not None and list(order) != list(range(len(order)))):
+        raise UserError("ensemble_kind=posterior: draws the probability tables of a hidden Markov model with "
+                        f"categorical observations; the fit at {run_dir} is not one (architecture "
+                        f"{fit.build_kwargs.get('architecture')!r}, residual {fit.build_kwargs.get('residual')!r}, "
+                        f"observation {fit.build_kwargs.get('observation')!r}); use ensemble_kind=bootstrap")
+    whole = records_from_dataframe(read_table(cfg.data), source=str(cfg.data), actions=cfg.actions,
+                                   observations=cfg.observations, n_actions=cfg.n_actions,
+                                   n_observations=cfg.n_observations)
+    counts = posterior_counts(fit, whole)
+    draws = posterior_draws(counts, n, cfg.ensemble_prior, int(cfg.seed) + 1)
+    learned_fit = json.loads((run_dir / "learned_model.json").read_text())
+    members = []
+    for i, params in enumerate(draws):
+        member_dir = run_dir / MEMBERS_DIR / str(i)
+        member_dir.mkdir(parents=True, exist_ok=True)
+        member = load_model(run_dir / "model.pt")
+        gi.load_hmm(member, params)
+        seed = int(cfg.seed) + 1 + i
+        meta = {**(fit.meta or {}), "source": "dbmm-fit posterior draw", "member": i, "seed": seed,
+                "prior": float(cfg.ensemble_prior), "fit": str(run_dir / "model.pt")}
+        save_model(member, member_dir / "model.pt", meta=meta)
+        learned = learned_model(member)
+        if "reward_model" in learned_fit:
+            learned["reward_model"] = learned_fit["reward_model"]
+        atomic_write_text(member_dir / "learned_model.json", json.dumps(learned, indent=2))
+        summary = {"kind": "posterior", "member": i, "seed": seed, "prior": float(cfg.ensemble_prior),
+                   "n_states": fit.family.n_states,
+                   "counts_per_transition_row": counts.transition[0].sum(-1).tolist()}
+        atomic_write_text(member_dir / "summary.json", json.dumps(summary, indent=2))
+        members.append({"member": i, "dir": str(member_dir), "seed": seed, "n_states": fit.family.n_states,
+                        "kind": "posterior"})
+    atomic_write_text(run_dir / "ensemble.json", json.dumps({"n_members": n, "kind": "posterior",
+                                                             "prior": float(cfg.ensemble_prior),
+                                                             "members": members}, indent=2))
     return members

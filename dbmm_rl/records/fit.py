@@ -55,6 +55,7 @@ from dbmm_rl.common.checkpoint import atomic_write_text
 from dbmm_rl.common.config import ConfigError, schema_field, validate_schema
 from dbmm_rl.common.metrics_csv import write_metrics
 from dbmm_rl.model.dbmm import build_dbmm
+from dbmm_rl.records.ensemble import ENSEMBLE_KINDS
 from dbmm_rl.records.format import SPACE_KINDS, load_records, model_input
 from dbmm_rl.records.learned import learned_model, publish_state_order, state_order  # noqa: F401  (re-exported)
 from dbmm_rl.records.rewards import attach_reward_model, check_joint, joint_in_order, joint_reward_fit, uses_joint
@@ -147,7 +148,9 @@ class FitConfig:
     threads: int | None = 1
     progress: bool = True
     figures: bool = True
-    ensemble: int = 0  # N > 0: also N fits on bootstrap resamples of the trials (records/ensemble.py)
+    ensemble: int = schema_field(0, low=0)  # N > 0: also N members (records/ensemble.py)
+    ensemble_kind: str = schema_field("bootstrap", choices=lambda: ENSEMBLE_KINDS)
+    ensemble_prior: float = schema_field(1.0, low=0.0, low_open=True)
     reward_model: str = schema_field("auto", choices=lambda: REWARD_MODELS)
     reward_em: FitRewardEMConfig = field(default_factory=FitRewardEMConfig)
     model: FitModelConfig = field(default_factory=FitModelConfig)
@@ -920,9 +923,12 @@ def main(cfg: DictConfig) -> None:
 
     fit(cfg, HydraConfig.get().runtime.output_dir)
     if cfg.ensemble:  # ensemble=N: the members, in <run dir>/members/<i>/ (dbmm_rl/records/ensemble.py)
-        from dbmm_rl.records.ensemble import fit_ensemble
+        from dbmm_rl.records.ensemble import fit_ensemble, posterior_ensemble
 
-        fit_ensemble(cfg, HydraConfig.get().runtime.output_dir, fit)
+        if cfg.ensemble_kind == "posterior":
+            posterior_ensemble(cfg, HydraConfig.get().runtime.output_dir)
+        else:
+            fit_ensemble(cfg, HydraConfig.get().runtime.output_dir, fit)
 
 
 if __name__ == "__main__":

@@ -27,7 +27,7 @@ from dbmm_rl.common.config import ConfigError
 from envs import hmm
 
 __all__ = ["HMMParams", "random_hmm", "structured_hmm", "hmm_loglik", "hmm_filter", "baum_welch",
-           "RewardParams", "reward_loglik", "reward_floor", "reward_starts",
+           "expected_counts", "dirichlet_rows", "RewardParams", "reward_loglik", "reward_floor", "reward_starts",
            "baum_welch_rewards", "lbfgs_fit",
            "merge_states", "split_state", "split_merge_moves", "split_merge_candidates", "split_merge_search",
            "state_occupancy", "load_hmm", "dbmm_hmm", "basin_search", "SearchRestart", "is_hidden_markov",
@@ -127,6 +127,17 @@ def _gamma(alpha: Tensor, generator: torch.Generator) -> Tensor:
     return torch.where(boost, out * u.clamp_min(1e-300) ** (1 / alpha), out)
 
 
+def dirichlet_rows(alpha: Tensor, generator: torch.Generator) -> Tensor:
+    """One draw of every row of ``alpha [..., K]`` from ``Dirichlet(alpha_row)`` (normalised Gamma draws).
+
+    >>> rows = dirichlet_rows(torch.tensor([[1.0, 1.0], [50.0, 50.0]]), torch.Generator().manual_seed(0))
+    >>> rows.shape, bool(torch.allclose(rows.sum(-1), torch.ones(2)))
+    (torch.Size([2, 2]), True)
+    """
+    x = _gamma(alpha, generator)
+    return x / x.sum(-1, keepdim=True)
+
+
 def _check_data(observation: Tensor, action: Tensor, mask: Tensor | None) -> Tensor:
     if observation.dim() != 2 or observation.shape != action.shape:
         raise ValueError(f"observation/action: expected equal shapes [N, L], got {tuple(observation.shape)} "
@@ -192,6 +203,18 @@ def hmm_loglik(params: HMMParams, observation: Tensor, action: Tensor, mask: Ten
     """
     mask = _check_data(observation, action, mask)
     return _forward_backward(params, observation, action, mask, need_counts=False, observed=observed)[0]
+
+
+def expected_counts(params: HMMParams, observation: Tensor, action: Tensor, mask: Tensor | None = None, *,
+                    observed: Tensor | None = None, extra_loglik: Tensor | None = None
+                    ) -> tuple[Tensor, Tensor, Tensor]:
+    """EM's expected sufficient statistics of every restart: ``(initial [R, K], transition
+    [R, A, K, K], emission [R, K, M])`` under the smoothed posterior (``observed`` False at missing
+    observations, which add no emission count; ``extra_loglik [R, N, L, K]`` a second emission,
+    e.g. :func:`reward_loglik`, weighing the states as in :func:`baum_welch_rewards`)."""
+    mask = _check_data(observation, action, mask)
+    out = _forward_backward(params, observation, action, mask, observed=observed, extra_loglik=extra_loglik)
+    return out[1]
 
 
 def hmm_filter(params: HMMParams, observation: Tensor, action: Tensor, mask: Tensor | None = None, *,

@@ -200,7 +200,6 @@ FAST_FIT = ["model.n_states=2", "restarts=1", "screen_steps=0", "optim.max_steps
 
 
 def test_dbmm_fit_posterior_ensemble_draws_around_the_fit(tmp_path):
-    import torch
 
     import dbmm_rl
     from dbmm_rl.records.ensemble import posterior_counts

@@ -1,7 +1,9 @@
 """dbmm-solve run=FIT_DIR: the learned model's POMDP, its state order, cost files and reward models."""
+import dataclasses
 import json
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 import yaml
@@ -244,3 +246,39 @@ def test_cost_file_for_a_model_the_solver_refuses(tmp_path):
     path.write_text(yaml.safe_dump({"step": 1, "states": [0, 10, 20, 30, 40]}))
     table = reward_table_from_costs(path, gated)
     assert np.allclose(table, -(1 + np.array([0, 10, 20, 30, 40]))[None].repeat(4, 0))
+
+
+def test_posterior_ensemble_robust_policy_is_pbvi_on_the_posterior_mean_model(tmp_path, truth):
+    import shutil
+
+    from dbmm_rl import load_policy, recommend
+
+    arrays, sol = truth
+    costs = _costs_file(tmp_path, arrays)
+    fit = _fit_dir(tmp_path, "fit", permuted=False)
+    # members: the noisy bridge and the plain bridge (the same states); the posterior mean: the plain one
+    shutil.copytree(fit, fit / "members" / "0")
+    _fit_dir(tmp_path, "plain", permuted=False, env_name="bridge")
+    shutil.copytree(tmp_path / "plain", fit / "members" / "1")
+    shutil.copytree(tmp_path / "plain", fit / "posterior_mean")
+    out = _solve(tmp_path, [f"run={fit}", f"costs={costs}", "ensemble.trials=500", "ensemble.steps=150"], out="ens")
+    robust = out["ensemble"]["robust_policy"]
+    assert robust["method"] == "PBVI on the posterior-mean model"
+    # its bounds are those of the plain bridge's model with the noisy bridge's costs, solved alone
+    plain = pomdp_arrays(get("bridge").make_env(1, seed=0))
+    alone = solve_pomdp(dataclasses.replace(plain, reward=arrays.reward), 0.95,
+                        PBVIConfig(max_beliefs=60, expansions=3, upper_sweeps=50, grid_points=5000, trials=0))
+    # (the model file holds float32 probabilities)
+    assert robust["lower"] == pytest.approx(alone.lower, rel=1e-6)
+    assert robust["upper"] == pytest.approx(alone.upper, rel=1e-6)
+    assert abs(alone.lower - sol.lower) > 0.01 * abs(sol.lower)  # not the fit's own model
+    # it acts on the posterior-mean model's own belief (5 states), through load_policy/recommend
+    policy = load_policy(tmp_path / "ens" / "robust")
+    assert policy.n_states == 5
+    records = pd.DataFrame({"trial": [0, 0, 0], "t": [0, 1, 2], "observation": [0, 2, 2], "action": [0, 0, None]})
+    rec = recommend(policy, records)
+    b = rec[[f"b_{k}" for k in range(5)]].to_numpy()
+    want = plain.initial_belief * plain.first_observation[:, 0]
+    want /= want.sum()
+    np.testing.assert_allclose(b[0], want, atol=1e-6)
+    assert list(rec["action"]) == list(alone.actions[(b @ alone.alphas.T).argmax(-1)])

@@ -41,6 +41,7 @@ from dbmm_rl.decisions.solver import (
     save_solution,
     solve_pomdp,
 )
+from dbmm_rl.records.ensemble import POSTERIOR_MEAN_DIR
 from dbmm_rl.training.config import CONF_DIR, CONF_PATH  # noqa: F401  (CONF_DIR: for initialize_config_dir)
 
 SOLVABLE_ENVS = ("bridge", "bridge_noisy")
@@ -52,11 +53,14 @@ class EnsembleConfig:
 
     Attributes:
         evaluate: the single-fit policy's value under every member (Monte Carlo).
-        robust: also solve the mixture of the members (joint (member, state) belief) into
-            ``DIR/robust/`` and evaluate it under every member.
+        robust: also solve a policy robust across the members into ``DIR/robust/`` and evaluate
+            it under every member: PBVI on the posterior-mean model when the fit dir has one
+            (``dbmm-fit ensemble_kind=posterior``), else PBVI over the members' mixture (joint
+            (member, state) belief).
         member_policies: each member's own policy into ``DIR/members/<i>/`` (for agreement counts).
         trials, steps: Monte-Carlo trials and steps per evaluation.
-        robust_seconds: time limit of the mixture's heuristic-search trials.
+        robust_seconds: time limit of the mixture's heuristic-search trials (the posterior-mean
+            model is solved with ``pbvi`` as it stands).
     """
 
     evaluate: bool = True
@@ -217,7 +221,8 @@ def _values(worlds, belief_model, alphas, actions, gamma, cfg) -> dict:
 
 def solve_ensemble(cfg, arrays, solution, run_dir: Path, pbvi: PBVIConfig) -> dict:
     """Values of the single-fit policy under every member; the members' own policies; a policy
-    robust across them (PBVI over their mixture). Returns the ``ensemble`` entry of solution.json."""
+    robust across them (PBVI on the posterior-mean model of posterior draws, else over the
+    members' mixture). Returns the ``ensemble`` entry of solution.json."""
     gamma = float(cfg.gamma)
     dirs = member_dirs(cfg.run)
     problems = [learned_problem(d, cfg.get("costs")) for d in dirs]
@@ -231,7 +236,16 @@ def solve_ensemble(cfg, arrays, solution, run_dir: Path, pbvi: PBVIConfig) -> di
             sol = solve_pomdp(member_arrays, gamma, pbvi)
             save_solution(sol, run_dir / "members" / d.name, costs=source, model=str(path.resolve()),
                           model_path=str(path), horizon=cfg.get("horizon"))
-    if cfg.ensemble.robust:
+    mean_dir = (Path(cfg.run) if Path(cfg.run).is_dir() else Path(cfg.run).parent) / POSTERIOR_MEAN_DIR
+    if cfg.ensemble.robust and (mean_dir / "model.pt").is_file():
+        # posterior draws: their states are the fit's, and the posterior-predictive model is one POMDP
+        mean_arrays, path, source = learned_problem(mean_dir, cfg.get("costs"))
+        robust = solve_pomdp(mean_arrays, gamma, pbvi)
+        save_solution(robust, run_dir / "robust", costs=source, model=str(path.resolve()), model_path=str(path),
+                      horizon=cfg.get("horizon"), extra={"robust": "PBVI on the posterior-mean model"})
+        entry = _values(worlds, mean_arrays, robust.alphas, robust.actions, gamma, cfg)
+        entry.update(method="PBVI on the posterior-mean model", model=str(path.resolve()))
+    elif cfg.ensemble.robust:
         mixture = mixture_arrays(worlds)
         robust_cfg = dataclasses.replace(pbvi, max_seconds=float(cfg.ensemble.robust_seconds))
         robust = solve_pomdp(mixture, gamma, robust_cfg)
@@ -242,6 +256,8 @@ def solve_ensemble(cfg, arrays, solution, run_dir: Path, pbvi: PBVIConfig) -> di
                       policy_extra={"members": out["members"], "member_sizes": [w.n_states for w in worlds],
                                     "state_order": "members"})
         entry = _values(worlds, mixture, robust.alphas, robust.actions, gamma, cfg)
+        entry.update(method="PBVI over the members' mixture")
+    if cfg.ensemble.robust:
         entry.update(lower=robust.lower, upper=robust.upper,
                      gap=(robust.upper - robust.lower) / max(abs(robust.lower), 1e-12), dir=str(run_dir / "robust"))
         out["robust_policy"] = entry

@@ -25,6 +25,9 @@ count per entry (``ensemble_prior``, default 1: the uniform prior on each row). 
 visit rarely (the states after a rare repair) is drawn widely; the spread is the
 uncertainty the records leave, the fit itself being the posterior's mode under a flat prior.
 Member i draws with the seed ``seed + 1 + i``; its states are the fit's, in the same order.
+Beside the members, ``posterior_mean/`` holds the model whose every row is the posterior mean
+``(n + prior) / (N + K·prior)``: the posterior-predictive model of the next step, on which
+``dbmm-solve`` solves the ensemble's robust policy.
 """
 from __future__ import annotations
 
@@ -39,9 +42,10 @@ from dbmm_rl.common.checkpoint import atomic_write_text
 from dbmm_rl.common.errors import UserError
 
 __all__ = ["bootstrap_trials", "ENSEMBLE_KINDS", "fit_ensemble", "posterior_counts", "posterior_draws",
-           "posterior_ensemble", "MEMBERS_DIR"]
+           "posterior_ensemble", "MEMBERS_DIR", "POSTERIOR_MEAN_DIR"]
 
 MEMBERS_DIR = "members"
+POSTERIOR_MEAN_DIR = "posterior_mean"
 ENSEMBLE_KINDS = ("bootstrap", "posterior")
 
 
@@ -204,27 +208,35 @@ def posterior_ensemble(cfg, run_dir: str | os.PathLike) -> list[dict[str, Any]]:
     counts = posterior_counts(fit, whole)
     draws = posterior_draws(counts, n, cfg.ensemble_prior, int(cfg.seed) + 1)
     learned_fit = json.loads((run_dir / "learned_model.json").read_text())
-    members = []
-    for i, params in enumerate(draws):
-        member_dir = run_dir / MEMBERS_DIR / str(i)
-        member_dir.mkdir(parents=True, exist_ok=True)
-        member = load_model(run_dir / "model.pt")
-        gi.load_hmm(member, params)
-        seed = int(cfg.seed) + 1 + i
-        meta = {**(fit.meta or {}), "source": "dbmm-fit posterior draw", "member": i, "seed": seed,
-                "prior": float(cfg.ensemble_prior), "fit": str(run_dir / "model.pt")}
-        save_model(member, member_dir / "model.pt", meta=meta)
-        learned = learned_model(member)
+    prior = float(cfg.ensemble_prior)
+
+    def write(target: Path, params, meta: dict, summary: dict) -> None:
+        target.mkdir(parents=True, exist_ok=True)
+        model = load_model(run_dir / "model.pt")
+        gi.load_hmm(model, params)
+        save_model(model, target / "model.pt", meta={**(fit.meta or {}), **meta, "prior": prior,
+                                                     "fit": str(run_dir / "model.pt")})
+        learned = learned_model(model)
         if "reward_model" in learned_fit:
             learned["reward_model"] = learned_fit["reward_model"]
-        atomic_write_text(member_dir / "learned_model.json", json.dumps(learned, indent=2))
-        summary = {"kind": "posterior", "member": i, "seed": seed, "prior": float(cfg.ensemble_prior),
-                   "n_states": fit.family.n_states,
-                   "counts_per_transition_row": counts.transition[0].sum(-1).tolist()}
-        atomic_write_text(member_dir / "summary.json", json.dumps(summary, indent=2))
+        atomic_write_text(target / "learned_model.json", json.dumps(learned, indent=2))
+        atomic_write_text(target / "summary.json", json.dumps(
+            {**summary, "prior": prior, "n_states": fit.family.n_states,
+             "counts_per_transition_row": counts.transition[0].sum(-1).tolist()}, indent=2))
+
+    rows = [c.double() + prior for c in (counts.initial, counts.transition, counts.emission)]
+    mean = gi.HMMParams(*(r / r.sum(-1, keepdim=True) for r in rows))
+    write(run_dir / POSTERIOR_MEAN_DIR, mean, {"source": "dbmm-fit posterior mean"}, {"kind": "posterior_mean"})
+    members = []
+    for i, params in enumerate(draws):
+        seed = int(cfg.seed) + 1 + i
+        member_dir = run_dir / MEMBERS_DIR / str(i)
+        write(member_dir, params, {"source": "dbmm-fit posterior draw", "member": i, "seed": seed},
+              {"kind": "posterior", "member": i, "seed": seed})
         members.append({"member": i, "dir": str(member_dir), "seed": seed, "n_states": fit.family.n_states,
                         "kind": "posterior"})
     atomic_write_text(run_dir / "ensemble.json", json.dumps({"n_members": n, "kind": "posterior",
                                                              "prior": float(cfg.ensemble_prior),
+                                                             "posterior_mean": str(run_dir / POSTERIOR_MEAN_DIR),
                                                              "members": members}, indent=2))
     return members

@@ -6,8 +6,9 @@
 Per data seed: records exported from the benchmark (``--trials`` 500 × ``--steps`` 60, the
 ε = 0.2 do-nothing behaviour policy, ``--missing`` 10 % of inspections removed, with the reward
 column), ``dbmm-fit`` on them with its defaults (the reward model of the records' reward column
-included; ``--ensemble N``: and N bootstrap members), ``dbmm-solve run=FIT_DIR``, then :func:`dbmm_rl.recommend` acting online in the true
-env: at every step the records so far of every trial go through ``recommend`` and its action for
+included; ``--ensemble N``: and N members, bootstrap fits or with ``--fit-args
+ensemble_kind=posterior`` posterior draws), ``dbmm-solve run=FIT_DIR``, then
+:func:`dbmm_rl.recommend` acting online in the true env: at every step the records so far of every trial go through ``recommend`` and its action for
 the trial's last row is taken. Beside it, on the same ``--eval-trials`` fresh trials (common
 random numbers: the env draws one uniform per transition and per observation, whatever the
 actions):
@@ -18,7 +19,8 @@ actions):
   (an action every k steps), each tuned on separate trials (``--tune-trials``, ``--tune-seed``);
 * every ``--policy NAME=DIR`` (a ``dbmm-solve`` or ``dbmm-rl`` run dir), through ``recommend``;
 * with ``--ensemble``, the robust policy ``dbmm-solve`` writes for the ensemble (acting on the
-  joint belief of the members' mixture).
+  joint belief of the members' mixture, or for posterior members on the belief of the
+  posterior-mean model).
 
 Every number is the discounted return ``Σ_{t<T} γ^t r_t`` over the env's horizon, and the
 paired difference to the true model's PBVI policy in % of its value with a 95 % interval.
@@ -204,7 +206,7 @@ def main(argv=None) -> None:
     parser.add_argument("--tune-trials", type=int, default=500)
     parser.add_argument("--tune-seed", type=int, default=7)
     parser.add_argument("--gamma", type=float, default=0.95)
-    parser.add_argument("--ensemble", type=int, default=0, help="bootstrap members per fit (0: none)")
+    parser.add_argument("--ensemble", type=int, default=0, help="ensemble members per fit (0: none; their kind: --fit-args ensemble_kind=...)")
     parser.add_argument("--fit-args", default="", help="extra dbmm-fit overrides, space separated")
     parser.add_argument("--solve-args", default="", help="extra dbmm-solve overrides, space separated")
     parser.add_argument("--skip-fit", action="store_true", help="reuse existing records and fit dirs")

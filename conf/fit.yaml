@@ -27,9 +27,10 @@ figures: true
 # Model uncertainty: ensemble=N also writes N members into <run dir>/members/<i>/ (dbmm-solve
 # evaluates a policy under every member and solves one robust across them). bootstrap: N fits on
 # resamples of the trials; posterior: N draws of the fitted hidden Markov model's probability rows
-# from Dirichlet(expected counts + ensemble_prior) (no refit; hidden Markov models only).
+# from Dirichlet(expected counts + ensemble_prior) and their posterior-mean model (no refit; hidden
+# Markov models only); auto: posterior where it applies, else bootstrap.
 ensemble: 0
-ensemble_kind: bootstrap
+ensemble_kind: auto
 ensemble_prior: 1.0    # posterior: pseudo count per entry of every row (1: the uniform prior)
 # Reward model of the records' 'reward' column: joint (EM on inspections and rewards together: the
 # rewards help tell the states apart; hidden Markov models only), least_squares (of the logged reward

@@ -74,7 +74,8 @@ def test_fit_ensemble_calls_fit_per_member(tmp_path):
 def test_dbmm_fit_ensemble_command(tmp_path):
     data = tmp_path / "r.csv"
     _df(n=20, length=6).to_csv(data, index=False)
-    cmd = [sys.executable, "-m", "dbmm_rl.records.fit", f"data={data}", "ensemble=2", "model.n_states=2",
+    cmd = [sys.executable, "-m", "dbmm_rl.records.fit", f"data={data}", "ensemble=2", "ensemble_kind=bootstrap",
+           "model.n_states=2",
            "model.hidden=8", "restarts=1", "screen_steps=0", "optim.max_steps=3", "search.random=1", "search.structured=1", "search.em_iterations=3", "search.keep=1", "search.lbfgs_passes=3", "search.split_merge_rounds=0", "progress=false",
            "figures=false", f"hydra.run.dir={tmp_path / 'fit'}"]
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path)
@@ -206,7 +207,7 @@ def test_dbmm_fit_posterior_ensemble_draws_around_the_fit(tmp_path):
     from dbmm_rl.records.format import load_records
 
     data = _hmm_records(tmp_path)
-    cmd = [sys.executable, "-m", "dbmm_rl.records.fit", f"data={data}", "ensemble=40", "ensemble_kind=posterior",
+    cmd = [sys.executable, "-m", "dbmm_rl.records.fit", f"data={data}", "ensemble=40",  # auto: posterior here
            *FAST_FIT, f"hydra.run.dir={tmp_path / 'fit'}"]
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path)
     assert done.returncode == 0, done.stderr[-3000:]
@@ -243,3 +244,17 @@ def test_posterior_ensemble_refuses_a_model_that_is_not_a_hidden_markov_model(tm
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path)
     assert done.returncode != 0
     assert "ensemble_kind=posterior" in done.stderr and "ensemble_kind=bootstrap" in done.stderr
+
+
+def test_auto_kind_is_posterior_for_hidden_markov_models_only(tmp_path):
+    from dbmm_rl.model.dbmm import build_dbmm
+    from dbmm_rl.records.ensemble import resolve_kind
+    from dbmm_rl.records.io import save_model
+
+    kw = dict(belief="categorical", n_states=2, n_actions=2, observation="categorical", n_observations=3,
+              architecture="bayes_kappa", hidden=4)
+    save_model(build_dbmm(**kw, residual=False), tmp_path / "hmm" / "model.pt", meta={})
+    save_model(build_dbmm(**kw, residual=True), tmp_path / "res" / "model.pt", meta={})
+    assert resolve_kind("auto", tmp_path / "hmm") == "posterior"
+    assert resolve_kind("auto", tmp_path / "res") == "bootstrap"
+    assert resolve_kind("bootstrap", tmp_path / "hmm") == "bootstrap"

@@ -1,8 +1,10 @@
 """Model uncertainty: ``dbmm-fit ensemble=N`` adds N members beside the fit, of two kinds.
 
-``ensemble_kind=bootstrap`` (default): N fits on bootstrap resamples of the trials.
+``ensemble_kind=bootstrap``: N fits on bootstrap resamples of the trials.
 ``ensemble_kind=posterior``: N draws from the posterior of the fitted hidden Markov model's
 probabilities given the records (:func:`posterior_draws`; no refit, seconds instead of N fits).
+``ensemble_kind=auto`` (default): posterior when the fit is a hidden Markov model with
+categorical observations, bootstrap otherwise (:func:`resolve_kind`).
 
 The run dir holds the fit on all records, as usual, plus ``members/<i>/`` for i = 0..N-1, each
 with the layout of a fit dir (``model.pt``, ``learned_model.json``, ``summary.json``, ...) and
@@ -42,11 +44,12 @@ from dbmm_rl.common.checkpoint import atomic_write_text
 from dbmm_rl.common.errors import UserError
 
 __all__ = ["bootstrap_trials", "ENSEMBLE_KINDS", "fit_ensemble", "posterior_counts", "posterior_draws",
-           "posterior_ensemble", "MEMBERS_DIR", "POSTERIOR_MEAN_DIR"]
+           "posterior_ensemble", "resolve_kind", "MEMBERS_DIR",
+           "POSTERIOR_MEAN_DIR"]
 
 MEMBERS_DIR = "members"
 POSTERIOR_MEAN_DIR = "posterior_mean"
-ENSEMBLE_KINDS = ("bootstrap", "posterior")
+ENSEMBLE_KINDS = ("auto", "bootstrap", "posterior")
 
 
 def bootstrap_trials(df, seed: int):
@@ -178,6 +181,23 @@ def posterior_draws(counts, n: int, prior: float, seed: int):
     return out
 
 
+def _posterior_able(fit) -> bool:
+    from dbmm_rl.training import global_init as gi
+
+    order = (getattr(fit, "meta", None) or {}).get("state_order")
+    return gi.is_hidden_markov(fit) and (order is None or list(order) == list(range(len(order))))
+
+
+def resolve_kind(kind: str, run_dir: str | os.PathLike) -> str:
+    """``ensemble_kind`` for the fit at ``run_dir``: ``auto`` is ``posterior`` for a hidden Markov
+    model with categorical observations (in its published state order), else ``bootstrap``."""
+    from dbmm_rl.records.io import load_model
+
+    if kind != "auto":
+        return kind
+    return "posterior" if _posterior_able(load_model(Path(run_dir) / "model.pt")) else "bootstrap"
+
+
 def posterior_ensemble(cfg, run_dir: str | os.PathLike) -> list[dict[str, Any]]:
     """Write ``cfg.ensemble`` posterior draws of the fit at ``run_dir`` into ``run_dir/members/<i>/``
     (each a fit dir: ``model.pt``, ``learned_model.json``, ``summary.json``). Returns their summaries.
@@ -196,8 +216,7 @@ def posterior_ensemble(cfg, run_dir: str | os.PathLike) -> list[dict[str, Any]]:
         raise UserError(f"config key 'ensemble' = {cfg.ensemble!r}: expected a number of members >= 1")
     run_dir = Path(run_dir)
     fit = load_model(run_dir / "model.pt")
-    order = (fit.meta or {}).get("state_order")
-    if not gi.is_hidden_markov(fit) or (order is not None and list(order) != list(range(len(order)))):
+    if not _posterior_able(fit):
         raise UserError("ensemble_kind=posterior: draws the probability tables of a hidden Markov model with "
                         f"categorical observations; the fit at {run_dir} is not one (architecture "
                         f"{fit.build_kwargs.get('architecture')!r}, residual {fit.build_kwargs.get('residual')!r}, "

@@ -149,7 +149,7 @@ class FitConfig:
     progress: bool = True
     figures: bool = True
     ensemble: int = schema_field(0, low=0)  # N > 0: also N members (records/ensemble.py)
-    ensemble_kind: str = schema_field("bootstrap", choices=lambda: ENSEMBLE_KINDS)
+    ensemble_kind: str = schema_field("auto", choices=lambda: ENSEMBLE_KINDS)
     ensemble_prior: float = schema_field(1.0, low=0.0, low_open=True)
     reward_model: str = schema_field("auto", choices=lambda: REWARD_MODELS)
     reward_em: FitRewardEMConfig = field(default_factory=FitRewardEMConfig)
@@ -923,12 +923,15 @@ def main(cfg: DictConfig) -> None:
 
     fit(cfg, HydraConfig.get().runtime.output_dir)
     if cfg.ensemble:  # ensemble=N: the members, in <run dir>/members/<i>/ (dbmm_rl/records/ensemble.py)
-        from dbmm_rl.records.ensemble import fit_ensemble, posterior_ensemble
+        from dbmm_rl.records.ensemble import fit_ensemble, posterior_ensemble, resolve_kind
 
-        if cfg.ensemble_kind == "posterior":
-            posterior_ensemble(cfg, HydraConfig.get().runtime.output_dir)
+        run_dir = HydraConfig.get().runtime.output_dir
+        kind = resolve_kind(cfg.ensemble_kind, run_dir)
+        log.info("ensemble: %d %s members (ensemble_kind=%s)", int(cfg.ensemble), kind, cfg.ensemble_kind)
+        if kind == "posterior":
+            posterior_ensemble(cfg, run_dir)
         else:
-            fit_ensemble(cfg, HydraConfig.get().runtime.output_dir, fit)
+            fit_ensemble(cfg, run_dir, fit)
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 
     python experiments/decision_limits.py oracle --work WORK --env bridge --seeds 2 4
     python experiments/decision_limits.py select --work WORK --env bridge_noisy --seeds 0 1 2 3 4
+    python experiments/decision_limits.py posterior --work WORK --env bridge_noisy --seeds 0 1 2 3 4
 
 ``WORK/<env>/seed<k>/`` is a ``run_decisions.py`` work dir: ``records.csv``, ``fit/``, ``solve/``
 (and with ``--ensemble N`` ``fit/members/<i>/``, ``solve/members/<i>/``, ``solve/robust/``).
@@ -19,6 +20,10 @@
   each member's, the robust mixture's) by their worst or their mean value across the members
   pick a better policy in the true system than the single fit? Every candidate's value under
   every member and in the true system (common random numbers within each world).
+* ``posterior`` — the prior of ``ensemble_kind=posterior`` as one model: PBVI on the posterior-mean
+  model of the fit's expected counts with ``--priors`` pseudo-counts per entry, and PBVI over the
+  mixture of ``--draws`` posterior draws (prior 1, ``--mixture-seconds`` of search), each measured
+  in the true system beside the fit's own policy.
 
 Values are Monte-Carlo discounted returns (``evaluate_alpha_policy``: γ = 0.95, 2000 trials,
 100 steps); losses in % of the true model's policy in the true system. Prints JSON and writes it
@@ -187,9 +192,43 @@ def select(work: Path, env: str, seed: int, eval_seed: int) -> dict:
             "max_min_pick": pick_worst, "max_mean_pick": pick_mean, "seconds": time.perf_counter() - start}
 
 
+def posterior(work: Path, env: str, seed: int, eval_seed: int, priors=(0.5, 1.0, 2.0), draws: int = 5,
+              mixture_seconds: float = 30.0) -> dict:
+    from dbmm_rl.records.ensemble import posterior_counts, posterior_draws
+    from dbmm_rl.records.io import load_model
+
+    start = time.perf_counter()
+    run = work / env / f"seed{seed}"
+    truth = pomdp_arrays(make_env(env))
+    fitted = learned_problem(run / "fit", None)[0]
+    records = load_records(run / "records.csv", n_actions=truth.n_actions, n_observations=truth.n_observations)
+    counts = posterior_counts(load_model(run / "fit"), records)
+    base = _solved(truth, truth, eval_seed)["true_world"]
+    rows = {"the fit": _solved(truth, fitted, eval_seed)}
+
+    def model(params) -> POMDPArrays:
+        e = params.emission[0].numpy()
+        return dataclasses.replace(fitted, transition=params.transition[0].numpy(), initial_belief=params.initial[0].numpy(),
+                                   observation=np.broadcast_to(e, fitted.observation.shape).copy(), first_observation=e)
+
+    for prior in priors:
+        rows_ = [c.double() + prior for c in (counts.initial, counts.transition, counts.emission)]
+        mean = gi.HMMParams(*(r / r.sum(-1, keepdim=True) for r in rows_))
+        rows[f"posterior mean, prior {prior}"] = _solved(truth, model(mean), eval_seed)
+    members = [model(p) for p in posterior_draws(counts, draws, 1.0, seed + 1)]
+    mix = mixture_arrays(members)
+    sol = solve_pomdp(mix, GAMMA, dataclasses.replace(PBVIConfig(), max_seconds=mixture_seconds))
+    v, se = _value(truth, mix, sol.alphas, sol.actions, eval_seed)
+    rows[f"mixture of {draws} draws, prior 1"] = {"lower": sol.lower, "upper": sol.upper, "true_world": v, "se": se}
+    for row in rows.values():
+        row["loss_pct"] = 100 * (row["true_world"] - base) / abs(base)
+    return {"seed": seed, "transition_counts_per_row": counts.transition[0].sum(-1).tolist(), "policies": rows,
+            "seconds": time.perf_counter() - start}
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("study", choices=("oracle", "select"))
+    parser.add_argument("study", choices=("oracle", "select", "posterior"))
     parser.add_argument("--work", type=Path, required=True, help="run_decisions.py's --work dir")
     parser.add_argument("--env", default="bridge")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
@@ -197,7 +236,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    study = oracle if args.study == "oracle" else select
+    study = {"oracle": oracle, "select": select, "posterior": posterior}[args.study]
     out = {"study": args.study, "env": args.env, "gamma": GAMMA, "trials": TRIALS, "steps": STEPS,
            "seeds": [study(args.work, args.env, s, args.eval_seed) for s in args.seeds]}
     text = json.dumps(out, indent=1)

@@ -261,7 +261,12 @@ def test_posterior_ensemble_robust_policy_is_pbvi_on_the_posterior_mean_model(tm
     _fit_dir(tmp_path, "plain", permuted=False, env_name="bridge")
     shutil.copytree(tmp_path / "plain", fit / "members" / "1")
     shutil.copytree(tmp_path / "plain", fit / "posterior_mean")
-    out = _solve(tmp_path, [f"run={fit}", f"costs={costs}", "ensemble.trials=500", "ensemble.steps=150"], out="ens")
+    args = [f"run={fit}", f"costs={costs}", "ensemble.trials=500", "ensemble.steps=150", "ensemble.robust_seconds=2"]
+    # a posterior_mean/ left beside bootstrap members (ensemble.json says which) is not theirs
+    (fit / "ensemble.json").write_text(json.dumps({"n_members": 2, "members": []}))
+    assert _solve(tmp_path, args, out="boot")["ensemble"]["robust_policy"]["method"] == "PBVI over the members' mixture"
+    (fit / "ensemble.json").write_text(json.dumps({"n_members": 2, "kind": "posterior", "members": []}))
+    out = _solve(tmp_path, args, out="ens")
     robust = out["ensemble"]["robust_policy"]
     assert robust["method"] == "PBVI on the posterior-mean model"
     # its bounds are those of the plain bridge's model with the noisy bridge's costs, solved alone

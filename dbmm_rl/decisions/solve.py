@@ -54,9 +54,9 @@ class EnsembleConfig:
     Attributes:
         evaluate: the single-fit policy's value under every member (Monte Carlo).
         robust: also solve a policy robust across the members into ``DIR/robust/`` and evaluate
-            it under every member: PBVI on the posterior-mean model when the fit dir has one
-            (``dbmm-fit ensemble_kind=posterior``), else PBVI over the members' mixture (joint
-            (member, state) belief).
+            it under every member: PBVI on the posterior-mean model for posterior members
+            (``ensemble.json`` of kind ``posterior``, ``posterior_mean/`` beside them), else PBVI
+            over the members' mixture (joint (member, state) belief).
         member_policies: each member's own policy into ``DIR/members/<i>/`` (for agreement counts).
         trials, steps: Monte-Carlo trials and steps per evaluation.
         robust_seconds: time limit of the mixture's heuristic-search trials (the posterior-mean
@@ -236,8 +236,11 @@ def solve_ensemble(cfg, arrays, solution, run_dir: Path, pbvi: PBVIConfig) -> di
             sol = solve_pomdp(member_arrays, gamma, pbvi)
             save_solution(sol, run_dir / "members" / d.name, costs=source, model=str(path.resolve()),
                           model_path=str(path), horizon=cfg.get("horizon"))
-    mean_dir = (Path(cfg.run) if Path(cfg.run).is_dir() else Path(cfg.run).parent) / POSTERIOR_MEAN_DIR
-    if cfg.ensemble.robust and (mean_dir / "model.pt").is_file():
+    fit_dir = Path(cfg.run) if Path(cfg.run).is_dir() else Path(cfg.run).parent
+    listed = fit_dir / "ensemble.json"
+    kind = json.loads(listed.read_text()).get("kind", "bootstrap") if listed.is_file() else "bootstrap"
+    mean_dir = fit_dir / POSTERIOR_MEAN_DIR
+    if cfg.ensemble.robust and kind == "posterior" and (mean_dir / "model.pt").is_file():
         # posterior draws: their states are the fit's, and the posterior-predictive model is one POMDP
         mean_arrays, path, source = learned_problem(mean_dir, cfg.get("costs"))
         robust = solve_pomdp(mean_arrays, gamma, pbvi)

@@ -182,6 +182,13 @@ def test_ensemble_values_members_and_robust_policy(tmp_path, truth):
     assert single["worst"] == min(single["values"]) and single["mean"] == pytest.approx(np.mean(single["values"]))
     robust = ens["robust_policy"]
     assert robust["lower"] <= robust["upper"]
+    # the upper bound is the tighter of the mixture's own and the members' mean upper bound (knowing
+    # the member can only help); it bounds what the robust policy earns on average over the members
+    uppers = [json.loads((tmp_path / "ens" / "members" / str(i) / "solution.json").read_text())["upper"]
+              for i in range(3)]
+    assert robust["members_informed_upper"] == pytest.approx(np.mean(uppers))
+    assert robust["upper"] == pytest.approx(min(robust["mixture_upper"], np.mean(uppers)))
+    assert robust["mean"] <= robust["upper"] + 4 * max(robust["standard_errors"])
     # the robust policy does at least about as well on average as the single fit's
     assert robust["mean"] >= single["mean"] - 4 * max(single["standard_errors"]) - 0.02 * abs(sol.lower)
     for i in range(2):

@@ -231,9 +231,11 @@ def solve_ensemble(cfg, arrays, solution, run_dir: Path, pbvi: PBVIConfig) -> di
                  "note": "values: Monte-Carlo discounted returns over 'steps' steps in each member model"}
     if cfg.ensemble.evaluate:
         out["single_fit_policy"] = _values(worlds, arrays, solution.alphas, solution.actions, gamma, cfg)
+    member_uppers = []
     if cfg.ensemble.member_policies:
         for d, (member_arrays, path, source) in zip(dirs, problems):
             sol = solve_pomdp(member_arrays, gamma, pbvi)
+            member_uppers.append(sol.upper)
             save_solution(sol, run_dir / "members" / d.name, costs=source, model=str(path.resolve()),
                           model_path=str(path), horizon=cfg.get("horizon"))
     fit_dir = Path(cfg.run) if Path(cfg.run).is_dir() else Path(cfg.run).parent
@@ -252,6 +254,11 @@ def solve_ensemble(cfg, arrays, solution, run_dir: Path, pbvi: PBVIConfig) -> di
         mixture = mixture_arrays(worlds)
         robust_cfg = dataclasses.replace(pbvi, max_seconds=float(cfg.ensemble.robust_seconds))
         robust = solve_pomdp(mixture, gamma, robust_cfg)
+        mixture_upper = robust.upper
+        if member_uppers:
+            # knowing which member is right can only help: the members' mean optimum (each below its
+            # upper bound) bounds the mixture's optimum too, often tighter than the mixture's own bound
+            robust = dataclasses.replace(robust, upper=min(robust.upper, float(np.mean(member_uppers))))
         save_solution(robust, run_dir / "robust", costs=problems[0][2], model="mixture of the ensemble's members",
                       horizon=cfg.get("horizon"),
                       extra={"members": out["members"], "member_sizes": [w.n_states for w in worlds],
@@ -259,7 +266,9 @@ def solve_ensemble(cfg, arrays, solution, run_dir: Path, pbvi: PBVIConfig) -> di
                       policy_extra={"members": out["members"], "member_sizes": [w.n_states for w in worlds],
                                     "state_order": "members"})
         entry = _values(worlds, mixture, robust.alphas, robust.actions, gamma, cfg)
-        entry.update(method="PBVI over the members' mixture")
+        entry.update(method="PBVI over the members' mixture", mixture_upper=mixture_upper)
+        if member_uppers:
+            entry["members_informed_upper"] = float(np.mean(member_uppers))
     if cfg.ensemble.robust:
         entry.update(lower=robust.lower, upper=robust.upper,
                      gap=(robust.upper - robust.lower) / max(abs(robust.lower), 1e-12), dir=str(run_dir / "robust"))

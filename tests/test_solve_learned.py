@@ -294,3 +294,6 @@ def test_posterior_ensemble_robust_policy_is_pbvi_on_the_posterior_mean_model(tm
     want /= want.sum()
     np.testing.assert_allclose(b[0], want, atol=1e-6)
     assert list(rec["action"]) == list(alone.actions[(b @ alone.alphas.T).argmax(-1)])
+    # 'agree': how many members' own policies (solve dir members/<i>/) choose the same action
+    own = [recommend(load_policy(tmp_path / "ens" / "members" / str(i)), records)["action"] for i in range(2)]
+    assert list(rec["agree"]) == [int(sum(a[j] == rec["action"][j] for a in own)) for j in range(3)]

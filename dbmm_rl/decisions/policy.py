@@ -19,8 +19,8 @@
 has no action yet: it is the decision to make now) and returns one row per (trial, t): the
 recommended action after that row's observation given the trial's history up to it, its value
 and the belief. A policy dir holding ``members/<i>/`` (one policy per member of a ``dbmm-fit
-ensemble=N``, each a policy dir) also reports ``agree``: how many members recommend the same
-action on their own belief.
+ensemble=N``, each a policy dir), and the ensemble's robust policy (which names them), also
+report ``agree``: how many members recommend the same action on their own belief.
 """
 from __future__ import annotations
 
@@ -297,7 +297,8 @@ def load_policy(path: str | os.PathLike, members: list | None = None) -> Policy:
 
     Args:
         path: the run dir, or the policy file itself.
-        members: policy dirs of an ensemble's members (default: ``path/members/*/`` when present).
+        members: policy dirs of an ensemble's members (default: ``path/members/*/`` when present,
+            else the ``member_policies`` an ensemble's robust policy names).
 
     >>> import tempfile, torch
     >>> d = tempfile.mkdtemp()
@@ -326,6 +327,11 @@ def load_policy(path: str | os.PathLike, members: list | None = None) -> Policy:
     if members is None and path.is_dir() and (path / "members").is_dir():
         members = sorted((p for p in (path / "members").iterdir() if p.is_dir()),
                          key=lambda p: (len(p.name), p.name))
+    elif members is None and payload.get("member_policies"):  # an ensemble's robust policy names them
+        members = [file.parent / m for m in payload["member_policies"]]
+        missing = [str(m) for m in members if not m.exists()]
+        if missing:
+            raise UserError(f"policy {str(file)!r}: the member policies it names are missing: {missing}")
     policy.members = [load_policy(m, members=[]) for m in (members or [])]
     for m in policy.members:
         if (m.n_actions, m.n_observations) != (policy.n_actions, policy.n_observations):

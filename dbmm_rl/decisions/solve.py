@@ -232,6 +232,8 @@ def solve_ensemble(cfg, arrays, solution, run_dir: Path, pbvi: PBVIConfig) -> di
     if cfg.ensemble.evaluate:
         out["single_fit_policy"] = _values(worlds, arrays, solution.alphas, solution.actions, gamma, cfg)
     member_uppers = []
+    # the robust policy names the members' own policies (relative to its dir) for recommend's 'agree'
+    voters = {"member_policies": [f"../members/{d.name}" for d in dirs]} if cfg.ensemble.member_policies else {}
     if cfg.ensemble.member_policies:
         for d, (member_arrays, path, source) in zip(dirs, problems):
             sol = solve_pomdp(member_arrays, gamma, pbvi)
@@ -247,7 +249,8 @@ def solve_ensemble(cfg, arrays, solution, run_dir: Path, pbvi: PBVIConfig) -> di
         mean_arrays, path, source = learned_problem(mean_dir, cfg.get("costs"))
         robust = solve_pomdp(mean_arrays, gamma, pbvi)
         save_solution(robust, run_dir / "robust", costs=source, model=str(path.resolve()), model_path=str(path),
-                      horizon=cfg.get("horizon"), extra={"robust": "PBVI on the posterior-mean model"})
+                      horizon=cfg.get("horizon"), extra={"robust": "PBVI on the posterior-mean model"},
+                      policy_extra=voters)
         entry = _values(worlds, mean_arrays, robust.alphas, robust.actions, gamma, cfg)
         entry.update(method="PBVI on the posterior-mean model", model=str(path.resolve()))
     elif cfg.ensemble.robust:
@@ -264,7 +267,7 @@ def solve_ensemble(cfg, arrays, solution, run_dir: Path, pbvi: PBVIConfig) -> di
                       extra={"members": out["members"], "member_sizes": [w.n_states for w in worlds],
                              "state_order": "(member, state) blocks, each in its learned_model.json's order"},
                       policy_extra={"members": out["members"], "member_sizes": [w.n_states for w in worlds],
-                                    "state_order": "members"})
+                                    "state_order": "members", **voters})
         entry = _values(worlds, mixture, robust.alphas, robust.actions, gamma, cfg)
         entry.update(method="PBVI over the members' mixture", mixture_upper=mixture_upper)
         if member_uppers:

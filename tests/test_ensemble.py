@@ -234,6 +234,20 @@ def test_dbmm_fit_posterior_ensemble_draws_around_the_fit(tmp_path):
     assert (np.abs(trans.mean(0) - post_mean) < 4 * post_sd / np.sqrt(40) + 1e-6).all()
     listed = json.loads((tmp_path / "fit" / "ensemble.json").read_text())
     assert listed["kind"] == "posterior" and listed["n_members"] == 40
+    # the counts are the fit's own (logged rewards included): the fit is a fixed point of EM's M-step on them
+    from dbmm_rl.training.global_init import _m_step, dbmm_hmm
+
+    again, own = _m_step((counts.initial, counts.transition, counts.emission), 1e-3), dbmm_hmm(fit)
+    for a, b in ((again.initial, own.initial), (again.transition, own.transition), (again.emission, own.emission)):
+        np.testing.assert_allclose(a.numpy(), b.numpy(), atol=1e-4)
+    # posterior_mean/: every row (n + 1) / (N + L)
+    mean_model = json.loads((tmp_path / "fit" / "posterior_mean" / "learned_model.json").read_text())
+    np.testing.assert_allclose(np.array(mean_model["transition"]), post_mean, atol=1e-6)
+    # a new fit in the same dir removes the ensemble of the old one
+    cmd = [c for c in cmd if not c.startswith("ensemble=")] + ["seed=1"]
+    done = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert not any((tmp_path / "fit" / name).exists() for name in ("members", "posterior_mean", "ensemble.json"))
 
 
 def test_posterior_ensemble_refuses_a_model_that_is_not_a_hidden_markov_model(tmp_path):
@@ -244,6 +258,7 @@ def test_posterior_ensemble_refuses_a_model_that_is_not_a_hidden_markov_model(tm
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path)
     assert done.returncode != 0
     assert "ensemble_kind=posterior" in done.stderr and "ensemble_kind=bootstrap" in done.stderr
+    assert not (tmp_path / "fit" / "model.pt").exists()  # refused before the fit spent its time
 
 
 def test_auto_kind_is_posterior_for_hidden_markov_models_only(tmp_path):

@@ -244,7 +244,10 @@ def solve_ensemble(cfg, arrays, solution, run_dir: Path, pbvi: PBVIConfig) -> di
     listed = fit_dir / "ensemble.json"
     kind = json.loads(listed.read_text()).get("kind", "bootstrap") if listed.is_file() else "bootstrap"
     mean_dir = fit_dir / POSTERIOR_MEAN_DIR
-    if cfg.ensemble.robust and kind == "posterior" and (mean_dir / "model.pt").is_file():
+    if cfg.ensemble.robust and kind == "posterior" and not (mean_dir / "model.pt").is_file():
+        raise UserError(f"run: {listed} lists posterior members but {mean_dir / 'model.pt'} is missing; "
+                        "expected the posterior-mean model dbmm-fit writes beside them (rerun dbmm-fit ensemble=N)")
+    if cfg.ensemble.robust and kind == "posterior":
         # posterior draws: their states are the fit's, and the posterior-predictive model is one POMDP
         mean_arrays, path, source = learned_problem(mean_dir, cfg.get("costs"))
         robust = solve_pomdp(mean_arrays, gamma, pbvi)

@@ -1,8 +1,9 @@
 """Model uncertainty: ``dbmm-fit ensemble=N`` adds N members beside the fit, of two kinds.
 
 ``ensemble_kind=bootstrap``: N fits on bootstrap resamples of the trials.
-``ensemble_kind=posterior``: N draws from the posterior of the fitted hidden Markov model's
-probabilities given the records (:func:`posterior_draws`; no refit, seconds instead of N fits).
+``ensemble_kind=posterior``: N draws from an approximate posterior of the fitted hidden Markov
+model's probabilities (Dirichlet rows of the fit's expected counts, :func:`posterior_draws`; no
+refit, seconds instead of N fits).
 ``ensemble_kind=auto`` (default): posterior when the fit is a hidden Markov model with
 categorical observations, bootstrap otherwise (:func:`resolve_kind`).
 
@@ -25,10 +26,12 @@ row's expected counts on all records under the fit (its smoothed posterior, the 
 included when the reward model was fitted jointly with the inspections), ``prior`` the pseudo
 count per entry (``ensemble_prior``, default 1: the uniform prior on each row). A row the records
 visit rarely (the states after a rare repair) is drawn widely; the spread is the
-uncertainty the records leave, the fit itself being the posterior's mode under a flat prior.
+uncertainty the records leave about each row given the fit's state assignment (the counts are the
+fit's expected ones, taken as observed: the uncertainty about which state was which is not in it,
+so the spread is a lower estimate).
 Member i draws with the seed ``seed + 1 + i``; its states are the fit's, in the same order.
 Beside the members, ``posterior_mean/`` holds the model whose every row is the posterior mean
-``(n + prior) / (N + K·prior)``: the posterior-predictive model of the next step, on which
+``(n + prior) / (N + L·prior)`` (L the row's length): the posterior-predictive model of the next step, on which
 ``dbmm-solve`` solves the ensemble's robust policy.
 """
 from __future__ import annotations
@@ -43,13 +46,14 @@ import numpy as np
 from dbmm_rl.common.checkpoint import atomic_write_text
 from dbmm_rl.common.errors import UserError
 
-__all__ = ["bootstrap_trials", "ENSEMBLE_KINDS", "fit_ensemble", "posterior_counts", "posterior_draws",
-           "posterior_ensemble", "resolve_kind", "MEMBERS_DIR",
+__all__ = ["bootstrap_trials", "check_posterior", "clear_ensemble", "ENSEMBLE_KINDS", "MIN_PRIOR", "fit_ensemble",
+           "posterior_counts", "posterior_draws", "posterior_ensemble", "resolve_kind", "MEMBERS_DIR",
            "POSTERIOR_MEAN_DIR"]
 
 MEMBERS_DIR = "members"
 POSTERIOR_MEAN_DIR = "posterior_mean"
 ENSEMBLE_KINDS = ("auto", "bootstrap", "posterior")
+MIN_PRIOR = 0.05  # smaller pseudo-counts make Gamma draws underflow to rows of zeros
 
 
 def bootstrap_trials(df, seed: int):
@@ -83,6 +87,29 @@ def bootstrap_trials(df, seed: int):
     out = df.iloc[np.concatenate(parts)].reset_index(drop=True)
     out["trial"] = np.concatenate(ids)
     return out
+
+
+def clear_ensemble(run_dir: str | os.PathLike) -> list[str]:
+    """Remove the ensemble files of an earlier fit in ``run_dir`` (``members/``, ``posterior_mean/``,
+    ``ensemble.json``): they describe that fit, not the one about to be written. Returns what was
+    removed (logged)."""
+    import logging
+    import shutil
+
+    run_dir = Path(run_dir)
+    removed = []
+    for name in (MEMBERS_DIR, POSTERIOR_MEAN_DIR, "ensemble.json"):
+        path = run_dir / name
+        if path.is_dir():
+            shutil.rmtree(path)
+        elif path.exists():
+            path.unlink()
+        else:
+            continue
+        removed.append(str(path))
+    if removed:
+        logging.getLogger(__name__).info("removed the ensemble of an earlier fit in this dir: %s", removed)
+    return removed
 
 
 def fit_ensemble(cfg, run_dir: str | os.PathLike, fit) -> list[dict[str, Any]]:
@@ -171,8 +198,8 @@ def posterior_draws(counts, n: int, prior: float, seed: int):
 
     from dbmm_rl.training import global_init as gi
 
-    if not (isinstance(prior, (int, float)) and prior > 0):
-        raise UserError(f"config key 'ensemble_prior' = {prior!r}: expected a pseudo count > 0")
+    if not (isinstance(prior, (int, float)) and prior >= MIN_PRIOR):
+        raise UserError(f"config key 'ensemble_prior' = {prior!r}: expected a pseudo count >= {MIN_PRIOR}")
     out = []
     for i in range(int(n)):
         g = torch.Generator().manual_seed(int(seed) + i)
@@ -181,11 +208,32 @@ def posterior_draws(counts, n: int, prior: float, seed: int):
     return out
 
 
-def _posterior_able(fit) -> bool:
+def _posterior_refusal(fit) -> str | None:
+    """Why posterior draws cannot be made of ``fit`` (None: they can)."""
     from dbmm_rl.training import global_init as gi
 
+    kw = getattr(fit, "build_kwargs", None) or {}
+    if not gi.is_hidden_markov(fit):
+        return ("the model is not a hidden Markov model with categorical observations (architecture "
+                f"{kw.get('architecture')!r}, residual {kw.get('residual')!r}, observation {kw.get('observation')!r})")
     order = (getattr(fit, "meta", None) or {}).get("state_order")
-    return gi.is_hidden_markov(fit) and (order is None or list(order) == list(range(len(order))))
+    if order is not None and list(order) != list(range(len(order))):
+        return f"its networks keep their own state order {list(order)} (the draws need the published one)"
+    return None
+
+
+def _posterior_able(fit) -> bool:
+    return _posterior_refusal(fit) is None
+
+
+def check_posterior(dbmm) -> None:
+    """Raise :class:`UserError` unless ``ensemble_kind=posterior`` can draw members of ``dbmm``
+    (checked before the fit spends its time)."""
+    reason = _posterior_refusal(dbmm)
+    if reason is not None:
+        raise UserError(f"ensemble_kind=posterior: draws the probability tables of a hidden Markov model; {reason}; "
+                        "expected a hidden Markov model (architecture bayes or bayes_kappa, model.residual=false, "
+                        "categorical observations), or ensemble_kind=bootstrap")
 
 
 def resolve_kind(kind: str, run_dir: str | os.PathLike) -> str:
@@ -216,11 +264,7 @@ def posterior_ensemble(cfg, run_dir: str | os.PathLike) -> list[dict[str, Any]]:
         raise UserError(f"config key 'ensemble' = {cfg.ensemble!r}: expected a number of members >= 1")
     run_dir = Path(run_dir)
     fit = load_model(run_dir / "model.pt")
-    if not _posterior_able(fit):
-        raise UserError("ensemble_kind=posterior: draws the probability tables of a hidden Markov model with "
-                        f"categorical observations; the fit at {run_dir} is not one (architecture "
-                        f"{fit.build_kwargs.get('architecture')!r}, residual {fit.build_kwargs.get('residual')!r}, "
-                        f"observation {fit.build_kwargs.get('observation')!r}); use ensemble_kind=bootstrap")
+    check_posterior(fit)
     whole = records_from_dataframe(read_table(cfg.data), source=str(cfg.data), actions=cfg.actions,
                                    observations=cfg.observations, n_actions=cfg.n_actions,
                                    n_observations=cfg.n_observations)

@@ -55,7 +55,7 @@ from dbmm_rl.common.checkpoint import atomic_write_text
 from dbmm_rl.common.config import ConfigError, schema_field, validate_schema
 from dbmm_rl.common.metrics_csv import write_metrics
 from dbmm_rl.model.dbmm import build_dbmm
-from dbmm_rl.records.ensemble import ENSEMBLE_KINDS
+from dbmm_rl.records.ensemble import ENSEMBLE_KINDS, MIN_PRIOR, check_posterior, clear_ensemble
 from dbmm_rl.records.format import SPACE_KINDS, load_records, model_input
 from dbmm_rl.records.learned import learned_model, publish_state_order, state_order  # noqa: F401  (re-exported)
 from dbmm_rl.records.rewards import attach_reward_model, check_joint, joint_in_order, joint_reward_fit, uses_joint
@@ -150,7 +150,7 @@ class FitConfig:
     figures: bool = True
     ensemble: int = schema_field(0, low=0)  # N > 0: also N members (records/ensemble.py)
     ensemble_kind: str = schema_field("auto", choices=lambda: ENSEMBLE_KINDS)
-    ensemble_prior: float = schema_field(1.0, low=0.0, low_open=True)
+    ensemble_prior: float = schema_field(1.0, low=MIN_PRIOR)
     reward_model: str = schema_field("auto", choices=lambda: REWARD_MODELS)
     reward_em: FitRewardEMConfig = field(default_factory=FitRewardEMConfig)
     model: FitModelConfig = field(default_factory=FitModelConfig)
@@ -749,10 +749,14 @@ def _fit(cfg, run_dir: Path, ks: list[int]) -> dict[str, Any]:
     if cfg.reward_model == "joint":
         for k in ks:
             check_joint(build_dbmm(**build_kwargs_for(cfg, records, k)), records)
+    if cfg.ensemble and cfg.ensemble_kind == "posterior":
+        for k in ks:
+            check_posterior(build_dbmm(**build_kwargs_for(cfg, records, k)))
     plan = make_validation(records, cfg)
     writer = rank == 0
     if writer:
         run_dir.mkdir(parents=True, exist_ok=True)
+        clear_ensemble(run_dir)  # members of an earlier fit in this dir would not be this fit's
         log.info("%d trials (%d steps, %d observed), world size %d; validation by %s", len(records),
                  records.n_steps, int((records.data["mask"] & records.data["observed"]).sum()), world, plan.text)
     rows: list[dict] = []

@@ -6,8 +6,9 @@
 Per data seed: records exported from the benchmark (``--trials`` 500 × ``--steps`` 60, the
 ε = 0.2 do-nothing behaviour policy, ``--missing`` 10 % of inspections removed, with the reward
 column), ``dbmm-fit`` on them with its defaults (the reward model of the records' reward column
-included; ``--ensemble N``: and N members, bootstrap fits or with ``--fit-args
-ensemble_kind=posterior`` posterior draws), ``dbmm-solve run=FIT_DIR``, then
+included; ``--ensemble N``: and N members, posterior draws for these hidden Markov fits (the
+default ``ensemble_kind=auto``) or bootstrap fits with ``--fit-args ensemble_kind=bootstrap``),
+``dbmm-solve run=FIT_DIR``, then
 :func:`dbmm_rl.recommend` acting online in the true env: at every step the records so far of every trial go through ``recommend`` and its action for
 the trial's last row is taken. Beside it, on the same ``--eval-trials`` fresh trials (common
 random numbers: the env draws one uniform per transition and per observation, whatever the

@@ -268,7 +268,9 @@ def solve_ensemble(cfg, arrays, solution, run_dir: Path, pbvi: PBVIConfig) -> di
         save_solution(robust, run_dir / "robust", costs=problems[0][2], model="mixture of the ensemble's members",
                       horizon=cfg.get("horizon"),
                       extra={"members": out["members"], "member_sizes": [w.n_states for w in worlds],
-                             "state_order": "(member, state) blocks, each in its learned_model.json's order"},
+                             "state_order": "(member, state) blocks, each in its learned_model.json's order",
+                             "mixture_upper": mixture_upper,
+                             "members_informed_upper": float(np.mean(member_uppers)) if member_uppers else None},
                       policy_extra={"members": out["members"], "member_sizes": [w.n_states for w in worlds],
                                     "state_order": "members", **voters})
         entry = _values(worlds, mixture, robust.alphas, robust.actions, gamma, cfg)

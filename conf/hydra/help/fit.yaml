@@ -27,7 +27,7 @@ template: |-
                             where it applies); the belief reads the inspections only either way
     ensemble=0              N > 0: also N members beside the fit (model uncertainty), in members/<i>/
     ensemble_kind=auto      bootstrap: N fits on resamples of the trials; posterior: N draws of the
-                            fitted hidden Markov model from its posterior given the records (no
+                            fitted hidden Markov model from an approximate posterior (no
                             refit); auto: posterior for hidden Markov models, else bootstrap
     ensemble_prior=1.0      posterior: Dirichlet pseudo count per entry of every probability row
     progress=false          no progress bars; figures=false: no PNG figures

@@ -187,6 +187,7 @@ def test_ensemble_values_members_and_robust_policy(tmp_path, truth):
     uppers = [json.loads((tmp_path / "ens" / "members" / str(i) / "solution.json").read_text())["upper"]
               for i in range(3)]
     assert robust["members_informed_upper"] == pytest.approx(np.mean(uppers))
+    assert robust["members_informed_upper"] < robust["mixture_upper"]  # here the members' bound is the tighter
     assert robust["upper"] == pytest.approx(min(robust["mixture_upper"], np.mean(uppers)))
     assert robust["mean"] <= robust["upper"] + 4 * max(robust["standard_errors"])
     # the robust policy does at least about as well on average as the single fit's

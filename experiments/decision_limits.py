@@ -79,12 +79,12 @@ def _hmm(arrays: POMDPArrays) -> gi.HMMParams:
                         torch.tensor(arrays.first_observation)[None])
 
 
-def _arrays(params: gi.HMMParams, rewards: gi.RewardParams) -> POMDPArrays:
+def _arrays(params: gi.HMMParams, reward: np.ndarray) -> POMDPArrays:
     t = params.transition[0].numpy() / params.transition[0].numpy().sum(-1, keepdims=True)
     e = params.emission[0].numpy() / params.emission[0].numpy().sum(-1, keepdims=True)
     b = params.initial[0].numpy() / params.initial[0].numpy().sum()
     return POMDPArrays(transition=t, observation=np.broadcast_to(e, (t.shape[0], *e.shape)).copy(),
-                       reward=rewards.mean[0].numpy().copy(), initial_belief=b, first_observation=e)
+                       reward=np.array(reward, dtype=np.float64), initial_belief=b, first_observation=e)
 
 
 def _failure_counts(truth: POMDPArrays, action: np.ndarray, reward: np.ndarray) -> dict:
@@ -135,7 +135,7 @@ def oracle(work: Path, env: str, seed: int, eval_seed: int) -> dict:
     start_rewards = gi.RewardParams(mean.clone(), floor.view(1, -1, 1).expand_as(mean).clone())
     params, rewards, history = gi.baum_welch_rewards(_hmm(truth), start_rewards, obs, act, mask, reward,
                                                      observed=observed, iterations=3000, tol=1e-7, **EM)
-    ml = _arrays(params, rewards)
+    ml = _arrays(params, rewards.mean[0].numpy())
     fitted = learned_problem(run / "fit", None)[0]
     fit_summary = json.loads((run / "fit" / "summary.json").read_text()).get("reward_fit", {})
     out = {"seed": seed, "em_iterations": int(history.shape[0] - 1),
@@ -194,7 +194,7 @@ def select(work: Path, env: str, seed: int, eval_seed: int) -> dict:
 
 def posterior(work: Path, env: str, seed: int, eval_seed: int, priors=(0.5, 1.0, 2.0), draws: int = 5,
               mixture_seconds: float = 30.0) -> dict:
-    from dbmm_rl.records.ensemble import posterior_counts, posterior_draws
+    from dbmm_rl.records.ensemble import posterior_counts, posterior_draws, posterior_mean
     from dbmm_rl.records.io import load_model
 
     start = time.perf_counter()
@@ -206,16 +206,10 @@ def posterior(work: Path, env: str, seed: int, eval_seed: int, priors=(0.5, 1.0,
     base = _solved(truth, truth, eval_seed)["true_world"]
     rows = {"the fit": _solved(truth, fitted, eval_seed)}
 
-    def model(params) -> POMDPArrays:
-        e = params.emission[0].numpy()
-        return dataclasses.replace(fitted, transition=params.transition[0].numpy(), initial_belief=params.initial[0].numpy(),
-                                   observation=np.broadcast_to(e, fitted.observation.shape).copy(), first_observation=e)
-
     for prior in priors:
-        rows_ = [c.double() + prior for c in (counts.initial, counts.transition, counts.emission)]
-        mean = gi.HMMParams(*(r / r.sum(-1, keepdim=True) for r in rows_))
-        rows[f"posterior mean, prior {prior}"] = _solved(truth, model(mean), eval_seed)
-    members = [model(p) for p in posterior_draws(counts, draws, 1.0, seed + 1)]
+        rows[f"posterior mean, prior {prior}"] = _solved(truth, _arrays(posterior_mean(counts, prior), fitted.reward),
+                                                         eval_seed)
+    members = [_arrays(p, fitted.reward) for p in posterior_draws(counts, draws, 1.0, seed + 1)]
     mix = mixture_arrays(members)
     sol = solve_pomdp(mix, GAMMA, dataclasses.replace(PBVIConfig(), max_seconds=mixture_seconds))
     v, se = _value(truth, mix, sol.alphas, sol.actions, eval_seed)

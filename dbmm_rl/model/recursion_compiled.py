@@ -6,8 +6,8 @@ each: the NumPy loop spends most of its time in the ~30 calls per step (a few µ
 ``[50, 5]`` and ``[50, 100]`` arrays), which compiled code does not pay. The products with the
 weight matrices stay BLAS calls (``np.dot``); the element-wise work runs as plain loops, the
 softmax sums accumulate in float64. The caller allocates every buffer and computes the weight
-gradients afterwards, as for the other backends; only the single-model case (no member
-dimension) is compiled, a population runs the NumPy loop.
+gradients afterwards, as for the other backends. A population runs in the same compiled call,
+with a member axis (member u's steps are those of the model alone).
 
 numba compiles each function on its first call per dtype (a few seconds) and keeps the machine
 code in its cache (``__pycache__`` beside this file, or numba's user cache dir), so later

@@ -36,6 +36,7 @@ Beside the members, ``posterior_mean/`` holds the model whose every row is the p
 """
 from __future__ import annotations
 
+import copy
 import json
 import os
 from pathlib import Path
@@ -47,7 +48,7 @@ from dbmm_rl.common.checkpoint import atomic_write_text
 from dbmm_rl.common.errors import UserError
 
 __all__ = ["bootstrap_trials", "check_posterior", "clear_ensemble", "ENSEMBLE_KINDS", "MIN_PRIOR", "fit_ensemble",
-           "posterior_counts", "posterior_draws", "posterior_ensemble", "resolve_kind", "MEMBERS_DIR",
+           "posterior_counts", "posterior_draws", "posterior_ensemble", "posterior_mean", "resolve_kind", "MEMBERS_DIR",
            "POSTERIOR_MEAN_DIR"]
 
 MEMBERS_DIR = "members"
@@ -112,6 +113,13 @@ def clear_ensemble(run_dir: str | os.PathLike) -> list[str]:
     return removed
 
 
+def _n_members(cfg) -> int:
+    n = cfg.ensemble
+    if isinstance(n, bool) or int(n) < 1:
+        raise UserError(f"config key 'ensemble' = {n!r}: expected a number of members >= 1")
+    return int(n)
+
+
 def fit_ensemble(cfg, run_dir: str | os.PathLike, fit) -> list[dict[str, Any]]:
     """Fit ``cfg.ensemble`` members into ``run_dir/members/<i>/`` with ``fit(cfg_i, dir)``.
 
@@ -123,9 +131,7 @@ def fit_ensemble(cfg, run_dir: str | os.PathLike, fit) -> list[dict[str, Any]]:
 
     from dbmm_rl.records.format import read_table, records_from_dataframe, write_table
 
-    n = int(cfg.ensemble)
-    if isinstance(cfg.ensemble, bool) or n < 1:
-        raise UserError(f"config key 'ensemble' = {cfg.ensemble!r}: expected a number of members >= 1")
+    n = _n_members(cfg)
     run_dir = Path(run_dir)
     df = read_table(cfg.data)
     whole = records_from_dataframe(df, source=str(cfg.data), actions=cfg.actions, observations=cfg.observations,
@@ -173,11 +179,9 @@ def posterior_counts(dbmm, records):
     entry = (getattr(dbmm, "meta", None) or {}).get("reward_model") or {}
     if entry.get("method") == JOINT_METHOD and "reward" in records.data.keys():
         reward = logged_rewards(records)
-        logged = reward[~torch.isnan(reward)]
-        width = max(float(logged.max() - logged.min()), 1.0) if logged.numel() else 1.0
         law = gi.RewardParams(torch.tensor(entry["table"], dtype=torch.float64)[None],
                               torch.tensor(entry["sd"], dtype=torch.float64)[None])
-        extra = gi.reward_loglik(law, act, reward, outlier=1e-6, width=width)
+        extra = gi.reward_loglik(law, act, reward, **gi.reward_law(reward))
     counts = gi.expected_counts(params, obs, act, mask, observed=observed, extra_loglik=extra)
     return gi.HMMParams(*counts)
 
@@ -206,6 +210,15 @@ def posterior_draws(counts, n: int, prior: float, seed: int):
         rows = (counts.initial, counts.transition, counts.emission)
         out.append(gi.HMMParams(*(gi.dirichlet_rows(c.double() + float(prior), g) for c in rows)))
     return out
+
+
+def posterior_mean(counts, prior: float):
+    """The one-restart :class:`~dbmm_rl.training.global_init.HMMParams` whose every row is the
+    posterior mean ``(n + prior) / (N + L·prior)`` of its counts (L the row's length)."""
+    from dbmm_rl.training import global_init as gi
+
+    rows = [c.double() + float(prior) for c in (counts.initial, counts.transition, counts.emission)]
+    return gi.HMMParams(*(r / r.sum(-1, keepdim=True) for r in rows))
 
 
 def _posterior_refusal(fit) -> str | None:
@@ -252,16 +265,15 @@ def posterior_ensemble(cfg, run_dir: str | os.PathLike) -> list[dict[str, Any]]:
 
     Raises:
         UserError: the fit is not a hidden Markov model with categorical observations (the
-            posterior is that of its probability tables), or ``ensemble_prior`` is not positive.
+            posterior is that of its probability tables), or ``ensemble_prior`` is below
+            :data:`MIN_PRIOR`.
     """
     from dbmm_rl.records.format import read_table, records_from_dataframe
     from dbmm_rl.records.io import load_model, save_model
     from dbmm_rl.records.learned import learned_model
     from dbmm_rl.training import global_init as gi
 
-    n = int(cfg.ensemble)
-    if isinstance(cfg.ensemble, bool) or n < 1:
-        raise UserError(f"config key 'ensemble' = {cfg.ensemble!r}: expected a number of members >= 1")
+    n = _n_members(cfg)
     run_dir = Path(run_dir)
     fit = load_model(run_dir / "model.pt")
     check_posterior(fit)
@@ -275,7 +287,7 @@ def posterior_ensemble(cfg, run_dir: str | os.PathLike) -> list[dict[str, Any]]:
 
     def write(target: Path, params, meta: dict, summary: dict) -> None:
         target.mkdir(parents=True, exist_ok=True)
-        model = load_model(run_dir / "model.pt")
+        model = copy.deepcopy(fit)
         gi.load_hmm(model, params)
         save_model(model, target / "model.pt", meta={**(fit.meta or {}), **meta, "prior": prior,
                                                      "fit": str(run_dir / "model.pt")})
@@ -287,9 +299,8 @@ def posterior_ensemble(cfg, run_dir: str | os.PathLike) -> list[dict[str, Any]]:
             {**summary, "prior": prior, "n_states": fit.family.n_states,
              "counts_per_transition_row": counts.transition[0].sum(-1).tolist()}, indent=2))
 
-    rows = [c.double() + prior for c in (counts.initial, counts.transition, counts.emission)]
-    mean = gi.HMMParams(*(r / r.sum(-1, keepdim=True) for r in rows))
-    write(run_dir / POSTERIOR_MEAN_DIR, mean, {"source": "dbmm-fit posterior mean"}, {"kind": "posterior_mean"})
+    write(run_dir / POSTERIOR_MEAN_DIR, posterior_mean(counts, prior), {"source": "dbmm-fit posterior mean"},
+          {"kind": "posterior_mean"})
     members = []
     for i, params in enumerate(draws):
         seed = int(cfg.seed) + 1 + i
@@ -299,7 +310,7 @@ def posterior_ensemble(cfg, run_dir: str | os.PathLike) -> list[dict[str, Any]]:
         members.append({"member": i, "dir": str(member_dir), "seed": seed, "n_states": fit.family.n_states,
                         "kind": "posterior"})
     atomic_write_text(run_dir / "ensemble.json", json.dumps({"n_members": n, "kind": "posterior",
-                                                             "prior": float(cfg.ensemble_prior),
+                                                             "prior": prior,
                                                              "posterior_mean": str(run_dir / POSTERIOR_MEAN_DIR),
                                                              "members": members}, indent=2))
     return members

@@ -27,7 +27,8 @@ from dbmm_rl.common.config import ConfigError
 from envs import hmm
 
 __all__ = ["HMMParams", "random_hmm", "structured_hmm", "hmm_loglik", "hmm_filter", "baum_welch",
-           "expected_counts", "dirichlet_rows", "RewardParams", "reward_loglik", "reward_floor", "reward_starts",
+           "expected_counts", "dirichlet_rows", "RewardParams", "reward_loglik", "reward_law", "reward_floor",
+           "reward_starts",
            "baum_welch_rewards", "lbfgs_fit",
            "merge_states", "split_state", "split_merge_moves", "split_merge_candidates", "split_merge_search",
            "state_occupancy", "load_hmm", "dbmm_hmm", "basin_search", "SearchRestart", "is_hidden_markov",
@@ -305,6 +306,17 @@ def reward_loglik(rewards: RewardParams, action: Tensor, reward: Tensor, outlier
     return torch.where(logged.unsqueeze(-1), ll, torch.zeros_like(ll))
 
 
+REWARD_OUTLIER = 1e-6  # the uniform part of the reward emission's law (reward_loglik's ``outlier``)
+
+
+def reward_law(reward: Tensor, outlier: float = REWARD_OUTLIER) -> dict[str, float]:
+    """The ``outlier`` and ``width`` (range of the logged rewards, at least 1) of
+    :func:`reward_loglik` for ``reward [N, L]`` (NaN where none is logged), as the joint EM uses them."""
+    logged = reward[~torch.isnan(reward)]
+    width = max(float(logged.max() - logged.min()), 1.0) if logged.numel() else 1.0
+    return {"outlier": float(outlier), "width": width}
+
+
 def reward_floor(action: Tensor, reward: Tensor, n_actions: int, sd_floor: float) -> Tensor:
     """The smallest reward sd per action ``[A]``: ``sd_floor`` times the sd of the rewards logged
     with the action (1 where it has fewer than two), so that a state whose reward is constant keeps
@@ -365,7 +377,7 @@ def _reward_m_step(smoothed: Tensor, action: Tensor, reward: Tensor, old: Reward
 
 def baum_welch_rewards(params: HMMParams, rewards: RewardParams, observation: Tensor, action: Tensor,
                        mask: Tensor, reward: Tensor, *, observed: Tensor | None = None, iterations: int = 200,
-                       pseudo_count: float = 1e-3, sd_floor: float = 1e-3, outlier: float = 1e-6,
+                       pseudo_count: float = 1e-3, sd_floor: float = 1e-3, outlier: float = REWARD_OUTLIER,
                        tol: float = 0.0) -> tuple[HMMParams, RewardParams, Tensor]:
     """EM for every restart of an IO-HMM whose steps emit the observation and the logged reward:
     ``p(o_t, r_t | s_t = k, a_t) = κ(o_t | k) · p(r_t | k, a_t)`` (a missing observation or reward
@@ -396,9 +408,7 @@ def baum_welch_rewards(params: HMMParams, rewards: RewardParams, observation: Te
     if iterations < 0:
         raise ValueError(f"iterations: expected >= 0, got {iterations}")
     floor = reward_floor(action, reward, rewards.mean.shape[1], sd_floor)
-    logged = reward[~torch.isnan(reward)]
-    width = max(float(logged.max() - logged.min()), 1.0) if logged.numel() else 1.0
-    law = {"outlier": float(outlier), "width": width}
+    law = reward_law(reward, outlier)
     history = []
     for _ in range(iterations):
         loglik, counts, smoothed = _forward_backward(params, observation, action, mask, observed=observed,
